@@ -1,0 +1,149 @@
+#!/usr/bin/env bash
+# One-machine teleoperation session: patient-side, netem-relay and master-console over Zenoh
+# on loopback (peer mode, multicast scouting off, explicit endpoints), a scenario with bursty
+# loss and an outage, a clean stop, and a summary.
+#
+#   deploy/local-session.sh [--duration SECONDS] [--out DIR] [--profile FILE]
+#                           [--source SPEC] [--rate-hz HZ] [--port-base PORT] [--no-build]
+set -euo pipefail
+
+usage() {
+  cat <<'USAGE'
+Usage: deploy/local-session.sh [options]
+
+Runs a whole teleoperation session on this machine and prints its summary.
+
+  --duration SECONDS   how long the console streams (default 60)
+  --out DIR            where the session's files go (default: runs/<timestamp>)
+  --profile FILE       netem impairment profile (default configs/netem/default-session.toml:
+                       bursty Markov/Lomax loss and a 4 s outage at 20 s)
+  --source SPEC        console source: scripted | compass:PATH (default scripted)
+  --rate-hz HZ         console send rate (default 500)
+  --config FILE        patient config (default configs/patient.toml)
+  --port-base PORT     first of three loopback TCP ports (default: picked free ports)
+  --reset-after S      the console sends the reset S seconds after it sees E-Stop (default 2)
+  --no-build           use the binaries already in target/release
+  -h, --help           this text
+
+Writes DIR/session.mcap (patient recording), DIR/console.mcap, DIR/summary.json and the
+three nodes' logs; prints the summary.
+USAGE
+}
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+duration=60
+out=""
+profile="$root/configs/netem/default-session.toml"
+config="$root/configs/patient.toml"
+source_spec="scripted"
+rate_hz=500
+port_base=""
+reset_after=2
+build=1
+
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    --duration) duration="$2"; shift 2 ;;
+    --out) out="$2"; shift 2 ;;
+    --profile) profile="$2"; shift 2 ;;
+    --config) config="$2"; shift 2 ;;
+    --source) source_spec="$2"; shift 2 ;;
+    --rate-hz) rate_hz="$2"; shift 2 ;;
+    --port-base) port_base="$2"; shift 2 ;;
+    --reset-after) reset_after="$2"; shift 2 ;;
+    --no-build) build=0; shift ;;
+    -h|--help) usage; exit 0 ;;
+    *) echo "local-session: unknown option '$1' (see --help)" >&2; exit 2 ;;
+  esac
+done
+
+[[ "$duration" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "local-session: --duration must be a number of seconds, got '$duration'" >&2; exit 2; }
+[[ -f "$profile" ]] || { echo "local-session: profile '$profile' not found" >&2; exit 2; }
+[[ -f "$config" ]] || { echo "local-session: patient config '$config' not found" >&2; exit 2; }
+[[ -n "$out" ]] || out="$root/runs/$(date +%Y%m%d-%H%M%S)"
+mkdir -p "$out"
+out="$(cd "$out" && pwd)"
+
+if [[ $build -eq 1 ]]; then
+  echo "local-session: building (release)…" >&2
+  (cd "$root" && cargo build --release --quiet -p patient-side -p netem -p master-console)
+fi
+bin="${CARGO_TARGET_DIR:-$root/target}/release"
+for b in patient-side netem-relay master-console; do
+  [[ -x "$bin/$b" ]] || { echo "local-session: $bin/$b missing (drop --no-build)" >&2; exit 1; }
+done
+
+# Three free loopback ports (or consecutive ones from --port-base).
+if [[ -n "$port_base" ]]; then
+  p_patient=$port_base; p_relay=$((port_base + 1)); p_console=$((port_base + 2))
+else
+  read -r p_patient p_relay p_console < <(python3 - <<'PY'
+import socket
+socks = []
+for _ in range(3):
+    s = socket.socket(); s.bind(("127.0.0.1", 0)); socks.append(s)
+print(*[s.getsockname()[1] for s in socks])
+PY
+)
+fi
+ep() { echo "tcp/127.0.0.1:$1"; }
+
+pids=()
+cleanup() {
+  for pid in "${pids[@]}"; do kill -TERM "$pid" 2>/dev/null || true; done
+}
+trap cleanup EXIT INT TERM
+
+echo "local-session: out=$out ports patient=$p_patient relay=$p_relay console=$p_console" >&2
+"$bin/patient-side" run --config "$config" --listen "$(ep $p_patient)" \
+  --record "$out/session.mcap" --summary-out "$out/patient-summary.json" \
+  >"$out/patient.stdout" 2>"$out/patient.log" &
+pid_patient=$!; pids+=("$pid_patient")
+"$bin/netem-relay" run --profile "$profile" --listen "$(ep $p_relay)" --connect "$(ep $p_patient)" \
+  --stats-out "$out/relay-stats.json" >"$out/relay.stdout" 2>"$out/relay.log" &
+pid_relay=$!; pids+=("$pid_relay")
+sleep 1
+"$bin/master-console" stream --source "$source_spec" --rate-hz "$rate_hz" --duration-s "$duration" \
+  --reset-after-estop-s "$reset_after" --listen "$(ep $p_console)" \
+  --connect "$(ep $p_relay)" --connect "$(ep $p_patient)" \
+  --record "$out/console.mcap" --stats-out "$out/console-stats.json" \
+  >"$out/console.stdout" 2>"$out/console.log"
+console_rc=$?
+
+# Stop relay and patient cleanly (SIGTERM: they flush, close their recordings, report).
+kill -TERM "$pid_relay" 2>/dev/null || true
+wait "$pid_relay" || true
+kill -TERM "$pid_patient" 2>/dev/null || true
+wait "$pid_patient" || true
+pids=()
+
+if [[ $console_rc -ne 0 ]]; then
+  echo "local-session: the console failed (rc $console_rc); see $out/console.log" >&2
+  exit 1
+fi
+for f in patient-summary.json relay-stats.json console-stats.json session.mcap; do
+  [[ -s "$out/$f" ]] || { echo "local-session: $out/$f missing; see the logs in $out" >&2; exit 1; }
+done
+
+"$bin/patient-side" summarize --patient-mcap "$out/session.mcap" --patient-summary "$out/patient-summary.json" \
+  --console-mcap "$out/console.mcap" --console-summary "$out/console-stats.json" \
+  --relay-stats "$out/relay-stats.json" --out "$out/summary.json" >/dev/null
+
+python3 - "$out/summary.json" <<'PY'
+import json, sys
+s = json.load(open(sys.argv[1]))
+p = s["packets"]
+print(f"session summary ({sys.argv[1]})")
+print(f"  packets: sent {p['sent']}, dropped {p['dropped']} (loss {p['dropped_loss']}, outage {p['dropped_outage']}), delivered {p['delivered']}, received by patient {p['patient_received']}")
+print("  time in mode (s): " + ", ".join(f"{k} {v:.2f}" for k, v in s["time_in_mode_s"].items()))
+tr = s["mode_transitions"]
+key = [t for t in tr if not (t["from"] == "teleoperation" and t["to"] == "short_term_recovery") and not (t["from"] == "short_term_recovery" and t["to"] == "teleoperation")]
+print(f"  mode transitions: {len(tr)} ({sum(1 for t in tr if t['to'] == 'short_term_recovery')} short-term recoveries); outside short bursts:")
+for t in key:
+    print(f"    {t['time_s']:8.3f} s  {t['from']} -> {t['to']}  ({t['reason']})")
+print(f"  modes visited: {', '.join(s['modes_visited'])}")
+r = s["reset"]
+print(f"  resets sent {r['resets_sent']}, received {r['resets_received']}; E-Stop left only by reset: {r['estop_left_only_by_reset']}")
+rmse = s["position_rmse_mm"]
+print(f"  position RMSE vs commanded path (teleoperation + short-term): {rmse:.3f} mm" if rmse is not None else "  position RMSE: n/a")
+PY

@@ -1,0 +1,8 @@
+//! # master-console
+//!
+//! The surgeon side: [`source`]s of surgeon motion (a scripted bimanual peg transfer, recorded
+//! COMPASS trials) sampled at the send rate and streamed as incremental commands with
+//! sequence numbers over Zenoh by the `master-console` binary, which also follows the
+//! patient's feedback and mode events and sends the surgeon's reset.
+
+pub mod source;

@@ -1,0 +1,347 @@
+//! `master-console`: streams the surgeon's incremental commands over Zenoh. See `--help`.
+
+use std::collections::BTreeMap;
+use std::io::BufRead;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use master_console::source::open_source;
+use serde_json::json;
+use teleop_shared::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
+use teleop_shared::keys::SessionKeys;
+use teleop_shared::net::{open_session, ZenohOptions};
+use teleop_shared::pose::BimanualDelta;
+use teleop_shared::protocol::{flags, Message, Mode, ResetRequest, SurgeonCommand, ARM_COUNT};
+use teleop_shared::recording::{command_json, schemas, Recorder};
+use zenoh::Wait;
+
+#[derive(Parser)]
+#[command(
+    name = "master-console",
+    version,
+    about = "Surgeon console: streams incremental bimanual commands over Zenoh.",
+    long_about = "Surgeon console of the teleoperation stack.\n\n\
+    `stream` samples a source of surgeon motion at --rate-hz and publishes each frame-to-frame delta \
+    (Δposition m, Δorientation unit quaternion, Δgripper rad, for both arms, with a sequence number and \
+    the send time) on teleop/<session>/console/cmd. It follows the patient's feedback and mode events and \
+    sends the surgeon's reset (teleop/<session>/console/reset) when asked: after E-Stop with \
+    --reset-after-estop-s, at fixed times with --reset-at-s, or by typing `r` + Enter with --interactive."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Stream commands from a source.
+    Stream(StreamArgs),
+}
+
+#[derive(Args)]
+struct StreamArgs {
+    /// Session id (selects the key expressions teleop/<session>/...).
+    #[arg(long, default_value_t = 1)]
+    session: u32,
+    /// Motion source: `scripted` (synthetic bimanual peg transfer) or `compass:PATH`
+    /// (a COMPASS kinematics file, or the first trial in a directory).
+    #[arg(long, default_value = "scripted")]
+    source: String,
+    /// Repeat a finite source.
+    #[arg(long = "loop")]
+    looped: bool,
+    /// Send rate, Hz.
+    #[arg(long, default_value_t = 500.0)]
+    rate_hz: f64,
+    /// Stop after this many seconds (default: when the source ends, or SIGINT/SIGTERM).
+    #[arg(long, value_name = "SECONDS")]
+    duration_s: Option<f64>,
+    /// Send a reset this many seconds after seeing the patient enter E-Stop.
+    #[arg(long, value_name = "SECONDS")]
+    reset_after_estop_s: Option<f64>,
+    /// Send a reset at this time (seconds since streaming started; repeatable).
+    #[arg(long, value_name = "SECONDS")]
+    reset_at_s: Vec<f64>,
+    /// Read the keyboard: `r` + Enter sends a reset.
+    #[arg(long)]
+    interactive: bool,
+    /// Wait up to this long for a subscriber (relay or patient) before streaming.
+    #[arg(long, default_value_t = 10.0, value_name = "SECONDS")]
+    wait_for_subscriber_s: f64,
+    /// Record what is sent and received to this MCAP file.
+    #[arg(long, value_name = "FILE")]
+    record: Option<PathBuf>,
+    /// Write the exit statistics (JSON) to this file as well as stdout.
+    #[arg(long, value_name = "FILE")]
+    stats_out: Option<PathBuf>,
+    /// Zenoh endpoint to listen on (repeatable).
+    #[arg(long = "listen", value_name = "ENDPOINT")]
+    listen: Vec<String>,
+    /// Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7448.
+    #[arg(long = "connect", value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// Zenoh json5 config file (defaults: peer mode, multicast scouting off).
+    #[arg(long, value_name = "FILE")]
+    zenoh_config: Option<PathBuf>,
+}
+
+fn main() -> Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Stream(a) => stream(a),
+    }
+}
+
+fn positive(name: &str, v: f64) -> Result<()> {
+    if v > 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(anyhow!("{name} must be a positive number, got {v}"))
+    }
+}
+
+#[derive(Default)]
+struct Observed {
+    feedback: AtomicU64,
+    mode_events: AtomicU64,
+    estop_entries: AtomicU64,
+    last_mode: Mutex<Option<Mode>>,
+    estop_seen_at: Mutex<Option<Instant>>,
+}
+
+fn stream(a: StreamArgs) -> Result<()> {
+    positive("--rate-hz", a.rate_hz)?;
+    if a.rate_hz > 10_000.0 {
+        return Err(anyhow!("--rate-hz must be at most 10000, got {}", a.rate_hz));
+    }
+    if let Some(d) = a.duration_s {
+        positive("--duration-s", d)?;
+    }
+    if let Some(d) = a.reset_after_estop_s {
+        if !(d >= 0.0 && d.is_finite()) {
+            return Err(anyhow!("--reset-after-estop-s must be ≥ 0 seconds, got {d}"));
+        }
+    }
+    let mut source = open_source(&a.source, a.looped)?;
+    tracing::info!(source = %source.describe(), rate_hz = a.rate_hz, "console starting");
+    let keys = SessionKeys::new(a.session);
+    let session = open_session(&ZenohOptions {
+        listen: a.listen.clone(),
+        connect: a.connect.clone(),
+        config_file: a.zenoh_config.clone(),
+    })?;
+    let cmd_pub = session
+        .declare_publisher(keys.console_cmd.clone())
+        .express(true)
+        .wait()
+        .map_err(|e| anyhow!("publisher {}: {e}", keys.console_cmd))?;
+    let reset_pub =
+        session.declare_publisher(keys.reset.clone()).wait().map_err(|e| anyhow!("publisher {}: {e}", keys.reset))?;
+
+    let clock = MonotonicClock::new();
+    let time_offset_ns = unix_time_ns();
+    let recorder: Arc<Mutex<Option<Recorder>>> = Arc::new(Mutex::new(match &a.record {
+        Some(path) => {
+            let mut meta = BTreeMap::new();
+            meta.insert("node".into(), "master-console".into());
+            meta.insert("session_id".into(), a.session.to_string());
+            meta.insert("source".into(), source.describe());
+            meta.insert("rate_hz".into(), a.rate_hz.to_string());
+            let mut r = Recorder::create(path, time_offset_ns, meta)?;
+            r.add_channel("/console/command_sent", schemas::SURGEON_COMMAND)?;
+            r.add_channel("/console/reset_sent", schemas::RESET_REQUEST)?;
+            r.add_channel("/console/mode_event", schemas::MODE_EVENT)?;
+            r.add_channel("/console/feedback", schemas::STATS)?;
+            Some(r)
+        }
+        None => None,
+    }));
+    let record = {
+        let recorder = recorder.clone();
+        move |topic: &str, t: u64, v: &serde_json::Value| {
+            if let Ok(mut g) = recorder.lock() {
+                if let Some(r) = g.as_mut() {
+                    if let Err(e) = r.write(topic, t, v) {
+                        tracing::error!(%e, "recording failed");
+                    }
+                }
+            }
+        }
+    };
+
+    let observed = Arc::new(Observed::default());
+    let obs = observed.clone();
+    let rec_mode = record.clone();
+    let _mode_sub = session
+        .declare_subscriber(keys.mode.clone())
+        .callback(move |s| {
+            if let Ok(Message::ModeEvent(e)) = Message::decode(&s.payload().to_bytes()) {
+                obs.mode_events.fetch_add(1, Ordering::Relaxed);
+                tracing::info!(from = e.from.name(), to = e.to.name(), reason = ?e.reason, "patient mode change");
+                if let Ok(mut m) = obs.last_mode.lock() {
+                    *m = Some(e.to);
+                }
+                if e.to == Mode::EStop {
+                    obs.estop_entries.fetch_add(1, Ordering::Relaxed);
+                    if let Ok(mut t) = obs.estop_seen_at.lock() {
+                        *t = Some(Instant::now());
+                    }
+                    tracing::warn!("patient is in E-STOP: a surgeon reset is needed to resume");
+                }
+                rec_mode("/console/mode_event", clock.now_ns(), &json!({"event_seq": e.event_seq, "from": e.from.name(), "to": e.to.name(), "reason": format!("{:?}", e.reason), "head_seq": e.head_seq}));
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow!("subscriber {}: {e}", keys.mode))?;
+    let obs = observed.clone();
+    let rec_fb = record.clone();
+    let _fb_sub = session
+        .declare_subscriber(keys.feedback.clone())
+        .callback(move |s| {
+            if let Ok(Message::RobotFeedback(f)) = Message::decode(&s.payload().to_bytes()) {
+                let n = obs.feedback.fetch_add(1, Ordering::Relaxed);
+                if n % 10 == 0 {
+                    let p: Vec<[f64; 3]> = f.measured.iter().map(|m| [m.position_m.x, m.position_m.y, m.position_m.z]).collect();
+                    rec_fb("/console/feedback", clock.now_ns(), &json!({"feedback_seq": f.feedback_seq, "mode": f.mode.name(), "head_seq": f.head_seq, "measured_m": p}));
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow!("subscriber {}: {e}", keys.feedback))?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    let handler_stop = stop.clone();
+    ctrlc::set_handler(move || handler_stop.store(true, Ordering::SeqCst)).context("installing the signal handler")?;
+    let key_reset = Arc::new(AtomicBool::new(false));
+    if a.interactive {
+        let key_reset = key_reset.clone();
+        std::thread::Builder::new().name("keyboard".into()).spawn(move || {
+            eprintln!("console: type `r` + Enter to send a reset");
+            for line in std::io::stdin().lock().lines().map_while(Result::ok) {
+                if line.trim().eq_ignore_ascii_case("r") {
+                    key_reset.store(true, Ordering::SeqCst);
+                }
+            }
+        })?;
+    }
+
+    // Wait for the relay (or a direct patient) to subscribe, so the session starts complete.
+    let wait_until = Instant::now() + Duration::from_secs_f64(a.wait_for_subscriber_s.max(0.0));
+    loop {
+        let matching = cmd_pub.matching_status().wait().map(|m| m.matching()).unwrap_or(false);
+        if matching || Instant::now() >= wait_until || stop.load(Ordering::SeqCst) {
+            if !matching {
+                tracing::warn!(key = %keys.console_cmd, "no subscriber yet; streaming anyway");
+            }
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    let period_ns = (1e9 / a.rate_hz) as u64;
+    let start_ns = clock.now_ns();
+    let mut prev = source.sample(0.0).ok_or_else(|| anyhow!("the source is empty"))?;
+    let mut seq: u64 = 0;
+    let mut resets_sent = 0u32;
+    let mut pending_reset_at: Vec<f64> = a.reset_at_s.clone();
+    pending_reset_at.sort_by(|x, y| x.total_cmp(y));
+    let mut estop_handled_at: Option<Instant> = None;
+    let mut send_errors = 0u64;
+    let mut buf = Vec::with_capacity(128);
+    loop {
+        if stop.load(Ordering::SeqCst) {
+            break;
+        }
+        let k = seq + 1;
+        let t_s = k as f64 * period_ns as f64 / 1e9;
+        if a.duration_s.is_some_and(|d| t_s > d) {
+            break;
+        }
+        let deadline = start_ns + k * period_ns;
+        sleep_until(clock.instant_at(deadline), 100_000);
+        let Some(cur) = source.sample(t_s) else { break };
+        let mut delta = BimanualDelta::zero();
+        for arm in 0..ARM_COUNT {
+            delta.arms[arm] = prev.poses[arm].delta_to(&cur.poses[arm]);
+        }
+        prev = cur;
+        seq = k;
+        let cmd = SurgeonCommand {
+            session_id: a.session,
+            seq,
+            sent_ns: unix_time_ns(),
+            flags: if cur.pedal_engaged { flags::PEDAL_ENGAGED } else { 0 },
+            delta,
+        };
+        buf.clear();
+        let msg = Message::SurgeonCommand(cmd);
+        msg.encode_into(&mut buf);
+        if cmd_pub.put(buf.clone()).wait().is_err() {
+            send_errors += 1;
+        }
+        if let Message::SurgeonCommand(c) = &msg {
+            record("/console/command_sent", clock.now_ns(), &command_json(c, None));
+        }
+
+        // Resets.
+        let mut reset_now = key_reset.swap(false, Ordering::SeqCst);
+        while pending_reset_at.first().is_some_and(|t| *t <= t_s) {
+            pending_reset_at.remove(0);
+            reset_now = true;
+        }
+        if let (Some(after), Ok(seen)) = (a.reset_after_estop_s, observed.estop_seen_at.lock()) {
+            if let Some(seen) = *seen {
+                if estop_handled_at != Some(seen) && seen.elapsed().as_secs_f64() >= after {
+                    estop_handled_at = Some(seen);
+                    reset_now = true;
+                }
+            }
+        }
+        if reset_now {
+            resets_sent += 1;
+            let r = ResetRequest { session_id: a.session, request_id: resets_sent, time_ns: unix_time_ns() };
+            let _ = reset_pub.put(Message::ResetRequest(r.clone()).encode()).wait();
+            record("/console/reset_sent", clock.now_ns(), &json!({"request_id": r.request_id, "time_ns": r.time_ns}));
+            tracing::info!(request_id = r.request_id, t_s, "sent surgeon reset");
+        }
+    }
+    let elapsed_s = (clock.now_ns() - start_ns) as f64 / 1e9;
+    // Let the last feedback and mode events arrive before closing.
+    std::thread::sleep(Duration::from_millis(200));
+    drop(_mode_sub);
+    drop(_fb_sub);
+    let stats = json!({
+        "session_id": a.session,
+        "source": source.describe(),
+        "rate_hz": a.rate_hz,
+        "sent": seq,
+        "send_errors": send_errors,
+        "duration_s": elapsed_s,
+        "resets_sent": resets_sent,
+        "feedback_received": observed.feedback.load(Ordering::Relaxed),
+        "mode_events_received": observed.mode_events.load(Ordering::Relaxed),
+        "estop_entries_seen": observed.estop_entries.load(Ordering::Relaxed),
+        "last_mode": observed.last_mode.lock().ok().and_then(|m| m.map(|m| m.name())),
+    });
+    if let Ok(mut g) = recorder.lock() {
+        if let Some(r) = g.take() {
+            r.finish()?;
+        }
+    }
+    let _ = session.close().wait();
+    let text = serde_json::to_string_pretty(&stats)?;
+    println!("{text}");
+    if let Some(p) = &a.stats_out {
+        std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,21 @@
+//! # netem
+//!
+//! Network impairments for teleoperation research, and the `netem-relay` node that applies
+//! them between the surgeon console and the patient side.
+//!
+//! - [`profile`]: the TOML form of an impairment profile, validated with errors that name
+//!   the key;
+//! - [`pipeline`]: the sans-IO, seeded per-packet pipeline (scheduled outages → loss →
+//!   delay), with pass-through, Bernoulli and the paper's 4-state Markov / Lomax loss, and
+//!   constant or exponential delay; [`pipeline::simulate`] runs it in virtual time;
+//! - [`scheduler`]: the dedicated release thread that sends delayed packets on time.
+//!
+//! The models never read a clock: they take each packet's arrival time, so the same code
+//! serves the live relay and offline simulation.
+
+pub mod pipeline;
+pub mod profile;
+pub mod scheduler;
+
+pub use pipeline::{DropCause, Pipeline, PipelineStats, Verdict};
+pub use profile::Profile;

@@ -1,0 +1,55 @@
+//! Zenoh key expressions of every stream, parameterised by the session id.
+//!
+//! ```text
+//! teleop/<session>/console/cmd        surgeon commands as sent by the console (relay input)
+//! teleop/<session>/patient/cmd        surgeon commands as delivered to the patient (relay output)
+//! teleop/<session>/patient/feedback   robot feedback, 100 Hz
+//! teleop/<session>/patient/mode       mode events
+//! teleop/<session>/console/reset      surgeon reset requests
+//! teleop/<session>/netem/stats        relay statistics, JSON, once a second
+//! ```
+//!
+//! Without a relay, point the patient at `console/cmd` (`patient-side --direct`).
+
+/// The keys of one session.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SessionKeys {
+    pub console_cmd: String,
+    pub patient_cmd: String,
+    pub feedback: String,
+    pub mode: String,
+    pub reset: String,
+    pub netem_stats: String,
+}
+
+impl SessionKeys {
+    pub fn new(session_id: u32) -> Self {
+        let p = format!("teleop/{session_id}");
+        Self {
+            console_cmd: format!("{p}/console/cmd"),
+            patient_cmd: format!("{p}/patient/cmd"),
+            feedback: format!("{p}/patient/feedback"),
+            mode: format!("{p}/patient/mode"),
+            reset: format!("{p}/console/reset"),
+            netem_stats: format!("{p}/netem/stats"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_are_distinct_and_carry_the_session() {
+        let k = SessionKeys::new(42);
+        let all = [&k.console_cmd, &k.patient_cmd, &k.feedback, &k.mode, &k.reset, &k.netem_stats];
+        for (i, a) in all.iter().enumerate() {
+            assert!(a.starts_with("teleop/42/"));
+            for b in &all[i + 1..] {
+                assert_ne!(a, b);
+            }
+        }
+        assert_ne!(SessionKeys::new(1).console_cmd, SessionKeys::new(2).console_cmd);
+    }
+}

@@ -1,0 +1,173 @@
+//! End to end: the three real binaries over Zenoh on loopback; the relay cuts the link; the
+//! patient must pass Teleoperation → Short-Term → Long-Term → E-Stop, stay in E-Stop after
+//! the link returns, and go back to Teleoperation only on the surgeon's reset. Meanwhile a
+//! rogue publisher puts malformed and foreign-session packets on the patient's command key;
+//! they must be counted and dropped.
+
+use std::process::Command;
+use std::time::Duration;
+
+use teleop_e2e::{binary, endpoint, free_ports, Proc};
+use teleop_shared::keys::SessionKeys;
+use teleop_shared::net::{open_session, ZenohOptions};
+use teleop_shared::pose::BimanualDelta;
+use teleop_shared::protocol::{flags, Message, SurgeonCommand};
+use zenoh::Wait;
+
+fn workspace_file(rel: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+}
+
+#[test]
+fn outage_drives_every_mode_and_only_reset_leaves_estop() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ports = free_ports(4);
+    let (p_patient, p_relay, p_console, p_rogue) = (ports[0], ports[1], ports[2], ports[3]);
+    let profile = workspace_file("configs/netem/outage-only.toml");
+
+    let mut patient = Proc::spawn(
+        "patient",
+        Command::new(binary("patient-side"))
+            .args(["run", "--session", "5", "--duration-s", "16", "--listen", &endpoint(p_patient)])
+            .arg("--record")
+            .arg(d.join("session.mcap"))
+            .arg("--summary-out")
+            .arg(d.join("patient.json")),
+        d,
+    );
+    let mut relay = Proc::spawn(
+        "relay",
+        Command::new(binary("netem-relay"))
+            .args([
+                "run",
+                "--session",
+                "5",
+                "--duration-s",
+                "15",
+                "--listen",
+                &endpoint(p_relay),
+                "--connect",
+                &endpoint(p_patient),
+            ])
+            .arg("--profile")
+            .arg(&profile),
+        d,
+    );
+    std::thread::sleep(Duration::from_millis(800));
+    // Outage 3–7 s after the first packet; the reset comes 3 s after E-Stop (≈ 5.3 s), i.e.
+    // after the link is back, so the patient must hold E-Stop against live packets.
+    let mut console = Proc::spawn(
+        "console",
+        Command::new(binary("master-console")).args([
+            "stream",
+            "--session",
+            "5",
+            "--duration-s",
+            "11",
+            "--reset-after-estop-s",
+            "3",
+            "--listen",
+            &endpoint(p_console),
+            "--connect",
+            &endpoint(p_relay),
+            "--connect",
+            &endpoint(p_patient),
+        ]),
+        d,
+    );
+
+    // Rogue traffic straight onto the patient's command key.
+    let rogue = open_session(&ZenohOptions {
+        listen: vec![endpoint(p_rogue)],
+        connect: vec![endpoint(p_patient)],
+        config_file: None,
+    })
+    .expect("rogue session");
+    let key = SessionKeys::new(5).patient_cmd;
+    let rogue_pub = rogue.declare_publisher(key).wait().expect("rogue publisher");
+    std::thread::sleep(Duration::from_millis(1500));
+    let foreign = Message::SurgeonCommand(SurgeonCommand {
+        session_id: 77,
+        seq: 1,
+        sent_ns: 0,
+        flags: flags::PEDAL_ENGAGED,
+        delta: BimanualDelta::zero(),
+    });
+    for i in 0..20u8 {
+        rogue_pub.put(vec![i; 7 + i as usize]).wait().expect("put garbage");
+        rogue_pub.put(foreign.encode()).wait().expect("put foreign");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    drop(rogue_pub);
+    let _ = rogue.close().wait();
+
+    let c = console.wait(Duration::from_secs(40));
+    assert!(c.success(), "console failed:\n{}", console.log());
+    let r = relay.wait(Duration::from_secs(30));
+    assert!(r.success(), "relay failed:\n{}", relay.log());
+    let p = patient.wait(Duration::from_secs(30));
+    assert!(p.success(), "patient failed:\n{}", patient.log());
+
+    let summary = patient.stdout_json();
+    let relay_stats = relay.stdout_json();
+    let console_stats = console.stdout_json();
+    let ctx = || format!("patient summary:\n{summary:#}\npatient log:\n{}", patient.log());
+
+    assert!(relay_stats["dropped_outage"].as_u64().unwrap() > 1000, "relay cut the link: {relay_stats:#}");
+    assert!(console_stats["resets_sent"].as_u64().unwrap() >= 1, "{console_stats:#}");
+
+    let transitions: Vec<(String, String, String)> = summary["mode_transitions"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| {
+            (
+                t["from"].as_str().unwrap().to_string(),
+                t["to"].as_str().unwrap().to_string(),
+                t["reason"].as_str().unwrap().to_string(),
+            )
+        })
+        .collect();
+    // Ignore short Teleoperation ↔ Short-Term excursions (timer triggers on jitter); the
+    // outage must produce exactly this chain, in order.
+    let long: Vec<&(String, String, String)> = transitions
+        .iter()
+        .filter(|t| t.0 == "long_term_recovery" || t.1 == "long_term_recovery" || t.0 == "e_stop" || t.1 == "e_stop")
+        .collect();
+    let expected = [
+        ("short_term_recovery", "long_term_recovery", "CommunicationLost"),
+        ("long_term_recovery", "e_stop", "SafeStateReached"),
+        ("e_stop", "teleoperation", "SurgeonReset"),
+    ];
+    assert_eq!(long.len(), expected.len(), "{}", ctx());
+    for (got, want) in long.iter().zip(expected) {
+        assert_eq!((got.0.as_str(), got.1.as_str(), got.2.as_str()), want, "{}", ctx());
+    }
+    // The step before Long-Term was the switch timer taking Teleoperation to Short-Term.
+    let i_lt = transitions.iter().position(|t| t.1 == "long_term_recovery").unwrap();
+    assert_eq!(
+        transitions[i_lt - 1],
+        ("teleoperation".into(), "short_term_recovery".into(), "SwitchTimerExpired".into()),
+        "{}",
+        ctx()
+    );
+    // E-Stop held while live packets arrived (link back at 7 s, reset at ≈ 8.3 s).
+    let ctl = &summary["controller"];
+    assert!(ctl["ignored_in_estop"].as_u64().unwrap() > 100, "E-Stop must ignore live packets: {}", ctx());
+    assert_eq!(ctl["resets_honoured"].as_u64(), Some(1), "{}", ctx());
+    assert_eq!(summary["final_mode"].as_str(), Some("teleoperation"), "{}", ctx());
+    // After the reset the surgeon drives again: packets executed after E-Stop.
+    assert!(summary["time_in_mode_s"]["e_stop"].as_f64().unwrap() > 2.0, "{}", ctx());
+    // Bad input was counted and dropped.
+    assert!(summary["malformed_packets"].as_u64().unwrap() >= 15, "{}", ctx());
+    assert!(ctl["foreign_session"].as_u64().unwrap() >= 15, "{}", ctx());
+
+    // The recording holds the same mode events and the poses.
+    let rec = teleop_shared::recording::read_recording(&d.join("session.mcap")).expect("recording");
+    assert!(rec.truncated.is_none());
+    assert_eq!(rec.on_topic("/patient/mode_event").count(), transitions.len());
+    assert!(rec.on_topic("/psm1/tool_pose").count() > 500);
+    assert!(rec.on_topic("/patient/malformed").count() >= 15);
+    assert!(rec.metadata.contains_key("config_toml"));
+}

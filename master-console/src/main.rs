@@ -186,7 +186,15 @@ fn stream(a: StreamArgs) -> Result<()> {
         .callback(move |s| {
             if let Ok(Message::ModeEvent(e)) = Message::decode(&s.payload().to_bytes()) {
                 obs.mode_events.fetch_add(1, Ordering::Relaxed);
-                tracing::info!(from = e.from.name(), to = e.to.name(), reason = ?e.reason, "patient mode change");
+                let excursion = matches!(
+                    (e.from, e.to),
+                    (Mode::Teleoperation, Mode::ShortTermRecovery) | (Mode::ShortTermRecovery, Mode::Teleoperation)
+                );
+                if excursion {
+                    tracing::debug!(from = e.from.name(), to = e.to.name(), reason = ?e.reason, "patient mode change");
+                } else {
+                    tracing::info!(from = e.from.name(), to = e.to.name(), reason = ?e.reason, "patient mode change");
+                }
                 if let Ok(mut m) = obs.last_mode.lock() {
                     *m = Some(e.to);
                 }

@@ -8,11 +8,13 @@
 //! - [`pipeline`]: the sans-IO, seeded per-packet pipeline (scheduled outages → loss →
 //!   delay), with pass-through, Bernoulli and the paper's 4-state Markov / Lomax loss, and
 //!   constant or exponential delay; [`pipeline::simulate`] runs it in virtual time;
-//! - [`scheduler`]: the dedicated release thread that sends delayed packets on time.
+//! - [`scheduler`]: the dedicated release thread that sends delayed packets on time;
+//! - [`histogram`]: fixed-memory latency histograms for the release-error statistics.
 //!
 //! The models never read a clock: they take each packet's arrival time, so the same code
 //! serves the live relay and offline simulation.
 
+pub mod histogram;
 pub mod pipeline;
 pub mod profile;
 pub mod scheduler;

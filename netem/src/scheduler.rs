@@ -2,8 +2,10 @@
 //!
 //! Tokio's timers have millisecond granularity, which at 1 kHz is the whole packet interval.
 //! This thread sleeps coarsely until shortly before the earliest release time, then finishes
-//! the wait by spinning with `yield_now`, so releases land within tens of microseconds of
-//! their intended time. New packets wake the thread through the channel, so an earlier release
+//! the wait by spinning, so releases land within tens of microseconds of
+//! their intended time. The final wait is a pure spin (`spin_loop`), not `yield_now`: on a
+//! loaded machine `sched_yield` can hand the core to another runnable thread for a whole
+//! time slice, several milliseconds. New packets wake the thread through the channel, so an earlier release
 //! that arrives during a long wait is not missed.
 
 use std::cmp::Reverse;
@@ -15,7 +17,7 @@ use std::time::Duration;
 use teleop_shared::clock::{Clock, MonotonicClock};
 
 /// How long before a release the thread stops sleeping and starts spinning.
-pub const SPIN_WINDOW_NS: u64 = 200_000;
+pub const SPIN_WINDOW_NS: u64 = 300_000;
 
 /// A packet waiting for its release time.
 pub struct Scheduled<T> {
@@ -96,7 +98,6 @@ impl<T: Send + 'static> ReleaseScheduler<T> {
                     std::thread::sleep(Duration::from_nanos(wait - SPIN_WINDOW_NS));
                 } else {
                     std::hint::spin_loop();
-                    std::thread::yield_now();
                 }
             }
         })?;

@@ -21,11 +21,19 @@ pub enum ConfigError {
 }
 
 /// `[timer]`
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TimerConfig {
     /// "mean" | "median" | "median_std"
     pub kind: TimerKind,
+    /// Floor on the margin: `T_switch ≥ M̂ + min_margin_ms` (see `timer` module docs).
+    pub min_margin_ms: f64,
+}
+
+impl Default for TimerConfig {
+    fn default() -> Self {
+        Self { kind: TimerKind::MedianStd, min_margin_ms: 1.0 }
+    }
 }
 
 /// `[predictor]`
@@ -100,6 +108,9 @@ impl PatientConfig {
         }
         if !positive(self.feedback_rate_hz) || self.feedback_rate_hz > 1000.0 {
             return bad("feedback_rate_hz", "must be in (0, 1000] Hz");
+        }
+        if !(self.timer.min_margin_ms >= 0.0 && self.timer.min_margin_ms.is_finite()) {
+            return bad("timer.min_margin_ms", "must be ≥ 0 milliseconds");
         }
         if self.robot.pd_period_us == 0 || self.robot.pd_period_us > 10_000 {
             return bad("robot.pd_period_us", "must be in 1..=10000 microseconds");

@@ -37,7 +37,7 @@ pub fn build_controller(cfg: &PatientConfig, session_id: u32) -> RecoveryControl
     RecoveryController::new(
         cfg.controller.clone(),
         session_id,
-        timer::make_timer(cfg.timer.kind),
+        timer::make_timer(cfg.timer.kind, cfg.timer.min_margin_ms),
         short,
         Box::new(DecelerateToStop::new(cfg.predictor.long_term_stop_ms)),
     )

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use netem::{scheduler::ReleaseScheduler, Pipeline, Profile, Verdict};
+use netem::{histogram::LatencyHistogram, scheduler::ReleaseScheduler, Pipeline, Profile, Verdict};
 use teleop_shared::clock::{Clock, MonotonicClock};
 use teleop_shared::keys::SessionKeys;
 use teleop_shared::net::{open_session, ZenohOptions};
@@ -164,14 +164,16 @@ fn run(args: RunArgs) -> Result<()> {
     let clock = MonotonicClock::new();
     let counters = Arc::new(Counters::default());
     let pipeline = Arc::new(Mutex::new(Pipeline::new(&profile)));
-    let release_err_max_ns = Arc::new(AtomicU64::new(0));
+    let release_error = Arc::new(Mutex::new(LatencyHistogram::new()));
 
     let sched_pub = publisher.clone();
     let sched_counters = counters.clone();
-    let sched_err = release_err_max_ns.clone();
+    let sched_err = release_error.clone();
     let scheduler =
         Arc::new(Mutex::new(Some(ReleaseScheduler::spawn(clock, move |bytes: Vec<u8>, intended, actual| {
-            sched_err.fetch_max(actual.saturating_sub(intended), Ordering::Relaxed);
+            if let Ok(mut h) = sched_err.lock() {
+                h.record_ns(actual.saturating_sub(intended));
+            }
             match sched_pub.put(bytes).wait() {
                 Ok(()) => sched_counters.published.fetch_add(1, Ordering::Relaxed),
                 Err(_) => sched_counters.publish_errors.fetch_add(1, Ordering::Relaxed),
@@ -229,7 +231,8 @@ fn run(args: RunArgs) -> Result<()> {
             o.insert("malformed".into(), counters.malformed.load(Ordering::Relaxed).into());
             o.insert("published".into(), counters.published.load(Ordering::Relaxed).into());
             o.insert("publish_errors".into(), counters.publish_errors.load(Ordering::Relaxed).into());
-            o.insert("max_release_error_us".into(), (release_err_max_ns.load(Ordering::Relaxed) as f64 / 1e3).into());
+            let release = release_error.lock().map(|h| h.percentiles()).unwrap_or_default();
+            o.insert("release_error_us".into(), serde_json::to_value(release).unwrap_or_default());
             o.insert("seed".into(), profile.seed.into());
         }
         v

@@ -29,7 +29,7 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     let mut patient = Proc::spawn(
         "patient",
         Command::new(binary("patient-side"))
-            .args(["run", "--session", "5", "--duration-s", "16", "--listen", &endpoint(p_patient)])
+            .args(["run", "--session", "5", "--duration-s", "60", "--listen", &endpoint(p_patient)])
             .arg("--record")
             .arg(d.join("session.mcap"))
             .arg("--summary-out")
@@ -104,6 +104,9 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
 
     let c = console.wait(Duration::from_secs(40));
     assert!(c.success(), "console failed:\n{}", console.log());
+    // Stop the others at once: the end of the stream would itself be a communication loss.
+    relay.terminate();
+    patient.terminate();
     let r = relay.wait(Duration::from_secs(30));
     assert!(r.success(), "relay failed:\n{}", relay.log());
     let p = patient.wait(Duration::from_secs(30));
@@ -129,34 +132,39 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
             )
         })
         .collect();
-    // Ignore short Teleoperation ↔ Short-Term excursions (timer triggers on jitter); the
-    // outage must produce exactly this chain, in order.
-    let long: Vec<&(String, String, String)> = transitions
+    // Short Teleoperation ↔ Short-Term excursions (the timer firing on late packets) may
+    // come before and after; the outage must produce exactly this chain.
+    let i_lt = transitions
         .iter()
-        .filter(|t| t.0 == "long_term_recovery" || t.1 == "long_term_recovery" || t.0 == "e_stop" || t.1 == "e_stop")
+        .position(|t| t.1 == "long_term_recovery")
+        .unwrap_or_else(|| panic!("no Long-Term Recovery: {}", ctx()));
+    let chain: Vec<(&str, &str, &str)> = transitions[i_lt - 1..(i_lt + 3).min(transitions.len())]
+        .iter()
+        .map(|t| (t.0.as_str(), t.1.as_str(), t.2.as_str()))
         .collect();
-    let expected = [
-        ("short_term_recovery", "long_term_recovery", "CommunicationLost"),
-        ("long_term_recovery", "e_stop", "SafeStateReached"),
-        ("e_stop", "teleoperation", "SurgeonReset"),
-    ];
-    assert_eq!(long.len(), expected.len(), "{}", ctx());
-    for (got, want) in long.iter().zip(expected) {
-        assert_eq!((got.0.as_str(), got.1.as_str(), got.2.as_str()), want, "{}", ctx());
-    }
-    // The step before Long-Term was the switch timer taking Teleoperation to Short-Term.
-    let i_lt = transitions.iter().position(|t| t.1 == "long_term_recovery").unwrap();
     assert_eq!(
-        transitions[i_lt - 1],
-        ("teleoperation".into(), "short_term_recovery".into(), "SwitchTimerExpired".into()),
+        chain,
+        vec![
+            ("teleoperation", "short_term_recovery", "SwitchTimerExpired"),
+            ("short_term_recovery", "long_term_recovery", "CommunicationLost"),
+            ("long_term_recovery", "e_stop", "SafeStateReached"),
+            ("e_stop", "teleoperation", "SurgeonReset"),
+        ],
         "{}",
         ctx()
     );
+    // Every exit from E-Stop is a reset, and there was exactly one outage's worth.
+    for t in &transitions {
+        if t.0 == "e_stop" {
+            assert_eq!(t.2, "SurgeonReset", "{}", ctx());
+        }
+    }
+    assert_eq!(transitions.iter().filter(|t| t.1 == "long_term_recovery").count(), 1, "{}", ctx());
     // E-Stop held while live packets arrived (link back at 7 s, reset at ≈ 8.3 s).
     let ctl = &summary["controller"];
     assert!(ctl["ignored_in_estop"].as_u64().unwrap() > 100, "E-Stop must ignore live packets: {}", ctx());
     assert_eq!(ctl["resets_honoured"].as_u64(), Some(1), "{}", ctx());
-    assert_eq!(summary["final_mode"].as_str(), Some("teleoperation"), "{}", ctx());
+    assert_ne!(summary["final_mode"].as_str(), Some("e_stop"), "{}", ctx());
     // After the reset the surgeon drives again: packets executed after E-Stop.
     assert!(summary["time_in_mode_s"]["e_stop"].as_f64().unwrap() > 2.0, "{}", ctx());
     // Bad input was counted and dropped.

@@ -76,6 +76,13 @@ impl Proc {
         }
     }
 
+    /// Sends SIGTERM (the nodes' clean stop: flush, close the recording, report).
+    pub fn terminate(&self) {
+        if let Some(c) = self.child.as_ref() {
+            let _ = Command::new("kill").arg("-TERM").arg(c.id().to_string()).status();
+        }
+    }
+
     pub fn log(&self) -> String {
         std::fs::read_to_string(&self.stderr).unwrap_or_default()
     }

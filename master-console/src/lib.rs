@@ -5,4 +5,7 @@
 //! sequence numbers over Zenoh by the `master-console` binary, which also follows the
 //! patient's feedback and mode events and sends the surgeon's reset.
 
+// Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
+#![allow(clippy::needless_range_loop)]
+
 pub mod source;

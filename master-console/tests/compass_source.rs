@@ -1,6 +1,8 @@
 //! Streaming a COMPASS-format trial: frame-to-frame deltas at the send rate add up to the
 //! recorded motion, and quaternion sign flips do not turn into half-turns.
 
+#![allow(clippy::needless_range_loop)] // per-arm parallel arrays
+
 use master_console::source::open_source;
 use teleop_shared::protocol::ARM_COUNT;
 

@@ -14,6 +14,9 @@
 //! The models never read a clock: they take each packet's arrival time, so the same code
 //! serves the live relay and offline simulation.
 
+// Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
+#![allow(clippy::needless_range_loop)]
+
 pub mod histogram;
 pub mod pipeline;
 pub mod profile;

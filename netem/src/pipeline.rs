@@ -87,6 +87,7 @@ impl PipelineStats {
     }
 }
 
+#[allow(clippy::large_enum_variant)] // one per pipeline
 enum LossState {
     None,
     Bernoulli {

@@ -100,6 +100,8 @@ impl PatientConfig {
         Ok(c)
     }
 
+    // Negated comparisons are deliberate: a NaN must fail validation.
+    #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |key: &str, message: &str| Err(ConfigError::Invalid { key: key.into(), message: message.into() });
         let positive = |v: f64| v > 0.0 && v.is_finite();

@@ -15,6 +15,9 @@
 //!
 //! Nothing here reads a clock or touches the network: every function takes `now`.
 
+// Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
+#![allow(clippy::needless_range_loop)]
+
 pub mod arm;
 pub mod config;
 pub mod controller;

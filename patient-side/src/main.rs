@@ -1,5 +1,7 @@
 //! `patient-side`: the patient-side node and its tools. See `patient-side --help`.
 
+#![allow(clippy::needless_range_loop)] // per-arm parallel arrays
+
 mod node;
 
 use std::path::{Path, PathBuf};

@@ -51,8 +51,8 @@ pub struct JointLimits {
 impl Default for JointLimits {
     fn default() -> Self {
         Self {
-            position_min: [-1.5707, -0.7854, 0.0, -3.0, -1.5, -1.5, 0.0],
-            position_max: [1.5707, 0.7854, 0.24, 3.0, 1.5, 1.5, 1.5],
+            position_min: [-1.57, -0.785, 0.0, -3.0, -1.5, -1.5, 0.0],
+            position_max: [1.57, 0.785, 0.24, 3.0, 1.5, 1.5, 1.5],
             velocity_max: [1.0, 1.0, 0.2, 8.0, 8.0, 8.0, 8.0],
             effort_max: [200.0, 200.0, 40.0, 800.0, 800.0, 800.0, 800.0],
         }

@@ -86,8 +86,7 @@ pub fn parse_kinematics(text: &str, path: &Path) -> Result<KinematicsTrial, Data
         if trimmed.is_empty() {
             continue;
         }
-        let fields: Vec<&str> =
-            trimmed.split(|c: char| c == '\t' || c == ',' || c == ' ').filter(|s| !s.is_empty()).collect();
+        let fields: Vec<&str> = trimmed.split(['\t', ',', ' ']).filter(|s| !s.is_empty()).collect();
         let parse_err = |message: String| DataError::Parse { path: path.into(), line: line_no, message };
         let numbers: Result<Vec<f64>, _> = fields.iter().map(|f| f.parse::<f64>()).collect();
         let numbers = match numbers {
@@ -106,7 +105,7 @@ pub fn parse_kinematics(text: &str, path: &Path) -> Result<KinematicsTrial, Data
             let c = &numbers[a * 8..a * 8 + 8];
             let q = Quaternion::new(c[6], c[3], c[4], c[5]);
             let norm = q.norm();
-            if !(norm > 1e-6) {
+            if norm.is_nan() || norm <= 1e-6 {
                 return Err(parse_err(format!("PSM{} orientation has zero norm", a + 1)));
             }
             let mut uq = UnitQuaternion::from_quaternion(q);

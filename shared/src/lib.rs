@@ -12,6 +12,9 @@
 //! - [`clock`]: monotonic and virtual clocks, precise sleeping;
 //! - [`net`]: Zenoh session set-up (peer mode, multicast scouting off, explicit endpoints).
 
+// Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
+#![allow(clippy::needless_range_loop)]
+
 pub mod clock;
 pub mod compass;
 pub mod keys;

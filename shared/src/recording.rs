@@ -307,47 +307,6 @@ pub mod schemas {
         SchemaDef { name: "teleop.Stats", jsonschema: r#"{"title":"teleop.Stats","type":"object"}"# };
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn write_read_round_trip_and_truncation_is_reported() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("r.mcap");
-        let mut meta = BTreeMap::new();
-        meta.insert("session_id".to_string(), "3".to_string());
-        let mut r = Recorder::create(&path, 1_000, meta).unwrap();
-        r.add_channel("/a", schemas::STATS).unwrap();
-        r.add_channel("/pose", schemas::POSE_IN_FRAME).unwrap();
-        for i in 0..100u64 {
-            r.write("/a", i * 10, &serde_json::json!({"i": i})).unwrap();
-        }
-        r.write("/pose", 5, &pose_in_frame(5, "psm1_base", &ArmPose::identity())).unwrap();
-        assert!(r.write("/missing", 0, &1).is_err());
-        r.flush().unwrap();
-        // Snapshot of the file after a flush, before finish: what a crash would leave.
-        let cut = std::fs::read(&path).unwrap();
-        r.finish().unwrap();
-
-        let full = read_recording(&path).unwrap();
-        assert!(full.truncated.is_none());
-        assert_eq!(full.on_topic("/a").count(), 100);
-        assert_eq!(full.on_topic("/a").last().unwrap().log_time_ns, 1_000 + 990);
-        assert_eq!(full.metadata.get("session_id").map(String::as_str), Some("3"));
-
-        let cut_path = dir.path().join("cut.mcap");
-        // Chop a few bytes off as well, as a kill in the middle of a write would.
-        std::fs::write(&cut_path, &cut[..cut.len()]).unwrap();
-        let partial = read_recording(&cut_path).unwrap();
-        assert_eq!(partial.on_topic("/a").count(), 100, "flushed messages must survive");
-        let chopped = dir.path().join("chopped.mcap");
-        std::fs::write(&chopped, &cut[..cut.len() - 7]).unwrap();
-        let p2 = read_recording(&chopped).unwrap();
-        assert!(p2.truncated.is_some());
-    }
-}
-
 /// JSON form of a surgeon command on the `teleop.SurgeonCommand` channels.
 pub fn command_json(c: &crate::protocol::SurgeonCommand, recv_ns: Option<u64>) -> serde_json::Value {
     let arms: Vec<serde_json::Value> = c
@@ -394,4 +353,45 @@ pub fn vec3_json(v: &nalgebra::Vector3<f64>) -> serde_json::Value {
 pub fn parse_vec3(v: &serde_json::Value) -> Option<nalgebra::Vector3<f64>> {
     let a = v.as_array()?;
     Some(nalgebra::Vector3::new(a.first()?.as_f64()?, a.get(1)?.as_f64()?, a.get(2)?.as_f64()?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn write_read_round_trip_and_truncation_is_reported() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("r.mcap");
+        let mut meta = BTreeMap::new();
+        meta.insert("session_id".to_string(), "3".to_string());
+        let mut r = Recorder::create(&path, 1_000, meta).unwrap();
+        r.add_channel("/a", schemas::STATS).unwrap();
+        r.add_channel("/pose", schemas::POSE_IN_FRAME).unwrap();
+        for i in 0..100u64 {
+            r.write("/a", i * 10, &serde_json::json!({"i": i})).unwrap();
+        }
+        r.write("/pose", 5, &pose_in_frame(5, "psm1_base", &ArmPose::identity())).unwrap();
+        assert!(r.write("/missing", 0, &1).is_err());
+        r.flush().unwrap();
+        // Snapshot of the file after a flush, before finish: what a crash would leave.
+        let cut = std::fs::read(&path).unwrap();
+        r.finish().unwrap();
+
+        let full = read_recording(&path).unwrap();
+        assert!(full.truncated.is_none());
+        assert_eq!(full.on_topic("/a").count(), 100);
+        assert_eq!(full.on_topic("/a").last().unwrap().log_time_ns, 1_000 + 990);
+        assert_eq!(full.metadata.get("session_id").map(String::as_str), Some("3"));
+
+        let cut_path = dir.path().join("cut.mcap");
+        // Chop a few bytes off as well, as a kill in the middle of a write would.
+        std::fs::write(&cut_path, &cut[..cut.len()]).unwrap();
+        let partial = read_recording(&cut_path).unwrap();
+        assert_eq!(partial.on_topic("/a").count(), 100, "flushed messages must survive");
+        let chopped = dir.path().join("chopped.mcap");
+        std::fs::write(&chopped, &cut[..cut.len() - 7]).unwrap();
+        let p2 = read_recording(&chopped).unwrap();
+        assert!(p2.truncated.is_some());
+    }
 }

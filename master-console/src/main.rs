@@ -11,9 +11,10 @@ use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use master_console::source::open_source;
 use serde_json::json;
+use teleop_shared::cli::{init_logging, ZenohArgs};
 use teleop_shared::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_shared::keys::SessionKeys;
-use teleop_shared::net::{open_session, ZenohOptions};
+use teleop_shared::net::open_session;
 use teleop_shared::pose::BimanualDelta;
 use teleop_shared::protocol::{flags, Message, Mode, ResetRequest, SurgeonCommand, ARM_COUNT};
 use teleop_shared::recording::{command_json, schemas, Recorder};
@@ -78,24 +79,12 @@ struct StreamArgs {
     /// Write the exit statistics (JSON) to this file as well as stdout.
     #[arg(long, value_name = "FILE")]
     stats_out: Option<PathBuf>,
-    /// Zenoh endpoint to listen on (repeatable).
-    #[arg(long = "listen", value_name = "ENDPOINT")]
-    listen: Vec<String>,
-    /// Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7448.
-    #[arg(long = "connect", value_name = "ENDPOINT")]
-    connect: Vec<String>,
-    /// Zenoh json5 config file (defaults: peer mode, multicast scouting off).
-    #[arg(long, value_name = "FILE")]
-    zenoh_config: Option<PathBuf>,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    init_logging();
     match Cli::parse().command {
         Command::Stream(a) => stream(a),
     }
@@ -134,11 +123,7 @@ fn stream(a: StreamArgs) -> Result<()> {
     let mut source = open_source(&a.source, a.looped)?;
     tracing::info!(source = %source.describe(), rate_hz = a.rate_hz, "console starting");
     let keys = SessionKeys::new(a.session);
-    let session = open_session(&ZenohOptions {
-        listen: a.listen.clone(),
-        connect: a.connect.clone(),
-        config_file: a.zenoh_config.clone(),
-    })?;
+    let session = open_session(&a.zenoh.options())?;
     let cmd_pub = session
         .declare_publisher(keys.console_cmd.clone())
         .express(true)

@@ -13,7 +13,7 @@ use clap::{Args, Parser, Subcommand};
 use patient_side::config::PatientConfig;
 use patient_side::metrics::{path_error, Anchor, IntendedPath, StateSample};
 use serde_json::{json, Value};
-use teleop_shared::net::ZenohOptions;
+use teleop_shared::cli::{init_logging, ZenohArgs};
 use teleop_shared::protocol::{flags, Mode, ARM_COUNT};
 use teleop_shared::recording::{parse_command_json, parse_vec3, read_recording, RecordingContents};
 
@@ -65,15 +65,8 @@ struct RunArgs {
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
     #[arg(long, value_name = "SECONDS")]
     duration_s: Option<f64>,
-    /// Zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7447.
-    #[arg(long = "listen", value_name = "ENDPOINT")]
-    listen: Vec<String>,
-    /// Zenoh endpoint to connect to (repeatable).
-    #[arg(long = "connect", value_name = "ENDPOINT")]
-    connect: Vec<String>,
-    /// Zenoh json5 config file (defaults: peer mode, multicast scouting off).
-    #[arg(long, value_name = "FILE")]
-    zenoh_config: Option<PathBuf>,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
 }
 
 #[derive(Args)]
@@ -99,12 +92,7 @@ struct SummarizeArgs {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    init_logging();
     match Cli::parse().command {
         Command::Run(a) => run(a),
         Command::Summarize(a) => summarize(a),
@@ -140,7 +128,7 @@ fn run(a: RunArgs) -> Result<()> {
             session_id: a.session,
             config,
             config_text,
-            zenoh: ZenohOptions { listen: a.listen, connect: a.connect, config_file: a.zenoh_config },
+            zenoh: a.zenoh.options(),
             direct: a.direct,
             record: a.record,
             duration_s: a.duration_s,

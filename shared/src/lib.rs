@@ -10,11 +10,14 @@
 //! - [`compass`]: the COMPASS/DESK kinematics loader;
 //! - [`recording`]: MCAP recording (Foxglove schemas) and reading;
 //! - [`clock`]: monotonic and virtual clocks, precise sleeping;
-//! - [`net`]: Zenoh session set-up (peer mode, multicast scouting off, explicit endpoints).
+//! - [`net`]: Zenoh session set-up (peer mode, multicast scouting off, explicit endpoints);
+//! - `cli` (feature `cli`): the node binaries' shared Zenoh flags and logging set-up.
 
 // Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
 #![allow(clippy::needless_range_loop)]
 
+#[cfg(feature = "cli")]
+pub mod cli;
 pub mod clock;
 pub mod compass;
 pub mod keys;

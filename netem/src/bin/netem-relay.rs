@@ -9,9 +9,10 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use netem::{histogram::LatencyHistogram, scheduler::ReleaseScheduler, Pipeline, Profile, Verdict};
+use teleop_shared::cli::{init_logging, ZenohArgs};
 use teleop_shared::clock::{Clock, MonotonicClock};
 use teleop_shared::keys::SessionKeys;
-use teleop_shared::net::{open_session, ZenohOptions};
+use teleop_shared::net::open_session;
 use teleop_shared::protocol::{Message, MessageKind};
 use teleop_shared::RateLimiter;
 use zenoh::Wait;
@@ -39,29 +40,6 @@ enum Command {
     Run(RunArgs),
     /// Run the pipeline on N packets in virtual time and print its statistics as JSON.
     Simulate(SimulateArgs),
-}
-
-#[derive(Args)]
-struct ZenohArgs {
-    /// Zenoh endpoint to listen on (repeatable), e.g. tcp/127.0.0.1:7448.
-    #[arg(long = "listen", value_name = "ENDPOINT")]
-    listen: Vec<String>,
-    /// Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447.
-    #[arg(long = "connect", value_name = "ENDPOINT")]
-    connect: Vec<String>,
-    /// Zenoh json5 config file (defaults: peer mode, multicast scouting off).
-    #[arg(long, value_name = "FILE")]
-    zenoh_config: Option<PathBuf>,
-}
-
-impl ZenohArgs {
-    fn options(&self) -> ZenohOptions {
-        ZenohOptions {
-            listen: self.listen.clone(),
-            connect: self.connect.clone(),
-            config_file: self.zenoh_config.clone(),
-        }
-    }
 }
 
 #[derive(Args)]
@@ -113,12 +91,7 @@ fn load_profile(path: Option<&PathBuf>, seed: Option<u64>) -> Result<Profile> {
 }
 
 fn main() -> Result<()> {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    init_logging();
     match Cli::parse().command {
         Command::Run(args) => run(args),
         Command::Simulate(args) => {

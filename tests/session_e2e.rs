@@ -117,7 +117,7 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     let console_stats = console.stdout_json();
     let ctx = || format!("patient summary:\n{summary:#}\npatient log:\n{}", patient.log());
 
-    assert!(relay_stats["dropped_outage"].as_u64().unwrap() > 1000, "relay cut the link: {relay_stats:#}");
+    assert!(relay_stats["drops_by_cause"]["outage"].as_u64().unwrap() > 1000, "relay cut the link: {relay_stats:#}");
     assert!(console_stats["resets_sent"].as_u64().unwrap() >= 1, "{console_stats:#}");
 
     let transitions: Vec<(String, String, String)> = summary["mode_transitions"]

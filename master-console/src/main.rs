@@ -124,9 +124,11 @@ fn stream(a: StreamArgs) -> Result<()> {
     tracing::info!(source = %source.describe(), rate_hz = a.rate_hz, "console starting");
     let keys = SessionKeys::new(a.session);
     let session = open_session(&a.zenoh.options())?;
+    // Block, not Zenoh's default drop: the only losses in an experiment are the modelled ones.
     let cmd_pub = session
         .declare_publisher(keys.console_cmd.clone())
         .express(true)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
         .map_err(|e| anyhow!("publisher {}: {e}", keys.console_cmd))?;
     let reset_pub =

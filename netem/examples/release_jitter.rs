@@ -34,7 +34,7 @@ fn main() -> std::io::Result<()> {
         s.schedule(clock.now_ns() + delay_ns, i);
     }
     s.stop();
-    let p = hist.lock().map(|h| h.percentiles()).unwrap_or_default();
+    let p = hist.lock().map(|h| h.percentiles_us()).unwrap_or_default();
     println!("{}", serde_json::json!({"rate_hz": rate, "delay_ms": delay_ns as f64 / 1e6, "release_error_us": p}));
     Ok(())
 }

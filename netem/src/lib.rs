@@ -17,10 +17,18 @@
 // Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
 #![allow(clippy::needless_range_loop)]
 
+pub mod delay;
+pub mod fit;
 pub mod histogram;
+pub mod loss;
+pub mod outage;
 pub mod pipeline;
 pub mod profile;
+pub mod relay;
 pub mod scheduler;
+pub mod stats;
+pub mod trace;
 
-pub use pipeline::{DropCause, Pipeline, PipelineStats, Verdict};
+pub use pipeline::{Pipeline, Verdict};
 pub use profile::Profile;
+pub use stats::{DropCause, StatsReport};

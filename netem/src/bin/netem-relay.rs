@@ -1,33 +1,38 @@
-//! `netem-relay`: subscribes to the console's command key, applies an impairment profile, and
-//! publishes what survives on the patient's command key. See `netem-relay --help`.
+//! `netem-relay`: network impairments between the surgeon console and the patient side.
+//! See `netem-relay --help`.
 
+use std::io::Write;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use netem::{histogram::LatencyHistogram, scheduler::ReleaseScheduler, Pipeline, Profile, Verdict};
+use netem::fit::{fit, FitOptions};
+use netem::histogram::LatencyHistogram;
+use netem::relay::{Relay, RelayConfig};
+use netem::trace::{read_trace, TraceWriter};
+use netem::{Pipeline, Profile};
 use teleop_shared::cli::{init_logging, ZenohArgs};
-use teleop_shared::clock::{Clock, MonotonicClock};
+use teleop_shared::clock::{sleep_until, Clock, MonotonicClock};
 use teleop_shared::keys::SessionKeys;
-use teleop_shared::net::open_session;
-use teleop_shared::protocol::{Message, MessageKind};
-use teleop_shared::RateLimiter;
+use teleop_shared::net::{open_session, ZenohOptions};
+use teleop_shared::pose::BimanualDelta;
+use teleop_shared::protocol::{Message, SurgeonCommand};
 use zenoh::Wait;
 
 #[derive(Parser)]
 #[command(
     name = "netem-relay",
     version,
-    about = "Network-impairment relay between the surgeon console and the patient side.",
-    long_about = "Network-impairment relay between the surgeon console and the patient side.\n\n\
-    `run` subscribes to teleop/<session>/console/cmd, passes every surgeon command through the \
-    profile's impairment pipeline (scheduled outages, loss, delay; seeded) and publishes the \
-    survivors on teleop/<session>/patient/cmd. Delayed packets leave from a dedicated release \
-    thread. Counts are printed as JSON on exit and published on teleop/<session>/netem/stats \
-    once a second.\n\n`simulate` runs the same pipeline offline in virtual time."
+    about = "Network-impairment relay and tools for teleoperation research.",
+    long_about = "Network-impairment relay and tools for teleoperation research.\n\n\
+    run       relay live traffic: teleop/<session>/console/cmd → impairments → teleop/<session>/patient/cmd\n\
+    simulate  run a profile on N packets in virtual time and print its statistics\n\
+    fit       fit the paper's Markov/Lomax chain to a target loss rate and write a profile\n\
+    bench     measure release timing, pass-through latency and throughput on this machine\n\n\
+    Profiles are TOML (configs/netem/; format in netem/src/profile.rs). Every random draw is seeded."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -40,6 +45,10 @@ enum Command {
     Run(RunArgs),
     /// Run the pipeline on N packets in virtual time and print its statistics as JSON.
     Simulate(SimulateArgs),
+    /// Fit Markov/Lomax parameters to a target loss rate and write a profile.
+    Fit(FitArgs),
+    /// Measure release error, pass-through added latency and throughput (in-process, loopback).
+    Bench(BenchArgs),
 }
 
 #[derive(Args)]
@@ -53,6 +62,19 @@ struct RunArgs {
     /// Override the profile's seed.
     #[arg(long)]
     seed: Option<u64>,
+    /// Write every packet's verdict to this CSV trace.
+    #[arg(long, value_name = "FILE")]
+    record_trace: Option<PathBuf>,
+    /// Replay a recorded trace instead of the profile's models.
+    #[arg(long, value_name = "FILE", conflicts_with = "profile")]
+    replay_trace: Option<PathBuf>,
+    /// Let Zenoh batch output packets (higher throughput, a little more latency) instead of
+    /// sending each at once.
+    #[arg(long)]
+    batch: bool,
+    /// Most packets waiting for release at once; beyond it packets drop as `queue_full`.
+    #[arg(long, default_value_t = 65_536)]
+    queue_capacity: usize,
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
     #[arg(long, value_name = "SECONDS")]
     duration_s: Option<f64>,
@@ -69,7 +91,7 @@ struct SimulateArgs {
     #[arg(long, value_name = "FILE")]
     profile: PathBuf,
     /// Number of packets.
-    #[arg(long, default_value_t = 100_000)]
+    #[arg(long, default_value_t = 1_000_000)]
     packets: u64,
     /// Send rate, Hz.
     #[arg(long, default_value_t = 500.0)]
@@ -77,6 +99,49 @@ struct SimulateArgs {
     /// Override the profile's seed.
     #[arg(long)]
     seed: Option<u64>,
+    /// Write every packet's verdict to this CSV trace.
+    #[arg(long, value_name = "FILE")]
+    record_trace: Option<PathBuf>,
+    /// Print JSON (the default output is JSON too; the flag is accepted for scripts).
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct FitArgs {
+    /// Target loss rate, a fraction (0.25 = 25 %).
+    #[arg(long)]
+    target_loss: f64,
+    /// Target mean burst length, packets.
+    #[arg(long)]
+    mean_burst: Option<f64>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Where to write the fitted profile.
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
+    /// Packets simulated per candidate.
+    #[arg(long, default_value_t = 200_000)]
+    packets_per_eval: u64,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Packet rate of the timing phases, Hz.
+    #[arg(long, default_value_t = 1000.0)]
+    rate: f64,
+    /// Constant delay of the release-timing phase, ms.
+    #[arg(long, default_value_t = 1.0)]
+    delay_ms: f64,
+    /// Length of each timing phase, seconds.
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+    /// Messages for the throughput phase.
+    #[arg(long, default_value_t = 300_000)]
+    throughput_messages: u64,
+    /// Print JSON only.
+    #[arg(long)]
+    json: bool,
 }
 
 fn load_profile(path: Option<&PathBuf>, seed: Option<u64>) -> Result<Profile> {
@@ -90,150 +155,312 @@ fn load_profile(path: Option<&PathBuf>, seed: Option<u64>) -> Result<Profile> {
     Ok(p)
 }
 
+fn positive(name: &str, v: f64) -> Result<()> {
+    if v > 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(anyhow!("{name} must be a positive number, got {v}"))
+    }
+}
+
 fn main() -> Result<()> {
     init_logging();
     match Cli::parse().command {
-        Command::Run(args) => run(args),
-        Command::Simulate(args) => {
-            if !(args.rate > 0.0 && args.rate.is_finite()) {
-                return Err(anyhow!("--rate must be a positive number of Hz, got {}", args.rate));
-            }
-            let profile = load_profile(Some(&args.profile), args.seed)?;
-            let stats = netem::pipeline::simulate(&profile, args.packets, (1e9 / args.rate) as u64);
-            println!("{}", serde_json::to_string_pretty(&stats)?);
-            Ok(())
-        }
+        Command::Run(a) => run(a),
+        Command::Simulate(a) => simulate(a),
+        Command::Fit(a) => fit_cmd(a),
+        Command::Bench(a) => bench(a),
     }
 }
 
-#[derive(Default)]
-struct Counters {
-    malformed: AtomicU64,
-    published: AtomicU64,
-    publish_errors: AtomicU64,
-}
-
-fn run(args: RunArgs) -> Result<()> {
-    let profile = load_profile(args.profile.as_ref(), args.seed)?;
-    if let Some(d) = args.duration_s {
-        if !(d > 0.0 && d.is_finite()) {
-            return Err(anyhow!("--duration-s must be a positive number of seconds, got {d}"));
-        }
-    }
-    let keys = SessionKeys::new(args.session);
-    let session = open_session(&args.zenoh.options())?;
-    let publisher = Arc::new(
-        session
-            .declare_publisher(keys.patient_cmd.clone())
-            .express(true)
-            .wait()
-            .map_err(|e| anyhow!("declaring publisher {}: {e}", keys.patient_cmd))?,
-    );
-    let stats_pub = session
-        .declare_publisher(keys.netem_stats.clone())
-        .wait()
-        .map_err(|e| anyhow!("declaring publisher {}: {e}", keys.netem_stats))?;
-
-    let clock = MonotonicClock::new();
-    let counters = Arc::new(Counters::default());
-    let pipeline = Arc::new(Mutex::new(Pipeline::new(&profile)));
-    let release_error = Arc::new(Mutex::new(LatencyHistogram::new()));
-
-    let sched_pub = publisher.clone();
-    let sched_counters = counters.clone();
-    let sched_err = release_error.clone();
-    let scheduler =
-        Arc::new(Mutex::new(Some(ReleaseScheduler::spawn(clock, move |bytes: Vec<u8>, intended, actual| {
-            if let Ok(mut h) = sched_err.lock() {
-                h.record_ns(actual.saturating_sub(intended));
-            }
-            match sched_pub.put(bytes).wait() {
-                Ok(()) => sched_counters.published.fetch_add(1, Ordering::Relaxed),
-                Err(_) => sched_counters.publish_errors.fetch_add(1, Ordering::Relaxed),
-            };
-        })?)));
-
-    let sub_pipeline = pipeline.clone();
-    let sub_sched = scheduler.clone();
-    let sub_counters = counters.clone();
-    let sub_pub = publisher.clone();
-    let warn_limit = Mutex::new(RateLimiter::new(1_000_000_000));
-    let _subscriber = session
-        .declare_subscriber(keys.console_cmd.clone())
-        .callback(move |sample| {
-            let now = clock.now_ns();
-            let bytes = sample.payload().to_bytes();
-            if let Err(e) = Message::decode_kind(&bytes, MessageKind::SurgeonCommand) {
-                sub_counters.malformed.fetch_add(1, Ordering::Relaxed);
-                if let Some(suppressed) = warn_limit.lock().ok().and_then(|mut l| l.allow(now)) {
-                    tracing::warn!(%e, suppressed, "dropping malformed packet on the command key");
-                }
-                return;
-            }
-            let verdict = match sub_pipeline.lock() {
-                Ok(mut p) => p.process(now),
-                Err(_) => return,
-            };
-            if let Verdict::Deliver { release_at_ns } = verdict {
-                if release_at_ns <= now {
-                    match sub_pub.put(bytes.into_owned()).wait() {
-                        Ok(()) => sub_counters.published.fetch_add(1, Ordering::Relaxed),
-                        Err(_) => sub_counters.publish_errors.fetch_add(1, Ordering::Relaxed),
-                    };
-                } else if let Ok(mut s) = sub_sched.lock() {
-                    if let Some(s) = s.as_mut() {
-                        s.schedule(release_at_ns, bytes.into_owned());
-                    }
-                }
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow!("declaring subscriber {}: {e}", keys.console_cmd))?;
-
-    let stop = Arc::new(AtomicBool::new(false));
-    let stop_handler = stop.clone();
-    ctrlc::set_handler(move || stop_handler.store(true, Ordering::SeqCst)).context("installing the signal handler")?;
-    tracing::info!(session = args.session, input = %keys.console_cmd, output = %keys.patient_cmd, seed = profile.seed, "relay running");
-
-    let started = Instant::now();
-    let mut last_stats = Instant::now();
-    let report = |pipeline: &Mutex<Pipeline>| -> serde_json::Value {
-        let p = pipeline.lock().map(|p| p.stats().clone()).unwrap_or_default();
-        let mut v = serde_json::to_value(&p).unwrap_or_default();
-        if let Some(o) = v.as_object_mut() {
-            o.insert("malformed".into(), counters.malformed.load(Ordering::Relaxed).into());
-            o.insert("published".into(), counters.published.load(Ordering::Relaxed).into());
-            o.insert("publish_errors".into(), counters.publish_errors.load(Ordering::Relaxed).into());
-            let release = release_error.lock().map(|h| h.percentiles()).unwrap_or_default();
-            o.insert("release_error_us".into(), serde_json::to_value(release).unwrap_or_default());
-            o.insert("seed".into(), profile.seed.into());
-        }
-        v
+fn simulate(a: SimulateArgs) -> Result<()> {
+    positive("--rate", a.rate)?;
+    let profile = load_profile(Some(&a.profile), a.seed)?;
+    let period_ns = (1e9 / a.rate) as u64;
+    let mut p = Pipeline::new(&profile);
+    let mut writer = match &a.record_trace {
+        Some(path) => Some(TraceWriter::new(std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        ))?),
+        None => None,
     };
-    while !stop.load(Ordering::SeqCst) {
-        if args.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d) {
-            break;
+    for i in 0..a.packets {
+        let (_, rec) = p.process_traced(i * period_ns);
+        if let Some(w) = writer.as_mut() {
+            w.write(&rec)?;
         }
+    }
+    if let Some(w) = writer {
+        w.finish()?;
+    }
+    let _ = a.json;
+    println!("{}", serde_json::to_string_pretty(&p.report())?);
+    Ok(())
+}
+
+fn fit_cmd(a: FitArgs) -> Result<()> {
+    let mut o = FitOptions::new(a.target_loss, a.mean_burst, a.seed);
+    o.packets_per_eval = a.packets_per_eval.max(1000);
+    let started = Instant::now();
+    let outcome = fit(&o, |generation, best| {
+        eprint!("\rfit: generation {generation:4}, best loss {:.4} (target {:.4})", best, a.target_loss);
+        let _ = std::io::stderr().flush();
+    })?;
+    eprintln!();
+    let mut profile = outcome.profile.clone();
+    let command = format!(
+        "netem-relay fit --target-loss {}{} --seed {} --out {}",
+        a.target_loss,
+        a.mean_burst.map(|b| format!(" --mean-burst {b}")).unwrap_or_default(),
+        a.seed,
+        a.out.display()
+    );
+    profile.meta.insert("command".into(), toml::Value::String(command.clone()));
+    profile.meta.insert("target_loss".into(), toml::Value::Float(a.target_loss));
+    if let Some(b) = a.mean_burst {
+        profile.meta.insert("target_mean_burst".into(), toml::Value::Float(b));
+    }
+    profile.meta.insert("measured_loss".into(), toml::Value::Float((outcome.measured_loss * 1e5).round() / 1e5));
+    profile
+        .meta
+        .insert("measured_mean_burst".into(), toml::Value::Float((outcome.measured_mean_burst * 1e3).round() / 1e3));
+    profile.meta.insert("measured_on_packets".into(), toml::Value::Integer(o.verify_packets as i64));
+    let header = format!(
+        "# Markov/Lomax loss profile fitted to {:.1} % loss{}.\n# Made by: {}\n# Measured on {} packets (seed + 1): loss {:.3} %, mean burst {:.2} packets.\n# {} generations, {} evaluations, {:.1} s. Transition matrix: netem::fit::default_transition().\n\n",
+        a.target_loss * 100.0,
+        a.mean_burst.map(|b| format!(", mean burst {b} packets")).unwrap_or_default(),
+        command,
+        o.verify_packets,
+        outcome.measured_loss * 100.0,
+        outcome.measured_mean_burst,
+        outcome.generations,
+        outcome.evaluations,
+        started.elapsed().as_secs_f64(),
+    );
+    let text = format!("{header}{}", profile.to_toml()?);
+    // What we write must load back.
+    Profile::parse(&text).context("the fitted profile does not parse back (bug)")?;
+    std::fs::write(&a.out, &text).with_context(|| format!("writing {}", a.out.display()))?;
+    println!(
+        "{}",
+        serde_json::json!({"out": a.out.display().to_string(), "measured_loss": outcome.measured_loss,
+            "measured_mean_burst": outcome.measured_mean_burst, "generations": outcome.generations})
+    );
+    Ok(())
+}
+
+fn run(a: RunArgs) -> Result<()> {
+    if let Some(d) = a.duration_s {
+        positive("--duration-s", d)?;
+    }
+    let (pipeline, seed) = match &a.replay_trace {
+        Some(t) => (Pipeline::replay(read_trace(t)?), None),
+        None => {
+            let profile = load_profile(a.profile.as_ref(), a.seed)?;
+            (Pipeline::new(&profile), Some(profile.seed))
+        }
+    };
+    let keys = SessionKeys::new(a.session);
+    let session = open_session(&a.zenoh.options())?;
+    let relay = Relay::start(
+        &session,
+        RelayConfig {
+            input_key: keys.console_cmd.clone(),
+            output_key: keys.patient_cmd.clone(),
+            stats_key: Some(keys.netem_stats.clone()),
+            queue_capacity: a.queue_capacity,
+            trace_out: a.record_trace.clone(),
+            express: !a.batch,
+        },
+        pipeline,
+        MonotonicClock::new(),
+    )?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let handler_stop = stop.clone();
+    ctrlc::set_handler(move || handler_stop.store(true, Ordering::SeqCst)).context("installing the signal handler")?;
+    tracing::info!(session = a.session, input = %keys.console_cmd, output = %keys.patient_cmd, ?seed, "relay running");
+    let started = Instant::now();
+    while !stop.load(Ordering::SeqCst) && !a.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d) {
         std::thread::sleep(Duration::from_millis(20));
-        if last_stats.elapsed() >= Duration::from_secs(1) {
-            last_stats = Instant::now();
-            let _ = stats_pub.put(report(&pipeline).to_string()).wait();
-        }
     }
-    drop(_subscriber);
-    // Release what is still queued, then report.
-    if let Ok(mut s) = scheduler.lock() {
-        if let Some(s) = s.take() {
-            s.stop();
-        }
+    let report = relay.stop()?;
+    let mut v = serde_json::to_value(&report)?;
+    if let (Some(o), Some(s)) = (v.as_object_mut(), seed) {
+        o.insert("seed".into(), s.into());
     }
-    let final_report = report(&pipeline);
-    let text = serde_json::to_string_pretty(&final_report)?;
+    let text = serde_json::to_string_pretty(&v)?;
     println!("{text}");
-    if let Some(path) = &args.stats_out {
+    if let Some(path) = &a.stats_out {
         std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
     }
-    let _ = stats_pub.put(final_report.to_string()).wait();
-    session.close().wait().map_err(|e| anyhow!("closing the zenoh session: {e}"))?;
+    let _ = session.close().wait();
+    Ok(())
+}
+
+/// Three peers on loopback: sender, relay, receiver. The sender publishes each packet twice,
+/// on a direct key and through the relay, so both paths are measured in the same run.
+fn bench(a: BenchArgs) -> Result<()> {
+    positive("--rate", a.rate)?;
+    positive("--seconds", a.seconds)?;
+    if !(a.delay_ms >= 0.0 && a.delay_ms.is_finite()) {
+        return Err(anyhow!("--delay-ms must be ≥ 0, got {}", a.delay_ms));
+    }
+    let ports: Vec<u16> = (0..3)
+        .map(|_| std::net::TcpListener::bind("127.0.0.1:0").map(|l| l.local_addr().map(|a| a.port())))
+        .collect::<std::io::Result<std::io::Result<Vec<u16>>>>()??;
+    let ep = |p: u16| format!("tcp/127.0.0.1:{p}");
+    let receiver = open_session(&ZenohOptions { listen: vec![ep(ports[0])], ..Default::default() })?;
+    let relay_s =
+        open_session(&ZenohOptions { listen: vec![ep(ports[1])], connect: vec![ep(ports[0])], ..Default::default() })?;
+    let sender = open_session(&ZenohOptions {
+        listen: vec![ep(ports[2])],
+        connect: vec![ep(ports[0]), ep(ports[1])],
+        ..Default::default()
+    })?;
+    let clock = MonotonicClock::new();
+    let (k_in, k_out, k_direct) = ("bench/relay/in", "bench/relay/out", "bench/direct");
+
+    let direct_h = Arc::new(Mutex::new(LatencyHistogram::new()));
+    let relay_h = Arc::new(Mutex::new(LatencyHistogram::new()));
+    let received = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let last_rx_ns = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let sub = |key: &str, h: Arc<Mutex<LatencyHistogram>>| {
+        let rc = received.clone();
+        let last = last_rx_ns.clone();
+        receiver
+            .declare_subscriber(key.to_string())
+            .callback(move |s| {
+                let now = clock.now_ns();
+                rc.fetch_add(1, Ordering::Relaxed);
+                last.store(now, Ordering::Relaxed);
+                if let Ok(Message::SurgeonCommand(c)) = Message::decode(&s.payload().to_bytes()) {
+                    if c.sent_ns > 0 {
+                        if let Ok(mut h) = h.lock() {
+                            h.record_ns(now.saturating_sub(c.sent_ns));
+                        }
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!("bench subscriber {key}: {e}"))
+    };
+    let _s1 = sub(k_direct, direct_h.clone())?;
+    let _s2 = sub(k_out, relay_h.clone())?;
+    let p_in = sender
+        .declare_publisher(k_in)
+        .express(true)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow!("{e}"))?;
+    let p_direct = sender.declare_publisher(k_direct).express(true).wait().map_err(|e| anyhow!("{e}"))?;
+    let cfg = |cap, express| RelayConfig {
+        input_key: k_in.into(),
+        output_key: k_out.into(),
+        stats_key: None,
+        queue_capacity: cap,
+        trace_out: None,
+        express,
+    };
+    std::thread::sleep(Duration::from_millis(500)); // let the three peers connect
+
+    // A fresh relay's subscriber takes a moment to reach the sender; until then its packets
+    // have no route. Wait for the route before each phase.
+    let wait_route = |p: &zenoh::pubsub::Publisher<'_>| {
+        let until = Instant::now() + Duration::from_secs(5);
+        while !p.matching_status().wait().map(|m| m.matching()).unwrap_or(false) && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(100)); // and the relay's own output route
+    };
+    let encode = |seq: u64, sent_ns: u64| {
+        Message::SurgeonCommand(SurgeonCommand { session_id: 0, seq, sent_ns, flags: 1, delta: BimanualDelta::zero() })
+            .encode()
+    };
+    let paced = |n: u64, both: bool| {
+        let period_ns = (1e9 / a.rate) as u64;
+        let t0 = clock.now_ns();
+        for i in 0..n {
+            sleep_until(clock.instant_at(t0 + i * period_ns), 100_000);
+            let now = clock.now_ns();
+            if both {
+                let _ = p_direct.put(encode(i, now)).wait();
+            }
+            let _ = p_in.put(encode(i, clock.now_ns())).wait();
+        }
+        std::thread::sleep(Duration::from_millis(200) + Duration::from_secs_f64(a.delay_ms / 1e3));
+    };
+    let n = (a.seconds * a.rate) as u64;
+
+    // 1. Pass-through: both paths, same packets, same run.
+    eprintln!("bench: pass-through latency, {n} packets at {} Hz…", a.rate);
+    let relay = Relay::start(&relay_s, cfg(65_536, true), Pipeline::new(&Profile::default()), clock)?;
+    wait_route(&p_in);
+    paced(n, true);
+    relay.stop()?;
+    let direct = direct_h.lock().map(|h| h.percentiles_us()).unwrap_or_default();
+    let via_relay = relay_h.lock().map(|h| h.percentiles_us()).unwrap_or_default();
+
+    // 2. Release timing with a constant delay.
+    eprintln!("bench: release timing, delay {} ms…", a.delay_ms);
+    let delayed = Profile::parse(&format!("[delay]\nmodel = \"constant\"\nbase_ms = {}\n", a.delay_ms))?;
+    let relay = Relay::start(&relay_s, cfg(65_536, true), Pipeline::new(&delayed), clock)?;
+    wait_route(&p_in);
+    paced(n, false);
+    let timing = relay.stop()?;
+
+    // 3. Throughput: pass-through, the sender batching, the relay express and batched.
+    let p_blast = sender
+        .declare_publisher(k_in)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow!("{e}"))?;
+    let mut throughput = serde_json::Map::new();
+    for express in [true, false] {
+        eprintln!("bench: throughput, {} messages, relay express={express}…", a.throughput_messages);
+        let relay = Relay::start(&relay_s, cfg(1 << 20, express), Pipeline::new(&Profile::default()), clock)?;
+        wait_route(&p_blast);
+        let before = received.load(Ordering::Relaxed);
+        let msg = encode(0, 0);
+        let t0_ns = clock.now_ns();
+        for _ in 0..a.throughput_messages {
+            let _ = p_blast.put(msg.clone()).wait();
+        }
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while received.load(Ordering::Relaxed) - before < a.throughput_messages && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        // First send to last delivery.
+        let elapsed = last_rx_ns.load(Ordering::Relaxed).saturating_sub(t0_ns) as f64 / 1e9;
+        let got = received.load(Ordering::Relaxed) - before;
+        let tp = relay.stop()?;
+        throughput.insert(
+            if express { "relay_express".into() } else { "relay_batched".into() },
+            serde_json::json!({"msgs_per_s": got as f64 / elapsed, "delivered": got, "sent": a.throughput_messages,
+                "relay_received": tp.stats.received}),
+        );
+    }
+    let diff = |r: f64, d: f64| r - d;
+    let out = serde_json::json!({
+        "rate_hz": a.rate,
+        "delay_ms": a.delay_ms,
+        "seconds": a.seconds,
+        "release_error_us": timing.release_error_us,
+        "passthrough_added_latency_us": {
+            "p50": diff(via_relay.p50, direct.p50), "p90": diff(via_relay.p90, direct.p90),
+            "p99": diff(via_relay.p99, direct.p99), "max": diff(via_relay.max, direct.max),
+        },
+        "direct_latency_us": direct,
+        "relay_latency_us": via_relay,
+        "throughput_msgs_per_s": throughput.get("relay_batched").and_then(|v| v["msgs_per_s"].as_f64()),
+        "throughput": throughput,
+    });
+    if a.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    for s in [sender, relay_s, receiver] {
+        let _ = s.close().wait();
+    }
     Ok(())
 }

@@ -53,6 +53,8 @@ pub struct RelayConfig {
     /// Send each output packet at once (Zenoh `express`, lowest latency) instead of letting
     /// Zenoh batch (highest throughput).
     pub express: bool,
+    /// Run the release thread under `SCHED_FIFO` at this priority, if the OS allows.
+    pub realtime_priority: Option<i32>,
 }
 
 /// What the relay measured.
@@ -160,8 +162,9 @@ impl Relay {
 
         let sched_pub = publisher.clone();
         let sched_shared = shared.clone();
-        let scheduler = Arc::new(Mutex::new(Some(ReleaseScheduler::spawn(
+        let sched = ReleaseScheduler::spawn_with_priority(
             clock,
+            cfg.realtime_priority,
             move |(payload, copies): (ZBytes, u8), intended, actual| {
                 sched_shared.queue_len.fetch_sub(1, Ordering::Relaxed);
                 if let Ok(mut h) = sched_shared.release_error.lock() {
@@ -169,7 +172,13 @@ impl Relay {
                 }
                 put_copies(&sched_pub, payload, copies, &sched_shared);
             },
-        )?)));
+        )?;
+        match (cfg.realtime_priority, sched.realtime()) {
+            (Some(p), Ok(())) => tracing::info!(priority = p, "release thread runs under SCHED_FIFO"),
+            (Some(_), Err(why)) => tracing::warn!(%why, "release thread stays at normal priority"),
+            (None, _) => {}
+        }
+        let scheduler = Arc::new(Mutex::new(Some(sched)));
 
         let cb_shared = shared.clone();
         let cb_sched = scheduler.clone();

@@ -1,23 +1,31 @@
 //! The release scheduler: a dedicated thread holding a time-ordered queue of delayed packets.
 //!
 //! Tokio's timers have millisecond granularity, which at 1 kHz is the whole packet interval.
-//! This thread sleeps coarsely until shortly before the earliest release time, then finishes
-//! the wait by spinning, so releases land within tens of microseconds of
-//! their intended time. The final wait is a pure spin (`spin_loop`), not `yield_now`: on a
-//! loaded machine `sched_yield` can hand the core to another runnable thread for a whole
-//! time slice, several milliseconds. New packets wake the thread through the channel, so an earlier release
-//! that arrives during a long wait is not missed.
+//! This thread parks until shortly before the earliest release time ([`SPIN_WINDOW_NS`]),
+//! then finishes the wait by spinning, so releases land within tens of microseconds of their
+//! intended time. The final wait is a pure spin (`spin_loop`), not `yield_now`: on a loaded
+//! machine `sched_yield` can hand the core to another runnable thread for a whole time slice.
+//!
+//! The queue is a preallocated binary heap behind a mutex. [`ReleaseScheduler::schedule`]
+//! pushes and wakes the thread only when the new packet must leave before the one the thread
+//! is waiting for; with a constant or in-order delay that never happens, so the packet path
+//! costs a lock, a push and no wake-up, and nothing is allocated per packet.
 
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
 use teleop_shared::clock::{Clock, MonotonicClock};
 
-/// How long before a release the thread stops sleeping and starts spinning.
+/// How long before a release the thread stops sleeping and starts spinning. This VM's p99
+/// wake-up overshoot is about 240 µs (BENCHMARKS.md).
 pub const SPIN_WINDOW_NS: u64 = 300_000;
+
+/// Initial queue capacity (it grows only if more packets wait at once).
+const INITIAL_CAPACITY: usize = 8192;
 
 /// A packet waiting for its release time.
 pub struct Scheduled<T> {
@@ -44,76 +52,142 @@ impl<T> Ord for Scheduled<T> {
     }
 }
 
+struct Shared<T> {
+    queue: Mutex<(BinaryHeap<Reverse<Scheduled<T>>>, u64)>,
+    /// The release time the thread is waiting for (`u64::MAX` when idle).
+    waiting_for_ns: AtomicU64,
+    /// Set when a packet due before `waiting_for_ns` was pushed.
+    preempted: AtomicBool,
+    open: AtomicBool,
+}
+
 /// Handle to the scheduler thread. Dropping the handle (or calling [`ReleaseScheduler::stop`])
 /// releases every packet still queued at its time, then ends the thread.
 pub struct ReleaseScheduler<T: Send + 'static> {
-    tx: Option<Sender<Scheduled<T>>>,
+    shared: Arc<Shared<T>>,
     thread: Option<JoinHandle<u64>>,
-    next_order: u64,
+    realtime: Result<(), String>,
+}
+
+/// Puts the calling thread under `SCHED_FIFO` at `priority`. The kernel's RT throttling
+/// (`sched_rt_runtime_us`, 95 % by default) still leaves time to other threads.
+fn set_realtime(priority: i32) -> Result<(), String> {
+    let param = libc::sched_param { sched_priority: priority.clamp(1, 99) };
+    // SAFETY: pthread_self() is the calling thread; param is a valid sched_param.
+    let rc = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::from_raw_os_error(rc).to_string())
+    }
 }
 
 impl<T: Send + 'static> ReleaseScheduler<T> {
     /// Starts the thread; `release(item, intended_ns, actual_ns)` is called for each packet.
-    pub fn spawn<F>(clock: MonotonicClock, mut release: F) -> std::io::Result<Self>
+    pub fn spawn<F>(clock: MonotonicClock, release: F) -> std::io::Result<Self>
     where
         F: FnMut(T, u64, u64) + Send + 'static,
     {
-        let (tx, rx): (Sender<Scheduled<T>>, Receiver<Scheduled<T>>) = mpsc::channel();
+        Self::spawn_with_priority(clock, None, release)
+    }
+
+    /// Like [`ReleaseScheduler::spawn`]; with `Some(priority)` the thread asks for `SCHED_FIFO`
+    /// at that priority (1–99). If the OS refuses (no privilege), it runs at normal priority
+    /// and [`ReleaseScheduler::realtime`] reports the reason.
+    pub fn spawn_with_priority<F>(
+        clock: MonotonicClock,
+        rt_priority: Option<i32>,
+        mut release: F,
+    ) -> std::io::Result<Self>
+    where
+        F: FnMut(T, u64, u64) + Send + 'static,
+    {
+        let shared = Arc::new(Shared {
+            queue: Mutex::new((BinaryHeap::with_capacity(INITIAL_CAPACITY), 0)),
+            waiting_for_ns: AtomicU64::new(u64::MAX),
+            preempted: AtomicBool::new(false),
+            open: AtomicBool::new(true),
+        });
+        let s = shared.clone();
+        let (rt_tx, rt_rx) = std::sync::mpsc::channel::<Result<(), String>>();
         let thread = std::thread::Builder::new().name("netem-release".into()).spawn(move || {
-            let mut queue: BinaryHeap<Reverse<Scheduled<T>>> = BinaryHeap::with_capacity(4096);
+            let _ = rt_tx.send(match rt_priority {
+                Some(p) => set_realtime(p),
+                None => Err("not requested".into()),
+            });
             let mut released = 0u64;
-            let mut open = true;
             loop {
-                // Take everything already waiting in the channel.
-                while let Ok(s) = rx.try_recv() {
-                    queue.push(Reverse(s));
-                }
-                let Some(Reverse(head)) = queue.peek() else {
-                    if !open {
-                        return released;
+                let next = {
+                    let Ok(mut q) = s.queue.lock() else { return released };
+                    let now = clock.now_ns();
+                    match q.0.peek() {
+                        Some(Reverse(head)) if head.release_at_ns <= now => q.0.pop().map(|Reverse(x)| Ok(x)),
+                        Some(Reverse(head)) => {
+                            s.waiting_for_ns.store(head.release_at_ns, Ordering::SeqCst);
+                            Some(Err(head.release_at_ns))
+                        }
+                        None => {
+                            s.waiting_for_ns.store(u64::MAX, Ordering::SeqCst);
+                            None
+                        }
                     }
-                    match rx.recv() {
-                        Ok(s) => queue.push(Reverse(s)),
-                        Err(_) => open = false,
-                    }
-                    continue;
                 };
-                let now = clock.now_ns();
-                let due = head.release_at_ns;
-                if now >= due {
-                    if let Some(Reverse(s)) = queue.pop() {
-                        release(s.item, s.release_at_ns, clock.now_ns());
+                match next {
+                    Some(Ok(x)) => {
+                        release(x.item, x.release_at_ns, clock.now_ns());
                         released += 1;
                     }
-                    continue;
-                }
-                let wait = due - now;
-                if wait > SPIN_WINDOW_NS && open {
-                    match rx.recv_timeout(Duration::from_nanos(wait - SPIN_WINDOW_NS)) {
-                        Ok(s) => queue.push(Reverse(s)),
-                        Err(RecvTimeoutError::Timeout) => {}
-                        Err(RecvTimeoutError::Disconnected) => open = false,
+                    Some(Err(due_ns)) => {
+                        s.preempted.store(false, Ordering::SeqCst);
+                        let wait = due_ns.saturating_sub(clock.now_ns());
+                        if wait > SPIN_WINDOW_NS {
+                            std::thread::park_timeout(Duration::from_nanos(wait - SPIN_WINDOW_NS));
+                        } else {
+                            while clock.now_ns() < due_ns && !s.preempted.load(Ordering::Relaxed) {
+                                std::hint::spin_loop();
+                            }
+                        }
                     }
-                } else if wait > SPIN_WINDOW_NS {
-                    std::thread::sleep(Duration::from_nanos(wait - SPIN_WINDOW_NS));
-                } else {
-                    std::hint::spin_loop();
+                    None => {
+                        if !s.open.load(Ordering::SeqCst) {
+                            return released;
+                        }
+                        std::thread::park();
+                    }
                 }
             }
         })?;
-        Ok(Self { tx: Some(tx), thread: Some(thread), next_order: 0 })
+        let realtime = rt_rx.recv().unwrap_or_else(|_| Err("the release thread did not start".into()));
+        Ok(Self { shared, thread: Some(thread), realtime })
+    }
+
+    /// Whether the release thread runs under `SCHED_FIFO`, or why not.
+    pub fn realtime(&self) -> &Result<(), String> {
+        &self.realtime
     }
 
     /// Queues `item` for release at `release_at_ns` (the scheduler clock's time).
     pub fn schedule(&mut self, release_at_ns: u64, item: T) {
-        let order = self.next_order;
-        self.next_order += 1;
-        if let Some(tx) = &self.tx {
-            // The thread only ends after the sender is dropped, so this cannot fail while
-            // `self` is alive; a failure would mean the thread panicked, and then there is
-            // nothing to release to.
-            let _ = tx.send(Scheduled { release_at_ns, order, item });
+        if let Ok(mut q) = self.shared.queue.lock() {
+            let order = q.1;
+            q.1 += 1;
+            q.0.push(Reverse(Scheduled { release_at_ns, order, item }));
         }
+        if release_at_ns < self.shared.waiting_for_ns.load(Ordering::SeqCst) {
+            self.shared.preempted.store(true, Ordering::SeqCst);
+            if let Some(t) = &self.thread {
+                t.thread().unpark();
+            }
+        }
+    }
+
+    /// Packets waiting.
+    pub fn len(&self) -> usize {
+        self.shared.queue.lock().map(|q| q.0.len()).unwrap_or(0)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
     }
 
     /// Releases what is queued (each at its time) and joins the thread; returns the count
@@ -123,8 +197,14 @@ impl<T: Send + 'static> ReleaseScheduler<T> {
     }
 
     fn shutdown(&mut self) -> u64 {
-        self.tx.take();
-        self.thread.take().and_then(|t| t.join().ok()).unwrap_or(0)
+        self.shared.open.store(false, Ordering::SeqCst);
+        match self.thread.take() {
+            Some(t) => {
+                t.thread().unpark();
+                t.join().unwrap_or(0)
+            }
+            None => 0,
+        }
     }
 }
 
@@ -137,10 +217,9 @@ impl<T: Send + 'static> Drop for ReleaseScheduler<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::sync::{Arc, Mutex};
 
     #[test]
-    fn releases_in_time_order_and_close_to_the_deadline() {
+    fn releases_in_time_order_and_not_early() {
         let clock = MonotonicClock::new();
         let out: Arc<Mutex<Vec<(u32, u64, u64)>>> = Arc::default();
         let sink = out.clone();
@@ -149,8 +228,10 @@ mod tests {
         })
         .unwrap();
         let t0 = clock.now_ns() + 5_000_000;
-        // Scheduled out of order; must come out in release order.
+        // Scheduled out of order; must come out in release order, including one that
+        // preempts the packet the thread is already waiting for.
         s.schedule(t0 + 3_000_000, 3);
+        std::thread::sleep(Duration::from_millis(1));
         s.schedule(t0 + 1_000_000, 1);
         s.schedule(t0 + 2_000_000, 2);
         s.schedule(t0 + 2_000_000, 22);
@@ -161,5 +242,26 @@ mod tests {
         for (_, intended, actual) in got {
             assert!(actual >= intended, "released early");
         }
+    }
+
+    #[test]
+    fn a_later_packet_does_not_delay_an_earlier_one() {
+        let clock = MonotonicClock::new();
+        let out: Arc<Mutex<Vec<(u32, u64, u64)>>> = Arc::default();
+        let sink = out.clone();
+        let mut s = ReleaseScheduler::spawn(clock, move |item: u32, intended, actual| {
+            sink.lock().unwrap().push((item, intended, actual));
+        })
+        .unwrap();
+        let now = clock.now_ns();
+        s.schedule(now + 50_000_000, 2); // 50 ms
+        std::thread::sleep(Duration::from_millis(2));
+        s.schedule(clock.now_ns() + 1_000_000, 1); // 1 ms, while the thread parks for 50 ms
+        std::thread::sleep(Duration::from_millis(20));
+        let first = out.lock().unwrap().first().copied();
+        let (item, intended, actual) = first.expect("the 1 ms packet must be out by now");
+        assert_eq!(item, 1);
+        assert!(actual - intended < 10_000_000, "late by {} ns", actual - intended);
+        s.stop();
     }
 }

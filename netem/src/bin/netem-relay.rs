@@ -72,6 +72,10 @@ struct RunArgs {
     /// sending each at once.
     #[arg(long)]
     batch: bool,
+    /// Run the release thread under SCHED_FIFO at this priority (1–99; needs root or
+    /// CAP_SYS_NICE, otherwise a warning and normal priority).
+    #[arg(long, value_name = "PRIORITY")]
+    realtime: Option<i32>,
     /// Most packets waiting for release at once; beyond it packets drop as `queue_full`.
     #[arg(long, default_value_t = 65_536)]
     queue_capacity: usize,
@@ -139,6 +143,9 @@ struct BenchArgs {
     /// Messages for the throughput phase.
     #[arg(long, default_value_t = 300_000)]
     throughput_messages: u64,
+    /// Release thread under SCHED_FIFO at this priority (as `run --realtime`).
+    #[arg(long, value_name = "PRIORITY")]
+    realtime: Option<i32>,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -271,6 +278,7 @@ fn run(a: RunArgs) -> Result<()> {
             queue_capacity: a.queue_capacity,
             trace_out: a.record_trace.clone(),
             express: !a.batch,
+            realtime_priority: a.realtime,
         },
         pipeline,
         MonotonicClock::new(),
@@ -360,6 +368,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         queue_capacity: cap,
         trace_out: None,
         express,
+        realtime_priority: a.realtime,
     };
     std::thread::sleep(Duration::from_millis(500)); // let the three peers connect
 
@@ -380,7 +389,9 @@ fn bench(a: BenchArgs) -> Result<()> {
         let period_ns = (1e9 / a.rate) as u64;
         let t0 = clock.now_ns();
         for i in 0..n {
-            sleep_until(clock.instant_at(t0 + i * period_ns), 100_000);
+            // No spin: the sender must not take a core from the relay it measures. Its own
+            // pacing jitter does not enter the release error (measured per packet).
+            sleep_until(clock.instant_at(t0 + i * period_ns), 0);
             let now = clock.now_ns();
             if both {
                 let _ = p_direct.put(encode(i, now)).wait();
@@ -443,6 +454,7 @@ fn bench(a: BenchArgs) -> Result<()> {
     let out = serde_json::json!({
         "rate_hz": a.rate,
         "delay_ms": a.delay_ms,
+        "realtime_priority": a.realtime,
         "seconds": a.seconds,
         "release_error_us": timing.release_error_us,
         "passthrough_added_latency_us": {

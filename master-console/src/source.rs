@@ -75,7 +75,8 @@ const fn kf(t_s: f64, offset_m: [f64; 3], rpy_rad: [f64; 3], gripper_rad: f64, m
 
 use MotionPrimitive as Mp;
 
-/// Left arm (PSM1): picks the peg, lifts it, hands it over, retreats. Each keyframe's `mp`
+/// Left grasper (PSM2, as in COMPASS; see `teleop_shared::labels`): picks the peg, lifts it,
+/// hands it over, retreats. Each keyframe's `mp`
 /// is the primitive executed *until* that keyframe.
 const LEFT: &[Keyframe] = &[
     kf(0.0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.3, Mp::Idle),
@@ -89,7 +90,7 @@ const LEFT: &[Keyframe] = &[
     kf(12.0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.3, Mp::Idle),
 ];
 
-/// Right arm (PSM2): meets the peg, grasps it, carries it to the target pole, releases.
+/// Right grasper (PSM1): meets the peg, grasps it, carries it to the target pole, releases.
 const RIGHT: &[Keyframe] = &[
     kf(0.0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.3, Mp::Idle),
     kf(4.0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.3, Mp::Idle),
@@ -149,7 +150,8 @@ impl CommandSource for ScriptedPegTransfer {
         let tc = t_s.rem_euclid(self.cycle_s);
         let (l, lmp) = Self::arm_at(LEFT, tc);
         let (r, rmp) = Self::arm_at(RIGHT, tc);
-        Some(SourceSample { poses: [l, r], pedal_engaged: true, motion_primitive: [Some(lmp), Some(rmp)] })
+        // Arm order as in COMPASS: PSM1 = right grasper, PSM2 = left grasper.
+        Some(SourceSample { poses: [r, l], pedal_engaged: true, motion_primitive: [Some(rmp), Some(lmp)] })
     }
     fn duration_s(&self) -> Option<f64> {
         None
@@ -234,7 +236,12 @@ mod tests {
         assert!(max_step < 2e-4, "max step {max_step}");
         let end = s.sample(12.0 - 1e-9).unwrap();
         let start = s.sample(0.0).unwrap();
-        assert!((end.poses[0].position_m - start.poses[0].position_m).norm() < 1e-6);
+        for a in 0..ARM_COUNT {
+            assert!((end.poses[a].position_m - start.poses[a].position_m).norm() < 1e-6);
+        }
+        // The left grasper (PSM2) starts the task with Touch(Grasper, Peg).
+        assert_eq!(s.sample(1.0).unwrap().motion_primitive[1], Some(MotionPrimitive::TouchGrasperPeg));
+        assert_eq!(s.sample(1.0).unwrap().motion_primitive[0], Some(MotionPrimitive::Idle));
         // Every MP of the grammar appears.
         let mut seen = std::collections::HashSet::new();
         for k in 0..1200 {

@@ -9,10 +9,11 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use master_console::source::open_source;
+use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions, SourceSample};
 use serde_json::json;
 use teleop_shared::cli::{init_logging, ZenohArgs};
 use teleop_shared::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
+use teleop_shared::console_csv::ConsoleCsvScale;
 use teleop_shared::keys::SessionKeys;
 use teleop_shared::net::open_session;
 use teleop_shared::pose::BimanualDelta;
@@ -39,28 +40,20 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Stream commands from a source.
+    /// Stream commands sampled from a source at a fixed rate.
     Stream(StreamArgs),
+    /// Replay a recording's command stream with its original timing (scaled by --rate).
+    Replay(ReplayArgs),
+    /// Print what a source holds: samples, duration, rate, arms, MP counts.
+    Inspect(InspectArgs),
 }
 
+/// Options of a live console node (stream and replay).
 #[derive(Args)]
-struct StreamArgs {
+struct NodeArgs {
     /// Session id (selects the key expressions teleop/<session>/...).
     #[arg(long, default_value_t = 1)]
     session: u32,
-    /// Motion source: `scripted` (synthetic bimanual peg transfer) or `compass:PATH`
-    /// (a COMPASS kinematics file, or the first trial in a directory).
-    #[arg(long, default_value = "scripted")]
-    source: String,
-    /// Repeat a finite source.
-    #[arg(long = "loop")]
-    looped: bool,
-    /// Send rate, Hz.
-    #[arg(long, default_value_t = 500.0)]
-    rate_hz: f64,
-    /// Stop after this many seconds (default: when the source ends, or SIGINT/SIGTERM).
-    #[arg(long, value_name = "SECONDS")]
-    duration_s: Option<f64>,
     /// Send a reset this many seconds after seeing the patient enter E-Stop.
     #[arg(long, value_name = "SECONDS")]
     reset_after_estop_s: Option<f64>,
@@ -83,10 +76,208 @@ struct StreamArgs {
     zenoh: ZenohArgs,
 }
 
+#[derive(Args)]
+struct SourceArgs {
+    /// Motion source: `scripted` (synthetic bimanual peg transfer), `compass:PATH` (a COMPASS
+    /// kinematics file, or the first trial in a directory), `console-csv:FILE` (a recorded
+    /// console session) or `mcap:FILE` (the commands of a recording).
+    #[arg(long, default_value = "scripted")]
+    source: String,
+    /// Repeat a finite source.
+    #[arg(long = "loop")]
+    looped: bool,
+    /// Console configuration (TOML; see configs/console.toml): device-unit scales.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct StreamArgs {
+    #[command(flatten)]
+    source: SourceArgs,
+    /// Send rate, Hz.
+    #[arg(long, default_value_t = 500.0)]
+    rate_hz: f64,
+    /// Stop after this many seconds (default: when the source ends, or SIGINT/SIGTERM).
+    #[arg(long, value_name = "SECONDS")]
+    duration_s: Option<f64>,
+    #[command(flatten)]
+    node: NodeArgs,
+}
+
+#[derive(Args)]
+struct ReplayArgs {
+    /// The recording (a console recording's /console/command_sent, else the patient's
+    /// /patient/command_received).
+    file: PathBuf,
+    /// Playback speed (2 = twice as fast).
+    #[arg(long, default_value_t = 1.0)]
+    rate: f64,
+    /// Start this many seconds into the recording.
+    #[arg(long, default_value_t = 0.0, value_name = "SECONDS")]
+    start: f64,
+    /// Start again from --start at the end.
+    #[arg(long = "loop")]
+    looped: bool,
+    #[command(flatten)]
+    node: NodeArgs,
+}
+
+#[derive(Args)]
+struct InspectArgs {
+    /// The source, as for `stream --source`.
+    #[arg(long)]
+    source: String,
+    /// Console configuration (TOML), for `console-csv:` scales.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Print JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+/// `configs/console.toml`.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+struct ConsoleConfig {
+    console_csv: ConsoleCsvScale,
+}
+
+fn load_console_config(path: Option<&PathBuf>) -> Result<ConsoleConfig> {
+    let Some(path) = path else { return Ok(ConsoleConfig::default()) };
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading console config {}", path.display()))?;
+    let c: ConsoleConfig = toml::from_str(&text).with_context(|| format!("console config {}", path.display()))?;
+    let s = &c.console_csv;
+    for (k, v) in [
+        ("console_csv.position_m_per_unit", s.position_m_per_unit),
+        ("console_csv.rotation_rad_per_unit", s.rotation_rad_per_unit),
+        ("console_csv.gripper_rad_per_unit", s.gripper_rad_per_unit),
+    ] {
+        if !(v > 0.0 && v.is_finite()) {
+            return Err(anyhow!("console config {}: `{k}` must be a finite number > 0, got {v}", path.display()));
+        }
+    }
+    Ok(c)
+}
+
+fn open(src: &SourceArgs) -> Result<Box<dyn CommandSource>> {
+    let cfg = load_console_config(src.config.as_ref())?;
+    Ok(open_source(&src.source, &SourceOptions { looped: src.looped, console_csv: cfg.console_csv })?)
+}
+
+/// One packet to send: when (seconds after streaming starts), what, pedal state.
+type Planned = (f64, BimanualDelta, bool);
+
+/// Samples a source at a fixed rate and sends the frame-to-frame deltas.
+struct Sampled {
+    source: Box<dyn CommandSource>,
+    period_s: f64,
+    k: u64,
+    prev: SourceSample,
+    duration_s: Option<f64>,
+}
+
+impl Iterator for Sampled {
+    type Item = Planned;
+    fn next(&mut self) -> Option<Planned> {
+        self.k += 1;
+        let t_s = self.k as f64 * self.period_s;
+        if self.duration_s.is_some_and(|d| t_s > d) {
+            return None;
+        }
+        let cur = self.source.sample(t_s)?;
+        let mut delta = BimanualDelta::zero();
+        for arm in 0..ARM_COUNT {
+            delta.arms[arm] = self.prev.poses[arm].delta_to(&cur.poses[arm]);
+        }
+        self.prev = cur;
+        Some((t_s, delta, cur.pedal_engaged))
+    }
+}
+
+/// Replays recorded packets at their own times.
+struct Replayed {
+    packets: Vec<Planned>,
+    i: usize,
+    offset_s: f64,
+    looped: bool,
+}
+
+impl Iterator for Replayed {
+    type Item = Planned;
+    fn next(&mut self) -> Option<Planned> {
+        if self.i >= self.packets.len() {
+            if !self.looped || self.packets.is_empty() {
+                return None;
+            }
+            self.offset_s += self.packets.last().map_or(0.0, |p| p.0) + 1e-3;
+            self.i = 0;
+        }
+        let (t, d, pedal) = self.packets[self.i];
+        self.i += 1;
+        Some((t + self.offset_s, d, pedal))
+    }
+}
+
 fn main() -> Result<()> {
     init_logging();
     match Cli::parse().command {
-        Command::Stream(a) => stream(a),
+        Command::Stream(a) => {
+            positive("--rate-hz", a.rate_hz)?;
+            if a.rate_hz > 10_000.0 {
+                return Err(anyhow!("--rate-hz must be at most 10000, got {}", a.rate_hz));
+            }
+            if let Some(d) = a.duration_s {
+                positive("--duration-s", d)?;
+            }
+            let mut source = open(&a.source)?;
+            let prev = source.sample(0.0).ok_or_else(|| anyhow!("the source is empty"))?;
+            let describe = format!("{} at {} Hz", source.describe(), a.rate_hz);
+            let plan = Sampled { source, period_s: 1.0 / a.rate_hz, k: 0, prev, duration_s: a.duration_s };
+            run_node(a.node, Box::new(plan), describe, a.rate_hz)
+        }
+        Command::Replay(a) => {
+            positive("--rate", a.rate)?;
+            if !(a.start >= 0.0 && a.start.is_finite()) {
+                return Err(anyhow!("--start must be ≥ 0 seconds, got {}", a.start));
+            }
+            let rec = RecordedSource::from_mcap(&a.file, false)?;
+            let samples = rec.samples();
+            let mut packets = Vec::with_capacity(samples.len());
+            for w in samples.windows(2) {
+                if w[1].t_s < a.start {
+                    continue;
+                }
+                let mut d = BimanualDelta::zero();
+                for arm in 0..ARM_COUNT {
+                    d.arms[arm] = w[0].poses[arm].delta_to(&w[1].poses[arm]);
+                }
+                packets.push(((w[1].t_s - a.start) / a.rate, d, w[1].pedal_engaged));
+            }
+            if packets.is_empty() {
+                return Err(anyhow!("{}: nothing to replay after --start {} s", a.file.display(), a.start));
+            }
+            let n = packets.len() as f64;
+            let span = packets.last().map_or(0.0, |p| p.0);
+            let describe = format!("replay of {} ({} packets, ×{})", a.file.display(), packets.len(), a.rate);
+            run_node(
+                a.node,
+                Box::new(Replayed { packets, i: 0, offset_s: 0.0, looped: a.looped }),
+                describe,
+                if span > 0.0 { n / span } else { 0.0 },
+            )
+        }
+        Command::Inspect(a) => {
+            let source = open(&SourceArgs { source: a.source.clone(), looped: false, config: a.config.clone() })?;
+            let info = source.info();
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&info)?);
+            } else {
+                println!("{}", source.describe());
+                println!("{}", serde_json::to_string_pretty(&info)?);
+            }
+            Ok(())
+        }
     }
 }
 
@@ -107,21 +298,13 @@ struct Observed {
     estop_seen_at: Mutex<Option<Instant>>,
 }
 
-fn stream(a: StreamArgs) -> Result<()> {
-    positive("--rate-hz", a.rate_hz)?;
-    if a.rate_hz > 10_000.0 {
-        return Err(anyhow!("--rate-hz must be at most 10000, got {}", a.rate_hz));
-    }
-    if let Some(d) = a.duration_s {
-        positive("--duration-s", d)?;
-    }
+fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: String, rate_hz: f64) -> Result<()> {
     if let Some(d) = a.reset_after_estop_s {
         if !(d >= 0.0 && d.is_finite()) {
             return Err(anyhow!("--reset-after-estop-s must be ≥ 0 seconds, got {d}"));
         }
     }
-    let mut source = open_source(&a.source, a.looped)?;
-    tracing::info!(source = %source.describe(), rate_hz = a.rate_hz, "console starting");
+    tracing::info!(source = %describe, "console starting");
     let keys = SessionKeys::new(a.session);
     let session = open_session(&a.zenoh.options())?;
     // Block, not Zenoh's default drop: the only losses in an experiment are the modelled ones.
@@ -141,8 +324,8 @@ fn stream(a: StreamArgs) -> Result<()> {
             let mut meta = BTreeMap::new();
             meta.insert("node".into(), "master-console".into());
             meta.insert("session_id".into(), a.session.to_string());
-            meta.insert("source".into(), source.describe());
-            meta.insert("rate_hz".into(), a.rate_hz.to_string());
+            meta.insert("source".into(), describe.clone());
+            meta.insert("rate_hz".into(), rate_hz.to_string());
             let mut r = Recorder::create(path, time_offset_ns, meta)?;
             r.add_channel("/console/command_sent", schemas::SURGEON_COMMAND)?;
             r.add_channel("/console/reset_sent", schemas::RESET_REQUEST)?;
@@ -242,9 +425,7 @@ fn stream(a: StreamArgs) -> Result<()> {
         std::thread::sleep(Duration::from_millis(20));
     }
 
-    let period_ns = (1e9 / a.rate_hz) as u64;
     let start_ns = clock.now_ns();
-    let mut prev = source.sample(0.0).ok_or_else(|| anyhow!("the source is empty"))?;
     let mut seq: u64 = 0;
     let mut resets_sent = 0u32;
     let mut pending_reset_at: Vec<f64> = a.reset_at_s.clone();
@@ -252,29 +433,17 @@ fn stream(a: StreamArgs) -> Result<()> {
     let mut estop_handled_at: Option<Instant> = None;
     let mut send_errors = 0u64;
     let mut buf = Vec::with_capacity(128);
-    loop {
+    for (t_s, delta, pedal) in plan {
         if stop.load(Ordering::SeqCst) {
             break;
         }
-        let k = seq + 1;
-        let t_s = k as f64 * period_ns as f64 / 1e9;
-        if a.duration_s.is_some_and(|d| t_s > d) {
-            break;
-        }
-        let deadline = start_ns + k * period_ns;
-        sleep_until(clock.instant_at(deadline), 100_000);
-        let Some(cur) = source.sample(t_s) else { break };
-        let mut delta = BimanualDelta::zero();
-        for arm in 0..ARM_COUNT {
-            delta.arms[arm] = prev.poses[arm].delta_to(&cur.poses[arm]);
-        }
-        prev = cur;
-        seq = k;
+        sleep_until(clock.instant_at(start_ns + (t_s * 1e9) as u64), 100_000);
+        seq += 1;
         let cmd = SurgeonCommand {
             session_id: a.session,
             seq,
             sent_ns: unix_time_ns(),
-            flags: if cur.pedal_engaged { flags::PEDAL_ENGAGED } else { 0 },
+            flags: if pedal { flags::PEDAL_ENGAGED } else { 0 },
             delta,
         };
         buf.clear();
@@ -316,8 +485,8 @@ fn stream(a: StreamArgs) -> Result<()> {
     drop(_fb_sub);
     let stats = json!({
         "session_id": a.session,
-        "source": source.describe(),
-        "rate_hz": a.rate_hz,
+        "source": describe,
+        "rate_hz": rate_hz,
         "sent": seq,
         "send_errors": send_errors,
         "duration_s": elapsed_s,

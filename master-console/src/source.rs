@@ -5,26 +5,62 @@
 //! mechanism therefore serves every rate: a 30 Hz trial streamed at 500 Hz is interpolated
 //! (linear for position and gripper, slerp for orientation).
 //!
-//! Sources (the `--source` syntax):
+//! Sources (the `--source KIND[:PATH]` syntax):
 //! - `scripted`: a bimanual reach–grasp–lift–hand-over–place cycle (12 s, repeating), a
-//!   stand-in until the synthetic demonstration generator lands;
-//! - `compass:PATH`: a COMPASS/DESK kinematics file, or the first trial of a directory.
+//!   stand-in until the synthetic demonstration generator lands (synthetic motion);
+//! - `compass:PATH`: a COMPASS/DESK kinematics file, or the first trial of a directory; the
+//!   trial's motion-primitive labels are read too when `../motion_primitives/<name>.txt`
+//!   (or `<name>.txt` beside it) exists;
+//! - `console-csv:FILE`: a recorded surgeon-console session (increments integrated, device
+//!   units scaled by `configs/console.toml`);
+//! - `mcap:FILE`: the commands of a recording (`/console/command_sent`, else
+//!   `/patient/command_received`).
+//!
+//! Every recorded kind becomes a [`RecordedSource`]: time-stamped poses of both arms.
 
-use std::path::PathBuf;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 use nalgebra::{UnitQuaternion, Vector3};
+use serde::Serialize;
 use teleop_shared::compass::{load_kinematics, resolve_trial, DataError, KinematicsTrial};
-use teleop_shared::pose::{align_quaternion_sign, ArmPose};
-use teleop_shared::protocol::ARM_COUNT;
+use teleop_shared::console_csv::{load_console_csv, ConsoleCsvScale};
+use teleop_shared::labels::{load_labels, GrasperArms};
+use teleop_shared::pose::{align_quaternion_sign, ArmDelta, ArmPose};
+use teleop_shared::protocol::{flags, ARM_COUNT};
+use teleop_shared::recording::{parse_command_full, read_recording, RecordError};
 use teleop_shared::task::MotionPrimitive;
 use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum SourceError {
-    #[error("unknown source `{0}`: expected `scripted` or `compass:PATH`")]
+    #[error("unknown source `{0}`: expected scripted, compass:PATH, console-csv:FILE or mcap:FILE")]
     Unknown(String),
+    #[error("source `synthetic`: the synthetic demonstration generator is not built yet; use `scripted`")]
+    SyntheticNotBuilt,
     #[error(transparent)]
     Data(#[from] DataError),
+    #[error(transparent)]
+    Recording(#[from] RecordError),
+    #[error("{path}: no surgeon commands on /console/command_sent or /patient/command_received")]
+    NoCommands { path: String },
+}
+
+/// What a source holds (`master-console inspect`).
+#[derive(Clone, Debug, Serialize)]
+pub struct SourceInfo {
+    pub kind: String,
+    pub name: String,
+    /// Frames or packets; `None` for a generated, endless source.
+    pub samples: Option<usize>,
+    pub duration_s: Option<f64>,
+    pub rate_hz: Option<f64>,
+    pub arms: usize,
+    /// Per arm: number of labelled segments of each motion primitive.
+    pub motion_primitive_counts: Vec<BTreeMap<String, usize>>,
+    pub synthetic: bool,
+    /// Where the source read from, when it did (a label file, a recording's topic, …).
+    pub notes: Vec<String>,
 }
 
 /// The surgeon's state at one instant.
@@ -43,19 +79,47 @@ pub trait CommandSource: Send {
     /// Length, if finite.
     fn duration_s(&self) -> Option<f64>;
     fn describe(&self) -> String;
+    fn info(&self) -> SourceInfo;
+}
+
+/// Options the recorded sources need.
+#[derive(Clone, Debug, Default)]
+pub struct SourceOptions {
+    pub looped: bool,
+    pub console_csv: ConsoleCsvScale,
 }
 
 /// Parses a `--source` spec.
-pub fn open_source(spec: &str, looped: bool) -> Result<Box<dyn CommandSource>, SourceError> {
+pub fn open_source(spec: &str, opts: &SourceOptions) -> Result<Box<dyn CommandSource>, SourceError> {
     if spec == "scripted" {
         return Ok(Box::new(ScriptedPegTransfer::new()));
+    }
+    if spec == "synthetic" || spec.starts_with("synthetic:") {
+        return Err(SourceError::SyntheticNotBuilt);
     }
     if let Some(path) = spec.strip_prefix("compass:") {
         let file = resolve_trial(&PathBuf::from(path))?;
         let trial = load_kinematics(&file)?;
-        return Ok(Box::new(TrialSource::new(trial, looped)));
+        return Ok(Box::new(RecordedSource::from_trial(trial, &file, opts.looped)?));
+    }
+    if let Some(path) = spec.strip_prefix("console-csv:") {
+        return Ok(Box::new(RecordedSource::from_console_csv(Path::new(path), &opts.console_csv, opts.looped)?));
+    }
+    if let Some(path) = spec.strip_prefix("mcap:") {
+        return Ok(Box::new(RecordedSource::from_mcap(Path::new(path), opts.looped)?));
     }
     Err(SourceError::Unknown(spec.to_string()))
+}
+
+/// The labels beside a COMPASS kinematics file, if any.
+fn find_labels(kinematics: &Path) -> Option<PathBuf> {
+    let stem = kinematics.file_stem()?;
+    let dir = kinematics.parent()?;
+    let name = format!("{}.txt", stem.to_string_lossy());
+    [dir.parent().map(|p| p.join("motion_primitives").join(&name)), Some(dir.join(&name))]
+        .into_iter()
+        .flatten()
+        .find(|p| p.is_file())
 }
 
 /// One keyframe of the scripted motion: where an arm is at `t_s`, relative to its start.
@@ -159,59 +223,231 @@ impl CommandSource for ScriptedPegTransfer {
     fn describe(&self) -> String {
         format!("scripted bimanual peg transfer (synthetic), {} s cycle", self.cycle_s)
     }
-}
-
-/// A recorded trial, interpolated between its frames.
-pub struct TrialSource {
-    trial: KinematicsTrial,
-    looped: bool,
-}
-
-impl TrialSource {
-    pub fn new(trial: KinematicsTrial, looped: bool) -> Self {
-        Self { trial, looped }
+    fn info(&self) -> SourceInfo {
+        let per_cycle = |frames: &[Keyframe]| {
+            let mut m = BTreeMap::new();
+            for k in frames.iter().skip(1).filter(|k| k.mp != MotionPrimitive::Idle) {
+                *m.entry(k.mp.label().to_string()).or_insert(0) += 1;
+            }
+            m
+        };
+        SourceInfo {
+            kind: "scripted".into(),
+            name: "scripted peg transfer".into(),
+            samples: None,
+            duration_s: None,
+            rate_hz: None,
+            arms: ARM_COUNT,
+            motion_primitive_counts: vec![per_cycle(RIGHT), per_cycle(LEFT)],
+            synthetic: true,
+            notes: vec![format!("endless; MP counts are per {} s cycle", self.cycle_s)],
+        }
     }
 }
 
-impl CommandSource for TrialSource {
+/// One time-stamped sample of a recorded source.
+#[derive(Clone, Copy, Debug)]
+pub struct TimedSample {
+    pub t_s: f64,
+    pub poses: [ArmPose; ARM_COUNT],
+    pub pedal_engaged: bool,
+    pub motion_primitive: [Option<MotionPrimitive>; ARM_COUNT],
+}
+
+/// A recorded source: time-stamped poses, interpolated between samples (linear for position
+/// and gripper, slerp for orientation, the short way round).
+pub struct RecordedSource {
+    kind: &'static str,
+    name: String,
+    samples: Vec<TimedSample>,
+    looped: bool,
+    notes: Vec<String>,
+}
+
+impl RecordedSource {
+    pub fn new(kind: &'static str, name: String, samples: Vec<TimedSample>, looped: bool) -> Self {
+        Self { kind, name, samples, looped, notes: Vec::new() }
+    }
+
+    /// A COMPASS trial at its frame rate, with its labels where they can be found.
+    pub fn from_trial(trial: KinematicsTrial, file: &Path, looped: bool) -> Result<Self, SourceError> {
+        let n = trial.frames.len();
+        let mut notes = Vec::new();
+        let labels = match find_labels(file) {
+            Some(p) => {
+                notes.push(format!("labels: {}", p.display()));
+                Some(load_labels(&p)?.per_frame(n, GrasperArms::default())?)
+            }
+            None => None,
+        };
+        let samples = trial
+            .frames
+            .iter()
+            .enumerate()
+            .map(|(k, f)| TimedSample {
+                t_s: k as f64 / trial.rate_hz,
+                poses: *f,
+                pedal_engaged: true,
+                motion_primitive: labels.as_ref().map_or([None; ARM_COUNT], |l| l[k].arm.map(Some)),
+            })
+            .collect();
+        let mut s = Self::new("compass", trial.name, samples, looped);
+        s.notes = notes;
+        Ok(s)
+    }
+
+    /// A console session: increments integrated from the identity pose.
+    pub fn from_console_csv(path: &Path, scale: &ConsoleCsvScale, looped: bool) -> Result<Self, SourceError> {
+        let session = load_console_csv(path, scale)?;
+        let mut pose = [ArmPose::identity(); ARM_COUNT];
+        let samples = session
+            .packets
+            .iter()
+            .map(|p| {
+                for a in 0..ARM_COUNT {
+                    let r = p.delta_rotation_rad[a];
+                    pose[a] = pose[a].apply(&ArmDelta {
+                        delta_position_m: p.delta_position_m[a],
+                        delta_orientation: UnitQuaternion::from_euler_angles(r.x, r.y, r.z),
+                        delta_gripper_rad: 0.0,
+                    });
+                    pose[a].gripper_rad = p.gripper_rad[a];
+                }
+                TimedSample {
+                    t_s: p.time_s,
+                    poses: pose,
+                    pedal_engaged: p.pedal_engaged,
+                    motion_primitive: [None; ARM_COUNT],
+                }
+            })
+            .collect();
+        let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let mut s = Self::new("console-csv", name, samples, looped);
+        s.notes.push(format!(
+            "scale: {} m, {} rad, {} rad (gripper) per unit",
+            scale.position_m_per_unit, scale.rotation_rad_per_unit, scale.gripper_rad_per_unit
+        ));
+        Ok(s)
+    }
+
+    /// The commands of a recording, integrated from the identity pose at their log times.
+    pub fn from_mcap(path: &Path, looped: bool) -> Result<Self, SourceError> {
+        let rec = read_recording(path)?;
+        let mut notes = Vec::new();
+        let mut topic = "/console/command_sent";
+        if rec.on_topic(topic).next().is_none() {
+            topic = "/patient/command_received";
+        }
+        let mut cmds: Vec<(u64, u64, u8, teleop_shared::pose::BimanualDelta)> = rec
+            .on_topic(topic)
+            .filter_map(|m| parse_command_full(&m.value).map(|(seq, f, d)| (m.log_time_ns, seq, f, d)))
+            .collect();
+        if cmds.is_empty() {
+            return Err(SourceError::NoCommands { path: path.display().to_string() });
+        }
+        if let Some(cut) = &rec.truncated {
+            notes.push(format!("recording cut short ({cut}); read what was flushed"));
+        }
+        notes.push(format!("topic: {topic}"));
+        cmds.sort_by_key(|c| c.1);
+        cmds.dedup_by_key(|c| c.1);
+        let t0 = cmds.iter().map(|c| c.0).min().unwrap_or(0);
+        let mut pose = [ArmPose::identity(); ARM_COUNT];
+        let samples = cmds
+            .iter()
+            .map(|(t, _, f, d)| {
+                let drives = f & flags::PEDAL_ENGAGED != 0 && f & flags::CLUTCH_PRESSED == 0;
+                for a in 0..ARM_COUNT {
+                    pose[a] = pose[a].apply(&d.arms[a]);
+                }
+                TimedSample {
+                    t_s: t.saturating_sub(t0) as f64 / 1e9,
+                    poses: pose,
+                    pedal_engaged: drives,
+                    motion_primitive: [None; ARM_COUNT],
+                }
+            })
+            .collect();
+        let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let mut s = Self::new("mcap", name, samples, looped);
+        s.notes = notes;
+        Ok(s)
+    }
+
+    pub fn samples(&self) -> &[TimedSample] {
+        &self.samples
+    }
+
+    fn span_s(&self) -> f64 {
+        self.samples.last().map_or(0.0, |s| s.t_s) - self.samples.first().map_or(0.0, |s| s.t_s)
+    }
+}
+
+impl CommandSource for RecordedSource {
     fn sample(&mut self, t_s: f64) -> Option<SourceSample> {
-        let n = self.trial.frames.len();
-        let dur = self.trial.duration_s();
-        let t = if self.looped && dur > 0.0 { t_s.rem_euclid(dur) } else { t_s };
-        if t > dur + 1e-12 || n == 0 {
+        let first = self.samples.first()?;
+        let span = self.span_s();
+        let t = first.t_s + if self.looped && span > 0.0 { t_s.rem_euclid(span) } else { t_s };
+        let last = self.samples.last()?;
+        if t > last.t_s + 1e-9 {
             return None;
         }
-        let x = t * self.trial.rate_hz;
-        let i = (x.floor() as usize).min(n - 1);
-        let j = (i + 1).min(n - 1);
-        let s = x - i as f64;
-        let mut poses = self.trial.frames[i];
-        for a in 0..ARM_COUNT {
-            let (pa, pb) = (&self.trial.frames[i][a], &self.trial.frames[j][a]);
+        // The last sample at or before t.
+        let i = self.samples.partition_point(|s| s.t_s <= t).saturating_sub(1);
+        let j = (i + 1).min(self.samples.len() - 1);
+        let (a, b) = (&self.samples[i], &self.samples[j]);
+        let s = if b.t_s > a.t_s { ((t - a.t_s) / (b.t_s - a.t_s)).clamp(0.0, 1.0) } else { 0.0 };
+        let mut poses = a.poses;
+        for k in 0..ARM_COUNT {
+            let (pa, pb) = (&a.poses[k], &b.poses[k]);
             let qb = align_quaternion_sign(pb.orientation, &pa.orientation);
-            poses[a] = ArmPose {
+            poses[k] = ArmPose {
                 position_m: pa.position_m + (pb.position_m - pa.position_m) * s,
                 orientation: pa.orientation.slerp(&qb, s),
                 gripper_rad: pa.gripper_rad + (pb.gripper_rad - pa.gripper_rad) * s,
             };
         }
-        Some(SourceSample { poses, pedal_engaged: true, motion_primitive: [None; ARM_COUNT] })
+        Some(SourceSample { poses, pedal_engaged: a.pedal_engaged, motion_primitive: a.motion_primitive })
     }
+
     fn duration_s(&self) -> Option<f64> {
         if self.looped {
             None
         } else {
-            Some(self.trial.duration_s())
+            Some(self.span_s())
         }
     }
+
     fn describe(&self) -> String {
-        format!(
-            "COMPASS trial {} ({} frames at {} Hz, {:.1} s)",
-            self.trial.name,
-            self.trial.frames.len(),
-            self.trial.rate_hz,
-            self.trial.duration_s()
-        )
+        format!("{} {} ({} samples, {:.1} s)", self.kind, self.name, self.samples.len(), self.span_s())
+    }
+
+    fn info(&self) -> SourceInfo {
+        let mut counts = vec![BTreeMap::new(); ARM_COUNT];
+        for a in 0..ARM_COUNT {
+            let mut prev = None;
+            for s in &self.samples {
+                let mp = s.motion_primitive[a];
+                if mp != prev {
+                    if let Some(mp) = mp.filter(|m| *m != MotionPrimitive::Idle) {
+                        *counts[a].entry(mp.label().to_string()).or_insert(0) += 1;
+                    }
+                    prev = mp;
+                }
+            }
+        }
+        let span = self.span_s();
+        SourceInfo {
+            kind: self.kind.into(),
+            name: self.name.clone(),
+            samples: Some(self.samples.len()),
+            duration_s: Some(span),
+            rate_hz: (span > 0.0).then(|| (self.samples.len() - 1) as f64 / span),
+            arms: ARM_COUNT,
+            motion_primitive_counts: counts,
+            synthetic: false,
+            notes: self.notes.clone(),
+        }
     }
 }
 
@@ -269,7 +505,7 @@ mod tests {
             rate_hz: 30.0,
             frames: vec![[mk(0.0, q0), mk(0.0, q0)], [mk(0.03, q1neg), mk(0.03, q1neg)]],
         };
-        let mut src = TrialSource::new(trial, false);
+        let mut src = RecordedSource::from_trial(trial, Path::new("/nonexistent/t.csv"), false).unwrap();
         let mid = src.sample(0.5 / 30.0).unwrap();
         assert!((mid.poses[0].position_m.x - 0.015).abs() < 1e-12);
         assert!((mid.poses[0].orientation.angle_to(&q0) - 0.15).abs() < 1e-9, "slerp the short way");
@@ -278,9 +514,12 @@ mod tests {
 
     #[test]
     fn unknown_source_is_a_clear_error() {
-        let e = open_source("bogus", false).err().map(|e| e.to_string()).unwrap_or_default();
-        assert!(e.contains("scripted") && e.contains("compass:PATH"), "{e}");
-        let e = open_source("compass:/no/such/dir", false).err().map(|e| e.to_string()).unwrap_or_default();
+        let o = SourceOptions::default();
+        let e = open_source("bogus", &o).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("scripted") && e.contains("compass:PATH") && e.contains("mcap:FILE"), "{e}");
+        let e = open_source("compass:/no/such/dir", &o).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("/no/such/dir"), "{e}");
+        let e = open_source("synthetic:3", &o).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("not built yet"), "{e}");
     }
 }

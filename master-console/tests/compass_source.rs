@@ -3,13 +3,13 @@
 
 #![allow(clippy::needless_range_loop)] // per-arm parallel arrays
 
-use master_console::source::open_source;
+use master_console::source::{open_source, SourceOptions};
 use teleop_shared::protocol::ARM_COUNT;
 
 #[test]
 fn deltas_at_500_hz_sum_to_the_trial_motion() {
     let path = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/Synthetic_S00_T01.csv");
-    let mut src = open_source(&format!("compass:{path}"), false).expect("fixture loads");
+    let mut src = open_source(&format!("compass:{path}"), &SourceOptions::default()).expect("fixture loads");
     assert!((src.duration_s().unwrap() - 1.0).abs() < 1e-9);
     let rate = 500.0;
     let first = src.sample(0.0).unwrap();

@@ -8,6 +8,7 @@
 //! - [`pose`]: arm poses and incremental commands (nalgebra, SI units, `base_from_tool`);
 //! - [`task`]: the peg-transfer task model (motion primitives);
 //! - [`compass`]: the COMPASS/DESK kinematics loader;
+//! - [`console_csv`]: recorded surgeon-console sessions (dVTrainer CSV);
 //! - [`labels`]: COMPASS motion-primitive label files, per-frame and per-arm labels;
 //! - [`recording`]: MCAP recording (Foxglove schemas) and reading;
 //! - [`clock`]: monotonic and virtual clocks, precise sleeping;
@@ -21,6 +22,7 @@
 pub mod cli;
 pub mod clock;
 pub mod compass;
+pub mod console_csv;
 pub mod keys;
 pub mod labels;
 pub mod net;

@@ -344,6 +344,26 @@ pub fn parse_command_json(
     Some((seq, flags, dp))
 }
 
+/// Reads back a whole command — `(seq, flags, deltas)` — from [`command_json`] output.
+pub fn parse_command_full(v: &serde_json::Value) -> Option<(u64, u8, crate::pose::BimanualDelta)> {
+    let seq = v.get("seq")?.as_u64()?;
+    let flags = v.get("flags")?.as_u64()? as u8;
+    let arms = v.get("arms")?.as_array()?;
+    let mut d = crate::pose::BimanualDelta::zero();
+    for (i, a) in arms.iter().enumerate().take(crate::protocol::ARM_COUNT) {
+        d.arms[i].delta_position_m = parse_vec3(a.get("dp_m")?)?;
+        let q = a.get("dq")?.as_array()?;
+        let (x, y, z, w) = (q.first()?.as_f64()?, q.get(1)?.as_f64()?, q.get(2)?.as_f64()?, q.get(3)?.as_f64()?);
+        let quat = nalgebra::Quaternion::new(w, x, y, z);
+        if !(quat.norm() > 0.5 && quat.norm().is_finite()) {
+            return None;
+        }
+        d.arms[i].delta_orientation = nalgebra::UnitQuaternion::from_quaternion(quat);
+        d.arms[i].delta_gripper_rad = a.get("dg_rad")?.as_f64()?;
+    }
+    d.is_finite().then_some((seq, flags, d))
+}
+
 /// `[x, y, z]` of a position.
 pub fn vec3_json(v: &nalgebra::Vector3<f64>) -> serde_json::Value {
     serde_json::json!([v.x, v.y, v.z])

@@ -1,0 +1,82 @@
+//! `inspect`, `stream --record` and `replay` on real files: a labelled COMPASS-format trial,
+//! a console-session CSV, and an MCAP recording the console itself wrote.
+
+use std::process::Command;
+
+fn console() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_master-console"))
+}
+
+fn fixture(rel: &str) -> String {
+    format!("{}/tests/fixtures/{rel}", env!("CARGO_MANIFEST_DIR"))
+}
+
+fn inspect(source: &str) -> serde_json::Value {
+    let out = console().args(["inspect", "--json", "--source", source]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn inspect_a_labelled_compass_trial() {
+    let v = inspect(&format!("compass:{}", fixture("labelled")));
+    assert_eq!(v["kind"], "compass");
+    assert_eq!(v["samples"], 31);
+    assert!((v["duration_s"].as_f64().unwrap() - 1.0).abs() < 1e-9);
+    assert!((v["rate_hz"].as_f64().unwrap() - 30.0).abs() < 1e-9);
+    // L is PSM2 (index 1): Touch, Grasp, then the peg it holds: Untouch(Peg, Pole).
+    let l = &v["motion_primitive_counts"][1];
+    assert_eq!(l["Touch(Grasper, Peg)"], 1);
+    assert_eq!(l["Grasp(Grasper, Peg)"], 1);
+    assert_eq!(l["Untouch(Peg, Pole)"], 1);
+    assert_eq!(v["motion_primitive_counts"][0]["Touch(Grasper, Peg)"], 1);
+}
+
+#[test]
+fn inspect_a_console_session() {
+    let v = inspect(&format!("console-csv:{}", fixture("Synthetic_console_session.csv")));
+    assert_eq!(v["kind"], "console-csv");
+    assert_eq!(v["samples"], 500);
+    assert!((v["rate_hz"].as_f64().unwrap() - 500.0).abs() < 1.0, "{v}");
+}
+
+#[test]
+fn record_inspect_and_replay_an_mcap() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("console.mcap");
+    let out = console()
+        .args(["stream", "--source", "scripted", "--duration-s", "1", "--wait-for-subscriber-s", "0", "--record"])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(stats["sent"], 500);
+    let v = inspect(&format!("mcap:{}", rec.display()));
+    assert_eq!(v["samples"], 500);
+    assert!((v["duration_s"].as_f64().unwrap() - 1.0).abs() < 0.1, "{v}");
+
+    // The recorded deltas integrate back to the scripted motion.
+    use master_console::source::{open_source, SourceOptions};
+    let mut from_mcap = open_source(&format!("mcap:{}", rec.display()), &SourceOptions::default()).unwrap();
+    let mut scripted = open_source("scripted", &SourceOptions::default()).unwrap();
+    let end = from_mcap.sample(from_mcap.duration_s().unwrap()).unwrap();
+    let (s0, s1) = (scripted.sample(0.0).unwrap(), scripted.sample(1.0).unwrap());
+    for a in 0..2 {
+        let moved = s1.poses[a].position_m - s0.poses[a].position_m;
+        assert!(
+            (end.poses[a].position_m - moved).norm() < 1e-6,
+            "arm {a}: {:?} vs {:?}",
+            end.poses[a].position_m,
+            moved
+        );
+    }
+
+    // Replay at double speed: the same number of packets in about half the time.
+    let out = console().args(["replay", "--rate", "2", "--wait-for-subscriber-s", "0"]).arg(&rec).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(stats["sent"], 499, "every recorded delta after the first sample");
+    let d = stats["duration_s"].as_f64().unwrap();
+    assert!(d > 0.4 && d < 0.7, "replay took {d} s");
+}

@@ -9,6 +9,7 @@
 //! - [`task`]: the peg-transfer task model (motion primitives);
 //! - [`compass`]: the COMPASS/DESK kinematics loader;
 //! - [`console_csv`]: recorded surgeon-console sessions (dVTrainer CSV);
+//! - [`dataset`]: a data set of trials: LOSO folds, per-MP segments, slerp resampling, command maxima;
 //! - [`labels`]: COMPASS motion-primitive label files, per-frame and per-arm labels;
 //! - [`recording`]: MCAP recording (Foxglove schemas) and reading;
 //! - [`clock`]: monotonic and virtual clocks, precise sleeping;
@@ -23,6 +24,7 @@ pub mod cli;
 pub mod clock;
 pub mod compass;
 pub mod console_csv;
+pub mod dataset;
 pub mod keys;
 pub mod labels;
 pub mod net;

@@ -1,0 +1,278 @@
+//! A data set of peg-transfer trials in the COMPASS layout:
+//!
+//! ```text
+//! ROOT/kinematics/Peg_Transfer_S01_T01.csv        (tab-separated, 30 Hz)
+//! ROOT/motion_primitives/Peg_Transfer_S01_T01.txt (optional labels)
+//! ROOT/manifest.json                              (optional: synthetic?, skills, seed)
+//! ```
+//!
+//! Subjects and trial numbers come from the `_Sxx_Tyy` part of the names. The data set gives
+//! leave-one-super-trial-out folds (fold k holds out the k-th trial of every subject), per-MP
+//! segments of each arm, resampling of a segment to a given length (slerp for orientation),
+//! and the per-axis command maxima of a training set (the adaptive timer's normalisation).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::compass::{load_kinematics, DataError, KinematicsTrial};
+use crate::labels::{load_labels, FrameLabels, GrasperArms};
+use crate::pose::{align_quaternion_sign, ArmPose};
+use crate::protocol::ARM_COUNT;
+use crate::task::MotionPrimitive;
+
+/// Skill level of a subject (DESK: 2 novices, 4 intermediates, 2 experts).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Skill {
+    Novice,
+    Intermediate,
+    Expert,
+}
+
+/// `manifest.json`, written by the synthetic generator (and optional for real data).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Manifest {
+    pub synthetic: bool,
+    pub generator: Option<String>,
+    pub seed: Option<u64>,
+    /// Subject (e.g. "S01") → skill.
+    pub skills: BTreeMap<String, Skill>,
+}
+
+/// One trial.
+#[derive(Clone, Debug)]
+pub struct Trial {
+    pub subject: String,
+    pub trial: u32,
+    pub kinematics: KinematicsTrial,
+    /// Per-frame labels, when the label file exists.
+    pub labels: Option<Vec<FrameLabels>>,
+    pub skill: Option<Skill>,
+}
+
+/// A contiguous run of one MP on one arm.
+#[derive(Clone, Debug)]
+pub struct Segment {
+    pub trial: usize,
+    pub arm: usize,
+    pub mp: MotionPrimitive,
+    /// Inclusive frame range.
+    pub start: usize,
+    pub stop: usize,
+}
+
+/// One leave-one-super-trial-out fold: indices into [`Dataset::trials`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Fold {
+    pub held_out_trial: u32,
+    pub train: Vec<usize>,
+    pub test: Vec<usize>,
+}
+
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub trials: Vec<Trial>,
+    pub manifest: Manifest,
+}
+
+/// `(subject, trial)` from a name such as `Peg_Transfer_S01_T02`.
+pub fn parse_trial_name(name: &str) -> Option<(String, u32)> {
+    let parts: Vec<&str> = name.split('_').collect();
+    let t =
+        parts.iter().rposition(|p| p.len() > 1 && p.starts_with('T') && p[1..].chars().all(|c| c.is_ascii_digit()))?;
+    let s = t.checked_sub(1)?;
+    let subj = parts[s];
+    if !(subj.len() > 1 && subj.starts_with('S') && subj[1..].chars().all(|c| c.is_ascii_digit())) {
+        return None;
+    }
+    Some((subj.to_string(), parts[t][1..].parse().ok()?))
+}
+
+impl Dataset {
+    /// Loads every trial under `root` (see the module docs for the layout).
+    pub fn load(root: &Path) -> Result<Dataset, DataError> {
+        let kin_dir = root.join("kinematics");
+        let rd = std::fs::read_dir(&kin_dir).map_err(|source| DataError::Io { path: kin_dir.clone(), source })?;
+        let mut files: Vec<PathBuf> =
+            rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "csv")).collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(DataError::NoTrial { path: kin_dir });
+        }
+        let manifest_path = root.join("manifest.json");
+        let manifest: Manifest = match std::fs::read_to_string(&manifest_path) {
+            Ok(text) => serde_json::from_str(&text).map_err(|e| DataError::Parse {
+                path: manifest_path.clone(),
+                line: e.line(),
+                message: e.to_string(),
+            })?,
+            Err(_) => Manifest::default(),
+        };
+        let mut trials = Vec::with_capacity(files.len());
+        for f in files {
+            let stem = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let (subject, trial) = parse_trial_name(&stem).ok_or_else(|| DataError::Parse {
+                path: f.clone(),
+                line: 0,
+                message: "file name must contain _Sxx_Tyy (subject and trial)".into(),
+            })?;
+            let kinematics = load_kinematics(&f)?;
+            let label_path = root.join("motion_primitives").join(format!("{stem}.txt"));
+            let labels = if label_path.is_file() {
+                Some(load_labels(&label_path)?.per_frame(kinematics.frames.len(), GrasperArms::default())?)
+            } else {
+                None
+            };
+            let skill = manifest.skills.get(&subject).copied();
+            trials.push(Trial { subject, trial, kinematics, labels, skill });
+        }
+        Ok(Dataset { root: root.into(), trials, manifest })
+    }
+
+    pub fn subjects(&self) -> Vec<String> {
+        self.trials.iter().map(|t| t.subject.clone()).collect::<BTreeSet<_>>().into_iter().collect()
+    }
+
+    /// Leave-one-super-trial-out: one fold per trial number, holding out that trial of
+    /// every subject that has it.
+    pub fn loso_folds(&self) -> Vec<Fold> {
+        let numbers: BTreeSet<u32> = self.trials.iter().map(|t| t.trial).collect();
+        numbers
+            .into_iter()
+            .map(|k| {
+                let (test, train): (Vec<usize>, Vec<usize>) =
+                    (0..self.trials.len()).partition(|&i| self.trials[i].trial == k);
+                Fold { held_out_trial: k, train, test }
+            })
+            .collect()
+    }
+
+    /// Every contiguous run of `mp` on any arm, over the trials that have labels.
+    pub fn segments(&self, mp: MotionPrimitive) -> Vec<Segment> {
+        let mut out = Vec::new();
+        for (ti, t) in self.trials.iter().enumerate() {
+            let Some(labels) = &t.labels else { continue };
+            for arm in 0..ARM_COUNT {
+                let mut start = None;
+                for (f, l) in labels.iter().enumerate() {
+                    match (l.arm[arm] == mp, start) {
+                        (true, None) => start = Some(f),
+                        (false, Some(s)) => {
+                            out.push(Segment { trial: ti, arm, mp, start: s, stop: f - 1 });
+                            start = None;
+                        }
+                        _ => {}
+                    }
+                }
+                if let Some(s) = start {
+                    out.push(Segment { trial: ti, arm, mp, start: s, stop: labels.len() - 1 });
+                }
+            }
+        }
+        out
+    }
+
+    /// The poses of a segment.
+    pub fn segment_poses(&self, s: &Segment) -> Vec<ArmPose> {
+        self.trials[s.trial].kinematics.frames[s.start..=s.stop].iter().map(|f| f[s.arm]).collect()
+    }
+
+    /// Per arm, per axis, the largest |command| over `trials` between consecutive frames:
+    /// axes Δp x, y, z (m), Δq x, y, z, w (of the short rotation), Δg (rad) — the 8 axes of
+    /// the adaptive timer's `d_{k−1}` (paper eq. 1).
+    pub fn command_axis_maxima(&self, trials: &[usize]) -> [[f64; 8]; ARM_COUNT] {
+        let mut m = [[0.0f64; 8]; ARM_COUNT];
+        for &ti in trials {
+            for w in self.trials[ti].kinematics.frames.windows(2) {
+                for a in 0..ARM_COUNT {
+                    let d = w[0][a].delta_to(&w[1][a]);
+                    let q = d.delta_orientation.quaternion();
+                    let axes = [
+                        d.delta_position_m.x,
+                        d.delta_position_m.y,
+                        d.delta_position_m.z,
+                        q.i,
+                        q.j,
+                        q.k,
+                        q.w,
+                        d.delta_gripper_rad,
+                    ];
+                    for (k, v) in axes.iter().enumerate() {
+                        m[a][k] = m[a][k].max(v.abs());
+                    }
+                }
+            }
+        }
+        m
+    }
+}
+
+/// Resamples a pose sequence to `n` poses evenly spaced in time: linear for position and
+/// gripper, slerp (the short way round) for orientation.
+pub fn resample(poses: &[ArmPose], n: usize) -> Vec<ArmPose> {
+    if poses.is_empty() || n == 0 {
+        return Vec::new();
+    }
+    if poses.len() == 1 || n == 1 {
+        return vec![poses[0]; n];
+    }
+    (0..n)
+        .map(|k| {
+            let x = k as f64 * (poses.len() - 1) as f64 / (n - 1) as f64;
+            let i = (x.floor() as usize).min(poses.len() - 2);
+            let s = x - i as f64;
+            let (a, b) = (&poses[i], &poses[i + 1]);
+            let qb = align_quaternion_sign(b.orientation, &a.orientation);
+            ArmPose {
+                position_m: a.position_m + (b.position_m - a.position_m) * s,
+                orientation: a.orientation.slerp(&qb, s),
+                gripper_rad: a.gripper_rad + (b.gripper_rad - a.gripper_rad) * s,
+            }
+        })
+        .collect()
+}
+
+/// Mean position of a pose sequence (a small helper for tests and reports).
+pub fn mean_position(poses: &[ArmPose]) -> Vector3<f64> {
+    if poses.is_empty() {
+        return Vector3::zeros();
+    }
+    poses.iter().map(|p| p.position_m).sum::<Vector3<f64>>() / poses.len() as f64
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::UnitQuaternion;
+
+    #[test]
+    fn trial_names() {
+        assert_eq!(parse_trial_name("Peg_Transfer_S01_T02"), Some(("S01".into(), 2)));
+        assert_eq!(parse_trial_name("Synthetic_S00_T01"), Some(("S00".into(), 1)));
+        assert_eq!(parse_trial_name("Peg_Transfer"), None);
+        assert_eq!(parse_trial_name("S01_Tx"), None);
+    }
+
+    #[test]
+    fn resampling_uses_slerp_not_componentwise_interpolation() {
+        let q0 = UnitQuaternion::identity();
+        let q1 = UnitQuaternion::from_euler_angles(0.0, 0.0, 2.0);
+        let neg = UnitQuaternion::new_unchecked(-q1.into_inner());
+        let p = |x: f64, q| ArmPose { position_m: Vector3::new(x, 0.0, 0.0), orientation: q, gripper_rad: x };
+        let out = resample(&[p(0.0, q0), p(1.0, neg)], 5);
+        assert_eq!(out.len(), 5);
+        for (k, o) in out.iter().enumerate() {
+            let f = k as f64 / 4.0;
+            assert!((o.position_m.x - f).abs() < 1e-12);
+            // Constant angular speed along the geodesic: angle = 2·f rad.
+            assert!((o.orientation.angle_to(&q0) - 2.0 * f).abs() < 1e-9, "k={k}");
+        }
+        assert_eq!(resample(&[p(0.3, q0)], 3).len(), 3);
+        assert!(resample(&[], 3).is_empty());
+    }
+}

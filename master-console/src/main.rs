@@ -46,6 +46,28 @@ enum Command {
     Replay(ReplayArgs),
     /// Print what a source holds: samples, duration, rate, arms, MP counts.
     Inspect(InspectArgs),
+    /// Data-set tools.
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
+}
+
+#[derive(Subcommand)]
+enum DatasetCommand {
+    /// Write a synthetic peg-transfer data set in the COMPASS layout (labelled synthetic in
+    /// its manifest.json).
+    Generate {
+        /// Number of subjects (skills in DESK's 2 : 4 : 2 novice/intermediate/expert proportions).
+        #[arg(long, default_value_t = 8)]
+        subjects: usize,
+        /// Trials per subject.
+        #[arg(long, default_value_t = 6)]
+        trials: u32,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output directory (kinematics/, motion_primitives/, outcomes/, manifest.json).
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
 }
 
 /// Options of a live console node (stream and replay).
@@ -78,7 +100,8 @@ struct NodeArgs {
 
 #[derive(Args)]
 struct SourceArgs {
-    /// Motion source: `scripted` (synthetic bimanual peg transfer), `compass:PATH` (a COMPASS
+    /// Motion source: `scripted` (synthetic bimanual peg transfer), `synthetic[:SEED]` (a
+    /// generated synthetic trial), `compass:PATH` (a COMPASS
     /// kinematics file, or the first trial in a directory), `console-csv:FILE` (a recorded
     /// console session) or `mcap:FILE` (the commands of a recording).
     #[arg(long, default_value = "scripted")]
@@ -266,6 +289,21 @@ fn main() -> Result<()> {
                 describe,
                 if span > 0.0 { n / span } else { 0.0 },
             )
+        }
+        Command::Dataset(DatasetCommand::Generate { subjects, trials, seed, out }) => {
+            if subjects == 0 || trials == 0 {
+                return Err(anyhow!("--subjects and --trials must be at least 1"));
+            }
+            let started = Instant::now();
+            let manifest = teleop_shared::synthetic::generate_dataset(&out, subjects, trials, seed)
+                .with_context(|| format!("writing the data set to {}", out.display()))?;
+            println!(
+                "{}",
+                serde_json::json!({"out": out.display().to_string(), "trials": subjects * trials as usize,
+                    "synthetic": manifest.synthetic, "generator": manifest.generator, "seed": seed,
+                    "seconds": started.elapsed().as_secs_f64()})
+            );
+            Ok(())
         }
         Command::Inspect(a) => {
             let source = open(&SourceArgs { source: a.source.clone(), looped: false, config: a.config.clone() })?;

@@ -14,7 +14,9 @@
 //! - `console-csv:FILE`: a recorded surgeon-console session (increments integrated, device
 //!   units scaled by `configs/console.toml`);
 //! - `mcap:FILE`: the commands of a recording (`/console/command_sent`, else
-//!   `/patient/command_received`).
+//!   `/patient/command_received`);
+//! - `synthetic[:SEED]`: one synthetic peg-transfer trial generated in memory
+//!   (`teleop_shared::synthetic`).
 //!
 //! Every recorded kind becomes a [`RecordedSource`]: time-stamped poses of both arms.
 
@@ -34,10 +36,10 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum SourceError {
-    #[error("unknown source `{0}`: expected scripted, compass:PATH, console-csv:FILE or mcap:FILE")]
+    #[error("unknown source `{0}`: expected scripted, synthetic[:SEED], compass:PATH, console-csv:FILE or mcap:FILE")]
     Unknown(String),
-    #[error("source `synthetic`: the synthetic demonstration generator is not built yet; use `scripted`")]
-    SyntheticNotBuilt,
+    #[error("source `synthetic:SEED`: `{0}` is not a non-negative integer seed")]
+    BadSeed(String),
     #[error(transparent)]
     Data(#[from] DataError),
     #[error(transparent)]
@@ -95,7 +97,11 @@ pub fn open_source(spec: &str, opts: &SourceOptions) -> Result<Box<dyn CommandSo
         return Ok(Box::new(ScriptedPegTransfer::new()));
     }
     if spec == "synthetic" || spec.starts_with("synthetic:") {
-        return Err(SourceError::SyntheticNotBuilt);
+        let seed = match spec.strip_prefix("synthetic:") {
+            Some(s) => s.parse::<u64>().map_err(|_| SourceError::BadSeed(s.to_string()))?,
+            None => 1,
+        };
+        return Ok(Box::new(RecordedSource::synthetic(seed, opts.looped)?));
     }
     if let Some(path) = spec.strip_prefix("compass:") {
         let file = resolve_trial(&PathBuf::from(path))?;
@@ -262,11 +268,12 @@ pub struct RecordedSource {
     samples: Vec<TimedSample>,
     looped: bool,
     notes: Vec<String>,
+    synthetic: bool,
 }
 
 impl RecordedSource {
     pub fn new(kind: &'static str, name: String, samples: Vec<TimedSample>, looped: bool) -> Self {
-        Self { kind, name, samples, looped, notes: Vec::new() }
+        Self { kind, name, samples, looped, notes: Vec::new(), synthetic: false }
     }
 
     /// A COMPASS trial at its frame rate, with its labels where they can be found.
@@ -292,7 +299,41 @@ impl RecordedSource {
             })
             .collect();
         let mut s = Self::new("compass", trial.name, samples, looped);
+        // A data set's manifest says whether it is synthetic; say so wherever it is shown.
+        let manifest = file.parent().and_then(|k| k.parent()).map(|root| root.join("manifest.json"));
+        if let Some(m) = manifest.and_then(|p| std::fs::read_to_string(p).ok()) {
+            if let Ok(m) = serde_json::from_str::<teleop_shared::dataset::Manifest>(&m) {
+                s.synthetic = m.synthetic;
+                if m.synthetic {
+                    notes.push(format!("SYNTHETIC data set ({}, seed {:?})", m.generator.unwrap_or_default(), m.seed));
+                }
+            }
+        }
         s.notes = notes;
+        Ok(s)
+    }
+
+    /// One synthetic trial (subject S01, intermediate skill) generated in memory from `seed`.
+    pub fn synthetic(seed: u64, looped: bool) -> Result<Self, SourceError> {
+        let g = teleop_shared::synthetic::generate_trial("S01", 1, teleop_shared::dataset::Skill::Intermediate, seed);
+        let name = PathBuf::from(format!("synthetic:{seed}/{}.csv", g.name));
+        let trial = teleop_shared::compass::parse_kinematics(&g.kinematics_tsv, &name)?;
+        let labels = teleop_shared::labels::parse_labels(&g.labels_txt, &name)?
+            .per_frame(trial.frames.len(), GrasperArms::default())?;
+        let samples = trial
+            .frames
+            .iter()
+            .enumerate()
+            .map(|(k, f)| TimedSample {
+                t_s: k as f64 / trial.rate_hz,
+                poses: *f,
+                pedal_engaged: true,
+                motion_primitive: labels[k].arm.map(Some),
+            })
+            .collect();
+        let mut s = Self::new("synthetic", g.name, samples, looped);
+        s.synthetic = true;
+        s.notes.push(format!("synthetic demonstration, seed {seed} ({})", teleop_shared::synthetic::GENERATOR));
         Ok(s)
     }
 
@@ -445,7 +486,7 @@ impl CommandSource for RecordedSource {
             rate_hz: (span > 0.0).then(|| (self.samples.len() - 1) as f64 / span),
             arms: ARM_COUNT,
             motion_primitive_counts: counts,
-            synthetic: false,
+            synthetic: self.synthetic,
             notes: self.notes.clone(),
         }
     }
@@ -519,7 +560,10 @@ mod tests {
         assert!(e.contains("scripted") && e.contains("compass:PATH") && e.contains("mcap:FILE"), "{e}");
         let e = open_source("compass:/no/such/dir", &o).err().map(|e| e.to_string()).unwrap_or_default();
         assert!(e.contains("/no/such/dir"), "{e}");
-        let e = open_source("synthetic:3", &o).err().map(|e| e.to_string()).unwrap_or_default();
-        assert!(e.contains("not built yet"), "{e}");
+        let e = open_source("synthetic:x", &o).err().map(|e| e.to_string()).unwrap_or_default();
+        assert!(e.contains("seed"), "{e}");
+        let s = open_source("synthetic:3", &o).unwrap();
+        assert!(s.info().synthetic);
+        assert!(s.duration_s().unwrap() > 30.0, "three transfers take tens of seconds");
     }
 }

@@ -11,6 +11,7 @@
 //! - [`console_csv`]: recorded surgeon-console sessions (dVTrainer CSV);
 //! - [`dataset`]: a data set of trials: LOSO folds, per-MP segments, slerp resampling, command maxima;
 //! - [`labels`]: COMPASS motion-primitive label files, per-frame and per-arm labels;
+//! - [`synthetic`]: the synthetic peg-transfer demonstration generator (the embedded default data set);
 //! - [`recording`]: MCAP recording (Foxglove schemas) and reading;
 //! - [`clock`]: monotonic and virtual clocks, precise sleeping;
 //! - [`net`]: Zenoh session set-up (peer mode, multicast scouting off, explicit endpoints);
@@ -31,6 +32,7 @@ pub mod net;
 pub mod pose;
 pub mod protocol;
 pub mod recording;
+pub mod synthetic;
 pub mod task;
 
 /// Logs at most once per `period` per call site, counting what it suppressed. Node code uses it

@@ -100,7 +100,7 @@ echo "local-session: out=$out ports patient=$p_patient relay=$p_relay console=$p
   >"$out/patient.stdout" 2>"$out/patient.log" &
 pid_patient=$!; pids+=("$pid_patient")
 "$bin/netem-relay" run --profile "$profile" --listen "$(ep $p_relay)" --connect "$(ep $p_patient)" \
-  --stats-out "$out/relay-stats.json" >"$out/relay.stdout" 2>"$out/relay.log" &
+  --stats-out "$out/relay-stats.json" --record "$out/relay.mcap" >"$out/relay.stdout" 2>"$out/relay.log" &
 pid_relay=$!; pids+=("$pid_relay")
 sleep 1
 "$bin/master-console" stream --source "$source_spec" --rate-hz "$rate_hz" --duration-s "$duration" \

@@ -51,7 +51,9 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
                 &endpoint(p_patient),
             ])
             .arg("--profile")
-            .arg(&profile),
+            .arg(&profile)
+            .arg("--record")
+            .arg(d.join("relay.mcap")),
         d,
     );
     std::thread::sleep(Duration::from_millis(800));
@@ -178,4 +180,12 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     assert!(rec.on_topic("/psm1/tool_pose").count() > 500);
     assert!(rec.on_topic("/patient/malformed").count() >= 15);
     assert!(rec.metadata.contains_key("config_toml"));
+
+    // The relay's recording: one verdict per packet it received, its statistics, its profile.
+    let relay_rec = teleop_shared::recording::read_recording(&d.join("relay.mcap")).expect("relay recording");
+    assert_eq!(relay_rec.on_topic("/netem/verdict").count() as u64, relay_stats["received"].as_u64().unwrap());
+    let outages = relay_rec.on_topic("/netem/verdict").filter(|m| m.value["outcome"] == "outage").count() as u64;
+    assert_eq!(outages, relay_stats["drops_by_cause"]["outage"].as_u64().unwrap());
+    assert!(relay_rec.on_topic("/netem/stats").count() >= 5);
+    assert!(relay_rec.metadata.get("profile_toml").is_some_and(|t| t.contains("duration_s")));
 }

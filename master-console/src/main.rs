@@ -19,6 +19,7 @@ use teleop_shared::net::open_session;
 use teleop_shared::pose::BimanualDelta;
 use teleop_shared::protocol::{flags, Message, Mode, ResetRequest, SurgeonCommand, ARM_COUNT};
 use teleop_shared::recording::{command_json, schemas, Recorder};
+use teleop_shared::task::MotionPrimitive;
 use zenoh::Wait;
 
 #[derive(Parser)]
@@ -189,7 +190,7 @@ fn open(src: &SourceArgs) -> Result<Box<dyn CommandSource>> {
 }
 
 /// One packet to send: when (seconds after streaming starts), what, pedal state.
-type Planned = (f64, BimanualDelta, bool);
+type Planned = (f64, BimanualDelta, bool, [Option<MotionPrimitive>; ARM_COUNT]);
 
 /// Samples a source at a fixed rate and sends the frame-to-frame deltas.
 struct Sampled {
@@ -214,7 +215,7 @@ impl Iterator for Sampled {
             delta.arms[arm] = self.prev.poses[arm].delta_to(&cur.poses[arm]);
         }
         self.prev = cur;
-        Some((t_s, delta, cur.pedal_engaged))
+        Some((t_s, delta, cur.pedal_engaged, cur.motion_primitive))
     }
 }
 
@@ -236,9 +237,9 @@ impl Iterator for Replayed {
             self.offset_s += self.packets.last().map_or(0.0, |p| p.0) + 1e-3;
             self.i = 0;
         }
-        let (t, d, pedal) = self.packets[self.i];
+        let (t, d, pedal, mp) = self.packets[self.i];
         self.i += 1;
-        Some((t + self.offset_s, d, pedal))
+        Some((t + self.offset_s, d, pedal, mp))
     }
 }
 
@@ -275,7 +276,7 @@ fn main() -> Result<()> {
                 for arm in 0..ARM_COUNT {
                     d.arms[arm] = w[0].poses[arm].delta_to(&w[1].poses[arm]);
                 }
-                packets.push(((w[1].t_s - a.start) / a.rate, d, w[1].pedal_engaged));
+                packets.push(((w[1].t_s - a.start) / a.rate, d, w[1].pedal_engaged, w[1].motion_primitive));
             }
             if packets.is_empty() {
                 return Err(anyhow!("{}: nothing to replay after --start {} s", a.file.display(), a.start));
@@ -363,12 +364,14 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
             meta.insert("node".into(), "master-console".into());
             meta.insert("session_id".into(), a.session.to_string());
             meta.insert("source".into(), describe.clone());
+            meta.insert("software_version".into(), env!("CARGO_PKG_VERSION").into());
             meta.insert("rate_hz".into(), rate_hz.to_string());
             let mut r = Recorder::create(path, time_offset_ns, meta)?;
             r.add_channel("/console/command_sent", schemas::SURGEON_COMMAND)?;
             r.add_channel("/console/reset_sent", schemas::RESET_REQUEST)?;
             r.add_channel("/console/mode_event", schemas::MODE_EVENT)?;
             r.add_channel("/console/feedback", schemas::STATS)?;
+            r.add_channel("/console/motion_primitive", schemas::MOTION_PRIMITIVE)?;
             Some(r)
         }
         None => None,
@@ -471,7 +474,8 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
     let mut estop_handled_at: Option<Instant> = None;
     let mut send_errors = 0u64;
     let mut buf = Vec::with_capacity(128);
-    for (t_s, delta, pedal) in plan {
+    let mut last_mp: [Option<MotionPrimitive>; ARM_COUNT] = [None; ARM_COUNT];
+    for (t_s, delta, pedal, mp) in plan {
         if stop.load(Ordering::SeqCst) {
             break;
         }
@@ -492,6 +496,13 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         }
         if let Message::SurgeonCommand(c) = &msg {
             record("/console/command_sent", clock.now_ns(), &command_json(c, None));
+        }
+        // The source's ground-truth motion primitives, when they change.
+        if mp != last_mp {
+            last_mp = mp;
+            let arms: Vec<serde_json::Value> =
+                mp.iter().map(|m| m.map_or(serde_json::Value::Null, |m| m.label().into())).collect();
+            record("/console/motion_primitive", clock.now_ns(), &json!({"seq": seq, "arms": arms}));
         }
 
         // Resets.

@@ -52,6 +52,12 @@ fn record_inspect_and_replay_an_mcap() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stats: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(stats["sent"], 500);
+    // The source's motion primitives are recorded when they change (the left grasper,
+    // PSM2, touches first in the scripted cycle).
+    let contents = teleop_shared::recording::read_recording(&rec).unwrap();
+    let mps: Vec<&serde_json::Value> = contents.on_topic("/console/motion_primitive").map(|m| &m.value).collect();
+    assert!(!mps.is_empty());
+    assert!(mps.iter().any(|v| v["arms"][1] == "Touch(Grasper, Peg)"), "{mps:?}");
     let v = inspect(&format!("mcap:{}", rec.display()));
     assert_eq!(v["samples"], 500);
     assert!((v["duration_s"].as_f64().unwrap() - 1.0).abs() < 0.1, "{v}");

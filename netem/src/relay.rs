@@ -55,6 +55,15 @@ pub struct RelayConfig {
     pub express: bool,
     /// Run the release thread under `SCHED_FIFO` at this priority, if the OS allows.
     pub realtime_priority: Option<i32>,
+    /// Record verdicts and once-a-second statistics to this MCAP file, with this metadata.
+    pub record_mcap: Option<(PathBuf, std::collections::BTreeMap<String, String>)>,
+}
+
+/// What the writer thread receives.
+enum Record {
+    Verdict(TraceRecord),
+    Stats(u64, serde_json::Value),
+    End,
 }
 
 /// What the relay measured.
@@ -91,8 +100,7 @@ impl Shared {
 }
 
 type Scheduler = Arc<Mutex<Option<ReleaseScheduler<(ZBytes, u8)>>>>;
-/// `None` ends the writer thread.
-type TraceChannel = (mpsc::Sender<Option<TraceRecord>>, JoinHandle<Result<(), RelayError>>);
+type TraceChannel = (mpsc::Sender<Record>, JoinHandle<Result<(), RelayError>>);
 
 /// A running relay.
 pub struct Relay {
@@ -139,25 +147,75 @@ impl Relay {
             max_queue_len: AtomicUsize::new(0),
         });
 
-        let trace = match &cfg.trace_out {
-            Some(path) => {
-                let file = std::fs::File::create(path)
-                    .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
-                let p = path.display().to_string();
-                let mut w = TraceWriter::new(std::io::BufWriter::new(file))
-                    .map_err(|e| RelayError::Trace { path: p.clone(), message: e.to_string() })?;
-                // `None` ends the writer: the callback's sender may outlive `stop`.
-                let (tx, rx) = mpsc::channel::<Option<TraceRecord>>();
-                let h = std::thread::Builder::new().name("netem-trace".into()).spawn(move || {
-                    for r in rx.iter().map_while(|r| r) {
-                        w.write(&r).map_err(|e| RelayError::Trace { path: p.clone(), message: e.to_string() })?;
+        // One writer thread for the CSV trace and the MCAP recording: file I/O stays off the
+        // packet path. `Record::End` stops it (the callback's sender may outlive `stop`).
+        let trace = if cfg.trace_out.is_some() || cfg.record_mcap.is_some() {
+            let mut csv = match &cfg.trace_out {
+                Some(path) => {
+                    let file = std::fs::File::create(path)
+                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
+                    let w = TraceWriter::new(std::io::BufWriter::new(file))
+                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
+                    Some((w, path.display().to_string()))
+                }
+                None => None,
+            };
+            let offset_ns = teleop_shared::clock::unix_time_ns().saturating_sub(clock.now_ns());
+            let mut mcap = match &cfg.record_mcap {
+                Some((path, meta)) => {
+                    let mut r = teleop_shared::recording::Recorder::create(path, offset_ns, meta.clone())
+                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
+                    for (topic, schema) in [
+                        ("/netem/verdict", teleop_shared::recording::schemas::NETEM_VERDICT),
+                        ("/netem/stats", teleop_shared::recording::schemas::STATS),
+                    ] {
+                        r.add_channel(topic, schema).map_err(|e| RelayError::Trace {
+                            path: path.display().to_string(),
+                            message: e.to_string(),
+                        })?;
                     }
-                    w.finish().map_err(|e| RelayError::Trace { path: p.clone(), message: e.to_string() })?;
-                    Ok(())
-                })?;
-                Some((tx, h))
-            }
-            None => None,
+                    Some((r, path.display().to_string()))
+                }
+                None => None,
+            };
+            let (tx, rx) = mpsc::channel::<Record>();
+            let h = std::thread::Builder::new().name("netem-trace".into()).spawn(move || {
+                let err = |p: &str, e: String| RelayError::Trace { path: p.to_string(), message: e };
+                for r in rx {
+                    match r {
+                        Record::Verdict(v) => {
+                            if let Some((w, p)) = csv.as_mut() {
+                                w.write(&v).map_err(|e| err(p, e.to_string()))?;
+                            }
+                            if let Some((m, p)) = mcap.as_mut() {
+                                let (outcome, delay_ns, copies) = match v.outcome {
+                                    crate::trace::Outcome::Deliver { delay_ns, copies } => ("deliver", delay_ns, copies),
+                                    crate::trace::Outcome::Loss => ("loss", 0, 0),
+                                    crate::trace::Outcome::Outage => ("outage", 0, 0),
+                                };
+                                m.write("/netem/verdict", v.arrival_ns, &serde_json::json!({"index": v.index, "outcome": outcome, "delay_ns": delay_ns, "copies": copies}))
+                                    .map_err(|e| err(p, e.to_string()))?;
+                            }
+                        }
+                        Record::Stats(t, json) => {
+                            if let Some((m, p)) = mcap.as_mut() {
+                                m.write("/netem/stats", t, &json).map_err(|e| err(p, e.to_string()))?;
+                            }
+                        }
+                        Record::End => break,
+                    }
+                }
+                if let Some((w, p)) = csv {
+                    w.finish().map_err(|e| err(&p, e.to_string()))?;
+                }
+                if let Some((m, p)) = mcap {
+                    m.finish().map_err(|e| err(&p, e.to_string()))?;
+                }
+                Ok(())
+            })?;
+            Some((tx, h))
+        } else {
+            None
         };
 
         let sched_pub = publisher.clone();
@@ -220,7 +278,7 @@ impl Relay {
                     }
                 }
                 if let Some(tx) = &cb_trace {
-                    let _ = tx.send(Some(record));
+                    let _ = tx.send(Record::Verdict(record));
                 }
             })
             .wait()
@@ -234,14 +292,18 @@ impl Relay {
                     .map_err(|e| RelayError::Zenoh(format!("publisher {key}: {e}")))?;
                 let stop = Arc::new(AtomicBool::new(false));
                 let (s2, sh) = (stop.clone(), shared.clone());
+                let rec_tx = trace.as_ref().map(|t| t.0.clone());
                 let h = std::thread::Builder::new().name("netem-stats".into()).spawn(move || {
                     let mut ticks = 0u32;
                     while !s2.load(Ordering::Relaxed) {
                         std::thread::sleep(Duration::from_millis(50));
                         ticks += 1;
                         if ticks.is_multiple_of(20) {
-                            if let Ok(json) = serde_json::to_string(&sh.report()) {
-                                let _ = stats_pub.put(json).wait();
+                            if let Ok(v) = serde_json::to_value(sh.report()) {
+                                let _ = stats_pub.put(v.to_string()).wait();
+                                if let Some(tx) = &rec_tx {
+                                    let _ = tx.send(Record::Stats(clock.now_ns(), v));
+                                }
                             }
                         }
                     }
@@ -275,7 +337,7 @@ impl Relay {
             let _ = h.join();
         }
         if let Some((tx, h)) = self.trace.take() {
-            let _ = tx.send(None);
+            let _ = tx.send(Record::End);
             h.join()
                 .map_err(|_| RelayError::Trace { path: String::new(), message: "trace thread panicked".into() })??;
         }

@@ -302,6 +302,19 @@ pub mod schemas {
         jsonschema: r#"{"title":"teleop.Anchor","type":"object","properties":{"base_seq":{"type":"integer"},"arms":{"type":"array","items":{"type":"object","properties":{"position_m":{"type":"array"}}}}}}"#,
     };
 
+    /// The motion primitive of each arm from the sequence number `seq` on (`arms`: label or
+    /// null per arm, PSM1 first), e.g. the ground truth of a labelled source.
+    pub const MOTION_PRIMITIVE: SchemaDef = SchemaDef {
+        name: "teleop.MotionPrimitive",
+        jsonschema: r#"{"title":"teleop.MotionPrimitive","type":"object","properties":{"seq":{"type":"integer"},"arms":{"type":"array","items":{"type":["string","null"]}}}}"#,
+    };
+
+    /// A relay verdict: packet `index`, `outcome` (deliver | loss | outage), `delay_ns`.
+    pub const NETEM_VERDICT: SchemaDef = SchemaDef {
+        name: "teleop.NetemVerdict",
+        jsonschema: r#"{"title":"teleop.NetemVerdict","type":"object","properties":{"index":{"type":"integer"},"outcome":{"type":"string"},"delay_ns":{"type":"integer"},"copies":{"type":"integer"}}}"#,
+    };
+
     /// Free-form JSON statistics (network monitor, relay counters).
     pub const STATS: SchemaDef =
         SchemaDef { name: "teleop.Stats", jsonschema: r#"{"title":"teleop.Stats","type":"object"}"# };

@@ -65,6 +65,10 @@ struct RunArgs {
     /// Write every packet's verdict to this CSV trace.
     #[arg(long, value_name = "FILE")]
     record_trace: Option<PathBuf>,
+    /// Record verdicts and once-a-second statistics to this MCAP file (profile and seed in
+    /// its metadata).
+    #[arg(long, value_name = "FILE")]
+    record: Option<PathBuf>,
     /// Replay a recorded trace instead of the profile's models.
     #[arg(long, value_name = "FILE", conflicts_with = "profile")]
     replay_trace: Option<PathBuf>,
@@ -260,10 +264,18 @@ fn run(a: RunArgs) -> Result<()> {
     if let Some(d) = a.duration_s {
         positive("--duration-s", d)?;
     }
+    let mut meta = std::collections::BTreeMap::new();
+    meta.insert("node".to_string(), "netem-relay".to_string());
+    meta.insert("session_id".to_string(), a.session.to_string());
     let (pipeline, seed) = match &a.replay_trace {
-        Some(t) => (Pipeline::replay(read_trace(t)?), None),
+        Some(t) => {
+            meta.insert("replay_trace".into(), t.display().to_string());
+            (Pipeline::replay(read_trace(t)?), None)
+        }
         None => {
             let profile = load_profile(a.profile.as_ref(), a.seed)?;
+            meta.insert("profile_toml".into(), profile.to_toml()?);
+            meta.insert("seed".into(), profile.seed.to_string());
             (Pipeline::new(&profile), Some(profile.seed))
         }
     };
@@ -279,6 +291,7 @@ fn run(a: RunArgs) -> Result<()> {
             trace_out: a.record_trace.clone(),
             express: !a.batch,
             realtime_priority: a.realtime,
+            record_mcap: a.record.clone().map(|p| (p, meta)),
         },
         pipeline,
         MonotonicClock::new(),
@@ -369,6 +382,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         trace_out: None,
         express,
         realtime_priority: a.realtime,
+        record_mcap: None,
     };
     std::thread::sleep(Duration::from_millis(500)); // let the three peers connect
 

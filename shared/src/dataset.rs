@@ -9,7 +9,8 @@
 //! Subjects and trial numbers come from the `_Sxx_Tyy` part of the names. The data set gives
 //! leave-one-super-trial-out folds (fold k holds out the k-th trial of every subject), per-MP
 //! segments of each arm, resampling of a segment to a given length (slerp for orientation),
-//! and the per-axis command maxima of a training set (the adaptive timer's normalisation).
+//! the per-axis command maxima of a training set (the adaptive timer's normalisation), and the
+//! paper's K11 features (p, q, g, v per arm).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -210,6 +211,29 @@ impl Dataset {
         }
         m
     }
+}
+
+/// The paper's K11 features of one arm in one frame: position p (3, m), unit quaternion q
+/// (4, x y z w, sign-continuous along the trial), gripper g (1, rad), velocity v (3, m/s).
+pub type K11 = [f64; 11];
+
+/// K11 features per frame and arm; v by central differences (one-sided at the ends) at the
+/// trial's frame rate.
+pub fn k11_features(trial: &KinematicsTrial) -> Vec<[K11; ARM_COUNT]> {
+    let f = &trial.frames;
+    let n = f.len();
+    (0..n)
+        .map(|k| {
+            let (a, b) = (k.saturating_sub(1), (k + 1).min(n.saturating_sub(1)));
+            let dt = (b - a) as f64 / trial.rate_hz;
+            std::array::from_fn(|arm| {
+                let p = f[k][arm].position_m;
+                let q = f[k][arm].orientation.quaternion();
+                let v = if dt > 0.0 { (f[b][arm].position_m - f[a][arm].position_m) / dt } else { Vector3::zeros() };
+                [p.x, p.y, p.z, q.i, q.j, q.k, q.w, f[k][arm].gripper_rad, v.x, v.y, v.z]
+            })
+        })
+        .collect()
 }
 
 /// Resamples a pose sequence to `n` poses evenly spaced in time: linear for position and

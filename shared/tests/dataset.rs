@@ -65,6 +65,16 @@ fn folds_segments_maxima_and_skills() {
     assert_eq!(poses.len(), 80);
     assert_eq!(resample(&poses, 40).len(), 40);
 
+    // K11: p, q, g, v; PSM1 moves 0.1 mm a frame along x = 3 mm/s at 30 Hz.
+    let k11 = teleop_shared::dataset::k11_features(&ds.trials[0].kinematics);
+    assert_eq!(k11.len(), 3400);
+    assert!((k11[100][0][8] - 0.003).abs() < 1e-9, "v_x {}", k11[100][0][8]);
+    assert!((k11[100][1][9] - 0.006).abs() < 1e-9, "v_y {}", k11[100][1][9]);
+    assert!((k11[0][0][8] - 0.003).abs() < 1e-9, "one-sided at the start");
+    let qn: f64 = k11[5][0][3..7].iter().map(|c| c * c).sum::<f64>().sqrt();
+    assert!((qn - 1.0).abs() < 1e-12);
+    assert_eq!(k11[5][0][7], 0.5);
+
     let m = ds.command_axis_maxima(&folds[0].train);
     assert!((m[0][0] - 1e-4).abs() < 1e-12, "PSM1 Δx max {}", m[0][0]);
     assert!((m[1][1] - 2e-4).abs() < 1e-12, "PSM2 Δy max {}", m[1][1]);

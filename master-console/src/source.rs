@@ -260,6 +260,21 @@ pub struct TimedSample {
     pub motion_primitive: [Option<MotionPrimitive>; ARM_COUNT],
 }
 
+/// A trial's frames at its frame rate, with per-arm labels where given.
+fn trial_samples(trial: &KinematicsTrial, labels: Option<&[teleop_shared::labels::FrameLabels]>) -> Vec<TimedSample> {
+    trial
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(k, f)| TimedSample {
+            t_s: k as f64 / trial.rate_hz,
+            poses: *f,
+            pedal_engaged: true,
+            motion_primitive: labels.and_then(|l| l.get(k)).map_or([None; ARM_COUNT], |l| l.arm.map(Some)),
+        })
+        .collect()
+}
+
 /// A recorded source: time-stamped poses, interpolated between samples (linear for position
 /// and gripper, slerp for orientation, the short way round).
 pub struct RecordedSource {
@@ -287,17 +302,7 @@ impl RecordedSource {
             }
             None => None,
         };
-        let samples = trial
-            .frames
-            .iter()
-            .enumerate()
-            .map(|(k, f)| TimedSample {
-                t_s: k as f64 / trial.rate_hz,
-                poses: *f,
-                pedal_engaged: true,
-                motion_primitive: labels.as_ref().map_or([None; ARM_COUNT], |l| l[k].arm.map(Some)),
-            })
-            .collect();
+        let samples = trial_samples(&trial, labels.as_deref());
         let mut s = Self::new("compass", trial.name, samples, looped);
         // A data set's manifest says whether it is synthetic; say so wherever it is shown.
         let manifest = file.parent().and_then(|k| k.parent()).map(|root| root.join("manifest.json"));
@@ -320,17 +325,7 @@ impl RecordedSource {
         let trial = teleop_shared::compass::parse_kinematics(&g.kinematics_tsv, &name)?;
         let labels = teleop_shared::labels::parse_labels(&g.labels_txt, &name)?
             .per_frame(trial.frames.len(), GrasperArms::default())?;
-        let samples = trial
-            .frames
-            .iter()
-            .enumerate()
-            .map(|(k, f)| TimedSample {
-                t_s: k as f64 / trial.rate_hz,
-                poses: *f,
-                pedal_engaged: true,
-                motion_primitive: labels[k].arm.map(Some),
-            })
-            .collect();
+        let samples = trial_samples(&trial, Some(&labels));
         let mut s = Self::new("synthetic", g.name, samples, looped);
         s.synthetic = true;
         s.notes.push(format!("synthetic demonstration, seed {seed} ({})", teleop_shared::synthetic::GENERATOR));

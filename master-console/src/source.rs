@@ -46,6 +46,8 @@ pub enum SourceError {
     Recording(#[from] RecordError),
     #[error("{path}: no surgeon commands on /console/command_sent or /patient/command_received")]
     NoCommands { path: String },
+    #[error("{path}: record {sequence} on {topic} has schema `{schema}`, expected `teleop.SurgeonCommand`")]
+    UnknownSchema { path: String, topic: String, sequence: u32, schema: String },
 }
 
 /// What a source holds (`master-console inspect`).
@@ -373,6 +375,15 @@ impl RecordedSource {
         let mut topic = "/console/command_sent";
         if rec.on_topic(topic).next().is_none() {
             topic = "/patient/command_received";
+        }
+        let want = teleop_shared::recording::schemas::SURGEON_COMMAND.name;
+        if let Some(m) = rec.on_topic(topic).find(|m| m.schema != want) {
+            return Err(SourceError::UnknownSchema {
+                path: path.display().to_string(),
+                topic: topic.into(),
+                sequence: m.sequence,
+                schema: m.schema.clone(),
+            });
         }
         let mut cmds: Vec<(u64, u64, u8, teleop_shared::pose::BimanualDelta)> = rec
             .on_topic(topic)

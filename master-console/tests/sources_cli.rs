@@ -58,6 +58,17 @@ fn record_inspect_and_replay_an_mcap() {
     let mps: Vec<&serde_json::Value> = contents.on_topic("/console/motion_primitive").map(|m| &m.value).collect();
     assert!(!mps.is_empty());
     assert!(mps.iter().any(|v| v["arms"][1] == "Touch(Grasper, Peg)"), "{mps:?}");
+    // A recording whose command topic carries another schema is refused, naming the record.
+    let odd = dir.path().join("odd.mcap");
+    let mut r = teleop_shared::recording::Recorder::create(&odd, 0, Default::default()).unwrap();
+    r.add_channel("/console/command_sent", teleop_shared::recording::schemas::STATS).unwrap();
+    r.write("/console/command_sent", 1, &serde_json::json!({"seq": 1})).unwrap();
+    r.finish().unwrap();
+    let out = console().args(["inspect", "--source"]).arg(format!("mcap:{}", odd.display())).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("odd.mcap") && err.contains("record 1") && err.contains("teleop.Stats"), "{err}");
+
     let v = inspect(&format!("mcap:{}", rec.display()));
     assert_eq!(v["samples"], 500);
     assert!((v["duration_s"].as_f64().unwrap() - 1.0).abs() < 0.1, "{v}");

@@ -152,6 +152,10 @@ impl Recorder {
 #[derive(Clone, Debug)]
 pub struct RecordedMessage {
     pub topic: String,
+    /// The channel's schema name (e.g. `teleop.SurgeonCommand`), empty if it has none.
+    pub schema: String,
+    /// The record's sequence number on its channel.
+    pub sequence: u32,
     pub log_time_ns: u64,
     pub value: serde_json::Value,
 }
@@ -163,6 +167,8 @@ pub struct RecordingContents {
     pub messages: Vec<RecordedMessage>,
     /// Set when the file ends early (crash, `kill -9`): everything before the cut was read.
     pub truncated: Option<String>,
+    /// Messages skipped because their channel is not JSON-encoded, by topic.
+    pub skipped_non_json: BTreeMap<String, u64>,
 }
 
 impl RecordingContents {
@@ -182,11 +188,14 @@ pub fn read_recording(path: &Path) -> Result<RecordingContents, RecordError> {
         match item {
             Ok(m) => {
                 if m.channel.message_encoding != "json" {
+                    *out.skipped_non_json.entry(m.channel.topic.clone()).or_insert(0) += 1;
                     continue;
                 }
                 match serde_json::from_slice(&m.data) {
                     Ok(value) => out.messages.push(RecordedMessage {
                         topic: m.channel.topic.clone(),
+                        schema: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                        sequence: m.sequence,
                         log_time_ns: m.log_time,
                         value,
                     }),

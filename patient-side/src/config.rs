@@ -7,7 +7,7 @@ use thiserror::Error;
 
 use crate::arm::RobotConfig;
 use crate::controller::ControllerConfig;
-use crate::predictor::ShortTermKind;
+use crate::predictor::{KalmanConfig, ShortTermKind};
 use crate::timer::TimerKind;
 
 #[derive(Debug, Error)]
@@ -40,17 +40,23 @@ impl Default for TimerConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PredictorConfig {
-    /// "hold" (no recovery) | "constant_velocity"
+    /// "hold" (no recovery) | "constant_velocity" | "kalman"
     pub short_term: ShortTermKind,
     /// Real commands averaged by the constant-velocity predictor.
     pub constant_velocity_history: usize,
     /// Time the long-term planner takes to bring the arm to rest, milliseconds.
     pub long_term_stop_ms: f64,
+    pub kalman: KalmanConfig,
 }
 
 impl Default for PredictorConfig {
     fn default() -> Self {
-        Self { short_term: ShortTermKind::ConstantVelocity, constant_velocity_history: 5, long_term_stop_ms: 300.0 }
+        Self {
+            short_term: ShortTermKind::ConstantVelocity,
+            constant_velocity_history: 5,
+            long_term_stop_ms: 300.0,
+            kalman: KalmanConfig::default(),
+        }
     }
 }
 
@@ -141,6 +147,17 @@ impl PatientConfig {
             && positive(c.limits.max_delta_gripper_rad))
         {
             return bad("controller.limits", "every limit must be > 0");
+        }
+        let k = &self.predictor.kalman;
+        if !(k.process_noise >= 0.0
+            && k.process_noise.is_finite()
+            && k.measurement_noise > 0.0
+            && k.measurement_noise.is_finite())
+        {
+            return bad("predictor.kalman", "process_noise must be ≥ 0 and measurement_noise > 0");
+        }
+        if !(0.0..=1.0).contains(&k.open_loop_acceleration_decay) {
+            return bad("predictor.kalman.open_loop_acceleration_decay", "must be in [0, 1]");
         }
         if !(self.predictor.long_term_stop_ms >= 0.0 && self.predictor.long_term_stop_ms.is_finite()) {
             return bad("predictor.long_term_stop_ms", "must be ≥ 0 milliseconds");

@@ -29,13 +29,14 @@ pub mod timer;
 
 use config::PatientConfig;
 use controller::RecoveryController;
-use predictor::{ConstantVelocity, DecelerateToStop, Hold, ShortTermKind, ShortTermPredictor};
+use predictor::{ConstantVelocity, DecelerateToStop, Hold, KalmanPredictor, ShortTermKind, ShortTermPredictor};
 
 /// Builds the controller a configuration describes.
 pub fn build_controller(cfg: &PatientConfig, session_id: u32) -> RecoveryController {
     let short: Box<dyn ShortTermPredictor> = match cfg.predictor.short_term {
         ShortTermKind::Hold => Box::new(Hold),
         ShortTermKind::ConstantVelocity => Box::new(ConstantVelocity::new(cfg.predictor.constant_velocity_history)),
+        ShortTermKind::Kalman => Box::new(KalmanPredictor::new(cfg.predictor.kalman.clone())),
     };
     RecoveryController::new(
         cfg.controller.clone(),

@@ -68,6 +68,138 @@ pub enum ShortTermKind {
     Hold,
     #[default]
     ConstantVelocity,
+    /// Constant-acceleration Kalman filter on each command axis ([`KalmanPredictor`]).
+    Kalman,
+}
+
+/// `[predictor.kalman]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KalmanConfig {
+    /// Variance of the per-packet change of acceleration (process noise), in (command unit)²
+    /// per packet² — metres for position axes, radians for the gripper.
+    pub process_noise: f64,
+    /// Variance of a measured command (tremor, quantisation).
+    pub measurement_noise: f64,
+    /// Per predicted packet the acceleration is multiplied by this (open-loop damping, so a
+    /// long gap cannot extrapolate quadratically); 1 = none.
+    pub open_loop_acceleration_decay: f64,
+}
+
+impl Default for KalmanConfig {
+    fn default() -> Self {
+        Self { process_noise: 1e-14, measurement_noise: 1e-11, open_loop_acceleration_decay: 0.99 }
+    }
+}
+
+/// Number of filtered axes per arm: Δp x, y, z and Δg.
+const KF_AXES: usize = 4;
+
+/// One axis: state (v, a) = (command per packet, its change per packet), covariance P.
+#[derive(Clone, Copy, Debug)]
+struct AxisFilter {
+    x: [f64; 2],
+    p: [[f64; 2]; 2],
+}
+
+impl AxisFilter {
+    fn new() -> Self {
+        Self { x: [0.0, 0.0], p: [[1e-6, 0.0], [0.0, 1e-6]] }
+    }
+
+    /// x ← F x, P ← F P Fᵀ + Q with F = [[1, 1], [0, decay]], Q = diag(0, q).
+    fn predict(&mut self, q: f64, decay: f64) {
+        let [v, a] = self.x;
+        self.x = [v + a, decay * a];
+        let p = self.p;
+        let p00 = p[0][0] + p[0][1] + p[1][0] + p[1][1];
+        let p01 = decay * (p[0][1] + p[1][1]);
+        let p11 = decay * decay * p[1][1] + q;
+        self.p = [[p00, p01], [p01, p11]];
+    }
+
+    /// Update with a measured command z (H = [1, 0]).
+    fn update(&mut self, z: f64, r: f64) {
+        let s = self.p[0][0] + r;
+        if !(s > 0.0 && s.is_finite()) {
+            return;
+        }
+        let k = [self.p[0][0] / s, self.p[1][0] / s];
+        let y = z - self.x[0];
+        self.x = [self.x[0] + k[0] * y, self.x[1] + k[1] * y];
+        let p = self.p;
+        self.p =
+            [[(1.0 - k[0]) * p[0][0], (1.0 - k[0]) * p[0][1]], [p[1][0] - k[1] * p[0][0], p[1][1] - k[1] * p[0][1]]];
+    }
+}
+
+/// The Kalman-filter baseline: on each arm's Δp x, y, z and Δg, a constant-acceleration
+/// filter whose measurement is the command itself (a velocity, in per-packet units). It
+/// filters the *command*, not an integrated position, so packets lost for good do not bias
+/// it. Predicting through a gap runs the filter open loop with the acceleration decaying by
+/// `open_loop_acceleration_decay` per packet. Orientation repeats the last rotation delta
+/// (the quaternion UKF is a separate predictor).
+pub struct KalmanPredictor {
+    cfg: KalmanConfig,
+    axes: [[AxisFilter; KF_AXES]; ARM_COUNT],
+    last_rotation: [UnitQuaternion<f64>; ARM_COUNT],
+    /// True while predicting open loop; the next observation starts from the filtered state.
+    observed: bool,
+}
+
+impl KalmanPredictor {
+    pub fn new(cfg: KalmanConfig) -> Self {
+        Self {
+            cfg,
+            axes: [[AxisFilter::new(); KF_AXES]; ARM_COUNT],
+            last_rotation: [UnitQuaternion::identity(); ARM_COUNT],
+            observed: false,
+        }
+    }
+}
+
+impl ShortTermPredictor for KalmanPredictor {
+    fn name(&self) -> &'static str {
+        "kalman"
+    }
+    fn observe(&mut self, _: u64, command: &BimanualDelta) {
+        for a in 0..ARM_COUNT {
+            let d = &command.arms[a];
+            let z = [d.delta_position_m.x, d.delta_position_m.y, d.delta_position_m.z, d.delta_gripper_rad];
+            for (f, z) in self.axes[a].iter_mut().zip(z) {
+                if self.observed {
+                    f.predict(self.cfg.process_noise, 1.0);
+                }
+                f.update(z, self.cfg.measurement_noise);
+            }
+            self.last_rotation[a] = d.delta_orientation;
+        }
+        self.observed = true;
+    }
+    fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError> {
+        let mut out = BimanualDelta::zero();
+        for a in 0..ARM_COUNT {
+            for f in self.axes[a].iter_mut() {
+                f.predict(self.cfg.process_noise, self.cfg.open_loop_acceleration_decay);
+            }
+            let v: Vec<f64> = self.axes[a].iter().map(|f| f.x[0]).collect();
+            out.arms[a] = ArmDelta {
+                delta_position_m: Vector3::new(v[0], v[1], v[2]),
+                delta_orientation: self.last_rotation[a],
+                delta_gripper_rad: v[3],
+            };
+        }
+        // The next observation follows this prediction, not the last observation.
+        self.observed = false;
+        if out.is_finite() {
+            Ok(out)
+        } else {
+            Err(PredictorError::NonFinite)
+        }
+    }
+    fn reset(&mut self) {
+        *self = Self::new(self.cfg.clone());
+    }
 }
 
 /// No motion.
@@ -211,6 +343,50 @@ mod tests {
         assert!((pred.arms[0].delta_position_m.x - 3.5e-4).abs() < 1e-12);
         p.reset();
         assert_eq!(p.predict_next().unwrap(), BimanualDelta::zero());
+    }
+
+    #[test]
+    fn kalman_tracks_accelerating_commands_and_stays_bounded_open_loop() {
+        let mut k = KalmanPredictor::new(KalmanConfig::default());
+        assert_eq!(k.predict_next().unwrap(), BimanualDelta::zero(), "no history: no motion");
+        k.reset();
+        // Commands growing linearly: 1e-6 m more per packet (constant acceleration).
+        for s in 0..200u64 {
+            k.observe(s, &delta_x(1e-5 + s as f64 * 1e-6));
+        }
+        let next = k.predict_next().unwrap().arms[0].delta_position_m.x;
+        let truth = 1e-5 + 200.0 * 1e-6;
+        assert!((next - truth).abs() / truth < 0.02, "predicted {next}, truth {truth}");
+        // Constant velocity would lag by a whole acceleration step or more.
+        let mut cv = ConstantVelocity::new(5);
+        for s in 0..200u64 {
+            cv.observe(s, &delta_x(1e-5 + s as f64 * 1e-6));
+        }
+        let cv_next = cv.predict_next().unwrap().arms[0].delta_position_m.x;
+        assert!((cv_next - truth).abs() > 2.0 * (next - truth).abs(), "kalman {next} vs cv {cv_next}");
+        // 1000 open-loop predictions (2 s at 500 Hz): damped, finite, bounded.
+        let mut last = 0.0;
+        for _ in 0..1000 {
+            last = k.predict_next().unwrap().arms[0].delta_position_m.x;
+        }
+        assert!(last.is_finite() && last < truth + 100.0 * 1e-6 + 1e-9, "grew to {last}");
+    }
+
+    #[test]
+    fn kalman_smooths_noisy_constant_commands() {
+        let mut k = KalmanPredictor::new(KalmanConfig::default());
+        let mut rng = 12345u64;
+        let mut noise = || {
+            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((rng >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 2e-5
+        };
+        let mut last_raw = 0.0;
+        for s in 0..500u64 {
+            last_raw = 5e-5 + noise();
+            k.observe(s, &delta_x(last_raw));
+        }
+        let p = k.predict_next().unwrap().arms[0].delta_position_m.x;
+        assert!((p - 5e-5).abs() < 5e-6, "filtered {p}, raw last {last_raw}");
     }
 
     #[test]

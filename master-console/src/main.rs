@@ -397,10 +397,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         .callback(move |s| {
             if let Ok(Message::ModeEvent(e)) = Message::decode(&s.payload().to_bytes()) {
                 obs.mode_events.fetch_add(1, Ordering::Relaxed);
-                let excursion = matches!(
-                    (e.from, e.to),
-                    (Mode::Teleoperation, Mode::ShortTermRecovery) | (Mode::ShortTermRecovery, Mode::Teleoperation)
-                );
+                let excursion = Mode::is_short_term_excursion(e.from, e.to);
                 if excursion {
                     tracing::debug!(from = e.from.name(), to = e.to.name(), reason = ?e.reason, "patient mode change");
                 } else {

@@ -403,7 +403,7 @@ impl RecordedSource {
         let samples = cmds
             .iter()
             .map(|(t, _, f, d)| {
-                let drives = f & flags::PEDAL_ENGAGED != 0 && f & flags::CLUTCH_PRESSED == 0;
+                let drives = flags::drives_robot(*f);
                 for a in 0..ARM_COUNT {
                     pose[a] = pose[a].apply(&d.arms[a]);
                 }

@@ -218,15 +218,23 @@ impl<T: Send + 'static> Drop for ReleaseScheduler<T> {
 mod tests {
     use super::*;
 
-    #[test]
-    fn releases_in_time_order_and_not_early() {
+    type Released = Arc<Mutex<Vec<(u32, u64, u64)>>>;
+
+    /// A scheduler that records (item, intended, actual) of every release.
+    fn recording_scheduler() -> (MonotonicClock, Released, ReleaseScheduler<u32>) {
         let clock = MonotonicClock::new();
-        let out: Arc<Mutex<Vec<(u32, u64, u64)>>> = Arc::default();
+        let out: Released = Arc::default();
         let sink = out.clone();
-        let mut s = ReleaseScheduler::spawn(clock, move |item: u32, intended, actual| {
+        let s = ReleaseScheduler::spawn(clock, move |item: u32, intended, actual| {
             sink.lock().unwrap().push((item, intended, actual));
         })
         .unwrap();
+        (clock, out, s)
+    }
+
+    #[test]
+    fn releases_in_time_order_and_not_early() {
+        let (clock, out, mut s) = recording_scheduler();
         let t0 = clock.now_ns() + 5_000_000;
         // Scheduled out of order; must come out in release order, including one that
         // preempts the packet the thread is already waiting for.
@@ -246,13 +254,7 @@ mod tests {
 
     #[test]
     fn a_later_packet_does_not_delay_an_earlier_one() {
-        let clock = MonotonicClock::new();
-        let out: Arc<Mutex<Vec<(u32, u64, u64)>>> = Arc::default();
-        let sink = out.clone();
-        let mut s = ReleaseScheduler::spawn(clock, move |item: u32, intended, actual| {
-            sink.lock().unwrap().push((item, intended, actual));
-        })
-        .unwrap();
+        let (clock, out, mut s) = recording_scheduler();
         let now = clock.now_ns();
         s.schedule(now + 50_000_000, 2); // 50 ms
         std::thread::sleep(Duration::from_millis(2));

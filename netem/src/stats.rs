@@ -124,18 +124,24 @@ impl StatsAccumulator {
         }
     }
 
-    /// The statistics so far (an open burst or gap counts as if it ended now).
+    /// The statistics so far (an open burst or gap counts as if it ended now). Reads the
+    /// histogram in place: the relay calls this under the lock its packet path needs.
     pub fn report(&self) -> StatsReport {
-        let mut acc = self.clone();
-        acc.close_burst();
-        let (gaps, gap_packets) =
-            if acc.gap_run > 0 { (acc.gaps + 1, acc.gap_packets + acc.gap_run) } else { (acc.gaps, acc.gap_packets) };
-        let mut r = acc.report;
+        let mut r = self.report.clone();
+        if self.burst_run > 0 {
+            r.bursts += 1;
+            *r.burst_length_histogram.entry(self.burst_run).or_insert(0) += 1;
+        }
+        let (gaps, gap_packets) = if self.gap_run > 0 {
+            (self.gaps + 1, self.gap_packets + self.gap_run)
+        } else {
+            (self.gaps, self.gap_packets)
+        };
         let model_drops = r.drops_by_cause.loss + r.drops_by_cause.outage + r.drops_by_cause.queue_full;
         r.loss_rate = if r.received > 0 { r.dropped as f64 / r.received as f64 } else { 0.0 };
         r.mean_burst_length = if r.bursts > 0 { model_drops as f64 / r.bursts as f64 } else { 0.0 };
         r.mean_gap_length = if gaps > 0 { gap_packets as f64 / gaps as f64 } else { 0.0 };
-        r.delay_ms = acc.delay.percentiles_ms();
+        r.delay_ms = self.delay.percentiles_ms();
         r
     }
 }

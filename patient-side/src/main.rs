@@ -15,7 +15,7 @@ use patient_side::metrics::{path_error, Anchor, IntendedPath, StateSample};
 use serde_json::{json, Value};
 use teleop_shared::cli::{init_logging, ZenohArgs};
 use teleop_shared::protocol::{flags, Mode, ARM_COUNT};
-use teleop_shared::recording::{parse_command_json, parse_vec3, read_recording, RecordingContents};
+use teleop_shared::recording::{parse_command_full, parse_vec3, read_recording, RecordingContents};
 
 #[derive(Parser)]
 #[command(
@@ -192,9 +192,10 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
     let (anchors, samples) = patient_samples(&patient_rec);
     let path_report = console_rec.as_ref().map(|c| {
         let path = IntendedPath::from_commands(c.on_topic("/console/command_sent").filter_map(|m| {
-            let (seq, f, dp) = parse_command_json(&m.value)?;
-            let drives = f & flags::PEDAL_ENGAGED != 0 && f & flags::CLUTCH_PRESSED == 0;
-            Some((seq, if drives { dp } else { [nalgebra::Vector3::zeros(); ARM_COUNT] }))
+            let (seq, f, d) = parse_command_full(&m.value)?;
+            let dp =
+                d.arms.map(|a| if flags::drives_robot(f) { a.delta_position_m } else { nalgebra::Vector3::zeros() });
+            Some((seq, dp))
         }));
         path_error(&path, &anchors, &samples)
     });

@@ -97,14 +97,6 @@ fn recorder_thread(mut rec: Recorder, rx: Receiver<RecordItem>) -> Result<u64> {
     }
 }
 
-/// Teleoperation ↔ Short-Term Recovery: frequent under bursty loss, logged at debug level.
-fn is_short_excursion(t: &ModeTransition) -> bool {
-    matches!(
-        (t.from, t.to),
-        (Mode::Teleoperation, Mode::ShortTermRecovery) | (Mode::ShortTermRecovery, Mode::Teleoperation)
-    )
-}
-
 fn mode_event_json(t: &ModeTransition, event_seq: u32) -> Value {
     json!({
         "event_seq": event_seq,
@@ -419,7 +411,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
             let _ = mode_pub.put(ev.encode()).wait();
             record("/patient/mode_event", now, mode_event_json(t, event_seq));
             let t_s = (t.time_ns - start_ns) as f64 / 1e9;
-            if is_short_excursion(t) {
+            if Mode::is_short_term_excursion(t.from, t.to) {
                 tracing::debug!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
             } else {
                 tracing::info!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");

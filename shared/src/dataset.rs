@@ -261,14 +261,6 @@ pub fn resample(poses: &[ArmPose], n: usize) -> Vec<ArmPose> {
         .collect()
 }
 
-/// Mean position of a pose sequence (a small helper for tests and reports).
-pub fn mean_position(poses: &[ArmPose]) -> Vector3<f64> {
-    if poses.is_empty() {
-        return Vector3::zeros();
-    }
-    poses.iter().map(|p| p.position_m).sum::<Vector3<f64>>() / poses.len() as f64
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

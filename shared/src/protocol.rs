@@ -111,6 +111,11 @@ pub mod flags {
     pub const CLUTCH_PRESSED: u8 = 0b0000_0010;
     /// All bits this version defines.
     pub const KNOWN: u8 = PEDAL_ENGAGED | CLUTCH_PRESSED;
+
+    /// True when the surgeon's motion drives the robot: pedal down, clutch up.
+    pub const fn drives_robot(flags: u8) -> bool {
+        flags & PEDAL_ENGAGED != 0 && flags & CLUTCH_PRESSED == 0
+    }
 }
 
 /// One incremental command from the surgeon console, `u_s = (Δp, Δq, Δg)` per arm.
@@ -128,7 +133,7 @@ pub struct SurgeonCommand {
 impl SurgeonCommand {
     /// True when the robot should follow this command's motion (pedal down, clutch up).
     pub fn drives_robot(&self) -> bool {
-        self.flags & flags::PEDAL_ENGAGED != 0 && self.flags & flags::CLUTCH_PRESSED == 0
+        flags::drives_robot(self.flags)
     }
 }
 
@@ -153,6 +158,15 @@ impl Mode {
             3 => Self::EStop,
             _ => return None,
         })
+    }
+
+    /// Teleoperation ↔ Short-Term Recovery: frequent under bursty loss, so nodes log it at
+    /// debug level and summaries list it apart from the outage chain.
+    pub fn is_short_term_excursion(from: Mode, to: Mode) -> bool {
+        matches!(
+            (from, to),
+            (Mode::Teleoperation, Mode::ShortTermRecovery) | (Mode::ShortTermRecovery, Mode::Teleoperation)
+        )
     }
 
     pub fn name(self) -> &'static str {

@@ -351,21 +351,6 @@ pub fn command_json(c: &crate::protocol::SurgeonCommand, recv_ns: Option<u64>) -
     v
 }
 
-/// Reads back `(seq, flags, per-arm Δp)` from [`command_json`] output.
-pub fn parse_command_json(
-    v: &serde_json::Value,
-) -> Option<(u64, u8, [nalgebra::Vector3<f64>; crate::protocol::ARM_COUNT])> {
-    let seq = v.get("seq")?.as_u64()?;
-    let flags = v.get("flags")?.as_u64()? as u8;
-    let arms = v.get("arms")?.as_array()?;
-    let mut dp = [nalgebra::Vector3::zeros(); crate::protocol::ARM_COUNT];
-    for (i, a) in arms.iter().enumerate().take(crate::protocol::ARM_COUNT) {
-        let p = a.get("dp_m")?.as_array()?;
-        dp[i] = nalgebra::Vector3::new(p.first()?.as_f64()?, p.get(1)?.as_f64()?, p.get(2)?.as_f64()?);
-    }
-    Some((seq, flags, dp))
-}
-
 /// Reads back a whole command — `(seq, flags, deltas)` — from [`command_json`] output.
 pub fn parse_command_full(v: &serde_json::Value) -> Option<(u64, u8, crate::pose::BimanualDelta)> {
     let seq = v.get("seq")?.as_u64()?;

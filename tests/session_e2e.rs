@@ -179,6 +179,11 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     assert_eq!(rec.on_topic("/patient/mode_event").count(), transitions.len());
     assert!(rec.on_topic("/psm1/tool_pose").count() > 500);
     assert!(rec.on_topic("/patient/malformed").count() >= 15);
+    // What the controller executed, one record per non-idle iteration.
+    let executed: Vec<&serde_json::Value> = rec.on_topic("/patient/command_executed").map(|m| &m.value).collect();
+    assert!(executed.len() > 1000, "{}", executed.len());
+    assert!(executed.iter().all(|v| v["arms"].as_array().map(|a| a.len()) == Some(2) && v["mode"].is_string()));
+    assert!(executed.iter().any(|v| v["source"] == "surgeon") && executed.iter().any(|v| v["source"] == "planner"));
     assert!(rec.metadata.contains_key("config_toml"));
 
     // The relay's recording: one verdict per packet it received, its statistics, its profile.

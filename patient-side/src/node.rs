@@ -17,12 +17,12 @@ use std::time::Duration;
 use anyhow::{anyhow, Context, Result};
 use patient_side::arm::{CartesianReference, SimulatedArm};
 use patient_side::config::PatientConfig;
-use patient_side::controller::{ModeTransition, ReceivedCommand};
+use patient_side::controller::{CommandOrigin, ModeTransition, ReceivedCommand};
 use serde_json::{json, Value};
 use teleop_shared::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_shared::keys::SessionKeys;
 use teleop_shared::net::{open_session, ZenohOptions};
-use teleop_shared::pose::ArmPose;
+use teleop_shared::pose::{ArmPose, BimanualDelta};
 use teleop_shared::protocol::{Message, Mode, ModeEvent, RobotFeedback, ARM_COUNT};
 use teleop_shared::recording::{self, command_json, schemas, vec3_json, Recorder};
 use teleop_shared::RateLimiter;
@@ -49,7 +49,30 @@ enum Input {
 struct RecordItem {
     topic: &'static str,
     time_ns: u64,
-    value: Value,
+    payload: Payload,
+}
+
+/// What a loop hands the recorder. The 1 kHz control loop sends the typed `Executed`; only
+/// the recorder thread turns it into JSON, so the loop neither formats nor builds JSON.
+enum Payload {
+    Json(Value),
+    Executed { mode: Mode, origin: CommandOrigin, head_seq: Option<u64>, delta: BimanualDelta },
+}
+
+impl Payload {
+    fn into_json(self) -> Value {
+        match self {
+            Payload::Json(v) => v,
+            Payload::Executed { mode, origin, head_seq, delta } => {
+                let arms: Vec<Value> = delta
+                    .arms
+                    .iter()
+                    .map(|d| json!({"dp_m": vec3_json(&d.delta_position_m), "dg_rad": d.delta_gripper_rad}))
+                    .collect();
+                json!({"mode": mode.name(), "source": origin, "head_seq": head_seq, "arms": arms})
+            }
+        }
+    }
 }
 
 #[derive(Clone, Copy)]
@@ -76,7 +99,7 @@ fn recorder_thread(mut rec: Recorder, rx: Receiver<RecordItem>) -> Result<u64> {
     loop {
         match rx.recv_timeout(Duration::from_millis(100)) {
             Ok(item) => {
-                if let Err(e) = rec.write(item.topic, item.time_ns, &item.value) {
+                if let Err(e) = rec.write(item.topic, item.time_ns, &item.payload.into_json()) {
                     first_error.get_or_insert_with(|| anyhow!(e));
                 } else {
                     written += 1;
@@ -148,12 +171,13 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
             None
         }
     };
+    let recording = recorder.is_some();
     let record = {
         let tx = rec_tx.clone();
-        let on = recorder.is_some();
+        let on = recording;
         move |topic: &'static str, time_ns: u64, value: Value| {
             if on {
-                let _ = tx.send(RecordItem { topic, time_ns, value });
+                let _ = tx.send(RecordItem { topic, time_ns, payload: Payload::Json(value) });
             }
         }
     };
@@ -424,18 +448,10 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
                 tracing::warn!(fault = %f, suppressed, "predictor fault: fell back to a safer behaviour");
             }
         }
-        if out.origin != patient_side::controller::CommandOrigin::Hold {
-            let arms: Vec<Value> = out
-                .delta
-                .arms
-                .iter()
-                .map(|d| json!({"dp_m": vec3_json(&d.delta_position_m), "dg_rad": d.delta_gripper_rad}))
-                .collect();
-            record(
-                "/patient/command_executed",
-                now,
-                json!({"mode": out.mode.name(), "source": out.origin, "head_seq": out.head_seq, "arms": arms}),
-            );
+        if out.origin != CommandOrigin::Hold && recording {
+            let payload =
+                Payload::Executed { mode: out.mode, origin: out.origin, head_seq: out.head_seq, delta: out.delta };
+            let _ = rec_tx.send(RecordItem { topic: "/patient/command_executed", time_ns: now, payload });
         }
         if now.saturating_sub(last_monitor_record) >= 100_000_000 {
             last_monitor_record = now;

@@ -67,34 +67,64 @@ impl JointLimits {
     }
 }
 
-fn link(alpha: f64, a: f64, theta: f64, d: f64) -> Isometry3<f64> {
-    let rx = Isometry3::from_parts(
-        Translation3::new(a, 0.0, 0.0),
-        UnitQuaternion::from_axis_angle(&Vector3::x_axis(), alpha),
-    );
-    let rz = Isometry3::from_parts(
-        Translation3::new(0.0, 0.0, d),
-        UnitQuaternion::from_axis_angle(&Vector3::z_axis(), theta),
-    );
-    rx * rz
+/// The constant parts of the chain: `RotX(α_{i−1}) · TransX(a_{i−1})` of each link, and the
+/// tool-tip offset. Computed once (the tip rotation needs a matrix-to-quaternion conversion).
+struct FixedFrames {
+    link: [Isometry3<f64>; DH_JOINTS],
+    tip: Isometry3<f64>,
 }
 
-fn tool_tip_offset() -> Isometry3<f64> {
-    // [[0,-1,0,0],[0,0,1,l_y2t],[-1,0,0,0]]: columns are the tip axes in the yaw frame.
-    let m = nalgebra::Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, 1.0, -1.0, 0.0, 0.0);
-    let r = UnitQuaternion::from_matrix(&m);
-    Isometry3::from_parts(Translation3::new(0.0, L_YAW_TO_TIP_M, 0.0), r)
+fn fixed_frames() -> &'static FixedFrames {
+    static FRAMES: std::sync::OnceLock<FixedFrames> = std::sync::OnceLock::new();
+    FRAMES.get_or_init(|| {
+        let rx = |alpha: f64, a: f64| {
+            Isometry3::from_parts(
+                Translation3::new(a, 0.0, 0.0),
+                UnitQuaternion::from_axis_angle(&Vector3::x_axis(), alpha),
+            )
+        };
+        // [[0,-1,0,0],[0,0,1,l_y2t],[-1,0,0,0]]: columns are the tip axes in the yaw frame.
+        let m = nalgebra::Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, 1.0, -1.0, 0.0, 0.0);
+        let r = UnitQuaternion::from_rotation_matrix(&nalgebra::Rotation3::from_matrix_unchecked(m));
+        FixedFrames {
+            link: [
+                rx(FRAC_PI_2, 0.0),
+                rx(-FRAC_PI_2, 0.0),
+                rx(FRAC_PI_2, 0.0),
+                rx(0.0, 0.0),
+                rx(-FRAC_PI_2, 0.0),
+                rx(-FRAC_PI_2, L_PITCH_TO_YAW_M),
+            ],
+            tip: Isometry3::from_parts(Translation3::new(0.0, L_YAW_TO_TIP_M, 0.0), r),
+        }
+    })
+}
+
+/// `RotZ(θ) · TransZ(d)`.
+fn rz(theta: f64, d: f64) -> Isometry3<f64> {
+    let (s, c) = (0.5 * theta).sin_cos();
+    Isometry3::from_parts(
+        Translation3::new(0.0, 0.0, d),
+        UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(c, 0.0, 0.0, s)),
+    )
 }
 
 /// `base_from_tool` for DH joints `q` (q[0..6]).
 pub fn forward(q: &[f64]) -> Isometry3<f64> {
-    link(FRAC_PI_2, 0.0, q[0] + FRAC_PI_2, 0.0)
-        * link(-FRAC_PI_2, 0.0, q[1] - FRAC_PI_2, 0.0)
-        * link(FRAC_PI_2, 0.0, 0.0, q[2] - L_RCC_M)
-        * link(0.0, 0.0, q[3], L_TOOL_M)
-        * link(-FRAC_PI_2, 0.0, q[4] - FRAC_PI_2, 0.0)
-        * link(-FRAC_PI_2, L_PITCH_TO_YAW_M, q[5] - FRAC_PI_2, 0.0)
-        * tool_tip_offset()
+    let f = fixed_frames();
+    let z = [
+        rz(q[0] + FRAC_PI_2, 0.0),
+        rz(q[1] - FRAC_PI_2, 0.0),
+        rz(0.0, q[2] - L_RCC_M),
+        rz(q[3], L_TOOL_M),
+        rz(q[4] - FRAC_PI_2, 0.0),
+        rz(q[5] - FRAC_PI_2, 0.0),
+    ];
+    let mut t = Isometry3::identity();
+    for i in 0..DH_JOINTS {
+        t = t * f.link[i] * z[i];
+    }
+    t * f.tip
 }
 
 /// Tool pose (with the jaw angle) for the 7 joints.

@@ -28,7 +28,7 @@ use serde::Serialize;
 use teleop_shared::compass::{load_kinematics, resolve_trial, DataError, KinematicsTrial};
 use teleop_shared::console_csv::{load_console_csv, ConsoleCsvScale};
 use teleop_shared::labels::{load_labels, GrasperArms};
-use teleop_shared::pose::{align_quaternion_sign, ArmDelta, ArmPose};
+use teleop_shared::pose::{ArmDelta, ArmPose};
 use teleop_shared::protocol::{flags, ARM_COUNT};
 use teleop_shared::recording::{parse_command_full, read_recording, RecordError};
 use teleop_shared::task::MotionPrimitive;
@@ -444,16 +444,7 @@ impl CommandSource for RecordedSource {
         let j = (i + 1).min(self.samples.len() - 1);
         let (a, b) = (&self.samples[i], &self.samples[j]);
         let s = if b.t_s > a.t_s { ((t - a.t_s) / (b.t_s - a.t_s)).clamp(0.0, 1.0) } else { 0.0 };
-        let mut poses = a.poses;
-        for k in 0..ARM_COUNT {
-            let (pa, pb) = (&a.poses[k], &b.poses[k]);
-            let qb = align_quaternion_sign(pb.orientation, &pa.orientation);
-            poses[k] = ArmPose {
-                position_m: pa.position_m + (pb.position_m - pa.position_m) * s,
-                orientation: pa.orientation.slerp(&qb, s),
-                gripper_rad: pa.gripper_rad + (pb.gripper_rad - pa.gripper_rad) * s,
-            };
-        }
+        let poses: [ArmPose; ARM_COUNT] = std::array::from_fn(|k| a.poses[k].interpolate(&b.poses[k], s));
         Some(SourceSample { poses, pedal_engaged: a.pedal_engaged, motion_primitive: a.motion_primitive })
     }
 

@@ -9,7 +9,8 @@
 //! Subjects and trial numbers come from the `_Sxx_Tyy` part of the names. The data set gives
 //! leave-one-super-trial-out folds (fold k holds out the k-th trial of every subject), per-MP
 //! segments of each arm, resampling of a segment to a given length (slerp for orientation),
-//! the per-axis command maxima of a training set (the adaptive timer's normalisation), and the
+//! the per-axis command maxima of a training set at a command rate (the adaptive timer's
+//! normalisation), the poses a console streams at its rate, and the
 //! paper's K11 features (p, q, g, v per arm).
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -20,7 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::compass::{load_kinematics, DataError, KinematicsTrial};
 use crate::labels::{load_labels, FrameLabels, GrasperArms};
-use crate::pose::{align_quaternion_sign, ArmPose};
+use crate::pose::{ArmPose, COMMAND_AXES};
 use crate::protocol::ARM_COUNT;
 use crate::task::MotionPrimitive;
 
@@ -183,27 +184,16 @@ impl Dataset {
         self.trials[s.trial].kinematics.frames[s.start..=s.stop].iter().map(|f| f[s.arm]).collect()
     }
 
-    /// Per arm, per axis, the largest |command| over `trials` between consecutive frames:
-    /// axes Δp x, y, z (m), Δq x, y, z, w (of the short rotation), Δg (rad) — the 8 axes of
-    /// the adaptive timer's `d_{k−1}` (paper eq. 1).
-    pub fn command_axis_maxima(&self, trials: &[usize]) -> [[f64; 8]; ARM_COUNT] {
-        let mut m = [[0.0f64; 8]; ARM_COUNT];
+    /// Per arm, per axis ([`ArmDelta::axes`]), the largest |command| over `trials` when each
+    /// trial is streamed at `command_rate_hz` (see [`command_poses`]) — the normalisation
+    /// `|ũ^i|_max` of the adaptive timer's `d_{k−1}` (paper eq. 1).
+    pub fn command_axis_maxima(&self, trials: &[usize], command_rate_hz: f64) -> [[f64; COMMAND_AXES]; ARM_COUNT] {
+        let mut m = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
         for &ti in trials {
-            for w in self.trials[ti].kinematics.frames.windows(2) {
+            let poses = command_poses(&self.trials[ti].kinematics, command_rate_hz);
+            for w in poses.windows(2) {
                 for a in 0..ARM_COUNT {
-                    let d = w[0][a].delta_to(&w[1][a]);
-                    let q = d.delta_orientation.quaternion();
-                    let axes = [
-                        d.delta_position_m.x,
-                        d.delta_position_m.y,
-                        d.delta_position_m.z,
-                        q.i,
-                        q.j,
-                        q.k,
-                        q.w,
-                        d.delta_gripper_rad,
-                    ];
-                    for (k, v) in axes.iter().enumerate() {
+                    for (k, v) in w[0][a].delta_to(&w[1][a]).axes().iter().enumerate() {
                         m[a][k] = m[a][k].max(v.abs());
                     }
                 }
@@ -211,6 +201,33 @@ impl Dataset {
         }
         m
     }
+}
+
+/// Both arms' poses at `t_s` seconds into a trial, interpolated between frames
+/// ([`ArmPose::interpolate`]); held at the ends.
+pub fn pose_at(trial: &KinematicsTrial, t_s: f64) -> [ArmPose; ARM_COUNT] {
+    let f = &trial.frames;
+    if f.is_empty() {
+        return [ArmPose::identity(); ARM_COUNT];
+    }
+    let x = (t_s * trial.rate_hz).clamp(0.0, (f.len() - 1) as f64);
+    let i = (x.floor() as usize).min(f.len() - 1);
+    let j = (i + 1).min(f.len() - 1);
+    let s = x - i as f64;
+    std::array::from_fn(|a| f[i][a].interpolate(&f[j][a], s))
+}
+
+/// The poses a console streaming `trial` at `command_rate_hz` samples: one per packet, at
+/// `k / command_rate_hz` for every `k` up to the trial's end. Packet `k`'s command is the
+/// delta from pose `k − 1` to pose `k`.
+pub fn command_poses(trial: &KinematicsTrial, command_rate_hz: f64) -> Vec<[ArmPose; ARM_COUNT]> {
+    let positive = |v: f64| v > 0.0 && v.is_finite();
+    if trial.frames.is_empty() || !positive(command_rate_hz) || !positive(trial.rate_hz) {
+        return Vec::new();
+    }
+    let span_s = (trial.frames.len() - 1) as f64 / trial.rate_hz;
+    let n = (span_s * command_rate_hz).floor() as usize + 1;
+    (0..n).map(|k| pose_at(trial, k as f64 / command_rate_hz)).collect()
 }
 
 /// The paper's K11 features of one arm in one frame: position p (3, m), unit quaternion q
@@ -250,13 +267,7 @@ pub fn resample(poses: &[ArmPose], n: usize) -> Vec<ArmPose> {
             let x = k as f64 * (poses.len() - 1) as f64 / (n - 1) as f64;
             let i = (x.floor() as usize).min(poses.len() - 2);
             let s = x - i as f64;
-            let (a, b) = (&poses[i], &poses[i + 1]);
-            let qb = align_quaternion_sign(b.orientation, &a.orientation);
-            ArmPose {
-                position_m: a.position_m + (b.position_m - a.position_m) * s,
-                orientation: a.orientation.slerp(&qb, s),
-                gripper_rad: a.gripper_rad + (b.gripper_rad - a.gripper_rad) * s,
-            }
+            poses[i].interpolate(&poses[i + 1], s)
         })
         .collect()
 }

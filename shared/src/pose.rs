@@ -43,7 +43,21 @@ impl ArmPose {
             && self.orientation.coords.iter().all(|v| v.is_finite())
             && self.gripper_rad.is_finite()
     }
+
+    /// The pose a fraction `s` of the way from `self` (s = 0) to `other` (s = 1): linear for
+    /// position and gripper, slerp the short way round for orientation.
+    pub fn interpolate(&self, other: &ArmPose, s: f64) -> ArmPose {
+        let qb = align_quaternion_sign(other.orientation, &self.orientation);
+        ArmPose {
+            position_m: self.position_m + (other.position_m - self.position_m) * s,
+            orientation: self.orientation.slerp(&qb, s),
+            gripper_rad: self.gripper_rad + (other.gripper_rad - self.gripper_rad) * s,
+        }
+    }
 }
+
+/// Number of command axes per arm in [`ArmDelta::axes`].
+pub const COMMAND_AXES: usize = 7;
 
 /// One arm's incremental command `u = (Δp, Δq, Δg)`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -92,6 +106,16 @@ impl ArmDelta {
     /// Rotation angle of the orientation delta, radians in [0, π].
     pub fn rotation_angle_rad(&self) -> f64 {
         self.delta_orientation.angle()
+    }
+
+    /// The command as [`COMMAND_AXES`] numbers: Δp x, y, z (m), the rotation vector of Δq
+    /// x, y, z (rad) and Δg (rad). The rotation vector stands in for the quaternion's four
+    /// components: its size is the rotation, whereas a quaternion's `w` is ≈ 1 for every
+    /// small command and would dominate any per-axis normalisation.
+    pub fn axes(&self) -> [f64; COMMAND_AXES] {
+        let p = self.delta_position_m;
+        let r = self.delta_orientation.scaled_axis();
+        [p.x, p.y, p.z, r.x, r.y, r.z, self.delta_gripper_rad]
     }
 
     pub fn is_finite(&self) -> bool {

@@ -11,7 +11,7 @@ pub enum Grasper {
 }
 
 /// The six motion primitives of the peg-transfer task, plus Idle.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 pub enum MotionPrimitive {
     Idle,
     /// Touch(Grasper, Peg): approach the peg.

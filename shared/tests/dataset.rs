@@ -75,10 +75,13 @@ fn folds_segments_maxima_and_skills() {
     assert!((qn - 1.0).abs() < 1e-12);
     assert_eq!(k11[5][0][7], 0.5);
 
-    let m = ds.command_axis_maxima(&folds[0].train);
-    assert!((m[0][0] - 1e-4).abs() < 1e-12, "PSM1 Δx max {}", m[0][0]);
-    assert!((m[1][1] - 2e-4).abs() < 1e-12, "PSM2 Δy max {}", m[1][1]);
-    assert!(m[0][1] < 1e-15 && m[0][7] < 1e-15);
+    // At 300 Hz a packet carries a tenth of a 30 Hz frame's motion.
+    let m = ds.command_axis_maxima(&folds[0].train, 300.0);
+    assert!((m[0][0] - 1e-5).abs() < 1e-12, "PSM1 Δx max {}", m[0][0]);
+    assert!((m[1][1] - 2e-5).abs() < 1e-12, "PSM2 Δy max {}", m[1][1]);
+    assert!(m[0][1] < 1e-15 && m[0][6] < 1e-15);
+    let poses = teleop_shared::dataset::command_poses(&ds.trials[0].kinematics, 300.0);
+    assert_eq!(poses.len(), 3399 * 10 + 1, "one pose per packet to the last frame");
 }
 
 #[test]

@@ -8,7 +8,8 @@ use thiserror::Error;
 use crate::arm::RobotConfig;
 use crate::controller::ControllerConfig;
 use crate::predictor::{KalmanConfig, ShortTermKind};
-use crate::timer::TimerKind;
+pub use crate::timer::TimerConfig;
+use crate::ukf::UkfConfig;
 
 #[derive(Debug, Error)]
 pub enum ConfigError {
@@ -20,33 +21,18 @@ pub enum ConfigError {
     Invalid { key: String, message: String },
 }
 
-/// `[timer]`
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TimerConfig {
-    /// "mean" | "median" | "median_std"
-    pub kind: TimerKind,
-    /// Floor on the margin: `T_switch ≥ M̂ + min_margin_ms` (see `timer` module docs).
-    pub min_margin_ms: f64,
-}
-
-impl Default for TimerConfig {
-    fn default() -> Self {
-        Self { kind: TimerKind::MedianStd, min_margin_ms: 1.0 }
-    }
-}
-
 /// `[predictor]`
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PredictorConfig {
-    /// "hold" (no recovery) | "constant_velocity" | "kalman"
+    /// "hold" (no recovery) | "constant_velocity" | "kalman" | "ukf"
     pub short_term: ShortTermKind,
     /// Real commands averaged by the constant-velocity predictor.
     pub constant_velocity_history: usize,
     /// Time the long-term planner takes to bring the arm to rest, milliseconds.
     pub long_term_stop_ms: f64,
     pub kalman: KalmanConfig,
+    pub ukf: UkfConfig,
 }
 
 impl Default for PredictorConfig {
@@ -56,6 +42,7 @@ impl Default for PredictorConfig {
             constant_velocity_history: 5,
             long_term_stop_ms: 300.0,
             kalman: KalmanConfig::default(),
+            ukf: UkfConfig::default(),
         }
     }
 }
@@ -119,6 +106,9 @@ impl PatientConfig {
         }
         if !(self.timer.min_margin_ms >= 0.0 && self.timer.min_margin_ms.is_finite()) {
             return bad("timer.min_margin_ms", "must be ≥ 0 milliseconds");
+        }
+        if let Err((key, rule)) = self.timer.adaptive.validate() {
+            return bad(key, rule);
         }
         if self.robot.pd_period_us == 0 || self.robot.pd_period_us > 10_000 {
             return bad("robot.pd_period_us", "must be in 1..=10000 microseconds");

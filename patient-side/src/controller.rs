@@ -194,11 +194,13 @@ pub struct RecoveryController {
     head: Option<u64>,
     /// Highest sequence number seen while not executing (E-Stop, long-term).
     seen_watermark: Option<u64>,
-    t_last_rx_ns: u64,
+    /// Start or reset time: stands in for `t_last` until the first packet of a stream.
+    t_stream_start_ns: u64,
     next_prediction_ns: f64,
     predicted: VecDeque<(u64, BimanualDelta)>,
     pending_correction: BimanualDelta,
-    last_command: BimanualDelta,
+    /// `ũ_{k−1}` for the timer: the motion of the newest surgeon packet (`s_last`'s).
+    last_surgeon_command: BimanualDelta,
     velocity_m_s: [Vector3<f64>; ARM_COUNT],
     last_step_ns: Option<u64>,
     reset_requested: bool,
@@ -226,11 +228,11 @@ impl RecoveryController {
             time_in_mode_ns: [0; 4],
             head: None,
             seen_watermark: None,
-            t_last_rx_ns: 0,
+            t_stream_start_ns: 0,
             next_prediction_ns: 0.0,
             predicted: VecDeque::new(),
             pending_correction: BimanualDelta::zero(),
-            last_command: BimanualDelta::zero(),
+            last_surgeon_command: BimanualDelta::zero(),
             velocity_m_s: [Vector3::zeros(); ARM_COUNT],
             last_step_ns: None,
             reset_requested: false,
@@ -257,7 +259,7 @@ impl RecoveryController {
 
     /// `T_switch(k)` in nanoseconds as the timer sees it now.
     pub fn t_switch_ns(&self) -> f64 {
-        self.timer.t_switch_ns(&self.monitor.stats(), &self.last_command)
+        self.timer.t_switch_ns(&self.monitor.stats(), &self.last_surgeon_command)
     }
 
     pub fn timer_name(&self) -> &'static str {
@@ -274,7 +276,7 @@ impl RecoveryController {
     /// Starts the mode clock (the node's start time).
     pub fn start(&mut self, now_ns: u64) {
         self.mode_since_ns = now_ns;
-        self.t_last_rx_ns = now_ns;
+        self.t_stream_start_ns = now_ns;
     }
 
     /// The surgeon asked for a reset; honoured at the next step if in E-Stop.
@@ -314,7 +316,7 @@ impl RecoveryController {
                 self.velocity_m_s = [Vector3::zeros(); ARM_COUNT];
                 self.short_term.reset();
                 self.monitor.restart_stream();
-                self.t_last_rx_ns = now_ns;
+                self.t_stream_start_ns = now_ns;
                 reanchor = true;
                 self.transition(now_ns, Mode::Teleoperation, TransitionReason::SurgeonReset);
             } else {
@@ -324,7 +326,7 @@ impl RecoveryController {
 
         // 2. Packets, in sequence order.
         packets.sort_by_key(|p| p.command.seq);
-        let mut any_real = false;
+        let s_last_before = self.monitor.stats().s_last;
         for p in packets.iter() {
             self.counters.received += 1;
             let c = &p.command;
@@ -405,23 +407,29 @@ impl RecoveryController {
                     self.counters.executed_in_order += 1;
                 }
             }
-            any_real = true;
             self.monitor.record(p.recv_ns, c.seq);
-            self.t_last_rx_ns = self.t_last_rx_ns.max(p.recv_ns);
+            if self.monitor.stats().s_last == Some(c.seq) {
+                // ũ for the timer: the newest surgeon command (the one that set s_last).
+                self.last_surgeon_command = motion;
+            }
             if origin == CommandOrigin::Hold {
                 origin = CommandOrigin::Surgeon;
             }
         }
-        if any_real && self.mode == Mode::ShortTermRecovery {
+        // A *new* packet (one that raises s_last) is what resumes the stream and restarts the
+        // timers; a late packet older than s_last is reconciled but says nothing new about the
+        // link (Δt_k = t_k − t_{p,s_last}, §III-B2).
+        let any_new = self.monitor.stats().s_last != s_last_before;
+        if any_new && self.mode == Mode::ShortTermRecovery {
             self.transition(now_ns, Mode::Teleoperation, TransitionReason::PacketsResumed);
         }
 
         // 3. Timers.
         let stats = self.monitor.stats();
-        let since_rx_ns = now_ns.saturating_sub(self.t_last_rx_ns) as f64;
+        let since_rx_ns = now_ns.saturating_sub(stats.t_last_ns.unwrap_or(self.t_stream_start_ns)) as f64;
         let armed = self.head.is_some();
-        if self.mode == Mode::Teleoperation && armed && !any_real {
-            let t_switch = self.timer.t_switch_ns(&stats, &self.last_command);
+        if self.mode == Mode::Teleoperation && armed && !any_new {
+            let t_switch = self.timer.t_switch_ns(&stats, &self.last_surgeon_command);
             if since_rx_ns >= t_switch {
                 self.transition(now_ns, Mode::ShortTermRecovery, TransitionReason::SwitchTimerExpired);
                 self.next_prediction_ns = now_ns as f64;
@@ -508,7 +516,6 @@ impl RecoveryController {
             fault = Some(PredictorError::NonFinite);
             delta = BimanualDelta::zero();
         }
-        self.last_command = delta;
         if dt_ns > 0 {
             let dt_s = dt_ns as f64 / 1e9;
             let beta = (dt_ns as f64 / (self.cfg.velocity_time_constant_ms * 1e6)).min(1.0);

@@ -70,6 +70,20 @@ pub enum ShortTermKind {
     ConstantVelocity,
     /// Constant-acceleration Kalman filter on each command axis ([`KalmanPredictor`]).
     Kalman,
+    /// Kalman filter on position and gripper, quaternion UKF on orientation
+    /// ([`crate::ukf::UkfPredictor`]): the paper's baseline.
+    Ukf,
+}
+
+impl ShortTermKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ShortTermKind::Hold => "hold",
+            ShortTermKind::ConstantVelocity => "constant_velocity",
+            ShortTermKind::Kalman => "kalman",
+            ShortTermKind::Ukf => "ukf",
+        }
+    }
 }
 
 /// `[predictor.kalman]`
@@ -88,7 +102,7 @@ pub struct KalmanConfig {
 
 impl Default for KalmanConfig {
     fn default() -> Self {
-        Self { process_noise: 1e-14, measurement_noise: 1e-11, open_loop_acceleration_decay: 0.99 }
+        Self { process_noise: 1e-16, measurement_noise: 1e-9, open_loop_acceleration_decay: 0.99 }
     }
 }
 
@@ -143,7 +157,8 @@ pub struct KalmanPredictor {
     cfg: KalmanConfig,
     axes: [[AxisFilter; KF_AXES]; ARM_COUNT],
     last_rotation: [UnitQuaternion<f64>; ARM_COUNT],
-    /// True while predicting open loop; the next observation starts from the filtered state.
+    /// A command has been observed (the state holds something to propagate). Every packet,
+    /// observed or predicted, is one process step.
     observed: bool,
 }
 
@@ -189,8 +204,6 @@ impl ShortTermPredictor for KalmanPredictor {
                 delta_gripper_rad: v[3],
             };
         }
-        // The next observation follows this prediction, not the last observation.
-        self.observed = false;
         if out.is_finite() {
             Ok(out)
         } else {

@@ -2,6 +2,7 @@
 
 #![allow(clippy::needless_range_loop)] // per-arm parallel arrays
 
+mod eval_cli;
 mod node;
 
 use std::path::{Path, PathBuf};
@@ -28,7 +29,9 @@ use teleop_shared::recording::{parse_command_full, parse_vec3, read_recording, R
     (Teleoperation, Short-Term Recovery, Long-Term Recovery, E-Stop) at 1 kHz, drives two simulated dVRK \
     PSMs with a 1 kHz joint PD loop, publishes feedback at 100 Hz and every mode change, and records \
     everything to MCAP. E-Stop is left only by a surgeon reset (teleop/<session>/console/reset).\n\n\
-    `summarize` joins the console's, relay's and patient's records of a session into one summary."
+    `summarize` joins the console's, relay's and patient's records of a session into one summary.\n\n\
+    `eval` replays data-set trials through the netem models, the controller and the simulated arms in \
+    virtual time and writes Fig. 7, Table II and Fig. 8 (Markdown, CSV, PNG) under --out."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -43,6 +46,8 @@ enum Command {
     Summarize(SummarizeArgs),
     /// Print the default configuration (TOML) and exit.
     DefaultConfig,
+    /// Run the paper's experiments in virtual time (Fig. 7, Table II, Fig. 8) on a data set.
+    Eval(eval_cli::EvalArgs),
 }
 
 #[derive(Args)]
@@ -96,6 +101,7 @@ fn main() -> Result<()> {
     match Cli::parse().command {
         Command::Run(a) => run(a),
         Command::Summarize(a) => summarize(a),
+        Command::Eval(a) => eval_cli::run(a),
         Command::DefaultConfig => {
             print!("{}", toml::to_string_pretty(&PatientConfig::default())?);
             Ok(())

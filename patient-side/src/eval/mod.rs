@@ -1,0 +1,29 @@
+//! The evaluation harness (`patient-side eval …`): the paper's experiments in virtual time,
+//! deterministic by seed.
+//!
+//! Data flow of one run, all sans-IO and in one thread:
+//!
+//! ```text
+//! data-set trial ──stream──> packets at the console rate ──netem::Pipeline──> arrivals
+//!     │                                                                          │
+//!     │ intended path                               RecoveryController (1 kHz) <─┘
+//!     v                                                     │ consolidated command
+//! path metrics (DTW RMSE per MP) <── measured tool pose <── envelope ── simulated PSMs
+//!                                     detection metrics <── timer triggers vs. lost packets
+//! ```
+//!
+//! - [`stream`]: a trial as the console streams it, and the network's verdicts;
+//! - [`session`]: one closed-loop run in virtual time;
+//! - [`detection`]: TP/FP/FN of the switching timer, per gap between arrivals;
+//! - [`path`]: DTW-aligned position and orientation RMSE per motion primitive;
+//! - [`tuning`]: the adaptive timer's constants tuned on training data;
+//! - [`experiments`]: Fig. 7, Table II and Fig. 8 over leave-one-super-trial-out folds;
+//! - [`report`]: Markdown, CSV, JSON and PNG output.
+
+pub mod detection;
+pub mod experiments;
+pub mod path;
+pub mod report;
+pub mod session;
+pub mod stream;
+pub mod tuning;

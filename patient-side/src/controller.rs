@@ -772,6 +772,54 @@ mod tests {
         assert!(moved < 1e-12);
     }
 
+    /// A predictor that returns NaN, a 1 m jump, or an error, in turn.
+    struct Rogue(u32);
+
+    impl ShortTermPredictor for Rogue {
+        fn name(&self) -> &'static str {
+            "rogue"
+        }
+        fn observe(&mut self, _: u64, _: &BimanualDelta) {}
+        fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError> {
+            self.0 += 1;
+            let mut d = BimanualDelta::zero();
+            match self.0 % 3 {
+                0 => d.arms[0].delta_position_m.x = f64::NAN,
+                1 => d.arms[1].delta_position_m.z = 1.0,
+                _ => return Err(PredictorError::Failed("rogue".into())),
+            }
+            Ok(d)
+        }
+        fn reset(&mut self) {}
+    }
+
+    #[test]
+    fn a_faulty_predictor_falls_back_to_holding_and_is_counted() {
+        let mut c = RecoveryController::new(
+            ControllerConfig::default(),
+            1,
+            Box::new(MedianStdTimer),
+            Box::new(Rogue(0)),
+            Box::new(DecelerateToStop::new(100.0)),
+        );
+        c.start(0);
+        run(&mut c, 0, 100, |_| true);
+        let limit = ControllerConfig::default().limits.max_delta_position_m;
+        let mut faults = 0;
+        for t in 100..600u64 {
+            // Gaps (fills) and silence (short-term predictions) both ask the predictor.
+            let mut pk = if t % 50 == 0 { vec![pkt(t / 2, t * MS, 1e-5)] } else { vec![] };
+            let out = c.step(t * MS, &mut pk);
+            assert!(out.delta.is_finite(), "{:?}", out.delta);
+            for a in &out.delta.arms {
+                assert!(a.delta_position_m.norm() <= limit + 1e-5, "{a:?}");
+            }
+            faults += out.fault.is_some() as u32;
+        }
+        assert!(faults > 0 && c.counters().predictor_faults >= faults as u64);
+        assert_eq!(c.counters().predicted, 0, "no rogue prediction was executed");
+    }
+
     /// Property: whatever the arrival pattern, modes follow the graph, E-Stop is only left by
     /// a reset, and the output is finite and within the per-packet limits times the number
     /// of commands that can be consolidated in one step.

@@ -174,7 +174,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         threads,
         grid: TuningGrid { max_fpr: a.max_fpr, ..TuningGrid::default() },
         fig8_trial: 0,
-        fig8_window_s: (10.0, 14.0),
+        fig8_window_s: (10.0, 11.5),
         session: SessionOptions::default(),
     };
     let total_s: f64 = ds.trials.iter().map(|t| t.kinematics.frames.len() as f64 / t.kinematics.rate_hz).sum();

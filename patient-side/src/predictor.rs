@@ -197,7 +197,7 @@ impl ShortTermPredictor for KalmanPredictor {
             for f in self.axes[a].iter_mut() {
                 f.predict(self.cfg.process_noise, self.cfg.open_loop_acceleration_decay);
             }
-            let v: Vec<f64> = self.axes[a].iter().map(|f| f.x[0]).collect();
+            let v: [f64; KF_AXES] = std::array::from_fn(|i| self.axes[a][i].x[0]);
             out.arms[a] = ArmDelta {
                 delta_position_m: Vector3::new(v[0], v[1], v[2]),
                 delta_orientation: self.last_rotation[a],

@@ -17,7 +17,7 @@
 //! frame is the remote centre of motion (RCM); `base_from_tool` poses are in it. The jaw angle
 //! is a seventh, decoupled joint.
 //!
-//! Inverse kinematics: damped least squares on the 6-D pose error with a numerical Jacobian,
+//! Inverse kinematics: damped least squares on the 6-D pose error with the geometric Jacobian,
 //! warm-started from the previous solution and clamped to the joint limits every iteration,
 //! so an unreachable target yields the closest reachable pose rather than an error.
 
@@ -109,22 +109,52 @@ fn rz(theta: f64, d: f64) -> Isometry3<f64> {
     )
 }
 
-/// `base_from_tool` for DH joints `q` (q[0..6]).
-pub fn forward(q: &[f64]) -> Isometry3<f64> {
-    let f = fixed_frames();
-    let z = [
+/// `RotZ(θ_i) · TransZ(d_i)` of the six DH joints.
+fn joint_frames(q: &[f64]) -> [Isometry3<f64>; DH_JOINTS] {
+    [
         rz(q[0] + FRAC_PI_2, 0.0),
         rz(q[1] - FRAC_PI_2, 0.0),
         rz(0.0, q[2] - L_RCC_M),
         rz(q[3], L_TOOL_M),
         rz(q[4] - FRAC_PI_2, 0.0),
         rz(q[5] - FRAC_PI_2, 0.0),
-    ];
+    ]
+}
+
+/// `base_from_tool` for DH joints `q` (q[0..6]).
+pub fn forward(q: &[f64]) -> Isometry3<f64> {
+    let f = fixed_frames();
+    let z = joint_frames(q);
     let mut t = Isometry3::identity();
     for i in 0..DH_JOINTS {
         t = t * f.link[i] * z[i];
     }
     t * f.tip
+}
+
+/// `base_from_tool` and the geometric Jacobian `[v; ω] = J q̇` (base frame, tip point).
+///
+/// In modified DH, joint `i` moves about (revolute) or along (prismatic, joint 3) the z axis
+/// of frame `i`, which passes through that frame's origin: a revolute column is
+/// `[z_i × (p_tip − p_i); z_i]`, the prismatic one `[z_i; 0]`.
+pub fn forward_with_jacobian(q: &[f64]) -> (Isometry3<f64>, Matrix6<f64>) {
+    let f = fixed_frames();
+    let z = joint_frames(q);
+    let mut t = Isometry3::identity();
+    let mut axes = [(Vector3::zeros(), Vector3::zeros()); DH_JOINTS];
+    for i in 0..DH_JOINTS {
+        t = t * f.link[i] * z[i];
+        axes[i] = (t.rotation * Vector3::z(), t.translation.vector);
+    }
+    let tip = t * f.tip;
+    let p = tip.translation.vector;
+    let mut j = Matrix6::zeros();
+    for (i, (zi, pi)) in axes.iter().enumerate() {
+        let (v, w) = if i == 2 { (*zi, Vector3::zeros()) } else { (zi.cross(&(p - pi)), *zi) };
+        j.fixed_view_mut::<3, 1>(0, i).copy_from(&v);
+        j.fixed_view_mut::<3, 1>(3, i).copy_from(&w);
+    }
+    (tip, j)
 }
 
 /// Tool pose (with the jaw angle) for the 7 joints.
@@ -179,7 +209,8 @@ pub fn inverse(target: &Isometry3<f64>, q0: &[f64; DH_JOINTS], limits: &JointLim
     let w = opt.rotation_weight_m;
     let weigh = |e: Vector6<f64>| Vector6::new(e[0], e[1], e[2], e[3] * w, e[4] * w, e[5] * w);
     let mut iterations = 0;
-    let mut err = pose_error(target, &forward(&q));
+    let (mut current, mut jac) = forward_with_jacobian(&q);
+    let mut err = pose_error(target, &current);
     for it in 0..opt.max_iterations {
         iterations = it;
         if err.fixed_rows::<3>(0).norm() < opt.position_tolerance_m
@@ -187,15 +218,12 @@ pub fn inverse(target: &Isometry3<f64>, q0: &[f64; DH_JOINTS], limits: &JointLim
         {
             break;
         }
-        // Numerical Jacobian of the weighted error.
-        let base = forward(&q);
-        let mut j = Matrix6::zeros();
-        let h = 1e-7;
-        for c in 0..DH_JOINTS {
-            let mut qh = q;
-            qh[c] += h;
-            let col = weigh(pose_error(&forward(&qh), &base)) / h;
-            j.set_column(c, &col);
+        // Weighted Jacobian: rotation rows scaled like the rotation error.
+        let mut j = jac;
+        for r in 3..6 {
+            for c in 0..DH_JOINTS {
+                j[(r, c)] *= w;
+            }
         }
         let e = weigh(err);
         let jt = j.transpose();
@@ -204,7 +232,8 @@ pub fn inverse(target: &Isometry3<f64>, q0: &[f64; DH_JOINTS], limits: &JointLim
         for c in 0..DH_JOINTS {
             q[c] = (q[c] + step[c]).clamp(limits.position_min[c], limits.position_max[c]);
         }
-        err = pose_error(target, &forward(&q));
+        (current, jac) = forward_with_jacobian(&q);
+        err = pose_error(target, &current);
     }
     IkSolution {
         q,
@@ -234,6 +263,21 @@ mod tests {
         let a = forward(&[0.2, -0.1, 0.10, 0.3, 0.2, -0.1]).translation.vector;
         let b = forward(&[0.2, -0.1, 0.11, 0.3, 0.2, -0.1]).translation.vector;
         assert!(((b - a).norm() - 0.01).abs() < 1e-9);
+    }
+
+    #[test]
+    fn geometric_jacobian_matches_finite_differences() {
+        for q in [[0.2, -0.1, 0.10, 0.3, 0.2, -0.1], [-0.7, 0.4, 0.18, -2.0, 1.1, 0.9], [0.0; 6]] {
+            let (base, j) = forward_with_jacobian(&q);
+            let h = 1e-7;
+            for c in 0..DH_JOINTS {
+                let mut qh = q;
+                qh[c] += h;
+                let numeric = pose_error(&forward(&qh), &base) / h;
+                let err = (numeric - j.column(c)).norm();
+                assert!(err < 1e-5, "joint {c} at {q:?}: {err}");
+            }
+        }
     }
 
     #[test]

@@ -46,3 +46,42 @@ fn default_config_round_trips() {
     let c = patient_side::config::PatientConfig::parse(&text).unwrap();
     assert_eq!(c, patient_side::config::PatientConfig::default());
 }
+
+#[test]
+fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval");
+    let run = patient()
+        .args(["eval", "all", "--subjects", "2", "--trials-per-subject", "2", "--max-seconds", "12", "--threads", "2"])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let printed: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(printed["synthetic"], true);
+    assert!(printed["speed_vs_real_time"].as_f64().unwrap() > 1.0);
+    for f in ["results.md", "fig7.csv", "table2.csv", "fig8_timers.csv", "fig8_packets.csv", "summary.json"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("SYNTHETIC") && md.contains("Table II") && md.contains("Fig. 7"), "{md}");
+    assert!(md.contains("0.008 / 0.19 / 0.83 / 94 / 3.62"), "the paper's adaptive row beside ours");
+    let table2 = std::fs::read_to_string(out.join("table2.csv")).unwrap();
+    for timer in ["mean", "median", "median_std", "adaptive", "adaptive_untuned"] {
+        assert!(table2.lines().any(|l| l.starts_with(&format!("{timer},"))), "{timer} missing:\n{table2}");
+    }
+    let fig7 = std::fs::read_to_string(out.join("fig7.csv")).unwrap();
+    for m in ["hold", "constant_velocity", "kalman", "ukf"] {
+        assert!(fig7.contains(&format!(",{m},")), "{m} missing from fig7.csv");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["dataset"]["synthetic"], true);
+    assert_eq!(summary["folds"].as_array().unwrap().len(), 2);
+
+    // Bad input: a missing data set is an error that names the path.
+    let bad = patient().args(["eval", "fig7", "--data", "/nonexistent/data"]).arg("--out").arg(&out).output().unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("/nonexistent/data"));
+}

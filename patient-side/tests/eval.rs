@@ -6,9 +6,9 @@ use patient_side::config::PatientConfig;
 use patient_side::eval::experiments::{default_loss_profiles, evaluate, table2_profile, EvalPlan};
 use patient_side::eval::session::{run_session, SessionOptions};
 use patient_side::eval::stream::{Delivery, TrialStream};
-use patient_side::eval::tuning::{gap_records, score, TuningGrid};
+use patient_side::eval::tuning::{gap_records, score, tune, TuningGrid};
 use patient_side::predictor::ShortTermKind;
-use patient_side::timer::{make_timer, TimerConfig, TimerKind};
+use patient_side::timer::{make_timer, AdaptiveTimer, AdaptiveTimerConfig, TimerConfig, TimerKind};
 use teleop_shared::dataset::Dataset;
 
 /// A synthetic data set of `subjects × trials`, each cut to `seconds`.
@@ -54,6 +54,12 @@ fn tuning_replay_scores_exactly_what_the_closed_loop_controller_does() {
             );
             assert!((closed.latency_sum_ms - replay.latency_sum_ms).abs() < 1e-6);
         }
+        // The grid search's fast path scores its winner exactly as `score` does.
+        let base = patient_side::timer::AdaptiveTimerConfig::default();
+        let t = tune(&gaps, &base, &TuningGrid::default(), 1_000_000);
+        let winner = AdaptiveTimer { cfg: AdaptiveTimerConfig { c1: t.c1, gamma: t.gamma, delta: t.delta, ..base } };
+        assert_eq!(score(&gaps, &winner, 1_000_000), t.train_counts, "{name}");
+        assert!(t.candidates >= 100);
     }
 }
 

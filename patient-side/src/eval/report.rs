@@ -406,12 +406,13 @@ fn plot_fig7(path: &Path, res: &EvalResults, synthetic: bool) -> Result<(), Repo
             }
         }
     }
-    let width = 420 * methods.len().max(1) as u32;
-    let root = BitMapBackend::new(path, (width, 520)).into_drawing_area();
+    let cols = methods.len().clamp(1, 2);
+    let rows = methods.len().div_ceil(cols).max(1);
+    let root = BitMapBackend::new(path, (760 * cols as u32, 40 + 420 * rows as u32)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
     let title = format!("Path deviation per MP and loss rate{}", if synthetic { " (SYNTHETIC data)" } else { "" });
     let root = root.titled(&title, ("sans-serif", 22)).map_err(|e| plot_err(path, e))?;
-    let panels = root.split_evenly((1, methods.len().max(1)));
+    let panels = root.split_evenly((rows, cols));
     let groups = FIG7_MPS.len();
     let bars = nets.len().max(1);
     for (panel, m) in panels.iter().zip(&methods) {
@@ -425,10 +426,13 @@ fn plot_fig7(path: &Path, res: &EvalResults, synthetic: bool) -> Result<(), Repo
         chart
             .configure_mesh()
             .disable_x_mesh()
-            .x_labels(groups)
+            .x_labels(4 * groups + 1)
             .x_label_formatter(&|x| {
-                let i = x.floor() as usize;
-                FIG7_MPS.get(i).map_or(String::new(), |m| {
+                // Label only the group centres (x = i + 0.5).
+                if (x - x.floor() - 0.5).abs() > 0.01 {
+                    return String::new();
+                }
+                FIG7_MPS.get(x.floor() as usize).map_or(String::new(), |m| {
                     m.label().replace("(Grasper, Peg)", "(G,Pg)").replace("(Peg, Pole)", "(Pg,Po)")
                 })
             })
@@ -549,11 +553,16 @@ fn plot_fig8(path: &Path, res: &EvalResults, synthetic: bool) -> Result<(), Repo
         .margin(8)
         .x_label_area_size(40)
         .y_label_area_size(60)
-        .build_cartesian_2d(t0..t1, -1.0..n)
+        .build_cartesian_2d(t0..t1, -1.5..n - 0.5)
         .map_err(|e| plot_err(path, e))?;
     c.configure_mesh()
-        .y_labels(traces.len() + 1)
+        .disable_y_mesh()
+        .y_labels(4 * (traces.len() + 1) + 1)
         .y_label_formatter(&|y| {
+            // Label only the rows (integer y).
+            if (y - y.round()).abs() > 0.01 {
+                return String::new();
+            }
             let i = y.round() as i64;
             if i < 0 {
                 "lost".into()

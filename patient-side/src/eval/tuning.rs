@@ -23,7 +23,9 @@ use teleop_shared::pose::BimanualDelta;
 use super::detection::DetectionCounts;
 use super::stream::{Delivery, TrialStream};
 use crate::monitor::{MonitorConfig, MonitorStats, NetworkMonitor};
-use crate::timer::{AdaptiveTimer, AdaptiveTimerConfig, SwitchingTimer};
+#[cfg(doc)]
+use crate::timer::AdaptiveTimer;
+use crate::timer::{AdaptiveTimerConfig, SwitchingTimer};
 
 /// One gap between control iterations that received packets.
 #[derive(Clone, Copy, Debug)]
@@ -95,22 +97,37 @@ fn first_tick_at_least(t_last_ns: u64, threshold_ns: f64, after_ns: u64, period_
     k * period_ns
 }
 
+/// Scores one gap whose timer threshold is `t_switch_ns` (see the module docs).
+#[allow(clippy::too_many_arguments)]
+fn classify(
+    c: &mut DetectionCounts,
+    open_tick_ns: u64,
+    next_tick_ns: u64,
+    t_last_ns: u64,
+    t_expected_ns: f64,
+    t_switch_ns: f64,
+    lost: bool,
+    period_ns: u64,
+) {
+    let fire = first_tick_at_least(t_last_ns, t_switch_ns, open_tick_ns, period_ns);
+    let trigger = (fire < next_tick_ns).then_some(fire);
+    let expected = t_last_ns as f64 + t_expected_ns;
+    // Overdue: some iteration after the gap opened and before the next packet is at or past
+    // the expected arrival (`now >= t_last + T_expected`, as the closed-loop scorer compares).
+    let mut k = (((expected / period_ns as f64).ceil().max(0.0)) as u64).max(open_tick_ns / period_ns + 1);
+    while ((k * period_ns) as f64) < expected {
+        k += 1;
+    }
+    c.record(lost, trigger, expected, k * period_ns < next_tick_ns);
+}
+
 /// The detection counts `timer` would score on `gaps`.
 pub fn score(gaps: &[GapRecord], timer: &dyn SwitchingTimer, period_ns: u64) -> DetectionCounts {
     let mut c = DetectionCounts::default();
     for g in gaps {
         let (Some(next), Some(t_last)) = (g.next_tick_ns, g.stats.t_last_ns) else { continue };
         let t_switch = timer.t_switch_ns(&g.stats, &g.last_command);
-        let fire = first_tick_at_least(t_last, t_switch, g.open_tick_ns, period_ns);
-        let trigger = (fire < next).then_some(fire);
-        let expected = t_last as f64 + g.stats.median_ns;
-        // Overdue: some iteration after the gap opened and before the next packet is at or
-        // past the expected arrival (`now >= t_last + T_expected`, as the scorer compares).
-        let mut k = (((expected / period_ns as f64).ceil().max(0.0)) as u64).max(g.open_tick_ns / period_ns + 1);
-        while ((k * period_ns) as f64) < expected {
-            k += 1;
-        }
-        c.record(g.lost, trigger, expected, k * period_ns < next);
+        classify(&mut c, g.open_tick_ns, next, t_last, g.stats.median_ns, t_switch, g.lost, period_ns);
     }
     c
 }
@@ -147,19 +164,65 @@ pub struct TuningResult {
     pub train_fnr: f64,
     pub train_f1: f64,
     pub train_latency_ms: f64,
+    pub train_counts: DetectionCounts,
     pub met_max_fpr: bool,
 }
 
-/// Grid search over `grid` on the gaps of the tuning trials (see the module docs).
+/// One gap reduced to what the adaptive timer's outcome depends on.
+struct CompactGap {
+    open_tick_ns: u64,
+    next_tick_ns: u64,
+    t_last_ns: u64,
+    median_ns: f64,
+    std_ns: f64,
+    d: f64,
+    lost: bool,
+}
+
+/// Grid search over `grid` on the gaps of the tuning trials (see the module docs). The
+/// per-gap work that does not depend on the candidate (`d`, `tanh` per `δ`) is done once;
+/// `T_switch` is then formed exactly as [`AdaptiveTimer`] forms it, so the counts equal
+/// [`score`]'s (a test checks it).
 pub fn tune(gaps: &[GapRecord], base: &AdaptiveTimerConfig, grid: &TuningGrid, period_ns: u64) -> TuningResult {
+    let compact: Vec<CompactGap> = gaps
+        .iter()
+        .filter_map(|g| {
+            Some(CompactGap {
+                open_tick_ns: g.open_tick_ns,
+                next_tick_ns: g.next_tick_ns?,
+                t_last_ns: g.stats.t_last_ns?,
+                median_ns: g.stats.median_ns,
+                std_ns: g.stats.std_ns,
+                d: base.normalised_motion(&g.last_command),
+                lost: g.lost,
+            })
+        })
+        .collect();
     let mut best: Option<(bool, f64, f64, AdaptiveTimerConfig, DetectionCounts)> = None;
     let mut candidates = 0;
-    for &c1 in &grid.c1 {
+    let mut th = vec![0.0; compact.len()];
+    for &delta in &grid.delta {
+        for (t, g) in th.iter_mut().zip(&compact) {
+            *t = (delta * (1.0 - g.d)).tanh();
+        }
         for &gamma in &grid.gamma {
-            for &delta in &grid.delta {
+            for &c1 in &grid.c1 {
                 candidates += 1;
-                let cfg = AdaptiveTimerConfig { c1, gamma, delta, ..base.clone() };
-                let counts = score(gaps, &AdaptiveTimer { cfg: cfg.clone() }, period_ns);
+                let mut counts = DetectionCounts::default();
+                for (g, t) in compact.iter().zip(&th) {
+                    let c2 = gamma + (1.0 - gamma) * t;
+                    let t_switch = g.median_ns + c1 * c2 * g.std_ns;
+                    classify(
+                        &mut counts,
+                        g.open_tick_ns,
+                        g.next_tick_ns,
+                        g.t_last_ns,
+                        g.median_ns,
+                        t_switch,
+                        g.lost,
+                        period_ns,
+                    );
+                }
                 let ok = counts.fpr() <= grid.max_fpr;
                 // Key: meets the FPR bound, then F1 (or −FPR if not), then −latency.
                 let primary = if ok { counts.f1() } else { -counts.fpr() };
@@ -172,7 +235,7 @@ pub fn tune(gaps: &[GapRecord], base: &AdaptiveTimerConfig, grid: &TuningGrid, p
                     }
                 };
                 if better {
-                    best = Some((ok, primary, lat, cfg, counts));
+                    best = Some((ok, primary, lat, AdaptiveTimerConfig { c1, gamma, delta, ..base.clone() }, counts));
                 }
             }
         }
@@ -188,6 +251,7 @@ pub fn tune(gaps: &[GapRecord], base: &AdaptiveTimerConfig, grid: &TuningGrid, p
         train_fnr: counts.fnr(),
         train_f1: counts.f1(),
         train_latency_ms: counts.mean_latency_ms(),
+        train_counts: counts,
         met_max_fpr: ok,
     }
 }

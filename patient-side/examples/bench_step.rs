@@ -5,7 +5,9 @@
 //! Drives the controller at 1 kHz virtual time with a 500 Hz packet stream that loses bursts
 //! of 10 packets every 100 packets (so in-order steps, fills, short-term predictions and
 //! reconciliations all occur), timing every `step` call. Baseline in the same run: the
-//! network monitor's update alone (the least the controller must do per packet). Prints JSON.
+//! network monitor's update alone (the least the controller must do per packet). Also times
+//! one simulated-arm PD period (IK, PD, dynamics) against one forward-kinematics evaluation.
+//! Prints JSON.
 
 use std::time::Instant;
 
@@ -74,11 +76,32 @@ fn main() {
         std::hint::black_box(Message::decode(std::hint::black_box(&buf)).ok());
     }
     let dec_ns = t0.elapsed().as_nanos() as f64 / n as f64;
+
+    // One PD period of a simulated arm (IK + PD + dynamics) following a moving setpoint;
+    // baseline: one forward-kinematics evaluation.
+    let mut arm = patient_side::arm::SimulatedArm::new(cfg.robot.clone());
+    let mut sp = arm.measured();
+    let mut arm_us = Vec::with_capacity(steps as usize);
+    for t in 0..steps {
+        sp.position_m.x += 2e-5 * ((t as f64) * 1e-3).cos();
+        sp.position_m.z += 1e-5 * ((t as f64) * 7e-4).sin();
+        let t0 = Instant::now();
+        arm.step(&sp, 1e-3);
+        arm_us.push(t0.elapsed().as_nanos() as f64 / 1e3);
+    }
+    let q = *arm.joints();
+    let t0 = Instant::now();
+    for _ in 0..n {
+        std::hint::black_box(patient_side::psm::forward(std::hint::black_box(&q[..6])));
+    }
+    let fk_ns = t0.elapsed().as_nanos() as f64 / n as f64;
     let out = serde_json::json!({
         "controller_step_us": percentiles(step_us),
         "baseline_monitor_record_us": percentiles(mon_us),
         "codec_command_encode_ns": enc_ns,
         "codec_command_decode_ns": dec_ns,
+        "arm_step_us": percentiles(arm_us),
+        "baseline_forward_kinematics_ns": fk_ns,
         "counters": c.counters(),
     });
     println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());

@@ -75,6 +75,10 @@ fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
     for m in ["hold", "constant_velocity", "kalman", "ukf"] {
         assert!(fig7.contains(&format!(",{m},")), "{m} missing from fig7.csv");
     }
+    // MP names contain commas: quoted, so every row has the header's nine fields.
+    assert!(fig7.contains(",\"Touch(Grasper, Peg)\","), "{fig7}");
+    let unquoted_fields = |l: &str| l.split('"').step_by(2).map(|p| p.matches(',').count()).sum::<usize>();
+    assert!(fig7.lines().all(|l| unquoted_fields(l) == 8), "{fig7}");
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["dataset"]["synthetic"], true);

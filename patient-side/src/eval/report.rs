@@ -161,7 +161,7 @@ pub fn write_all(dir: &Path, res: &EvalResults, run: &RunDescription) -> Result<
                     let _ = write!(row, " {} |", f(e.position_rmse_mm(), 2));
                     let _ = writeln!(
                         csv,
-                        "{n},{:.5},{m},{},{},{},{},{},{}",
+                        "{n},{:.5},{m},\"{}\",{},{},{},{},{}",
                         c.measured_loss(),
                         name,
                         f(e.position_rmse_mm(), 4),

@@ -51,10 +51,11 @@ pub fn gap_records(
     let mut out: Vec<GapRecord> = Vec::new();
     let mut i = 0;
     let arr = &delivery.arrivals;
+    let mut recv: Vec<(u64, u64)> = Vec::with_capacity(16);
     while i < arr.len() {
         // The first control iteration at or after this arrival takes it.
         let tick_ns = arr[i].0.div_ceil(period_ns) * period_ns;
-        let mut recv: Vec<(u64, u64)> = Vec::new();
+        recv.clear();
         while i < arr.len() && arr[i].0 <= tick_ns {
             recv.push((arr[i].1, arr[i].0));
             i += 1;

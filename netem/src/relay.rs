@@ -25,7 +25,7 @@ use zenoh::Wait;
 
 use crate::histogram::{LatencyHistogram, Percentiles};
 use crate::pipeline::{Pipeline, Verdict};
-use crate::scheduler::ReleaseScheduler;
+use crate::scheduler::{ReleaseScheduler, ReleaseThreadOptions};
 use crate::stats::StatsReport;
 use crate::trace::{TraceRecord, TraceWriter};
 
@@ -55,6 +55,9 @@ pub struct RelayConfig {
     pub express: bool,
     /// Run the release thread under `SCHED_FIFO` at this priority, if the OS allows.
     pub realtime_priority: Option<i32>,
+    /// Pin the release thread to this CPU (the caller reserves it beforehand with
+    /// [`crate::scheduler::reserve_cpu_for_release`]).
+    pub release_cpu: Option<usize>,
     /// Record verdicts and once-a-second statistics to this MCAP file, with this metadata.
     pub record_mcap: Option<(PathBuf, std::collections::BTreeMap<String, String>)>,
 }
@@ -220,9 +223,9 @@ impl Relay {
 
         let sched_pub = publisher.clone();
         let sched_shared = shared.clone();
-        let sched = ReleaseScheduler::spawn_with_priority(
+        let sched = ReleaseScheduler::spawn_with(
             clock,
-            cfg.realtime_priority,
+            ReleaseThreadOptions { realtime_priority: cfg.realtime_priority, cpu: cfg.release_cpu },
             move |(payload, copies): (ZBytes, u8), intended, actual| {
                 sched_shared.queue_len.fetch_sub(1, Ordering::Relaxed);
                 if let Ok(mut h) = sched_shared.release_error.lock() {
@@ -234,6 +237,11 @@ impl Relay {
         match (cfg.realtime_priority, sched.realtime()) {
             (Some(p), Ok(())) => tracing::info!(priority = p, "release thread runs under SCHED_FIFO"),
             (Some(_), Err(why)) => tracing::warn!(%why, "release thread stays at normal priority"),
+            (None, _) => {}
+        }
+        match (cfg.release_cpu, sched.pinned()) {
+            (Some(c), Ok(())) => tracing::info!(cpu = c, "release thread pinned"),
+            (Some(_), Err(why)) => tracing::warn!(%why, "release thread not pinned"),
             (None, _) => {}
         }
         let scheduler = Arc::new(Mutex::new(Some(sched)));

@@ -67,6 +67,7 @@ pub struct ReleaseScheduler<T: Send + 'static> {
     shared: Arc<Shared<T>>,
     thread: Option<JoinHandle<u64>>,
     realtime: Result<(), String>,
+    pinned: Result<(), String>,
 }
 
 /// Puts the calling thread under `SCHED_FIFO` at `priority`. The kernel's RT throttling
@@ -82,23 +83,65 @@ fn set_realtime(priority: i32) -> Result<(), String> {
     }
 }
 
+/// Restricts the calling thread to `cpus` (Linux `sched_setaffinity`). Threads it spawns
+/// afterwards inherit the mask.
+pub fn pin_current_thread(cpus: &[usize]) -> Result<(), String> {
+    // SAFETY: a zeroed cpu_set_t is the empty set; CPU_SET writes within it for
+    // cpu < CPU_SETSIZE, which is checked.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for &c in cpus {
+            if c >= libc::CPU_SETSIZE as usize {
+                return Err(format!("CPU {c} is beyond CPU_SETSIZE"));
+            }
+            libc::CPU_SET(c, &mut set);
+        }
+        if libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error().to_string())
+        }
+    }
+}
+
+/// Gives `cpu` to the release thread alone: restricts the calling thread, and so every
+/// thread it spawns later (Zenoh's runtime included), to the other online CPUs. Call it
+/// before opening Zenoh sessions, then start the scheduler with `cpu` in its options.
+pub fn reserve_cpu_for_release(cpu: usize) -> Result<(), String> {
+    let online = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    if cpu >= online {
+        return Err(format!("CPU {cpu} does not exist ({online} online)"));
+    }
+    let others: Vec<usize> = (0..online).filter(|&c| c != cpu).collect();
+    if others.is_empty() {
+        return Err("a single CPU cannot be reserved".into());
+    }
+    pin_current_thread(&others)
+}
+
+/// How the release thread runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ReleaseThreadOptions {
+    /// `SCHED_FIFO` at this priority (1–99).
+    pub realtime_priority: Option<i32>,
+    /// Pin the thread to this CPU (see [`reserve_cpu_for_release`]).
+    pub cpu: Option<usize>,
+}
+
 impl<T: Send + 'static> ReleaseScheduler<T> {
     /// Starts the thread; `release(item, intended_ns, actual_ns)` is called for each packet.
     pub fn spawn<F>(clock: MonotonicClock, release: F) -> std::io::Result<Self>
     where
         F: FnMut(T, u64, u64) + Send + 'static,
     {
-        Self::spawn_with_priority(clock, None, release)
+        Self::spawn_with(clock, ReleaseThreadOptions::default(), release)
     }
 
-    /// Like [`ReleaseScheduler::spawn`]; with `Some(priority)` the thread asks for `SCHED_FIFO`
-    /// at that priority (1–99). If the OS refuses (no privilege), it runs at normal priority
-    /// and [`ReleaseScheduler::realtime`] reports the reason.
-    pub fn spawn_with_priority<F>(
-        clock: MonotonicClock,
-        rt_priority: Option<i32>,
-        mut release: F,
-    ) -> std::io::Result<Self>
+    /// Like [`ReleaseScheduler::spawn`]. With a real-time priority the thread asks for
+    /// `SCHED_FIFO`; with a CPU it pins itself there. If the OS refuses either (no
+    /// privilege, no such CPU), it runs without and [`ReleaseScheduler::realtime`] /
+    /// [`ReleaseScheduler::pinned`] report why.
+    pub fn spawn_with<F>(clock: MonotonicClock, opts: ReleaseThreadOptions, mut release: F) -> std::io::Result<Self>
     where
         F: FnMut(T, u64, u64) + Send + 'static,
     {
@@ -109,12 +152,17 @@ impl<T: Send + 'static> ReleaseScheduler<T> {
             open: AtomicBool::new(true),
         });
         let s = shared.clone();
-        let (rt_tx, rt_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+        let (rt_tx, rt_rx) = std::sync::mpsc::channel::<(Result<(), String>, Result<(), String>)>();
         let thread = std::thread::Builder::new().name("netem-release".into()).spawn(move || {
-            let _ = rt_tx.send(match rt_priority {
+            let pinned = match opts.cpu {
+                Some(c) => pin_current_thread(&[c]),
+                None => Err("not requested".into()),
+            };
+            let realtime = match opts.realtime_priority {
                 Some(p) => set_realtime(p),
                 None => Err("not requested".into()),
-            });
+            };
+            let _ = rt_tx.send((realtime, pinned));
             let mut released = 0u64;
             loop {
                 let next = {
@@ -157,13 +205,21 @@ impl<T: Send + 'static> ReleaseScheduler<T> {
                 }
             }
         })?;
-        let realtime = rt_rx.recv().unwrap_or_else(|_| Err("the release thread did not start".into()));
-        Ok(Self { shared, thread: Some(thread), realtime })
+        let (realtime, pinned) = rt_rx.recv().unwrap_or_else(|_| {
+            let e = || Err("the release thread did not start".to_string());
+            (e(), e())
+        });
+        Ok(Self { shared, thread: Some(thread), realtime, pinned })
     }
 
     /// Whether the release thread runs under `SCHED_FIFO`, or why not.
     pub fn realtime(&self) -> &Result<(), String> {
         &self.realtime
+    }
+
+    /// Whether the release thread is pinned to its CPU, or why not.
+    pub fn pinned(&self) -> &Result<(), String> {
+        &self.pinned
     }
 
     /// Queues `item` for release at `release_at_ns` (the scheduler clock's time).
@@ -265,5 +321,33 @@ mod tests {
         assert_eq!(item, 1);
         assert!(actual - intended < 10_000_000, "late by {} ns", actual - intended);
         s.stop();
+    }
+
+    #[test]
+    fn pinning_reports_success_or_the_reason() {
+        // The CPU this test runs on is certainly allowed.
+        // SAFETY: sched_getcpu has no preconditions.
+        let here = unsafe { libc::sched_getcpu() };
+        assert!(here >= 0);
+        let clock = MonotonicClock::new();
+        let out: Released = Arc::default();
+        let sink = out.clone();
+        let opts = ReleaseThreadOptions { realtime_priority: None, cpu: Some(here as usize) };
+        let mut s = ReleaseScheduler::spawn_with(clock, opts, move |item: u32, intended, actual| {
+            sink.lock().unwrap().push((item, intended, actual));
+        })
+        .unwrap();
+        assert_eq!(s.pinned(), &Ok(()));
+        assert!(s.realtime().is_err(), "not requested");
+        s.schedule(clock.now_ns() + 1_000_000, 7);
+        assert_eq!(s.stop(), 1, "a pinned thread still releases");
+        assert_eq!(out.lock().unwrap()[0].0, 7);
+        // A CPU that cannot exist is refused with a reason, and the thread still runs.
+        let bad = ReleaseThreadOptions { realtime_priority: None, cpu: Some(100_000) };
+        let s = ReleaseScheduler::spawn_with(clock, bad, |_: u32, _, _| {}).unwrap();
+        assert!(s.pinned().as_ref().unwrap_err().contains("CPU_SETSIZE"));
+        s.stop();
+        let online = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+        assert!(reserve_cpu_for_release(online).unwrap_err().contains("does not exist"));
     }
 }

@@ -80,6 +80,10 @@ struct RunArgs {
     /// CAP_SYS_NICE, otherwise a warning and normal priority).
     #[arg(long, value_name = "PRIORITY")]
     realtime: Option<i32>,
+    /// Give this CPU to the release thread alone: every other thread of the relay (Zenoh's
+    /// runtime included) runs on the remaining CPUs. On a 2-core machine, `1`.
+    #[arg(long, value_name = "CPU")]
+    release_cpu: Option<usize>,
     /// Most packets waiting for release at once; beyond it packets drop as `queue_full`.
     #[arg(long, default_value_t = 65_536)]
     queue_capacity: usize,
@@ -150,6 +154,10 @@ struct BenchArgs {
     /// Release thread under SCHED_FIFO at this priority (as `run --realtime`).
     #[arg(long, value_name = "PRIORITY")]
     realtime: Option<i32>,
+    /// Give this CPU to the release thread alone (as `run --release-cpu`); the sender and
+    /// receiver sessions of the bench then share the other CPUs with the relay's Zenoh.
+    #[arg(long, value_name = "CPU")]
+    release_cpu: Option<usize>,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -280,6 +288,9 @@ fn run(a: RunArgs) -> Result<()> {
         }
     };
     let keys = SessionKeys::new(a.session);
+    if let Some(cpu) = a.release_cpu {
+        reserve_release_cpu(cpu)?;
+    }
     let session = open_session(&a.zenoh.options())?;
     let relay = Relay::start(
         &session,
@@ -291,6 +302,7 @@ fn run(a: RunArgs) -> Result<()> {
             trace_out: a.record_trace.clone(),
             express: !a.batch,
             realtime_priority: a.realtime,
+            release_cpu: a.release_cpu,
             record_mcap: a.record.clone().map(|p| (p, meta)),
         },
         pipeline,
@@ -320,11 +332,21 @@ fn run(a: RunArgs) -> Result<()> {
 
 /// Three peers on loopback: sender, relay, receiver. The sender publishes each packet twice,
 /// on a direct key and through the relay, so both paths are measured in the same run.
+/// Reserves `cpu` for the release thread before any Zenoh thread exists (they inherit the
+/// main thread's CPU mask).
+fn reserve_release_cpu(cpu: usize) -> Result<()> {
+    netem::scheduler::reserve_cpu_for_release(cpu)
+        .map_err(|e| anyhow!("--release-cpu {cpu}: {e}; choose a CPU below the number online"))
+}
+
 fn bench(a: BenchArgs) -> Result<()> {
     positive("--rate", a.rate)?;
     positive("--seconds", a.seconds)?;
     if !(a.delay_ms >= 0.0 && a.delay_ms.is_finite()) {
         return Err(anyhow!("--delay-ms must be ≥ 0, got {}", a.delay_ms));
+    }
+    if let Some(cpu) = a.release_cpu {
+        reserve_release_cpu(cpu)?;
     }
     let ports: Vec<u16> = (0..3)
         .map(|_| std::net::TcpListener::bind("127.0.0.1:0").map(|l| l.local_addr().map(|a| a.port())))
@@ -382,6 +404,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         trace_out: None,
         express,
         realtime_priority: a.realtime,
+        release_cpu: a.release_cpu,
         record_mcap: None,
     };
     std::thread::sleep(Duration::from_millis(500)); // let the three peers connect
@@ -469,6 +492,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         "rate_hz": a.rate,
         "delay_ms": a.delay_ms,
         "realtime_priority": a.realtime,
+        "release_cpu": a.release_cpu,
         "seconds": a.seconds,
         "release_error_us": timing.release_error_us,
         "passthrough_added_latency_us": {

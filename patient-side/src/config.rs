@@ -196,5 +196,23 @@ mod tests {
         assert!(e.to_string().contains("control_period_ms"), "{e}");
         let e = PatientConfig::parse("[robot.envelope]\ngripper_min_rad = 2.0\n").unwrap_err();
         assert!(e.to_string().contains("gripper_min_rad"), "{e}");
+        let e = PatientConfig::parse("[timer.adaptive]\ngamma = 1.5\n").unwrap_err();
+        assert!(e.to_string().contains("timer.adaptive.gamma"), "{e}");
+        let e = PatientConfig::parse("[timer.adaptive]\naxis_maxima = [[1, 1, 1, 1, 1, 1], [1, 1, 1, 1, 1, 1, 1]]\n")
+            .unwrap_err();
+        assert!(e.to_string().contains("axis_maxima"), "{e}");
+    }
+
+    #[test]
+    fn adaptive_timer_and_ukf_are_selectable() {
+        let c = PatientConfig::parse(
+            "[timer]\nkind = \"adaptive\"\n[timer.adaptive]\nc1 = 12.0\ngamma = 0.1\ndelta = 0.5\n\
+             [predictor]\nshort_term = \"ukf\"\n",
+        )
+        .unwrap();
+        assert_eq!(c.timer.kind, crate::timer::TimerKind::Adaptive);
+        assert_eq!(c.timer.adaptive.c1, 12.0);
+        let controller = crate::build_controller(&c, 1);
+        assert_eq!(controller.timer_name(), "adaptive");
     }
 }

@@ -846,8 +846,21 @@ mod tests {
             #[test]
             fn random_arrivals_respect_the_mode_graph(
                 events in proptest::collection::vec((0u8..8, 0u64..6, -3i64..4, any::<bool>()), 1..400),
+                predictor in 0usize..4,
             ) {
-                let mut c = controller();
+                let short: Box<dyn ShortTermPredictor> = match predictor {
+                    0 => Box::new(ConstantVelocity::new(5)),
+                    1 => Box::new(Hold),
+                    2 => Box::new(crate::predictor::KalmanPredictor::new(Default::default())),
+                    _ => Box::new(crate::ukf::UkfPredictor::new(Default::default(), Default::default())),
+                };
+                let mut c = RecoveryController::new(
+                    ControllerConfig::default(),
+                    1,
+                    Box::new(MedianStdTimer),
+                    short,
+                    Box::new(DecelerateToStop::new(100.0)),
+                );
                 c.start(0);
                 let mut t = 0u64;
                 let mut seq = 0i64;

@@ -37,9 +37,10 @@ pub struct EvalArgs {
     /// Seed of every network draw (and of the generated data set).
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Subjects and trials per subject of the generated synthetic data set.
+    /// Subjects of the generated synthetic data set (skills in DESK's 2 : 4 : 2 proportions).
     #[arg(long, default_value_t = 8)]
     subjects: usize,
+    /// Trials per subject of the generated synthetic data set (one LOSO fold per trial number).
     #[arg(long, default_value_t = 6)]
     trials_per_subject: u32,
     /// Use only the first N trials (quick runs; LOSO folds are formed from these).

@@ -66,6 +66,7 @@ fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
     }
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
     assert!(md.contains("SYNTHETIC") && md.contains("Table II") && md.contains("Fig. 7"), "{md}");
+    assert!(md.contains("Manifest:") && md.contains("teleop-synthetic-peg-transfer"), "the manifest is named");
     assert!(md.contains("0.008 / 0.19 / 0.83 / 94 / 3.62"), "the paper's adaptive row beside ours");
     let table2 = std::fs::read_to_string(out.join("table2.csv")).unwrap();
     for timer in ["mean", "median", "median_std", "adaptive", "adaptive_untuned"] {

@@ -117,6 +117,7 @@ pub fn write_all(dir: &Path, res: &EvalResults, run: &RunDescription) -> Result<
         res.wall_s,
         res.simulated_s / res.wall_s.max(1e-9)
     );
+    let _ = writeln!(md, "Manifest: `{}`\n", run.manifest);
     if run.synthetic {
         let _ = writeln!(
             md,

@@ -233,7 +233,15 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
     let tuned_folds: Vec<(FoldInfo, (AdaptiveTimerConfig, AdaptiveTimerConfig))> =
         parallel(folds.len(), plan.threads, |fi| {
             let f = &folds[fi];
-            let train = if f.train.is_empty() { &f.test } else { &f.train };
+            let train = if f.train.is_empty() {
+                tracing::warn!(
+                    held_out = f.held_out_trial,
+                    "only one trial number in the data set: the adaptive timer is tuned on its own test trials"
+                );
+                &f.test
+            } else {
+                &f.train
+            };
             let mut maxima = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
             for &t in train {
                 for a in 0..ARM_COUNT {

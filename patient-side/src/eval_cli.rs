@@ -68,6 +68,10 @@ pub struct EvalArgs {
     /// Directory with loss-05/10/25/50.toml to use instead of the shipped profiles.
     #[arg(long, value_name = "DIR")]
     profiles: Option<PathBuf>,
+    /// Record every run of the N-th trial (0-based, in file-name order) as MCAP under
+    /// OUT/recordings/ (executed and intended tool poses, /tf, mode events; opens in Foxglove).
+    #[arg(long, value_name = "N")]
+    record_trial: Option<usize>,
     /// Highest false-positive rate the adaptive timer's tuning accepts.
     #[arg(long, default_value_t = 0.01)]
     max_fpr: f64,
@@ -152,6 +156,11 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if ds.trials.iter().all(|t| t.labels.is_none()) {
         tracing::warn!("no trial has motion-primitive labels: per-MP deviation will be empty");
     }
+    if let Some(t) = a.record_trial {
+        if t >= ds.trials.len() {
+            return Err(anyhow!("--record-trial {t}: the data set has {} trials (0-based index)", ds.trials.len()));
+        }
+    }
     let loss_profiles = match &a.profiles {
         Some(d) => load_profiles(d)?,
         None => default_loss_profiles(),
@@ -177,6 +186,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         fig8_trial: 0,
         fig8_window_s: (10.0, 11.5),
         session: SessionOptions::default(),
+        record_trial: a.record_trial.map(|t| (t, a.out.join("recordings"))),
     };
     let total_s: f64 = ds.trials.iter().map(|t| t.kinematics.frames.len() as f64 / t.kinematics.rate_hz).sum();
     tracing::info!(

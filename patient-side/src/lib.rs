@@ -11,6 +11,7 @@
 //! - [`controller`]: the four-mode recovery controller of the paper's Fig. 3;
 //! - [`psm`]: dVRK PSM kinematics (modified DH, IK, joint limits);
 //! - [`arm`]: the simulated arm (1 kHz joint PD) and the Cartesian safety envelope;
+//! - [`frames`]: frames and record formats shared by the node's and the harness's recordings;
 //! - [`metrics`]: executed path against the surgeon's intended path;
 //! - [`config`]: the TOML configuration;
 //! - [`eval`]: the evaluation harness (the paper's experiments in virtual time).
@@ -24,6 +25,7 @@ pub mod arm;
 pub mod config;
 pub mod controller;
 pub mod eval;
+pub mod frames;
 pub mod metrics;
 pub mod monitor;
 pub mod predictor;

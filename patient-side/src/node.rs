@@ -18,6 +18,7 @@ use anyhow::{anyhow, Context, Result};
 use patient_side::arm::{CartesianReference, SimulatedArm};
 use patient_side::config::PatientConfig;
 use patient_side::controller::{CommandOrigin, ModeTransition, ReceivedCommand};
+use patient_side::frames::{mode_event_json, world_from_base, ARM_FRAMES, TOOL_FRAMES};
 use serde_json::{json, Value};
 use teleop_shared::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_shared::keys::SessionKeys;
@@ -88,11 +89,6 @@ struct ControlStatus {
     reference: [ArmPose; ARM_COUNT],
 }
 
-const ARM_FRAMES: [&str; ARM_COUNT] = ["psm1_base", "psm2_base"];
-const TOOL_FRAMES: [&str; ARM_COUNT] = ["psm1_tool", "psm2_tool"];
-/// Where each arm's base (its RCM) sits in the world frame, for the 3D view.
-const BASE_IN_WORLD_M: [[f64; 3]; ARM_COUNT] = [[-0.1, 0.0, 0.0], [0.1, 0.0, 0.0]];
-
 fn recorder_thread(mut rec: Recorder, rx: Receiver<RecordItem>) -> Result<u64> {
     let mut written = 0u64;
     let mut first_error: Option<anyhow::Error> = None;
@@ -118,17 +114,6 @@ fn recorder_thread(mut rec: Recorder, rx: Receiver<RecordItem>) -> Result<u64> {
         Some(e) => Err(e.context("while recording")),
         None => Ok(written),
     }
-}
-
-fn mode_event_json(t: &ModeTransition, event_seq: u32) -> Value {
-    json!({
-        "event_seq": event_seq,
-        "time_ns": t.time_ns,
-        "from": t.from.name(),
-        "to": t.to.name(),
-        "reason": format!("{:?}", t.reason),
-        "head_seq": t.head_seq,
-    })
 }
 
 /// Runs the node until `stop` is set or the duration passes; returns its summary.
@@ -299,11 +284,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
             let mut next = clock.now_ns();
             // Static transforms: world → arm bases.
             for a in 0..ARM_COUNT {
-                let base = ArmPose {
-                    position_m: nalgebra::Vector3::from(BASE_IN_WORLD_M[a]),
-                    orientation: nalgebra::UnitQuaternion::identity(),
-                    gripper_rad: 0.0,
-                };
+                let base = world_from_base(a);
                 record("/tf", 0, recording::frame_transform(time_offset_ns, "world", ARM_FRAMES[a], &base));
             }
             while !stop.load(Ordering::Relaxed) {

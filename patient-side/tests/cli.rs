@@ -53,6 +53,7 @@ fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
     let out = dir.path().join("eval");
     let run = patient()
         .args(["eval", "all", "--subjects", "2", "--trials-per-subject", "2", "--max-seconds", "12", "--threads", "2"])
+        .args(["--record-trial", "1"])
         .arg("--out")
         .arg(&out)
         .output()
@@ -85,6 +86,24 @@ fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
     assert_eq!(summary["dataset"]["synthetic"], true);
     assert_eq!(summary["folds"].as_array().unwrap().len(), 2);
 
+    // Every run of the recorded trial is an MCAP with executed and intended poses and modes.
+    let recs: Vec<_> = std::fs::read_dir(out.join("recordings")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(recs.len(), 17 + 5, "Fig. 7's 17 runs and Table II's 5: {recs:?}");
+    let table2 = recs.iter().find(|p| p.to_string_lossy().contains("table2_loss-25+exp50ms_median.mcap")).unwrap();
+    let rec = teleop_shared::recording::read_recording(table2).unwrap();
+    let n = |topic: &str| rec.on_topic(topic).count();
+    assert!(n("/psm1/tool_pose") > 1000 && n("/psm2/intended_pose") == n("/psm1/tool_pose"));
+    assert!(n("/patient/mode_event") > 10, "the median timer switches often under reordering");
+
+    // Bad input: a trial index past the data set, and a missing data set, are errors that say so.
+    let bad = patient()
+        .args(["eval", "fig7", "--subjects", "1", "--trials-per-subject", "1", "--record-trial", "5"])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--record-trial 5"));
     // Bad input: a missing data set is an error that names the path.
     let bad = patient().args(["eval", "fig7", "--data", "/nonexistent/data"]).arg("--out").arg(&out).output().unwrap();
     assert!(!bad.status.success());

@@ -79,6 +79,7 @@ fn plan(fig7: bool, table2: bool, predictors: Vec<ShortTermKind>) -> EvalPlan {
         fig8_trial: 0,
         fig8_window_s: (2.0, 4.0),
         session: SessionOptions::default(),
+        record_trial: None,
     }
 }
 

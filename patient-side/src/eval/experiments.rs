@@ -104,6 +104,8 @@ pub struct EvalPlan {
     pub fig8_trial: usize,
     pub fig8_window_s: (f64, f64),
     pub session: SessionOptions,
+    /// Record every run of this trial (index) as MCAP into this directory.
+    pub record_trial: Option<(usize, std::path::PathBuf)>,
 }
 
 /// One cell of a results table, pooled over trials.
@@ -273,9 +275,23 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
         let stream = TrialStream::from_trial(&ds.trials[i], plan.command_rate_hz);
         let mut cells = Vec::new();
         let sample_s = plan.session.sample_period_ms as f64 / 1e3;
-        let run = |cfg: &PatientConfig, delivery: &Delivery, opts: &SessionOptions| {
+        let run = |cfg: &PatientConfig, delivery: &Delivery, opts: &SessionOptions, key: &CellKey| {
             let mut c = crate::build_controller(cfg, 1);
             let r = run_session(&stream, delivery, &mut c, cfg, opts);
+            if let Some((_, dir)) = plan.record_trial.as_ref().filter(|(t, _)| *t == i) {
+                let path = dir.join(format!("{}_{}_{}_{}.mcap", stream.name, key.0, key.1, key.2));
+                let meta = BTreeMap::from([
+                    ("trial".to_string(), stream.name.clone()),
+                    ("experiment".to_string(), key.0.clone()),
+                    ("network".to_string(), key.1.clone()),
+                    ("method".to_string(), key.2.clone()),
+                    ("seed".to_string(), plan.seed.to_string()),
+                    ("virtual_time".to_string(), "true".to_string()),
+                ]);
+                if let Err(e) = super::record::write_run(&path, meta, &r) {
+                    tracing::error!(path = %path.display(), %e, "could not record the run");
+                }
+            }
             let cell = Cell {
                 deviation: path_deviation(&r.samples, sample_s),
                 detection: r.detection.clone(),
@@ -304,8 +320,9 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                     let mut cfg = paper.clone();
                     cfg.timer.kind = TimerKind::MedianStd;
                     cfg.predictor.short_term = pred;
-                    let (cell, _) = run(&cfg, &delivery, &plan.session);
-                    cells.push((("fig7".into(), np.name.clone(), pred.name().into()), cell));
+                    let key: CellKey = ("fig7".into(), np.name.clone(), pred.name().into());
+                    let (cell, _) = run(&cfg, &delivery, &plan.session, &key);
+                    cells.push((key, cell));
                 }
             }
         }
@@ -333,11 +350,12 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                 if traced {
                     opts.timer_trace_s = Some(plan.fig8_window_s);
                 }
-                let (cell, trace) = run(&cfg, &delivery, &opts);
+                let key: CellKey = ("table2".into(), "loss-25+exp50ms".into(), name.into());
+                let (cell, trace) = run(&cfg, &delivery, &opts, &key);
                 if traced {
                     traces.insert(name.to_string(), trace);
                 }
-                cells.push((("table2".into(), "loss-25+exp50ms".into(), name.into()), cell));
+                cells.push((key, cell));
             }
             if traced {
                 let mut recv: Vec<Option<f64>> = vec![None; stream.len()];

@@ -18,11 +18,13 @@
 //! - [`path`]: DTW-aligned position and orientation RMSE per motion primitive;
 //! - [`tuning`]: the adaptive timer's constants tuned on training data;
 //! - [`experiments`]: Fig. 7, Table II and Fig. 8 over leave-one-super-trial-out folds;
-//! - [`report`]: Markdown, CSV, JSON and PNG output.
+//! - [`report`]: Markdown, CSV, JSON and PNG output;
+//! - [`record`]: a run as an MCAP file for Foxglove (`--record-trial`).
 
 pub mod detection;
 pub mod experiments;
 pub mod path;
+pub mod record;
 pub mod report;
 pub mod session;
 pub mod stream;

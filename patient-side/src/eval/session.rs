@@ -17,7 +17,7 @@ use super::detection::{ClosedLoopScorer, DetectionCounts, IterationView};
 use super::stream::{Delivery, TrialStream};
 use crate::arm::{CartesianReference, SimulatedArm};
 use crate::config::PatientConfig;
-use crate::controller::{ControllerCounters, ReceivedCommand, RecoveryController};
+use crate::controller::{ControllerCounters, ModeTransition, ReceivedCommand, RecoveryController};
 
 /// Session id the harness stamps on its packets.
 const SESSION_ID: u32 = 1;
@@ -70,6 +70,8 @@ pub struct SessionResult {
     pub simulated_s: f64,
     pub wall_s: f64,
     pub timer_trace: Vec<TimerTracePoint>,
+    /// Every mode change, in order.
+    pub transitions: Vec<ModeTransition>,
 }
 
 /// Maps intended poses from the data set's frame into the arm's: both paths start together
@@ -119,6 +121,7 @@ pub fn run_session(
     let mut trace = Vec::new();
     let trace_ns = opts.timer_trace_s.map(|(a, b)| ((a * 1e9) as u64, (b * 1e9) as u64));
     let mut estops = 0;
+    let mut transitions = Vec::new();
     let mut next_arrival = 0;
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(16);
     controller.start(0);
@@ -160,6 +163,7 @@ pub fn run_session(
             .transitions
             .iter()
             .any(|t| t.to == Mode::ShortTermRecovery && t.reason == TransitionReason::SwitchTimerExpired);
+        transitions.extend_from_slice(&out.transitions);
         if out.transitions.iter().any(|t| t.to == Mode::EStop) {
             estops += 1;
             reset_pending = true;
@@ -217,5 +221,6 @@ pub fn run_session(
         simulated_s: iterations as f64 * period_ns as f64 / 1e9,
         wall_s: wall.elapsed().as_secs_f64(),
         timer_trace: trace,
+        transitions,
     }
 }

@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, ValueEnum};
 use patient_side::config::PatientConfig;
-use patient_side::eval::experiments::{default_loss_profiles, evaluate, EvalPlan, NamedProfile};
+use patient_side::eval::experiments::{default_loss_profiles, evaluate, EvalPlan, NamedProfile, LOSS_PROFILES};
 use patient_side::eval::report::{write_all, RunDescription};
 use patient_side::eval::session::SessionOptions;
 use patient_side::eval::tuning::TuningGrid;
@@ -97,7 +97,7 @@ impl From<PredictorArg> for ShortTermKind {
 }
 
 fn load_profiles(dir: &std::path::Path) -> Result<Vec<NamedProfile>> {
-    [("loss-05", 0.05), ("loss-10", 0.10), ("loss-25", 0.25), ("loss-50", 0.50)]
+    LOSS_PROFILES
         .iter()
         .map(|(name, loss)| {
             let path = dir.join(format!("{name}.toml"));

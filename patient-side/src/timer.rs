@@ -91,6 +91,12 @@ pub const DEFAULT_AXIS_MAXIMA: [[f64; COMMAND_AXES]; ARM_COUNT] = [
     [2.13e-4, 7.8e-5, 2.04e-4, 1.38e-3, 1.38e-3, 1.38e-3, 1.13e-2],
 ];
 
+/// `c2 = γ + (1 − γ)·tanh_term`, with `tanh_term = tanh(δ(1 − d))`. One definition for the
+/// timer and the tuning grid (which precomputes `tanh_term` per `δ`).
+pub fn margin_fraction(gamma: f64, tanh_term: f64) -> f64 {
+    gamma + (1.0 - gamma) * tanh_term
+}
+
 impl AdaptiveTimerConfig {
     /// `d_{k−1}`: the largest normalised axis of `u` over both arms, clamped to [0, 1].
     pub fn normalised_motion(&self, u: &BimanualDelta) -> f64 {
@@ -111,7 +117,7 @@ impl AdaptiveTimerConfig {
 
     /// `c2(ũ_{k−1}) = γ + (1 − γ)·tanh(δ(1 − d_{k−1}))`, in [γ, 1).
     pub fn c2(&self, u: &BimanualDelta) -> f64 {
-        self.gamma + (1.0 - self.gamma) * (self.delta * (1.0 - self.normalised_motion(u))).tanh()
+        margin_fraction(self.gamma, (self.delta * (1.0 - self.normalised_motion(u))).tanh())
     }
 
     /// Checks the constants; returns the key and rule broken.

@@ -43,17 +43,23 @@ pub struct NamedProfile {
     pub profile: Profile,
 }
 
+/// Fig. 7's loss profiles: file stem in `configs/netem/` and target loss rate.
+pub const LOSS_PROFILES: [(&str, f64); 4] =
+    [("loss-05", 0.05), ("loss-10", 0.10), ("loss-25", 0.25), ("loss-50", 0.50)];
+
 /// The fitted profiles shipped in `configs/netem/`, embedded so the harness needs no files.
 pub fn default_loss_profiles() -> Vec<NamedProfile> {
+    // In [`LOSS_PROFILES`] order.
     let texts = [
-        ("loss-05", 0.05, include_str!("../../../configs/netem/loss-05.toml")),
-        ("loss-10", 0.10, include_str!("../../../configs/netem/loss-10.toml")),
-        ("loss-25", 0.25, include_str!("../../../configs/netem/loss-25.toml")),
-        ("loss-50", 0.50, include_str!("../../../configs/netem/loss-50.toml")),
+        include_str!("../../../configs/netem/loss-05.toml"),
+        include_str!("../../../configs/netem/loss-10.toml"),
+        include_str!("../../../configs/netem/loss-25.toml"),
+        include_str!("../../../configs/netem/loss-50.toml"),
     ];
-    texts
+    LOSS_PROFILES
         .iter()
-        .filter_map(|(name, loss, text)| {
+        .zip(texts)
+        .filter_map(|((name, loss), text)| {
             // The shipped files are validated by netem's tests; a bad one is skipped here.
             Profile::parse(text).ok().map(|profile| NamedProfile {
                 name: name.to_string(),

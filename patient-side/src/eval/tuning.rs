@@ -25,7 +25,7 @@ use super::stream::{Delivery, TrialStream};
 use crate::monitor::{MonitorConfig, MonitorStats, NetworkMonitor};
 #[cfg(doc)]
 use crate::timer::AdaptiveTimer;
-use crate::timer::{AdaptiveTimerConfig, SwitchingTimer};
+use crate::timer::{margin_fraction, AdaptiveTimerConfig, SwitchingTimer};
 
 /// One gap between control iterations that received packets.
 #[derive(Clone, Copy, Debug)]
@@ -211,7 +211,7 @@ pub fn tune(gaps: &[GapRecord], base: &AdaptiveTimerConfig, grid: &TuningGrid, p
                 candidates += 1;
                 let mut counts = DetectionCounts::default();
                 for (g, t) in compact.iter().zip(&th) {
-                    let c2 = gamma + (1.0 - gamma) * t;
+                    let c2 = margin_fraction(gamma, *t);
                     let t_switch = g.median_ns + c1 * c2 * g.std_ns;
                     classify(
                         &mut counts,

@@ -66,7 +66,7 @@ out="$(cd "$out" && pwd)"
 
 if [[ $build -eq 1 ]]; then
   echo "local-session: building (release)…" >&2
-  (cd "$root" && cargo build --release --quiet -p patient-side -p netem -p master-console)
+  (cd "$root" && cargo build --release --quiet -p patient-side -p netem-relay -p master-console)
 fi
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
 for b in patient-side netem-relay master-console; do

@@ -8,10 +8,10 @@ use std::process::Command;
 use std::time::Duration;
 
 use teleop_e2e::{binary, endpoint, free_ports, Proc};
-use teleop_shared::keys::SessionKeys;
-use teleop_shared::net::{open_session, ZenohOptions};
-use teleop_shared::pose::BimanualDelta;
-use teleop_shared::protocol::{flags, Message, SurgeonCommand};
+use teleop_node::net::{open_session, ZenohOptions};
+use teleop_protocol::keys::SessionKeys;
+use teleop_protocol::pose::BimanualDelta;
+use teleop_protocol::wire::{flags, Message, SurgeonCommand};
 use zenoh::Wait;
 
 fn workspace_file(rel: &str) -> std::path::PathBuf {
@@ -174,7 +174,7 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     assert!(ctl["foreign_session"].as_u64().unwrap() >= 15, "{}", ctx());
 
     // The recording holds the same mode events and the poses.
-    let rec = teleop_shared::recording::read_recording(&d.join("session.mcap")).expect("recording");
+    let rec = teleop_record::read_recording(&d.join("session.mcap")).expect("recording");
     assert!(rec.truncated.is_none());
     assert_eq!(rec.on_topic("/patient/mode_event").count(), transitions.len());
     assert!(rec.on_topic("/psm1/tool_pose").count() > 500);
@@ -187,7 +187,7 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     assert!(rec.metadata.contains_key("config_toml"));
 
     // The relay's recording: one verdict per packet it received, its statistics, its profile.
-    let relay_rec = teleop_shared::recording::read_recording(&d.join("relay.mcap")).expect("relay recording");
+    let relay_rec = teleop_record::read_recording(&d.join("relay.mcap")).expect("relay recording");
     assert_eq!(relay_rec.on_topic("/netem/verdict").count() as u64, relay_stats["received"].as_u64().unwrap());
     let outages = relay_rec.on_topic("/netem/verdict").filter(|m| m.value["outcome"] == "outage").count() as u64;
     assert_eq!(outages, relay_stats["drops_by_cause"]["outage"].as_u64().unwrap());

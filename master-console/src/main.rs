@@ -11,15 +11,15 @@ use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions, SourceSample};
 use serde_json::json;
-use teleop_shared::cli::{init_logging, ZenohArgs};
-use teleop_shared::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
-use teleop_shared::console_csv::ConsoleCsvScale;
-use teleop_shared::keys::SessionKeys;
-use teleop_shared::net::open_session;
-use teleop_shared::pose::BimanualDelta;
-use teleop_shared::protocol::{flags, Message, Mode, ResetRequest, SurgeonCommand, ARM_COUNT};
-use teleop_shared::recording::{command_json, schemas, Recorder};
-use teleop_shared::task::MotionPrimitive;
+use teleop_data::console_csv::ConsoleCsvScale;
+use teleop_node::cli::{init_logging, ZenohArgs};
+use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
+use teleop_node::net::open_session;
+use teleop_protocol::keys::SessionKeys;
+use teleop_protocol::pose::BimanualDelta;
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::{flags, Message, Mode, ResetRequest, SurgeonCommand, ARM_COUNT};
+use teleop_record::{command_json, schemas, Recorder};
 use zenoh::Wait;
 
 #[derive(Parser)]
@@ -296,7 +296,7 @@ fn main() -> Result<()> {
                 return Err(anyhow!("--subjects and --trials must be at least 1"));
             }
             let started = Instant::now();
-            let manifest = teleop_shared::synthetic::generate_dataset(&out, subjects, trials, seed)
+            let manifest = teleop_data::synthetic::generate_dataset(&out, subjects, trials, seed)
                 .with_context(|| format!("writing the data set to {}", out.display()))?;
             println!(
                 "{}",

@@ -16,7 +16,7 @@
 //! - `mcap:FILE`: the commands of a recording (`/console/command_sent`, else
 //!   `/patient/command_received`);
 //! - `synthetic[:SEED]`: one synthetic peg-transfer trial generated in memory
-//!   (`teleop_shared::synthetic`).
+//!   (`teleop_data::synthetic`).
 //!
 //! Every recorded kind becomes a [`RecordedSource`]: time-stamped poses of both arms.
 
@@ -25,13 +25,13 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
-use teleop_shared::compass::{load_kinematics, resolve_trial, DataError, KinematicsTrial};
-use teleop_shared::console_csv::{load_console_csv, ConsoleCsvScale};
-use teleop_shared::labels::{load_labels, GrasperArms};
-use teleop_shared::pose::{ArmDelta, ArmPose};
-use teleop_shared::protocol::{flags, ARM_COUNT};
-use teleop_shared::recording::{parse_command_full, read_recording, RecordError};
-use teleop_shared::task::MotionPrimitive;
+use teleop_data::compass::{load_kinematics, resolve_trial, DataError, KinematicsTrial};
+use teleop_data::console_csv::{load_console_csv, ConsoleCsvScale};
+use teleop_data::labels::{load_labels, GrasperArms};
+use teleop_protocol::pose::{ArmDelta, ArmPose};
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::{flags, ARM_COUNT};
+use teleop_record::{parse_command_full, read_recording, RecordError};
 use thiserror::Error;
 
 #[derive(Debug, Error)]
@@ -147,7 +147,7 @@ const fn kf(t_s: f64, offset_m: [f64; 3], rpy_rad: [f64; 3], gripper_rad: f64, m
 
 use MotionPrimitive as Mp;
 
-/// Left grasper (PSM2, as in COMPASS; see `teleop_shared::labels`): picks the peg, lifts it,
+/// Left grasper (PSM2, as in COMPASS; see `teleop_data::labels`): picks the peg, lifts it,
 /// hands it over, retreats. Each keyframe's `mp`
 /// is the primitive executed *until* that keyframe.
 const LEFT: &[Keyframe] = &[
@@ -263,7 +263,7 @@ pub struct TimedSample {
 }
 
 /// A trial's frames at its frame rate, with per-arm labels where given.
-fn trial_samples(trial: &KinematicsTrial, labels: Option<&[teleop_shared::labels::FrameLabels]>) -> Vec<TimedSample> {
+fn trial_samples(trial: &KinematicsTrial, labels: Option<&[teleop_data::labels::FrameLabels]>) -> Vec<TimedSample> {
     trial
         .frames
         .iter()
@@ -309,7 +309,7 @@ impl RecordedSource {
         // A data set's manifest says whether it is synthetic; say so wherever it is shown.
         let manifest = file.parent().and_then(|k| k.parent()).map(|root| root.join("manifest.json"));
         if let Some(m) = manifest.and_then(|p| std::fs::read_to_string(p).ok()) {
-            if let Ok(m) = serde_json::from_str::<teleop_shared::dataset::Manifest>(&m) {
+            if let Ok(m) = serde_json::from_str::<teleop_data::dataset::Manifest>(&m) {
                 s.synthetic = m.synthetic;
                 if m.synthetic {
                     notes.push(format!("SYNTHETIC data set ({}, seed {:?})", m.generator.unwrap_or_default(), m.seed));
@@ -322,15 +322,15 @@ impl RecordedSource {
 
     /// One synthetic trial (subject S01, intermediate skill) generated in memory from `seed`.
     pub fn synthetic(seed: u64, looped: bool) -> Result<Self, SourceError> {
-        let g = teleop_shared::synthetic::generate_trial("S01", 1, teleop_shared::dataset::Skill::Intermediate, seed);
+        let g = teleop_data::synthetic::generate_trial("S01", 1, teleop_data::dataset::Skill::Intermediate, seed);
         let name = PathBuf::from(format!("synthetic:{seed}/{}.csv", g.name));
-        let trial = teleop_shared::compass::parse_kinematics(&g.kinematics_tsv, &name)?;
-        let labels = teleop_shared::labels::parse_labels(&g.labels_txt, &name)?
+        let trial = teleop_data::compass::parse_kinematics(&g.kinematics_tsv, &name)?;
+        let labels = teleop_data::labels::parse_labels(&g.labels_txt, &name)?
             .per_frame(trial.frames.len(), GrasperArms::default())?;
         let samples = trial_samples(&trial, Some(&labels));
         let mut s = Self::new("synthetic", g.name, samples, looped);
         s.synthetic = true;
-        s.notes.push(format!("synthetic demonstration, seed {seed} ({})", teleop_shared::synthetic::GENERATOR));
+        s.notes.push(format!("synthetic demonstration, seed {seed} ({})", teleop_data::synthetic::GENERATOR));
         Ok(s)
     }
 
@@ -376,7 +376,7 @@ impl RecordedSource {
         if rec.on_topic(topic).next().is_none() {
             topic = "/patient/command_received";
         }
-        let want = teleop_shared::recording::schemas::SURGEON_COMMAND.name;
+        let want = teleop_record::schemas::SURGEON_COMMAND.name;
         if let Some(m) = rec.on_topic(topic).find(|m| m.schema != want) {
             return Err(SourceError::UnknownSchema {
                 path: path.display().to_string(),
@@ -385,7 +385,7 @@ impl RecordedSource {
                 schema: m.schema.clone(),
             });
         }
-        let mut cmds: Vec<(u64, u64, u8, teleop_shared::pose::BimanualDelta)> = rec
+        let mut cmds: Vec<(u64, u64, u8, teleop_protocol::pose::BimanualDelta)> = rec
             .on_topic(topic)
             .filter_map(|m| parse_command_full(&m.value).map(|(seq, f, d)| (m.log_time_ns, seq, f, d)))
             .collect();

@@ -4,7 +4,7 @@
 #![allow(clippy::needless_range_loop)] // per-arm parallel arrays
 
 use master_console::source::{open_source, SourceOptions};
-use teleop_shared::protocol::ARM_COUNT;
+use teleop_protocol::wire::ARM_COUNT;
 
 #[test]
 fn deltas_at_500_hz_sum_to_the_trial_motion() {

@@ -54,14 +54,14 @@ fn record_inspect_and_replay_an_mcap() {
     assert_eq!(stats["sent"], 500);
     // The source's motion primitives are recorded when they change (the left grasper,
     // PSM2, touches first in the scripted cycle).
-    let contents = teleop_shared::recording::read_recording(&rec).unwrap();
+    let contents = teleop_record::read_recording(&rec).unwrap();
     let mps: Vec<&serde_json::Value> = contents.on_topic("/console/motion_primitive").map(|m| &m.value).collect();
     assert!(!mps.is_empty());
     assert!(mps.iter().any(|v| v["arms"][1] == "Touch(Grasper, Peg)"), "{mps:?}");
     // A recording whose command topic carries another schema is refused, naming the record.
     let odd = dir.path().join("odd.mcap");
-    let mut r = teleop_shared::recording::Recorder::create(&odd, 0, Default::default()).unwrap();
-    r.add_channel("/console/command_sent", teleop_shared::recording::schemas::STATS).unwrap();
+    let mut r = teleop_record::Recorder::create(&odd, 0, Default::default()).unwrap();
+    r.add_channel("/console/command_sent", teleop_record::schemas::STATS).unwrap();
     r.write("/console/command_sent", 1, &serde_json::json!({"seq": 1})).unwrap();
     r.finish().unwrap();
     let out = console().args(["inspect", "--source"]).arg(format!("mcap:{}", odd.display())).output().unwrap();

@@ -1,0 +1,32 @@
+//! # netem
+//!
+//! Network impairment models for teleoperation research, sans-IO and seeded. The
+//! `netem-relay` crate applies them between the surgeon console and the patient side; the
+//! evaluation harness runs them in virtual time. No I/O crate: a CI step checks it.
+//!
+//! - [`profile`]: the TOML form of an impairment profile, validated with errors that name
+//!   the key;
+//! - [`pipeline`]: the sans-IO, seeded per-packet pipeline (scheduled outages → loss →
+//!   delay), with pass-through, Bernoulli and the paper's 4-state Markov / Lomax loss, and
+//!   constant or exponential delay; [`pipeline::simulate`] runs it in virtual time;
+//! - [`histogram`]: fixed-memory latency histograms for the release-error statistics.
+//!
+//! The models never read a clock: they take each packet's arrival time, so the same code
+//! serves the live relay and offline simulation.
+
+// Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
+#![allow(clippy::needless_range_loop)]
+
+pub mod delay;
+pub mod fit;
+pub mod histogram;
+pub mod loss;
+pub mod outage;
+pub mod pipeline;
+pub mod profile;
+pub mod stats;
+pub mod trace;
+
+pub use pipeline::{Pipeline, Verdict};
+pub use profile::Profile;
+pub use stats::{DropCause, StatsReport};

@@ -1,0 +1,516 @@
+//! `netem-relay`: network impairments between the surgeon console and the patient side.
+//! See `netem-relay --help`.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::{anyhow, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use netem::fit::{fit, FitOptions};
+use netem::histogram::LatencyHistogram;
+use netem::trace::{read_trace, TraceWriter};
+use netem::{Pipeline, Profile};
+use netem_relay::relay::{Relay, RelayConfig};
+use teleop_node::cli::{init_logging, ZenohArgs};
+use teleop_node::clock::{sleep_until, Clock, MonotonicClock};
+use teleop_node::net::{open_session, ZenohOptions};
+use teleop_protocol::keys::SessionKeys;
+use teleop_protocol::pose::BimanualDelta;
+use teleop_protocol::wire::{Message, SurgeonCommand};
+use zenoh::Wait;
+
+#[derive(Parser)]
+#[command(
+    name = "netem-relay",
+    version,
+    about = "Network-impairment relay and tools for teleoperation research.",
+    long_about = "Network-impairment relay and tools for teleoperation research.\n\n\
+    run       relay live traffic: teleop/<session>/console/cmd → impairments → teleop/<session>/patient/cmd\n\
+    simulate  run a profile on N packets in virtual time and print its statistics\n\
+    fit       fit the paper's Markov/Lomax chain to a target loss rate and write a profile\n\
+    bench     measure release timing, pass-through latency and throughput on this machine\n\n\
+    Profiles are TOML (configs/netem/; format in netem/models/src/profile.rs). Every random draw is seeded."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Relay live traffic over Zenoh.
+    Run(RunArgs),
+    /// Run the pipeline on N packets in virtual time and print its statistics as JSON.
+    Simulate(SimulateArgs),
+    /// Fit Markov/Lomax parameters to a target loss rate and write a profile.
+    Fit(FitArgs),
+    /// Measure release error, pass-through added latency and throughput (in-process, loopback).
+    Bench(BenchArgs),
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Session id (selects the key expressions teleop/<session>/...).
+    #[arg(long, default_value_t = 1)]
+    session: u32,
+    /// Impairment profile (TOML, see configs/netem/). Without one the relay passes everything.
+    #[arg(long, value_name = "FILE")]
+    profile: Option<PathBuf>,
+    /// Override the profile's seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Write every packet's verdict to this CSV trace.
+    #[arg(long, value_name = "FILE")]
+    record_trace: Option<PathBuf>,
+    /// Record verdicts and once-a-second statistics to this MCAP file (profile and seed in
+    /// its metadata).
+    #[arg(long, value_name = "FILE")]
+    record: Option<PathBuf>,
+    /// Replay a recorded trace instead of the profile's models.
+    #[arg(long, value_name = "FILE", conflicts_with = "profile")]
+    replay_trace: Option<PathBuf>,
+    /// Let Zenoh batch output packets (higher throughput, a little more latency) instead of
+    /// sending each at once.
+    #[arg(long)]
+    batch: bool,
+    /// Run the release thread under SCHED_FIFO at this priority (1–99; needs root or
+    /// CAP_SYS_NICE, otherwise a warning and normal priority).
+    #[arg(long, value_name = "PRIORITY")]
+    realtime: Option<i32>,
+    /// Give this CPU to the release thread alone: every other thread of the relay (Zenoh's
+    /// runtime included) runs on the remaining CPUs. On a 2-core machine, `1`.
+    #[arg(long, value_name = "CPU")]
+    release_cpu: Option<usize>,
+    /// Most packets waiting for release at once; beyond it packets drop as `queue_full`.
+    #[arg(long, default_value_t = 65_536)]
+    queue_capacity: usize,
+    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+    #[arg(long, value_name = "SECONDS")]
+    duration_s: Option<f64>,
+    /// Also write the exit statistics (JSON) to this file.
+    #[arg(long, value_name = "FILE")]
+    stats_out: Option<PathBuf>,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Args)]
+struct SimulateArgs {
+    /// Impairment profile (TOML).
+    #[arg(long, value_name = "FILE")]
+    profile: PathBuf,
+    /// Number of packets.
+    #[arg(long, default_value_t = 1_000_000)]
+    packets: u64,
+    /// Send rate, Hz.
+    #[arg(long, default_value_t = 500.0)]
+    rate: f64,
+    /// Override the profile's seed.
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Write every packet's verdict to this CSV trace.
+    #[arg(long, value_name = "FILE")]
+    record_trace: Option<PathBuf>,
+    /// Print JSON (the default output is JSON too; the flag is accepted for scripts).
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct FitArgs {
+    /// Target loss rate, a fraction (0.25 = 25 %).
+    #[arg(long)]
+    target_loss: f64,
+    /// Target mean burst length, packets.
+    #[arg(long)]
+    mean_burst: Option<f64>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Where to write the fitted profile.
+    #[arg(long, value_name = "FILE")]
+    out: PathBuf,
+    /// Packets simulated per candidate.
+    #[arg(long, default_value_t = 200_000)]
+    packets_per_eval: u64,
+}
+
+#[derive(Args)]
+struct BenchArgs {
+    /// Packet rate of the timing phases, Hz.
+    #[arg(long, default_value_t = 1000.0)]
+    rate: f64,
+    /// Constant delay of the release-timing phase, ms.
+    #[arg(long, default_value_t = 1.0)]
+    delay_ms: f64,
+    /// Length of each timing phase, seconds.
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+    /// Messages for the throughput phase.
+    #[arg(long, default_value_t = 300_000)]
+    throughput_messages: u64,
+    /// Release thread under SCHED_FIFO at this priority (as `run --realtime`).
+    #[arg(long, value_name = "PRIORITY")]
+    realtime: Option<i32>,
+    /// Give this CPU to the release thread alone (as `run --release-cpu`); the sender and
+    /// receiver sessions of the bench then share the other CPUs with the relay's Zenoh.
+    #[arg(long, value_name = "CPU")]
+    release_cpu: Option<usize>,
+    /// Print JSON only.
+    #[arg(long)]
+    json: bool,
+}
+
+fn load_profile(path: Option<&PathBuf>, seed: Option<u64>) -> Result<Profile> {
+    let mut p = match path {
+        Some(path) => Profile::load(path)?,
+        None => Profile::default(),
+    };
+    if let Some(s) = seed {
+        p.seed = s;
+    }
+    Ok(p)
+}
+
+fn positive(name: &str, v: f64) -> Result<()> {
+    if v > 0.0 && v.is_finite() {
+        Ok(())
+    } else {
+        Err(anyhow!("{name} must be a positive number, got {v}"))
+    }
+}
+
+fn main() -> Result<()> {
+    init_logging();
+    match Cli::parse().command {
+        Command::Run(a) => run(a),
+        Command::Simulate(a) => simulate(a),
+        Command::Fit(a) => fit_cmd(a),
+        Command::Bench(a) => bench(a),
+    }
+}
+
+fn simulate(a: SimulateArgs) -> Result<()> {
+    positive("--rate", a.rate)?;
+    let profile = load_profile(Some(&a.profile), a.seed)?;
+    let period_ns = (1e9 / a.rate) as u64;
+    let mut p = Pipeline::new(&profile);
+    let mut writer = match &a.record_trace {
+        Some(path) => Some(TraceWriter::new(std::io::BufWriter::new(
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?,
+        ))?),
+        None => None,
+    };
+    for i in 0..a.packets {
+        let (_, rec) = p.process_traced(i * period_ns);
+        if let Some(w) = writer.as_mut() {
+            w.write(&rec)?;
+        }
+    }
+    if let Some(w) = writer {
+        w.finish()?;
+    }
+    let _ = a.json;
+    println!("{}", serde_json::to_string_pretty(&p.report())?);
+    Ok(())
+}
+
+fn fit_cmd(a: FitArgs) -> Result<()> {
+    let mut o = FitOptions::new(a.target_loss, a.mean_burst, a.seed);
+    o.packets_per_eval = a.packets_per_eval.max(1000);
+    let started = Instant::now();
+    let outcome = fit(&o, |generation, best| {
+        eprint!("\rfit: generation {generation:4}, best loss {:.4} (target {:.4})", best, a.target_loss);
+        let _ = std::io::stderr().flush();
+    })?;
+    eprintln!();
+    let mut profile = outcome.profile.clone();
+    let command = format!(
+        "netem-relay fit --target-loss {}{} --seed {} --out {}",
+        a.target_loss,
+        a.mean_burst.map(|b| format!(" --mean-burst {b}")).unwrap_or_default(),
+        a.seed,
+        a.out.display()
+    );
+    profile.meta.insert("command".into(), toml::Value::String(command.clone()));
+    profile.meta.insert("target_loss".into(), toml::Value::Float(a.target_loss));
+    if let Some(b) = a.mean_burst {
+        profile.meta.insert("target_mean_burst".into(), toml::Value::Float(b));
+    }
+    profile.meta.insert("measured_loss".into(), toml::Value::Float((outcome.measured_loss * 1e5).round() / 1e5));
+    profile
+        .meta
+        .insert("measured_mean_burst".into(), toml::Value::Float((outcome.measured_mean_burst * 1e3).round() / 1e3));
+    profile.meta.insert("measured_on_packets".into(), toml::Value::Integer(o.verify_packets as i64));
+    let header = format!(
+        "# Markov/Lomax loss profile fitted to {:.1} % loss{}.\n# Made by: {}\n# Measured on {} packets (seed + 1): loss {:.3} %, mean burst {:.2} packets.\n# {} generations, {} evaluations, {:.1} s. Transition matrix: netem::fit::default_transition().\n\n",
+        a.target_loss * 100.0,
+        a.mean_burst.map(|b| format!(", mean burst {b} packets")).unwrap_or_default(),
+        command,
+        o.verify_packets,
+        outcome.measured_loss * 100.0,
+        outcome.measured_mean_burst,
+        outcome.generations,
+        outcome.evaluations,
+        started.elapsed().as_secs_f64(),
+    );
+    let text = format!("{header}{}", profile.to_toml()?);
+    // What we write must load back.
+    Profile::parse(&text).context("the fitted profile does not parse back (bug)")?;
+    std::fs::write(&a.out, &text).with_context(|| format!("writing {}", a.out.display()))?;
+    println!(
+        "{}",
+        serde_json::json!({"out": a.out.display().to_string(), "measured_loss": outcome.measured_loss,
+            "measured_mean_burst": outcome.measured_mean_burst, "generations": outcome.generations})
+    );
+    Ok(())
+}
+
+fn run(a: RunArgs) -> Result<()> {
+    if let Some(d) = a.duration_s {
+        positive("--duration-s", d)?;
+    }
+    let mut meta = std::collections::BTreeMap::new();
+    meta.insert("node".to_string(), "netem-relay".to_string());
+    meta.insert("session_id".to_string(), a.session.to_string());
+    let (pipeline, seed) = match &a.replay_trace {
+        Some(t) => {
+            meta.insert("replay_trace".into(), t.display().to_string());
+            (Pipeline::replay(read_trace(t)?), None)
+        }
+        None => {
+            let profile = load_profile(a.profile.as_ref(), a.seed)?;
+            meta.insert("profile_toml".into(), profile.to_toml()?);
+            meta.insert("seed".into(), profile.seed.to_string());
+            (Pipeline::new(&profile), Some(profile.seed))
+        }
+    };
+    let keys = SessionKeys::new(a.session);
+    if let Some(cpu) = a.release_cpu {
+        reserve_release_cpu(cpu)?;
+    }
+    let session = open_session(&a.zenoh.options())?;
+    let relay = Relay::start(
+        &session,
+        RelayConfig {
+            input_key: keys.console_cmd.clone(),
+            output_key: keys.patient_cmd.clone(),
+            stats_key: Some(keys.netem_stats.clone()),
+            queue_capacity: a.queue_capacity,
+            trace_out: a.record_trace.clone(),
+            express: !a.batch,
+            realtime_priority: a.realtime,
+            release_cpu: a.release_cpu,
+            record_mcap: a.record.clone().map(|p| (p, meta)),
+        },
+        pipeline,
+        MonotonicClock::new(),
+    )?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let handler_stop = stop.clone();
+    ctrlc::set_handler(move || handler_stop.store(true, Ordering::SeqCst)).context("installing the signal handler")?;
+    tracing::info!(session = a.session, input = %keys.console_cmd, output = %keys.patient_cmd, ?seed, "relay running");
+    let started = Instant::now();
+    while !stop.load(Ordering::SeqCst) && !a.duration_s.is_some_and(|d| started.elapsed().as_secs_f64() >= d) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let report = relay.stop()?;
+    let mut v = serde_json::to_value(&report)?;
+    if let (Some(o), Some(s)) = (v.as_object_mut(), seed) {
+        o.insert("seed".into(), s.into());
+    }
+    let text = serde_json::to_string_pretty(&v)?;
+    println!("{text}");
+    if let Some(path) = &a.stats_out {
+        std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let _ = session.close().wait();
+    Ok(())
+}
+
+/// Three peers on loopback: sender, relay, receiver. The sender publishes each packet twice,
+/// on a direct key and through the relay, so both paths are measured in the same run.
+/// Reserves `cpu` for the release thread before any Zenoh thread exists (they inherit the
+/// main thread's CPU mask).
+fn reserve_release_cpu(cpu: usize) -> Result<()> {
+    netem_relay::scheduler::reserve_cpu_for_release(cpu)
+        .map_err(|e| anyhow!("--release-cpu {cpu}: {e}; choose a CPU below the number online"))
+}
+
+fn bench(a: BenchArgs) -> Result<()> {
+    positive("--rate", a.rate)?;
+    positive("--seconds", a.seconds)?;
+    if !(a.delay_ms >= 0.0 && a.delay_ms.is_finite()) {
+        return Err(anyhow!("--delay-ms must be ≥ 0, got {}", a.delay_ms));
+    }
+    if let Some(cpu) = a.release_cpu {
+        reserve_release_cpu(cpu)?;
+    }
+    let ports: Vec<u16> = (0..3)
+        .map(|_| std::net::TcpListener::bind("127.0.0.1:0").map(|l| l.local_addr().map(|a| a.port())))
+        .collect::<std::io::Result<std::io::Result<Vec<u16>>>>()??;
+    let ep = |p: u16| format!("tcp/127.0.0.1:{p}");
+    let receiver = open_session(&ZenohOptions { listen: vec![ep(ports[0])], ..Default::default() })?;
+    let relay_s =
+        open_session(&ZenohOptions { listen: vec![ep(ports[1])], connect: vec![ep(ports[0])], ..Default::default() })?;
+    let sender = open_session(&ZenohOptions {
+        listen: vec![ep(ports[2])],
+        connect: vec![ep(ports[0]), ep(ports[1])],
+        ..Default::default()
+    })?;
+    let clock = MonotonicClock::new();
+    let (k_in, k_out, k_direct) = ("bench/relay/in", "bench/relay/out", "bench/direct");
+
+    let direct_h = Arc::new(Mutex::new(LatencyHistogram::new()));
+    let relay_h = Arc::new(Mutex::new(LatencyHistogram::new()));
+    let received = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let last_rx_ns = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let sub = |key: &str, h: Arc<Mutex<LatencyHistogram>>| {
+        let rc = received.clone();
+        let last = last_rx_ns.clone();
+        receiver
+            .declare_subscriber(key.to_string())
+            .callback(move |s| {
+                let now = clock.now_ns();
+                rc.fetch_add(1, Ordering::Relaxed);
+                last.store(now, Ordering::Relaxed);
+                if let Ok(Message::SurgeonCommand(c)) = Message::decode(&s.payload().to_bytes()) {
+                    if c.sent_ns > 0 {
+                        if let Ok(mut h) = h.lock() {
+                            h.record_ns(now.saturating_sub(c.sent_ns));
+                        }
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow!("bench subscriber {key}: {e}"))
+    };
+    let _s1 = sub(k_direct, direct_h.clone())?;
+    let _s2 = sub(k_out, relay_h.clone())?;
+    let p_in = sender
+        .declare_publisher(k_in)
+        .express(true)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow!("{e}"))?;
+    let p_direct = sender.declare_publisher(k_direct).express(true).wait().map_err(|e| anyhow!("{e}"))?;
+    let cfg = |cap, express| RelayConfig {
+        input_key: k_in.into(),
+        output_key: k_out.into(),
+        stats_key: None,
+        queue_capacity: cap,
+        trace_out: None,
+        express,
+        realtime_priority: a.realtime,
+        release_cpu: a.release_cpu,
+        record_mcap: None,
+    };
+    std::thread::sleep(Duration::from_millis(500)); // let the three peers connect
+
+    // A fresh relay's subscriber takes a moment to reach the sender; until then its packets
+    // have no route. Wait for the route before each phase.
+    let wait_route = |p: &zenoh::pubsub::Publisher<'_>| {
+        let until = Instant::now() + Duration::from_secs(5);
+        while !p.matching_status().wait().map(|m| m.matching()).unwrap_or(false) && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        std::thread::sleep(Duration::from_millis(100)); // and the relay's own output route
+    };
+    let encode = |seq: u64, sent_ns: u64| {
+        Message::SurgeonCommand(SurgeonCommand { session_id: 0, seq, sent_ns, flags: 1, delta: BimanualDelta::zero() })
+            .encode()
+    };
+    let paced = |n: u64, both: bool| {
+        let period_ns = (1e9 / a.rate) as u64;
+        let t0 = clock.now_ns();
+        for i in 0..n {
+            // No spin: the sender must not take a core from the relay it measures. Its own
+            // pacing jitter does not enter the release error (measured per packet).
+            sleep_until(clock.instant_at(t0 + i * period_ns), 0);
+            let now = clock.now_ns();
+            if both {
+                let _ = p_direct.put(encode(i, now)).wait();
+            }
+            let _ = p_in.put(encode(i, clock.now_ns())).wait();
+        }
+        std::thread::sleep(Duration::from_millis(200) + Duration::from_secs_f64(a.delay_ms / 1e3));
+    };
+    let n = (a.seconds * a.rate) as u64;
+
+    // 1. Pass-through: both paths, same packets, same run.
+    eprintln!("bench: pass-through latency, {n} packets at {} Hz…", a.rate);
+    let relay = Relay::start(&relay_s, cfg(65_536, true), Pipeline::new(&Profile::default()), clock)?;
+    wait_route(&p_in);
+    paced(n, true);
+    relay.stop()?;
+    let direct = direct_h.lock().map(|h| h.percentiles_us()).unwrap_or_default();
+    let via_relay = relay_h.lock().map(|h| h.percentiles_us()).unwrap_or_default();
+
+    // 2. Release timing with a constant delay.
+    eprintln!("bench: release timing, delay {} ms…", a.delay_ms);
+    let delayed = Profile::parse(&format!("[delay]\nmodel = \"constant\"\nbase_ms = {}\n", a.delay_ms))?;
+    let relay = Relay::start(&relay_s, cfg(65_536, true), Pipeline::new(&delayed), clock)?;
+    wait_route(&p_in);
+    paced(n, false);
+    let timing = relay.stop()?;
+
+    // 3. Throughput: pass-through, the sender batching, the relay express and batched.
+    let p_blast = sender
+        .declare_publisher(k_in)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow!("{e}"))?;
+    let mut throughput = serde_json::Map::new();
+    for express in [true, false] {
+        eprintln!("bench: throughput, {} messages, relay express={express}…", a.throughput_messages);
+        let relay = Relay::start(&relay_s, cfg(1 << 20, express), Pipeline::new(&Profile::default()), clock)?;
+        wait_route(&p_blast);
+        let before = received.load(Ordering::Relaxed);
+        let msg = encode(0, 0);
+        let t0_ns = clock.now_ns();
+        for _ in 0..a.throughput_messages {
+            let _ = p_blast.put(msg.clone()).wait();
+        }
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while received.load(Ordering::Relaxed) - before < a.throughput_messages && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        // First send to last delivery.
+        let elapsed = last_rx_ns.load(Ordering::Relaxed).saturating_sub(t0_ns) as f64 / 1e9;
+        let got = received.load(Ordering::Relaxed) - before;
+        let tp = relay.stop()?;
+        throughput.insert(
+            if express { "relay_express".into() } else { "relay_batched".into() },
+            serde_json::json!({"msgs_per_s": got as f64 / elapsed, "delivered": got, "sent": a.throughput_messages,
+                "relay_received": tp.stats.received}),
+        );
+    }
+    let diff = |r: f64, d: f64| r - d;
+    let out = serde_json::json!({
+        "rate_hz": a.rate,
+        "delay_ms": a.delay_ms,
+        "realtime_priority": a.realtime,
+        "release_cpu": a.release_cpu,
+        "seconds": a.seconds,
+        "release_error_us": timing.release_error_us,
+        "passthrough_added_latency_us": {
+            "p50": diff(via_relay.p50, direct.p50), "p90": diff(via_relay.p90, direct.p90),
+            "p99": diff(via_relay.p99, direct.p99), "max": diff(via_relay.max, direct.max),
+        },
+        "direct_latency_us": direct,
+        "relay_latency_us": via_relay,
+        "throughput_msgs_per_s": throughput.get("relay_batched").and_then(|v| v["msgs_per_s"].as_f64()),
+        "throughput": throughput,
+    });
+    if a.json {
+        println!("{}", serde_json::to_string(&out)?);
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    for s in [sender, relay_s, receiver] {
+        let _ = s.close().wait();
+    }
+    Ok(())
+}

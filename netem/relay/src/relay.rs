@@ -1,0 +1,354 @@
+//! The live relay: the thin shell that feeds Zenoh samples through a [`Pipeline`].
+//!
+//! Packet path (the Zenoh subscriber callback): validate the bytes as a surgeon command
+//! (malformed → counted drop), take the pipeline's verdict, and either publish at once or
+//! hand the payload to the [`ReleaseScheduler`] thread. Payloads are forwarded as
+//! reference-counted `ZBytes` clones, not copied; the release queue is bounded
+//! (`queue_capacity`), and a full queue is a counted `queue_full` drop, never a silent one.
+//! Trace records go to a writer thread, so file I/O stays off the packet path. The output
+//! publisher blocks under congestion instead of dropping, so every loss has a counted cause.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::mpsc;
+use std::sync::{Arc, Mutex};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use serde::Serialize;
+use teleop_node::clock::{Clock, MonotonicClock};
+use teleop_protocol::wire::{Message, MessageKind};
+use teleop_protocol::RateLimiter;
+use thiserror::Error;
+use zenoh::bytes::ZBytes;
+use zenoh::Wait;
+
+use crate::scheduler::{ReleaseScheduler, ReleaseThreadOptions};
+use netem::histogram::{LatencyHistogram, Percentiles};
+use netem::pipeline::{Pipeline, Verdict};
+use netem::stats::StatsReport;
+use netem::trace::{TraceRecord, TraceWriter};
+
+#[derive(Debug, Error)]
+pub enum RelayError {
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error("trace {path}: {message}")]
+    Trace { path: String, message: String },
+    #[error("starting a relay thread: {0}")]
+    Thread(#[from] std::io::Error),
+}
+
+/// Where the relay reads and writes.
+#[derive(Clone, Debug)]
+pub struct RelayConfig {
+    pub input_key: String,
+    pub output_key: String,
+    /// Publish the report as JSON here once a second.
+    pub stats_key: Option<String>,
+    /// Most packets waiting for release at once.
+    pub queue_capacity: usize,
+    /// Write every verdict to this CSV file.
+    pub trace_out: Option<PathBuf>,
+    /// Send each output packet at once (Zenoh `express`, lowest latency) instead of letting
+    /// Zenoh batch (highest throughput).
+    pub express: bool,
+    /// Run the release thread under `SCHED_FIFO` at this priority, if the OS allows.
+    pub realtime_priority: Option<i32>,
+    /// Pin the release thread to this CPU (the caller reserves it beforehand with
+    /// [`crate::scheduler::reserve_cpu_for_release`]).
+    pub release_cpu: Option<usize>,
+    /// Record verdicts and once-a-second statistics to this MCAP file, with this metadata.
+    pub record_mcap: Option<(PathBuf, std::collections::BTreeMap<String, String>)>,
+}
+
+/// What the writer thread receives.
+enum Record {
+    Verdict(TraceRecord),
+    Stats(u64, serde_json::Value),
+    End,
+}
+
+/// What the relay measured.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RelayReport {
+    #[serde(flatten)]
+    pub stats: StatsReport,
+    /// Actual minus intended release time of delayed packets, µs.
+    pub release_error_us: Percentiles,
+    pub published: u64,
+    pub publish_errors: u64,
+    pub max_queue_len: u64,
+}
+
+struct Shared {
+    pipeline: Mutex<Pipeline>,
+    release_error: Mutex<LatencyHistogram>,
+    published: AtomicU64,
+    publish_errors: AtomicU64,
+    queue_len: AtomicUsize,
+    max_queue_len: AtomicUsize,
+}
+
+impl Shared {
+    fn report(&self) -> RelayReport {
+        RelayReport {
+            stats: self.pipeline.lock().map(|p| p.report()).unwrap_or_default(),
+            release_error_us: self.release_error.lock().map(|h| h.percentiles_us()).unwrap_or_default(),
+            published: self.published.load(Ordering::Relaxed),
+            publish_errors: self.publish_errors.load(Ordering::Relaxed),
+            max_queue_len: self.max_queue_len.load(Ordering::Relaxed) as u64,
+        }
+    }
+}
+
+type Scheduler = Arc<Mutex<Option<ReleaseScheduler<(ZBytes, u8)>>>>;
+type TraceChannel = (mpsc::Sender<Record>, JoinHandle<Result<(), RelayError>>);
+
+/// A running relay.
+pub struct Relay {
+    shared: Arc<Shared>,
+    subscriber: Option<zenoh::pubsub::Subscriber<()>>,
+    scheduler: Scheduler,
+    trace: Option<TraceChannel>,
+    stats_thread: Option<(Arc<AtomicBool>, JoinHandle<()>)>,
+}
+
+fn put_copies(publisher: &zenoh::pubsub::Publisher<'static>, payload: ZBytes, copies: u8, shared: &Shared) {
+    for _ in 0..copies.max(1) {
+        match publisher.put(payload.clone()).wait() {
+            Ok(()) => shared.published.fetch_add(1, Ordering::Relaxed),
+            Err(_) => shared.publish_errors.fetch_add(1, Ordering::Relaxed),
+        };
+    }
+}
+
+impl Relay {
+    /// Starts relaying on `session`.
+    pub fn start(
+        session: &zenoh::Session,
+        cfg: RelayConfig,
+        pipeline: Pipeline,
+        clock: MonotonicClock,
+    ) -> Result<Relay, RelayError> {
+        let publisher = Arc::new(
+            session
+                .declare_publisher(cfg.output_key.clone())
+                .express(cfg.express)
+                // Back-pressure rather than Zenoh's default drop: the relay applies only the
+                // losses its models decide, never silent ones of its own.
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .wait()
+                .map_err(|e| RelayError::Zenoh(format!("publisher {}: {e}", cfg.output_key)))?,
+        );
+        let shared = Arc::new(Shared {
+            pipeline: Mutex::new(pipeline),
+            release_error: Mutex::new(LatencyHistogram::new()),
+            published: AtomicU64::new(0),
+            publish_errors: AtomicU64::new(0),
+            queue_len: AtomicUsize::new(0),
+            max_queue_len: AtomicUsize::new(0),
+        });
+
+        // One writer thread for the CSV trace and the MCAP recording: file I/O stays off the
+        // packet path. `Record::End` stops it (the callback's sender may outlive `stop`).
+        let trace = if cfg.trace_out.is_some() || cfg.record_mcap.is_some() {
+            let mut csv = match &cfg.trace_out {
+                Some(path) => {
+                    let file = std::fs::File::create(path)
+                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
+                    let w = TraceWriter::new(std::io::BufWriter::new(file))
+                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
+                    Some((w, path.display().to_string()))
+                }
+                None => None,
+            };
+            let offset_ns = teleop_node::clock::unix_time_ns().saturating_sub(clock.now_ns());
+            let mut mcap = match &cfg.record_mcap {
+                Some((path, meta)) => {
+                    let mut r = teleop_record::Recorder::create(path, offset_ns, meta.clone())
+                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
+                    for (topic, schema) in [
+                        ("/netem/verdict", teleop_record::schemas::NETEM_VERDICT),
+                        ("/netem/stats", teleop_record::schemas::STATS),
+                    ] {
+                        r.add_channel(topic, schema).map_err(|e| RelayError::Trace {
+                            path: path.display().to_string(),
+                            message: e.to_string(),
+                        })?;
+                    }
+                    Some((r, path.display().to_string()))
+                }
+                None => None,
+            };
+            let (tx, rx) = mpsc::channel::<Record>();
+            let h = std::thread::Builder::new().name("netem-trace".into()).spawn(move || {
+                let err = |p: &str, e: String| RelayError::Trace { path: p.to_string(), message: e };
+                for r in rx {
+                    match r {
+                        Record::Verdict(v) => {
+                            if let Some((w, p)) = csv.as_mut() {
+                                w.write(&v).map_err(|e| err(p, e.to_string()))?;
+                            }
+                            if let Some((m, p)) = mcap.as_mut() {
+                                let (outcome, delay_ns, copies) = match v.outcome {
+                                    netem::trace::Outcome::Deliver { delay_ns, copies } => ("deliver", delay_ns, copies),
+                                    netem::trace::Outcome::Loss => ("loss", 0, 0),
+                                    netem::trace::Outcome::Outage => ("outage", 0, 0),
+                                };
+                                m.write("/netem/verdict", v.arrival_ns, &serde_json::json!({"index": v.index, "outcome": outcome, "delay_ns": delay_ns, "copies": copies}))
+                                    .map_err(|e| err(p, e.to_string()))?;
+                            }
+                        }
+                        Record::Stats(t, json) => {
+                            if let Some((m, p)) = mcap.as_mut() {
+                                m.write("/netem/stats", t, &json).map_err(|e| err(p, e.to_string()))?;
+                            }
+                        }
+                        Record::End => break,
+                    }
+                }
+                if let Some((w, p)) = csv {
+                    w.finish().map_err(|e| err(&p, e.to_string()))?;
+                }
+                if let Some((m, p)) = mcap {
+                    m.finish().map_err(|e| err(&p, e.to_string()))?;
+                }
+                Ok(())
+            })?;
+            Some((tx, h))
+        } else {
+            None
+        };
+
+        let sched_pub = publisher.clone();
+        let sched_shared = shared.clone();
+        let sched = ReleaseScheduler::spawn_with(
+            clock,
+            ReleaseThreadOptions { realtime_priority: cfg.realtime_priority, cpu: cfg.release_cpu },
+            move |(payload, copies): (ZBytes, u8), intended, actual| {
+                sched_shared.queue_len.fetch_sub(1, Ordering::Relaxed);
+                if let Ok(mut h) = sched_shared.release_error.lock() {
+                    h.record_ns(actual.saturating_sub(intended));
+                }
+                put_copies(&sched_pub, payload, copies, &sched_shared);
+            },
+        )?;
+        match (cfg.realtime_priority, sched.realtime()) {
+            (Some(p), Ok(())) => tracing::info!(priority = p, "release thread runs under SCHED_FIFO"),
+            (Some(_), Err(why)) => tracing::warn!(%why, "release thread stays at normal priority"),
+            (None, _) => {}
+        }
+        match (cfg.release_cpu, sched.pinned()) {
+            (Some(c), Ok(())) => tracing::info!(cpu = c, "release thread pinned"),
+            (Some(_), Err(why)) => tracing::warn!(%why, "release thread not pinned"),
+            (None, _) => {}
+        }
+        let scheduler = Arc::new(Mutex::new(Some(sched)));
+
+        let cb_shared = shared.clone();
+        let cb_sched = scheduler.clone();
+        let cb_pub = publisher.clone();
+        let cb_trace = trace.as_ref().map(|t| t.0.clone());
+        let capacity = cfg.queue_capacity.max(1);
+        let warn = Mutex::new(RateLimiter::new(1_000_000_000));
+        let subscriber = session
+            .declare_subscriber(cfg.input_key.clone())
+            .callback(move |sample| {
+                let now = clock.now_ns();
+                let payload = sample.payload();
+                if let Err(e) = Message::decode_kind(&payload.to_bytes(), MessageKind::SurgeonCommand) {
+                    if let Ok(mut p) = cb_shared.pipeline.lock() {
+                        p.stats_mut().record_malformed();
+                    }
+                    if let Some(suppressed) = warn.lock().ok().and_then(|mut l| l.allow(now)) {
+                        tracing::warn!(%e, suppressed, "dropping malformed packet on the command key");
+                    }
+                    return;
+                }
+                let Ok(mut pipeline) = cb_shared.pipeline.lock() else { return };
+                let (verdict, record) = pipeline.process_traced(now);
+                if let Verdict::Deliver { release_at_ns, copies } = verdict {
+                    if release_at_ns <= now {
+                        drop(pipeline);
+                        put_copies(&cb_pub, payload.clone(), copies, &cb_shared);
+                    } else if cb_shared.queue_len.load(Ordering::Relaxed) >= capacity {
+                        pipeline.stats_mut().reclassify_as_queue_full();
+                    } else {
+                        drop(pipeline);
+                        let len = cb_shared.queue_len.fetch_add(1, Ordering::Relaxed) + 1;
+                        cb_shared.max_queue_len.fetch_max(len, Ordering::Relaxed);
+                        if let Ok(mut s) = cb_sched.lock() {
+                            if let Some(s) = s.as_mut() {
+                                s.schedule(release_at_ns, (payload.clone(), copies));
+                            }
+                        }
+                    }
+                }
+                if let Some(tx) = &cb_trace {
+                    let _ = tx.send(Record::Verdict(record));
+                }
+            })
+            .wait()
+            .map_err(|e| RelayError::Zenoh(format!("subscriber {}: {e}", cfg.input_key)))?;
+
+        let stats_thread = match &cfg.stats_key {
+            Some(key) => {
+                let stats_pub = session
+                    .declare_publisher(key.clone())
+                    .wait()
+                    .map_err(|e| RelayError::Zenoh(format!("publisher {key}: {e}")))?;
+                let stop = Arc::new(AtomicBool::new(false));
+                let (s2, sh) = (stop.clone(), shared.clone());
+                let rec_tx = trace.as_ref().map(|t| t.0.clone());
+                let h = std::thread::Builder::new().name("netem-stats".into()).spawn(move || {
+                    let mut ticks = 0u32;
+                    while !s2.load(Ordering::Relaxed) {
+                        std::thread::sleep(Duration::from_millis(50));
+                        ticks += 1;
+                        if ticks.is_multiple_of(20) {
+                            if let Ok(v) = serde_json::to_value(sh.report()) {
+                                let _ = stats_pub.put(v.to_string()).wait();
+                                if let Some(tx) = &rec_tx {
+                                    let _ = tx.send(Record::Stats(clock.now_ns(), v));
+                                }
+                            }
+                        }
+                    }
+                })?;
+                Some((stop, h))
+            }
+            None => None,
+        };
+
+        Ok(Relay { shared, subscriber: Some(subscriber), scheduler, trace, stats_thread })
+    }
+
+    /// The statistics so far.
+    pub fn report(&self) -> RelayReport {
+        self.shared.report()
+    }
+
+    /// Stops taking packets, releases what is queued (each at its time), closes the trace,
+    /// and returns the final report.
+    pub fn stop(mut self) -> Result<RelayReport, RelayError> {
+        if let Some(s) = self.subscriber.take() {
+            let _ = s.undeclare().wait();
+        }
+        if let Ok(mut s) = self.scheduler.lock() {
+            if let Some(s) = s.take() {
+                s.stop();
+            }
+        }
+        if let Some((stop, h)) = self.stats_thread.take() {
+            stop.store(true, Ordering::Relaxed);
+            let _ = h.join();
+        }
+        if let Some((tx, h)) = self.trace.take() {
+            let _ = tx.send(Record::End);
+            h.join()
+                .map_err(|_| RelayError::Trace { path: String::new(), message: "trace thread panicked".into() })??;
+        }
+        Ok(self.shared.report())
+    }
+}

@@ -1,0 +1,889 @@
+//! The dual-mode recovery controller (§III-B, Fig. 3) as a sans-IO state machine.
+//!
+//! Each control iteration `k` calls [`RecoveryController::step`] with the time `t_k` and the
+//! surgeon packets received since the last iteration; it returns the single consolidated
+//! command to execute and any mode transitions. No clock, thread or socket is touched here:
+//! the live node calls it at 1 kHz, the evaluation harness in virtual time.
+//!
+//! ## Modes and transitions
+//!
+//! ```text
+//!               T_switch expired                 no packet for T_max
+//! Teleoperation ───────────────> ShortTermRecovery ───────────────> LongTermRecovery
+//!      ^   <─────────────────────        │                                │ safe state
+//!      │        packet resumed           │                                v
+//!      └──────────────────────────────── surgeon reset ──────────────── EStop (latched)
+//! ```
+//!
+//! - In-order packets (`s = head + 1`) are executed; several in one iteration are accumulated
+//!   into one command.
+//! - A gap (`s > head + 1`, an *Out_of_Order* event) is filled first with `s − head − 1`
+//!   predicted commands, then `s` is executed. The fill is instantaneous, so it is counted
+//!   (`out_of_order_fills`) rather than reported as a mode change.
+//! - In short-term recovery a predicted command is issued every `T_expected(k) = M̂(k)`.
+//! - After `T_max` without a packet the long-term planner drives the arm to the safe state;
+//!   packets arriving in Long-Term Recovery are counted and ignored (autonomy finishes first),
+//!   and the safe state leads to E-Stop, which only a surgeon reset leaves.
+//! - The timers are armed only once a packet has arrived since start or since the last reset:
+//!   a stream that has not started cannot be lost, and without commands the arm holds still.
+//!
+//! ## Sequence bookkeeping and the handover back to the surgeon
+//!
+//! `head` is the highest sequence number executed, real or predicted. Predicted commands are
+//! remembered by sequence number. When the real packet of a predicted sequence number arrives
+//! late (delay, reordering, or the burst ending), the difference `real − predicted` is added
+//! to a pending correction that is blended in with time constant `handover_blend_ms`, so the
+//! arm returns to the surgeon's intended path without a jump. A packet whose sequence number
+//! is at or below `head` and was not predicted is a duplicate or stale and is discarded.
+//!
+//! After a reset the stream is re-synchronised: the first packet newer than anything seen
+//! before is executed without filling the gap (the surgeon's motion during E-Stop must not be
+//! replayed) and the node re-anchors the reference at the measured pose.
+
+use std::collections::VecDeque;
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+use teleop_protocol::pose::BimanualDelta;
+use teleop_protocol::wire::{Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
+
+use crate::monitor::{MonitorConfig, MonitorStats, NetworkMonitor};
+use crate::predictor::{LongTermPlanner, PlannerStart, PredictorError, ShortTermPredictor};
+use crate::timer::SwitchingTimer;
+
+/// Bounds on one incoming surgeon command; a packet beyond them is rejected as if lost.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CommandLimits {
+    /// Largest accepted |Δp| per packet, metres (0.01 m at 500 Hz is 5 m/s).
+    pub max_delta_position_m: f64,
+    /// Largest accepted rotation per packet, radians.
+    pub max_delta_rotation_rad: f64,
+    /// Largest accepted |Δg| per packet, radians.
+    pub max_delta_gripper_rad: f64,
+}
+
+impl Default for CommandLimits {
+    fn default() -> Self {
+        Self { max_delta_position_m: 0.01, max_delta_rotation_rad: 0.2, max_delta_gripper_rad: 0.5 }
+    }
+}
+
+impl CommandLimits {
+    fn accepts(&self, d: &BimanualDelta) -> bool {
+        d.is_finite()
+            && d.arms.iter().all(|a| {
+                a.delta_position_m.norm() <= self.max_delta_position_m
+                    && a.rotation_angle_rad() <= self.max_delta_rotation_rad
+                    && a.delta_gripper_rad.abs() <= self.max_delta_gripper_rad
+            })
+    }
+}
+
+/// Controller settings (`[controller]` in the patient config).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    /// `T_max`: no packet for this long ends short-term recovery, milliseconds.
+    pub t_max_ms: f64,
+    /// Time constant of the correction blended in when real packets replace predictions, ms.
+    pub handover_blend_ms: f64,
+    /// Upper bound on predictions issued in one iteration (guards a tiny `T_expected`).
+    pub max_predictions_per_step: u32,
+    /// Predicted commands remembered for reconciliation.
+    pub predicted_history: usize,
+    /// Time constant of the tool-velocity estimate handed to the long-term planner, ms.
+    pub velocity_time_constant_ms: f64,
+    pub limits: CommandLimits,
+    pub monitor: MonitorConfig,
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        Self {
+            t_max_ms: 2000.0,
+            handover_blend_ms: 50.0,
+            max_predictions_per_step: 16,
+            predicted_history: 4096,
+            velocity_time_constant_ms: 20.0,
+            limits: CommandLimits::default(),
+            monitor: MonitorConfig::default(),
+        }
+    }
+}
+
+/// A surgeon packet as received, with its reception time.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ReceivedCommand {
+    pub recv_ns: u64,
+    pub command: SurgeonCommand,
+}
+
+/// A mode change.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ModeTransition {
+    pub time_ns: u64,
+    pub from: Mode,
+    pub to: Mode,
+    pub reason: TransitionReason,
+    pub head_seq: Option<u64>,
+}
+
+/// Where this iteration's command came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CommandOrigin {
+    /// Nothing to execute.
+    Hold,
+    /// Only real surgeon commands (and blended corrections).
+    Surgeon,
+    /// At least one predicted command.
+    Predicted,
+    /// The long-term planner.
+    Planner,
+}
+
+/// The result of one control iteration.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepOutput {
+    pub mode: Mode,
+    /// The consolidated command to execute this iteration.
+    pub delta: BimanualDelta,
+    pub origin: CommandOrigin,
+    pub transitions: Vec<ModeTransition>,
+    /// The node must set its reference to the measured pose before applying `delta`
+    /// (a reset was honoured).
+    pub reanchor: bool,
+    /// The reference now corresponds to the surgeon's intended pose after this sequence
+    /// number (first packet after start or reset); recorded for the metrics.
+    pub anchor_base_seq: Option<u64>,
+    pub head_seq: Option<u64>,
+    /// A predictor or planner failed this iteration (already handled by falling back).
+    pub fault: Option<PredictorError>,
+}
+
+/// Counters of everything the controller saw and did.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct ControllerCounters {
+    pub received: u64,
+    pub executed_in_order: u64,
+    pub out_of_order_fills: u64,
+    pub predicted: u64,
+    pub reconciled: u64,
+    pub duplicate_or_stale: u64,
+    pub foreign_session: u64,
+    pub rejected_out_of_limits: u64,
+    pub ignored_in_long_term: u64,
+    pub ignored_in_estop: u64,
+    pub resets_honoured: u64,
+    pub resets_ignored: u64,
+    pub predictor_faults: u64,
+}
+
+/// The recovery controller.
+pub struct RecoveryController {
+    cfg: ControllerConfig,
+    session_id: u32,
+    monitor: NetworkMonitor,
+    timer: Box<dyn SwitchingTimer>,
+    short_term: Box<dyn ShortTermPredictor>,
+    long_term: Box<dyn LongTermPlanner>,
+    mode: Mode,
+    mode_since_ns: u64,
+    time_in_mode_ns: [u64; 4],
+    head: Option<u64>,
+    /// Highest sequence number seen while not executing (E-Stop, long-term).
+    seen_watermark: Option<u64>,
+    /// Start or reset time: stands in for `t_last` until the first packet of a stream.
+    t_stream_start_ns: u64,
+    next_prediction_ns: f64,
+    predicted: VecDeque<(u64, BimanualDelta)>,
+    pending_correction: BimanualDelta,
+    /// `ũ_{k−1}` for the timer: the motion of the newest surgeon packet (`s_last`'s).
+    last_surgeon_command: BimanualDelta,
+    velocity_m_s: [Vector3<f64>; ARM_COUNT],
+    last_step_ns: Option<u64>,
+    reset_requested: bool,
+    counters: ControllerCounters,
+    transitions: Vec<ModeTransition>,
+}
+
+impl RecoveryController {
+    pub fn new(
+        cfg: ControllerConfig,
+        session_id: u32,
+        timer: Box<dyn SwitchingTimer>,
+        short_term: Box<dyn ShortTermPredictor>,
+        long_term: Box<dyn LongTermPlanner>,
+    ) -> Self {
+        Self {
+            monitor: NetworkMonitor::new(cfg.monitor.clone()),
+            cfg,
+            session_id,
+            timer,
+            short_term,
+            long_term,
+            mode: Mode::Teleoperation,
+            mode_since_ns: 0,
+            time_in_mode_ns: [0; 4],
+            head: None,
+            seen_watermark: None,
+            t_stream_start_ns: 0,
+            next_prediction_ns: 0.0,
+            predicted: VecDeque::new(),
+            pending_correction: BimanualDelta::zero(),
+            last_surgeon_command: BimanualDelta::zero(),
+            velocity_m_s: [Vector3::zeros(); ARM_COUNT],
+            last_step_ns: None,
+            reset_requested: false,
+            counters: ControllerCounters::default(),
+            transitions: Vec::new(),
+        }
+    }
+
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    pub fn head_seq(&self) -> Option<u64> {
+        self.head
+    }
+
+    pub fn counters(&self) -> &ControllerCounters {
+        &self.counters
+    }
+
+    pub fn monitor_stats(&self) -> MonitorStats {
+        self.monitor.stats()
+    }
+
+    /// `T_switch(k)` in nanoseconds as the timer sees it now.
+    pub fn t_switch_ns(&self) -> f64 {
+        self.timer.t_switch_ns(&self.monitor.stats(), &self.last_surgeon_command)
+    }
+
+    pub fn timer_name(&self) -> &'static str {
+        self.timer.name()
+    }
+
+    /// Time spent in each mode up to `now_ns`, in [`Mode::ALL`] order.
+    pub fn time_in_mode_ns(&self, now_ns: u64) -> [u64; 4] {
+        let mut t = self.time_in_mode_ns;
+        t[self.mode as usize] += now_ns.saturating_sub(self.mode_since_ns);
+        t
+    }
+
+    /// Starts the mode clock (the node's start time).
+    pub fn start(&mut self, now_ns: u64) {
+        self.mode_since_ns = now_ns;
+        self.t_stream_start_ns = now_ns;
+    }
+
+    /// The surgeon asked for a reset; honoured at the next step if in E-Stop.
+    pub fn request_reset(&mut self) {
+        self.reset_requested = true;
+    }
+
+    fn transition(&mut self, now_ns: u64, to: Mode, reason: TransitionReason) {
+        if to == self.mode {
+            return;
+        }
+        self.time_in_mode_ns[self.mode as usize] += now_ns.saturating_sub(self.mode_since_ns);
+        self.transitions.push(ModeTransition { time_ns: now_ns, from: self.mode, to, reason, head_seq: self.head });
+        self.mode = to;
+        self.mode_since_ns = now_ns;
+    }
+
+    /// One control iteration at `now_ns` with the packets received since the last one.
+    pub fn step(&mut self, now_ns: u64, packets: &mut [ReceivedCommand]) -> StepOutput {
+        self.transitions.clear();
+        let dt_ns = self.last_step_ns.map_or(0, |t| now_ns.saturating_sub(t));
+        self.last_step_ns = Some(now_ns);
+        let mut delta = BimanualDelta::zero();
+        let mut origin = CommandOrigin::Hold;
+        let mut reanchor = false;
+        let mut anchor_base_seq = None;
+        let mut fault = None;
+
+        // 1. Surgeon reset.
+        if std::mem::take(&mut self.reset_requested) {
+            if self.mode == Mode::EStop {
+                self.counters.resets_honoured += 1;
+                self.seen_watermark = self.seen_watermark.max(self.head);
+                self.head = None;
+                self.predicted.clear();
+                self.pending_correction = BimanualDelta::zero();
+                self.velocity_m_s = [Vector3::zeros(); ARM_COUNT];
+                self.short_term.reset();
+                self.monitor.restart_stream();
+                self.t_stream_start_ns = now_ns;
+                reanchor = true;
+                self.transition(now_ns, Mode::Teleoperation, TransitionReason::SurgeonReset);
+            } else {
+                self.counters.resets_ignored += 1;
+            }
+        }
+
+        // 2. Packets, in sequence order.
+        packets.sort_by_key(|p| p.command.seq);
+        let s_last_before = self.monitor.stats().s_last;
+        for p in packets.iter() {
+            self.counters.received += 1;
+            let c = &p.command;
+            if c.session_id != self.session_id {
+                self.counters.foreign_session += 1;
+                continue;
+            }
+            if !self.cfg.limits.accepts(&c.delta) {
+                self.counters.rejected_out_of_limits += 1;
+                continue;
+            }
+            match self.mode {
+                Mode::LongTermRecovery => {
+                    self.counters.ignored_in_long_term += 1;
+                    self.seen_watermark = self.seen_watermark.max(Some(c.seq));
+                    continue;
+                }
+                Mode::EStop => {
+                    self.counters.ignored_in_estop += 1;
+                    self.seen_watermark = self.seen_watermark.max(Some(c.seq));
+                    continue;
+                }
+                Mode::Teleoperation | Mode::ShortTermRecovery => {}
+            }
+            let motion = if c.drives_robot() { c.delta } else { BimanualDelta::zero() };
+            match self.head {
+                None => {
+                    if self.seen_watermark.is_some_and(|w| c.seq <= w) {
+                        self.counters.duplicate_or_stale += 1;
+                        continue;
+                    }
+                    // Start or re-synchronisation: no gap fill.
+                    anchor_base_seq = Some(c.seq.saturating_sub(1));
+                    self.head = Some(c.seq);
+                    delta = delta.then(&motion);
+                    self.short_term.observe(c.seq, &motion);
+                    self.counters.executed_in_order += 1;
+                }
+                Some(head) if c.seq <= head => {
+                    match self.predicted.binary_search_by_key(&c.seq, |e| e.0) {
+                        Ok(i) => {
+                            let (_, pred) = self.predicted.remove(i).unwrap_or((c.seq, BimanualDelta::zero()));
+                            // correction = real − predicted, applied after what was executed.
+                            let corr = pred.inverse().then(&motion);
+                            self.pending_correction = self.pending_correction.then(&corr);
+                            self.counters.reconciled += 1;
+                        }
+                        Err(_) => {
+                            self.counters.duplicate_or_stale += 1;
+                            continue;
+                        }
+                    }
+                }
+                Some(head) => {
+                    let missing = c.seq - head - 1;
+                    if missing > 0 {
+                        self.counters.out_of_order_fills += 1;
+                        // Predict the missing commands; a very long gap is only partly
+                        // filled (bounded work per iteration), the rest is skipped.
+                        let fill = missing.min(self.cfg.predicted_history as u64);
+                        for k in 0..fill {
+                            let seq = c.seq - fill + k;
+                            match self.predict(seq) {
+                                Ok(pred) => {
+                                    delta = delta.then(&pred);
+                                    origin = CommandOrigin::Predicted;
+                                }
+                                Err(e) => {
+                                    fault = Some(e);
+                                    break;
+                                }
+                            }
+                        }
+                    }
+                    self.head = Some(c.seq);
+                    delta = delta.then(&motion);
+                    self.short_term.observe(c.seq, &motion);
+                    self.counters.executed_in_order += 1;
+                }
+            }
+            self.monitor.record(p.recv_ns, c.seq);
+            if self.monitor.stats().s_last == Some(c.seq) {
+                // ũ for the timer: the newest surgeon command (the one that set s_last).
+                self.last_surgeon_command = motion;
+            }
+            if origin == CommandOrigin::Hold {
+                origin = CommandOrigin::Surgeon;
+            }
+        }
+        // A *new* packet (one that raises s_last) is what resumes the stream and restarts the
+        // timers; a late packet older than s_last is reconciled but says nothing new about the
+        // link (Δt_k = t_k − t_{p,s_last}, §III-B2).
+        let any_new = self.monitor.stats().s_last != s_last_before;
+        if any_new && self.mode == Mode::ShortTermRecovery {
+            self.transition(now_ns, Mode::Teleoperation, TransitionReason::PacketsResumed);
+        }
+
+        // 3. Timers.
+        let stats = self.monitor.stats();
+        let since_rx_ns = now_ns.saturating_sub(stats.t_last_ns.unwrap_or(self.t_stream_start_ns)) as f64;
+        let armed = self.head.is_some();
+        if self.mode == Mode::Teleoperation && armed && !any_new {
+            let t_switch = self.timer.t_switch_ns(&stats, &self.last_surgeon_command);
+            if since_rx_ns >= t_switch {
+                self.transition(now_ns, Mode::ShortTermRecovery, TransitionReason::SwitchTimerExpired);
+                self.next_prediction_ns = now_ns as f64;
+            }
+        }
+        if self.mode == Mode::ShortTermRecovery {
+            if since_rx_ns >= self.cfg.t_max_ms * 1e6 {
+                self.transition(now_ns, Mode::LongTermRecovery, TransitionReason::CommunicationLost);
+                self.pending_correction = BimanualDelta::zero();
+                let start = PlannerStart { now_ns, velocity_m_s: self.velocity_m_s };
+                if let Err(e) = self.long_term.start(&start) {
+                    self.counters.predictor_faults += 1;
+                    fault = Some(e);
+                    self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
+                }
+            } else {
+                let t_expected = self.timer.t_expected_ns(&stats).max(1e5);
+                let mut issued = 0;
+                while self.next_prediction_ns <= now_ns as f64 && issued < self.cfg.max_predictions_per_step {
+                    let seq = self.head.map_or(0, |h| h + 1);
+                    match self.predict(seq) {
+                        Ok(pred) => {
+                            self.head = Some(seq);
+                            delta = delta.then(&pred);
+                            origin = CommandOrigin::Predicted;
+                        }
+                        Err(e) => {
+                            fault = Some(e);
+                            break;
+                        }
+                    }
+                    self.next_prediction_ns += t_expected;
+                    issued += 1;
+                }
+                if issued == self.cfg.max_predictions_per_step {
+                    // Do not accumulate a backlog of predictions after a stall.
+                    self.next_prediction_ns = self.next_prediction_ns.max(now_ns as f64);
+                }
+            }
+        }
+
+        // 4. Long-term recovery: the planner drives.
+        if self.mode == Mode::LongTermRecovery {
+            match self.long_term.step(now_ns) {
+                Ok(st) if st.delta.is_finite() => {
+                    delta = st.delta;
+                    origin = CommandOrigin::Planner;
+                    if st.safe_state_reached {
+                        self.transition(now_ns, Mode::EStop, TransitionReason::SafeStateReached);
+                    }
+                }
+                Ok(_) => {
+                    self.counters.predictor_faults += 1;
+                    fault = Some(PredictorError::NonFinite);
+                    delta = BimanualDelta::zero();
+                    self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
+                }
+                Err(e) => {
+                    self.counters.predictor_faults += 1;
+                    fault = Some(e);
+                    delta = BimanualDelta::zero();
+                    self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
+                }
+            }
+        }
+        if self.mode == Mode::EStop {
+            delta = BimanualDelta::zero();
+            origin = CommandOrigin::Hold;
+        }
+
+        // 5. Blend in the pending handover correction.
+        if matches!(self.mode, Mode::Teleoperation | Mode::ShortTermRecovery) {
+            let tau_ns = self.cfg.handover_blend_ms * 1e6;
+            let alpha = if tau_ns <= 0.0 { 1.0 } else { (dt_ns as f64 / tau_ns).min(1.0) };
+            if alpha > 0.0 {
+                let applied = self.pending_correction.scaled(alpha);
+                self.pending_correction = self.pending_correction.scaled(1.0 - alpha);
+                delta = delta.then(&applied);
+            }
+        }
+
+        // 6. Bookkeeping for the timers and the planner.
+        if !delta.is_finite() {
+            fault = Some(PredictorError::NonFinite);
+            delta = BimanualDelta::zero();
+        }
+        if dt_ns > 0 {
+            let dt_s = dt_ns as f64 / 1e9;
+            let beta = (dt_ns as f64 / (self.cfg.velocity_time_constant_ms * 1e6)).min(1.0);
+            for a in 0..ARM_COUNT {
+                let v = delta.arms[a].delta_position_m / dt_s;
+                self.velocity_m_s[a] += (v - self.velocity_m_s[a]) * beta;
+            }
+        }
+
+        StepOutput {
+            mode: self.mode,
+            delta,
+            origin,
+            transitions: self.transitions.clone(),
+            reanchor,
+            anchor_base_seq,
+            head_seq: self.head,
+            fault,
+        }
+    }
+
+    /// Predicts the command of `seq` and remembers it for reconciliation.
+    fn predict(&mut self, seq: u64) -> Result<BimanualDelta, PredictorError> {
+        let pred = match self.short_term.predict_next() {
+            Ok(p) if p.is_finite() && self.cfg.limits.accepts(&p) => p,
+            Ok(_) => {
+                self.counters.predictor_faults += 1;
+                return Err(PredictorError::NonFinite);
+            }
+            Err(e) => {
+                self.counters.predictor_faults += 1;
+                return Err(e);
+            }
+        };
+        self.counters.predicted += 1;
+        if self.predicted.len() == self.cfg.predicted_history.max(1) {
+            self.predicted.pop_front();
+        }
+        self.predicted.push_back((seq, pred));
+        Ok(pred)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::predictor::{ConstantVelocity, DecelerateToStop, Hold};
+    use crate::timer::MedianStdTimer;
+    use teleop_protocol::wire::flags;
+
+    const MS: u64 = 1_000_000;
+
+    fn controller() -> RecoveryController {
+        RecoveryController::new(
+            ControllerConfig::default(),
+            1,
+            Box::new(MedianStdTimer),
+            Box::new(ConstantVelocity::new(5)),
+            Box::new(DecelerateToStop::new(100.0)),
+        )
+    }
+
+    fn pkt(seq: u64, recv_ns: u64, dx: f64) -> ReceivedCommand {
+        let mut delta = BimanualDelta::zero();
+        delta.arms[0].delta_position_m.x = dx;
+        ReceivedCommand {
+            recv_ns,
+            command: SurgeonCommand { session_id: 1, seq, sent_ns: recv_ns, flags: flags::PEDAL_ENGAGED, delta },
+        }
+    }
+
+    /// Runs a 1 kHz loop from `from_ms` to `to_ms`, delivering a packet every 2 ms for the
+    /// sequence numbers that `deliver` accepts. Returns every transition.
+    fn run(c: &mut RecoveryController, from_ms: u64, to_ms: u64, deliver: impl Fn(u64) -> bool) -> Vec<ModeTransition> {
+        let mut out = Vec::new();
+        for t in from_ms..to_ms {
+            let mut pk = Vec::new();
+            if t % 2 == 0 && deliver(t / 2) {
+                pk.push(pkt(t / 2, t * MS, 1e-5));
+            }
+            out.extend(c.step(t * MS, &mut pk).transitions);
+        }
+        out
+    }
+
+    #[test]
+    fn in_order_stream_stays_in_teleoperation_and_accumulates() {
+        let mut c = controller();
+        c.start(0);
+        let tr = run(&mut c, 0, 200, |_| true);
+        assert!(tr.is_empty(), "{tr:?}");
+        assert_eq!(c.head_seq(), Some(99));
+        // Two packets in one iteration are one consolidated command.
+        let out = c.step(200 * MS, &mut [pkt(100, 200 * MS, 1e-5), pkt(101, 200 * MS, 2e-5)]);
+        assert!((out.delta.arms[0].delta_position_m.x - 3e-5).abs() < 1e-12);
+        assert_eq!(out.origin, CommandOrigin::Surgeon);
+    }
+
+    #[test]
+    fn gap_is_filled_with_predictions_then_packet_executed() {
+        let mut c = controller();
+        c.start(0);
+        run(&mut c, 0, 100, |_| true); // head 49
+        let out = c.step(100 * MS, &mut [pkt(53, 100 * MS, 1e-5)]);
+        // 50, 51, 52 predicted (1e-5 each by constant velocity) + 53 real.
+        assert!((out.delta.arms[0].delta_position_m.x - 4e-5).abs() < 1e-12, "{:?}", out.delta);
+        assert_eq!(out.origin, CommandOrigin::Predicted);
+        assert_eq!(c.counters().out_of_order_fills, 1);
+        assert_eq!(c.counters().predicted, 3);
+        assert_eq!(c.mode(), Mode::Teleoperation);
+        // The late real 51 reconciles against its prediction instead of being executed twice.
+        c.step(101 * MS, &mut [pkt(51, 101 * MS, 3e-5)]);
+        assert_eq!(c.counters().reconciled, 1);
+        // Duplicate of an executed real packet is discarded.
+        c.step(102 * MS, &mut [pkt(53, 102 * MS, 1e-5)]);
+        assert_eq!(c.counters().duplicate_or_stale, 1);
+    }
+
+    #[test]
+    fn reconciliation_converges_to_the_real_path() {
+        let mut c = controller();
+        c.start(0);
+        let mut x = 0.0;
+        for t in 0..100u64 {
+            let mut pk = if t % 2 == 0 { vec![pkt(t / 2, t * MS, 1e-5)] } else { vec![] };
+            x += c.step(t * MS, &mut pk).delta.arms[0].delta_position_m.x;
+        }
+        // Packet 50 is late: its slot is predicted (1e-5) but it really carried 5e-5.
+        let mut pk = vec![pkt(51, 102 * MS, 1e-5)];
+        x += c.step(102 * MS, &mut pk).delta.arms[0].delta_position_m.x;
+        let mut pk = vec![pkt(50, 103 * MS, 5e-5)];
+        x += c.step(103 * MS, &mut pk).delta.arms[0].delta_position_m.x;
+        // The stream continues (52, 53, …) while the correction blends in over ~5 τ.
+        for t in 104..800u64 {
+            let mut pk = if t % 2 == 0 { vec![pkt(t / 2, t * MS, 1e-5)] } else { vec![] };
+            x += c.step(t * MS, &mut pk).delta.arms[0].delta_position_m.x;
+        }
+        assert_eq!(c.mode(), Mode::Teleoperation);
+        assert_eq!(c.counters().reconciled, 1);
+        let intended = 400.0 * 1e-5 + 4e-5; // seqs 0..=399 at 1e-5, plus 50's extra 4e-5
+        assert!((x - intended).abs() < 2e-6, "x = {x}, intended = {intended}");
+    }
+
+    #[test]
+    fn full_outage_walks_every_mode_and_only_reset_leaves_estop() {
+        let mut c = controller();
+        c.start(0);
+        let tr = run(&mut c, 0, 4000, |s| s < 500); // link cut at 1 s
+        let modes: Vec<Mode> = tr.iter().map(|t| t.to).collect();
+        assert_eq!(modes, vec![Mode::ShortTermRecovery, Mode::LongTermRecovery, Mode::EStop]);
+        assert_eq!(tr[0].reason, TransitionReason::SwitchTimerExpired);
+        assert!(tr[0].time_ns >= 1000 * MS && tr[0].time_ns <= 1004 * MS, "{}", tr[0].time_ns);
+        assert_eq!(tr[1].reason, TransitionReason::CommunicationLost);
+        assert!((tr[1].time_ns as i64 - (998 + 2000) as i64 * MS as i64).abs() <= 3 * MS as i64);
+        assert_eq!(tr[2].reason, TransitionReason::SafeStateReached);
+        // Packets return: E-Stop is latched.
+        let tr = run(&mut c, 4000, 5000, |_| true);
+        assert!(tr.is_empty(), "left E-Stop without reset: {tr:?}");
+        assert!(c.counters().ignored_in_estop > 0);
+        // Reset: back to Teleoperation, reference re-anchored, no replay of the E-Stop gap.
+        c.request_reset();
+        let out = c.step(5000 * MS, &mut []);
+        assert_eq!(out.mode, Mode::Teleoperation);
+        assert!(out.reanchor);
+        assert_eq!(out.transitions[0].reason, TransitionReason::SurgeonReset);
+        let out = c.step(5002 * MS, &mut [pkt(2501, 5002 * MS, 1e-5)]);
+        assert_eq!(out.anchor_base_seq, Some(2500));
+        assert!((out.delta.arms[0].delta_position_m.x - 1e-5).abs() < 1e-12, "gap replayed");
+    }
+
+    #[test]
+    fn packets_do_not_leave_long_term_recovery() {
+        let mut c = controller();
+        c.start(0);
+        run(&mut c, 0, 3050, |s| s < 500);
+        assert_eq!(c.mode(), Mode::LongTermRecovery, "planner still stopping at 3.05 s");
+        let tr = run(&mut c, 3050, 3060, |_| true);
+        assert!(tr.iter().all(|t| t.to != Mode::Teleoperation));
+        assert!(c.counters().ignored_in_long_term > 0);
+    }
+
+    #[test]
+    fn reset_outside_estop_is_ignored() {
+        let mut c = controller();
+        c.start(0);
+        run(&mut c, 0, 10, |_| true);
+        c.request_reset();
+        let out = c.step(10 * MS, &mut []);
+        assert!(!out.reanchor);
+        assert_eq!(c.counters().resets_ignored, 1);
+    }
+
+    #[test]
+    fn short_loss_burst_recovers_to_teleoperation() {
+        let mut c = controller();
+        c.start(0);
+        let tr = run(&mut c, 0, 1000, |s| !(200..220).contains(&s));
+        let modes: Vec<Mode> = tr.iter().map(|t| t.to).collect();
+        assert_eq!(modes, vec![Mode::ShortTermRecovery, Mode::Teleoperation]);
+        assert!(c.counters().predicted >= 18, "{}", c.counters().predicted);
+    }
+
+    #[test]
+    fn no_timer_before_the_first_packet() {
+        let mut c = controller();
+        c.start(0);
+        let tr = run(&mut c, 0, 5000, |_| false);
+        assert!(tr.is_empty());
+    }
+
+    #[test]
+    fn bad_packets_are_counted_not_executed() {
+        let mut c = controller();
+        c.start(0);
+        let mut huge = pkt(0, 0, 1.0);
+        let mut foreign = pkt(0, 0, 1e-5);
+        foreign.command.session_id = 99;
+        let out = c.step(0, &mut [huge.clone(), foreign]);
+        assert_eq!(out.delta, BimanualDelta::zero());
+        assert_eq!(c.counters().rejected_out_of_limits, 1);
+        assert_eq!(c.counters().foreign_session, 1);
+        huge.command.delta.arms[1].delta_gripper_rad = f64::NAN;
+        c.step(1, &mut [huge]);
+        assert_eq!(c.counters().rejected_out_of_limits, 2);
+    }
+
+    #[test]
+    fn clutch_pressed_moves_nothing_but_keeps_the_stream() {
+        let mut c = controller();
+        c.start(0);
+        let mut p = pkt(0, 0, 1e-4);
+        p.command.flags = flags::PEDAL_ENGAGED | flags::CLUTCH_PRESSED;
+        let out = c.step(0, &mut [p]);
+        assert_eq!(out.delta, BimanualDelta::zero());
+        assert_eq!(c.head_seq(), Some(0));
+    }
+
+    #[test]
+    fn hold_predictor_means_no_motion_in_recovery() {
+        let mut c = RecoveryController::new(
+            ControllerConfig::default(),
+            1,
+            Box::new(MedianStdTimer),
+            Box::new(Hold),
+            Box::new(DecelerateToStop::new(100.0)),
+        );
+        c.start(0);
+        run(&mut c, 0, 100, |_| true);
+        let mut moved = 0.0;
+        for t in 100..500u64 {
+            moved += c.step(t * MS, &mut []).delta.arms[0].delta_position_m.norm();
+        }
+        assert_eq!(c.mode(), Mode::ShortTermRecovery);
+        assert!(moved < 1e-12);
+    }
+
+    /// A predictor that returns NaN, a 1 m jump, or an error, in turn.
+    struct Rogue(u32);
+
+    impl ShortTermPredictor for Rogue {
+        fn name(&self) -> &'static str {
+            "rogue"
+        }
+        fn observe(&mut self, _: u64, _: &BimanualDelta) {}
+        fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError> {
+            self.0 += 1;
+            let mut d = BimanualDelta::zero();
+            match self.0 % 3 {
+                0 => d.arms[0].delta_position_m.x = f64::NAN,
+                1 => d.arms[1].delta_position_m.z = 1.0,
+                _ => return Err(PredictorError::Failed("rogue".into())),
+            }
+            Ok(d)
+        }
+        fn reset(&mut self) {}
+    }
+
+    #[test]
+    fn a_faulty_predictor_falls_back_to_holding_and_is_counted() {
+        let mut c = RecoveryController::new(
+            ControllerConfig::default(),
+            1,
+            Box::new(MedianStdTimer),
+            Box::new(Rogue(0)),
+            Box::new(DecelerateToStop::new(100.0)),
+        );
+        c.start(0);
+        run(&mut c, 0, 100, |_| true);
+        let limit = ControllerConfig::default().limits.max_delta_position_m;
+        let mut faults = 0;
+        for t in 100..600u64 {
+            // Gaps (fills) and silence (short-term predictions) both ask the predictor.
+            let mut pk = if t % 50 == 0 { vec![pkt(t / 2, t * MS, 1e-5)] } else { vec![] };
+            let out = c.step(t * MS, &mut pk);
+            assert!(out.delta.is_finite(), "{:?}", out.delta);
+            for a in &out.delta.arms {
+                assert!(a.delta_position_m.norm() <= limit + 1e-5, "{a:?}");
+            }
+            faults += out.fault.is_some() as u32;
+        }
+        assert!(faults > 0 && c.counters().predictor_faults >= faults as u64);
+        assert_eq!(c.counters().predicted, 0, "no rogue prediction was executed");
+    }
+
+    /// Property: whatever the arrival pattern, modes follow the graph, E-Stop is only left by
+    /// a reset, and the output is finite and within the per-packet limits times the number
+    /// of commands that can be consolidated in one step.
+    mod properties {
+        use super::*;
+        use proptest::prelude::*;
+
+        fn allowed(from: Mode, to: Mode, reason: TransitionReason) -> bool {
+            use Mode::*;
+            matches!(
+                (from, to, reason),
+                (Teleoperation, ShortTermRecovery, TransitionReason::SwitchTimerExpired)
+                    | (ShortTermRecovery, Teleoperation, TransitionReason::PacketsResumed)
+                    | (ShortTermRecovery, LongTermRecovery, TransitionReason::CommunicationLost)
+                    | (LongTermRecovery, EStop, TransitionReason::SafeStateReached)
+                    | (LongTermRecovery, EStop, TransitionReason::PredictorFault)
+                    | (ShortTermRecovery, EStop, TransitionReason::PredictorFault)
+                    | (EStop, Teleoperation, TransitionReason::SurgeonReset)
+            )
+        }
+
+        proptest! {
+            #![proptest_config(ProptestConfig { cases: 64, .. ProptestConfig::default() })]
+            #[test]
+            fn random_arrivals_respect_the_mode_graph(
+                events in proptest::collection::vec((0u8..8, 0u64..6, -3i64..4, any::<bool>()), 1..400),
+                predictor in 0usize..4,
+            ) {
+                let short: Box<dyn ShortTermPredictor> = match predictor {
+                    0 => Box::new(ConstantVelocity::new(5)),
+                    1 => Box::new(Hold),
+                    2 => Box::new(crate::predictor::KalmanPredictor::new(Default::default())),
+                    _ => Box::new(crate::ukf::UkfPredictor::new(Default::default(), Default::default())),
+                };
+                let mut c = RecoveryController::new(
+                    ControllerConfig::default(),
+                    1,
+                    Box::new(MedianStdTimer),
+                    short,
+                    Box::new(DecelerateToStop::new(100.0)),
+                );
+                c.start(0);
+                let mut t = 0u64;
+                let mut seq = 0i64;
+                let mut mode = Mode::Teleoperation;
+                for (kind, gap_ms, jump, reset) in events {
+                    t += gap_ms * MS + (kind as u64) * 400 * MS * (kind == 7) as u64;
+                    seq = (seq + jump).max(0);
+                    let mut pk = if kind < 6 { vec![pkt(seq as u64, t, 2e-5 * kind as f64)] } else { vec![] };
+                    if kind == 5 { pk.push(pkt(seq as u64, t, 1e-5)); } // duplicate
+                    if reset { c.request_reset(); }
+                    let out = c.step(t, &mut pk);
+                    for tr in &out.transitions {
+                        prop_assert!(allowed(tr.from, tr.to, tr.reason), "{:?}", tr);
+                        prop_assert_eq!(tr.from, mode);
+                        mode = tr.to;
+                    }
+                    prop_assert_eq!(out.mode, mode);
+                    prop_assert!(out.delta.is_finite());
+                    for a in &out.delta.arms {
+                        prop_assert!(a.delta_position_m.norm() < 0.2, "{:?}", a);
+                    }
+                }
+            }
+        }
+    }
+}

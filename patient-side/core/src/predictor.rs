@@ -1,0 +1,426 @@
+//! Predictor interfaces and the walking skeleton's predictors.
+//!
+//! - [`ShortTermPredictor`]: fills lost packets in short-term recovery, one surgeon-rate
+//!   command at a time. The skeleton's [`ConstantVelocity`] repeats the mean of the last
+//!   real commands; [`Hold`] predicts no motion (what happens without recovery). The Kalman,
+//!   UKF and Transformer predictors plug in here.
+//! - [`LongTermPlanner`]: drives the arm to the safe state once the link is gone. The
+//!   skeleton's [`DecelerateToStop`] ramps the last velocity down to zero and reports the safe
+//!   state when stopped; the movement-primitive library plugs in here.
+//!
+//! A predictor may fail (`Err`); the controller then falls back to the next safer behaviour.
+
+use std::collections::VecDeque;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use teleop_protocol::pose::{ArmDelta, BimanualDelta};
+use teleop_protocol::wire::ARM_COUNT;
+use thiserror::Error;
+
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum PredictorError {
+    #[error("predictor produced a non-finite command")]
+    NonFinite,
+    #[error("predictor failed: {0}")]
+    Failed(String),
+}
+
+/// Predicts surgeon commands during short-term recovery.
+pub trait ShortTermPredictor: Send {
+    fn name(&self) -> &'static str;
+    /// Observes a real surgeon command as it is executed (sequence order).
+    fn observe(&mut self, seq: u64, command: &BimanualDelta);
+    /// Predicts the command of the next sequence number.
+    fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError>;
+    /// Forgets the history (after an E-Stop reset).
+    fn reset(&mut self);
+}
+
+/// What a long-term planner starts from.
+#[derive(Clone, Copy, Debug)]
+pub struct PlannerStart {
+    pub now_ns: u64,
+    /// Recent tool velocity of each arm, m/s, in the base frame.
+    pub velocity_m_s: [Vector3<f64>; ARM_COUNT],
+}
+
+/// One control iteration of a long-term plan.
+#[derive(Clone, Copy, Debug)]
+pub struct PlannerStep {
+    pub delta: BimanualDelta,
+    /// True once the safe state is reached; the controller then enters E-Stop.
+    pub safe_state_reached: bool,
+}
+
+/// Generates motion to the safe state during long-term recovery.
+pub trait LongTermPlanner: Send {
+    fn name(&self) -> &'static str;
+    fn start(&mut self, start: &PlannerStart) -> Result<(), PredictorError>;
+    fn step(&mut self, now_ns: u64) -> Result<PlannerStep, PredictorError>;
+}
+
+/// Which short-term predictor to use (`[predictor] short_term`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ShortTermKind {
+    /// No recovery: predicted commands carry no motion.
+    Hold,
+    #[default]
+    ConstantVelocity,
+    /// Constant-acceleration Kalman filter on each command axis ([`KalmanPredictor`]).
+    Kalman,
+    /// Kalman filter on position and gripper, quaternion UKF on orientation
+    /// ([`crate::ukf::UkfPredictor`]): the paper's baseline.
+    Ukf,
+}
+
+impl ShortTermKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            ShortTermKind::Hold => "hold",
+            ShortTermKind::ConstantVelocity => "constant_velocity",
+            ShortTermKind::Kalman => "kalman",
+            ShortTermKind::Ukf => "ukf",
+        }
+    }
+}
+
+/// `[predictor.kalman]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct KalmanConfig {
+    /// Variance of the per-packet change of acceleration (process noise), in (command unit)²
+    /// per packet² — metres for position axes, radians for the gripper.
+    pub process_noise: f64,
+    /// Variance of a measured command (tremor, quantisation).
+    pub measurement_noise: f64,
+    /// Per predicted packet the acceleration is multiplied by this (open-loop damping, so a
+    /// long gap cannot extrapolate quadratically); 1 = none.
+    pub open_loop_acceleration_decay: f64,
+}
+
+impl Default for KalmanConfig {
+    fn default() -> Self {
+        Self { process_noise: 1e-16, measurement_noise: 1e-9, open_loop_acceleration_decay: 0.99 }
+    }
+}
+
+/// Number of filtered axes per arm: Δp x, y, z and Δg.
+const KF_AXES: usize = 4;
+
+/// One axis: state (v, a) = (command per packet, its change per packet), covariance P.
+#[derive(Clone, Copy, Debug)]
+struct AxisFilter {
+    x: [f64; 2],
+    p: [[f64; 2]; 2],
+}
+
+impl AxisFilter {
+    fn new() -> Self {
+        Self { x: [0.0, 0.0], p: [[1e-6, 0.0], [0.0, 1e-6]] }
+    }
+
+    /// x ← F x, P ← F P Fᵀ + Q with F = [[1, 1], [0, decay]], Q = diag(0, q).
+    fn predict(&mut self, q: f64, decay: f64) {
+        let [v, a] = self.x;
+        self.x = [v + a, decay * a];
+        let p = self.p;
+        let p00 = p[0][0] + p[0][1] + p[1][0] + p[1][1];
+        let p01 = decay * (p[0][1] + p[1][1]);
+        let p11 = decay * decay * p[1][1] + q;
+        self.p = [[p00, p01], [p01, p11]];
+    }
+
+    /// Update with a measured command z (H = [1, 0]).
+    fn update(&mut self, z: f64, r: f64) {
+        let s = self.p[0][0] + r;
+        if !(s > 0.0 && s.is_finite()) {
+            return;
+        }
+        let k = [self.p[0][0] / s, self.p[1][0] / s];
+        let y = z - self.x[0];
+        self.x = [self.x[0] + k[0] * y, self.x[1] + k[1] * y];
+        let p = self.p;
+        self.p =
+            [[(1.0 - k[0]) * p[0][0], (1.0 - k[0]) * p[0][1]], [p[1][0] - k[1] * p[0][0], p[1][1] - k[1] * p[0][1]]];
+    }
+}
+
+/// The Kalman-filter baseline: on each arm's Δp x, y, z and Δg, a constant-acceleration
+/// filter whose measurement is the command itself (a velocity, in per-packet units). It
+/// filters the *command*, not an integrated position, so packets lost for good do not bias
+/// it. Predicting through a gap runs the filter open loop with the acceleration decaying by
+/// `open_loop_acceleration_decay` per packet. Orientation repeats the last rotation delta
+/// (the quaternion UKF is a separate predictor).
+pub struct KalmanPredictor {
+    cfg: KalmanConfig,
+    axes: [[AxisFilter; KF_AXES]; ARM_COUNT],
+    last_rotation: [UnitQuaternion<f64>; ARM_COUNT],
+    /// A command has been observed (the state holds something to propagate). Every packet,
+    /// observed or predicted, is one process step.
+    observed: bool,
+}
+
+impl KalmanPredictor {
+    pub fn new(cfg: KalmanConfig) -> Self {
+        Self {
+            cfg,
+            axes: [[AxisFilter::new(); KF_AXES]; ARM_COUNT],
+            last_rotation: [UnitQuaternion::identity(); ARM_COUNT],
+            observed: false,
+        }
+    }
+}
+
+impl ShortTermPredictor for KalmanPredictor {
+    fn name(&self) -> &'static str {
+        "kalman"
+    }
+    fn observe(&mut self, _: u64, command: &BimanualDelta) {
+        for a in 0..ARM_COUNT {
+            let d = &command.arms[a];
+            let z = [d.delta_position_m.x, d.delta_position_m.y, d.delta_position_m.z, d.delta_gripper_rad];
+            for (f, z) in self.axes[a].iter_mut().zip(z) {
+                if self.observed {
+                    f.predict(self.cfg.process_noise, 1.0);
+                }
+                f.update(z, self.cfg.measurement_noise);
+            }
+            self.last_rotation[a] = d.delta_orientation;
+        }
+        self.observed = true;
+    }
+    fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError> {
+        let mut out = BimanualDelta::zero();
+        for a in 0..ARM_COUNT {
+            for f in self.axes[a].iter_mut() {
+                f.predict(self.cfg.process_noise, self.cfg.open_loop_acceleration_decay);
+            }
+            let v: [f64; KF_AXES] = std::array::from_fn(|i| self.axes[a][i].x[0]);
+            out.arms[a] = ArmDelta {
+                delta_position_m: Vector3::new(v[0], v[1], v[2]),
+                delta_orientation: self.last_rotation[a],
+                delta_gripper_rad: v[3],
+            };
+        }
+        if out.is_finite() {
+            Ok(out)
+        } else {
+            Err(PredictorError::NonFinite)
+        }
+    }
+    fn reset(&mut self) {
+        *self = Self::new(self.cfg.clone());
+    }
+}
+
+/// No motion.
+pub struct Hold;
+
+impl ShortTermPredictor for Hold {
+    fn name(&self) -> &'static str {
+        "hold"
+    }
+    fn observe(&mut self, _: u64, _: &BimanualDelta) {}
+    fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError> {
+        Ok(BimanualDelta::zero())
+    }
+    fn reset(&mut self) {}
+}
+
+/// Constant-velocity extrapolation: the mean position and gripper delta of the last
+/// `history` real commands, and the last real rotation delta.
+pub struct ConstantVelocity {
+    history: usize,
+    recent: VecDeque<BimanualDelta>,
+}
+
+impl ConstantVelocity {
+    pub fn new(history: usize) -> Self {
+        Self { history: history.max(1), recent: VecDeque::with_capacity(history.max(1)) }
+    }
+}
+
+impl ShortTermPredictor for ConstantVelocity {
+    fn name(&self) -> &'static str {
+        "constant_velocity"
+    }
+    fn observe(&mut self, _: u64, command: &BimanualDelta) {
+        if self.recent.len() == self.history {
+            self.recent.pop_front();
+        }
+        self.recent.push_back(*command);
+    }
+    fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError> {
+        let Some(last) = self.recent.back() else { return Ok(BimanualDelta::zero()) };
+        let n = self.recent.len() as f64;
+        let mut out = BimanualDelta::zero();
+        for a in 0..ARM_COUNT {
+            let dp: Vector3<f64> = self.recent.iter().map(|c| c.arms[a].delta_position_m).sum::<Vector3<f64>>() / n;
+            let dg = self.recent.iter().map(|c| c.arms[a].delta_gripper_rad).sum::<f64>() / n;
+            out.arms[a] = ArmDelta {
+                delta_position_m: dp,
+                delta_orientation: last.arms[a].delta_orientation,
+                delta_gripper_rad: dg,
+            };
+        }
+        if out.is_finite() {
+            Ok(out)
+        } else {
+            Err(PredictorError::NonFinite)
+        }
+    }
+    fn reset(&mut self) {
+        self.recent.clear();
+    }
+}
+
+/// Ramps the tool velocity linearly to zero over `stop_duration_ns`, then holds; the safe
+/// state is "stopped". (Until the movement-primitive library lands, "current transfer
+/// complete" cannot be planned, so stopping in place is the safe state.)
+pub struct DecelerateToStop {
+    stop_duration_ns: u64,
+    start_ns: u64,
+    last_ns: u64,
+    v0: [Vector3<f64>; ARM_COUNT],
+}
+
+impl DecelerateToStop {
+    pub fn new(stop_duration_ms: f64) -> Self {
+        Self {
+            stop_duration_ns: (stop_duration_ms.max(0.0) * 1e6) as u64,
+            start_ns: 0,
+            last_ns: 0,
+            v0: [Vector3::zeros(); ARM_COUNT],
+        }
+    }
+
+    fn speed_factor(&self, t_ns: u64) -> f64 {
+        if self.stop_duration_ns == 0 {
+            return 0.0;
+        }
+        let elapsed = t_ns.saturating_sub(self.start_ns) as f64;
+        (1.0 - elapsed / self.stop_duration_ns as f64).max(0.0)
+    }
+}
+
+impl LongTermPlanner for DecelerateToStop {
+    fn name(&self) -> &'static str {
+        "decelerate_to_stop"
+    }
+    fn start(&mut self, start: &PlannerStart) -> Result<(), PredictorError> {
+        if start.velocity_m_s.iter().any(|v| v.iter().any(|c| !c.is_finite())) {
+            return Err(PredictorError::NonFinite);
+        }
+        self.start_ns = start.now_ns;
+        self.last_ns = start.now_ns;
+        self.v0 = start.velocity_m_s;
+        Ok(())
+    }
+    fn step(&mut self, now_ns: u64) -> Result<PlannerStep, PredictorError> {
+        let dt_s = now_ns.saturating_sub(self.last_ns) as f64 / 1e9;
+        // Trapezoid between the speed factors at the two ends of the step.
+        let f = 0.5 * (self.speed_factor(self.last_ns) + self.speed_factor(now_ns));
+        self.last_ns = now_ns;
+        let mut delta = BimanualDelta::zero();
+        for a in 0..ARM_COUNT {
+            delta.arms[a] = ArmDelta {
+                delta_position_m: self.v0[a] * (f * dt_s),
+                delta_orientation: UnitQuaternion::identity(),
+                delta_gripper_rad: 0.0,
+            };
+        }
+        Ok(PlannerStep { delta, safe_state_reached: self.speed_factor(now_ns) == 0.0 })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn delta_x(x: f64) -> BimanualDelta {
+        let mut d = BimanualDelta::zero();
+        d.arms[0].delta_position_m.x = x;
+        d
+    }
+
+    #[test]
+    fn constant_velocity_repeats_recent_mean() {
+        let mut p = ConstantVelocity::new(4);
+        assert_eq!(p.predict_next().unwrap(), BimanualDelta::zero(), "no history: no motion");
+        for (s, x) in [1.0, 2.0, 3.0, 4.0, 5.0].iter().enumerate() {
+            p.observe(s as u64, &delta_x(*x * 1e-4));
+        }
+        let pred = p.predict_next().unwrap();
+        assert!((pred.arms[0].delta_position_m.x - 3.5e-4).abs() < 1e-12);
+        p.reset();
+        assert_eq!(p.predict_next().unwrap(), BimanualDelta::zero());
+    }
+
+    #[test]
+    fn kalman_tracks_accelerating_commands_and_stays_bounded_open_loop() {
+        let mut k = KalmanPredictor::new(KalmanConfig::default());
+        assert_eq!(k.predict_next().unwrap(), BimanualDelta::zero(), "no history: no motion");
+        k.reset();
+        // Commands growing linearly: 1e-6 m more per packet (constant acceleration).
+        for s in 0..200u64 {
+            k.observe(s, &delta_x(1e-5 + s as f64 * 1e-6));
+        }
+        let next = k.predict_next().unwrap().arms[0].delta_position_m.x;
+        let truth = 1e-5 + 200.0 * 1e-6;
+        assert!((next - truth).abs() / truth < 0.02, "predicted {next}, truth {truth}");
+        // Constant velocity would lag by a whole acceleration step or more.
+        let mut cv = ConstantVelocity::new(5);
+        for s in 0..200u64 {
+            cv.observe(s, &delta_x(1e-5 + s as f64 * 1e-6));
+        }
+        let cv_next = cv.predict_next().unwrap().arms[0].delta_position_m.x;
+        assert!((cv_next - truth).abs() > 2.0 * (next - truth).abs(), "kalman {next} vs cv {cv_next}");
+        // 1000 open-loop predictions (2 s at 500 Hz): damped, finite, bounded.
+        let mut last = 0.0;
+        for _ in 0..1000 {
+            last = k.predict_next().unwrap().arms[0].delta_position_m.x;
+        }
+        assert!(last.is_finite() && last < truth + 100.0 * 1e-6 + 1e-9, "grew to {last}");
+    }
+
+    #[test]
+    fn kalman_smooths_noisy_constant_commands() {
+        let mut k = KalmanPredictor::new(KalmanConfig::default());
+        let mut rng = 12345u64;
+        let mut noise = || {
+            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((rng >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 2e-5
+        };
+        let mut last_raw = 0.0;
+        for s in 0..500u64 {
+            last_raw = 5e-5 + noise();
+            k.observe(s, &delta_x(last_raw));
+        }
+        let p = k.predict_next().unwrap().arms[0].delta_position_m.x;
+        assert!((p - 5e-5).abs() < 5e-6, "filtered {p}, raw last {last_raw}");
+    }
+
+    #[test]
+    fn deceleration_travels_half_v0_t_and_stops() {
+        let mut d = DecelerateToStop::new(100.0);
+        let mut v = [Vector3::zeros(); ARM_COUNT];
+        v[0] = Vector3::new(0.1, 0.0, 0.0);
+        d.start(&PlannerStart { now_ns: 0, velocity_m_s: v }).unwrap();
+        let mut x = 0.0;
+        let mut reached_at = None;
+        for k in 1..=150u64 {
+            let st = d.step(k * 1_000_000).unwrap();
+            x += st.delta.arms[0].delta_position_m.x;
+            if st.safe_state_reached && reached_at.is_none() {
+                reached_at = Some(k);
+            }
+        }
+        assert!((x - 0.5 * 0.1 * 0.1).abs() < 1e-9, "distance {x}");
+        assert_eq!(reached_at, Some(100));
+        let mut bad = v;
+        bad[1].y = f64::NAN;
+        assert!(d.start(&PlannerStart { now_ns: 0, velocity_m_s: bad }).is_err());
+    }
+}

@@ -1,0 +1,401 @@
+//! The paper's experiments (Fig. 7, Table II, Fig. 8) over a data set, leave-one-super-trial-
+//! out, in virtual time.
+//!
+//! Phases:
+//! 1. per trial (in parallel): the command-axis maxima and, under the Table II network with
+//!    tuning seeds, the gap records of [`crate::tuning`];
+//! 2. per fold: the adaptive timer's normalisation from the fold's training trials and its
+//!    `c1, γ, δ` tuned on them;
+//! 3. per trial (in parallel): every closed-loop run of the requested experiments, with the
+//!    constants of the fold that holds the trial out;
+//! 4. the runs pooled per experiment cell.
+//!
+//! Seeds: the network of trial `i` under profile `j` uses `seed · 1 000 003 + 100 i + j`,
+//! identical for every predictor and timer (paired comparisons); tuning uses the same
+//! formula offset by 2⁴⁰, so tuning never sees a test run's losses.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use netem::profile::{DelayConfig, DelayModelKind, LossConfig, Profile};
+use serde::Serialize;
+use teleop_data::dataset::Dataset;
+use teleop_protocol::pose::COMMAND_AXES;
+use teleop_protocol::wire::ARM_COUNT;
+
+use crate::detection::DetectionCounts;
+use crate::path::{path_deviation, PathDeviation};
+use crate::session::{run_session, SessionOptions, TimerTracePoint};
+use crate::stream::{Delivery, TrialStream};
+use crate::tuning::{gap_records, tune, GapRecord, TuningGrid, TuningResult};
+use patient_core::predictor::ShortTermKind;
+use patient_core::timer::{AdaptiveTimerConfig, TimerKind};
+use patient_stack::config::PatientConfig;
+
+/// A loss profile of Fig. 7.
+#[derive(Clone, Debug)]
+pub struct NamedProfile {
+    pub name: String,
+    /// Target loss rate (fraction), as the profile states it.
+    pub target_loss: f64,
+    pub profile: Profile,
+}
+
+/// Fig. 7's loss profiles: file stem in `configs/netem/` and target loss rate.
+pub const LOSS_PROFILES: [(&str, f64); 4] =
+    [("loss-05", 0.05), ("loss-10", 0.10), ("loss-25", 0.25), ("loss-50", 0.50)];
+
+/// The fitted profiles shipped in `configs/netem/`, embedded so the harness needs no files.
+pub fn default_loss_profiles() -> Vec<NamedProfile> {
+    // In [`LOSS_PROFILES`] order.
+    let texts = [
+        include_str!("../../../configs/netem/loss-05.toml"),
+        include_str!("../../../configs/netem/loss-10.toml"),
+        include_str!("../../../configs/netem/loss-25.toml"),
+        include_str!("../../../configs/netem/loss-50.toml"),
+    ];
+    LOSS_PROFILES
+        .iter()
+        .zip(texts)
+        .filter_map(|((name, loss), text)| {
+            // The shipped files are validated by netem's tests; a bad one is skipped here.
+            Profile::parse(text).ok().map(|profile| NamedProfile {
+                name: name.to_string(),
+                target_loss: *loss,
+                profile,
+            })
+        })
+        .collect()
+}
+
+/// Table II's network: the 25 % profile plus an independent exponential delay with a 50 ms
+/// mean per packet. `in_order = false`: each packet keeps its own delay, so packets reorder
+/// (as NetFI's per-packet timers do). In-order release (`max` with the previous release) at
+/// 500 Hz turns a 50 ms mean into ~165 ms of head-of-line blocking and bursts of hundreds of
+/// packets, which is a different network from the paper's.
+pub fn table2_profile(loss_25: &Profile, in_order: bool) -> Profile {
+    let mut p = loss_25.clone();
+    p.delay = DelayConfig { model: DelayModelKind::Exponential, mean_ms: 50.0, in_order, ..DelayConfig::default() };
+    p
+}
+
+fn lossless() -> NamedProfile {
+    NamedProfile {
+        name: "loss-00".into(),
+        target_loss: 0.0,
+        profile: Profile { loss: LossConfig::None, ..Default::default() },
+    }
+}
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct EvalPlan {
+    pub fig7: bool,
+    pub table2: bool,
+    /// Predictors of Fig. 7 (a lossless reference run is always added).
+    pub fig7_predictors: Vec<ShortTermKind>,
+    pub loss_profiles: Vec<NamedProfile>,
+    /// Predictor used in Table II.
+    pub table2_predictor: ShortTermKind,
+    /// Release Table II's delayed packets in order ([`table2_profile`]).
+    pub table2_in_order: bool,
+    pub base: PatientConfig,
+    pub command_rate_hz: f64,
+    pub seed: u64,
+    pub threads: usize,
+    pub grid: TuningGrid,
+    /// Trial index whose Fig. 8 traces are recorded, and the window (seconds).
+    pub fig8_trial: usize,
+    pub fig8_window_s: (f64, f64),
+    pub session: SessionOptions,
+    /// Record every run of this trial (index) as MCAP into this directory.
+    pub record_trial: Option<(usize, std::path::PathBuf)>,
+}
+
+/// One cell of a results table, pooled over trials.
+#[derive(Clone, Debug, Default)]
+pub struct Cell {
+    pub deviation: PathDeviation,
+    pub detection: DetectionCounts,
+    pub runs: u64,
+    pub simulated_s: f64,
+    pub wall_s: f64,
+    pub predicted: u64,
+    pub estops: u64,
+    pub packets: u64,
+    pub dropped: u64,
+}
+
+impl Cell {
+    fn add(&mut self, o: &Cell) {
+        self.deviation.merge(&o.deviation);
+        self.detection.merge(&o.detection);
+        self.runs += o.runs;
+        self.simulated_s += o.simulated_s;
+        self.wall_s += o.wall_s;
+        self.predicted += o.predicted;
+        self.estops += o.estops;
+        self.packets += o.packets;
+        self.dropped += o.dropped;
+    }
+
+    pub fn measured_loss(&self) -> f64 {
+        if self.packets == 0 {
+            0.0
+        } else {
+            self.dropped as f64 / self.packets as f64
+        }
+    }
+}
+
+/// Key of a cell: (experiment, network, method).
+pub type CellKey = (String, String, String);
+
+#[derive(Clone, Debug, Serialize)]
+pub struct FoldInfo {
+    pub held_out_trial: u32,
+    pub train_trials: usize,
+    pub test_trials: usize,
+    pub axis_maxima: [[f64; COMMAND_AXES]; ARM_COUNT],
+    pub tuning: TuningResult,
+}
+
+/// Everything an evaluation produced.
+#[derive(Debug, Default)]
+pub struct EvalResults {
+    pub cells: BTreeMap<CellKey, Cell>,
+    pub folds: Vec<FoldInfo>,
+    /// Fig. 8: timer traces per timer name.
+    pub fig8_traces: BTreeMap<String, Vec<TimerTracePoint>>,
+    /// Fig. 8: `(seq, send ms, reception ms or None if lost)` of the traced trial.
+    pub fig8_packets: Vec<(u64, f64, Option<f64>)>,
+    pub fig8_trial_name: String,
+    pub wall_s: f64,
+    pub simulated_s: f64,
+}
+
+fn network_seed(seed: u64, trial: usize, profile: usize) -> u64 {
+    seed.wrapping_mul(1_000_003).wrapping_add(100 * trial as u64 + profile as u64)
+}
+
+const TUNING_SEED_OFFSET: u64 = 1 << 40;
+
+/// Runs `f` over `0..n` on `threads` workers; results in index order.
+fn parallel<T: Send>(n: usize, threads: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<T>>> = Mutex::new((0..n).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..threads.clamp(1, n.max(1)) {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= n {
+                    break;
+                }
+                let r = f(i);
+                if let Ok(mut o) = out.lock() {
+                    o[i] = Some(r);
+                }
+            });
+        }
+    });
+    out.into_inner().unwrap_or_default().into_iter().flatten().collect()
+}
+
+/// Runs the plan on the data set; `progress(done, total, trial name)` after each trial.
+pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, &str) + Sync)) -> EvalResults {
+    let wall = Instant::now();
+    let n = ds.trials.len();
+    let period_ns = plan.base.control_period_us * 1000;
+    let loss25 = plan
+        .loss_profiles
+        .iter()
+        .find(|p| (p.target_loss - 0.25).abs() < 1e-9)
+        .or(plan.loss_profiles.last())
+        .map(|p| p.profile.clone())
+        .unwrap_or_default();
+    let t2_profile = table2_profile(&loss25, plan.table2_in_order);
+
+    // Phase 1: per-trial maxima and tuning gaps.
+    let phase1: Vec<([[f64; COMMAND_AXES]; ARM_COUNT], Vec<GapRecord>)> = parallel(n, plan.threads, |i| {
+        let maxima = ds.command_axis_maxima(&[i], plan.command_rate_hz);
+        if !plan.table2 {
+            return (maxima, Vec::new());
+        }
+        let stream = TrialStream::from_trial(&ds.trials[i], plan.command_rate_hz);
+        let mut p = t2_profile.clone();
+        p.seed = network_seed(plan.seed, i, 99).wrapping_add(TUNING_SEED_OFFSET);
+        let d = Delivery::through(&stream, &p);
+        (maxima, gap_records(&stream, &d, &plan.base.controller.monitor, period_ns))
+    });
+
+    // Phase 2: per fold (tuned in parallel).
+    let folds = ds.loso_folds();
+    let mut fold_of_trial = vec![0usize; n];
+    for (fi, f) in folds.iter().enumerate() {
+        for &t in &f.test {
+            fold_of_trial[t] = fi;
+        }
+    }
+    let tuned_folds: Vec<(FoldInfo, (AdaptiveTimerConfig, AdaptiveTimerConfig))> =
+        parallel(folds.len(), plan.threads, |fi| {
+            let f = &folds[fi];
+            let train = if f.train.is_empty() {
+                tracing::warn!(
+                    held_out = f.held_out_trial,
+                    "only one trial number in the data set: the adaptive timer is tuned on its own test trials"
+                );
+                &f.test
+            } else {
+                &f.train
+            };
+            let mut maxima = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
+            for &t in train {
+                for a in 0..ARM_COUNT {
+                    for k in 0..COMMAND_AXES {
+                        maxima[a][k] = maxima[a][k].max(phase1[t].0[a][k]);
+                    }
+                }
+            }
+            let base = AdaptiveTimerConfig { axis_maxima: maxima, ..plan.base.timer.adaptive.clone() };
+            let gaps: Vec<GapRecord> = train.iter().flat_map(|&t| phase1[t].1.iter().copied()).collect();
+            let tuning = tune(&gaps, &base, &plan.grid, period_ns);
+            let tuned = AdaptiveTimerConfig { c1: tuning.c1, gamma: tuning.gamma, delta: tuning.delta, ..base.clone() };
+            let info = FoldInfo {
+                held_out_trial: f.held_out_trial,
+                train_trials: f.train.len(),
+                test_trials: f.test.len(),
+                axis_maxima: maxima,
+                tuning,
+            };
+            (info, (base, tuned))
+        });
+    let (fold_infos, fold_timers): (Vec<FoldInfo>, Vec<_>) = tuned_folds.into_iter().unzip();
+
+    // Phase 3: closed-loop runs.
+    let done = AtomicUsize::new(0);
+    type TrialOut =
+        (Vec<(CellKey, Cell)>, Option<(BTreeMap<String, Vec<TimerTracePoint>>, Vec<(u64, f64, Option<f64>)>)>);
+    let per_trial: Vec<TrialOut> = parallel(n, plan.threads, |i| {
+        let stream = TrialStream::from_trial(&ds.trials[i], plan.command_rate_hz);
+        let mut cells = Vec::new();
+        let sample_s = plan.session.sample_period_ms as f64 / 1e3;
+        let run = |cfg: &PatientConfig, delivery: &Delivery, opts: &SessionOptions, key: &CellKey| {
+            let mut c = patient_stack::build_controller(cfg, 1);
+            let r = run_session(&stream, delivery, &mut c, cfg, opts);
+            if let Some((_, dir)) = plan.record_trial.as_ref().filter(|(t, _)| *t == i) {
+                let path = dir.join(format!("{}_{}_{}_{}.mcap", stream.name, key.0, key.1, key.2));
+                let meta = BTreeMap::from([
+                    ("trial".to_string(), stream.name.clone()),
+                    ("experiment".to_string(), key.0.clone()),
+                    ("network".to_string(), key.1.clone()),
+                    ("method".to_string(), key.2.clone()),
+                    ("seed".to_string(), plan.seed.to_string()),
+                    ("virtual_time".to_string(), "true".to_string()),
+                ]);
+                if let Err(e) = crate::record::write_run(&path, meta, &r) {
+                    tracing::error!(path = %path.display(), %e, "could not record the run");
+                }
+            }
+            let cell = Cell {
+                deviation: path_deviation(&r.samples, sample_s),
+                detection: r.detection.clone(),
+                runs: 1,
+                simulated_s: r.simulated_s,
+                wall_s: r.wall_s,
+                predicted: r.counters.predicted,
+                estops: r.estops as u64,
+                packets: stream.len() as u64,
+                dropped: delivery.dropped.iter().filter(|d| **d).count() as u64,
+            };
+            (cell, r.timer_trace)
+        };
+        let mut paper = plan.base.clone();
+        paper.timer.min_margin_ms = 0.0; // the paper's timers exactly (module docs of timer)
+        if plan.fig7 {
+            let mut profiles = vec![lossless()];
+            profiles.extend(plan.loss_profiles.iter().cloned());
+            for (pi, np) in profiles.iter().enumerate() {
+                let mut p = np.profile.clone();
+                p.seed = network_seed(plan.seed, i, pi);
+                let delivery = Delivery::through(&stream, &p);
+                let predictors: &[ShortTermKind] =
+                    if np.target_loss == 0.0 { &[ShortTermKind::Hold] } else { &plan.fig7_predictors };
+                for &pred in predictors {
+                    let mut cfg = paper.clone();
+                    cfg.timer.kind = TimerKind::MedianStd;
+                    cfg.predictor.short_term = pred;
+                    let key: CellKey = ("fig7".into(), np.name.clone(), pred.name().into());
+                    let (cell, _) = run(&cfg, &delivery, &plan.session, &key);
+                    cells.push((key, cell));
+                }
+            }
+        }
+        let mut fig8 = None;
+        if plan.table2 {
+            let mut p = t2_profile.clone();
+            p.seed = network_seed(plan.seed, i, 50);
+            let delivery = Delivery::through(&stream, &p);
+            let (untuned, tuned) = &fold_timers[fold_of_trial[i]];
+            let traced = i == plan.fig8_trial;
+            let mut traces = BTreeMap::new();
+            let timers: [(&str, TimerKind, &AdaptiveTimerConfig); 5] = [
+                ("mean", TimerKind::Mean, untuned),
+                ("median", TimerKind::Median, untuned),
+                ("median_std", TimerKind::MedianStd, untuned),
+                ("adaptive_untuned", TimerKind::Adaptive, untuned),
+                ("adaptive", TimerKind::Adaptive, tuned),
+            ];
+            for (name, kind, adaptive) in timers {
+                let mut cfg = paper.clone();
+                cfg.timer.kind = kind;
+                cfg.timer.adaptive = adaptive.clone();
+                cfg.predictor.short_term = plan.table2_predictor;
+                let mut opts = plan.session.clone();
+                if traced {
+                    opts.timer_trace_s = Some(plan.fig8_window_s);
+                }
+                let key: CellKey = ("table2".into(), "loss-25+exp50ms".into(), name.into());
+                let (cell, trace) = run(&cfg, &delivery, &opts, &key);
+                if traced {
+                    traces.insert(name.to_string(), trace);
+                }
+                cells.push((key, cell));
+            }
+            if traced {
+                let mut recv: Vec<Option<f64>> = vec![None; stream.len()];
+                for &(t, s) in &delivery.arrivals {
+                    if let Some(slot) = recv.get_mut(s as usize) {
+                        slot.get_or_insert(t as f64 / 1e6);
+                    }
+                }
+                let (a, b) = plan.fig8_window_s;
+                let packets = (0..stream.len())
+                    .map(|s| (s as u64, stream.send_ns(s) as f64 / 1e6, recv[s]))
+                    .filter(|p| p.1 >= a * 1e3 - 200.0 && p.1 < b * 1e3)
+                    .collect();
+                fig8 = Some((traces, packets));
+            }
+        }
+        let k = done.fetch_add(1, Ordering::Relaxed) + 1;
+        progress(k, n, &stream.name);
+        (cells, fig8)
+    });
+
+    // Phase 4: pool.
+    let mut res = EvalResults { folds: fold_infos, ..Default::default() };
+    for (i, (cells, fig8)) in per_trial.into_iter().enumerate() {
+        for (key, c) in cells {
+            res.simulated_s += c.simulated_s;
+            res.cells.entry(key).or_default().add(&c);
+        }
+        if let Some((traces, packets)) = fig8 {
+            res.fig8_traces = traces;
+            res.fig8_packets = packets;
+            res.fig8_trial_name = format!("{}_T{:02}", ds.trials[i].subject, ds.trials[i].trial);
+        }
+    }
+    res.wall_s = wall.elapsed().as_secs_f64();
+    res
+}

@@ -1,0 +1,39 @@
+//! # patient-eval
+//!
+//! The evaluation harness (`patient-side eval …`): the paper's experiments in virtual time,
+//! deterministic by seed.
+//!
+//! Data flow of one run, all sans-IO and in one thread:
+//!
+//! ```text
+//! data-set trial ──stream──> packets at the console rate ──netem::Pipeline──> arrivals
+//!     │                                                                          │
+//!     │ intended path                               RecoveryController (1 kHz) <─┘
+//!     v                                                     │ consolidated command
+//! path metrics (DTW RMSE per MP) <── measured tool pose <── envelope ── simulated PSMs
+//!                                     detection metrics <── timer triggers vs. lost packets
+//! ```
+//!
+//! - [`stream`]: a trial as the console streams it, and the network's verdicts;
+//! - [`session`]: one closed-loop run in virtual time;
+//! - [`detection`]: TP/FP/FN of the switching timer, per gap between arrivals;
+//! - [`path`]: DTW-aligned position and orientation RMSE per motion primitive;
+//! - [`tuning`]: the adaptive timer's constants tuned on training data;
+//! - [`experiments`]: Fig. 7, Table II and Fig. 8 over leave-one-super-trial-out folds;
+//! - [`report`]: Markdown, CSV, JSON and PNG output;
+//! - [`record`]: a run as an MCAP file for Foxglove (`--record-trial`);
+//! - [`metrics`]: a live session's executed path against the surgeon's intended path
+//!   (`patient-side summarize`).
+
+// Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
+#![allow(clippy::needless_range_loop)]
+
+pub mod detection;
+pub mod experiments;
+pub mod metrics;
+pub mod path;
+pub mod record;
+pub mod report;
+pub mod session;
+pub mod stream;
+pub mod tuning;

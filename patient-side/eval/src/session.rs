@@ -1,0 +1,226 @@
+//! One trial in closed loop, in virtual time: delivered packets → the real
+//! [`RecoveryController`] at the control rate → the Cartesian envelope → a simulated PSM per
+//! arm at the PD rate. Exactly the parts the live node runs, with the clock replaced by a
+//! counter, so a session is deterministic and runs as fast as the CPU allows.
+//!
+//! The harness plays the surgeon: it does not move during E-Stop and presses reset at the
+//! next iteration (a long burst can exceed `T_max`); samples in Long-Term Recovery and
+//! E-Stop are marked and left out of the path metrics, as in the live metrics.
+
+use std::time::Instant;
+
+use teleop_protocol::pose::ArmPose;
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
+
+use crate::detection::{ClosedLoopScorer, DetectionCounts, IterationView};
+use crate::stream::{Delivery, TrialStream};
+use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand, RecoveryController};
+use patient_robot::arm::{CartesianReference, SimulatedArm};
+use patient_stack::config::PatientConfig;
+
+/// Session id the harness stamps on its packets.
+const SESSION_ID: u32 = 1;
+
+/// One recorded sample of the executed and intended tool poses.
+#[derive(Clone, Copy, Debug)]
+pub struct Sample {
+    pub t_ns: u64,
+    pub mode: Mode,
+    /// Measured tool pose (forward kinematics of the simulated joints), arm base frame.
+    pub executed: [ArmPose; ARM_COUNT],
+    /// The surgeon's intended pose at this time, mapped into the arm base frame.
+    pub intended: [ArmPose; ARM_COUNT],
+    pub mp: [Option<MotionPrimitive>; ARM_COUNT],
+}
+
+/// One control iteration of the timer trace (Fig. 8).
+#[derive(Clone, Copy, Debug)]
+pub struct TimerTracePoint {
+    pub t_ns: u64,
+    pub t_switch_ms: f64,
+    pub t_expected_ms: f64,
+    pub since_last_packet_ms: f64,
+    pub triggered: bool,
+}
+
+#[derive(Clone, Debug)]
+pub struct SessionOptions {
+    /// Pose sampling period for the metrics, milliseconds.
+    pub sample_period_ms: u64,
+    /// Record the timer trace for iterations in `[from, to)` seconds.
+    pub timer_trace_s: Option<(f64, f64)>,
+    /// Virtual time simulated after the last packet's arrival, milliseconds.
+    pub tail_ms: u64,
+}
+
+impl Default for SessionOptions {
+    fn default() -> Self {
+        Self { sample_period_ms: 10, timer_trace_s: None, tail_ms: 200 }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct SessionResult {
+    pub samples: Vec<Sample>,
+    pub detection: DetectionCounts,
+    pub counters: ControllerCounters,
+    pub time_in_mode_ns: [u64; 4],
+    pub estops: u32,
+    pub simulated_s: f64,
+    pub wall_s: f64,
+    pub timer_trace: Vec<TimerTracePoint>,
+    /// Every mode change, in order.
+    pub transitions: Vec<ModeTransition>,
+}
+
+/// Maps intended poses from the data set's frame into the arm's: both paths start together
+/// (and restart together after a reset).
+#[derive(Clone, Copy)]
+struct Anchor {
+    trial: ArmPose,
+    arm: ArmPose,
+}
+
+impl Anchor {
+    fn map(&self, p: &ArmPose) -> ArmPose {
+        ArmPose {
+            position_m: self.arm.position_m + (p.position_m - self.trial.position_m),
+            orientation: p.orientation * self.trial.orientation.inverse() * self.arm.orientation,
+            gripper_rad: self.arm.gripper_rad + (p.gripper_rad - self.trial.gripper_rad),
+        }
+    }
+}
+
+/// Runs one session.
+pub fn run_session(
+    stream: &TrialStream,
+    delivery: &Delivery,
+    controller: &mut RecoveryController,
+    cfg: &PatientConfig,
+    opts: &SessionOptions,
+) -> SessionResult {
+    let wall = Instant::now();
+    let period_ns = cfg.control_period_us * 1000;
+    let pd_substeps = (cfg.control_period_us / cfg.robot.pd_period_us.max(1)).max(1);
+    let pd_dt_s = period_ns as f64 / 1e9 / pd_substeps as f64;
+    let sample_every = (opts.sample_period_ms * 1_000_000 / period_ns).max(1);
+
+    let mut arms: [SimulatedArm; ARM_COUNT] = std::array::from_fn(|_| SimulatedArm::new(cfg.robot.clone()));
+    let mut refs: [CartesianReference; ARM_COUNT] =
+        std::array::from_fn(|a| CartesianReference::new(cfg.robot.envelope.clone(), arms[a].measured()));
+    let first = stream.poses.first().copied().unwrap_or([ArmPose::identity(); ARM_COUNT]);
+    let mut anchors: [Anchor; ARM_COUNT] = std::array::from_fn(|a| Anchor { trial: first[a], arm: arms[a].measured() });
+    let mut reset_pending = false;
+
+    let end_ns = delivery.arrivals.last().map_or(0, |a| a.0).max(stream.send_ns(stream.len().saturating_sub(1)))
+        + opts.tail_ms * 1_000_000;
+    let iterations = end_ns / period_ns + 1;
+    let mut samples = Vec::with_capacity((iterations / sample_every + 1) as usize);
+    let mut scorer = ClosedLoopScorer::default();
+    let mut trace = Vec::new();
+    let trace_ns = opts.timer_trace_s.map(|(a, b)| ((a * 1e9) as u64, (b * 1e9) as u64));
+    let mut estops = 0;
+    let mut transitions = Vec::new();
+    let mut next_arrival = 0;
+    let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(16);
+    controller.start(0);
+
+    for k in 0..iterations {
+        let now_ns = k * period_ns;
+        packets.clear();
+        while let Some(&(recv_ns, seq)) = delivery.arrivals.get(next_arrival) {
+            if recv_ns > now_ns {
+                break;
+            }
+            next_arrival += 1;
+            let Some(delta) = stream.commands.get(seq as usize) else { continue };
+            packets.push(ReceivedCommand {
+                recv_ns,
+                command: SurgeonCommand {
+                    session_id: SESSION_ID,
+                    seq,
+                    sent_ns: stream.send_ns(seq as usize),
+                    flags: flags::PEDAL_ENGAGED,
+                    delta: *delta,
+                },
+            });
+        }
+        if std::mem::take(&mut reset_pending) {
+            controller.request_reset();
+        }
+        let out = controller.step(now_ns, &mut packets);
+        if out.reanchor {
+            for a in 0..ARM_COUNT {
+                refs[a].reanchor(&arms[a].measured());
+            }
+        }
+        if let (Some(base), true) = (out.anchor_base_seq, k > 0 && controller.counters().resets_honoured > 0) {
+            let trial = stream.poses.get(base as usize).copied().unwrap_or(first);
+            anchors = std::array::from_fn(|a| Anchor { trial: trial[a], arm: arms[a].measured() });
+        }
+        let triggered = out
+            .transitions
+            .iter()
+            .any(|t| t.to == Mode::ShortTermRecovery && t.reason == TransitionReason::SwitchTimerExpired);
+        transitions.extend_from_slice(&out.transitions);
+        if out.transitions.iter().any(|t| t.to == Mode::EStop) {
+            estops += 1;
+            reset_pending = true;
+        }
+        for a in 0..ARM_COUNT {
+            refs[a].apply(&out.delta.arms[a]);
+            for _ in 0..pd_substeps {
+                let sp = refs[a].advance(pd_dt_s);
+                arms[a].step(&sp, pd_dt_s);
+            }
+        }
+
+        let stats = controller.monitor_stats();
+        scorer.observe(
+            &IterationView {
+                now_ns,
+                s_last: stats.s_last,
+                t_last_ns: stats.t_last_ns,
+                t_expected_ns: stats.median_ns,
+                triggered,
+                in_teleoperation: out.mode == Mode::Teleoperation,
+            },
+            |s| delivery.is_dropped(s),
+        );
+        if let Some((from, to)) = trace_ns {
+            if (from..to).contains(&now_ns) {
+                trace.push(TimerTracePoint {
+                    t_ns: now_ns,
+                    t_switch_ms: controller.t_switch_ns() / 1e6,
+                    t_expected_ms: stats.median_ns / 1e6,
+                    since_last_packet_ms: stats.t_last_ns.map_or(0.0, |t| now_ns.saturating_sub(t) as f64 / 1e6),
+                    triggered,
+                });
+            }
+        }
+        // Samples stop with the stream: after the last packet the arm no longer follows anyone.
+        if k % sample_every == 0 && now_ns <= stream.send_ns(stream.len().saturating_sub(1)) {
+            let i = ((now_ns / stream.period_ns.max(1)) as usize).min(stream.len().saturating_sub(1));
+            let intended_trial = stream.poses.get(i).copied().unwrap_or(first);
+            samples.push(Sample {
+                t_ns: now_ns,
+                mode: out.mode,
+                executed: std::array::from_fn(|a| arms[a].measured()),
+                intended: std::array::from_fn(|a| anchors[a].map(&intended_trial[a])),
+                mp: stream.mp.get(i).copied().unwrap_or([None; ARM_COUNT]),
+            });
+        }
+    }
+    SessionResult {
+        samples,
+        detection: scorer.counts,
+        counters: controller.counters().clone(),
+        time_in_mode_ns: controller.time_in_mode_ns(end_ns),
+        estops,
+        simulated_s: iterations as f64 * period_ns as f64 / 1e9,
+        wall_s: wall.elapsed().as_secs_f64(),
+        timer_trace: trace,
+        transitions,
+    }
+}

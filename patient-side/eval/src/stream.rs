@@ -1,0 +1,115 @@
+//! What the console would send for one trial, and what the network does to it.
+//!
+//! A trial's kinematics are streamed at the console rate exactly as `master-console` does:
+//! one pose per packet, interpolated between frames ([`command_poses`]); packet `k` carries
+//! the delta from pose `k − 1` to pose `k` (packet 0 carries no motion). The intended path is
+//! the trial itself. The network is a [`netem::Pipeline`] run in virtual time on the packets'
+//! send times.
+
+use netem::pipeline::{Pipeline, Verdict};
+use netem::profile::Profile;
+use teleop_data::dataset::{command_poses, Trial};
+use teleop_protocol::pose::{ArmPose, BimanualDelta};
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::ARM_COUNT;
+
+/// One trial as the console streams it.
+#[derive(Clone, Debug)]
+pub struct TrialStream {
+    pub name: String,
+    pub period_ns: u64,
+    /// Intended (recorded) poses, one per packet, in the data set's frame.
+    pub poses: Vec<[ArmPose; ARM_COUNT]>,
+    /// Commands, one per packet: `poses[k − 1] → poses[k]`.
+    pub commands: Vec<BimanualDelta>,
+    /// Motion primitive of each arm at each packet, where the trial is labelled.
+    pub mp: Vec<[Option<MotionPrimitive>; ARM_COUNT]>,
+}
+
+impl TrialStream {
+    pub fn from_trial(trial: &Trial, command_rate_hz: f64) -> Self {
+        let poses = command_poses(&trial.kinematics, command_rate_hz);
+        let commands = (0..poses.len())
+            .map(|k| {
+                if k == 0 {
+                    BimanualDelta::zero()
+                } else {
+                    BimanualDelta { arms: std::array::from_fn(|a| poses[k - 1][a].delta_to(&poses[k][a])) }
+                }
+            })
+            .collect();
+        let frame_rate = trial.kinematics.rate_hz;
+        let mp = (0..poses.len())
+            .map(|k| {
+                let frame = ((k as f64 / command_rate_hz) * frame_rate).floor() as usize;
+                trial.labels.as_ref().and_then(|l| l.get(frame)).map_or([None; ARM_COUNT], |l| l.arm.map(Some))
+            })
+            .collect();
+        Self {
+            name: format!("{}_T{:02}", trial.subject, trial.trial),
+            period_ns: (1e9 / command_rate_hz).round() as u64,
+            poses,
+            commands,
+            mp,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.commands.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.commands.is_empty()
+    }
+
+    pub fn send_ns(&self, seq: usize) -> u64 {
+        seq as u64 * self.period_ns
+    }
+
+    pub fn duration_s(&self) -> f64 {
+        self.len().saturating_sub(1) as f64 * self.period_ns as f64 / 1e9
+    }
+}
+
+/// What the network did to a stream.
+#[derive(Clone, Debug)]
+pub struct Delivery {
+    /// `(reception time, sequence number)`, sorted by time (then sequence number).
+    pub arrivals: Vec<(u64, u64)>,
+    /// `dropped[seq]`: the network lost the packet (loss model or outage).
+    pub dropped: Vec<bool>,
+}
+
+impl Delivery {
+    /// Runs every packet of `stream` through a pipeline built from `profile`.
+    pub fn through(stream: &TrialStream, profile: &Profile) -> Self {
+        let mut pipeline = Pipeline::new(profile);
+        let mut arrivals = Vec::with_capacity(stream.len());
+        let mut dropped = vec![false; stream.len()];
+        for seq in 0..stream.len() {
+            match pipeline.process(stream.send_ns(seq)) {
+                Verdict::Drop(_) => dropped[seq] = true,
+                Verdict::Deliver { release_at_ns, copies } => {
+                    for _ in 0..copies.max(1) {
+                        arrivals.push((release_at_ns, seq as u64));
+                    }
+                }
+            }
+        }
+        arrivals.sort_unstable();
+        Self { arrivals, dropped }
+    }
+
+    pub fn is_dropped(&self, seq: u64) -> bool {
+        usize::try_from(seq).ok().and_then(|s| self.dropped.get(s)).copied().unwrap_or(false)
+    }
+
+    /// Fraction of packets lost.
+    pub fn loss_rate(&self) -> f64 {
+        if self.dropped.is_empty() {
+            0.0
+        } else {
+            self.dropped.iter().filter(|d| **d).count() as f64 / self.dropped.len() as f64
+        }
+    }
+}

@@ -1,0 +1,130 @@
+//! The evaluation harness on a small synthetic data set: the tuning replay agrees with the
+//! real controller, runs are deterministic, and the paper's qualitative findings hold.
+
+use netem::Profile;
+use patient_core::predictor::ShortTermKind;
+use patient_core::timer::{make_timer, AdaptiveTimer, AdaptiveTimerConfig, TimerConfig, TimerKind};
+use patient_eval::experiments::{default_loss_profiles, evaluate, table2_profile, EvalPlan};
+use patient_eval::session::{run_session, SessionOptions};
+use patient_eval::stream::{Delivery, TrialStream};
+use patient_eval::tuning::{gap_records, score, tune, TuningGrid};
+use patient_stack::config::PatientConfig;
+use teleop_data::dataset::Dataset;
+
+/// A synthetic data set of `subjects × trials`, each cut to `seconds`.
+fn dataset(subjects: usize, trials: u32, seconds: f64) -> (tempfile::TempDir, Dataset) {
+    let dir = tempfile::tempdir().unwrap();
+    teleop_data::synthetic::generate_dataset(dir.path(), subjects, trials, 7).unwrap();
+    let mut ds = Dataset::load(dir.path()).unwrap();
+    for t in &mut ds.trials {
+        let n = (seconds * t.kinematics.rate_hz) as usize;
+        t.kinematics.frames.truncate(n);
+        if let Some(l) = t.labels.as_mut() {
+            l.truncate(n);
+        }
+    }
+    (dir, ds)
+}
+
+fn loss25() -> Profile {
+    default_loss_profiles().into_iter().find(|p| p.name == "loss-25").unwrap().profile
+}
+
+#[test]
+fn tuning_replay_scores_exactly_what_the_closed_loop_controller_does() {
+    let (_dir, ds) = dataset(1, 1, 40.0);
+    let stream = TrialStream::from_trial(&ds.trials[0], 500.0);
+    // Reordering delay (Table II's network) and plain bursty loss.
+    for (name, mut profile) in [("table2", table2_profile(&loss25(), false)), ("loss-25", loss25())] {
+        profile.seed = 3;
+        let delivery = Delivery::through(&stream, &profile);
+        let mut cfg = PatientConfig::default();
+        cfg.predictor.short_term = ShortTermKind::Hold;
+        let gaps = gap_records(&stream, &delivery, &cfg.controller.monitor, 1_000_000);
+        for kind in TimerKind::ALL {
+            cfg.timer = TimerConfig { kind, min_margin_ms: 0.0, ..TimerConfig::default() };
+            let mut c = patient_stack::build_controller(&cfg, 1);
+            let closed = run_session(&stream, &delivery, &mut c, &cfg, &SessionOptions::default()).detection;
+            let replay = score(&gaps, make_timer(&cfg.timer).as_ref(), 1_000_000);
+            assert!(closed.tp + closed.fp > 50, "{kind:?}: too few triggers to compare: {closed:?}");
+            assert_eq!(
+                (closed.tp, closed.fp, closed.fn_, closed.tn, closed.masked),
+                (replay.tp, replay.fp, replay.fn_, replay.tn, replay.masked),
+                "{kind:?}, {name}"
+            );
+            assert!((closed.latency_sum_ms - replay.latency_sum_ms).abs() < 1e-6);
+        }
+        // The grid search's fast path scores its winner exactly as `score` does.
+        let base = patient_core::timer::AdaptiveTimerConfig::default();
+        let t = tune(&gaps, &base, &TuningGrid::default(), 1_000_000);
+        let winner = AdaptiveTimer { cfg: AdaptiveTimerConfig { c1: t.c1, gamma: t.gamma, delta: t.delta, ..base } };
+        assert_eq!(score(&gaps, &winner, 1_000_000), t.train_counts, "{name}");
+        assert!(t.candidates >= 100);
+    }
+}
+
+fn plan(fig7: bool, table2: bool, predictors: Vec<ShortTermKind>) -> EvalPlan {
+    EvalPlan {
+        fig7,
+        table2,
+        fig7_predictors: predictors,
+        loss_profiles: default_loss_profiles(),
+        table2_predictor: ShortTermKind::Kalman,
+        table2_in_order: false,
+        base: PatientConfig::default(),
+        command_rate_hz: 500.0,
+        seed: 11,
+        threads: 2,
+        grid: TuningGrid::default(),
+        fig8_trial: 0,
+        fig8_window_s: (2.0, 4.0),
+        session: SessionOptions::default(),
+        record_trial: None,
+    }
+}
+
+fn rmse(res: &patient_eval::experiments::EvalResults, exp: &str, net: &str, method: &str) -> f64 {
+    res.cells[&(exp.to_string(), net.to_string(), method.to_string())].deviation.all.position_rmse_mm()
+}
+
+#[test]
+fn deviation_rises_with_loss_without_recovery_and_predictors_reduce_it() {
+    let (_dir, ds) = dataset(2, 1, 30.0);
+    let res = evaluate(
+        &ds,
+        &plan(true, false, vec![ShortTermKind::Hold, ShortTermKind::Kalman, ShortTermKind::Ukf]),
+        &|_, _, _| {},
+    );
+    let nets = ["loss-00", "loss-05", "loss-10", "loss-25", "loss-50"];
+    let hold: Vec<f64> = nets.iter().map(|n| rmse(&res, "fig7", n, "hold")).collect();
+    assert!(hold[0] < 0.1, "lossless deviation is the arm's tracking floor: {hold:?}");
+    for w in hold.windows(2) {
+        assert!(w[1] > w[0], "no-recovery deviation must rise with the loss rate: {hold:?}");
+    }
+    for pred in ["kalman", "ukf"] {
+        for n in ["loss-25", "loss-50"] {
+            let (h, p) = (rmse(&res, "fig7", n, "hold"), rmse(&res, "fig7", n, pred));
+            assert!(p < h, "{pred} at {n}: {p} mm, not below no recovery {h} mm");
+        }
+    }
+    // Same seed, same numbers.
+    let again = evaluate(&ds, &plan(true, false, vec![ShortTermKind::Hold]), &|_, _, _| {});
+    assert_eq!(rmse(&again, "fig7", "loss-25", "hold"), rmse(&res, "fig7", "loss-25", "hold"));
+}
+
+#[test]
+fn table2_tuned_adaptive_timer_meets_its_false_positive_bound() {
+    let (_dir, ds) = dataset(3, 2, 30.0);
+    let res = evaluate(&ds, &plan(false, true, vec![]), &|_, _, _| {});
+    assert_eq!(res.folds.len(), 2, "one fold per super-trial");
+    let cell = |m: &str| &res.cells[&("table2".to_string(), "loss-25+exp50ms".to_string(), m.to_string())];
+    for f in &res.folds {
+        assert!(f.tuning.met_max_fpr, "{:?}", f.tuning);
+    }
+    let adaptive = &cell("adaptive").detection;
+    assert!(adaptive.fpr() <= 0.02, "held-out FPR {}", adaptive.fpr());
+    // Median is the most trigger-happy baseline; Mean the least sensitive of the two.
+    assert!(cell("median").detection.fpr() > adaptive.fpr());
+    assert!(cell("median").detection.fnr() <= cell("mean").detection.fnr());
+    assert!(!res.fig8_traces.is_empty() && !res.fig8_packets.is_empty());
+}

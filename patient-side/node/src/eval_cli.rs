@@ -1,0 +1,228 @@
+//! `patient-side eval fig7|table2|all`: the evaluation harness's command line.
+
+use std::path::PathBuf;
+
+use anyhow::{anyhow, Context, Result};
+use clap::{Args, ValueEnum};
+use patient_core::predictor::ShortTermKind;
+use patient_eval::experiments::{default_loss_profiles, evaluate, EvalPlan, NamedProfile, LOSS_PROFILES};
+use patient_eval::report::{write_all, RunDescription};
+use patient_eval::session::SessionOptions;
+use patient_eval::tuning::TuningGrid;
+use patient_stack::config::PatientConfig;
+use teleop_data::dataset::Dataset;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Experiment {
+    /// Path deviation per MP at 5/10/25/50 % loss, without recovery and with each predictor.
+    Fig7,
+    /// The four switching timers at 25 % loss + 50 ms mean exponential delay, and Fig. 8.
+    Table2,
+    /// Both.
+    All,
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Which experiment to run.
+    #[arg(value_enum)]
+    experiment: Experiment,
+    /// Data set in the COMPASS layout (kinematics/, motion_primitives/, optional manifest.json).
+    /// Default: a synthetic data set generated into OUT/synthetic-data (labelled synthetic).
+    #[arg(long, value_name = "DIR")]
+    data: Option<PathBuf>,
+    /// Output directory (results.md, CSV, PNG, summary.json).
+    #[arg(long, value_name = "DIR", default_value = "runs/eval")]
+    out: PathBuf,
+    /// Seed of every network draw (and of the generated data set).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Subjects of the generated synthetic data set (skills in DESK's 2 : 4 : 2 proportions).
+    #[arg(long, default_value_t = 8)]
+    subjects: usize,
+    /// Trials per subject of the generated synthetic data set (one LOSO fold per trial number).
+    #[arg(long, default_value_t = 6)]
+    trials_per_subject: u32,
+    /// Use only the first N trials (quick runs; LOSO folds are formed from these).
+    #[arg(long, value_name = "N")]
+    max_trials: Option<usize>,
+    /// Cut every trial to its first S seconds (quick runs).
+    #[arg(long, value_name = "S")]
+    max_seconds: Option<f64>,
+    /// Worker threads (default: the machine's cores).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Console command rate, Hz.
+    #[arg(long, default_value_t = 500.0)]
+    command_rate_hz: f64,
+    /// Short-term predictor of Table II.
+    #[arg(long, value_enum, default_value = "kalman")]
+    table2_predictor: PredictorArg,
+    /// Release Table II's delayed packets in order (head-of-line blocking) instead of letting
+    /// each packet keep its own delay.
+    #[arg(long)]
+    table2_in_order: bool,
+    /// Patient configuration (controller, monitor, predictors, robot) the runs start from.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Directory with loss-05/10/25/50.toml to use instead of the shipped profiles.
+    #[arg(long, value_name = "DIR")]
+    profiles: Option<PathBuf>,
+    /// Record every run of the N-th trial (0-based, in file-name order) as MCAP under
+    /// OUT/recordings/ (executed and intended tool poses, /tf, mode events; opens in Foxglove).
+    #[arg(long, value_name = "N")]
+    record_trial: Option<usize>,
+    /// Highest false-positive rate the adaptive timer's tuning accepts.
+    #[arg(long, default_value_t = 0.01)]
+    max_fpr: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum PredictorArg {
+    Hold,
+    ConstantVelocity,
+    Kalman,
+    Ukf,
+}
+
+impl From<PredictorArg> for ShortTermKind {
+    fn from(p: PredictorArg) -> Self {
+        match p {
+            PredictorArg::Hold => ShortTermKind::Hold,
+            PredictorArg::ConstantVelocity => ShortTermKind::ConstantVelocity,
+            PredictorArg::Kalman => ShortTermKind::Kalman,
+            PredictorArg::Ukf => ShortTermKind::Ukf,
+        }
+    }
+}
+
+fn load_profiles(dir: &std::path::Path) -> Result<Vec<NamedProfile>> {
+    LOSS_PROFILES
+        .iter()
+        .map(|(name, loss)| {
+            let path = dir.join(format!("{name}.toml"));
+            let profile = netem::Profile::load(&path).with_context(|| format!("loading {}", path.display()))?;
+            Ok(NamedProfile { name: name.to_string(), target_loss: *loss, profile })
+        })
+        .collect()
+}
+
+pub fn run(a: EvalArgs) -> Result<()> {
+    if !(a.command_rate_hz > 0.0 && a.command_rate_hz <= 10_000.0) {
+        return Err(anyhow!("--command-rate-hz must be in (0, 10000], got {}", a.command_rate_hz));
+    }
+    if !(0.0..=1.0).contains(&a.max_fpr) {
+        return Err(anyhow!("--max-fpr must be in [0, 1], got {}", a.max_fpr));
+    }
+    let base = match &a.config {
+        Some(p) => PatientConfig::load(p)?,
+        None => PatientConfig::default(),
+    };
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let root = match &a.data {
+        Some(d) => d.clone(),
+        None => {
+            let d = a.out.join("synthetic-data");
+            tracing::info!(
+                "generating a synthetic data set ({} × {} trials) in {}",
+                a.subjects,
+                a.trials_per_subject,
+                d.display()
+            );
+            teleop_data::synthetic::generate_dataset(&d, a.subjects, a.trials_per_subject, a.seed)
+                .with_context(|| format!("writing the synthetic data set to {}", d.display()))?;
+            d
+        }
+    };
+    let mut ds = Dataset::load(&root).with_context(|| format!("loading the data set at {}", root.display()))?;
+    if let Some(n) = a.max_trials {
+        if n == 0 {
+            return Err(anyhow!("--max-trials must be at least 1"));
+        }
+        ds.trials.truncate(n);
+    }
+    if let Some(s) = a.max_seconds {
+        if !(s > 0.0 && s.is_finite()) {
+            return Err(anyhow!("--max-seconds must be a positive number, got {s}"));
+        }
+        for t in &mut ds.trials {
+            let n = ((s * t.kinematics.rate_hz).ceil() as usize).max(2);
+            t.kinematics.frames.truncate(n);
+            if let Some(l) = t.labels.as_mut() {
+                l.truncate(n);
+            }
+        }
+    }
+    if ds.trials.iter().all(|t| t.labels.is_none()) {
+        tracing::warn!("no trial has motion-primitive labels: per-MP deviation will be empty");
+    }
+    if let Some(t) = a.record_trial {
+        if t >= ds.trials.len() {
+            return Err(anyhow!("--record-trial {t}: the data set has {} trials (0-based index)", ds.trials.len()));
+        }
+    }
+    let loss_profiles = match &a.profiles {
+        Some(d) => load_profiles(d)?,
+        None => default_loss_profiles(),
+    };
+    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+    let plan = EvalPlan {
+        fig7: matches!(a.experiment, Experiment::Fig7 | Experiment::All),
+        table2: matches!(a.experiment, Experiment::Table2 | Experiment::All),
+        fig7_predictors: vec![
+            ShortTermKind::Hold,
+            ShortTermKind::ConstantVelocity,
+            ShortTermKind::Kalman,
+            ShortTermKind::Ukf,
+        ],
+        loss_profiles,
+        table2_predictor: a.table2_predictor.into(),
+        table2_in_order: a.table2_in_order,
+        base,
+        command_rate_hz: a.command_rate_hz,
+        seed: a.seed,
+        threads,
+        grid: TuningGrid { max_fpr: a.max_fpr, ..TuningGrid::default() },
+        fig8_trial: 0,
+        fig8_window_s: (10.0, 11.5),
+        session: SessionOptions::default(),
+        record_trial: a.record_trial.map(|t| (t, a.out.join("recordings"))),
+    };
+    let total_s: f64 = ds.trials.iter().map(|t| t.kinematics.frames.len() as f64 / t.kinematics.rate_hz).sum();
+    tracing::info!(
+        "evaluating {:?} on {} trials ({:.0} s of data, {}), {} threads",
+        a.experiment,
+        ds.trials.len(),
+        total_s,
+        if ds.manifest.synthetic { "SYNTHETIC" } else { "real" },
+        threads
+    );
+    let progress = |done: usize, total: usize, name: &str| {
+        tracing::info!("[{done}/{total}] {name}");
+    };
+    let res = evaluate(&ds, &plan, &progress);
+    let run = RunDescription {
+        dataset_root: root,
+        synthetic: ds.manifest.synthetic,
+        manifest: serde_json::to_value(&ds.manifest).unwrap_or_default(),
+        trials: ds.trials.len(),
+        seed: a.seed,
+        command_rate_hz: a.command_rate_hz,
+        table2_predictor: ShortTermKind::from(a.table2_predictor).name().into(),
+        threads,
+        command: std::env::args().collect::<Vec<_>>().join(" "),
+    };
+    let files = write_all(&a.out, &res, &run)?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "out": a.out,
+            "files": files,
+            "simulated_s": res.simulated_s,
+            "wall_s": res.wall_s,
+            "speed_vs_real_time": res.simulated_s / res.wall_s.max(1e-9),
+            "synthetic": ds.manifest.synthetic,
+        })
+    );
+    Ok(())
+}

@@ -1,0 +1,267 @@
+//! `patient-side`: the patient-side node and its tools. See `patient-side --help`.
+
+#![allow(clippy::needless_range_loop)] // per-arm parallel arrays
+
+mod eval_cli;
+mod node;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use anyhow::{anyhow, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use patient_eval::metrics::{path_error, Anchor, IntendedPath, StateSample};
+use patient_stack::config::PatientConfig;
+use serde_json::{json, Value};
+use teleop_node::cli::{init_logging, ZenohArgs};
+use teleop_protocol::wire::{flags, Mode, ARM_COUNT};
+use teleop_record::{parse_command_full, parse_vec3, read_recording, RecordingContents};
+
+#[derive(Parser)]
+#[command(
+    name = "patient-side",
+    version,
+    about = "Patient-side node of the teleoperation stack: network monitor, recovery controller, simulated dVRK PSMs.",
+    long_about = "Patient-side node of the teleoperation stack.\n\n\
+    `run` subscribes to surgeon commands (teleop/<session>/patient/cmd, or console/cmd with --direct), \
+    runs the network monitor, the switching timer and the four-mode recovery controller \
+    (Teleoperation, Short-Term Recovery, Long-Term Recovery, E-Stop) at 1 kHz, drives two simulated dVRK \
+    PSMs with a 1 kHz joint PD loop, publishes feedback at 100 Hz and every mode change, and records \
+    everything to MCAP. E-Stop is left only by a surgeon reset (teleop/<session>/console/reset).\n\n\
+    `summarize` joins the console's, relay's and patient's records of a session into one summary.\n\n\
+    `eval` replays data-set trials through the netem models, the controller and the simulated arms in \
+    virtual time and writes Fig. 7, Table II and Fig. 8 (Markdown, CSV, PNG) under --out."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the live node.
+    Run(RunArgs),
+    /// Join a session's records into summary JSON (packets, modes, resets, path RMSE).
+    Summarize(SummarizeArgs),
+    /// Print the default configuration (TOML) and exit.
+    DefaultConfig,
+    /// Run the paper's experiments in virtual time (Fig. 7, Table II, Fig. 8) on a data set.
+    Eval(eval_cli::EvalArgs),
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Session id (selects the key expressions teleop/<session>/...).
+    #[arg(long, default_value_t = 1)]
+    session: u32,
+    /// Configuration (TOML; see configs/patient.toml). Defaults apply to every key not given.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+    /// Subscribe to the console's command key directly (no relay in between).
+    #[arg(long)]
+    direct: bool,
+    /// Record the session to this MCAP file.
+    #[arg(long, value_name = "FILE")]
+    record: Option<PathBuf>,
+    /// Write the exit summary (JSON) to this file as well as to stdout.
+    #[arg(long, value_name = "FILE")]
+    summary_out: Option<PathBuf>,
+    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+    #[arg(long, value_name = "SECONDS")]
+    duration_s: Option<f64>,
+    #[command(flatten)]
+    zenoh: ZenohArgs,
+}
+
+#[derive(Args)]
+struct SummarizeArgs {
+    /// The patient's recording (session.mcap).
+    #[arg(long, value_name = "FILE")]
+    patient_mcap: PathBuf,
+    /// The patient's exit summary (JSON from `run --summary-out`).
+    #[arg(long, value_name = "FILE")]
+    patient_summary: PathBuf,
+    /// The console's recording (gives the intended path, lost packets included).
+    #[arg(long, value_name = "FILE")]
+    console_mcap: Option<PathBuf>,
+    /// The console's exit summary (JSON).
+    #[arg(long, value_name = "FILE")]
+    console_summary: Option<PathBuf>,
+    /// The relay's exit statistics (JSON from `netem-relay run --stats-out`).
+    #[arg(long, value_name = "FILE")]
+    relay_stats: Option<PathBuf>,
+    /// Write the summary here (also printed to stdout).
+    #[arg(long, value_name = "FILE")]
+    out: Option<PathBuf>,
+}
+
+fn main() -> Result<()> {
+    init_logging();
+    match Cli::parse().command {
+        Command::Run(a) => run(a),
+        Command::Summarize(a) => summarize(a),
+        Command::Eval(a) => eval_cli::run(a),
+        Command::DefaultConfig => {
+            print!("{}", toml::to_string_pretty(&PatientConfig::default())?);
+            Ok(())
+        }
+    }
+}
+
+fn run(a: RunArgs) -> Result<()> {
+    let (config, config_text) = match &a.config {
+        Some(p) => {
+            let c = PatientConfig::load(p)?;
+            (c, std::fs::read_to_string(p).unwrap_or_default())
+        }
+        None => {
+            let c = PatientConfig::default();
+            let t = toml::to_string(&c)?;
+            (c, t)
+        }
+    };
+    if let Some(d) = a.duration_s {
+        if !(d > 0.0 && d.is_finite()) {
+            return Err(anyhow!("--duration-s must be a positive number of seconds, got {d}"));
+        }
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let handler_stop = stop.clone();
+    ctrlc::set_handler(move || handler_stop.store(true, Ordering::SeqCst)).context("installing the signal handler")?;
+    let summary = node::run(
+        node::NodeOptions {
+            session_id: a.session,
+            config,
+            config_text,
+            zenoh: a.zenoh.options(),
+            direct: a.direct,
+            record: a.record,
+            duration_s: a.duration_s,
+        },
+        stop,
+    )?;
+    let text = serde_json::to_string_pretty(&summary)?;
+    println!("{text}");
+    if let Some(p) = &a.summary_out {
+        std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}
+
+fn read_json(path: &Path) -> Result<Value> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{} is not JSON", path.display()))
+}
+
+fn mode_from_name(name: &str) -> Option<Mode> {
+    Mode::ALL.into_iter().find(|m| m.name() == name)
+}
+
+fn patient_samples(rec: &RecordingContents) -> (Vec<Anchor>, Vec<StateSample>) {
+    let arms3 = |v: &Value, key: &str| -> Option<[nalgebra::Vector3<f64>; ARM_COUNT]> {
+        let arms = v.get("arms")?.as_array()?;
+        let mut out = [nalgebra::Vector3::zeros(); ARM_COUNT];
+        for (i, slot) in out.iter_mut().enumerate() {
+            *slot = parse_vec3(arms.get(i)?.get(key)?)?;
+        }
+        Some(out)
+    };
+    let anchors = rec
+        .on_topic("/patient/anchor")
+        .filter_map(|m| {
+            Some(Anchor { base_seq: m.value.get("base_seq")?.as_u64()?, position_m: arms3(&m.value, "position_m")? })
+        })
+        .collect();
+    let samples = rec
+        .on_topic("/patient/state")
+        .filter_map(|m| {
+            Some(StateSample {
+                time_ns: m.log_time_ns,
+                mode: mode_from_name(m.value.get("mode")?.as_str()?)?,
+                head_seq: m.value.get("head_seq")?.as_u64()?,
+                measured_m: arms3(&m.value, "measured_m")?,
+                reference_m: arms3(&m.value, "reference_m")?,
+            })
+        })
+        .collect();
+    (anchors, samples)
+}
+
+fn summarize(a: SummarizeArgs) -> Result<()> {
+    let patient = read_json(&a.patient_summary)?;
+    let patient_rec = read_recording(&a.patient_mcap)?;
+    let relay = a.relay_stats.as_deref().map(read_json).transpose()?;
+    let console = a.console_summary.as_deref().map(read_json).transpose()?;
+    let console_rec = a.console_mcap.as_deref().map(read_recording).transpose()?;
+
+    let (anchors, samples) = patient_samples(&patient_rec);
+    let path_report = console_rec.as_ref().map(|c| {
+        let path = IntendedPath::from_commands(c.on_topic("/console/command_sent").filter_map(|m| {
+            let (seq, f, d) = parse_command_full(&m.value)?;
+            let dp =
+                d.arms.map(|a| if flags::drives_robot(f) { a.delta_position_m } else { nalgebra::Vector3::zeros() });
+            Some((seq, dp))
+        }));
+        path_error(&path, &anchors, &samples)
+    });
+
+    let transitions = patient.get("mode_transitions").cloned().unwrap_or(json!([]));
+    // Was E-Stop left only by a reset?
+    let mut estop_left_only_by_reset = true;
+    let mut estop_left_by_reset = false;
+    if let Some(ts) = transitions.as_array() {
+        for t in ts {
+            if t.get("from").and_then(Value::as_str) == Some(Mode::EStop.name()) {
+                if t.get("reason").and_then(Value::as_str) == Some("SurgeonReset") {
+                    estop_left_by_reset = true;
+                } else {
+                    estop_left_only_by_reset = false;
+                }
+            }
+        }
+    }
+    let g = |v: &Option<Value>, k: &str| v.as_ref().and_then(|v| v.get(k)).cloned().unwrap_or(Value::Null);
+    let sent = console_rec.as_ref().map(|c| c.on_topic("/console/command_sent").count());
+    let summary = json!({
+        "packets": {
+            "sent": sent.map(Value::from).unwrap_or_else(|| g(&console, "sent")),
+            "relay_received": g(&relay, "received"),
+            "dropped": g(&relay, "dropped"),
+            "dropped_loss": relay.as_ref().map(|r| r["drops_by_cause"]["loss"].clone()).unwrap_or(Value::Null),
+            "dropped_outage": relay.as_ref().map(|r| r["drops_by_cause"]["outage"].clone()).unwrap_or(Value::Null),
+            "drops_by_cause": g(&relay, "drops_by_cause"),
+            "relay_release_error_us": g(&relay, "release_error_us"),
+            "delivered": g(&relay, "delivered"),
+            "relay_loss_rate": g(&relay, "loss_rate"),
+            "relay_mean_burst_length": g(&relay, "mean_burst_length"),
+            "patient_received": patient_rec.on_topic("/patient/command_received").count(),
+            "patient_malformed": patient.get("malformed_packets").cloned().unwrap_or(Value::Null),
+        },
+        "modes_visited": patient.get("modes_visited").cloned().unwrap_or(Value::Null),
+        "time_in_mode_s": patient.get("time_in_mode_s").cloned().unwrap_or(Value::Null),
+        "mode_transitions": transitions,
+        "final_mode": patient.get("final_mode").cloned().unwrap_or(Value::Null),
+        "reset": {
+            "resets_sent": g(&console, "resets_sent"),
+            "resets_received": patient.get("resets_received").cloned().unwrap_or(Value::Null),
+            "estop_left_by_reset": estop_left_by_reset,
+            "estop_left_only_by_reset": estop_left_only_by_reset,
+        },
+        "position_rmse_mm": path_report.as_ref().and_then(|r| r.position_rmse_mm),
+        "path_error": path_report,
+        "controller": patient.get("controller").cloned().unwrap_or(Value::Null),
+        "recordings": {
+            "patient": a.patient_mcap.display().to_string(),
+            "patient_truncated": patient_rec.truncated,
+            "console": a.console_mcap.as_ref().map(|p| p.display().to_string()),
+        },
+        "duration_s": patient.get("duration_s").cloned().unwrap_or(Value::Null),
+    });
+    let text = serde_json::to_string_pretty(&summary)?;
+    println!("{text}");
+    if let Some(p) = &a.out {
+        std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,111 @@
+//! The patient's command line: help, bad configs, the default config.
+
+use std::process::Command;
+
+fn patient() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_patient-side"))
+}
+
+#[test]
+fn help_explains_every_option() {
+    let out = patient().args(["run", "--help"]).output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    for opt in
+        ["--session", "--config", "--direct", "--record", "--summary-out", "--duration-s", "--listen", "--connect"]
+    {
+        assert!(text.contains(opt), "run --help lacks {opt}:\n{text}");
+    }
+    let out = patient().arg("--help").output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("summarize") && text.contains("run"), "{text}");
+}
+
+#[test]
+fn bad_config_fails_at_start_naming_the_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bad.toml");
+    std::fs::write(&p, "[controller]\nt_max_ms = 0\n").unwrap();
+    let out = patient().args(["run", "--config"]).arg(&p).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("controller.t_max_ms"), "{err}");
+    std::fs::write(&p, "[robot]\nhome_joint = [0]\n").unwrap();
+    let out = patient().args(["run", "--config"]).arg(&p).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("home_joint"));
+    let out = patient().args(["run", "--duration-s", "-3"]).output().unwrap();
+    assert!(!out.status.success());
+}
+
+#[test]
+fn default_config_round_trips() {
+    let out = patient().arg("default-config").output().unwrap();
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    let c = patient_stack::config::PatientConfig::parse(&text).unwrap();
+    assert_eq!(c, patient_stack::config::PatientConfig::default());
+}
+
+#[test]
+fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("eval");
+    let run = patient()
+        .args(["eval", "all", "--subjects", "2", "--trials-per-subject", "2", "--max-seconds", "12", "--threads", "2"])
+        .args(["--record-trial", "1"])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let printed: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+    assert_eq!(printed["synthetic"], true);
+    assert!(printed["speed_vs_real_time"].as_f64().unwrap() > 1.0);
+    for f in ["results.md", "fig7.csv", "table2.csv", "fig8_timers.csv", "fig8_packets.csv", "summary.json"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(md.contains("SYNTHETIC") && md.contains("Table II") && md.contains("Fig. 7"), "{md}");
+    assert!(md.contains("Manifest:") && md.contains("teleop-synthetic-peg-transfer"), "the manifest is named");
+    assert!(md.contains("0.008 / 0.19 / 0.83 / 94 / 3.62"), "the paper's adaptive row beside ours");
+    let table2 = std::fs::read_to_string(out.join("table2.csv")).unwrap();
+    for timer in ["mean", "median", "median_std", "adaptive", "adaptive_untuned"] {
+        assert!(table2.lines().any(|l| l.starts_with(&format!("{timer},"))), "{timer} missing:\n{table2}");
+    }
+    let fig7 = std::fs::read_to_string(out.join("fig7.csv")).unwrap();
+    for m in ["hold", "constant_velocity", "kalman", "ukf"] {
+        assert!(fig7.contains(&format!(",{m},")), "{m} missing from fig7.csv");
+    }
+    // MP names contain commas: quoted, so every row has the header's nine fields.
+    assert!(fig7.contains(",\"Touch(Grasper, Peg)\","), "{fig7}");
+    let unquoted_fields = |l: &str| l.split('"').step_by(2).map(|p| p.matches(',').count()).sum::<usize>();
+    assert!(fig7.lines().all(|l| unquoted_fields(l) == 8), "{fig7}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["dataset"]["synthetic"], true);
+    assert_eq!(summary["folds"].as_array().unwrap().len(), 2);
+
+    // Every run of the recorded trial is an MCAP with executed and intended poses and modes.
+    let recs: Vec<_> = std::fs::read_dir(out.join("recordings")).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(recs.len(), 17 + 5, "Fig. 7's 17 runs and Table II's 5: {recs:?}");
+    let table2 = recs.iter().find(|p| p.to_string_lossy().contains("table2_loss-25+exp50ms_median.mcap")).unwrap();
+    let rec = teleop_record::read_recording(table2).unwrap();
+    let n = |topic: &str| rec.on_topic(topic).count();
+    assert!(n("/psm1/tool_pose") > 1000 && n("/psm2/intended_pose") == n("/psm1/tool_pose"));
+    assert!(n("/patient/mode_event") > 10, "the median timer switches often under reordering");
+
+    // Bad input: a trial index past the data set, and a missing data set, are errors that say so.
+    let bad = patient()
+        .args(["eval", "fig7", "--subjects", "1", "--trials-per-subject", "1", "--record-trial", "5"])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--record-trial 5"));
+    // Bad input: a missing data set is an error that names the path.
+    let bad = patient().args(["eval", "fig7", "--data", "/nonexistent/data"]).arg("--out").arg(&out).output().unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("/nonexistent/data"));
+}

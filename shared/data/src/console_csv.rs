@@ -1,0 +1,193 @@
+//! Loader for recorded surgeon-console sessions (dVTrainer CSV, about 500 Hz):
+//!
+//! ```text
+//! time_stamp,sequence_number,pos0_x,pos0_y,pos0_z,rot0_x,rot0_y,rot0_z,pos1_x,pos1_y,pos1_z,rot1_x,rot1_y,rot1_z,grasper0,grasper1,pedal
+//! 1779134372.1574168,20468,0,0,0,0.0,0.0,0.0,0,0,0,0.0,0.0,0.0,0,-30,1
+//! ```
+//!
+//! `pos*` and `rot*` are per-packet increments of arm 0 and arm 1 in device units, `grasper*`
+//! absolute readings, `pedal` 1 when engaged. The device units are not published with the
+//! data, so the scale is configuration ([`ConsoleCsvScale`], `configs/console.toml`).
+//! Columns are found by name, so their order may differ. Errors name the file and the line.
+
+use std::path::{Path, PathBuf};
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::compass::DataError;
+use teleop_protocol::wire::ARM_COUNT;
+
+/// Device units to SI (`[console_csv]` in `configs/console.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConsoleCsvScale {
+    /// Metres per position unit.
+    pub position_m_per_unit: f64,
+    /// Radians per rotation unit (increments are Euler angles x, y, z).
+    pub rotation_rad_per_unit: f64,
+    /// Radians per grasper unit (the reading is absolute).
+    pub gripper_rad_per_unit: f64,
+}
+
+impl Default for ConsoleCsvScale {
+    fn default() -> Self {
+        // Assumptions, documented in configs/console.toml: 10 µm per position count (a
+        // typical haptic-device resolution), rotations already in radians, 1 mrad per grasper
+        // count (readings of a few hundred give a few tenths of a radian).
+        Self { position_m_per_unit: 1e-5, rotation_rad_per_unit: 1.0, gripper_rad_per_unit: 1e-3 }
+    }
+}
+
+/// One logged packet, in SI units.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ConsolePacket {
+    /// Seconds since the first packet.
+    pub time_s: f64,
+    pub seq: u64,
+    pub delta_position_m: [Vector3<f64>; ARM_COUNT],
+    /// Euler-angle increments (x, y, z), radians.
+    pub delta_rotation_rad: [Vector3<f64>; ARM_COUNT],
+    pub gripper_rad: [f64; ARM_COUNT],
+    pub pedal_engaged: bool,
+}
+
+#[derive(Clone, Debug)]
+pub struct ConsoleSession {
+    pub path: PathBuf,
+    pub packets: Vec<ConsolePacket>,
+    /// Unix time of the first packet, seconds.
+    pub start_unix_s: f64,
+}
+
+const COLUMNS: [&str; 17] = [
+    "time_stamp",
+    "sequence_number",
+    "pos0_x",
+    "pos0_y",
+    "pos0_z",
+    "rot0_x",
+    "rot0_y",
+    "rot0_z",
+    "pos1_x",
+    "pos1_y",
+    "pos1_z",
+    "rot1_x",
+    "rot1_y",
+    "rot1_z",
+    "grasper0",
+    "grasper1",
+    "pedal",
+];
+
+/// Parses console-session text; `path` names the file in errors.
+pub fn parse_console_csv(text: &str, path: &Path, scale: &ConsoleCsvScale) -> Result<ConsoleSession, DataError> {
+    let mut lines = text.lines().enumerate();
+    let header = lines.next().map(|(_, l)| l).unwrap_or_default();
+    let names: Vec<&str> = header.split(',').map(str::trim).collect();
+    let mut col = [0usize; 17];
+    for (k, want) in COLUMNS.iter().enumerate() {
+        col[k] = names.iter().position(|n| n == want).ok_or_else(|| DataError::Parse {
+            path: path.into(),
+            line: 1,
+            message: format!("missing column `{want}` (header: {header})"),
+        })?;
+    }
+    let mut packets = Vec::new();
+    let mut t0: Option<f64> = None;
+    for (idx, line) in lines {
+        let line_no = idx + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let err = |message: String| DataError::Parse { path: path.into(), line: line_no, message };
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        if fields.len() != names.len() {
+            return Err(err(format!("expected {} fields, found {}", names.len(), fields.len())));
+        }
+        let num = |k: usize| -> Result<f64, DataError> {
+            let s = fields[col[k]];
+            let v: f64 = s.parse().map_err(|_| err(format!("`{}` = `{s}` is not a number", COLUMNS[k])))?;
+            if v.is_finite() {
+                Ok(v)
+            } else {
+                Err(err(format!("`{}` is not finite", COLUMNS[k])))
+            }
+        };
+        let t = num(0)?;
+        let seq = num(1)?;
+        if seq < 0.0 || seq.fract() != 0.0 {
+            return Err(err(format!("sequence_number {seq} is not a non-negative integer")));
+        }
+        let origin = *t0.get_or_insert(t);
+        let mut p = ConsolePacket {
+            time_s: t - origin,
+            seq: seq as u64,
+            delta_position_m: [Vector3::zeros(); ARM_COUNT],
+            delta_rotation_rad: [Vector3::zeros(); ARM_COUNT],
+            gripper_rad: [0.0; ARM_COUNT],
+            pedal_engaged: num(16)? != 0.0,
+        };
+        for a in 0..ARM_COUNT {
+            let b = 2 + a * 6;
+            p.delta_position_m[a] = Vector3::new(num(b)?, num(b + 1)?, num(b + 2)?) * scale.position_m_per_unit;
+            p.delta_rotation_rad[a] = Vector3::new(num(b + 3)?, num(b + 4)?, num(b + 5)?) * scale.rotation_rad_per_unit;
+            p.gripper_rad[a] = num(14 + a)? * scale.gripper_rad_per_unit;
+        }
+        if let Some(prev) = packets.last().map(|q: &ConsolePacket| q.time_s) {
+            if p.time_s < prev {
+                return Err(err(format!("time_stamp goes back by {:.6} s", prev - p.time_s)));
+            }
+        }
+        packets.push(p);
+    }
+    if packets.is_empty() {
+        return Err(DataError::Empty { path: path.into() });
+    }
+    Ok(ConsoleSession { path: path.into(), packets, start_unix_s: t0.unwrap_or(0.0) })
+}
+
+/// Reads a console-session CSV file.
+pub fn load_console_csv(path: &Path, scale: &ConsoleCsvScale) -> Result<ConsoleSession, DataError> {
+    let text = std::fs::read_to_string(path).map_err(|source| DataError::Io { path: path.into(), source })?;
+    parse_console_csv(&text, path, scale)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const HEADER: &str = "time_stamp,sequence_number,pos0_x,pos0_y,pos0_z,rot0_x,rot0_y,rot0_z,pos1_x,pos1_y,pos1_z,rot1_x,rot1_y,rot1_z,grasper0,grasper1,pedal";
+
+    #[test]
+    fn parses_the_documented_rows() {
+        let text = format!(
+            "{HEADER}\n1779134372.1574168,20468,0,0,0,0.0,0.0,0.0,0,0,0,0.0,0.0,0.0,0,-30,1\n1779134372.1594168,20469,0,2,0,0.0,0.0,0.01,7,4,7,0.0,0.0,0.0,422,604,0\n"
+        );
+        let s = parse_console_csv(&text, Path::new("s.csv"), &ConsoleCsvScale::default()).unwrap();
+        assert_eq!(s.packets.len(), 2);
+        let p = &s.packets[1];
+        assert!((p.time_s - 0.002).abs() < 1e-6);
+        assert_eq!(p.seq, 20469);
+        assert!((p.delta_position_m[0].y - 2e-5).abs() < 1e-15);
+        assert!((p.delta_position_m[1].z - 7e-5).abs() < 1e-15);
+        assert!((p.delta_rotation_rad[0].z - 0.01).abs() < 1e-15);
+        assert!((p.gripper_rad[1] - 0.604).abs() < 1e-12);
+        assert!(s.packets[0].pedal_engaged && !p.pedal_engaged);
+    }
+
+    #[test]
+    fn bad_rows_name_the_file_and_line() {
+        let good = "1.0,1,0,0,0,0,0,0,0,0,0,0,0,0,0,0,1";
+        let cases = [
+            (format!("{HEADER}\n{good}\n1.1,2,0,0\n"), "s.csv:3", "fields"),
+            (format!("{HEADER}\n{good}\n1.1,2,x,0,0,0,0,0,0,0,0,0,0,0,0,0,1\n"), "s.csv:3", "pos0_x"),
+            (format!("{HEADER}\n{good}\n0.5,2,0,0,0,0,0,0,0,0,0,0,0,0,0,0,1\n"), "s.csv:3", "goes back"),
+            ("time_stamp,sequence_number\n1,2\n".to_string(), "s.csv:1", "missing column"),
+        ];
+        for (text, at, what) in cases {
+            let e = parse_console_csv(&text, Path::new("s.csv"), &ConsoleCsvScale::default()).unwrap_err().to_string();
+            assert!(e.contains(at) && e.contains(what), "{e}");
+        }
+    }
+}

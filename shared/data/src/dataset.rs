@@ -1,0 +1,305 @@
+//! A data set of peg-transfer trials in the COMPASS layout:
+//!
+//! ```text
+//! ROOT/kinematics/Peg_Transfer_S01_T01.csv        (tab-separated, 30 Hz)
+//! ROOT/motion_primitives/Peg_Transfer_S01_T01.txt (optional labels)
+//! ROOT/manifest.json                              (optional: synthetic?, skills, seed)
+//! ```
+//!
+//! Subjects and trial numbers come from the `_Sxx_Tyy` part of the names. The data set gives
+//! leave-one-super-trial-out folds (fold k holds out the k-th trial of every subject), per-MP
+//! segments of each arm, resampling of a segment to a given length (slerp for orientation),
+//! the per-axis command maxima of a training set at a command rate (the adaptive timer's
+//! normalisation), the poses a console streams at its rate, and the
+//! paper's K11 features (p, q, g, v per arm).
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::compass::{load_kinematics, DataError, KinematicsTrial};
+use crate::labels::{load_labels, FrameLabels, GrasperArms};
+use teleop_protocol::pose::{ArmPose, COMMAND_AXES};
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::ARM_COUNT;
+
+/// Skill level of a subject (DESK: 2 novices, 4 intermediates, 2 experts).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Skill {
+    Novice,
+    Intermediate,
+    Expert,
+}
+
+/// `manifest.json`, written by the synthetic generator (and optional for real data).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct Manifest {
+    pub synthetic: bool,
+    pub generator: Option<String>,
+    pub seed: Option<u64>,
+    /// Subject (e.g. "S01") → skill.
+    pub skills: BTreeMap<String, Skill>,
+}
+
+/// One trial.
+#[derive(Clone, Debug)]
+pub struct Trial {
+    pub subject: String,
+    pub trial: u32,
+    pub kinematics: KinematicsTrial,
+    /// Per-frame labels, when the label file exists.
+    pub labels: Option<Vec<FrameLabels>>,
+    pub skill: Option<Skill>,
+}
+
+/// A contiguous run of one MP on one arm.
+#[derive(Clone, Debug)]
+pub struct Segment {
+    pub trial: usize,
+    pub arm: usize,
+    pub mp: MotionPrimitive,
+    /// Inclusive frame range.
+    pub start: usize,
+    pub stop: usize,
+}
+
+/// One leave-one-super-trial-out fold: indices into [`Dataset::trials`].
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Fold {
+    pub held_out_trial: u32,
+    pub train: Vec<usize>,
+    pub test: Vec<usize>,
+}
+
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub trials: Vec<Trial>,
+    pub manifest: Manifest,
+}
+
+/// `(subject, trial)` from a name such as `Peg_Transfer_S01_T02`.
+pub fn parse_trial_name(name: &str) -> Option<(String, u32)> {
+    let parts: Vec<&str> = name.split('_').collect();
+    let t =
+        parts.iter().rposition(|p| p.len() > 1 && p.starts_with('T') && p[1..].chars().all(|c| c.is_ascii_digit()))?;
+    let s = t.checked_sub(1)?;
+    let subj = parts[s];
+    if !(subj.len() > 1 && subj.starts_with('S') && subj[1..].chars().all(|c| c.is_ascii_digit())) {
+        return None;
+    }
+    Some((subj.to_string(), parts[t][1..].parse().ok()?))
+}
+
+impl Dataset {
+    /// Loads every trial under `root` (see the module docs for the layout).
+    pub fn load(root: &Path) -> Result<Dataset, DataError> {
+        let kin_dir = root.join("kinematics");
+        let rd = std::fs::read_dir(&kin_dir).map_err(|source| DataError::Io { path: kin_dir.clone(), source })?;
+        let mut files: Vec<PathBuf> =
+            rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "csv")).collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(DataError::NoTrial { path: kin_dir });
+        }
+        let manifest_path = root.join("manifest.json");
+        let manifest: Manifest = match std::fs::read_to_string(&manifest_path) {
+            Ok(text) => serde_json::from_str(&text).map_err(|e| DataError::Parse {
+                path: manifest_path.clone(),
+                line: e.line(),
+                message: e.to_string(),
+            })?,
+            Err(_) => Manifest::default(),
+        };
+        let mut trials = Vec::with_capacity(files.len());
+        for f in files {
+            let stem = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+            let (subject, trial) = parse_trial_name(&stem).ok_or_else(|| DataError::Parse {
+                path: f.clone(),
+                line: 0,
+                message: "file name must contain _Sxx_Tyy (subject and trial)".into(),
+            })?;
+            let kinematics = load_kinematics(&f)?;
+            let label_path = root.join("motion_primitives").join(format!("{stem}.txt"));
+            let labels = if label_path.is_file() {
+                Some(load_labels(&label_path)?.per_frame(kinematics.frames.len(), GrasperArms::default())?)
+            } else {
+                None
+            };
+            let skill = manifest.skills.get(&subject).copied();
+            trials.push(Trial { subject, trial, kinematics, labels, skill });
+        }
+        Ok(Dataset { root: root.into(), trials, manifest })
+    }
+
+    pub fn subjects(&self) -> Vec<String> {
+        self.trials.iter().map(|t| t.subject.clone()).collect::<BTreeSet<_>>().into_iter().collect()
+    }
+
+    /// Leave-one-super-trial-out: one fold per trial number, holding out that trial of
+    /// every subject that has it.
+    pub fn loso_folds(&self) -> Vec<Fold> {
+        let numbers: BTreeSet<u32> = self.trials.iter().map(|t| t.trial).collect();
+        numbers
+            .into_iter()
+            .map(|k| {
+                let (test, train): (Vec<usize>, Vec<usize>) =
+                    (0..self.trials.len()).partition(|&i| self.trials[i].trial == k);
+                Fold { held_out_trial: k, train, test }
+            })
+            .collect()
+    }
+
+    /// Every contiguous run of `mp` on any arm, over the trials that have labels.
+    pub fn segments(&self, mp: MotionPrimitive) -> Vec<Segment> {
+        let mut out = Vec::new();
+        for (ti, t) in self.trials.iter().enumerate() {
+            let Some(labels) = &t.labels else { continue };
+            for arm in 0..ARM_COUNT {
+                let mut start = None;
+                for (f, l) in labels.iter().enumerate() {
+                    match (l.arm[arm] == mp, start) {
+                        (true, None) => start = Some(f),
+                        (false, Some(s)) => {
+                            out.push(Segment { trial: ti, arm, mp, start: s, stop: f - 1 });
+                            start = None;
+                        }
+                        _ => {}
+                    }
+                }
+                if let Some(s) = start {
+                    out.push(Segment { trial: ti, arm, mp, start: s, stop: labels.len() - 1 });
+                }
+            }
+        }
+        out
+    }
+
+    /// The poses of a segment.
+    pub fn segment_poses(&self, s: &Segment) -> Vec<ArmPose> {
+        self.trials[s.trial].kinematics.frames[s.start..=s.stop].iter().map(|f| f[s.arm]).collect()
+    }
+
+    /// Per arm, per axis ([`ArmDelta::axes`]), the largest |command| over `trials` when each
+    /// trial is streamed at `command_rate_hz` (see [`command_poses`]) — the normalisation
+    /// `|ũ^i|_max` of the adaptive timer's `d_{k−1}` (paper eq. 1).
+    pub fn command_axis_maxima(&self, trials: &[usize], command_rate_hz: f64) -> [[f64; COMMAND_AXES]; ARM_COUNT] {
+        let mut m = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
+        for &ti in trials {
+            let poses = command_poses(&self.trials[ti].kinematics, command_rate_hz);
+            for w in poses.windows(2) {
+                for a in 0..ARM_COUNT {
+                    for (k, v) in w[0][a].delta_to(&w[1][a]).axes().iter().enumerate() {
+                        m[a][k] = m[a][k].max(v.abs());
+                    }
+                }
+            }
+        }
+        m
+    }
+}
+
+/// Both arms' poses at `t_s` seconds into a trial, interpolated between frames
+/// ([`ArmPose::interpolate`]); held at the ends.
+pub fn pose_at(trial: &KinematicsTrial, t_s: f64) -> [ArmPose; ARM_COUNT] {
+    let f = &trial.frames;
+    if f.is_empty() {
+        return [ArmPose::identity(); ARM_COUNT];
+    }
+    let x = (t_s * trial.rate_hz).clamp(0.0, (f.len() - 1) as f64);
+    let i = (x.floor() as usize).min(f.len() - 1);
+    let j = (i + 1).min(f.len() - 1);
+    let s = x - i as f64;
+    std::array::from_fn(|a| f[i][a].interpolate(&f[j][a], s))
+}
+
+/// The poses a console streaming `trial` at `command_rate_hz` samples: one per packet, at
+/// `k / command_rate_hz` for every `k` up to the trial's end. Packet `k`'s command is the
+/// delta from pose `k − 1` to pose `k`.
+pub fn command_poses(trial: &KinematicsTrial, command_rate_hz: f64) -> Vec<[ArmPose; ARM_COUNT]> {
+    let positive = |v: f64| v > 0.0 && v.is_finite();
+    if trial.frames.is_empty() || !positive(command_rate_hz) || !positive(trial.rate_hz) {
+        return Vec::new();
+    }
+    let span_s = (trial.frames.len() - 1) as f64 / trial.rate_hz;
+    let n = (span_s * command_rate_hz).floor() as usize + 1;
+    (0..n).map(|k| pose_at(trial, k as f64 / command_rate_hz)).collect()
+}
+
+/// The paper's K11 features of one arm in one frame: position p (3, m), unit quaternion q
+/// (4, x y z w, sign-continuous along the trial), gripper g (1, rad), velocity v (3, m/s).
+pub type K11 = [f64; 11];
+
+/// K11 features per frame and arm; v by central differences (one-sided at the ends) at the
+/// trial's frame rate.
+pub fn k11_features(trial: &KinematicsTrial) -> Vec<[K11; ARM_COUNT]> {
+    let f = &trial.frames;
+    let n = f.len();
+    (0..n)
+        .map(|k| {
+            let (a, b) = (k.saturating_sub(1), (k + 1).min(n.saturating_sub(1)));
+            let dt = (b - a) as f64 / trial.rate_hz;
+            std::array::from_fn(|arm| {
+                let p = f[k][arm].position_m;
+                let q = f[k][arm].orientation.quaternion();
+                let v = if dt > 0.0 { (f[b][arm].position_m - f[a][arm].position_m) / dt } else { Vector3::zeros() };
+                [p.x, p.y, p.z, q.i, q.j, q.k, q.w, f[k][arm].gripper_rad, v.x, v.y, v.z]
+            })
+        })
+        .collect()
+}
+
+/// Resamples a pose sequence to `n` poses evenly spaced in time: linear for position and
+/// gripper, slerp (the short way round) for orientation.
+pub fn resample(poses: &[ArmPose], n: usize) -> Vec<ArmPose> {
+    if poses.is_empty() || n == 0 {
+        return Vec::new();
+    }
+    if poses.len() == 1 || n == 1 {
+        return vec![poses[0]; n];
+    }
+    (0..n)
+        .map(|k| {
+            let x = k as f64 * (poses.len() - 1) as f64 / (n - 1) as f64;
+            let i = (x.floor() as usize).min(poses.len() - 2);
+            let s = x - i as f64;
+            poses[i].interpolate(&poses[i + 1], s)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::UnitQuaternion;
+
+    #[test]
+    fn trial_names() {
+        assert_eq!(parse_trial_name("Peg_Transfer_S01_T02"), Some(("S01".into(), 2)));
+        assert_eq!(parse_trial_name("Synthetic_S00_T01"), Some(("S00".into(), 1)));
+        assert_eq!(parse_trial_name("Peg_Transfer"), None);
+        assert_eq!(parse_trial_name("S01_Tx"), None);
+    }
+
+    #[test]
+    fn resampling_uses_slerp_not_componentwise_interpolation() {
+        let q0 = UnitQuaternion::identity();
+        let q1 = UnitQuaternion::from_euler_angles(0.0, 0.0, 2.0);
+        let neg = UnitQuaternion::new_unchecked(-q1.into_inner());
+        let p = |x: f64, q| ArmPose { position_m: Vector3::new(x, 0.0, 0.0), orientation: q, gripper_rad: x };
+        let out = resample(&[p(0.0, q0), p(1.0, neg)], 5);
+        assert_eq!(out.len(), 5);
+        for (k, o) in out.iter().enumerate() {
+            let f = k as f64 / 4.0;
+            assert!((o.position_m.x - f).abs() < 1e-12);
+            // Constant angular speed along the geodesic: angle = 2·f rad.
+            assert!((o.orientation.angle_to(&q0) - 2.0 * f).abs() < 1e-9, "k={k}");
+        }
+        assert_eq!(resample(&[p(0.3, q0)], 3).len(), 3);
+        assert!(resample(&[], 3).is_empty());
+    }
+}

@@ -1,0 +1,22 @@
+//! # teleop-data
+//!
+//! Data sets of surgical demonstrations, real and synthetic, in one layout (COMPASS):
+//!
+//! - [`compass`]: the COMPASS/DESK kinematics loader;
+//! - [`labels`]: COMPASS motion-primitive label files, per-frame and per-arm labels;
+//! - [`console_csv`]: recorded surgeon-console sessions (dVTrainer CSV);
+//! - [`dataset`]: a data set of trials: LOSO folds, per-MP segments, slerp resampling, K11
+//!   features, command maxima;
+//! - [`synthetic`]: the synthetic peg-transfer demonstration generator (the embedded default
+//!   data set), written in the COMPASS layout.
+//!
+//! It reads and writes files, but depends on no network, recording or CLI crate.
+
+// Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
+#![allow(clippy::needless_range_loop)]
+
+pub mod compass;
+pub mod console_csv;
+pub mod dataset;
+pub mod labels;
+pub mod synthetic;

@@ -1,0 +1,392 @@
+//! The synthetic peg-transfer demonstration generator: the embedded default data set.
+//!
+//! **Everything it makes is synthetic** and says so (`manifest.json`: `"synthetic": true`).
+//! It writes the COMPASS layout and format, so the same loaders serve real and synthetic data:
+//!
+//! ```text
+//! OUT/kinematics/Peg_Transfer_Sxx_Tyy.csv         16 columns, tab-separated, 30 Hz
+//! OUT/motion_primitives/Peg_Transfer_Sxx_Tyy.txt  START STOP LABEL
+//! OUT/outcomes/Peg_Transfer_Sxx_Tyy.csv           start,stop,label,success (per MP)
+//! OUT/manifest.json                               synthetic, generator, seed, skills
+//! ```
+//!
+//! ## Board (metres, board frame: x to the right, y away from the camera, z up)
+//!
+//! Six source poles on the left at x = −0.040 / −0.028, y = −0.012 / 0 / +0.012, six target
+//! poles mirrored on the right; poles 25 mm tall, a peg grasped 22 mm up; the exchange zone at
+//! (0, 0, 0.035); the graspers rest at (∓0.030, 0, 0.050). Every pose stays inside
+//! ±(0.08, 0.08, 0.06) m of the arm's rest pose, the patient's default workspace box.
+//!
+//! ## Task
+//!
+//! Three transfers per trial. As in the four real COMPASS label files, the left grasper picks
+//! and the right places in every transfer: Touch(L, peg) → Grasp(L) → Untouch(peg, pole) →
+//! Touch(R, peg) → Grasp(R) → Release(L) → Untouch(L, peg) → Touch(peg, pole) → Release(R),
+//! then the right grasper returns to rest (Idle). Durations are lognormal around the paper's
+//! Table I means (coefficient of variation 0.3), scaled by skill: novice ×1.35, intermediate
+//! ×1.0, expert ×0.75. Irregularities, more frequent for novices: an interrupted Touch
+//! (Touch, Untouch, Touch again) and a failed grasp (Grasp marked failed, Release, Grasp
+//! again). Skills follow DESK's proportions (2 novices, 4 intermediates, 2 experts of 8).
+//!
+//! ## Motion
+//!
+//! Minimum-jerk segments between via points, with a sideways bow so approaches are curved; a
+//! wrist rotation about z during Touch; the gripper opening in Touch and Release and closing
+//! in Grasp; the peg lifted vertically in Untouch(peg, pole); tremor (a sum of 6–11 Hz
+//! sinusoids, 0.05 mm for experts to 0.2 mm for novices). Deterministic by seed.
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::dataset::{Manifest, Skill};
+use teleop_protocol::wire::ARM_COUNT;
+
+/// Generator version (in the manifest).
+pub const GENERATOR: &str = concat!("teleop-synthetic-peg-transfer/", env!("CARGO_PKG_VERSION"));
+pub const RATE_HZ: f64 = 30.0;
+const OBJ: &str = "Ball/Block/Sleeve";
+
+/// The paper's Table I mean durations, seconds.
+pub mod table1 {
+    pub const TOUCH_L_PEG: f64 = 4.4;
+    pub const GRASP_L: f64 = 1.22;
+    pub const UNTOUCH_PEG_POLE: f64 = 1.77;
+    pub const TOUCH_R_PEG: f64 = 4.52;
+    pub const GRASP_R: f64 = 1.93;
+    pub const RELEASE_L: f64 = 0.91;
+    pub const UNTOUCH_L_PEG: f64 = 1.11;
+    pub const TOUCH_PEG_POLE: f64 = 5.88;
+    pub const RELEASE_R: f64 = 0.33;
+}
+
+const REST: [[f64; 3]; ARM_COUNT] = [[0.030, 0.0, 0.050], [-0.030, 0.0, 0.050]]; // PSM1 = R, PSM2 = L
+const EXCHANGE: [f64; 3] = [0.0, 0.0, 0.035];
+const GRASP_HEIGHT: f64 = 0.022;
+const LIFT: f64 = 0.030;
+const OPEN: f64 = 0.95;
+const CLOSED: f64 = 0.15;
+const RELAXED: f64 = 0.5;
+/// Arm indices (COMPASS: PSM1 = right grasper, PSM2 = left).
+const R: usize = 0;
+const L: usize = 1;
+
+fn source_pole(i: usize) -> Vector3<f64> {
+    Vector3::new(-0.040 + 0.012 * (i % 2) as f64, -0.012 + 0.012 * (i / 2) as f64, 0.0)
+}
+
+fn target_pole(i: usize) -> Vector3<f64> {
+    let p = source_pole(i);
+    Vector3::new(-p.x, p.y, 0.0)
+}
+
+/// Skill of subject `s` (0-based) of `n`, in DESK's 2 : 4 : 2 proportions.
+pub fn skill_of(s: usize, n: usize) -> Skill {
+    let f = (s as f64 + 0.5) / n.max(1) as f64;
+    if f < 0.25 {
+        Skill::Novice
+    } else if f < 0.75 {
+        Skill::Intermediate
+    } else {
+        Skill::Expert
+    }
+}
+
+fn skill_params(skill: Skill) -> (f64, f64, f64) {
+    // (duration factor, irregularity probability, tremor amplitude m)
+    match skill {
+        Skill::Novice => (1.35, 0.35, 0.0002),
+        Skill::Intermediate => (1.0, 0.15, 0.0001),
+        Skill::Expert => (0.75, 0.05, 0.00005),
+    }
+}
+
+#[derive(Clone, Copy)]
+struct Key {
+    t: f64,
+    p: Vector3<f64>,
+    yaw: f64,
+    g: f64,
+}
+
+/// One generated trial.
+pub struct GeneratedTrial {
+    pub name: String,
+    pub kinematics_tsv: String,
+    pub labels_txt: String,
+    pub outcomes_csv: String,
+    pub frames: usize,
+}
+
+struct Builder {
+    rng: ChaCha8Rng,
+    t: f64,
+    keys: [Vec<Key>; ARM_COUNT],
+    /// (t0, t1, label, success)
+    segments: Vec<(f64, f64, String, bool)>,
+    factor: f64,
+}
+
+impl Builder {
+    fn duration(&mut self, mean: f64) -> f64 {
+        let cv: f64 = 0.3;
+        let sigma = (1.0 + cv * cv).ln().sqrt();
+        let mu = (mean * self.factor).ln() - 0.5 * sigma * sigma;
+        // Box–Muller.
+        let u1: f64 = 1.0 - self.rng.random::<f64>();
+        let u2: f64 = self.rng.random();
+        let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+        (mu + sigma * z).exp().max(0.2)
+    }
+
+    fn last(&self, arm: usize) -> Key {
+        *self.keys[arm].last().unwrap_or(&Key { t: 0.0, p: Vector3::zeros(), yaw: 0.0, g: RELAXED })
+    }
+
+    /// Moves `arm` to (p, yaw, g) over [t, t+d]; the other arm holds.
+    fn go(&mut self, arm: usize, d: f64, p: Vector3<f64>, yaw: f64, g: f64) {
+        let t1 = self.t + d;
+        self.keys[arm].push(Key { t: t1, p, yaw, g });
+    }
+
+    /// A labelled MP of duration `d` for `arm`, ending at (p, yaw, g).
+    /// `to` = (position, wrist yaw, gripper) at the end of the MP.
+    fn mp(&mut self, label: String, success: bool, arm: usize, d: f64, to: (Vector3<f64>, f64, f64)) {
+        let (p, yaw, g) = to;
+        // Hold the arm where it is until now, then move.
+        let k = self.last(arm);
+        if k.t < self.t {
+            self.keys[arm].push(Key { t: self.t, ..k });
+        }
+        self.go(arm, d, p, yaw, g);
+        self.segments.push((self.t, self.t + d, label, success));
+        self.t += d;
+    }
+
+    fn idle(&mut self, d: f64) {
+        self.t += d;
+    }
+}
+
+fn min_jerk(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+}
+
+fn sample(keys: &[Key], t: f64) -> (Vector3<f64>, f64, f64) {
+    let i = keys.partition_point(|k| k.t <= t);
+    if i == 0 {
+        let k = keys[0];
+        return (k.p, k.yaw, k.g);
+    }
+    if i >= keys.len() {
+        let k = keys[keys.len() - 1];
+        return (k.p, k.yaw, k.g);
+    }
+    let (a, b) = (keys[i - 1], keys[i]);
+    let s = if b.t > a.t { min_jerk((t - a.t) / (b.t - a.t)) } else { 1.0 };
+    let d = b.p - a.p;
+    // Curved paths: bow sideways (perpendicular to the motion, in the horizontal plane).
+    let side = Vector3::new(-d.y, d.x, 0.0);
+    let bow = if side.norm() > 1e-9 {
+        side.normalize() * 0.15 * d.norm() * (std::f64::consts::PI * s).sin()
+    } else {
+        Vector3::zeros()
+    };
+    (a.p + d * s + bow, a.yaw + (b.yaw - a.yaw) * s, a.g + (b.g - a.g) * s)
+}
+
+/// Generates one trial of subject `subject` (e.g. "S03") with the given skill.
+pub fn generate_trial(subject: &str, trial: u32, skill: Skill, seed: u64) -> GeneratedTrial {
+    let (factor, p_irregular, tremor) = skill_params(skill);
+    let mut b = Builder {
+        rng: ChaCha8Rng::seed_from_u64(seed),
+        t: 0.0,
+        keys: [Vec::new(), Vec::new()],
+        segments: Vec::new(),
+        factor,
+    };
+    for arm in [R, L] {
+        b.keys[arm].push(Key { t: 0.0, p: Vector3::from(REST[arm]), yaw: 0.0, g: RELAXED });
+    }
+    let mut sources: Vec<usize> = (0..6).collect();
+    let mut targets: Vec<usize> = (0..6).collect();
+    for transfer in 0..3 {
+        let si = sources.swap_remove(b.rng.random_range(0..sources.len()));
+        let ti = targets.swap_remove(b.rng.random_range(0..targets.len()));
+        let peg = source_pole(si) + Vector3::new(0.0, 0.0, GRASP_HEIGHT);
+        let pole = target_pole(ti) + Vector3::new(0.0, 0.0, GRASP_HEIGHT);
+        let jitter = |b: &mut Builder, s: f64| Vector3::new(b.rng.random_range(-s..s), b.rng.random_range(-s..s), 0.0);
+        let yaw_l = b.rng.random_range(-0.5..0.5);
+        let yaw_r = b.rng.random_range(-0.5..0.5);
+        if transfer > 0 {
+            let d = b.duration(0.8);
+            b.idle(d);
+        }
+        // Touch(L, peg), possibly interrupted.
+        if b.rng.random::<f64>() < p_irregular {
+            let d = b.duration(table1::TOUCH_L_PEG) * 0.6;
+            let near = peg + Vector3::new(0.0, 0.0, 0.01) + jitter(&mut b, 0.003);
+            b.mp(format!("Touch(L, {OBJ})"), false, L, d, (near, yaw_l * 0.6, OPEN));
+            let d = b.duration(0.7);
+            b.mp(format!("Untouch(L, {OBJ})"), true, L, d, (near + Vector3::new(0.0, 0.0, 0.01), yaw_l * 0.6, OPEN));
+            let d = b.duration(table1::TOUCH_L_PEG) * 0.4;
+            b.mp(format!("Touch(L, {OBJ})"), true, L, d, (peg, yaw_l, OPEN));
+        } else {
+            let d = b.duration(table1::TOUCH_L_PEG);
+            b.mp(format!("Touch(L, {OBJ})"), true, L, d, (peg, yaw_l, OPEN));
+        }
+        // Grasp(L), possibly failed and retried.
+        if b.rng.random::<f64>() < p_irregular {
+            let d = b.duration(table1::GRASP_L);
+            let miss = peg + jitter(&mut b, 0.002);
+            b.mp(format!("Grasp(L, {OBJ})"), false, L, d, (miss, yaw_l, CLOSED));
+            let d = b.duration(0.5);
+            b.mp(format!("Release(L, {OBJ})"), true, L, d, (peg, yaw_l, OPEN));
+        }
+        let d = b.duration(table1::GRASP_L);
+        b.mp(format!("Grasp(L, {OBJ})"), true, L, d, (peg, yaw_l, CLOSED));
+        // Untouch(peg, pole): straight up.
+        let d = b.duration(table1::UNTOUCH_PEG_POLE);
+        b.mp(format!("Untouch({OBJ}, Pole)"), true, L, d, (peg + Vector3::new(0.0, 0.0, LIFT), yaw_l, CLOSED));
+        // Touch(R, peg): R comes to the exchange zone while L brings the peg there.
+        let ex = Vector3::from(EXCHANGE);
+        let d = b.duration(table1::TOUCH_R_PEG);
+        let t0 = b.t;
+        let l_last = b.last(L);
+        if l_last.t < t0 {
+            b.keys[L].push(Key { t: t0, ..l_last });
+        }
+        b.keys[L].push(Key { t: t0 + 0.6 * d, p: ex + Vector3::new(-0.006, 0.0, 0.0), yaw: 0.0, g: CLOSED });
+        b.mp(format!("Touch(R, {OBJ})"), true, R, d, (ex + Vector3::new(0.006, 0.0, 0.0), yaw_r * 0.5, OPEN));
+        let d = b.duration(table1::GRASP_R);
+        b.mp(format!("Grasp(R, {OBJ})"), true, R, d, (ex + Vector3::new(0.004, 0.0, 0.0), yaw_r * 0.5, CLOSED));
+        let d = b.duration(table1::RELEASE_L);
+        b.mp(format!("Release(L, {OBJ})"), true, L, d, (ex + Vector3::new(-0.006, 0.0, 0.0), 0.0, OPEN));
+        let d = b.duration(table1::UNTOUCH_L_PEG);
+        b.mp(format!("Untouch(L, {OBJ})"), true, L, d, (Vector3::from(REST[L]), 0.0, RELAXED));
+        // Touch(peg, pole): up and over, then down onto the target pole.
+        let d = b.duration(table1::TOUCH_PEG_POLE);
+        let above = pole + Vector3::new(0.0, 0.0, LIFT);
+        let t0 = b.t;
+        let r_last = b.last(R);
+        if r_last.t < t0 {
+            b.keys[R].push(Key { t: t0, ..r_last });
+        }
+        b.keys[R].push(Key { t: t0 + 0.65 * d, p: above, yaw: yaw_r, g: CLOSED });
+        b.mp(format!("Touch({OBJ}, Pole)"), true, R, d, (pole, yaw_r, CLOSED));
+        let d = b.duration(table1::RELEASE_R);
+        b.mp(format!("Release(R, {OBJ})"), true, R, d, (pole, yaw_r, OPEN));
+        // R returns to rest (Idle, as in the real labels).
+        let d = b.duration(1.0);
+        let t = b.t;
+        b.keys[R].push(Key { t: t + d, p: Vector3::from(REST[R]), yaw: 0.0, g: RELAXED });
+        b.idle(d);
+    }
+    let total = b.t + 0.5;
+    let frames = (total * RATE_HZ).ceil() as usize;
+    // Tremor: per arm and axis, three sinusoids at 6–11 Hz.
+    let mut tremor_terms = [[[(0.0f64, 0.0f64); 3]; 3]; ARM_COUNT];
+    for arm in tremor_terms.iter_mut() {
+        for axis in arm.iter_mut() {
+            for term in axis.iter_mut() {
+                *term = (b.rng.random_range(6.0..11.0), b.rng.random_range(0.0..std::f64::consts::TAU));
+            }
+        }
+    }
+    let base_q = [
+        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, -0.3),
+        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.3),
+    ];
+    let mut kin = String::with_capacity(frames * 180);
+    kin.push_str("PSM1_position_x\tPSM1_position_y\tPSM1_position_z\tPSM1_orientation_x\tPSM1_orientation_y\tPSM1_orientation_z\tPSM1_orientation_w\tPSM1_gripper_angle\tPSM2_position_x\tPSM2_position_y\tPSM2_position_z\tPSM2_orientation_x\tPSM2_orientation_y\tPSM2_orientation_z\tPSM2_orientation_w\tPSM2_gripper_angle\n");
+    for k in 0..frames {
+        let t = k as f64 / RATE_HZ;
+        for arm in [R, L] {
+            let (mut p, yaw, g) = sample(&b.keys[arm], t);
+            for (axis, terms) in tremor_terms[arm].iter().enumerate() {
+                p[axis] +=
+                    terms.iter().map(|(f, ph)| (std::f64::consts::TAU * f * t + ph).sin()).sum::<f64>() * tremor / 3.0;
+            }
+            let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * base_q[arm];
+            let q = q.quaternion();
+            let sep = if arm == R { '\t' } else { '\n' };
+            let _ = write!(
+                kin,
+                "{:.7}\t{:.7}\t{:.7}\t{:.7}\t{:.7}\t{:.7}\t{:.7}\t{:.6}{sep}",
+                p.x, p.y, p.z, q.i, q.j, q.k, q.w, g
+            );
+        }
+    }
+    let mut labels = String::from("Start Stop Motion Primitive\n");
+    let mut outcomes = String::from("start,stop,label,success\n");
+    let mut next_free = 0usize;
+    for (t0, t1, label, ok) in &b.segments {
+        let start = ((t0 * RATE_HZ).round() as usize).max(next_free);
+        let stop = ((t1 * RATE_HZ).round() as usize).saturating_sub(1).min(frames - 1);
+        if stop < start {
+            continue;
+        }
+        let _ = writeln!(labels, "{start} {stop} {label}");
+        let _ = writeln!(outcomes, "{start},{stop},\"{label}\",{ok}");
+        next_free = stop + 1;
+    }
+    GeneratedTrial {
+        name: format!("Peg_Transfer_{subject}_T{trial:02}"),
+        kinematics_tsv: kin,
+        labels_txt: labels,
+        outcomes_csv: outcomes,
+        frames,
+    }
+}
+
+/// Generates `subjects × trials` trials under `out` (see the module docs); returns the
+/// manifest written.
+pub fn generate_dataset(out: &Path, subjects: usize, trials: u32, seed: u64) -> std::io::Result<Manifest> {
+    for d in ["kinematics", "motion_primitives", "outcomes"] {
+        std::fs::create_dir_all(out.join(d))?;
+    }
+    let mut manifest =
+        Manifest { synthetic: true, generator: Some(GENERATOR.into()), seed: Some(seed), ..Default::default() };
+    for s in 0..subjects {
+        let subject = format!("S{:02}", s + 1);
+        let skill = skill_of(s, subjects);
+        manifest.skills.insert(subject.clone(), skill);
+        for t in 1..=trials {
+            let trial_seed = seed ^ ((s as u64 + 1) << 32) ^ (t as u64).wrapping_mul(0x9E37_79B9);
+            let g = generate_trial(&subject, t, skill, trial_seed);
+            std::fs::write(out.join("kinematics").join(format!("{}.csv", g.name)), &g.kinematics_tsv)?;
+            std::fs::write(out.join("motion_primitives").join(format!("{}.txt", g.name)), &g.labels_txt)?;
+            std::fs::write(out.join("outcomes").join(format!("{}.csv", g.name)), &g.outcomes_csv)?;
+        }
+    }
+    let json = serde_json::to_string_pretty(&manifest).map_err(std::io::Error::other)?;
+    std::fs::write(out.join("manifest.json"), json)?;
+    Ok(manifest)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn same_seed_same_bytes_other_seed_other_bytes() {
+        let a = generate_trial("S01", 1, Skill::Intermediate, 7);
+        let b = generate_trial("S01", 1, Skill::Intermediate, 7);
+        let c = generate_trial("S01", 1, Skill::Intermediate, 8);
+        assert_eq!(a.kinematics_tsv, b.kinematics_tsv);
+        assert_eq!(a.labels_txt, b.labels_txt);
+        assert_ne!(a.kinematics_tsv, c.kinematics_tsv);
+    }
+
+    #[test]
+    fn skills_follow_desk_proportions() {
+        let s: Vec<Skill> = (0..8).map(|i| skill_of(i, 8)).collect();
+        assert_eq!(s.iter().filter(|k| **k == Skill::Novice).count(), 2);
+        assert_eq!(s.iter().filter(|k| **k == Skill::Intermediate).count(), 4);
+        assert_eq!(s.iter().filter(|k| **k == Skill::Expert).count(), 2);
+    }
+}

@@ -1,0 +1,424 @@
+//! MCAP recording and reading.
+//!
+//! Every channel is JSON-encoded with a jsonschema, so recordings open in Foxglove: tool poses
+//! use the well-known `foxglove.PoseInFrame` / `foxglove.FrameTransform` schemas (3D panel),
+//! the project's own messages use the `teleop.*` schemas in [`schemas`]. Chunks are zstd
+//! compressed and flushed at least every [`Recorder::FLUSH_PERIOD`], so a recording cut by a
+//! crash or `kill -9` is readable up to the last flush ([`read_recording`] reports the cut).
+//!
+//! Log times are Unix nanoseconds: a node records its monotonic time plus the Unix time at
+//! which its monotonic clock started (`time_offset_ns`, also stored in the metadata).
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use thiserror::Error;
+
+use teleop_protocol::pose::ArmPose;
+
+#[derive(Debug, Error)]
+pub enum RecordError {
+    #[error("recording {path}: {message}")]
+    Create { path: PathBuf, message: String },
+    #[error("recording: {0}")]
+    Mcap(#[from] mcap::McapError),
+    #[error("recording: cannot serialise message: {0}")]
+    Json(#[from] serde_json::Error),
+    #[error("recording: unknown channel {0}")]
+    UnknownChannel(String),
+    #[error("reading {path}: {message}")]
+    Read { path: PathBuf, message: String },
+}
+
+/// A jsonschema-described channel schema.
+#[derive(Clone, Copy, Debug)]
+pub struct SchemaDef {
+    pub name: &'static str,
+    pub jsonschema: &'static str,
+}
+
+/// Writes one MCAP file.
+pub struct Recorder {
+    writer: mcap::Writer<BufWriter<File>>,
+    path: PathBuf,
+    schemas: HashMap<&'static str, u16>,
+    channels: HashMap<String, (u16, u32)>,
+    last_flush: Instant,
+    time_offset_ns: u64,
+    scratch: Vec<u8>,
+}
+
+impl Recorder {
+    /// Longest time between two chunk flushes.
+    pub const FLUSH_PERIOD: Duration = Duration::from_millis(500);
+
+    /// Creates `path` and writes `metadata` (session, configs, seeds, version) as the
+    /// `session` metadata record.
+    pub fn create(
+        path: &Path,
+        time_offset_ns: u64,
+        mut metadata: BTreeMap<String, String>,
+    ) -> Result<Self, RecordError> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| RecordError::Create { path: path.into(), message: e.to_string() })?;
+        }
+        let file = File::create(path).map_err(|e| RecordError::Create { path: path.into(), message: e.to_string() })?;
+        let mut writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .profile("")
+            .library(concat!("teleop-record/", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))?;
+        metadata.insert("time_offset_ns".into(), time_offset_ns.to_string());
+        metadata.insert("software_version".into(), env!("CARGO_PKG_VERSION").into());
+        writer.write_metadata(&mcap::records::Metadata { name: "session".into(), metadata })?;
+        Ok(Self {
+            writer,
+            path: path.into(),
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+            last_flush: Instant::now(),
+            time_offset_ns,
+            scratch: Vec::with_capacity(1024),
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Declares `topic` with `schema` (idempotent).
+    pub fn add_channel(&mut self, topic: &str, schema: SchemaDef) -> Result<(), RecordError> {
+        if self.channels.contains_key(topic) {
+            return Ok(());
+        }
+        let schema_id = match self.schemas.get(schema.name) {
+            Some(id) => *id,
+            None => {
+                let id = self.writer.add_schema(schema.name, "jsonschema", schema.jsonschema.as_bytes())?;
+                self.schemas.insert(schema.name, id);
+                id
+            }
+        };
+        let id = self.writer.add_channel(schema_id, topic, "json", &BTreeMap::new())?;
+        self.channels.insert(topic.to_string(), (id, 0));
+        Ok(())
+    }
+
+    /// Writes `value` as JSON on `topic` at monotonic time `time_ns`; flushes the chunk when
+    /// the flush period has passed.
+    pub fn write<T: Serialize>(&mut self, topic: &str, time_ns: u64, value: &T) -> Result<(), RecordError> {
+        let (id, seq) = self.channels.get_mut(topic).ok_or_else(|| RecordError::UnknownChannel(topic.into()))?;
+        *seq = seq.wrapping_add(1);
+        let header = mcap::records::MessageHeader {
+            channel_id: *id,
+            sequence: *seq,
+            log_time: self.time_offset_ns.saturating_add(time_ns),
+            publish_time: self.time_offset_ns.saturating_add(time_ns),
+        };
+        self.scratch.clear();
+        serde_json::to_writer(&mut self.scratch, value)?;
+        self.writer.write_to_known_channel(&header, &self.scratch)?;
+        self.maybe_flush()?;
+        Ok(())
+    }
+
+    /// Flushes if the flush period has passed since the last flush.
+    pub fn maybe_flush(&mut self) -> Result<(), RecordError> {
+        if self.last_flush.elapsed() >= Self::FLUSH_PERIOD {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    pub fn flush(&mut self) -> Result<(), RecordError> {
+        self.writer.flush()?;
+        self.last_flush = Instant::now();
+        Ok(())
+    }
+
+    /// Writes the summary section and closes the file.
+    pub fn finish(mut self) -> Result<(), RecordError> {
+        self.writer.finish()?;
+        Ok(())
+    }
+}
+
+/// One message read back from a recording.
+#[derive(Clone, Debug)]
+pub struct RecordedMessage {
+    pub topic: String,
+    /// The channel's schema name (e.g. `teleop.SurgeonCommand`), empty if it has none.
+    pub schema: String,
+    /// The record's sequence number on its channel.
+    pub sequence: u32,
+    pub log_time_ns: u64,
+    pub value: serde_json::Value,
+}
+
+/// What [`read_recording`] found.
+#[derive(Clone, Debug, Default)]
+pub struct RecordingContents {
+    pub metadata: BTreeMap<String, String>,
+    pub messages: Vec<RecordedMessage>,
+    /// Set when the file ends early (crash, `kill -9`): everything before the cut was read.
+    pub truncated: Option<String>,
+    /// Messages skipped because their channel is not JSON-encoded, by topic.
+    pub skipped_non_json: BTreeMap<String, u64>,
+}
+
+impl RecordingContents {
+    pub fn on_topic<'a>(&'a self, topic: &'a str) -> impl Iterator<Item = &'a RecordedMessage> + 'a {
+        self.messages.iter().filter(move |m| m.topic == topic)
+    }
+}
+
+/// Reads every JSON message of an MCAP file, tolerating a file cut short.
+pub fn read_recording(path: &Path) -> Result<RecordingContents, RecordError> {
+    let bytes = std::fs::read(path).map_err(|e| RecordError::Read { path: path.into(), message: e.to_string() })?;
+    let mut out = RecordingContents::default();
+    let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
+    let stream = mcap::MessageStream::new_with_options(&bytes, options)
+        .map_err(|e| RecordError::Read { path: path.into(), message: e.to_string() })?;
+    for item in stream {
+        match item {
+            Ok(m) => {
+                if m.channel.message_encoding != "json" {
+                    *out.skipped_non_json.entry(m.channel.topic.clone()).or_insert(0) += 1;
+                    continue;
+                }
+                match serde_json::from_slice(&m.data) {
+                    Ok(value) => out.messages.push(RecordedMessage {
+                        topic: m.channel.topic.clone(),
+                        schema: m.channel.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                        sequence: m.sequence,
+                        log_time_ns: m.log_time,
+                        value,
+                    }),
+                    Err(e) => {
+                        return Err(RecordError::Read {
+                            path: path.into(),
+                            message: format!("message {} on {}: bad JSON: {e}", m.sequence, m.channel.topic),
+                        })
+                    }
+                }
+            }
+            Err(e) => {
+                out.truncated = Some(e.to_string());
+                break;
+            }
+        }
+    }
+    // Metadata records (read from the start of the file, so they survive a cut at the end).
+    if let Ok(reader) = mcap::read::LinearReader::new_with_options(&bytes, options) {
+        for rec in reader {
+            match rec {
+                Ok(mcap::records::Record::Metadata(m)) if m.name == "session" => out.metadata = m.metadata,
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Foxglove `Time` for a Unix-nanosecond timestamp.
+pub fn foxglove_time(unix_ns: u64) -> serde_json::Value {
+    serde_json::json!({ "sec": unix_ns / 1_000_000_000, "nsec": unix_ns % 1_000_000_000 })
+}
+
+/// `foxglove.PoseInFrame` for an arm pose.
+pub fn pose_in_frame(unix_ns: u64, frame_id: &str, pose: &ArmPose) -> serde_json::Value {
+    let q = pose.orientation.quaternion();
+    serde_json::json!({
+        "timestamp": foxglove_time(unix_ns),
+        "frame_id": frame_id,
+        "pose": {
+            "position": {"x": pose.position_m.x, "y": pose.position_m.y, "z": pose.position_m.z},
+            "orientation": {"x": q.i, "y": q.j, "z": q.k, "w": q.w},
+        }
+    })
+}
+
+/// `foxglove.FrameTransform` `parent_from_child` for an arm pose.
+pub fn frame_transform(unix_ns: u64, parent: &str, child: &str, pose: &ArmPose) -> serde_json::Value {
+    let q = pose.orientation.quaternion();
+    serde_json::json!({
+        "timestamp": foxglove_time(unix_ns),
+        "parent_frame_id": parent,
+        "child_frame_id": child,
+        "translation": {"x": pose.position_m.x, "y": pose.position_m.y, "z": pose.position_m.z},
+        "rotation": {"x": q.i, "y": q.j, "z": q.k, "w": q.w},
+    })
+}
+
+/// Channel schemas.
+pub mod schemas {
+    use super::SchemaDef;
+
+    /// Foxglove's well-known pose schema.
+    pub const POSE_IN_FRAME: SchemaDef = SchemaDef {
+        name: "foxglove.PoseInFrame",
+        jsonschema: r#"{"title":"foxglove.PoseInFrame","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"pose":{"type":"object","properties":{"position":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"orientation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}}}"#,
+    };
+
+    /// Foxglove's well-known transform schema.
+    pub const FRAME_TRANSFORM: SchemaDef = SchemaDef {
+        name: "foxglove.FrameTransform",
+        jsonschema: r#"{"title":"foxglove.FrameTransform","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"parent_frame_id":{"type":"string"},"child_frame_id":{"type":"string"},"translation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"rotation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}"#,
+    };
+
+    /// A surgeon command as sent or received: `seq`, `sent_ns`, `recv_ns` (receiver only),
+    /// `flags`, and per arm `dp_m` [x,y,z], `dq` [x,y,z,w], `dg_rad`.
+    pub const SURGEON_COMMAND: SchemaDef = SchemaDef {
+        name: "teleop.SurgeonCommand",
+        jsonschema: r#"{"title":"teleop.SurgeonCommand","type":"object","properties":{"seq":{"type":"integer"},"sent_ns":{"type":"integer"},"recv_ns":{"type":"integer"},"flags":{"type":"integer"},"arms":{"type":"array","items":{"type":"object","properties":{"dp_m":{"type":"array","items":{"type":"number"}},"dq":{"type":"array","items":{"type":"number"}},"dg_rad":{"type":"number"}}}}}}"#,
+    };
+
+    /// What the controller executed in one control iteration: `mode`, `source`
+    /// (surgeon | predicted | planner | hold), `head_seq`, per-arm deltas.
+    pub const EXECUTED_COMMAND: SchemaDef = SchemaDef {
+        name: "teleop.ExecutedCommand",
+        jsonschema: r#"{"title":"teleop.ExecutedCommand","type":"object","properties":{"mode":{"type":"string"},"source":{"type":"string"},"head_seq":{"type":"integer"},"arms":{"type":"array"}}}"#,
+    };
+
+    /// A mode transition: `from`, `to`, `reason`, `head_seq`, `time_ns`.
+    pub const MODE_EVENT: SchemaDef = SchemaDef {
+        name: "teleop.ModeEvent",
+        jsonschema: r#"{"title":"teleop.ModeEvent","type":"object","properties":{"event_seq":{"type":"integer"},"time_ns":{"type":"integer"},"from":{"type":"string"},"to":{"type":"string"},"reason":{"type":"string"},"head_seq":{"type":"integer"}}}"#,
+    };
+
+    /// A surgeon reset request.
+    pub const RESET_REQUEST: SchemaDef = SchemaDef {
+        name: "teleop.ResetRequest",
+        jsonschema: r#"{"title":"teleop.ResetRequest","type":"object","properties":{"request_id":{"type":"integer"},"time_ns":{"type":"integer"}}}"#,
+    };
+
+    /// Patient state at 100 Hz: mode, head_seq, per arm the commanded reference and measured
+    /// tool position (m), gripper (rad) and joint positions.
+    pub const PATIENT_STATE: SchemaDef = SchemaDef {
+        name: "teleop.PatientState",
+        jsonschema: r#"{"title":"teleop.PatientState","type":"object","properties":{"mode":{"type":"string"},"head_seq":{"type":"integer"},"arms":{"type":"array","items":{"type":"object","properties":{"reference_m":{"type":"array"},"measured_m":{"type":"array"},"gripper_rad":{"type":"number"},"joints":{"type":"array"}}}}}}"#,
+    };
+
+    /// The reference was (re-)anchored: intended(s) = position_m + Σ Δp for seq > base_seq.
+    pub const ANCHOR: SchemaDef = SchemaDef {
+        name: "teleop.Anchor",
+        jsonschema: r#"{"title":"teleop.Anchor","type":"object","properties":{"base_seq":{"type":"integer"},"arms":{"type":"array","items":{"type":"object","properties":{"position_m":{"type":"array"}}}}}}"#,
+    };
+
+    /// The motion primitive of each arm from the sequence number `seq` on (`arms`: label or
+    /// null per arm, PSM1 first), e.g. the ground truth of a labelled source.
+    pub const MOTION_PRIMITIVE: SchemaDef = SchemaDef {
+        name: "teleop.MotionPrimitive",
+        jsonschema: r#"{"title":"teleop.MotionPrimitive","type":"object","properties":{"seq":{"type":"integer"},"arms":{"type":"array","items":{"type":["string","null"]}}}}"#,
+    };
+
+    /// A relay verdict: packet `index`, `outcome` (deliver | loss | outage), `delay_ns`.
+    pub const NETEM_VERDICT: SchemaDef = SchemaDef {
+        name: "teleop.NetemVerdict",
+        jsonschema: r#"{"title":"teleop.NetemVerdict","type":"object","properties":{"index":{"type":"integer"},"outcome":{"type":"string"},"delay_ns":{"type":"integer"},"copies":{"type":"integer"}}}"#,
+    };
+
+    /// Free-form JSON statistics (network monitor, relay counters).
+    pub const STATS: SchemaDef =
+        SchemaDef { name: "teleop.Stats", jsonschema: r#"{"title":"teleop.Stats","type":"object"}"# };
+}
+
+/// JSON form of a surgeon command on the `teleop.SurgeonCommand` channels.
+pub fn command_json(c: &teleop_protocol::wire::SurgeonCommand, recv_ns: Option<u64>) -> serde_json::Value {
+    let arms: Vec<serde_json::Value> = c
+        .delta
+        .arms
+        .iter()
+        .map(|a| {
+            let q = a.delta_orientation.quaternion();
+            serde_json::json!({
+                "dp_m": [a.delta_position_m.x, a.delta_position_m.y, a.delta_position_m.z],
+                "dq": [q.i, q.j, q.k, q.w],
+                "dg_rad": a.delta_gripper_rad,
+            })
+        })
+        .collect();
+    let mut v = serde_json::json!({ "seq": c.seq, "sent_ns": c.sent_ns, "flags": c.flags, "arms": arms });
+    if let (Some(r), Some(o)) = (recv_ns, v.as_object_mut()) {
+        o.insert("recv_ns".into(), r.into());
+    }
+    v
+}
+
+/// Reads back a whole command — `(seq, flags, deltas)` — from [`command_json`] output.
+pub fn parse_command_full(v: &serde_json::Value) -> Option<(u64, u8, teleop_protocol::pose::BimanualDelta)> {
+    let seq = v.get("seq")?.as_u64()?;
+    let flags = v.get("flags")?.as_u64()? as u8;
+    let arms = v.get("arms")?.as_array()?;
+    let mut d = teleop_protocol::pose::BimanualDelta::zero();
+    for (i, a) in arms.iter().enumerate().take(teleop_protocol::wire::ARM_COUNT) {
+        d.arms[i].delta_position_m = parse_vec3(a.get("dp_m")?)?;
+        let q = a.get("dq")?.as_array()?;
+        let (x, y, z, w) = (q.first()?.as_f64()?, q.get(1)?.as_f64()?, q.get(2)?.as_f64()?, q.get(3)?.as_f64()?);
+        let quat = nalgebra::Quaternion::new(w, x, y, z);
+        if !(quat.norm() > 0.5 && quat.norm().is_finite()) {
+            return None;
+        }
+        d.arms[i].delta_orientation = nalgebra::UnitQuaternion::from_quaternion(quat);
+        d.arms[i].delta_gripper_rad = a.get("dg_rad")?.as_f64()?;
+    }
+    d.is_finite().then_some((seq, flags, d))
+}
+
+/// `[x, y, z]` of a position.
+pub fn vec3_json(v: &nalgebra::Vector3<f64>) -> serde_json::Value {
+    serde_json::json!([v.x, v.y, v.z])
+}
+
+/// Parses `[x, y, z]`.
+pub fn parse_vec3(v: &serde_json::Value) -> Option<nalgebra::Vector3<f64>> {
+    let a = v.as_array()?;
+    Some(nalgebra::Vector3::new(a.first()?.as_f64()?, a.get(1)?.as_f64()?, a.get(2)?.as_f64()?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn write_read_round_trip_and_truncation_is_reported() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("r.mcap");
+        let mut meta = BTreeMap::new();
+        meta.insert("session_id".to_string(), "3".to_string());
+        let mut r = Recorder::create(&path, 1_000, meta).unwrap();
+        r.add_channel("/a", schemas::STATS).unwrap();
+        r.add_channel("/pose", schemas::POSE_IN_FRAME).unwrap();
+        for i in 0..100u64 {
+            r.write("/a", i * 10, &serde_json::json!({"i": i})).unwrap();
+        }
+        r.write("/pose", 5, &pose_in_frame(5, "psm1_base", &ArmPose::identity())).unwrap();
+        assert!(r.write("/missing", 0, &1).is_err());
+        r.flush().unwrap();
+        // Snapshot of the file after a flush, before finish: what a crash would leave.
+        let cut = std::fs::read(&path).unwrap();
+        r.finish().unwrap();
+
+        let full = read_recording(&path).unwrap();
+        assert!(full.truncated.is_none());
+        assert_eq!(full.on_topic("/a").count(), 100);
+        assert_eq!(full.on_topic("/a").last().unwrap().log_time_ns, 1_000 + 990);
+        assert_eq!(full.metadata.get("session_id").map(String::as_str), Some("3"));
+
+        let cut_path = dir.path().join("cut.mcap");
+        // Chop a few bytes off as well, as a kill in the middle of a write would.
+        std::fs::write(&cut_path, &cut[..cut.len()]).unwrap();
+        let partial = read_recording(&cut_path).unwrap();
+        assert_eq!(partial.on_topic("/a").count(), 100, "flushed messages must survive");
+        let chopped = dir.path().join("chopped.mcap");
+        std::fs::write(&chopped, &cut[..cut.len() - 7]).unwrap();
+        let p2 = read_recording(&chopped).unwrap();
+        assert!(p2.truncated.is_some());
+    }
+}

@@ -7,7 +7,7 @@
 //!
 //! Sources (the `--source KIND[:PATH]` syntax):
 //! - `scripted`: a bimanual reach–grasp–lift–hand-over–place cycle (12 s, repeating), a
-//!   stand-in until the synthetic demonstration generator lands (synthetic motion);
+//!   hand-written keyframe loop for smoke tests and the launcher (synthetic motion);
 //! - `compass:PATH`: a COMPASS/DESK kinematics file, or the first trial of a directory; the
 //!   trial's motion-primitive labels are read too when `../motion_primitives/<name>.txt`
 //!   (or `<name>.txt` beside it) exists;

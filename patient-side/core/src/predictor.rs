@@ -1,12 +1,15 @@
-//! Predictor interfaces and the walking skeleton's predictors.
+//! Predictor interfaces and the classical predictors.
 //!
 //! - [`ShortTermPredictor`]: fills lost packets in short-term recovery, one surgeon-rate
-//!   command at a time. The skeleton's [`ConstantVelocity`] repeats the mean of the last
-//!   real commands; [`Hold`] predicts no motion (what happens without recovery). The Kalman,
-//!   UKF and Transformer predictors plug in here.
-//! - [`LongTermPlanner`]: drives the arm to the safe state once the link is gone. The
-//!   skeleton's [`DecelerateToStop`] ramps the last velocity down to zero and reports the safe
-//!   state when stopped; the movement-primitive library plugs in here.
+//!   command at a time. Here: [`Hold`] (no motion: what happens without recovery),
+//!   [`ConstantVelocity`] (the mean of the last real commands) and [`KalmanPredictor`] (a
+//!   constant-acceleration Kalman filter per command axis); the quaternion UKF is in
+//!   [`crate::ukf`]. Learned predictors implement the same trait in a crate above this one.
+//! - [`LongTermPlanner`]: drives the arm to the safe state once the link is gone.
+//!   [`DecelerateToStop`] ramps the last velocity down to zero and reports the safe state when
+//!   stopped; the movement-primitive library will implement the same trait.
+//!
+//! Which of them a configuration names is decided by the registry in `patient-stack`.
 //!
 //! A predictor may fail (`Err`); the controller then falls back to the next safer behaviour.
 
@@ -58,32 +61,6 @@ pub trait LongTermPlanner: Send {
     fn name(&self) -> &'static str;
     fn start(&mut self, start: &PlannerStart) -> Result<(), PredictorError>;
     fn step(&mut self, now_ns: u64) -> Result<PlannerStep, PredictorError>;
-}
-
-/// Which short-term predictor to use (`[predictor] short_term`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum ShortTermKind {
-    /// No recovery: predicted commands carry no motion.
-    Hold,
-    #[default]
-    ConstantVelocity,
-    /// Constant-acceleration Kalman filter on each command axis ([`KalmanPredictor`]).
-    Kalman,
-    /// Kalman filter on position and gripper, quaternion UKF on orientation
-    /// ([`crate::ukf::UkfPredictor`]): the paper's baseline.
-    Ukf,
-}
-
-impl ShortTermKind {
-    pub fn name(self) -> &'static str {
-        match self {
-            ShortTermKind::Hold => "hold",
-            ShortTermKind::ConstantVelocity => "constant_velocity",
-            ShortTermKind::Kalman => "kalman",
-            ShortTermKind::Ukf => "ukf",
-        }
-    }
 }
 
 /// `[predictor.kalman]`

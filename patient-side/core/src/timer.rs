@@ -4,7 +4,7 @@
 //!
 //! - Mean: `T_switch = Ê(k)`;
 //! - Median: `T_switch = M̂(k)`;
-//! - Median+Std: `T_switch = M̂(k) + σ̂(k)` (the walking skeleton's default);
+//! - Median+Std: `T_switch = M̂(k) + σ̂(k)` (the live node's default);
 //! - Adaptive (§III-B3): `T_switch = M̂(k) + c1·c2(ũ_{k−1})·σ̂(k)` with
 //!   `c2 = γ + (1 − γ)·tanh(δ(1 − d_{k−1}))`, where `d_{k−1}` is the largest normalised axis
 //!   of the last surgeon command: the bigger the last motion, the smaller the margin and the
@@ -26,8 +26,8 @@
 //!
 //! The controller observes arrivals only at its iterations (1 ms at 1 kHz). With a 500 Hz
 //! stream on a quiet link σ̂ is tens of microseconds, so any timer with a margin below one
-//! control period turns sub-period jitter into false triggers. [`make_timer`] therefore wraps
-//! every timer in [`MinMargin`]: `T_switch ≥ M̂ + min_margin`. The default floor is one control
+//! control period turns sub-period jitter into false triggers. The registry (`patient-stack`)
+//! therefore wraps every timer in [`MinMargin`]: `T_switch ≥ M̂ + min_margin`. The default floor is one control
 //! period; `min_margin_ms = 0` gives the paper's timers exactly (as in virtual-time
 //! evaluation, where arrivals are not quantised).
 
@@ -36,30 +36,6 @@ use teleop_protocol::pose::{BimanualDelta, COMMAND_AXES};
 use teleop_protocol::wire::ARM_COUNT;
 
 use crate::monitor::MonitorStats;
-
-/// Which timer the controller uses (`[timer] kind` in the patient config).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TimerKind {
-    Mean,
-    Median,
-    #[default]
-    MedianStd,
-    Adaptive,
-}
-
-impl TimerKind {
-    pub const ALL: [TimerKind; 4] = [TimerKind::Mean, TimerKind::Median, TimerKind::MedianStd, TimerKind::Adaptive];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            TimerKind::Mean => "mean",
-            TimerKind::Median => "median",
-            TimerKind::MedianStd => "median_std",
-            TimerKind::Adaptive => "adaptive",
-        }
-    }
-}
 
 /// `[timer.adaptive]`: the adaptive timer's constants.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -140,23 +116,6 @@ impl AdaptiveTimerConfig {
     }
 }
 
-/// `[timer]` in the patient config.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct TimerConfig {
-    /// "mean" | "median" | "median_std" | "adaptive"
-    pub kind: TimerKind,
-    /// Floor on the margin: `T_switch ≥ M̂ + min_margin_ms` (see the module docs).
-    pub min_margin_ms: f64,
-    pub adaptive: AdaptiveTimerConfig,
-}
-
-impl Default for TimerConfig {
-    fn default() -> Self {
-        Self { kind: TimerKind::MedianStd, min_margin_ms: 1.0, adaptive: AdaptiveTimerConfig::default() }
-    }
-}
-
 /// A switching timer.
 pub trait SwitchingTimer: Send {
     fn name(&self) -> &'static str;
@@ -232,18 +191,14 @@ impl SwitchingTimer for MinMargin {
     }
 }
 
-/// Builds the timer `cfg` describes, with `T_switch ≥ M̂ + min_margin_ms`.
-pub fn make_timer(cfg: &TimerConfig) -> Box<dyn SwitchingTimer> {
-    let inner: Box<dyn SwitchingTimer> = match cfg.kind {
-        TimerKind::Mean => Box::new(MeanTimer),
-        TimerKind::Median => Box::new(MedianTimer),
-        TimerKind::MedianStd => Box::new(MedianStdTimer),
-        TimerKind::Adaptive => Box::new(AdaptiveTimer { cfg: cfg.adaptive.clone() }),
-    };
-    if cfg.min_margin_ms > 0.0 {
-        Box::new(MinMargin { inner, min_margin_ns: cfg.min_margin_ms * 1e6 })
-    } else {
-        inner
+impl MinMargin {
+    /// `inner` with `T_switch ≥ M̂ + min_margin_ms`; `inner` itself when the floor is 0.
+    pub fn wrap(inner: Box<dyn SwitchingTimer>, min_margin_ms: f64) -> Box<dyn SwitchingTimer> {
+        if min_margin_ms > 0.0 {
+            Box::new(MinMargin { inner, min_margin_ns: min_margin_ms * 1e6 })
+        } else {
+            inner
+        }
     }
 }
 
@@ -262,13 +217,13 @@ mod tests {
             t_last_ns: Some(0),
         };
         let u = BimanualDelta::zero();
-        assert_eq!(timer(TimerKind::Mean, 0.0).t_switch_ns(&s, &u), 3e6);
-        assert_eq!(timer(TimerKind::Median, 0.0).t_switch_ns(&s, &u), 2e6);
-        assert_eq!(timer(TimerKind::MedianStd, 0.0).t_switch_ns(&s, &u), 2.5e6);
-        assert_eq!(timer(TimerKind::MedianStd, 0.0).t_expected_ns(&s), 2e6);
+        assert_eq!(timer("mean", 0.0).t_switch_ns(&s, &u), 3e6);
+        assert_eq!(timer("median", 0.0).t_switch_ns(&s, &u), 2e6);
+        assert_eq!(timer("median_std", 0.0).t_switch_ns(&s, &u), 2.5e6);
+        assert_eq!(timer("median_std", 0.0).t_expected_ns(&s), 2e6);
         // Adaptive, no motion: c2 = γ + (1 − γ) tanh(δ) with the defaults c1 1.5, γ 0.3, δ 3.
         let c2 = 0.3 + 0.7 * 3f64.tanh();
-        assert!((timer(TimerKind::Adaptive, 0.0).t_switch_ns(&s, &u) - (2e6 + 1.5 * c2 * 0.5e6)).abs() < 1e-6);
+        assert!((timer("adaptive", 0.0).t_switch_ns(&s, &u) - (2e6 + 1.5 * c2 * 0.5e6)).abs() < 1e-6);
     }
 
     #[test]
@@ -283,15 +238,21 @@ mod tests {
         };
         let u = BimanualDelta::zero();
         // σ̂ = 0.05 ms < floor 1 ms: raised to M̂ + 1 ms.
-        assert_eq!(timer(TimerKind::MedianStd, 1.0).t_switch_ns(&s, &u), 3e6);
+        assert_eq!(timer("median_std", 1.0).t_switch_ns(&s, &u), 3e6);
         // The mean timer's margin (1 ms) already meets a 0.5 ms floor: unchanged.
-        assert_eq!(timer(TimerKind::Mean, 0.5).t_switch_ns(&s, &u), 3e6);
-        assert_eq!(timer(TimerKind::MedianStd, 1.0).t_expected_ns(&s), 2e6);
-        assert_eq!(timer(TimerKind::MedianStd, 1.0).name(), "median_std");
+        assert_eq!(timer("mean", 0.5).t_switch_ns(&s, &u), 3e6);
+        assert_eq!(timer("median_std", 1.0).t_expected_ns(&s), 2e6);
+        assert_eq!(timer("median_std", 1.0).name(), "median_std");
     }
 
-    fn timer(kind: TimerKind, min_margin_ms: f64) -> Box<dyn SwitchingTimer> {
-        make_timer(&TimerConfig { kind, min_margin_ms, ..TimerConfig::default() })
+    fn timer(name: &str, min_margin_ms: f64) -> Box<dyn SwitchingTimer> {
+        let inner: Box<dyn SwitchingTimer> = match name {
+            "mean" => Box::new(MeanTimer),
+            "median" => Box::new(MedianTimer),
+            "median_std" => Box::new(MedianStdTimer),
+            _ => Box::new(AdaptiveTimer { cfg: AdaptiveTimerConfig::default() }),
+        };
+        MinMargin::wrap(inner, min_margin_ms)
     }
 
     #[test]

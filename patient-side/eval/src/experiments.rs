@@ -30,9 +30,9 @@ use crate::path::{path_deviation, PathDeviation};
 use crate::session::{run_session, SessionOptions, TimerTracePoint};
 use crate::stream::{Delivery, TrialStream};
 use crate::tuning::{gap_records, tune, GapRecord, TuningGrid, TuningResult};
-use patient_core::predictor::ShortTermKind;
-use patient_core::timer::{AdaptiveTimerConfig, TimerKind};
+use patient_core::timer::AdaptiveTimerConfig;
 use patient_stack::config::PatientConfig;
+use patient_stack::registry::{self, ShortTermKind, TimerKind};
 
 /// A loss profile of Fig. 7.
 #[derive(Clone, Debug)]
@@ -95,10 +95,10 @@ pub struct EvalPlan {
     pub fig7: bool,
     pub table2: bool,
     /// Predictors of Fig. 7 (a lossless reference run is always added).
-    pub fig7_predictors: Vec<ShortTermKind>,
+    pub fig7_predictors: Vec<&'static ShortTermKind>,
     pub loss_profiles: Vec<NamedProfile>,
     /// Predictor used in Table II.
-    pub table2_predictor: ShortTermKind,
+    pub table2_predictor: &'static ShortTermKind,
     /// Release Table II's delayed packets in order ([`table2_profile`]).
     pub table2_in_order: bool,
     pub base: PatientConfig,
@@ -180,7 +180,24 @@ fn network_seed(seed: u64, trial: usize, profile: usize) -> u64 {
     seed.wrapping_mul(1_000_003).wrapping_add(100 * trial as u64 + profile as u64)
 }
 
+/// Network seed streams (the `profile` argument of [`network_seed`]): Fig. 7 uses one per
+/// profile, `0..=LOSS_PROFILES.len()` (the lossless run first); Table II's closed-loop runs
+/// and the tuning replay take their own streams, far from those, so that adding a Fig. 7
+/// profile changes neither.
+const TABLE2_SEED_STREAM: usize = 50;
+const TUNING_SEED_STREAM: usize = 99;
+/// Added to the tuning streams' seeds so that tuning never sees the losses of a test run,
+/// whatever the trial index (`network_seed` spreads trials by 100 per stream).
 const TUNING_SEED_OFFSET: u64 = 1 << 40;
+
+/// Table II's network (paper §V-B): the Fig. 7 profile of this loss rate, plus 50 ms
+/// exponential delay ([`table2_profile`]).
+pub const TABLE2_TARGET_LOSS: f64 = 0.25;
+
+/// Fig. 8's window, seconds into [`EvalPlan::fig8_trial`]: past the monitor's start-up, long
+/// enough for several bursts at 25 % loss, short enough (750 packets at 500 Hz) to read
+/// single packets.
+pub const FIG8_WINDOW_S: (f64, f64) = (10.0, 11.5);
 
 /// Runs `f` over `0..n` on `threads` workers; results in index order.
 fn parallel<T: Send>(n: usize, threads: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
@@ -203,19 +220,27 @@ fn parallel<T: Send>(n: usize, threads: usize, f: impl Fn(usize) -> T + Sync) ->
     out.into_inner().unwrap_or_default().into_iter().flatten().collect()
 }
 
+/// The loss profile Table II adds its delay to: the plan's profile at
+/// [`TABLE2_TARGET_LOSS`], else the shipped one (a plan without it is told so in the log).
+fn table2_base_profile(plan_profiles: &[NamedProfile]) -> Profile {
+    let at_target = |ps: &[NamedProfile]| {
+        ps.iter().find(|p| (p.target_loss - TABLE2_TARGET_LOSS).abs() < 1e-9).map(|p| p.profile.clone())
+    };
+    at_target(plan_profiles).unwrap_or_else(|| {
+        tracing::warn!(
+            "no {:.0} % loss profile in the plan: Table II uses the shipped one",
+            TABLE2_TARGET_LOSS * 100.0
+        );
+        at_target(&default_loss_profiles()).unwrap_or_default()
+    })
+}
+
 /// Runs the plan on the data set; `progress(done, total, trial name)` after each trial.
 pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, &str) + Sync)) -> EvalResults {
     let wall = Instant::now();
     let n = ds.trials.len();
     let period_ns = plan.base.control_period_us * 1000;
-    let loss25 = plan
-        .loss_profiles
-        .iter()
-        .find(|p| (p.target_loss - 0.25).abs() < 1e-9)
-        .or(plan.loss_profiles.last())
-        .map(|p| p.profile.clone())
-        .unwrap_or_default();
-    let t2_profile = table2_profile(&loss25, plan.table2_in_order);
+    let t2_profile = table2_profile(&table2_base_profile(&plan.loss_profiles), plan.table2_in_order);
 
     // Phase 1: per-trial maxima and tuning gaps.
     let phase1: Vec<([[f64; COMMAND_AXES]; ARM_COUNT], Vec<GapRecord>)> = parallel(n, plan.threads, |i| {
@@ -225,7 +250,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
         }
         let stream = TrialStream::from_trial(&ds.trials[i], plan.command_rate_hz);
         let mut p = t2_profile.clone();
-        p.seed = network_seed(plan.seed, i, 99).wrapping_add(TUNING_SEED_OFFSET);
+        p.seed = network_seed(plan.seed, i, TUNING_SEED_STREAM).wrapping_add(TUNING_SEED_OFFSET);
         let d = Delivery::through(&stream, &p);
         (maxima, gap_records(&stream, &d, &plan.base.controller.monitor, period_ns))
     });
@@ -320,13 +345,13 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                 let mut p = np.profile.clone();
                 p.seed = network_seed(plan.seed, i, pi);
                 let delivery = Delivery::through(&stream, &p);
-                let predictors: &[ShortTermKind] =
-                    if np.target_loss == 0.0 { &[ShortTermKind::Hold] } else { &plan.fig7_predictors };
+                let predictors: &[&'static ShortTermKind] =
+                    if np.target_loss == 0.0 { &[&registry::HOLD] } else { &plan.fig7_predictors };
                 for &pred in predictors {
                     let mut cfg = paper.clone();
-                    cfg.timer.kind = TimerKind::MedianStd;
+                    cfg.timer.kind = &registry::MEDIAN_STD;
                     cfg.predictor.short_term = pred;
-                    let key: CellKey = ("fig7".into(), np.name.clone(), pred.name().into());
+                    let key: CellKey = ("fig7".into(), np.name.clone(), pred.name.into());
                     let (cell, _) = run(&cfg, &delivery, &plan.session, &key);
                     cells.push((key, cell));
                 }
@@ -335,17 +360,17 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
         let mut fig8 = None;
         if plan.table2 {
             let mut p = t2_profile.clone();
-            p.seed = network_seed(plan.seed, i, 50);
+            p.seed = network_seed(plan.seed, i, TABLE2_SEED_STREAM);
             let delivery = Delivery::through(&stream, &p);
             let (untuned, tuned) = &fold_timers[fold_of_trial[i]];
             let traced = i == plan.fig8_trial;
             let mut traces = BTreeMap::new();
-            let timers: [(&str, TimerKind, &AdaptiveTimerConfig); 5] = [
-                ("mean", TimerKind::Mean, untuned),
-                ("median", TimerKind::Median, untuned),
-                ("median_std", TimerKind::MedianStd, untuned),
-                ("adaptive_untuned", TimerKind::Adaptive, untuned),
-                ("adaptive", TimerKind::Adaptive, tuned),
+            let timers: [(&str, &'static TimerKind, &AdaptiveTimerConfig); 5] = [
+                ("mean", &registry::MEAN, untuned),
+                ("median", &registry::MEDIAN, untuned),
+                ("median_std", &registry::MEDIAN_STD, untuned),
+                ("adaptive_untuned", &registry::ADAPTIVE, untuned),
+                ("adaptive", &registry::ADAPTIVE, tuned),
             ];
             for (name, kind, adaptive) in timers {
                 let mut cfg = paper.clone();

@@ -2,13 +2,13 @@
 //! real controller, runs are deterministic, and the paper's qualitative findings hold.
 
 use netem::Profile;
-use patient_core::predictor::ShortTermKind;
-use patient_core::timer::{make_timer, AdaptiveTimer, AdaptiveTimerConfig, TimerConfig, TimerKind};
+use patient_core::timer::{AdaptiveTimer, AdaptiveTimerConfig};
 use patient_eval::experiments::{default_loss_profiles, evaluate, table2_profile, EvalPlan};
 use patient_eval::session::{run_session, SessionOptions};
 use patient_eval::stream::{Delivery, TrialStream};
 use patient_eval::tuning::{gap_records, score, tune, TuningGrid};
-use patient_stack::config::PatientConfig;
+use patient_stack::config::{PatientConfig, TimerConfig};
+use patient_stack::registry::{self, build_timer, ShortTermKind, TIMER_KINDS};
 use teleop_data::dataset::Dataset;
 
 /// A synthetic data set of `subjects × trials`, each cut to `seconds`.
@@ -39,13 +39,13 @@ fn tuning_replay_scores_exactly_what_the_closed_loop_controller_does() {
         profile.seed = 3;
         let delivery = Delivery::through(&stream, &profile);
         let mut cfg = PatientConfig::default();
-        cfg.predictor.short_term = ShortTermKind::Hold;
+        cfg.predictor.short_term = &registry::HOLD;
         let gaps = gap_records(&stream, &delivery, &cfg.controller.monitor, 1_000_000);
-        for kind in TimerKind::ALL {
+        for &kind in TIMER_KINDS {
             cfg.timer = TimerConfig { kind, min_margin_ms: 0.0, ..TimerConfig::default() };
             let mut c = patient_stack::build_controller(&cfg, 1);
             let closed = run_session(&stream, &delivery, &mut c, &cfg, &SessionOptions::default()).detection;
-            let replay = score(&gaps, make_timer(&cfg.timer).as_ref(), 1_000_000);
+            let replay = score(&gaps, build_timer(&cfg.timer).as_ref(), 1_000_000);
             assert!(closed.tp + closed.fp > 50, "{kind:?}: too few triggers to compare: {closed:?}");
             assert_eq!(
                 (closed.tp, closed.fp, closed.fn_, closed.tn, closed.masked),
@@ -63,13 +63,13 @@ fn tuning_replay_scores_exactly_what_the_closed_loop_controller_does() {
     }
 }
 
-fn plan(fig7: bool, table2: bool, predictors: Vec<ShortTermKind>) -> EvalPlan {
+fn plan(fig7: bool, table2: bool, predictors: Vec<&'static ShortTermKind>) -> EvalPlan {
     EvalPlan {
         fig7,
         table2,
         fig7_predictors: predictors,
         loss_profiles: default_loss_profiles(),
-        table2_predictor: ShortTermKind::Kalman,
+        table2_predictor: &registry::KALMAN,
         table2_in_order: false,
         base: PatientConfig::default(),
         command_rate_hz: 500.0,
@@ -90,11 +90,8 @@ fn rmse(res: &patient_eval::experiments::EvalResults, exp: &str, net: &str, meth
 #[test]
 fn deviation_rises_with_loss_without_recovery_and_predictors_reduce_it() {
     let (_dir, ds) = dataset(2, 1, 30.0);
-    let res = evaluate(
-        &ds,
-        &plan(true, false, vec![ShortTermKind::Hold, ShortTermKind::Kalman, ShortTermKind::Ukf]),
-        &|_, _, _| {},
-    );
+    let res =
+        evaluate(&ds, &plan(true, false, vec![&registry::HOLD, &registry::KALMAN, &registry::UKF]), &|_, _, _| {});
     let nets = ["loss-00", "loss-05", "loss-10", "loss-25", "loss-50"];
     let hold: Vec<f64> = nets.iter().map(|n| rmse(&res, "fig7", n, "hold")).collect();
     assert!(hold[0] < 0.1, "lossless deviation is the arm's tracking floor: {hold:?}");
@@ -108,7 +105,7 @@ fn deviation_rises_with_loss_without_recovery_and_predictors_reduce_it() {
         }
     }
     // Same seed, same numbers.
-    let again = evaluate(&ds, &plan(true, false, vec![ShortTermKind::Hold]), &|_, _, _| {});
+    let again = evaluate(&ds, &plan(true, false, vec![&registry::HOLD]), &|_, _, _| {});
     assert_eq!(rmse(&again, "fig7", "loss-25", "hold"), rmse(&res, "fig7", "loss-25", "hold"));
 }
 

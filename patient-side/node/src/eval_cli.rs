@@ -3,13 +3,16 @@
 use std::path::PathBuf;
 
 use anyhow::{anyhow, Context, Result};
+use clap::builder::TypedValueParser as _;
 use clap::{Args, ValueEnum};
-use patient_core::predictor::ShortTermKind;
-use patient_eval::experiments::{default_loss_profiles, evaluate, EvalPlan, NamedProfile, LOSS_PROFILES};
+use patient_eval::experiments::{
+    default_loss_profiles, evaluate, EvalPlan, NamedProfile, FIG8_WINDOW_S, LOSS_PROFILES,
+};
 use patient_eval::report::{write_all, RunDescription};
 use patient_eval::session::SessionOptions;
 use patient_eval::tuning::TuningGrid;
 use patient_stack::config::PatientConfig;
+use patient_stack::registry::{self, ShortTermKind};
 use teleop_data::dataset::Dataset;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -55,9 +58,9 @@ pub struct EvalArgs {
     /// Console command rate, Hz.
     #[arg(long, default_value_t = 500.0)]
     command_rate_hz: f64,
-    /// Short-term predictor of Table II.
-    #[arg(long, value_enum, default_value = "kalman")]
-    table2_predictor: PredictorArg,
+    /// Short-term predictor of Table II (any registered kind; Fig. 7 runs them all).
+    #[arg(long, default_value = "kalman", value_parser = short_term_kind_arg())]
+    table2_predictor: &'static ShortTermKind,
     /// Release Table II's delayed packets in order (head-of-line blocking) instead of letting
     /// each packet keep its own delay.
     #[arg(long)]
@@ -77,23 +80,10 @@ pub struct EvalArgs {
     max_fpr: f64,
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum PredictorArg {
-    Hold,
-    ConstantVelocity,
-    Kalman,
-    Ukf,
-}
-
-impl From<PredictorArg> for ShortTermKind {
-    fn from(p: PredictorArg) -> Self {
-        match p {
-            PredictorArg::Hold => ShortTermKind::Hold,
-            PredictorArg::ConstantVelocity => ShortTermKind::ConstantVelocity,
-            PredictorArg::Kalman => ShortTermKind::Kalman,
-            PredictorArg::Ukf => ShortTermKind::Ukf,
-        }
-    }
+/// `--table2-predictor`: the registry's names, listed in `--help`.
+fn short_term_kind_arg() -> impl clap::builder::TypedValueParser<Value = &'static ShortTermKind> {
+    clap::builder::PossibleValuesParser::new(registry::names::<ShortTermKind>())
+        .try_map(|name| registry::lookup::<ShortTermKind>(&name))
 }
 
 fn load_profiles(dir: &std::path::Path) -> Result<Vec<NamedProfile>> {
@@ -169,14 +159,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
     let plan = EvalPlan {
         fig7: matches!(a.experiment, Experiment::Fig7 | Experiment::All),
         table2: matches!(a.experiment, Experiment::Table2 | Experiment::All),
-        fig7_predictors: vec![
-            ShortTermKind::Hold,
-            ShortTermKind::ConstantVelocity,
-            ShortTermKind::Kalman,
-            ShortTermKind::Ukf,
-        ],
+        fig7_predictors: registry::SHORT_TERM_KINDS.to_vec(),
         loss_profiles,
-        table2_predictor: a.table2_predictor.into(),
+        table2_predictor: a.table2_predictor,
         table2_in_order: a.table2_in_order,
         base,
         command_rate_hz: a.command_rate_hz,
@@ -184,7 +169,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         threads,
         grid: TuningGrid { max_fpr: a.max_fpr, ..TuningGrid::default() },
         fig8_trial: 0,
-        fig8_window_s: (10.0, 11.5),
+        fig8_window_s: FIG8_WINDOW_S,
         session: SessionOptions::default(),
         record_trial: a.record_trial.map(|t| (t, a.out.join("recordings"))),
     };
@@ -208,7 +193,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         trials: ds.trials.len(),
         seed: a.seed,
         command_rate_hz: a.command_rate_hz,
-        table2_predictor: ShortTermKind::from(a.table2_predictor).name().into(),
+        table2_predictor: a.table2_predictor.name.into(),
         threads,
         command: std::env::args().collect::<Vec<_>>().join(" "),
     };

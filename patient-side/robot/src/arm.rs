@@ -11,7 +11,7 @@ use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use teleop_protocol::pose::{ArmDelta, ArmPose};
 
-use crate::psm::{forward_pose, inverse, IkOptions, JointLimits, DH_JOINTS};
+use crate::psm::{forward_pose, inverse, IkOptions, JointLimits, ARM_JOINTS, DH_JOINTS};
 
 /// Robot settings (`[robot]` in the patient config).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -24,7 +24,7 @@ pub struct RobotConfig {
     /// Viscous damping of the joint model, 1/s.
     pub joint_damping_per_s: f64,
     /// Initial joints of both arms (6 DH joints + jaw).
-    pub home_joints: [f64; 7],
+    pub home_joints: [f64; ARM_JOINTS],
     pub limits: JointLimits,
     pub envelope: EnvelopeConfig,
 }
@@ -148,10 +148,10 @@ impl CartesianReference {
 #[derive(Clone, Debug)]
 pub struct SimulatedArm {
     cfg: RobotConfig,
-    q: [f64; 7],
-    qd: [f64; 7],
-    q_des: [f64; 7],
-    q_des_prev: Option<[f64; 7]>,
+    q: [f64; ARM_JOINTS],
+    qd: [f64; ARM_JOINTS],
+    q_des: [f64; ARM_JOINTS],
+    q_des_prev: Option<[f64; ARM_JOINTS]>,
     ik: IkOptions,
     /// Largest IK residual seen, metres (an unreachable setpoint shows up here).
     pub max_ik_error_m: f64,
@@ -161,7 +161,15 @@ impl SimulatedArm {
     pub fn new(cfg: RobotConfig) -> Self {
         let mut q = cfg.home_joints;
         cfg.limits.clamp(&mut q);
-        Self { q, qd: [0.0; 7], q_des: q, q_des_prev: None, ik: IkOptions::default(), max_ik_error_m: 0.0, cfg }
+        Self {
+            q,
+            qd: [0.0; ARM_JOINTS],
+            q_des: q,
+            q_des_prev: None,
+            ik: IkOptions::default(),
+            max_ik_error_m: 0.0,
+            cfg,
+        }
     }
 
     /// Measured tool pose (forward kinematics of the joint state).
@@ -169,7 +177,7 @@ impl SimulatedArm {
         forward_pose(&self.q)
     }
 
-    pub fn joints(&self) -> &[f64; 7] {
+    pub fn joints(&self) -> &[f64; ARM_JOINTS] {
         &self.q
     }
 
@@ -190,13 +198,13 @@ impl SimulatedArm {
         }
         let qd_des = match self.q_des_prev {
             Some(prev) if dt_s > 0.0 => std::array::from_fn(|i| (self.q_des[i] - prev[i]) / dt_s),
-            _ => [0.0; 7],
+            _ => [0.0; ARM_JOINTS],
         };
         self.q_des_prev = Some(self.q_des);
         let w = 2.0 * std::f64::consts::PI * self.cfg.pd_bandwidth_hz;
         let (kp, kd) = (w * w, 2.0 * w);
         let l = &self.cfg.limits;
-        for i in 0..7 {
+        for i in 0..ARM_JOINTS {
             let tau = (kp * (self.q_des[i] - self.q[i]) + kd * (qd_des[i] - self.qd[i]))
                 .clamp(-l.effort_max[i], l.effort_max[i]);
             let qdd = tau - self.cfg.joint_damping_per_s * self.qd[i];

@@ -34,18 +34,20 @@ pub const L_YAW_TO_TIP_M: f64 = 0.0102;
 
 /// Number of DH joints (the jaw is separate).
 pub const DH_JOINTS: usize = 6;
+/// Joints of one PSM as the PD loop and the limits see them: the six DH joints, then the jaw.
+pub const ARM_JOINTS: usize = DH_JOINTS + 1;
 
 /// Joint limits of one PSM (`[robot.limits]`), close to the dVRK classic PSM's.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct JointLimits {
     /// Lower position limits, rad (prismatic joint 3 in m), joints 1–6 then the jaw.
-    pub position_min: [f64; 7],
-    pub position_max: [f64; 7],
+    pub position_min: [f64; ARM_JOINTS],
+    pub position_max: [f64; ARM_JOINTS],
     /// Velocity limits, rad/s (joint 3 in m/s).
-    pub velocity_max: [f64; 7],
+    pub velocity_max: [f64; ARM_JOINTS],
     /// Effort limits of the unit-inertia joint model (rad/s², joint 3 m/s²).
-    pub effort_max: [f64; 7],
+    pub effort_max: [f64; ARM_JOINTS],
 }
 
 impl Default for JointLimits {
@@ -60,8 +62,8 @@ impl Default for JointLimits {
 }
 
 impl JointLimits {
-    pub fn clamp(&self, q: &mut [f64; 7]) {
-        for i in 0..7 {
+    pub fn clamp(&self, q: &mut [f64; ARM_JOINTS]) {
+        for i in 0..ARM_JOINTS {
             q[i] = q[i].clamp(self.position_min[i], self.position_max[i]);
         }
     }
@@ -158,7 +160,7 @@ pub fn forward_with_jacobian(q: &[f64]) -> (Isometry3<f64>, Matrix6<f64>) {
 }
 
 /// Tool pose (with the jaw angle) for the 7 joints.
-pub fn forward_pose(q: &[f64; 7]) -> ArmPose {
+pub fn forward_pose(q: &[f64; ARM_JOINTS]) -> ArmPose {
     let iso = forward(&q[..DH_JOINTS]);
     ArmPose { position_m: iso.translation.vector, orientation: iso.rotation, gripper_rad: q[6] }
 }

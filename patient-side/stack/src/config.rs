@@ -6,10 +6,13 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use patient_core::controller::ControllerConfig;
-use patient_core::predictor::{KalmanConfig, ShortTermKind};
-pub use patient_core::timer::TimerConfig;
+use patient_core::predictor::KalmanConfig;
+use patient_core::timer::AdaptiveTimerConfig;
 use patient_core::ukf::UkfConfig;
+
+use crate::registry::{self, ShortTermKind, TimerKind};
 use patient_robot::arm::RobotConfig;
+use patient_robot::psm::ARM_JOINTS;
 
 #[derive(Debug, Error)]
 pub enum ConfigError {
@@ -21,12 +24,30 @@ pub enum ConfigError {
     Invalid { key: String, message: String },
 }
 
+/// `[timer]`
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TimerConfig {
+    /// A name in [`registry::TIMER_KINDS`]: "mean" | "median" | "median_std" | "adaptive".
+    pub kind: &'static TimerKind,
+    /// Floor on the margin: `T_switch ≥ M̂ + min_margin_ms` (see `patient_core::timer`).
+    pub min_margin_ms: f64,
+    pub adaptive: AdaptiveTimerConfig,
+}
+
+impl Default for TimerConfig {
+    fn default() -> Self {
+        Self { kind: &registry::MEDIAN_STD, min_margin_ms: 1.0, adaptive: AdaptiveTimerConfig::default() }
+    }
+}
+
 /// `[predictor]`
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PredictorConfig {
-    /// "hold" (no recovery) | "constant_velocity" | "kalman" | "ukf"
-    pub short_term: ShortTermKind,
+    /// A name in [`registry::SHORT_TERM_KINDS`]: "hold" (no recovery) | "constant_velocity" |
+    /// "kalman" | "ukf".
+    pub short_term: &'static ShortTermKind,
     /// Real commands averaged by the constant-velocity predictor.
     pub constant_velocity_history: usize,
     /// Time the long-term planner takes to bring the arm to rest, milliseconds.
@@ -38,7 +59,7 @@ pub struct PredictorConfig {
 impl Default for PredictorConfig {
     fn default() -> Self {
         Self {
-            short_term: ShortTermKind::ConstantVelocity,
+            short_term: &registry::CONSTANT_VELOCITY,
             constant_velocity_history: 5,
             long_term_stop_ms: 300.0,
             kalman: KalmanConfig::default(),
@@ -163,7 +184,7 @@ impl PatientConfig {
             return bad("robot.envelope.gripper_min_rad", "must be below gripper_max_rad");
         }
         let l = &self.robot.limits;
-        for i in 0..7 {
+        for i in 0..ARM_JOINTS {
             if !(l.position_min[i] <= l.position_max[i]) {
                 return bad(&format!("robot.limits.position_min[{i}]"), "must not exceed position_max");
             }
@@ -191,7 +212,10 @@ mod tests {
         let e = PatientConfig::parse("[controller]\nt_max_ms = -1\n").unwrap_err();
         assert!(e.to_string().contains("controller.t_max_ms"), "{e}");
         let e = PatientConfig::parse("[timer]\nkind = \"adaptiv\"\n").unwrap_err();
-        assert!(e.to_string().contains("adaptiv"), "{e}");
+        assert!(e.to_string().contains("unknown switching timer `adaptiv`; known: mean, median"), "{e}");
+        let e = PatientConfig::parse("[predictor]\nshort_term = \"kalmann\"\n").unwrap_err();
+        assert!(e.to_string().contains("short_term"), "{e}");
+        assert!(e.to_string().contains("known: hold, constant_velocity, kalman, ukf"), "{e}");
         let e = PatientConfig::parse("control_period_ms = 1\n").unwrap_err();
         assert!(e.to_string().contains("control_period_ms"), "{e}");
         let e = PatientConfig::parse("[robot.envelope]\ngripper_min_rad = 2.0\n").unwrap_err();
@@ -210,7 +234,8 @@ mod tests {
              [predictor]\nshort_term = \"ukf\"\n",
         )
         .unwrap();
-        assert_eq!(c.timer.kind, patient_core::timer::TimerKind::Adaptive);
+        assert_eq!(c.timer.kind, &registry::ADAPTIVE);
+        assert_eq!(c.predictor.short_term, &registry::UKF);
         assert_eq!(c.timer.adaptive.c1, 12.0);
         let controller = crate::build_controller(&c, 1);
         assert_eq!(controller.timer_name(), "adaptive");

@@ -4,6 +4,7 @@
 //! robot:
 //!
 //! - [`config`]: the TOML configuration (`configs/patient.toml` documents every key);
+//! - [`registry`]: the one list of short-term predictor and switching-timer kinds;
 //! - [`build_controller`]: the controller a configuration describes;
 //! - [`frames`]: frames and record formats shared by the node's and the harness's recordings.
 
@@ -12,28 +13,20 @@
 
 pub mod config;
 pub mod frames;
+pub mod registry;
 
 use config::PatientConfig;
 use patient_core::controller::RecoveryController;
-use patient_core::predictor::{
-    ConstantVelocity, DecelerateToStop, Hold, KalmanPredictor, ShortTermKind, ShortTermPredictor,
-};
+use patient_core::predictor::DecelerateToStop;
 
-/// Builds the controller a configuration describes.
+/// Builds the controller a configuration describes, with the kinds it names from the
+/// [`registry`].
 pub fn build_controller(cfg: &PatientConfig, session_id: u32) -> RecoveryController {
-    let short: Box<dyn ShortTermPredictor> = match cfg.predictor.short_term {
-        ShortTermKind::Hold => Box::new(Hold),
-        ShortTermKind::ConstantVelocity => Box::new(ConstantVelocity::new(cfg.predictor.constant_velocity_history)),
-        ShortTermKind::Kalman => Box::new(KalmanPredictor::new(cfg.predictor.kalman.clone())),
-        ShortTermKind::Ukf => {
-            Box::new(patient_core::ukf::UkfPredictor::new(cfg.predictor.ukf.clone(), cfg.predictor.kalman.clone()))
-        }
-    };
     RecoveryController::new(
         cfg.controller.clone(),
         session_id,
-        patient_core::timer::make_timer(&cfg.timer),
-        short,
+        registry::build_timer(&cfg.timer),
+        (cfg.predictor.short_term.build)(&cfg.predictor),
         Box::new(DecelerateToStop::new(cfg.predictor.long_term_stop_ms)),
     )
 }

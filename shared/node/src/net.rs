@@ -1,6 +1,6 @@
 //! Zenoh session set-up shared by the three node shells: peer mode, multicast scouting off,
 //! explicit listen and connect endpoints (the reproducible set-up for loopback, namespaces and
-//! two-host sessions). A json5 file (`configs/zenoh/*.json5`) can replace the defaults.
+//! two-host sessions). A Zenoh json5 config file (`--zenoh-config`) can replace the defaults.
 
 use std::path::PathBuf;
 

@@ -1,0 +1,211 @@
+//! The one registry of short-term predictor and switching-timer kinds.
+//!
+//! A kind is one entry: the name a configuration and the command lines use, a one-line
+//! summary for `--help` and error messages, and a constructor that reads the kind's own
+//! section of the configuration. Everything else finds kinds here: the config parser (which
+//! refuses an unknown name and lists the known ones), [`crate::build_controller`], the
+//! `eval` command line and its Fig. 7 default list, and the mode-graph property test, which
+//! runs every registered predictor under every registered timer.
+//!
+//! Adding a kind: write it (the predictor or timer itself, in `patient-core` or a crate of its
+//! own such as a candle-backed `learned` crate), add its `static` entry below and put it in
+//! [`SHORT_TERM_KINDS`] or [`TIMER_KINDS`]. A kind with parameters adds its table to
+//! [`PredictorConfig`] (or [`TimerConfig`]) and documents it in `configs/patient.toml`.
+//!
+//! Config values hold `&'static` entries, not strings, so a configuration that parsed can
+//! always be built.
+
+use std::fmt;
+
+use patient_core::predictor::{ConstantVelocity, Hold, KalmanPredictor, ShortTermPredictor};
+use patient_core::timer::{AdaptiveTimer, MeanTimer, MedianStdTimer, MedianTimer, MinMargin, SwitchingTimer};
+use patient_core::ukf::UkfPredictor;
+use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+use crate::config::{PredictorConfig, TimerConfig};
+
+/// A short-term predictor kind (`[predictor] short_term`).
+pub struct ShortTermKind {
+    /// The name in configurations, command lines and reports.
+    pub name: &'static str,
+    /// One line for `--help` and error messages.
+    pub summary: &'static str,
+    /// Builds the predictor from `[predictor]` (and the kind's own table in it).
+    pub build: fn(&PredictorConfig) -> Box<dyn ShortTermPredictor>,
+}
+
+/// A switching-timer kind (`[timer] kind`).
+pub struct TimerKind {
+    pub name: &'static str,
+    pub summary: &'static str,
+    /// Builds the timer from `[timer]`; [`build_timer`] adds the margin floor.
+    pub build: fn(&TimerConfig) -> Box<dyn SwitchingTimer>,
+}
+
+pub static HOLD: ShortTermKind = ShortTermKind {
+    name: "hold",
+    summary: "no recovery: predicted commands carry no motion",
+    build: |_| Box::new(Hold),
+};
+pub static CONSTANT_VELOCITY: ShortTermKind = ShortTermKind {
+    name: "constant_velocity",
+    summary: "the mean of the last `constant_velocity_history` real commands",
+    build: |c| Box::new(ConstantVelocity::new(c.constant_velocity_history)),
+};
+pub static KALMAN: ShortTermKind = ShortTermKind {
+    name: "kalman",
+    summary: "constant-acceleration Kalman filter on each command axis ([predictor.kalman])",
+    build: |c| Box::new(KalmanPredictor::new(c.kalman.clone())),
+};
+pub static UKF: ShortTermKind = ShortTermKind {
+    name: "ukf",
+    summary: "Kalman position and gripper, quaternion UKF orientation ([predictor.ukf]): the paper's baseline",
+    build: |c| Box::new(UkfPredictor::new(c.ukf.clone(), c.kalman.clone())),
+};
+
+/// Every short-term predictor kind, in the order reports list them.
+pub static SHORT_TERM_KINDS: &[&ShortTermKind] = &[&HOLD, &CONSTANT_VELOCITY, &KALMAN, &UKF];
+
+pub static MEAN: TimerKind =
+    TimerKind { name: "mean", summary: "T_switch = Ê, the mean inter-arrival time", build: |_| Box::new(MeanTimer) };
+pub static MEDIAN: TimerKind = TimerKind {
+    name: "median",
+    summary: "T_switch = M̂, the median inter-arrival time",
+    build: |_| Box::new(MedianTimer),
+};
+pub static MEDIAN_STD: TimerKind =
+    TimerKind { name: "median_std", summary: "T_switch = M̂ + σ̂", build: |_| Box::new(MedianStdTimer) };
+pub static ADAPTIVE: TimerKind = TimerKind {
+    name: "adaptive",
+    summary: "T_switch = M̂ + c1·c2(ũ)·σ̂, the paper's motion-aware timer ([timer.adaptive])",
+    build: |c| Box::new(AdaptiveTimer { cfg: c.adaptive.clone() }),
+};
+
+/// Every switching-timer kind, in the order reports list them.
+pub static TIMER_KINDS: &[&TimerKind] = &[&MEAN, &MEDIAN, &MEDIAN_STD, &ADAPTIVE];
+
+/// The timer `cfg` names, with `T_switch ≥ M̂ + min_margin_ms`.
+pub fn build_timer(cfg: &TimerConfig) -> Box<dyn SwitchingTimer> {
+    MinMargin::wrap((cfg.kind.build)(cfg), cfg.min_margin_ms)
+}
+
+/// A name that no entry has.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("unknown {what} `{name}`; known: {known}")]
+pub struct UnknownKind {
+    pub what: &'static str,
+    pub name: String,
+    pub known: String,
+}
+
+/// What [`lookup`] needs of an entry.
+pub trait Named: 'static {
+    /// "short-term predictor", "switching timer": for messages.
+    const WHAT: &'static str;
+    fn name(&self) -> &'static str;
+    fn summary(&self) -> &'static str;
+    fn all() -> &'static [&'static Self];
+}
+
+impl Named for ShortTermKind {
+    const WHAT: &'static str = "short-term predictor";
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn summary(&self) -> &'static str {
+        self.summary
+    }
+    fn all() -> &'static [&'static Self] {
+        SHORT_TERM_KINDS
+    }
+}
+
+impl Named for TimerKind {
+    const WHAT: &'static str = "switching timer";
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn summary(&self) -> &'static str {
+        self.summary
+    }
+    fn all() -> &'static [&'static Self] {
+        TIMER_KINDS
+    }
+}
+
+/// The entry called `name`.
+pub fn lookup<K: Named>(name: &str) -> Result<&'static K, UnknownKind> {
+    K::all().iter().copied().find(|k| k.name() == name).ok_or_else(|| UnknownKind {
+        what: K::WHAT,
+        name: name.to_string(),
+        known: names::<K>().join(", "),
+    })
+}
+
+/// Every registered name of a kind, in registry order.
+pub fn names<K: Named>() -> Vec<&'static str> {
+    K::all().iter().map(|k| k.name()).collect()
+}
+
+/// `name: summary` lines for `--help`.
+pub fn help<K: Named>() -> String {
+    K::all().iter().map(|k| format!("{}: {}", k.name(), k.summary())).collect::<Vec<_>>().join("; ")
+}
+
+macro_rules! entry_traits {
+    ($t:ty) => {
+        impl PartialEq for $t {
+            fn eq(&self, other: &Self) -> bool {
+                self.name == other.name
+            }
+        }
+        impl fmt::Debug for $t {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(self.name)
+            }
+        }
+        impl Serialize for $t {
+            fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                s.serialize_str(self.name)
+            }
+        }
+        impl<'de> Deserialize<'de> for &'static $t {
+            fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                let name = String::deserialize(d)?;
+                lookup::<$t>(&name).map_err(serde::de::Error::custom)
+            }
+        }
+    };
+}
+entry_traits!(ShortTermKind);
+entry_traits!(TimerKind);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_unique_and_each_builds_what_it_names() {
+        let p = PredictorConfig::default();
+        let mut seen = std::collections::HashSet::new();
+        for k in SHORT_TERM_KINDS {
+            assert!(seen.insert(k.name), "duplicate {}", k.name);
+            assert_eq!((k.build)(&p).name(), k.name);
+        }
+        let t = TimerConfig::default();
+        for k in TIMER_KINDS {
+            assert!(seen.insert(k.name), "duplicate {}", k.name);
+            assert_eq!(build_timer(&TimerConfig { kind: k, ..t.clone() }).name(), k.name);
+        }
+    }
+
+    #[test]
+    fn unknown_names_list_the_known_ones() {
+        let e = lookup::<ShortTermKind>("kalmann").unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "unknown short-term predictor `kalmann`; known: hold, constant_velocity, kalman, ukf"
+        );
+        assert!(lookup::<TimerKind>("adaptive").is_ok());
+    }
+}

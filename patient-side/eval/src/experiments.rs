@@ -307,8 +307,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
         let mut cells = Vec::new();
         let sample_s = plan.session.sample_period_ms as f64 / 1e3;
         let run = |cfg: &PatientConfig, delivery: &Delivery, opts: &SessionOptions, key: &CellKey| {
-            let mut c = patient_stack::build_controller(cfg, 1);
-            let r = run_session(&stream, delivery, &mut c, cfg, opts);
+            let r = run_session(&stream, delivery, cfg, opts);
             if let Some((_, dir)) = plan.record_trial.as_ref().filter(|(t, _)| *t == i) {
                 let path = dir.join(format!("{}_{}_{}_{}.mcap", stream.name, key.0, key.1, key.2));
                 let meta = BTreeMap::from([

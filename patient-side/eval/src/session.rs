@@ -15,9 +15,10 @@ use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_C
 
 use crate::detection::{ClosedLoopScorer, DetectionCounts, IterationView};
 use crate::stream::{Delivery, TrialStream};
-use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand, RecoveryController};
-use patient_robot::arm::{CartesianReference, SimulatedArm};
+use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand};
+use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
+use patient_stack::tick::PatientLoop;
 
 /// Session id the harness stamps on its packets.
 const SESSION_ID: u32 = 1;
@@ -92,11 +93,10 @@ impl Anchor {
     }
 }
 
-/// Runs one session.
+/// Runs one session of the patient loop `cfg` describes.
 pub fn run_session(
     stream: &TrialStream,
     delivery: &Delivery,
-    controller: &mut RecoveryController,
     cfg: &PatientConfig,
     opts: &SessionOptions,
 ) -> SessionResult {
@@ -107,8 +107,7 @@ pub fn run_session(
     let sample_every = (opts.sample_period_ms * 1_000_000 / period_ns).max(1);
 
     let mut arms: [SimulatedArm; ARM_COUNT] = std::array::from_fn(|_| SimulatedArm::new(cfg.robot.clone()));
-    let mut refs: [CartesianReference; ARM_COUNT] =
-        std::array::from_fn(|a| CartesianReference::new(cfg.robot.envelope.clone(), arms[a].measured()));
+    let mut patient = PatientLoop::new(cfg, SESSION_ID, std::array::from_fn(|a| arms[a].measured()));
     let first = stream.poses.first().copied().unwrap_or([ArmPose::identity(); ARM_COUNT]);
     let mut anchors: [Anchor; ARM_COUNT] = std::array::from_fn(|a| Anchor { trial: first[a], arm: arms[a].measured() });
     let mut reset_pending = false;
@@ -124,7 +123,7 @@ pub fn run_session(
     let mut transitions = Vec::new();
     let mut next_arrival = 0;
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(16);
-    controller.start(0);
+    patient.start(0);
 
     for k in 0..iterations {
         let now_ns = k * period_ns;
@@ -147,14 +146,11 @@ pub fn run_session(
             });
         }
         if std::mem::take(&mut reset_pending) {
-            controller.request_reset();
+            patient.request_reset();
         }
-        let out = controller.step(now_ns, &mut packets);
-        if out.reanchor {
-            for a in 0..ARM_COUNT {
-                refs[a].reanchor(&arms[a].measured());
-            }
-        }
+        let tick = patient.tick(now_ns, &mut packets, || std::array::from_fn(|a| arms[a].measured()));
+        let out = &tick.step;
+        let controller = patient.controller();
         if let (Some(base), true) = (out.anchor_base_seq, k > 0 && controller.counters().resets_honoured > 0) {
             let trial = stream.poses.get(base as usize).copied().unwrap_or(first);
             anchors = std::array::from_fn(|a| Anchor { trial: trial[a], arm: arms[a].measured() });
@@ -168,11 +164,10 @@ pub fn run_session(
             estops += 1;
             reset_pending = true;
         }
+        // The PD loop tracks the tick's setpoint until the next tick, as the live robot thread does.
         for a in 0..ARM_COUNT {
-            refs[a].apply(&out.delta.arms[a]);
             for _ in 0..pd_substeps {
-                let sp = refs[a].advance(pd_dt_s);
-                arms[a].step(&sp, pd_dt_s);
+                arms[a].step(&tick.setpoints[a], pd_dt_s);
             }
         }
 
@@ -212,6 +207,7 @@ pub fn run_session(
             });
         }
     }
+    let controller = patient.controller();
     SessionResult {
         samples,
         detection: scorer.counts,

@@ -43,8 +43,7 @@ fn tuning_replay_scores_exactly_what_the_closed_loop_controller_does() {
         let gaps = gap_records(&stream, &delivery, &cfg.controller.monitor, 1_000_000);
         for &kind in TIMER_KINDS {
             cfg.timer = TimerConfig { kind, min_margin_ms: 0.0, ..TimerConfig::default() };
-            let mut c = patient_stack::build_controller(&cfg, 1);
-            let closed = run_session(&stream, &delivery, &mut c, &cfg, &SessionOptions::default()).detection;
+            let closed = run_session(&stream, &delivery, &cfg, &SessionOptions::default()).detection;
             let replay = score(&gaps, build_timer(&cfg.timer).as_ref(), 1_000_000);
             assert!(closed.tp + closed.fp > 50, "{kind:?}: too few triggers to compare: {closed:?}");
             assert_eq!(

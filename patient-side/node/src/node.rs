@@ -16,9 +16,10 @@ use std::time::Duration;
 
 use anyhow::{anyhow, Context, Result};
 use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand};
-use patient_robot::arm::{CartesianReference, SimulatedArm};
+use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
 use patient_stack::frames::{mode_event_json, world_from_base, ARM_FRAMES, TOOL_FRAMES};
+use patient_stack::tick::PatientLoop;
 use serde_json::{json, Value};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::{open_session, ZenohOptions};
@@ -335,16 +336,11 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     };
 
     // Control loop (this thread).
-    let mut controller = patient_stack::build_controller(&cfg, opts.session_id);
+    let mut patient = PatientLoop::new(&cfg, opts.session_id, [home; ARM_COUNT]);
     let start_ns = clock.now_ns();
-    controller.start(start_ns);
-    let mut references = [
-        CartesianReference::new(cfg.robot.envelope.clone(), home),
-        CartesianReference::new(cfg.robot.envelope.clone(), home),
-    ];
+    patient.start(start_ns);
     let period_ns = cfg.control_period_us * 1000;
     let mut next = start_ns;
-    let mut last_ns = start_ns;
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(64);
     let mut transitions: Vec<(ModeTransition, u32)> = Vec::new();
     let mut event_seq = 0u32;
@@ -352,7 +348,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     let mut fault_log = RateLimiter::new(1_000_000_000);
     let mut last_monitor_record = 0u64;
     let deadline_ns = opts.duration_s.map(|d| start_ns + (d * 1e9) as u64);
-    tracing::info!(session = opts.session_id, command_key = %cmd_key, timer = controller.timer_name(), "patient side running");
+    tracing::info!(session = opts.session_id, command_key = %cmd_key, timer = patient.controller().timer_name(), "patient side running");
     while !stop.load(Ordering::Relaxed) {
         next += period_ns;
         let now = clock.now_ns();
@@ -366,38 +362,25 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
                 Input::Reset { request_id, recv_ns } => {
                     resets_received += 1;
                     tracing::info!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon reset request");
-                    controller.request_reset();
+                    patient.request_reset();
                 }
             }
         }
-        let out = controller.step(now, &mut packets);
-        if out.reanchor {
-            let measured = robot_state.lock().map(|s| s.measured).unwrap_or([home; ARM_COUNT]);
-            for a in 0..ARM_COUNT {
-                references[a].reanchor(&measured[a]);
-            }
-        }
+        let tick =
+            patient.tick(now, &mut packets, || robot_state.lock().map(|s| s.measured).unwrap_or([home; ARM_COUNT]));
+        let out = &tick.step;
+        let targets: [ArmPose; ARM_COUNT] = std::array::from_fn(|a| *patient.references()[a].target());
         if let Some(base_seq) = out.anchor_base_seq {
-            let arms: Vec<Value> =
-                references.iter().map(|r| json!({"position_m": vec3_json(&r.target().position_m)})).collect();
+            let arms: Vec<Value> = targets.iter().map(|p| json!({"position_m": vec3_json(&p.position_m)})).collect();
             record("/patient/anchor", now, json!({"base_seq": base_seq, "arms": arms}));
         }
-        let dt_s = now.saturating_sub(last_ns) as f64 / 1e9;
-        last_ns = now;
-        let mut sp = [home; ARM_COUNT];
-        for a in 0..ARM_COUNT {
-            references[a].apply(&out.delta.arms[a]);
-            sp[a] = references[a].advance(dt_s);
-        }
         if let Ok(mut s) = setpoints.lock() {
-            *s = sp;
+            *s = tick.setpoints;
         }
         if let Ok(mut s) = status.lock() {
             s.mode = out.mode;
             s.head_seq = out.head_seq.unwrap_or(0);
-            for a in 0..ARM_COUNT {
-                s.reference[a] = *references[a].target();
-            }
+            s.reference = targets;
         }
         for t in &out.transitions {
             let ev = Message::ModeEvent(ModeEvent {
@@ -432,12 +415,12 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         }
         if now.saturating_sub(last_monitor_record) >= 100_000_000 {
             last_monitor_record = now;
-            let m = controller.monitor_stats();
+            let m = patient.controller().monitor_stats();
             record(
                 "/patient/monitor",
                 now,
                 json!({"median_ms": m.median_ns / 1e6, "mean_ms": m.mean_ns / 1e6, "std_ms": m.std_ns / 1e6,
-                       "t_switch_ms": controller.t_switch_ns() / 1e6, "samples": m.samples, "mode": out.mode.name()}),
+                       "t_switch_ms": patient.controller().t_switch_ns() / 1e6, "samples": m.samples, "mode": out.mode.name()}),
             );
         }
         let now2 = clock.now_ns();
@@ -454,6 +437,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     drop(_reset_sub);
     let _ = session.close().wait();
 
+    let controller = patient.controller();
     let time_in_mode = controller.time_in_mode_ns(end_ns);
     let mut visited: Vec<&str> = vec![Mode::Teleoperation.name()];
     for (t, _) in &transitions {

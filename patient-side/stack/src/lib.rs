@@ -6,6 +6,8 @@
 //! - [`config`]: the TOML configuration (`configs/patient.toml` documents every key);
 //! - [`registry`]: the one list of short-term predictor and switching-timer kinds;
 //! - [`build_controller`]: the controller a configuration describes;
+//! - [`tick`]: one control iteration (controller, re-anchoring, Cartesian reference,
+//!   setpoint), the same for the live node and the harness;
 //! - [`frames`]: frames and record formats shared by the node's and the harness's recordings.
 
 // Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
@@ -14,6 +16,7 @@
 pub mod config;
 pub mod frames;
 pub mod registry;
+pub mod tick;
 
 use config::PatientConfig;
 use patient_core::controller::RecoveryController;

@@ -2,7 +2,7 @@
 //! patient must pass Teleoperation → Short-Term → Long-Term → E-Stop, stay in E-Stop after
 //! the link returns, and go back to Teleoperation only on the surgeon's reset. Meanwhile a
 //! rogue publisher puts malformed and foreign-session packets on the patient's command key;
-//! they must be counted and dropped.
+//! they must be counted and dropped. The patient's recording must then resim identically.
 
 use std::process::Command;
 use std::time::Duration;
@@ -185,6 +185,20 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     assert!(executed.iter().all(|v| v["arms"].as_array().map(|a| a.len()) == Some(2) && v["mode"].is_string()));
     assert!(executed.iter().any(|v| v["source"] == "surgeon") && executed.iter().any(|v| v["source"] == "planner"));
     assert!(rec.metadata.contains_key("config_toml"));
+
+    // The determinism gate: the recorded inputs, replayed through the same tick in virtual
+    // time, give every executed command and mode transition bit for bit.
+    let out = Command::new(binary("patient-side"))
+        .args(["resim", "--json"])
+        .arg(d.join("session.mcap"))
+        .output()
+        .expect("run patient-side resim");
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or_else(|e| panic!("resim output ({e}):\n{}", String::from_utf8_lossy(&out.stderr)));
+    assert_eq!(report["identical"], true, "resim: {report:#}");
+    assert!(out.status.success(), "resim exit status with identical = true: {:?}", out.status);
+    assert_eq!(report["transitions"].as_u64(), Some(transitions.len() as u64), "{report:#}");
+    assert_eq!(report["executed_commands"].as_u64(), Some(executed.len() as u64), "{report:#}");
 
     // The relay's recording: one verdict per packet it received, its statistics, its profile.
     let relay_rec = teleop_record::read_recording(&d.join("relay.mcap")).expect("relay recording");

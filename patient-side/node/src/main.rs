@@ -4,6 +4,7 @@
 
 mod eval_cli;
 mod node;
+mod resim;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -48,6 +49,18 @@ enum Command {
     DefaultConfig,
     /// Run the paper's experiments in virtual time (Fig. 7, Table II, Fig. 8) on a data set.
     Eval(eval_cli::EvalArgs),
+    /// Replay a live session's recorded inputs through the same control loop in virtual time
+    /// and check that every executed command and mode transition comes out bit for bit.
+    Resim(ResimArgs),
+}
+
+#[derive(Args)]
+struct ResimArgs {
+    /// A recording of `patient-side run --record` (session.mcap).
+    recording: PathBuf,
+    /// Print the report as JSON (identical, compared, mismatches, first_mismatch, ticks, ...).
+    #[arg(long)]
+    json: bool,
 }
 
 #[derive(Args)]
@@ -96,12 +109,40 @@ struct SummarizeArgs {
     out: Option<PathBuf>,
 }
 
+/// `resim`: exits non-zero when the replay differs, so scripts can gate on it.
+fn resim_command(a: ResimArgs) -> Result<()> {
+    let report = resim::resim(&a.recording)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        println!(
+            "{}: {} ({} ticks, {} outputs compared: {} executed commands, {} transitions; {} mismatches)",
+            report.recording,
+            if report.identical { "identical" } else { "DIFFERS" },
+            report.ticks,
+            report.compared,
+            report.executed_commands,
+            report.transitions,
+            report.mismatches
+        );
+        if let Some(m) = &report.first_mismatch {
+            println!("first mismatch: {m:#}");
+        }
+    }
+    if report.identical {
+        Ok(())
+    } else {
+        Err(anyhow!("resim differs from the recording ({} mismatches)", report.mismatches))
+    }
+}
+
 fn main() -> Result<()> {
     init_logging();
     match Cli::parse().command {
         Command::Run(a) => run(a),
         Command::Summarize(a) => summarize(a),
         Command::Eval(a) => eval_cli::run(a),
+        Command::Resim(a) => resim_command(a),
         Command::DefaultConfig => {
             print!("{}", toml::to_string_pretty(&PatientConfig::default())?);
             Ok(())

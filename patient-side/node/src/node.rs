@@ -20,6 +20,8 @@ use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
 use patient_stack::frames::{mode_event_json, world_from_base, ARM_FRAMES, TOOL_FRAMES};
 use patient_stack::tick::PatientLoop;
+
+use crate::resim;
 use serde_json::{json, Value};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::{open_session, ZenohOptions};
@@ -58,20 +60,28 @@ struct RecordItem {
 /// the recorder thread turns it into JSON, so the loop neither formats nor builds JSON.
 enum Payload {
     Json(Value),
-    Executed { mode: Mode, origin: CommandOrigin, head_seq: Option<u64>, delta: BimanualDelta },
+    Executed {
+        mode: Mode,
+        origin: CommandOrigin,
+        head_seq: Option<u64>,
+        delta: BimanualDelta,
+    },
+    /// One control iteration's inputs, for `resim`.
+    Tick {
+        now_ns: u64,
+        packets: Vec<ReceivedCommand>,
+        resets: u32,
+        reanchored_at: Option<[ArmPose; ARM_COUNT]>,
+    },
 }
 
 impl Payload {
     fn into_json(self) -> Value {
         match self {
             Payload::Json(v) => v,
-            Payload::Executed { mode, origin, head_seq, delta } => {
-                let arms: Vec<Value> = delta
-                    .arms
-                    .iter()
-                    .map(|d| json!({"dp_m": vec3_json(&d.delta_position_m), "dg_rad": d.delta_gripper_rad}))
-                    .collect();
-                json!({"mode": mode.name(), "source": origin, "head_seq": head_seq, "arms": arms})
+            Payload::Executed { mode, origin, head_seq, delta } => resim::executed_json(mode, origin, head_seq, &delta),
+            Payload::Tick { now_ns, packets, resets, reanchored_at } => {
+                resim::tick_json(now_ns, &packets, resets, reanchored_at.as_ref())
             }
         }
     }
@@ -136,8 +146,10 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
             let mut rec = Recorder::create(path, time_offset_ns, meta)?;
             for (topic, schema) in [
                 ("/patient/command_received", schemas::SURGEON_COMMAND),
-                ("/patient/command_executed", schemas::EXECUTED_COMMAND),
-                ("/patient/mode_event", schemas::MODE_EVENT),
+                (resim::EXECUTED_TOPIC, schemas::EXECUTED_COMMAND),
+                (resim::MODE_EVENT_TOPIC, schemas::MODE_EVENT),
+                (resim::TICK_TOPIC, schemas::PATIENT_TICK),
+                (resim::LOOP_START_TOPIC, schemas::STATS),
                 ("/patient/reset", schemas::RESET_REQUEST),
                 ("/patient/state", schemas::PATIENT_STATE),
                 ("/patient/anchor", schemas::ANCHOR),
@@ -339,6 +351,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     let mut patient = PatientLoop::new(&cfg, opts.session_id, [home; ARM_COUNT]);
     let start_ns = clock.now_ns();
     patient.start(start_ns);
+    record(resim::LOOP_START_TOPIC, start_ns, json!({"start_ns": start_ns}));
     let period_ns = cfg.control_period_us * 1000;
     let mut next = start_ns;
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(64);
@@ -356,16 +369,19 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
             break;
         }
         packets.clear();
+        let mut resets_now = 0u32;
         while let Ok(input) = in_rx.try_recv() {
             match input {
                 Input::Command(c) => packets.push(c),
                 Input::Reset { request_id, recv_ns } => {
                     resets_received += 1;
+                    resets_now += 1;
                     tracing::info!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon reset request");
                     patient.request_reset();
                 }
             }
         }
+        let consumed = if recording { packets.clone() } else { Vec::new() };
         let tick =
             patient.tick(now, &mut packets, || robot_state.lock().map(|s| s.measured).unwrap_or([home; ARM_COUNT]));
         let out = &tick.step;
@@ -393,7 +409,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
                 head_seq: t.head_seq.unwrap_or(0),
             });
             let _ = mode_pub.put(ev.encode()).wait();
-            record("/patient/mode_event", now, mode_event_json(t, event_seq));
+            record(resim::MODE_EVENT_TOPIC, now, mode_event_json(t, event_seq));
             let t_s = (t.time_ns - start_ns) as f64 / 1e9;
             if Mode::is_short_term_excursion(t.from, t.to) {
                 tracing::debug!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
@@ -411,7 +427,12 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         if out.origin != CommandOrigin::Hold && recording {
             let payload =
                 Payload::Executed { mode: out.mode, origin: out.origin, head_seq: out.head_seq, delta: out.delta };
-            let _ = rec_tx.send(RecordItem { topic: "/patient/command_executed", time_ns: now, payload });
+            let _ = rec_tx.send(RecordItem { topic: resim::EXECUTED_TOPIC, time_ns: now, payload });
+        }
+        if recording {
+            let payload =
+                Payload::Tick { now_ns: now, packets: consumed, resets: resets_now, reanchored_at: tick.reanchored_at };
+            let _ = rec_tx.send(RecordItem { topic: resim::TICK_TOPIC, time_ns: now, payload });
         }
         if now.saturating_sub(last_monitor_record) >= 100_000_000 {
             last_monitor_record = now;

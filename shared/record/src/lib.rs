@@ -280,10 +280,19 @@ pub mod schemas {
     };
 
     /// What the controller executed in one control iteration: `mode`, `source`
-    /// (surgeon | predicted | planner | hold), `head_seq`, per-arm deltas.
+    /// (surgeon | predicted | planner | hold), `head_seq`, per-arm deltas (`dp_m`, `dq`
+    /// [x,y,z,w], `dg_rad`).
     pub const EXECUTED_COMMAND: SchemaDef = SchemaDef {
         name: "teleop.ExecutedCommand",
         jsonschema: r#"{"title":"teleop.ExecutedCommand","type":"object","properties":{"mode":{"type":"string"},"source":{"type":"string"},"head_seq":{"type":"integer"},"arms":{"type":"array"}}}"#,
+    };
+
+    /// One control iteration's inputs, for resim: `now_ns`, the `packets` it consumed (each
+    /// `recv_ns`, `session_id` and the command as on `teleop.SurgeonCommand`), the number of
+    /// surgeon `resets` it honoured the request of, and the measured poses it re-anchored at.
+    pub const PATIENT_TICK: SchemaDef = SchemaDef {
+        name: "teleop.PatientTick",
+        jsonschema: r#"{"title":"teleop.PatientTick","type":"object","properties":{"now_ns":{"type":"integer"},"packets":{"type":"array"},"resets":{"type":"integer"},"reanchored_at":{"type":["array","null"]}}}"#,
     };
 
     /// A mode transition: `from`, `to`, `reason`, `head_seq`, `time_ns`.

@@ -149,6 +149,27 @@ pub enum CommandOrigin {
     Planner,
 }
 
+/// What one iteration has accumulated so far (the phases of [`RecoveryController::step`]).
+struct Iteration {
+    delta: BimanualDelta,
+    origin: CommandOrigin,
+    reanchor: bool,
+    anchor_base_seq: Option<u64>,
+    fault: Option<PredictorError>,
+}
+
+impl Default for Iteration {
+    fn default() -> Self {
+        Self {
+            delta: BimanualDelta::zero(),
+            origin: CommandOrigin::Hold,
+            reanchor: false,
+            anchor_base_seq: None,
+            fault: None,
+        }
+    }
+}
+
 /// The result of one control iteration.
 #[derive(Clone, Debug, PartialEq)]
 pub struct StepOutput {
@@ -300,137 +321,165 @@ impl RecoveryController {
         self.mode_since_ns = now_ns;
     }
 
-    /// One control iteration at `now_ns` with the packets received since the last one.
+    /// One control iteration at `now_ns` with the packets received since the last one, in
+    /// the phases of the paper's Fig. 3: the surgeon's reset, the packets in sequence order,
+    /// the timers (and short-term predictions), the long-term planner, the handover blend.
     pub fn step(&mut self, now_ns: u64, packets: &mut [ReceivedCommand]) -> StepOutput {
         self.transitions.clear();
         let dt_ns = self.last_step_ns.map_or(0, |t| now_ns.saturating_sub(t));
         self.last_step_ns = Some(now_ns);
-        let mut delta = BimanualDelta::zero();
-        let mut origin = CommandOrigin::Hold;
-        let mut reanchor = false;
-        let mut anchor_base_seq = None;
-        let mut fault = None;
+        let mut it = Iteration::default();
+        self.honour_reset(now_ns, &mut it);
+        let any_new = self.take_packets(now_ns, packets, &mut it);
+        self.run_timers(now_ns, any_new, &mut it);
+        self.run_planner(now_ns, &mut it);
+        self.blend_correction(dt_ns, &mut it);
+        self.finish(dt_ns, it)
+    }
 
-        // 1. Surgeon reset.
-        if std::mem::take(&mut self.reset_requested) {
-            if self.mode == Mode::EStop {
-                self.counters.resets_honoured += 1;
-                self.seen_watermark = self.seen_watermark.max(self.head);
-                self.head = None;
-                self.predicted.clear();
-                self.pending_correction = BimanualDelta::zero();
-                self.velocity_m_s = [Vector3::zeros(); ARM_COUNT];
-                self.short_term.reset();
-                self.monitor.restart_stream();
-                self.t_stream_start_ns = now_ns;
-                reanchor = true;
-                self.transition(now_ns, Mode::Teleoperation, TransitionReason::SurgeonReset);
-            } else {
-                self.counters.resets_ignored += 1;
-            }
+    /// Phase 1: A surgeon reset leaves E-Stop (and only E-Stop) and re-synchronises the stream.
+    fn honour_reset(&mut self, now_ns: u64, it: &mut Iteration) {
+        if !std::mem::take(&mut self.reset_requested) {
+            return;
         }
+        if self.mode != Mode::EStop {
+            self.counters.resets_ignored += 1;
+            return;
+        }
+        self.counters.resets_honoured += 1;
+        self.seen_watermark = self.seen_watermark.max(self.head);
+        self.head = None;
+        self.predicted.clear();
+        self.pending_correction = BimanualDelta::zero();
+        self.velocity_m_s = [Vector3::zeros(); ARM_COUNT];
+        self.short_term.reset();
+        self.monitor.restart_stream();
+        self.t_stream_start_ns = now_ns;
+        it.reanchor = true;
+        self.transition(now_ns, Mode::Teleoperation, TransitionReason::SurgeonReset);
+    }
 
-        // 2. Packets, in sequence order.
+    /// Phase 2: The packets in sequence order. Returns whether one of them was *new* (raised
+    /// `s_last`): only that resumes the stream and restarts the timers; a late packet older
+    /// than `s_last` is reconciled but says nothing new about the link
+    /// (`Δt_k = t_k − t_{p,s_last}`, §III-B2).
+    fn take_packets(&mut self, now_ns: u64, packets: &mut [ReceivedCommand], it: &mut Iteration) -> bool {
         packets.sort_by_key(|p| p.command.seq);
         let s_last_before = self.monitor.stats().s_last;
         for p in packets.iter() {
-            self.counters.received += 1;
-            let c = &p.command;
-            if c.session_id != self.session_id {
-                self.counters.foreign_session += 1;
-                continue;
-            }
-            if !self.cfg.limits.accepts(&c.delta) {
-                self.counters.rejected_out_of_limits += 1;
-                continue;
-            }
-            match self.mode {
-                Mode::LongTermRecovery => {
-                    self.counters.ignored_in_long_term += 1;
-                    self.seen_watermark = self.seen_watermark.max(Some(c.seq));
-                    continue;
-                }
-                Mode::EStop => {
-                    self.counters.ignored_in_estop += 1;
-                    self.seen_watermark = self.seen_watermark.max(Some(c.seq));
-                    continue;
-                }
-                Mode::Teleoperation | Mode::ShortTermRecovery => {}
-            }
-            let motion = if c.drives_robot() { c.delta } else { BimanualDelta::zero() };
-            match self.head {
-                None => {
-                    if self.seen_watermark.is_some_and(|w| c.seq <= w) {
-                        self.counters.duplicate_or_stale += 1;
-                        continue;
-                    }
-                    // Start or re-synchronisation: no gap fill.
-                    anchor_base_seq = Some(c.seq.saturating_sub(1));
-                    self.head = Some(c.seq);
-                    delta = delta.then(&motion);
-                    self.short_term.observe(c.seq, &motion);
-                    self.counters.executed_in_order += 1;
-                }
-                Some(head) if c.seq <= head => {
-                    match self.predicted.binary_search_by_key(&c.seq, |e| e.0) {
-                        Ok(i) => {
-                            let (_, pred) = self.predicted.remove(i).unwrap_or((c.seq, BimanualDelta::zero()));
-                            // correction = real − predicted, applied after what was executed.
-                            let corr = pred.inverse().then(&motion);
-                            self.pending_correction = self.pending_correction.then(&corr);
-                            self.counters.reconciled += 1;
-                        }
-                        Err(_) => {
-                            self.counters.duplicate_or_stale += 1;
-                            continue;
-                        }
-                    }
-                }
-                Some(head) => {
-                    let missing = c.seq - head - 1;
-                    if missing > 0 {
-                        self.counters.out_of_order_fills += 1;
-                        // Predict the missing commands; a very long gap is only partly
-                        // filled (bounded work per iteration), the rest is skipped.
-                        let fill = missing.min(self.cfg.predicted_history as u64);
-                        for k in 0..fill {
-                            let seq = c.seq - fill + k;
-                            match self.predict(seq) {
-                                Ok(pred) => {
-                                    delta = delta.then(&pred);
-                                    origin = CommandOrigin::Predicted;
-                                }
-                                Err(e) => {
-                                    fault = Some(e);
-                                    break;
-                                }
-                            }
-                        }
-                    }
-                    self.head = Some(c.seq);
-                    delta = delta.then(&motion);
-                    self.short_term.observe(c.seq, &motion);
-                    self.counters.executed_in_order += 1;
-                }
-            }
-            self.monitor.record(p.recv_ns, c.seq);
-            if self.monitor.stats().s_last == Some(c.seq) {
-                // ũ for the timer: the newest surgeon command (the one that set s_last).
-                self.last_surgeon_command = motion;
-            }
-            if origin == CommandOrigin::Hold {
-                origin = CommandOrigin::Surgeon;
-            }
+            self.take_packet(p, it);
         }
-        // A *new* packet (one that raises s_last) is what resumes the stream and restarts the
-        // timers; a late packet older than s_last is reconciled but says nothing new about the
-        // link (Δt_k = t_k − t_{p,s_last}, §III-B2).
         let any_new = self.monitor.stats().s_last != s_last_before;
         if any_new && self.mode == Mode::ShortTermRecovery {
             self.transition(now_ns, Mode::Teleoperation, TransitionReason::PacketsResumed);
         }
+        any_new
+    }
 
-        // 3. Timers.
+    /// One packet: counted, and dropped, reconciled with its prediction or executed (after
+    /// filling the gap before it).
+    fn take_packet(&mut self, p: &ReceivedCommand, it: &mut Iteration) {
+        self.counters.received += 1;
+        let c = &p.command;
+        if c.session_id != self.session_id {
+            self.counters.foreign_session += 1;
+            return;
+        }
+        if !self.cfg.limits.accepts(&c.delta) {
+            self.counters.rejected_out_of_limits += 1;
+            return;
+        }
+        match self.mode {
+            Mode::LongTermRecovery => {
+                self.counters.ignored_in_long_term += 1;
+                self.seen_watermark = self.seen_watermark.max(Some(c.seq));
+                return;
+            }
+            Mode::EStop => {
+                self.counters.ignored_in_estop += 1;
+                self.seen_watermark = self.seen_watermark.max(Some(c.seq));
+                return;
+            }
+            Mode::Teleoperation | Mode::ShortTermRecovery => {}
+        }
+        let motion = if c.drives_robot() { c.delta } else { BimanualDelta::zero() };
+        match self.head {
+            None => {
+                if self.seen_watermark.is_some_and(|w| c.seq <= w) {
+                    self.counters.duplicate_or_stale += 1;
+                    return;
+                }
+                // Start or re-synchronisation: no gap fill.
+                it.anchor_base_seq = Some(c.seq.saturating_sub(1));
+                self.execute_real(c.seq, &motion, it);
+            }
+            Some(head) if c.seq <= head => {
+                if !self.reconcile(c.seq, &motion) {
+                    self.counters.duplicate_or_stale += 1;
+                    return;
+                }
+            }
+            Some(head) => {
+                self.fill_gap(head, c.seq, it);
+                self.execute_real(c.seq, &motion, it);
+            }
+        }
+        self.monitor.record(p.recv_ns, c.seq);
+        if self.monitor.stats().s_last == Some(c.seq) {
+            // ũ for the timer: the newest surgeon command (the one that set s_last).
+            self.last_surgeon_command = motion;
+        }
+        if it.origin == CommandOrigin::Hold {
+            it.origin = CommandOrigin::Surgeon;
+        }
+    }
+
+    /// Executes real command `seq` as the new head.
+    fn execute_real(&mut self, seq: u64, motion: &BimanualDelta, it: &mut Iteration) {
+        self.head = Some(seq);
+        it.delta = it.delta.then(motion);
+        self.short_term.observe(seq, motion);
+        self.counters.executed_in_order += 1;
+    }
+
+    /// A late real packet whose number was predicted: `real − predicted` becomes the pending
+    /// correction, applied after what was executed. False when `seq` was never predicted
+    /// (a duplicate or a stale packet).
+    fn reconcile(&mut self, seq: u64, motion: &BimanualDelta) -> bool {
+        let Ok(i) = self.predicted.binary_search_by_key(&seq, |e| e.0) else { return false };
+        let (_, pred) = self.predicted.remove(i).unwrap_or((seq, BimanualDelta::zero()));
+        let corr = pred.inverse().then(motion);
+        self.pending_correction = self.pending_correction.then(&corr);
+        self.counters.reconciled += 1;
+        true
+    }
+
+    /// Out of order (`seq > head + 1`): predicts the missing commands before `seq` runs. A very
+    /// long gap is only partly filled (bounded work per iteration); the rest is skipped.
+    fn fill_gap(&mut self, head: u64, seq: u64, it: &mut Iteration) {
+        let missing = seq - head - 1;
+        if missing == 0 {
+            return;
+        }
+        self.counters.out_of_order_fills += 1;
+        let fill = missing.min(self.cfg.predicted_history as u64);
+        for k in 0..fill {
+            match self.predict(seq - fill + k) {
+                Ok(pred) => {
+                    it.delta = it.delta.then(&pred);
+                    it.origin = CommandOrigin::Predicted;
+                }
+                Err(e) => {
+                    it.fault = Some(e);
+                    break;
+                }
+            }
+        }
+    }
+
+    /// Phase 3: The switching timer (Teleoperation → Short-Term), `T_max` (→ Long-Term) and the
+    /// short-term predictions every `T_expected`.
+    fn run_timers(&mut self, now_ns: u64, any_new: bool, it: &mut Iteration) {
         let stats = self.monitor.stats();
         let since_rx_ns = now_ns.saturating_sub(stats.t_last_ns.unwrap_or(self.t_stream_start_ns)) as f64;
         let armed = self.head.is_some();
@@ -441,105 +490,116 @@ impl RecoveryController {
                 self.next_prediction_ns = now_ns as f64;
             }
         }
-        if self.mode == Mode::ShortTermRecovery {
-            if since_rx_ns >= self.cfg.t_max_ms * 1e6 {
-                self.transition(now_ns, Mode::LongTermRecovery, TransitionReason::CommunicationLost);
-                self.pending_correction = BimanualDelta::zero();
-                let start = PlannerStart { now_ns, velocity_m_s: self.velocity_m_s };
-                if let Err(e) = self.long_term.start(&start) {
-                    self.counters.predictor_faults += 1;
-                    fault = Some(e);
-                    self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
+        if self.mode != Mode::ShortTermRecovery {
+            return;
+        }
+        if since_rx_ns >= self.cfg.t_max_ms * 1e6 {
+            self.transition(now_ns, Mode::LongTermRecovery, TransitionReason::CommunicationLost);
+            self.pending_correction = BimanualDelta::zero();
+            let start = PlannerStart { now_ns, velocity_m_s: self.velocity_m_s };
+            if let Err(e) = self.long_term.start(&start) {
+                self.counters.predictor_faults += 1;
+                it.fault = Some(e);
+                self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
+            }
+        } else {
+            let t_expected = self.timer.t_expected_ns(&stats).max(MIN_PREDICTION_INTERVAL_NS);
+            self.issue_predictions(now_ns, t_expected, it);
+        }
+    }
+
+    /// Short-Term Recovery: one prediction per `t_expected_ns` that has elapsed, at most
+    /// `max_predictions_per_step` per iteration.
+    fn issue_predictions(&mut self, now_ns: u64, t_expected_ns: f64, it: &mut Iteration) {
+        let mut issued = 0;
+        while self.next_prediction_ns <= now_ns as f64 && issued < self.cfg.max_predictions_per_step {
+            let seq = self.head.map_or(0, |h| h + 1);
+            match self.predict(seq) {
+                Ok(pred) => {
+                    self.head = Some(seq);
+                    it.delta = it.delta.then(&pred);
+                    it.origin = CommandOrigin::Predicted;
                 }
-            } else {
-                let t_expected = self.timer.t_expected_ns(&stats).max(MIN_PREDICTION_INTERVAL_NS);
-                let mut issued = 0;
-                while self.next_prediction_ns <= now_ns as f64 && issued < self.cfg.max_predictions_per_step {
-                    let seq = self.head.map_or(0, |h| h + 1);
-                    match self.predict(seq) {
-                        Ok(pred) => {
-                            self.head = Some(seq);
-                            delta = delta.then(&pred);
-                            origin = CommandOrigin::Predicted;
-                        }
-                        Err(e) => {
-                            fault = Some(e);
-                            break;
-                        }
-                    }
-                    self.next_prediction_ns += t_expected;
-                    issued += 1;
-                }
-                if issued == self.cfg.max_predictions_per_step {
-                    // Do not accumulate a backlog of predictions after a stall.
-                    self.next_prediction_ns = self.next_prediction_ns.max(now_ns as f64);
+                Err(e) => {
+                    it.fault = Some(e);
+                    break;
                 }
             }
+            self.next_prediction_ns += t_expected_ns;
+            issued += 1;
         }
+        if issued == self.cfg.max_predictions_per_step {
+            // Do not accumulate a backlog of predictions after a stall.
+            self.next_prediction_ns = self.next_prediction_ns.max(now_ns as f64);
+        }
+    }
 
-        // 4. Long-term recovery: the planner drives.
+    /// Phase 4: Long-Term Recovery: the planner drives until the safe state; any fault ends in
+    /// E-Stop. In E-Stop nothing moves.
+    fn run_planner(&mut self, now_ns: u64, it: &mut Iteration) {
         if self.mode == Mode::LongTermRecovery {
-            match self.long_term.step(now_ns) {
+            let failure = match self.long_term.step(now_ns) {
                 Ok(st) if st.delta.is_finite() => {
-                    delta = st.delta;
-                    origin = CommandOrigin::Planner;
+                    it.delta = st.delta;
+                    it.origin = CommandOrigin::Planner;
                     if st.safe_state_reached {
                         self.transition(now_ns, Mode::EStop, TransitionReason::SafeStateReached);
                     }
+                    None
                 }
-                Ok(_) => {
-                    self.counters.predictor_faults += 1;
-                    fault = Some(PredictorError::NonFinite);
-                    delta = BimanualDelta::zero();
-                    self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
-                }
-                Err(e) => {
-                    self.counters.predictor_faults += 1;
-                    fault = Some(e);
-                    delta = BimanualDelta::zero();
-                    self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
-                }
+                Ok(_) => Some(PredictorError::NonFinite),
+                Err(e) => Some(e),
+            };
+            if let Some(e) = failure {
+                self.counters.predictor_faults += 1;
+                it.fault = Some(e);
+                it.delta = BimanualDelta::zero();
+                self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
             }
         }
         if self.mode == Mode::EStop {
-            delta = BimanualDelta::zero();
-            origin = CommandOrigin::Hold;
+            it.delta = BimanualDelta::zero();
+            it.origin = CommandOrigin::Hold;
         }
+    }
 
-        // 5. Blend in the pending handover correction.
-        if matches!(self.mode, Mode::Teleoperation | Mode::ShortTermRecovery) {
-            let tau_ns = self.cfg.handover_blend_ms * 1e6;
-            let alpha = if tau_ns <= 0.0 { 1.0 } else { (dt_ns as f64 / tau_ns).min(1.0) };
-            if alpha > 0.0 {
-                let applied = self.pending_correction.scaled(alpha);
-                self.pending_correction = self.pending_correction.scaled(1.0 - alpha);
-                delta = delta.then(&applied);
-            }
+    /// Phase 5: Blends the pending handover correction in with time constant `handover_blend_ms`.
+    fn blend_correction(&mut self, dt_ns: u64, it: &mut Iteration) {
+        if !matches!(self.mode, Mode::Teleoperation | Mode::ShortTermRecovery) {
+            return;
         }
+        let tau_ns = self.cfg.handover_blend_ms * 1e6;
+        let alpha = if tau_ns <= 0.0 { 1.0 } else { (dt_ns as f64 / tau_ns).min(1.0) };
+        if alpha > 0.0 {
+            let applied = self.pending_correction.scaled(alpha);
+            self.pending_correction = self.pending_correction.scaled(1.0 - alpha);
+            it.delta = it.delta.then(&applied);
+        }
+    }
 
-        // 6. Bookkeeping for the timers and the planner.
-        if !delta.is_finite() {
-            fault = Some(PredictorError::NonFinite);
-            delta = BimanualDelta::zero();
+    /// Phase 6: A last finiteness check, the velocity estimate for the planner, the output.
+    fn finish(&mut self, dt_ns: u64, mut it: Iteration) -> StepOutput {
+        if !it.delta.is_finite() {
+            it.fault = Some(PredictorError::NonFinite);
+            it.delta = BimanualDelta::zero();
         }
         if dt_ns > 0 {
             let dt_s = dt_ns as f64 / 1e9;
             let beta = (dt_ns as f64 / (self.cfg.velocity_time_constant_ms * 1e6)).min(1.0);
             for a in 0..ARM_COUNT {
-                let v = delta.arms[a].delta_position_m / dt_s;
+                let v = it.delta.arms[a].delta_position_m / dt_s;
                 self.velocity_m_s[a] += (v - self.velocity_m_s[a]) * beta;
             }
         }
-
         StepOutput {
             mode: self.mode,
-            delta,
-            origin,
+            delta: it.delta,
+            origin: it.origin,
             transitions: self.transitions.clone(),
-            reanchor,
-            anchor_base_seq,
+            reanchor: it.reanchor,
+            anchor_base_seq: it.anchor_base_seq,
             head_seq: self.head,
-            fault,
+            fault: it.fault,
         }
     }
 

@@ -4,8 +4,14 @@
 //! - Zenoh callbacks decode packets and hand them, time-stamped, to the control thread;
 //! - **control** (1 kHz): recovery controller → Cartesian reference and envelope → setpoint;
 //! - **robot** (1 kHz): IK + joint PD + joint dynamics of both simulated PSMs;
-//! - **feedback** (100 Hz): publishes robot feedback, records poses and state;
+//! - **feedback** (100 Hz): publishes robot feedback (with the latched mode), records poses
+//!   and state;
+//! - **mode-events**: publishes every mode transition reliably (congestion control Block
+//!   here, never in the control loop); a failed put is counted;
 //! - **recorder**: the only thread that touches the MCAP file (no disk I/O in the loops).
+//!
+//! [`run`] is these phases in order: recording, Zenoh inputs, the robot, feedback and mode
+//! threads, the control loop, then the join and the summary.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -15,11 +21,11 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use anyhow::{anyhow, Context, Result};
-use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand};
+use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand, RecoveryController};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
 use patient_stack::frames::{mode_event_json, world_from_base, ARM_FRAMES, TOOL_FRAMES};
-use patient_stack::tick::PatientLoop;
+use patient_stack::tick::{PatientLoop, TickOutput};
 
 use crate::resim;
 use serde_json::{json, Value};
@@ -128,90 +134,111 @@ fn recorder_thread(mut rec: Recorder, rx: Receiver<RecordItem>) -> Result<u64> {
 }
 
 /// Runs the node until `stop` is set or the duration passes; returns its summary.
-pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
-    let cfg = opts.config.clone();
-    let keys = SessionKeys::new(opts.session_id);
-    let clock = MonotonicClock::new();
-    let time_offset_ns = unix_time_ns();
+/// The recorder's sending side: loops hand it records; a record it cannot take (the recorder
+/// thread is gone) is counted, never silently lost.
+#[derive(Clone)]
+struct Recording {
+    tx: Option<mpsc::Sender<RecordItem>>,
+    dropped: Arc<AtomicU64>,
+}
 
-    // Recording.
-    let (rec_tx, rec_rx) = mpsc::channel::<RecordItem>();
-    let recorder = match &opts.record {
-        Some(path) => {
-            let mut meta = BTreeMap::new();
-            meta.insert("node".into(), "patient-side".into());
-            meta.insert("session_id".into(), opts.session_id.to_string());
-            meta.insert("config_toml".into(), opts.config_text.clone());
-            meta.insert("timer".into(), format!("{:?}", cfg.timer.kind));
-            let mut rec = Recorder::create(path, time_offset_ns, meta)?;
-            for (topic, schema) in [
-                ("/patient/command_received", schemas::SURGEON_COMMAND),
-                (resim::EXECUTED_TOPIC, schemas::EXECUTED_COMMAND),
-                (resim::MODE_EVENT_TOPIC, schemas::MODE_EVENT),
-                (resim::TICK_TOPIC, schemas::PATIENT_TICK),
-                (resim::LOOP_START_TOPIC, schemas::STATS),
-                ("/patient/reset", schemas::RESET_REQUEST),
-                ("/patient/state", schemas::PATIENT_STATE),
-                ("/patient/anchor", schemas::ANCHOR),
-                ("/patient/monitor", schemas::STATS),
-                ("/patient/malformed", schemas::STATS),
-                ("/psm1/tool_pose", schemas::POSE_IN_FRAME),
-                ("/psm2/tool_pose", schemas::POSE_IN_FRAME),
-                ("/tf", schemas::FRAME_TRANSFORM),
-            ] {
-                rec.add_channel(topic, schema)?;
-            }
-            let h = std::thread::Builder::new().name("recorder".into()).spawn(move || recorder_thread(rec, rec_rx))?;
-            Some(h)
-        }
-        None => {
-            drop(rec_rx);
-            None
-        }
-    };
-    let recording = recorder.is_some();
-    let record = {
-        let tx = rec_tx.clone();
-        let on = recording;
-        move |topic: &'static str, time_ns: u64, value: Value| {
-            if on {
-                let _ = tx.send(RecordItem { topic, time_ns, payload: Payload::Json(value) });
+impl Recording {
+    fn on(&self) -> bool {
+        self.tx.is_some()
+    }
+
+    fn send(&self, topic: &'static str, time_ns: u64, payload: Payload) {
+        if let Some(tx) = &self.tx {
+            if tx.send(RecordItem { topic, time_ns, payload }).is_err() {
+                self.dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
-    };
+    }
 
-    // Zenoh.
-    let session = open_session(&opts.zenoh)?;
-    let cmd_key = if opts.direct { keys.console_cmd.clone() } else { keys.patient_cmd.clone() };
-    let feedback_pub = session
-        .declare_publisher(keys.feedback.clone())
-        .wait()
-        .map_err(|e| anyhow!("publisher {}: {e}", keys.feedback))?;
-    let mode_pub =
-        session.declare_publisher(keys.mode.clone()).wait().map_err(|e| anyhow!("publisher {}: {e}", keys.mode))?;
-    let (in_tx, in_rx) = mpsc::channel::<Input>();
+    fn json(&self, topic: &'static str, time_ns: u64, value: Value) {
+        self.send(topic, time_ns, Payload::Json(value));
+    }
+}
+
+/// Starts the recorder thread when `--record` was given.
+fn start_recording(
+    opts: &NodeOptions,
+    time_offset_ns: u64,
+) -> Result<(Recording, Option<std::thread::JoinHandle<Result<u64>>>)> {
+    let dropped = Arc::new(AtomicU64::new(0));
+    let Some(path) = &opts.record else { return Ok((Recording { tx: None, dropped }, None)) };
+    let mut meta = BTreeMap::new();
+    meta.insert("node".into(), "patient-side".into());
+    meta.insert("session_id".into(), opts.session_id.to_string());
+    meta.insert("config_toml".into(), opts.config_text.clone());
+    meta.insert("timer".into(), format!("{:?}", opts.config.timer.kind));
+    let mut rec = Recorder::create(path, time_offset_ns, meta)?;
+    for (topic, schema) in [
+        ("/patient/command_received", schemas::SURGEON_COMMAND),
+        (resim::EXECUTED_TOPIC, schemas::EXECUTED_COMMAND),
+        (resim::MODE_EVENT_TOPIC, schemas::MODE_EVENT),
+        (resim::TICK_TOPIC, schemas::PATIENT_TICK),
+        (resim::LOOP_START_TOPIC, schemas::STATS),
+        ("/patient/reset", schemas::RESET_REQUEST),
+        ("/patient/state", schemas::PATIENT_STATE),
+        ("/patient/anchor", schemas::ANCHOR),
+        ("/patient/monitor", schemas::STATS),
+        ("/patient/malformed", schemas::STATS),
+        ("/psm1/tool_pose", schemas::POSE_IN_FRAME),
+        ("/psm2/tool_pose", schemas::POSE_IN_FRAME),
+        ("/tf", schemas::FRAME_TRANSFORM),
+    ] {
+        rec.add_channel(topic, schema)?;
+    }
+    let (tx, rx) = mpsc::channel::<RecordItem>();
+    let h = std::thread::Builder::new().name("recorder".into()).spawn(move || recorder_thread(rec, rx))?;
+    Ok((Recording { tx: Some(tx), dropped }, Some(h)))
+}
+
+/// The Zenoh subscriptions feeding the control thread (kept alive while they are held).
+struct Inputs {
+    rx: Receiver<Input>,
+    malformed: Arc<AtomicU64>,
+    /// Inputs the control thread had already stopped taking (only at shutdown).
+    undelivered: Arc<AtomicU64>,
+    _cmd_sub: zenoh::pubsub::Subscriber<()>,
+    _reset_sub: zenoh::pubsub::Subscriber<()>,
+}
+
+/// Subscribes to the surgeon's commands and resets: decode, stamp `recv_ns`, record, hand on.
+fn subscribe_inputs(
+    session: &zenoh::Session,
+    cmd_key: &str,
+    reset_key: &str,
+    session_id: u32,
+    clock: MonotonicClock,
+    recording: &Recording,
+) -> Result<Inputs> {
+    let (tx, rx) = mpsc::channel::<Input>();
     let malformed = Arc::new(AtomicU64::new(0));
-    let sub_tx = in_tx.clone();
-    let sub_malformed = malformed.clone();
-    let sub_record = record.clone();
+    let undelivered = Arc::new(AtomicU64::new(0));
+    let (cmd_tx, cmd_malformed, cmd_undelivered, cmd_rec) =
+        (tx.clone(), malformed.clone(), undelivered.clone(), recording.clone());
     let warn = Mutex::new(RateLimiter::new(1_000_000_000));
-    let _cmd_sub = session
-        .declare_subscriber(cmd_key.clone())
+    let cmd_sub = session
+        .declare_subscriber(cmd_key.to_string())
         .callback(move |sample| {
             let now = clock.now_ns();
             let bytes = sample.payload().to_bytes();
             match Message::decode(&bytes) {
                 Ok(Message::SurgeonCommand(command)) => {
-                    sub_record("/patient/command_received", now, command_json(&command, Some(now)));
-                    let _ = sub_tx.send(Input::Command(ReceivedCommand { recv_ns: now, command }));
+                    cmd_rec.json("/patient/command_received", now, command_json(&command, Some(now)));
+                    if cmd_tx.send(Input::Command(ReceivedCommand { recv_ns: now, command })).is_err() {
+                        cmd_undelivered.fetch_add(1, Ordering::Relaxed);
+                    }
                 }
                 other => {
                     let err = match other {
                         Err(e) => e.to_string(),
                         Ok(m) => format!("unexpected {:?} on the command key", m.kind()),
                     };
-                    sub_malformed.fetch_add(1, Ordering::Relaxed);
-                    sub_record("/patient/malformed", now, json!({"len": bytes.len(), "error": err}));
+                    cmd_malformed.fetch_add(1, Ordering::Relaxed);
+                    cmd_rec.json("/patient/malformed", now, json!({"len": bytes.len(), "error": err}));
                     if let Some(suppressed) = warn.lock().ok().and_then(|mut w| w.allow(now)) {
                         tracing::warn!(error = %err, suppressed, "dropping malformed packet on the command key");
                     }
@@ -220,229 +247,241 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         })
         .wait()
         .map_err(|e| anyhow!("subscriber {cmd_key}: {e}"))?;
-    let reset_tx = in_tx.clone();
-    let reset_record = record.clone();
-    let session_id = opts.session_id;
-    let _reset_sub = session
-        .declare_subscriber(keys.reset.clone())
+    let (reset_rec, reset_undelivered) = (recording.clone(), undelivered.clone());
+    let reset_sub = session
+        .declare_subscriber(reset_key.to_string())
         .callback(move |sample| {
             let now = clock.now_ns();
             match Message::decode(&sample.payload().to_bytes()) {
                 Ok(Message::ResetRequest(r)) if r.session_id == session_id => {
-                    reset_record("/patient/reset", now, json!({"request_id": r.request_id, "time_ns": r.time_ns}));
-                    let _ = reset_tx.send(Input::Reset { request_id: r.request_id, recv_ns: now });
+                    reset_rec.json("/patient/reset", now, json!({"request_id": r.request_id, "time_ns": r.time_ns}));
+                    if tx.send(Input::Reset { request_id: r.request_id, recv_ns: now }).is_err() {
+                        reset_undelivered.fetch_add(1, Ordering::Relaxed);
+                    }
                 }
                 Ok(_) | Err(_) => tracing::warn!("ignoring a malformed or foreign reset request"),
             }
         })
         .wait()
-        .map_err(|e| anyhow!("subscriber {}: {e}", keys.reset))?;
-    drop(in_tx);
+        .map_err(|e| anyhow!("subscriber {reset_key}: {e}"))?;
+    Ok(Inputs { rx, malformed, undelivered, _cmd_sub: cmd_sub, _reset_sub: reset_sub })
+}
 
-    // Shared state.
-    let arm0 = SimulatedArm::new(cfg.robot.clone());
-    let home = arm0.measured();
-    let robot_state =
-        Arc::new(Mutex::new(RobotState { measured: [home; ARM_COUNT], joints: [*arm0.joints(); ARM_COUNT] }));
-    let setpoints = Arc::new(Mutex::new([home; ARM_COUNT]));
-    let status =
-        Arc::new(Mutex::new(ControlStatus { mode: Mode::Teleoperation, head_seq: 0, reference: [home; ARM_COUNT] }));
-    let max_ik_error_m = Arc::new(Mutex::new(0.0f64));
+/// State shared between the control, robot and feedback threads.
+#[derive(Clone)]
+struct Shared {
+    stop: Arc<AtomicBool>,
+    robot_state: Arc<Mutex<RobotState>>,
+    setpoints: Arc<Mutex<[ArmPose; ARM_COUNT]>>,
+    status: Arc<Mutex<ControlStatus>>,
+    max_ik_error_m: Arc<Mutex<f64>>,
+}
 
-    // Robot thread.
-    let robot = {
-        let stop = stop.clone();
-        let setpoints = setpoints.clone();
-        let robot_state = robot_state.clone();
-        let max_ik = max_ik_error_m.clone();
-        let rcfg = cfg.robot.clone();
-        std::thread::Builder::new().name("robot-pd".into()).spawn(move || {
-            let mut arms = [SimulatedArm::new(rcfg.clone()), SimulatedArm::new(rcfg.clone())];
-            let period_ns = rcfg.pd_period_us * 1000;
-            let dt_s = period_ns as f64 / 1e9;
-            let mut next = clock.now_ns();
-            while !stop.load(Ordering::Relaxed) {
-                next += period_ns;
-                let sp = setpoints.lock().map(|s| *s).unwrap_or([home; ARM_COUNT]);
-                for (a, arm) in arms.iter_mut().enumerate() {
-                    arm.step(&sp[a], dt_s);
-                }
-                if let Ok(mut st) = robot_state.lock() {
-                    for a in 0..ARM_COUNT {
-                        st.measured[a] = arms[a].measured();
-                        st.joints[a] = *arms[a].joints();
-                    }
-                }
-                if let Ok(mut m) = max_ik.lock() {
-                    *m = arms.iter().map(|a| a.max_ik_error_m).fold(*m, f64::max);
-                }
-                let now = clock.now_ns();
-                if next < now {
-                    next = now; // overrun: do not try to catch up in a burst
-                }
-                sleep_until(clock.instant_at(next), 0);
+/// The robot thread: both simulated PSMs' IK, joint PD and dynamics at the PD rate, tracking
+/// the latest setpoints.
+fn spawn_robot(
+    cfg: &PatientConfig,
+    home: ArmPose,
+    clock: MonotonicClock,
+    sh: Shared,
+) -> Result<std::thread::JoinHandle<()>> {
+    let rcfg = cfg.robot.clone();
+    Ok(std::thread::Builder::new().name("robot-pd".into()).spawn(move || {
+        let mut arms = [SimulatedArm::new(rcfg.clone()), SimulatedArm::new(rcfg.clone())];
+        let period_ns = rcfg.pd_period_us * 1000;
+        let dt_s = period_ns as f64 / 1e9;
+        let mut next = clock.now_ns();
+        while !sh.stop.load(Ordering::Relaxed) {
+            next += period_ns;
+            let sp = sh.setpoints.lock().map(|s| *s).unwrap_or([home; ARM_COUNT]);
+            for (a, arm) in arms.iter_mut().enumerate() {
+                arm.step(&sp[a], dt_s);
             }
-        })?
-    };
-
-    // Feedback thread.
-    let feedback = {
-        let stop = stop.clone();
-        let robot_state = robot_state.clone();
-        let status = status.clone();
-        let record = record.clone();
-        let period_ns = (1e9 / cfg.feedback_rate_hz) as u64;
-        std::thread::Builder::new().name("feedback".into()).spawn(move || {
-            let mut seq = 0u64;
-            let mut next = clock.now_ns();
-            // Static transforms: world → arm bases.
-            for a in 0..ARM_COUNT {
-                let base = world_from_base(a);
-                record("/tf", 0, frame_transform(time_offset_ns, "world", ARM_FRAMES[a], &base));
-            }
-            while !stop.load(Ordering::Relaxed) {
-                next += period_ns;
-                let now = clock.now_ns();
-                let st = robot_state.lock().map(|s| *s).ok();
-                let cs = status.lock().map(|s| *s).ok();
-                if let (Some(st), Some(cs)) = (st, cs) {
-                    let fb = Message::RobotFeedback(RobotFeedback {
-                        session_id,
-                        feedback_seq: seq,
-                        robot_time_ns: now,
-                        mode: cs.mode,
-                        motion_primitive: [None; ARM_COUNT],
-                        head_seq: cs.head_seq,
-                        measured: st.measured,
-                    });
-                    seq += 1;
-                    let _ = feedback_pub.put(fb.encode()).wait();
-                    let unix = time_offset_ns + now;
-                    let arms: Vec<Value> = (0..ARM_COUNT)
-                        .map(|a| {
-                            json!({
-                                "reference_m": vec3_json(&cs.reference[a].position_m),
-                                "measured_m": vec3_json(&st.measured[a].position_m),
-                                "gripper_rad": st.measured[a].gripper_rad,
-                                "joints": st.joints[a].to_vec(),
-                            })
-                        })
-                        .collect();
-                    record(
-                        "/patient/state",
-                        now,
-                        json!({"mode": cs.mode.name(), "head_seq": cs.head_seq, "arms": arms}),
-                    );
-                    record("/psm1/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[0], &st.measured[0]));
-                    record("/psm2/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[1], &st.measured[1]));
-                    for a in 0..ARM_COUNT {
-                        record("/tf", now, frame_transform(unix, ARM_FRAMES[a], TOOL_FRAMES[a], &st.measured[a]));
-                    }
+            if let Ok(mut st) = sh.robot_state.lock() {
+                for a in 0..ARM_COUNT {
+                    st.measured[a] = arms[a].measured();
+                    st.joints[a] = *arms[a].joints();
                 }
-                if next < clock.now_ns() {
-                    next = clock.now_ns();
-                }
-                sleep_until(clock.instant_at(next), 0);
             }
-        })?
-    };
+            if let Ok(mut m) = sh.max_ik_error_m.lock() {
+                *m = arms.iter().map(|a| a.max_ik_error_m).fold(*m, f64::max);
+            }
+            let now = clock.now_ns();
+            if next < now {
+                next = now; // overrun: do not try to catch up in a burst
+            }
+            sleep_until(clock.instant_at(next), 0);
+        }
+    })?)
+}
 
-    // Control loop (this thread).
-    let mut patient = PatientLoop::new(&cfg, opts.session_id, [home; ARM_COUNT]);
+/// What the feedback thread publishes and records.
+struct FeedbackOptions {
+    session_id: u32,
+    period_ns: u64,
+    time_offset_ns: u64,
+}
+
+/// The feedback thread: robot feedback (with the latched mode, so a lost mode event heals
+/// itself) at the feedback rate, and the recorded state, poses and transforms. Returns the
+/// number of feedback messages that could not be published.
+fn spawn_feedback(
+    publisher: zenoh::pubsub::Publisher<'static>,
+    o: FeedbackOptions,
+    clock: MonotonicClock,
+    sh: Shared,
+    recording: Recording,
+) -> Result<std::thread::JoinHandle<u64>> {
+    Ok(std::thread::Builder::new().name("feedback".into()).spawn(move || {
+        let (mut seq, mut failed) = (0u64, 0u64);
+        let mut next = clock.now_ns();
+        for a in 0..ARM_COUNT {
+            recording.json("/tf", 0, frame_transform(o.time_offset_ns, "world", ARM_FRAMES[a], &world_from_base(a)));
+        }
+        while !sh.stop.load(Ordering::Relaxed) {
+            next += o.period_ns;
+            let now = clock.now_ns();
+            let st = sh.robot_state.lock().map(|s| *s).ok();
+            let cs = sh.status.lock().map(|s| *s).ok();
+            if let (Some(st), Some(cs)) = (st, cs) {
+                let fb = Message::RobotFeedback(RobotFeedback {
+                    session_id: o.session_id,
+                    feedback_seq: seq,
+                    robot_time_ns: now,
+                    mode: cs.mode,
+                    motion_primitive: [None; ARM_COUNT],
+                    head_seq: cs.head_seq,
+                    measured: st.measured,
+                });
+                seq += 1;
+                if publisher.put(fb.encode()).wait().is_err() {
+                    failed += 1;
+                }
+                record_state(&recording, now, o.time_offset_ns + now, &st, &cs);
+            }
+            if next < clock.now_ns() {
+                next = clock.now_ns();
+            }
+            sleep_until(clock.instant_at(next), 0);
+        }
+        failed
+    })?)
+}
+
+/// The 100 Hz state, tool poses and transforms.
+fn record_state(recording: &Recording, now: u64, unix: u64, st: &RobotState, cs: &ControlStatus) {
+    let arms: Vec<Value> = (0..ARM_COUNT)
+        .map(|a| {
+            json!({
+                "reference_m": vec3_json(&cs.reference[a].position_m),
+                "measured_m": vec3_json(&st.measured[a].position_m),
+                "gripper_rad": st.measured[a].gripper_rad,
+                "joints": st.joints[a].to_vec(),
+            })
+        })
+        .collect();
+    recording.json("/patient/state", now, json!({"mode": cs.mode.name(), "head_seq": cs.head_seq, "arms": arms}));
+    recording.json("/psm1/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[0], &st.measured[0]));
+    recording.json("/psm2/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[1], &st.measured[1]));
+    for a in 0..ARM_COUNT {
+        recording.json("/tf", now, frame_transform(unix, ARM_FRAMES[a], TOOL_FRAMES[a], &st.measured[a]));
+    }
+}
+
+/// The mode-event publisher thread: the control loop hands it each event over a channel and
+/// never waits on the network; the put blocks under congestion here instead of dropping.
+/// Returns the number of events that could not be published.
+fn spawn_mode_publisher(
+    publisher: zenoh::pubsub::Publisher<'static>,
+) -> Result<(mpsc::Sender<ModeEvent>, std::thread::JoinHandle<u64>)> {
+    let (tx, rx) = mpsc::channel::<ModeEvent>();
+    let h = std::thread::Builder::new().name("mode-events".into()).spawn(move || {
+        let mut failed = 0u64;
+        for ev in rx {
+            let event_seq = ev.event_seq;
+            if let Err(e) = publisher.put(Message::ModeEvent(ev).encode()).wait() {
+                failed += 1;
+                tracing::warn!(error = %e, event_seq, "could not publish a mode event");
+            }
+        }
+        failed
+    })?;
+    Ok((tx, h))
+}
+
+/// What the control loop leaves for the summary.
+struct LoopOutcome {
+    patient: PatientLoop,
+    start_ns: u64,
+    end_ns: u64,
+    transitions: Vec<(ModeTransition, u32)>,
+    resets_received: u64,
+    mode_events_undelivered: u64,
+}
+
+/// The control loop (this thread): inputs → [`PatientLoop::tick`] → setpoints, status, mode
+/// events and records, every control period until `stop` or the deadline.
+fn control_loop(
+    opts: &NodeOptions,
+    inputs: &Inputs,
+    clock: MonotonicClock,
+    home: ArmPose,
+    sh: &Shared,
+    recording: &Recording,
+    mode_tx: &mpsc::Sender<ModeEvent>,
+) -> LoopOutcome {
+    let cfg = &opts.config;
+    let mut patient = PatientLoop::new(cfg, opts.session_id, [home; ARM_COUNT]);
     let start_ns = clock.now_ns();
     patient.start(start_ns);
-    record(resim::LOOP_START_TOPIC, start_ns, json!({"start_ns": start_ns}));
+    recording.json(resim::LOOP_START_TOPIC, start_ns, json!({"start_ns": start_ns}));
     let period_ns = cfg.control_period_us * 1000;
     let mut next = start_ns;
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(64);
-    let mut transitions: Vec<(ModeTransition, u32)> = Vec::new();
-    let mut event_seq = 0u32;
-    let mut resets_received = 0u64;
+    let mut out = LoopOutcome {
+        patient,
+        start_ns,
+        end_ns: start_ns,
+        transitions: Vec::new(),
+        resets_received: 0,
+        mode_events_undelivered: 0,
+    };
     let mut fault_log = RateLimiter::new(1_000_000_000);
     let mut last_monitor_record = 0u64;
     let deadline_ns = opts.duration_s.map(|d| start_ns + (d * 1e9) as u64);
-    tracing::info!(session = opts.session_id, command_key = %cmd_key, timer = patient.controller().timer_name(), "patient side running");
-    while !stop.load(Ordering::Relaxed) {
+    while !sh.stop.load(Ordering::Relaxed) {
         next += period_ns;
         let now = clock.now_ns();
         if deadline_ns.is_some_and(|d| now >= d) {
             break;
         }
-        packets.clear();
-        let mut resets_now = 0u32;
-        while let Ok(input) = in_rx.try_recv() {
-            match input {
-                Input::Command(c) => packets.push(c),
-                Input::Reset { request_id, recv_ns } => {
-                    resets_received += 1;
-                    resets_now += 1;
-                    tracing::info!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon reset request");
-                    patient.request_reset();
-                }
-            }
-        }
-        let consumed = if recording { packets.clone() } else { Vec::new() };
-        let tick =
-            patient.tick(now, &mut packets, || robot_state.lock().map(|s| s.measured).unwrap_or([home; ARM_COUNT]));
-        let out = &tick.step;
-        let targets: [ArmPose; ARM_COUNT] = std::array::from_fn(|a| *patient.references()[a].target());
-        if let Some(base_seq) = out.anchor_base_seq {
-            let arms: Vec<Value> = targets.iter().map(|p| json!({"position_m": vec3_json(&p.position_m)})).collect();
-            record("/patient/anchor", now, json!({"base_seq": base_seq, "arms": arms}));
-        }
-        if let Ok(mut s) = setpoints.lock() {
-            *s = tick.setpoints;
-        }
-        if let Ok(mut s) = status.lock() {
-            s.mode = out.mode;
-            s.head_seq = out.head_seq.unwrap_or(0);
-            s.reference = targets;
-        }
-        for t in &out.transitions {
-            let ev = Message::ModeEvent(ModeEvent {
-                session_id: opts.session_id,
-                event_seq,
-                time_ns: t.time_ns,
-                from: t.from,
-                to: t.to,
-                reason: t.reason,
-                head_seq: t.head_seq.unwrap_or(0),
-            });
-            let _ = mode_pub.put(ev.encode()).wait();
-            record(resim::MODE_EVENT_TOPIC, now, mode_event_json(t, event_seq));
-            let t_s = (t.time_ns - start_ns) as f64 / 1e9;
-            if Mode::is_short_term_excursion(t.from, t.to) {
-                tracing::debug!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
-            } else {
-                tracing::info!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
-            }
-            transitions.push((*t, event_seq));
-            event_seq += 1;
-        }
-        if let Some(f) = &out.fault {
+        let resets = drain_inputs(&inputs.rx, &mut packets, &mut out);
+        let consumed = if recording.on() { packets.clone() } else { Vec::new() };
+        let tick = out
+            .patient
+            .tick(now, &mut packets, || sh.robot_state.lock().map(|s| s.measured).unwrap_or([home; ARM_COUNT]));
+        publish_tick(&tick, now, opts.session_id, sh, recording, mode_tx, &mut out);
+        if let Some(f) = &tick.step.fault {
             if let Some(suppressed) = fault_log.allow(now) {
                 tracing::warn!(fault = %f, suppressed, "predictor fault: fell back to a safer behaviour");
             }
         }
-        if out.origin != CommandOrigin::Hold && recording {
-            let payload =
-                Payload::Executed { mode: out.mode, origin: out.origin, head_seq: out.head_seq, delta: out.delta };
-            let _ = rec_tx.send(RecordItem { topic: resim::EXECUTED_TOPIC, time_ns: now, payload });
-        }
-        if recording {
-            let payload =
-                Payload::Tick { now_ns: now, packets: consumed, resets: resets_now, reanchored_at: tick.reanchored_at };
-            let _ = rec_tx.send(RecordItem { topic: resim::TICK_TOPIC, time_ns: now, payload });
-        }
-        if now.saturating_sub(last_monitor_record) >= 100_000_000 {
-            last_monitor_record = now;
-            let m = patient.controller().monitor_stats();
-            record(
-                "/patient/monitor",
+        let s = &tick.step;
+        if s.origin != CommandOrigin::Hold {
+            recording.send(
+                resim::EXECUTED_TOPIC,
                 now,
-                json!({"median_ms": m.median_ns / 1e6, "mean_ms": m.mean_ns / 1e6, "std_ms": m.std_ns / 1e6,
-                       "t_switch_ms": patient.controller().t_switch_ns() / 1e6, "samples": m.samples, "mode": out.mode.name()}),
+                Payload::Executed { mode: s.mode, origin: s.origin, head_seq: s.head_seq, delta: s.delta },
             );
+        }
+        recording.send(
+            resim::TICK_TOPIC,
+            now,
+            Payload::Tick { now_ns: now, packets: consumed, resets, reanchored_at: tick.reanchored_at },
+        );
+        if now.saturating_sub(last_monitor_record) >= MONITOR_RECORD_PERIOD_NS {
+            last_monitor_record = now;
+            record_monitor(recording, now, out.patient.controller(), s.mode);
         }
         let now2 = clock.now_ns();
         if next < now2 {
@@ -450,45 +489,211 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         }
         sleep_until(clock.instant_at(next), 0);
     }
-    let end_ns = clock.now_ns();
-    stop.store(true, Ordering::SeqCst);
-    let _ = robot.join();
-    let _ = feedback.join();
-    drop(_cmd_sub);
-    drop(_reset_sub);
-    let _ = session.close().wait();
+    out.end_ns = clock.now_ns();
+    out
+}
 
-    let controller = patient.controller();
-    let time_in_mode = controller.time_in_mode_ns(end_ns);
+/// How often the network monitor's statistics are recorded.
+const MONITOR_RECORD_PERIOD_NS: u64 = 100_000_000;
+
+/// Takes every input that arrived since the last tick; returns the resets among them.
+fn drain_inputs(rx: &Receiver<Input>, packets: &mut Vec<ReceivedCommand>, out: &mut LoopOutcome) -> u32 {
+    packets.clear();
+    let mut resets = 0u32;
+    while let Ok(input) = rx.try_recv() {
+        match input {
+            Input::Command(c) => packets.push(c),
+            Input::Reset { request_id, recv_ns } => {
+                out.resets_received += 1;
+                resets += 1;
+                tracing::info!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon reset request");
+                out.patient.request_reset();
+            }
+        }
+    }
+    resets
+}
+
+/// Hands a tick's results on: setpoints to the robot, status to feedback, anchors and mode
+/// events to the recording and the mode-event publisher.
+fn publish_tick(
+    tick: &TickOutput,
+    now: u64,
+    session_id: u32,
+    sh: &Shared,
+    recording: &Recording,
+    mode_tx: &mpsc::Sender<ModeEvent>,
+    out: &mut LoopOutcome,
+) {
+    let s = &tick.step;
+    let targets: [ArmPose; ARM_COUNT] = std::array::from_fn(|a| *out.patient.references()[a].target());
+    if let Some(base_seq) = s.anchor_base_seq {
+        let arms: Vec<Value> = targets.iter().map(|p| json!({"position_m": vec3_json(&p.position_m)})).collect();
+        recording.json("/patient/anchor", now, json!({"base_seq": base_seq, "arms": arms}));
+    }
+    if let Ok(mut sp) = sh.setpoints.lock() {
+        *sp = tick.setpoints;
+    }
+    if let Ok(mut st) = sh.status.lock() {
+        st.mode = s.mode;
+        st.head_seq = s.head_seq.unwrap_or(0);
+        st.reference = targets;
+    }
+    for t in &s.transitions {
+        let event_seq = out.transitions.len() as u32;
+        let ev = ModeEvent {
+            session_id,
+            event_seq,
+            time_ns: t.time_ns,
+            from: t.from,
+            to: t.to,
+            reason: t.reason,
+            head_seq: t.head_seq.unwrap_or(0),
+        };
+        if mode_tx.send(ev).is_err() {
+            out.mode_events_undelivered += 1;
+        }
+        recording.json(resim::MODE_EVENT_TOPIC, now, mode_event_json(t, event_seq));
+        let t_s = (t.time_ns - out.start_ns) as f64 / 1e9;
+        if Mode::is_short_term_excursion(t.from, t.to) {
+            tracing::debug!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
+        } else {
+            tracing::info!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
+        }
+        out.transitions.push((*t, event_seq));
+    }
+}
+
+/// The network monitor's statistics, every [`MONITOR_RECORD_PERIOD_NS`].
+fn record_monitor(recording: &Recording, now: u64, c: &RecoveryController, mode: Mode) {
+    let m = c.monitor_stats();
+    recording.json(
+        "/patient/monitor",
+        now,
+        json!({"median_ms": m.median_ns / 1e6, "mean_ms": m.mean_ns / 1e6, "std_ms": m.std_ns / 1e6,
+               "t_switch_ms": c.t_switch_ns() / 1e6, "samples": m.samples, "mode": mode.name()}),
+    );
+}
+
+/// Runs the node until `stop` is set (or `duration_s` passes); returns the exit summary.
+pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
+    let keys = SessionKeys::new(opts.session_id);
+    let clock = MonotonicClock::new();
+    let time_offset_ns = unix_time_ns();
+    let (recording, recorder) = start_recording(&opts, time_offset_ns)?;
+
+    let session = open_session(&opts.zenoh)?;
+    let cmd_key = if opts.direct { keys.console_cmd.clone() } else { keys.patient_cmd.clone() };
+    // Feedback is periodic and superseded by the next one: Zenoh's default (drop under
+    // congestion, counted). Mode events must arrive: they block, in their own thread.
+    let feedback_pub = session
+        .declare_publisher(keys.feedback.clone())
+        .wait()
+        .map_err(|e| anyhow!("publisher {}: {e}", keys.feedback))?;
+    let mode_pub = session
+        .declare_publisher(keys.mode.clone())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow!("publisher {}: {e}", keys.mode))?;
+    let (mode_tx, mode_thread) = spawn_mode_publisher(mode_pub)?;
+    let inputs = subscribe_inputs(&session, &cmd_key, &keys.reset, opts.session_id, clock, &recording)?;
+
+    let arm0 = SimulatedArm::new(opts.config.robot.clone());
+    let home = arm0.measured();
+    let sh = Shared {
+        stop: stop.clone(),
+        robot_state: Arc::new(Mutex::new(RobotState {
+            measured: [home; ARM_COUNT],
+            joints: [*arm0.joints(); ARM_COUNT],
+        })),
+        setpoints: Arc::new(Mutex::new([home; ARM_COUNT])),
+        status: Arc::new(Mutex::new(ControlStatus {
+            mode: Mode::Teleoperation,
+            head_seq: 0,
+            reference: [home; ARM_COUNT],
+        })),
+        max_ik_error_m: Arc::new(Mutex::new(0.0f64)),
+    };
+    let robot = spawn_robot(&opts.config, home, clock, sh.clone())?;
+    let fo = FeedbackOptions {
+        session_id: opts.session_id,
+        period_ns: (1e9 / opts.config.feedback_rate_hz) as u64,
+        time_offset_ns,
+    };
+    let feedback = spawn_feedback(feedback_pub, fo, clock, sh.clone(), recording.clone())?;
+
+    tracing::info!(session = opts.session_id, command_key = %cmd_key, timer = ?opts.config.timer.kind, "patient side running");
+    let outcome = control_loop(&opts, &inputs, clock, home, &sh, &recording, &mode_tx);
+    stop.store(true, Ordering::SeqCst);
+    drop(mode_tx);
+    let robot_result = robot.join();
+    let feedback_failed = feedback.join().map_err(|_| anyhow!("the feedback thread panicked"));
+    let mode_failed = mode_thread.join().map_err(|_| anyhow!("the mode-event thread panicked"));
+    let counters = ThreadCounters {
+        malformed: inputs.malformed.load(Ordering::Relaxed),
+        inputs_undelivered: inputs.undelivered.load(Ordering::Relaxed),
+        feedback_failed: feedback_failed?,
+        mode_events_failed: mode_failed?,
+    };
+    drop(inputs);
+    if let Err(e) = session.close().wait() {
+        tracing::warn!(error = %e, "closing the zenoh session");
+    }
+    robot_result.map_err(|_| anyhow!("the robot PD thread panicked: the arms were not driven to the end"))?;
+    let summary = summary_json(&opts, &outcome, &counters, &sh, &recording);
+    finish_recording(recording, recorder)?;
+    Ok(summary)
+}
+
+/// Counters the threads return at the end.
+struct ThreadCounters {
+    malformed: u64,
+    inputs_undelivered: u64,
+    feedback_failed: u64,
+    mode_events_failed: u64,
+}
+
+/// Closes the recording: the recorder thread drains its channel, finishes the file.
+fn finish_recording(recording: Recording, recorder: Option<std::thread::JoinHandle<Result<u64>>>) -> Result<()> {
+    let dropped = recording.dropped.load(Ordering::Relaxed);
+    drop(recording);
+    if let Some(h) = recorder {
+        let written = h.join().map_err(|_| anyhow!("the recorder thread panicked"))?.context("recording")?;
+        tracing::info!(messages = written, dropped, "recording closed");
+    }
+    Ok(())
+}
+
+/// The exit summary (stdout and `--summary-out`).
+fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &Shared, recording: &Recording) -> Value {
+    let controller = o.patient.controller();
+    let time_in_mode = controller.time_in_mode_ns(o.end_ns);
     let mut visited: Vec<&str> = vec![Mode::Teleoperation.name()];
-    for (t, _) in &transitions {
+    for (t, _) in &o.transitions {
         if !visited.contains(&t.to.name()) {
             visited.push(t.to.name());
         }
     }
-    let summary = json!({
+    json!({
         "session_id": opts.session_id,
-        "duration_s": (end_ns - start_ns) as f64 / 1e9,
+        "duration_s": (o.end_ns - o.start_ns) as f64 / 1e9,
         "timer": controller.timer_name(),
         "final_mode": controller.mode().name(),
         "modes_visited": visited,
         "time_in_mode_s": Mode::ALL.iter().map(|m| (m.name().to_string(), json!(time_in_mode[*m as usize] as f64 / 1e9))).collect::<serde_json::Map<_, _>>(),
-        "mode_transitions": transitions.iter().map(|(t, seq)| json!({
+        "mode_transitions": o.transitions.iter().map(|(t, seq)| json!({
             "event_seq": seq,
-            "time_s": (t.time_ns.saturating_sub(start_ns)) as f64 / 1e9,
+            "time_s": (t.time_ns.saturating_sub(o.start_ns)) as f64 / 1e9,
             "from": t.from.name(), "to": t.to.name(), "reason": format!("{:?}", t.reason), "head_seq": t.head_seq,
         })).collect::<Vec<_>>(),
         "controller": controller.counters(),
-        "malformed_packets": malformed.load(Ordering::Relaxed),
-        "resets_received": resets_received,
-        "max_ik_error_mm": max_ik_error_m.lock().map(|m| *m * 1e3).unwrap_or(f64::NAN),
+        "malformed_packets": tc.malformed,
+        "inputs_undelivered": tc.inputs_undelivered,
+        "feedback_publish_failed": tc.feedback_failed,
+        "mode_events_publish_failed": tc.mode_events_failed + o.mode_events_undelivered,
+        "records_dropped": recording.dropped.load(Ordering::Relaxed),
+        "resets_received": o.resets_received,
+        "max_ik_error_mm": sh.max_ik_error_m.lock().map(|m| *m * 1e3).unwrap_or(f64::NAN),
         "recording": opts.record.as_ref().map(|p| p.display().to_string()),
-    });
-    drop(record);
-    drop(rec_tx);
-    if let Some(h) = recorder {
-        let written = h.join().map_err(|_| anyhow!("the recorder thread panicked"))?.context("recording")?;
-        tracing::info!(messages = written, "recording closed");
-    }
-    Ok(summary)
+    })
 }

@@ -289,6 +289,11 @@ impl RecoveryController {
         self.timer.t_switch_ns(&self.monitor.stats(), &self.last_surgeon_command)
     }
 
+    /// The timer's `T_expected(k)`: when the next packet is due after `t_last`.
+    pub fn t_expected_ns(&self) -> f64 {
+        self.timer.t_expected_ns(&self.monitor.stats())
+    }
+
     pub fn timer_name(&self) -> &'static str {
         self.timer.name()
     }

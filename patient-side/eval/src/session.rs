@@ -177,7 +177,7 @@ pub fn run_session(
                 now_ns,
                 s_last: stats.s_last,
                 t_last_ns: stats.t_last_ns,
-                t_expected_ns: stats.median_ns,
+                t_expected_ns: controller.t_expected_ns(),
                 triggered,
                 in_teleoperation: out.mode == Mode::Teleoperation,
             },
@@ -188,7 +188,7 @@ pub fn run_session(
                 trace.push(TimerTracePoint {
                     t_ns: now_ns,
                     t_switch_ms: controller.t_switch_ns() / 1e6,
-                    t_expected_ms: stats.median_ns / 1e6,
+                    t_expected_ms: controller.t_expected_ns() / 1e6,
                     since_last_packet_ms: stats.t_last_ns.map_or(0.0, |t| now_ns.saturating_sub(t) as f64 / 1e6),
                     triggered,
                 });

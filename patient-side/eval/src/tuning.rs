@@ -23,9 +23,7 @@ use teleop_protocol::pose::BimanualDelta;
 use crate::detection::DetectionCounts;
 use crate::stream::{Delivery, TrialStream};
 use patient_core::monitor::{MonitorConfig, MonitorStats, NetworkMonitor};
-#[cfg(doc)]
-use patient_core::timer::AdaptiveTimer;
-use patient_core::timer::{margin_fraction, AdaptiveTimerConfig, SwitchingTimer};
+use patient_core::timer::{margin_fraction, AdaptiveTimer, AdaptiveTimerConfig, SwitchingTimer};
 
 /// One gap between control iterations that received packets.
 #[derive(Clone, Copy, Debug)]
@@ -128,7 +126,7 @@ pub fn score(gaps: &[GapRecord], timer: &dyn SwitchingTimer, period_ns: u64) -> 
     for g in gaps {
         let (Some(next), Some(t_last)) = (g.next_tick_ns, g.stats.t_last_ns) else { continue };
         let t_switch = timer.t_switch_ns(&g.stats, &g.last_command);
-        classify(&mut c, g.open_tick_ns, next, t_last, g.stats.median_ns, t_switch, g.lost, period_ns);
+        classify(&mut c, g.open_tick_ns, next, t_last, timer.t_expected_ns(&g.stats), t_switch, g.lost, period_ns);
     }
     c
 }
@@ -175,6 +173,8 @@ struct CompactGap {
     next_tick_ns: u64,
     t_last_ns: u64,
     median_ns: f64,
+    /// The adaptive timer's `T_expected` for this gap.
+    t_expected_ns: f64,
     std_ns: f64,
     d: f64,
     lost: bool,
@@ -185,6 +185,7 @@ struct CompactGap {
 /// `T_switch` is then formed exactly as [`AdaptiveTimer`] forms it, so the counts equal
 /// [`score`]'s (a test checks it).
 pub fn tune(gaps: &[GapRecord], base: &AdaptiveTimerConfig, grid: &TuningGrid, period_ns: u64) -> TuningResult {
+    let expected_of = AdaptiveTimer { cfg: base.clone() };
     let compact: Vec<CompactGap> = gaps
         .iter()
         .filter_map(|g| {
@@ -193,6 +194,7 @@ pub fn tune(gaps: &[GapRecord], base: &AdaptiveTimerConfig, grid: &TuningGrid, p
                 next_tick_ns: g.next_tick_ns?,
                 t_last_ns: g.stats.t_last_ns?,
                 median_ns: g.stats.median_ns,
+                t_expected_ns: expected_of.t_expected_ns(&g.stats),
                 std_ns: g.stats.std_ns,
                 d: base.normalised_motion(&g.last_command),
                 lost: g.lost,
@@ -218,7 +220,7 @@ pub fn tune(gaps: &[GapRecord], base: &AdaptiveTimerConfig, grid: &TuningGrid, p
                         g.open_tick_ns,
                         g.next_tick_ns,
                         g.t_last_ns,
-                        g.median_ns,
+                        g.t_expected_ns,
                         t_switch,
                         g.lost,
                         period_ns,

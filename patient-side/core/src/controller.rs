@@ -45,7 +45,7 @@ use std::collections::VecDeque;
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use teleop_protocol::pose::BimanualDelta;
-use teleop_protocol::wire::{Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
+use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
 
 use crate::monitor::{MonitorConfig, MonitorStats, NetworkMonitor};
 use crate::predictor::{LongTermPlanner, PlannerStart, PredictorError, ShortTermPredictor};
@@ -123,6 +123,17 @@ impl Default for ControllerConfig {
 pub struct ReceivedCommand {
     pub recv_ns: u64,
     pub command: SurgeonCommand,
+}
+
+impl ReceivedCommand {
+    /// A command with the clutch engaged (it drives the robot), sent and received at
+    /// `recv_ns`: what scripted streams, the harness and tests feed the controller.
+    pub fn engaged(session_id: u32, seq: u64, recv_ns: u64, delta: BimanualDelta) -> Self {
+        Self {
+            recv_ns,
+            command: SurgeonCommand { session_id, seq, sent_ns: recv_ns, flags: flags::PEDAL_ENGAGED, delta },
+        }
+    }
 }
 
 /// A mode change.
@@ -652,10 +663,7 @@ mod tests {
     fn pkt(seq: u64, recv_ns: u64, dx: f64) -> ReceivedCommand {
         let mut delta = BimanualDelta::zero();
         delta.arms[0].delta_position_m.x = dx;
-        ReceivedCommand {
-            recv_ns,
-            command: SurgeonCommand { session_id: 1, seq, sent_ns: recv_ns, flags: flags::PEDAL_ENGAGED, delta },
-        }
+        ReceivedCommand::engaged(1, seq, recv_ns, delta)
     }
 
     /// Runs a 1 kHz loop from `from_ms` to `to_ms`, delivering a packet every 2 ms for the

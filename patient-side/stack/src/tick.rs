@@ -98,17 +98,14 @@ mod tests {
     use super::*;
     use patient_core::controller::ReceivedCommand;
     use teleop_protocol::pose::BimanualDelta;
-    use teleop_protocol::wire::{flags, Mode, SurgeonCommand};
+    use teleop_protocol::wire::Mode;
 
     const MS: u64 = 1_000_000;
 
     fn pkt(seq: u64, recv_ns: u64, dx: f64) -> ReceivedCommand {
         let mut delta = BimanualDelta::zero();
         delta.arms[0].delta_position_m.x = dx;
-        ReceivedCommand {
-            recv_ns,
-            command: SurgeonCommand { session_id: 1, seq, sent_ns: recv_ns, flags: flags::PEDAL_ENGAGED, delta },
-        }
+        ReceivedCommand::engaged(1, seq, recv_ns, delta)
     }
 
     #[test]

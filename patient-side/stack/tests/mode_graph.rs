@@ -11,17 +11,14 @@ use patient_stack::config::PatientConfig;
 use patient_stack::registry::{SHORT_TERM_KINDS, TIMER_KINDS};
 use proptest::prelude::*;
 use teleop_protocol::pose::BimanualDelta;
-use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason};
+use teleop_protocol::wire::{Mode, TransitionReason};
 
 const MS: u64 = 1_000_000;
 
 fn pkt(seq: u64, recv_ns: u64, dx: f64) -> ReceivedCommand {
     let mut delta = BimanualDelta::zero();
     delta.arms[0].delta_position_m.x = dx;
-    ReceivedCommand {
-        recv_ns,
-        command: SurgeonCommand { session_id: 1, seq, sent_ns: recv_ns, flags: flags::PEDAL_ENGAGED, delta },
-    }
+    ReceivedCommand::engaged(1, seq, recv_ns, delta)
 }
 
 fn allowed(from: Mode, to: Mode, reason: TransitionReason) -> bool {

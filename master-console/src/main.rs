@@ -9,9 +9,10 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions, SourceSample};
+use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions};
 use serde_json::json;
 use teleop_data::console_csv::ConsoleCsvScale;
+use teleop_data::sampler::CommandSampler;
 use teleop_node::cli::{init_logging, ZenohArgs};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::open_session;
@@ -195,27 +196,25 @@ type Planned = (f64, BimanualDelta, bool, [Option<MotionPrimitive>; ARM_COUNT]);
 /// Samples a source at a fixed rate and sends the frame-to-frame deltas.
 struct Sampled {
     source: Box<dyn CommandSource>,
-    period_s: f64,
-    k: u64,
-    prev: SourceSample,
+    sampler: CommandSampler,
     duration_s: Option<f64>,
 }
 
 impl Iterator for Sampled {
     type Item = Planned;
     fn next(&mut self) -> Option<Planned> {
-        self.k += 1;
-        let t_s = self.k as f64 * self.period_s;
-        if self.duration_s.is_some_and(|d| t_s > d) {
-            return None;
-        }
-        let cur = self.source.sample(t_s)?;
-        let mut delta = BimanualDelta::zero();
-        for arm in 0..ARM_COUNT {
-            delta.arms[arm] = self.prev.poses[arm].delta_to(&cur.poses[arm]);
-        }
-        self.prev = cur;
-        Some((t_s, delta, cur.pedal_engaged, cur.motion_primitive))
+        let (source, duration_s) = (&mut self.source, self.duration_s);
+        let mut state = None;
+        let c = self.sampler.next_command(|t_s| {
+            if duration_s.is_some_and(|d| t_s > d) {
+                return None;
+            }
+            let s = source.sample(t_s)?;
+            state = Some((s.pedal_engaged, s.motion_primitive));
+            Some(s.poses)
+        })?;
+        let (pedal, mp) = state?;
+        Some((c.t_s, c.delta, pedal, mp))
     }
 }
 
@@ -255,9 +254,10 @@ fn main() -> Result<()> {
                 positive("--duration-s", d)?;
             }
             let mut source = open(&a.source)?;
-            let prev = source.sample(0.0).ok_or_else(|| anyhow!("the source is empty"))?;
+            let start = source.sample(0.0).ok_or_else(|| anyhow!("the source is empty"))?;
             let describe = format!("{} at {} Hz", source.describe(), a.rate_hz);
-            let plan = Sampled { source, period_s: 1.0 / a.rate_hz, k: 0, prev, duration_s: a.duration_s };
+            let sampler = CommandSampler::new(a.rate_hz, start.poses);
+            let plan = Sampled { source, sampler, duration_s: a.duration_s };
             run_node(a.node, Box::new(plan), describe, a.rate_hz)
         }
         Command::Replay(a) => {

@@ -330,7 +330,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                 wall_s: r.wall_s,
                 predicted: r.counters.predicted,
                 estops: r.estops as u64,
-                packets: stream.len() as u64,
+                packets: stream.packet_count() as u64,
                 dropped: delivery.dropped.iter().filter(|d| **d).count() as u64,
             };
             (cell, r.timer_trace)
@@ -395,7 +395,8 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                     }
                 }
                 let (a, b) = plan.fig8_window_s;
-                let packets = (0..stream.len())
+                let packets = stream
+                    .packets()
                     .map(|s| (s as u64, stream.send_ns(s) as f64 / 1e6, recv[s]))
                     .filter(|p| p.1 >= a * 1e3 - 200.0 && p.1 < b * 1e3)
                     .collect();

@@ -1,14 +1,14 @@
 //! What the console would send for one trial, and what the network does to it.
 //!
-//! A trial's kinematics are streamed at the console rate exactly as `master-console` does:
-//! one pose per packet, interpolated between frames ([`command_poses`]); packet `k` carries
-//! the delta from pose `k − 1` to pose `k` (packet 0 carries no motion). The intended path is
-//! the trial itself. The network is a [`netem::Pipeline`] run in virtual time on the packets'
+//! A trial's kinematics are streamed at the console rate exactly as `master-console` does,
+//! by the same sampler (`teleop_data::sampler`, through [`command_stream`]): index 0 is the trial's first pose (no packet carries it);
+//! packet `k ≥ 1`, sent at `k / rate`, carries the delta from pose `k − 1` to pose `k`. The
+//! intended path is the trial itself. The network is a [`netem::Pipeline`] run in virtual time on the packets'
 //! send times.
 
 use netem::pipeline::{Pipeline, Verdict};
 use netem::profile::Profile;
-use teleop_data::dataset::{command_poses, Trial};
+use teleop_data::dataset::{command_stream, Trial};
 use teleop_protocol::pose::{ArmPose, BimanualDelta};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
@@ -18,9 +18,10 @@ use teleop_protocol::wire::ARM_COUNT;
 pub struct TrialStream {
     pub name: String,
     pub period_ns: u64,
-    /// Intended (recorded) poses, one per packet, in the data set's frame.
+    /// Intended (recorded) poses by sequence number, in the data set's frame; index 0 is
+    /// the start.
     pub poses: Vec<[ArmPose; ARM_COUNT]>,
-    /// Commands, one per packet: `poses[k − 1] → poses[k]`.
+    /// Commands by sequence number: `poses[k − 1] → poses[k]`; index 0 (no packet) is zero.
     pub commands: Vec<BimanualDelta>,
     /// Motion primitive of each arm at each packet, where the trial is labelled.
     pub mp: Vec<[Option<MotionPrimitive>; ARM_COUNT]>,
@@ -28,16 +29,7 @@ pub struct TrialStream {
 
 impl TrialStream {
     pub fn from_trial(trial: &Trial, command_rate_hz: f64) -> Self {
-        let poses = command_poses(&trial.kinematics, command_rate_hz);
-        let commands = (0..poses.len())
-            .map(|k| {
-                if k == 0 {
-                    BimanualDelta::zero()
-                } else {
-                    BimanualDelta { arms: std::array::from_fn(|a| poses[k - 1][a].delta_to(&poses[k][a])) }
-                }
-            })
-            .collect();
+        let (poses, commands) = command_stream(&trial.kinematics, command_rate_hz);
         let frame_rate = trial.kinematics.rate_hz;
         let mp = (0..poses.len())
             .map(|k| {
@@ -54,8 +46,19 @@ impl TrialStream {
         }
     }
 
+    /// One past the last sequence number (the packets are `1..len()`).
     pub fn len(&self) -> usize {
         self.commands.len()
+    }
+
+    /// The sequence numbers of the packets.
+    pub fn packets(&self) -> std::ops::Range<usize> {
+        1..self.len().max(1)
+    }
+
+    /// How many packets the stream sends.
+    pub fn packet_count(&self) -> usize {
+        self.packets().len()
     }
 
     pub fn is_empty(&self) -> bool {
@@ -86,7 +89,7 @@ impl Delivery {
         let mut pipeline = Pipeline::new(profile);
         let mut arrivals = Vec::with_capacity(stream.len());
         let mut dropped = vec![false; stream.len()];
-        for seq in 0..stream.len() {
+        for seq in stream.packets() {
             match pipeline.process(stream.send_ns(seq)) {
                 Verdict::Drop(_) => dropped[seq] = true,
                 Verdict::Deliver { release_at_ns, copies } => {
@@ -104,12 +107,13 @@ impl Delivery {
         usize::try_from(seq).ok().and_then(|s| self.dropped.get(s)).copied().unwrap_or(false)
     }
 
-    /// Fraction of packets lost.
+    /// Fraction of packets lost (index 0 is no packet).
     pub fn loss_rate(&self) -> f64 {
-        if self.dropped.is_empty() {
+        let packets = self.dropped.len().saturating_sub(1);
+        if packets == 0 {
             0.0
         } else {
-            self.dropped.iter().filter(|d| **d).count() as f64 / self.dropped.len() as f64
+            self.dropped.iter().filter(|d| **d).count() as f64 / packets as f64
         }
     }
 }

@@ -21,7 +21,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::compass::{load_kinematics, DataError, KinematicsTrial};
 use crate::labels::{load_labels, FrameLabels, GrasperArms};
-use teleop_protocol::pose::{ArmPose, COMMAND_AXES};
+use crate::sampler::CommandSampler;
+use teleop_protocol::pose::{ArmPose, BimanualDelta, COMMAND_AXES};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -217,17 +218,33 @@ pub fn pose_at(trial: &KinematicsTrial, t_s: f64) -> [ArmPose; ARM_COUNT] {
     std::array::from_fn(|a| f[i][a].interpolate(&f[j][a], s))
 }
 
-/// The poses a console streaming `trial` at `command_rate_hz` samples: one per packet, at
-/// `k / command_rate_hz` for every `k` up to the trial's end. Packet `k`'s command is the
-/// delta from pose `k − 1` to pose `k`.
+/// The poses a console streaming `trial` at `command_rate_hz` samples, by sequence number
+/// ([`CommandSampler`]): index 0 is the start, packet `k` is sent at `k / command_rate_hz`
+/// up to the trial's end and carries the delta from pose `k − 1` to pose `k`.
 pub fn command_poses(trial: &KinematicsTrial, command_rate_hz: f64) -> Vec<[ArmPose; ARM_COUNT]> {
+    command_stream(trial, command_rate_hz).0
+}
+
+/// The poses and commands, by sequence number, of `trial` streamed at `command_rate_hz`
+/// ([`CommandSampler`]; index 0 is the start and its command zero). Empty for an empty trial
+/// or a rate that is not positive.
+pub fn command_stream(
+    trial: &KinematicsTrial,
+    command_rate_hz: f64,
+) -> (Vec<[ArmPose; ARM_COUNT]>, Vec<BimanualDelta>) {
     let positive = |v: f64| v > 0.0 && v.is_finite();
     if trial.frames.is_empty() || !positive(command_rate_hz) || !positive(trial.rate_hz) {
-        return Vec::new();
+        return (Vec::new(), Vec::new());
     }
     let span_s = (trial.frames.len() - 1) as f64 / trial.rate_hz;
-    let n = (span_s * command_rate_hz).floor() as usize + 1;
-    (0..n).map(|k| pose_at(trial, k as f64 / command_rate_hz)).collect()
+    let start = pose_at(trial, 0.0);
+    let mut sampler = CommandSampler::new(command_rate_hz, start);
+    let (mut poses, mut commands) = (vec![start], vec![BimanualDelta::zero()]);
+    while let Some(c) = sampler.next_command(|t| (t <= span_s).then(|| pose_at(trial, t))) {
+        poses.push(c.poses);
+        commands.push(c.delta);
+    }
+    (poses, commands)
 }
 
 /// The paper's K11 features of one arm in one frame: position p (3, m), unit quaternion q

@@ -7,6 +7,8 @@
 //! - [`console_csv`]: recorded surgeon-console sessions (dVTrainer CSV);
 //! - [`dataset`]: a data set of trials: LOSO folds, per-MP segments, slerp resampling, K11
 //!   features, command maxima;
+//! - [`sampler`]: the one command sampler (numbering, timing, deltas) of the console and
+//!   the harness;
 //! - [`synthetic`]: the synthetic peg-transfer demonstration generator (the embedded default
 //!   data set), written in the COMPASS layout.
 //!
@@ -19,4 +21,5 @@ pub mod compass;
 pub mod console_csv;
 pub mod dataset;
 pub mod labels;
+pub mod sampler;
 pub mod synthetic;

@@ -20,7 +20,7 @@ use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, Message, Mode, ResetRequest, SurgeonCommand, ARM_COUNT};
-use teleop_record::{command_json, schemas, Recorder};
+use teleop_record::{command_json, schemas, RecordSender, Recorder, RecorderThread};
 use zenoh::Wait;
 
 #[derive(Parser)]
@@ -358,7 +358,9 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
 
     let clock = MonotonicClock::new();
     let time_offset_ns = unix_time_ns();
-    let recorder: Arc<Mutex<Option<Recorder>>> = Arc::new(Mutex::new(match &a.record {
+    // The recorder thread writes the file; the send loop and the callbacks only hand it
+    // records (no disk I/O or lock in the send loop).
+    let (record_tx, recorder) = match &a.record {
         Some(path) => {
             let mut meta = BTreeMap::new();
             meta.insert("node".into(), "master-console".into());
@@ -372,21 +374,14 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
             r.add_channel("/console/mode_event", schemas::MODE_EVENT)?;
             r.add_channel("/console/feedback", schemas::STATS)?;
             r.add_channel("/console/motion_primitive", schemas::MOTION_PRIMITIVE)?;
-            Some(r)
+            let (tx, thread) = RecorderThread::spawn::<serde_json::Value>(r)?;
+            (tx, Some(thread))
         }
-        None => None,
-    }));
+        None => (RecordSender::disabled(), None),
+    };
     let record = {
-        let recorder = recorder.clone();
-        move |topic: &str, t: u64, v: &serde_json::Value| {
-            if let Ok(mut g) = recorder.lock() {
-                if let Some(r) = g.as_mut() {
-                    if let Err(e) = r.write(topic, t, v) {
-                        tracing::error!(%e, "recording failed");
-                    }
-                }
-            }
-        }
+        let tx = record_tx.clone();
+        move |topic: &'static str, t: u64, v: serde_json::Value| tx.send(topic, t, v)
     };
 
     let observed = Arc::new(Observed::default());
@@ -413,7 +408,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
                     }
                     tracing::warn!("patient is in E-STOP: a surgeon reset is needed to resume");
                 }
-                rec_mode("/console/mode_event", clock.now_ns(), &json!({"event_seq": e.event_seq, "from": e.from.name(), "to": e.to.name(), "reason": format!("{:?}", e.reason), "head_seq": e.head_seq}));
+                rec_mode("/console/mode_event", clock.now_ns(), json!({"event_seq": e.event_seq, "from": e.from.name(), "to": e.to.name(), "reason": format!("{:?}", e.reason), "head_seq": e.head_seq}));
             }
         })
         .wait()
@@ -427,7 +422,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
                 let n = obs.feedback.fetch_add(1, Ordering::Relaxed);
                 if n % 10 == 0 {
                     let p: Vec<[f64; 3]> = f.measured.iter().map(|m| [m.position_m.x, m.position_m.y, m.position_m.z]).collect();
-                    rec_fb("/console/feedback", clock.now_ns(), &json!({"feedback_seq": f.feedback_seq, "mode": f.mode.name(), "head_seq": f.head_seq, "measured_m": p}));
+                    rec_fb("/console/feedback", clock.now_ns(), json!({"feedback_seq": f.feedback_seq, "mode": f.mode.name(), "head_seq": f.head_seq, "measured_m": p}));
                 }
             }
         })
@@ -492,14 +487,14 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
             send_errors += 1;
         }
         if let Message::SurgeonCommand(c) = &msg {
-            record("/console/command_sent", clock.now_ns(), &command_json(c, None));
+            record("/console/command_sent", clock.now_ns(), command_json(c, None));
         }
         // The source's ground-truth motion primitives, when they change.
         if mp != last_mp {
             last_mp = mp;
             let arms: Vec<serde_json::Value> =
                 mp.iter().map(|m| m.map_or(serde_json::Value::Null, |m| m.label().into())).collect();
-            record("/console/motion_primitive", clock.now_ns(), &json!({"seq": seq, "arms": arms}));
+            record("/console/motion_primitive", clock.now_ns(), json!({"seq": seq, "arms": arms}));
         }
 
         // Resets.
@@ -520,7 +515,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
             resets_sent += 1;
             let r = ResetRequest { session_id: a.session, request_id: resets_sent, time_ns: unix_time_ns() };
             let _ = reset_pub.put(Message::ResetRequest(r.clone()).encode()).wait();
-            record("/console/reset_sent", clock.now_ns(), &json!({"request_id": r.request_id, "time_ns": r.time_ns}));
+            record("/console/reset_sent", clock.now_ns(), json!({"request_id": r.request_id, "time_ns": r.time_ns}));
             tracing::info!(request_id = r.request_id, t_s, "sent surgeon reset");
         }
     }
@@ -542,12 +537,19 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         "estop_entries_seen": observed.estop_entries.load(Ordering::Relaxed),
         "last_mode": observed.last_mode.lock().ok().and_then(|m| m.map(|m| m.name())),
     });
-    if let Ok(mut g) = recorder.lock() {
-        if let Some(r) = g.take() {
-            r.finish()?;
-        }
+    // Close the session first: its callbacks hold recording senders, and the recorder
+    // finishes once every sender is gone.
+    if let Err(e) = session.close().wait() {
+        tracing::warn!(error = %e, "closing the zenoh session");
     }
-    let _ = session.close().wait();
+    let mut stats = stats;
+    stats["records_dropped"] = json!(record_tx.dropped());
+    drop(record);
+    drop(record_tx);
+    if let Some(thread) = recorder {
+        let written = thread.finish().context("recording")?;
+        tracing::info!(messages = written, "recording closed");
+    }
     let text = serde_json::to_string_pretty(&stats)?;
     println!("{text}");
     if let Some(p) = &a.stats_out {

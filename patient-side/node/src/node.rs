@@ -16,9 +16,8 @@
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
+use std::sync::mpsc::{self, Receiver};
 use std::sync::{Arc, Mutex};
-use std::time::Duration;
 
 use anyhow::{anyhow, Context, Result};
 use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand, RecoveryController};
@@ -35,7 +34,10 @@ use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::{ArmPose, BimanualDelta};
 use teleop_protocol::wire::{Message, Mode, ModeEvent, RobotFeedback, ARM_COUNT};
 use teleop_protocol::RateLimiter;
-use teleop_record::{command_json, frame_transform, pose_in_frame, schemas, vec3_json, Recorder};
+use teleop_record::{
+    command_json, frame_transform, pose_in_frame, schemas, vec3_json, RecordPayload, RecordSender, Recorder,
+    RecorderThread,
+};
 use zenoh::Wait;
 
 /// What the node needs to run.
@@ -54,12 +56,6 @@ pub struct NodeOptions {
 enum Input {
     Command(ReceivedCommand),
     Reset { request_id: u32, recv_ns: u64 },
-}
-
-struct RecordItem {
-    topic: &'static str,
-    time_ns: u64,
-    payload: Payload,
 }
 
 /// What a loop hands the recorder. The 1 kHz control loop sends the typed `Executed`; only
@@ -81,7 +77,7 @@ enum Payload {
     },
 }
 
-impl Payload {
+impl RecordPayload for Payload {
     fn into_json(self) -> Value {
         match self {
             Payload::Json(v) => v,
@@ -106,67 +102,18 @@ struct ControlStatus {
     reference: [ArmPose; ARM_COUNT],
 }
 
-fn recorder_thread(mut rec: Recorder, rx: Receiver<RecordItem>) -> Result<u64> {
-    let mut written = 0u64;
-    let mut first_error: Option<anyhow::Error> = None;
-    loop {
-        match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(item) => {
-                if let Err(e) = rec.write(item.topic, item.time_ns, &item.payload.into_json()) {
-                    first_error.get_or_insert_with(|| anyhow!(e));
-                } else {
-                    written += 1;
-                }
-            }
-            Err(RecvTimeoutError::Timeout) => {
-                if let Err(e) = rec.maybe_flush() {
-                    first_error.get_or_insert_with(|| anyhow!(e));
-                }
-            }
-            Err(RecvTimeoutError::Disconnected) => break,
-        }
-    }
-    rec.finish()?;
-    match first_error {
-        Some(e) => Err(e.context("while recording")),
-        None => Ok(written),
-    }
-}
-
 /// Runs the node until `stop` is set or the duration passes; returns its summary.
-/// The recorder's sending side: loops hand it records; a record it cannot take (the recorder
-/// thread is gone) is counted, never silently lost.
-#[derive(Clone)]
-struct Recording {
-    tx: Option<mpsc::Sender<RecordItem>>,
-    dropped: Arc<AtomicU64>,
-}
+/// The patient's recording: typed payloads, turned into JSON in the recorder thread.
+type Recording = RecordSender<Payload>;
 
-impl Recording {
-    fn on(&self) -> bool {
-        self.tx.is_some()
-    }
-
-    fn send(&self, topic: &'static str, time_ns: u64, payload: Payload) {
-        if let Some(tx) = &self.tx {
-            if tx.send(RecordItem { topic, time_ns, payload }).is_err() {
-                self.dropped.fetch_add(1, Ordering::Relaxed);
-            }
-        }
-    }
-
-    fn json(&self, topic: &'static str, time_ns: u64, value: Value) {
-        self.send(topic, time_ns, Payload::Json(value));
-    }
+/// Records a JSON value.
+fn record_json(recording: &Recording, topic: &'static str, time_ns: u64, value: Value) {
+    recording.send(topic, time_ns, Payload::Json(value));
 }
 
 /// Starts the recorder thread when `--record` was given.
-fn start_recording(
-    opts: &NodeOptions,
-    time_offset_ns: u64,
-) -> Result<(Recording, Option<std::thread::JoinHandle<Result<u64>>>)> {
-    let dropped = Arc::new(AtomicU64::new(0));
-    let Some(path) = &opts.record else { return Ok((Recording { tx: None, dropped }, None)) };
+fn start_recording(opts: &NodeOptions, time_offset_ns: u64) -> Result<(Recording, Option<RecorderThread>)> {
+    let Some(path) = &opts.record else { return Ok((Recording::disabled(), None)) };
     let mut meta = BTreeMap::new();
     meta.insert("node".into(), "patient-side".into());
     meta.insert("session_id".into(), opts.session_id.to_string());
@@ -190,9 +137,8 @@ fn start_recording(
     ] {
         rec.add_channel(topic, schema)?;
     }
-    let (tx, rx) = mpsc::channel::<RecordItem>();
-    let h = std::thread::Builder::new().name("recorder".into()).spawn(move || recorder_thread(rec, rx))?;
-    Ok((Recording { tx: Some(tx), dropped }, Some(h)))
+    let (sender, thread) = RecorderThread::spawn(rec)?;
+    Ok((sender, Some(thread)))
 }
 
 /// The Zenoh subscriptions feeding the control thread (kept alive while they are held).
@@ -227,7 +173,7 @@ fn subscribe_inputs(
             let bytes = sample.payload().to_bytes();
             match Message::decode(&bytes) {
                 Ok(Message::SurgeonCommand(command)) => {
-                    cmd_rec.json("/patient/command_received", now, command_json(&command, Some(now)));
+                    record_json(&cmd_rec, "/patient/command_received", now, command_json(&command, Some(now)));
                     if cmd_tx.send(Input::Command(ReceivedCommand { recv_ns: now, command })).is_err() {
                         cmd_undelivered.fetch_add(1, Ordering::Relaxed);
                     }
@@ -238,7 +184,7 @@ fn subscribe_inputs(
                         Ok(m) => format!("unexpected {:?} on the command key", m.kind()),
                     };
                     cmd_malformed.fetch_add(1, Ordering::Relaxed);
-                    cmd_rec.json("/patient/malformed", now, json!({"len": bytes.len(), "error": err}));
+                    record_json(&cmd_rec, "/patient/malformed", now, json!({"len": bytes.len(), "error": err}));
                     if let Some(suppressed) = warn.lock().ok().and_then(|mut w| w.allow(now)) {
                         tracing::warn!(error = %err, suppressed, "dropping malformed packet on the command key");
                     }
@@ -254,7 +200,12 @@ fn subscribe_inputs(
             let now = clock.now_ns();
             match Message::decode(&sample.payload().to_bytes()) {
                 Ok(Message::ResetRequest(r)) if r.session_id == session_id => {
-                    reset_rec.json("/patient/reset", now, json!({"request_id": r.request_id, "time_ns": r.time_ns}));
+                    record_json(
+                        &reset_rec,
+                        "/patient/reset",
+                        now,
+                        json!({"request_id": r.request_id, "time_ns": r.time_ns}),
+                    );
                     if tx.send(Input::Reset { request_id: r.request_id, recv_ns: now }).is_err() {
                         reset_undelivered.fetch_add(1, Ordering::Relaxed);
                     }
@@ -336,7 +287,12 @@ fn spawn_feedback(
         let (mut seq, mut failed) = (0u64, 0u64);
         let mut next = clock.now_ns();
         for a in 0..ARM_COUNT {
-            recording.json("/tf", 0, frame_transform(o.time_offset_ns, "world", ARM_FRAMES[a], &world_from_base(a)));
+            record_json(
+                &recording,
+                "/tf",
+                0,
+                frame_transform(o.time_offset_ns, "world", ARM_FRAMES[a], &world_from_base(a)),
+            );
         }
         while !sh.stop.load(Ordering::Relaxed) {
             next += o.period_ns;
@@ -380,11 +336,16 @@ fn record_state(recording: &Recording, now: u64, unix: u64, st: &RobotState, cs:
             })
         })
         .collect();
-    recording.json("/patient/state", now, json!({"mode": cs.mode.name(), "head_seq": cs.head_seq, "arms": arms}));
-    recording.json("/psm1/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[0], &st.measured[0]));
-    recording.json("/psm2/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[1], &st.measured[1]));
+    record_json(
+        recording,
+        "/patient/state",
+        now,
+        json!({"mode": cs.mode.name(), "head_seq": cs.head_seq, "arms": arms}),
+    );
+    record_json(recording, "/psm1/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[0], &st.measured[0]));
+    record_json(recording, "/psm2/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[1], &st.measured[1]));
     for a in 0..ARM_COUNT {
-        recording.json("/tf", now, frame_transform(unix, ARM_FRAMES[a], TOOL_FRAMES[a], &st.measured[a]));
+        record_json(recording, "/tf", now, frame_transform(unix, ARM_FRAMES[a], TOOL_FRAMES[a], &st.measured[a]));
     }
 }
 
@@ -434,7 +395,7 @@ fn control_loop(
     let mut patient = PatientLoop::new(cfg, opts.session_id, [home; ARM_COUNT]);
     let start_ns = clock.now_ns();
     patient.start(start_ns);
-    recording.json(resim::LOOP_START_TOPIC, start_ns, json!({"start_ns": start_ns}));
+    record_json(recording, resim::LOOP_START_TOPIC, start_ns, json!({"start_ns": start_ns}));
     let period_ns = cfg.control_period_us * 1000;
     let mut next = start_ns;
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(64);
@@ -529,7 +490,7 @@ fn publish_tick(
     let targets: [ArmPose; ARM_COUNT] = std::array::from_fn(|a| *out.patient.references()[a].target());
     if let Some(base_seq) = s.anchor_base_seq {
         let arms: Vec<Value> = targets.iter().map(|p| json!({"position_m": vec3_json(&p.position_m)})).collect();
-        recording.json("/patient/anchor", now, json!({"base_seq": base_seq, "arms": arms}));
+        record_json(recording, "/patient/anchor", now, json!({"base_seq": base_seq, "arms": arms}));
     }
     if let Ok(mut sp) = sh.setpoints.lock() {
         *sp = tick.setpoints;
@@ -553,7 +514,7 @@ fn publish_tick(
         if mode_tx.send(ev).is_err() {
             out.mode_events_undelivered += 1;
         }
-        recording.json(resim::MODE_EVENT_TOPIC, now, mode_event_json(t, event_seq));
+        record_json(recording, resim::MODE_EVENT_TOPIC, now, mode_event_json(t, event_seq));
         let t_s = (t.time_ns - out.start_ns) as f64 / 1e9;
         if Mode::is_short_term_excursion(t.from, t.to) {
             tracing::debug!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
@@ -567,7 +528,8 @@ fn publish_tick(
 /// The network monitor's statistics, every [`MONITOR_RECORD_PERIOD_NS`].
 fn record_monitor(recording: &Recording, now: u64, c: &RecoveryController, mode: Mode) {
     let m = c.monitor_stats();
-    recording.json(
+    record_json(
+        recording,
         "/patient/monitor",
         now,
         json!({"median_ms": m.median_ns / 1e6, "mean_ms": m.mean_ns / 1e6, "std_ms": m.std_ns / 1e6,
@@ -654,11 +616,11 @@ struct ThreadCounters {
 }
 
 /// Closes the recording: the recorder thread drains its channel, finishes the file.
-fn finish_recording(recording: Recording, recorder: Option<std::thread::JoinHandle<Result<u64>>>) -> Result<()> {
-    let dropped = recording.dropped.load(Ordering::Relaxed);
+fn finish_recording(recording: Recording, recorder: Option<RecorderThread>) -> Result<()> {
+    let dropped = recording.dropped();
     drop(recording);
     if let Some(h) = recorder {
-        let written = h.join().map_err(|_| anyhow!("the recorder thread panicked"))?.context("recording")?;
+        let written = h.finish().context("recording")?;
         tracing::info!(messages = written, dropped, "recording closed");
     }
     Ok(())
@@ -691,7 +653,7 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "inputs_undelivered": tc.inputs_undelivered,
         "feedback_publish_failed": tc.feedback_failed,
         "mode_events_publish_failed": tc.mode_events_failed + o.mode_events_undelivered,
-        "records_dropped": recording.dropped.load(Ordering::Relaxed),
+        "records_dropped": recording.dropped(),
         "resets_received": o.resets_received,
         "max_ik_error_mm": sh.max_ik_error_m.lock().map(|m| *m * 1e3).unwrap_or(f64::NAN),
         "recording": opts.record.as_ref().map(|p| p.display().to_string()),

@@ -32,7 +32,12 @@ pub enum RecordError {
     UnknownChannel(String),
     #[error("reading {path}: {message}")]
     Read { path: PathBuf, message: String },
+    #[error("recording: {0}")]
+    Thread(String),
 }
+
+mod thread;
+pub use thread::{RecordPayload, RecordSender, RecorderThread};
 
 /// A jsonschema-described channel schema.
 #[derive(Clone, Copy, Debug)]

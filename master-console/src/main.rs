@@ -465,6 +465,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
     pending_reset_at.sort_by(|x, y| x.total_cmp(y));
     let mut estop_handled_at: Option<Instant> = None;
     let mut send_errors = 0u64;
+    let mut reset_send_errors = 0u64;
     let mut buf = Vec::with_capacity(128);
     let mut last_mp: [Option<MotionPrimitive>; ARM_COUNT] = [None; ARM_COUNT];
     for (t_s, delta, pedal, mp) in plan {
@@ -514,7 +515,10 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         if reset_now {
             resets_sent += 1;
             let r = ResetRequest { session_id: a.session, request_id: resets_sent, time_ns: unix_time_ns() };
-            let _ = reset_pub.put(Message::ResetRequest(r.clone()).encode()).wait();
+            if let Err(e) = reset_pub.put(Message::ResetRequest(r.clone()).encode()).wait() {
+                reset_send_errors += 1;
+                tracing::warn!(error = %e, request_id = r.request_id, "could not send the surgeon reset");
+            }
             record("/console/reset_sent", clock.now_ns(), json!({"request_id": r.request_id, "time_ns": r.time_ns}));
             tracing::info!(request_id = r.request_id, t_s, "sent surgeon reset");
         }
@@ -530,6 +534,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         "rate_hz": rate_hz,
         "sent": seq,
         "send_errors": send_errors,
+        "reset_send_errors": reset_send_errors,
         "duration_s": elapsed_s,
         "resets_sent": resets_sent,
         "feedback_received": observed.feedback.load(Ordering::Relaxed),

@@ -39,8 +39,12 @@ fn main() {
         std::thread::sleep(Duration::from_millis(500));
         let msg = vec![0u8; 88];
         let t0 = Instant::now();
+        let mut put_errors = 0u64;
         for _ in 0..n {
-            let _ = publ.put(msg.clone()).wait();
+            put_errors += u64::from(publ.put(msg.clone()).wait().is_err());
+        }
+        if put_errors > 0 {
+            eprintln!("{put_errors} puts failed");
         }
         let deadline = Instant::now() + Duration::from_secs(10);
         while got.load(Ordering::Relaxed) < n && Instant::now() < deadline {

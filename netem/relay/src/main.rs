@@ -3,7 +3,7 @@
 
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -422,6 +422,13 @@ fn bench(a: BenchArgs) -> Result<()> {
         Message::SurgeonCommand(SurgeonCommand { session_id: 0, seq, sent_ns, flags: 1, delta: BimanualDelta::zero() })
             .encode()
     };
+    // Puts the bench's sender could not make; reported beside the figures.
+    let sender_put_errors = AtomicU64::new(0);
+    let count = |r: zenoh::Result<()>| {
+        if r.is_err() {
+            sender_put_errors.fetch_add(1, Ordering::Relaxed);
+        }
+    };
     let paced = |n: u64, both: bool| {
         let period_ns = (1e9 / a.rate) as u64;
         let t0 = clock.now_ns();
@@ -431,9 +438,9 @@ fn bench(a: BenchArgs) -> Result<()> {
             sleep_until(clock.instant_at(t0 + i * period_ns), 0);
             let now = clock.now_ns();
             if both {
-                let _ = p_direct.put(encode(i, now)).wait();
+                count(p_direct.put(encode(i, now)).wait());
             }
-            let _ = p_in.put(encode(i, clock.now_ns())).wait();
+            count(p_in.put(encode(i, clock.now_ns())).wait());
         }
         std::thread::sleep(Duration::from_millis(200) + Duration::from_secs_f64(a.delay_ms / 1e3));
     };
@@ -471,7 +478,7 @@ fn bench(a: BenchArgs) -> Result<()> {
         let msg = encode(0, 0);
         let t0_ns = clock.now_ns();
         for _ in 0..a.throughput_messages {
-            let _ = p_blast.put(msg.clone()).wait();
+            count(p_blast.put(msg.clone()).wait());
         }
         let deadline = Instant::now() + Duration::from_secs(10);
         while received.load(Ordering::Relaxed) - before < a.throughput_messages && Instant::now() < deadline {
@@ -489,6 +496,7 @@ fn bench(a: BenchArgs) -> Result<()> {
     }
     let diff = |r: f64, d: f64| r - d;
     let out = serde_json::json!({
+        "sender_put_errors": sender_put_errors.load(Ordering::Relaxed),
         "rate_hz": a.rate,
         "delay_ms": a.delay_ms,
         "realtime_priority": a.realtime,

@@ -79,6 +79,10 @@ pub struct RelayReport {
     pub published: u64,
     pub publish_errors: u64,
     pub max_queue_len: u64,
+    /// Verdicts and statistics the trace/recording thread could no longer take.
+    pub records_dropped: u64,
+    /// Statistics messages that could not be published.
+    pub stats_publish_errors: u64,
 }
 
 struct Shared {
@@ -88,6 +92,8 @@ struct Shared {
     publish_errors: AtomicU64,
     queue_len: AtomicUsize,
     max_queue_len: AtomicUsize,
+    records_dropped: AtomicU64,
+    stats_publish_errors: AtomicU64,
 }
 
 impl Shared {
@@ -98,6 +104,8 @@ impl Shared {
             published: self.published.load(Ordering::Relaxed),
             publish_errors: self.publish_errors.load(Ordering::Relaxed),
             max_queue_len: self.max_queue_len.load(Ordering::Relaxed) as u64,
+            records_dropped: self.records_dropped.load(Ordering::Relaxed),
+            stats_publish_errors: self.stats_publish_errors.load(Ordering::Relaxed),
         }
     }
 }
@@ -148,6 +156,8 @@ impl Relay {
             publish_errors: AtomicU64::new(0),
             queue_len: AtomicUsize::new(0),
             max_queue_len: AtomicUsize::new(0),
+            records_dropped: AtomicU64::new(0),
+            stats_publish_errors: AtomicU64::new(0),
         });
 
         // One writer thread for the CSV trace and the MCAP recording: file I/O stays off the
@@ -286,7 +296,9 @@ impl Relay {
                     }
                 }
                 if let Some(tx) = &cb_trace {
-                    let _ = tx.send(Record::Verdict(record));
+                    if tx.send(Record::Verdict(record)).is_err() {
+                        cb_shared.records_dropped.fetch_add(1, Ordering::Relaxed);
+                    }
                 }
             })
             .wait()
@@ -308,9 +320,13 @@ impl Relay {
                         ticks += 1;
                         if ticks.is_multiple_of(20) {
                             if let Ok(v) = serde_json::to_value(sh.report()) {
-                                let _ = stats_pub.put(v.to_string()).wait();
+                                if stats_pub.put(v.to_string()).wait().is_err() {
+                                    sh.stats_publish_errors.fetch_add(1, Ordering::Relaxed);
+                                }
                                 if let Some(tx) = &rec_tx {
-                                    let _ = tx.send(Record::Stats(clock.now_ns(), v));
+                                    if tx.send(Record::Stats(clock.now_ns(), v)).is_err() {
+                                        sh.records_dropped.fetch_add(1, Ordering::Relaxed);
+                                    }
                                 }
                             }
                         }
@@ -333,7 +349,9 @@ impl Relay {
     /// and returns the final report.
     pub fn stop(mut self) -> Result<RelayReport, RelayError> {
         if let Some(s) = self.subscriber.take() {
-            let _ = s.undeclare().wait();
+            if let Err(e) = s.undeclare().wait() {
+                tracing::warn!(error = %e, "undeclaring the relay's subscriber");
+            }
         }
         if let Ok(mut s) = self.scheduler.lock() {
             if let Some(s) = s.take() {
@@ -342,10 +360,15 @@ impl Relay {
         }
         if let Some((stop, h)) = self.stats_thread.take() {
             stop.store(true, Ordering::Relaxed);
-            let _ = h.join();
+            if h.join().is_err() {
+                tracing::error!("the relay's statistics thread panicked");
+            }
         }
         if let Some((tx, h)) = self.trace.take() {
-            let _ = tx.send(Record::End);
+            // A failed send means the trace thread has already ended; its join says why.
+            if tx.send(Record::End).is_err() {
+                tracing::warn!("the trace thread ended before the relay stopped");
+            }
             h.join()
                 .map_err(|_| RelayError::Trace { path: String::new(), message: "trace thread panicked".into() })??;
         }

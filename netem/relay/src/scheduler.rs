@@ -162,7 +162,10 @@ impl<T: Send + 'static> ReleaseScheduler<T> {
                 Some(p) => set_realtime(p),
                 None => Err("not requested".into()),
             };
-            let _ = rt_tx.send((realtime, pinned));
+            // The spawner waits for this answer; if it has gone, there is no one to tell.
+            if rt_tx.send((realtime, pinned)).is_err() {
+                tracing::debug!("release thread start-up report not received");
+            }
             let mut released = 0u64;
             loop {
                 let next = {

@@ -15,12 +15,13 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
+use patient_stack::frames::mode_event_json;
 use patient_stack::tick::PatientLoop;
 use serde::Serialize;
 use serde_json::{json, Value};
 use teleop_protocol::pose::{ArmDelta, ArmPose, BimanualDelta};
 use teleop_protocol::wire::{Mode, SurgeonCommand, ARM_COUNT};
-use teleop_record::{command_json, read_recording, RecordedMessage};
+use teleop_record::{arm_delta_json, command_json, read_recording, RecordedMessage};
 
 /// Topic of the per-iteration inputs (schema `teleop.PatientTick`).
 pub const TICK_TOPIC: &str = "/patient/tick";
@@ -50,12 +51,6 @@ pub fn tick_json(
 pub fn executed_json(mode: Mode, origin: CommandOrigin, head_seq: Option<u64>, delta: &BimanualDelta) -> Value {
     let arms: Vec<Value> = delta.arms.iter().map(arm_delta_json).collect();
     json!({"mode": mode.name(), "source": origin, "head_seq": head_seq, "arms": arms})
-}
-
-fn arm_delta_json(d: &ArmDelta) -> Value {
-    let q = d.delta_orientation.quaternion();
-    json!({"dp_m": [d.delta_position_m.x, d.delta_position_m.y, d.delta_position_m.z],
-           "dq": [q.i, q.j, q.k, q.w], "dg_rad": d.delta_gripper_rad})
 }
 
 fn pose_json(p: &ArmPose) -> Value {
@@ -159,8 +154,14 @@ enum Output {
     Transition { time_ns: u64, record: Value },
 }
 
+/// A transition as the live node records it (`frames::mode_event_json`), without the node's
+/// `event_seq` numbering.
 fn transition_record(t: &ModeTransition) -> Value {
-    json!({"time_ns": t.time_ns, "from": t.from.name(), "to": t.to.name(), "reason": format!("{:?}", t.reason), "head_seq": t.head_seq})
+    let mut v = mode_event_json(t, 0);
+    if let Some(o) = v.as_object_mut() {
+        o.remove("event_seq");
+    }
+    v
 }
 
 /// The recorded outputs, in recording order (log times less the recording's `time_offset_ns`

@@ -343,21 +343,20 @@ pub mod schemas {
         SchemaDef { name: "teleop.Stats", jsonschema: r#"{"title":"teleop.Stats","type":"object"}"# };
 }
 
+/// JSON form of one arm's command: `dp_m` [x,y,z], `dq` [x,y,z,w], `dg_rad` (the arms of the
+/// `teleop.SurgeonCommand` and `teleop.ExecutedCommand` channels).
+pub fn arm_delta_json(a: &teleop_protocol::pose::ArmDelta) -> serde_json::Value {
+    let q = a.delta_orientation.quaternion();
+    serde_json::json!({
+        "dp_m": [a.delta_position_m.x, a.delta_position_m.y, a.delta_position_m.z],
+        "dq": [q.i, q.j, q.k, q.w],
+        "dg_rad": a.delta_gripper_rad,
+    })
+}
+
 /// JSON form of a surgeon command on the `teleop.SurgeonCommand` channels.
 pub fn command_json(c: &teleop_protocol::wire::SurgeonCommand, recv_ns: Option<u64>) -> serde_json::Value {
-    let arms: Vec<serde_json::Value> = c
-        .delta
-        .arms
-        .iter()
-        .map(|a| {
-            let q = a.delta_orientation.quaternion();
-            serde_json::json!({
-                "dp_m": [a.delta_position_m.x, a.delta_position_m.y, a.delta_position_m.z],
-                "dq": [q.i, q.j, q.k, q.w],
-                "dg_rad": a.delta_gripper_rad,
-            })
-        })
-        .collect();
+    let arms: Vec<serde_json::Value> = c.delta.arms.iter().map(arm_delta_json).collect();
     let mut v = serde_json::json!({ "seq": c.seq, "sent_ns": c.sent_ns, "flags": c.flags, "arms": arms });
     if let (Some(r), Some(o)) = (recv_ns, v.as_object_mut()) {
         o.insert("recv_ns".into(), r.into());

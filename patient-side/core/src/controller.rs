@@ -454,6 +454,7 @@ impl RecoveryController {
     fn execute_real(&mut self, seq: u64, motion: &BimanualDelta, it: &mut Iteration) {
         self.head = Some(seq);
         it.delta = it.delta.then(motion);
+        // A new head is always in sequence: `Placed`.
         self.short_term.observe(seq, motion);
         self.counters.executed_in_order += 1;
     }
@@ -621,7 +622,7 @@ impl RecoveryController {
 
     /// Predicts the command of `seq` and remembers it for reconciliation.
     fn predict(&mut self, seq: u64) -> Result<BimanualDelta, PredictorError> {
-        let pred = match self.short_term.predict_next() {
+        let pred = match self.short_term.predict(seq) {
             Ok(p) if p.is_finite() && self.cfg.limits.accepts(&p) => p,
             Ok(_) => {
                 self.counters.predictor_faults += 1;
@@ -644,6 +645,8 @@ impl RecoveryController {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::in_sequence::{InSequence, DEFAULT_LATE_WINDOW_PACKETS};
+    use crate::predictor::Observation;
     use crate::predictor::{ConstantVelocity, DecelerateToStop, Hold};
     use crate::timer::MedianStdTimer;
     use teleop_protocol::wire::flags;
@@ -655,7 +658,7 @@ mod tests {
             ControllerConfig::default(),
             1,
             Box::new(MedianStdTimer),
-            Box::new(ConstantVelocity::new(5)),
+            Box::new(InSequence::new(ConstantVelocity::new(5), DEFAULT_LATE_WINDOW_PACKETS)),
             Box::new(DecelerateToStop::new(100.0)),
         )
     }
@@ -858,8 +861,10 @@ mod tests {
         fn name(&self) -> &'static str {
             "rogue"
         }
-        fn observe(&mut self, _: u64, _: &BimanualDelta) {}
-        fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError> {
+        fn observe(&mut self, _: u64, _: &BimanualDelta) -> Observation {
+            Observation::Placed
+        }
+        fn predict(&mut self, _: u64) -> Result<BimanualDelta, PredictorError> {
             self.0 += 1;
             let mut d = BimanualDelta::zero();
             match self.0 % 3 {

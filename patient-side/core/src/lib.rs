@@ -8,6 +8,8 @@
 //! - [`timer`]: switching timers (`T_switch`, `T_expected`);
 //! - [`predictor`]: short-term predictor and long-term planner interfaces, with the
 //!   constant-velocity, hold, Kalman and decelerate-to-stop implementations;
+//! - [`in_sequence`]: feeds a recursive predictor every real command in sequence order, late
+//!   ones by rewind and replay;
 //! - [`ukf`]: the paper's baseline predictor (Kalman position, quaternion-UKF orientation);
 //! - [`controller`]: the four-mode recovery controller of the paper's Fig. 3.
 //!
@@ -18,6 +20,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod controller;
+pub mod in_sequence;
 pub mod monitor;
 pub mod predictor;
 pub mod timer;

@@ -1,10 +1,12 @@
 //! Predictor interfaces and the classical predictors.
 //!
 //! - [`ShortTermPredictor`]: fills lost packets in short-term recovery, one surgeon-rate
-//!   command at a time. Here: [`Hold`] (no motion: what happens without recovery),
-//!   [`ConstantVelocity`] (the mean of the last real commands) and [`KalmanPredictor`] (a
-//!   constant-acceleration Kalman filter per command axis); the quaternion UKF is in
-//!   [`crate::ukf`]. Learned predictors implement the same trait in a crate above this one.
+//!   command at a time, and takes every real command, late ones included. Here: [`Hold`]
+//!   (no motion: what happens without recovery) and, as [`SequentialPredictor`]s that
+//!   [`crate::in_sequence::InSequence`] feeds in sequence order, [`ConstantVelocity`] (the
+//!   mean of the last real commands) and [`KalmanPredictor`] (a constant-acceleration Kalman
+//!   filter per command axis); the quaternion UKF is in [`crate::ukf`]. Learned predictors
+//!   implement the same traits in a crate above this one.
 //! - [`LongTermPlanner`]: drives the arm to the safe state once the link is gone.
 //!   [`DecelerateToStop`] ramps the last velocity down to zero and reports the safe state when
 //!   stopped; the movement-primitive library will implement the same trait.
@@ -29,14 +31,39 @@ pub enum PredictorError {
     Failed(String),
 }
 
-/// Predicts surgeon commands during short-term recovery.
+/// Where [`ShortTermPredictor::observe`] put a real command.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Observation {
+    /// In its slot of the sequence (new, or late in place of its prediction).
+    Placed,
+    /// Late beyond what the predictor can still revise; the controller counts it.
+    OutsideWindow,
+}
+
+/// Predicts surgeon commands during short-term recovery. The controller calls it with every
+/// real command it executes or reconciles, in arrival order: a late command (its slot was
+/// predicted) comes after newer ones, and the predictor places it by `seq`.
 pub trait ShortTermPredictor: Send {
     fn name(&self) -> &'static str;
-    /// Observes a real surgeon command as it is executed (sequence order).
-    fn observe(&mut self, seq: u64, command: &BimanualDelta);
-    /// Predicts the command of the next sequence number.
-    fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError>;
+    /// Observes the real surgeon command of `seq`, new or late.
+    fn observe(&mut self, seq: u64, command: &BimanualDelta) -> Observation;
+    /// Predicts the command of `seq`, newer than every sequence number seen so far.
+    fn predict(&mut self, seq: u64) -> Result<BimanualDelta, PredictorError>;
     /// Forgets the history (after an E-Stop reset).
+    fn reset(&mut self);
+}
+
+/// A predictor that is a recursion over the command stream in sequence order: one step per
+/// command, real ([`observe`](Self::observe)) or predicted ([`predict_next`](Self::predict_next)).
+/// [`crate::in_sequence::InSequence`] turns it into a [`ShortTermPredictor`] that also takes
+/// late commands, by rewind and replay, so it must be cheap to clone.
+pub trait SequentialPredictor: Clone + Send {
+    fn name(&self) -> &'static str;
+    /// The next step is this real command.
+    fn observe(&mut self, command: &BimanualDelta);
+    /// The next step is predicted: its command.
+    fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError>;
+    /// Forgets the history.
     fn reset(&mut self);
 }
 
@@ -130,6 +157,7 @@ impl AxisFilter {
 /// it. Predicting through a gap runs the filter open loop with the acceleration decaying by
 /// `open_loop_acceleration_decay` per packet. Orientation repeats the last rotation delta
 /// (the quaternion UKF is a separate predictor).
+#[derive(Clone, Debug)]
 pub struct KalmanPredictor {
     cfg: KalmanConfig,
     axes: [[AxisFilter; KF_AXES]; ARM_COUNT],
@@ -150,11 +178,11 @@ impl KalmanPredictor {
     }
 }
 
-impl ShortTermPredictor for KalmanPredictor {
+impl SequentialPredictor for KalmanPredictor {
     fn name(&self) -> &'static str {
         "kalman"
     }
-    fn observe(&mut self, _: u64, command: &BimanualDelta) {
+    fn observe(&mut self, command: &BimanualDelta) {
         for a in 0..ARM_COUNT {
             let d = &command.arms[a];
             let z = [d.delta_position_m.x, d.delta_position_m.y, d.delta_position_m.z, d.delta_gripper_rad];
@@ -199,8 +227,10 @@ impl ShortTermPredictor for Hold {
     fn name(&self) -> &'static str {
         "hold"
     }
-    fn observe(&mut self, _: u64, _: &BimanualDelta) {}
-    fn predict_next(&mut self) -> Result<BimanualDelta, PredictorError> {
+    fn observe(&mut self, _: u64, _: &BimanualDelta) -> Observation {
+        Observation::Placed
+    }
+    fn predict(&mut self, _: u64) -> Result<BimanualDelta, PredictorError> {
         Ok(BimanualDelta::zero())
     }
     fn reset(&mut self) {}
@@ -208,6 +238,7 @@ impl ShortTermPredictor for Hold {
 
 /// Constant-velocity extrapolation: the mean position and gripper delta of the last
 /// `history` real commands, and the last real rotation delta.
+#[derive(Clone, Debug)]
 pub struct ConstantVelocity {
     history: usize,
     recent: VecDeque<BimanualDelta>,
@@ -219,11 +250,11 @@ impl ConstantVelocity {
     }
 }
 
-impl ShortTermPredictor for ConstantVelocity {
+impl SequentialPredictor for ConstantVelocity {
     fn name(&self) -> &'static str {
         "constant_velocity"
     }
-    fn observe(&mut self, _: u64, command: &BimanualDelta) {
+    fn observe(&mut self, command: &BimanualDelta) {
         if self.recent.len() == self.history {
             self.recent.pop_front();
         }
@@ -326,8 +357,8 @@ mod tests {
     fn constant_velocity_repeats_recent_mean() {
         let mut p = ConstantVelocity::new(4);
         assert_eq!(p.predict_next().unwrap(), BimanualDelta::zero(), "no history: no motion");
-        for (s, x) in [1.0, 2.0, 3.0, 4.0, 5.0].iter().enumerate() {
-            p.observe(s as u64, &delta_x(*x * 1e-4));
+        for x in [1.0, 2.0, 3.0, 4.0, 5.0] {
+            p.observe(&delta_x(x * 1e-4));
         }
         let pred = p.predict_next().unwrap();
         assert!((pred.arms[0].delta_position_m.x - 3.5e-4).abs() < 1e-12);
@@ -342,7 +373,7 @@ mod tests {
         k.reset();
         // Commands growing linearly: 1e-6 m more per packet (constant acceleration).
         for s in 0..200u64 {
-            k.observe(s, &delta_x(1e-5 + s as f64 * 1e-6));
+            k.observe(&delta_x(1e-5 + s as f64 * 1e-6));
         }
         let next = k.predict_next().unwrap().arms[0].delta_position_m.x;
         let truth = 1e-5 + 200.0 * 1e-6;
@@ -350,7 +381,7 @@ mod tests {
         // Constant velocity would lag by a whole acceleration step or more.
         let mut cv = ConstantVelocity::new(5);
         for s in 0..200u64 {
-            cv.observe(s, &delta_x(1e-5 + s as f64 * 1e-6));
+            cv.observe(&delta_x(1e-5 + s as f64 * 1e-6));
         }
         let cv_next = cv.predict_next().unwrap().arms[0].delta_position_m.x;
         assert!((cv_next - truth).abs() > 2.0 * (next - truth).abs(), "kalman {next} vs cv {cv_next}");
@@ -371,9 +402,9 @@ mod tests {
             ((rng >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 2e-5
         };
         let mut last_raw = 0.0;
-        for s in 0..500u64 {
+        for _ in 0..500 {
             last_raw = 5e-5 + noise();
-            k.observe(s, &delta_x(last_raw));
+            k.observe(&delta_x(last_raw));
         }
         let p = k.predict_next().unwrap().arms[0].delta_position_m.x;
         assert!((p - 5e-5).abs() < 5e-6, "filtered {p}, raw last {last_raw}");

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::wire::ARM_COUNT;
 
-use crate::predictor::{KalmanConfig, KalmanPredictor, PredictorError, ShortTermPredictor};
+use crate::predictor::{KalmanConfig, KalmanPredictor, PredictorError, SequentialPredictor};
 
 const N: usize = 9;
 type Vec9 = SVector<f64, N>;
@@ -159,6 +159,7 @@ impl OrientationUkf {
 }
 
 /// Kalman (position, gripper) + quaternion UKF (orientation) predictor (module docs).
+#[derive(Clone, Debug)]
 pub struct UkfPredictor {
     cfg: UkfConfig,
     translation: KalmanPredictor,
@@ -180,12 +181,12 @@ impl UkfPredictor {
     }
 }
 
-impl ShortTermPredictor for UkfPredictor {
+impl SequentialPredictor for UkfPredictor {
     fn name(&self) -> &'static str {
         "ukf"
     }
-    fn observe(&mut self, seq: u64, command: &BimanualDelta) {
-        self.translation.observe(seq, command);
+    fn observe(&mut self, command: &BimanualDelta) {
+        self.translation.observe(command);
         for a in 0..ARM_COUNT {
             self.integrated[a] = command.arms[a].delta_orientation * self.integrated[a];
             let f = &mut self.filters[a];
@@ -245,7 +246,7 @@ mod tests {
         let mut u = UkfPredictor::new(UkfConfig::default(), KalmanConfig::default());
         // Angular rate growing by 2e-6 rad per packet.
         for s in 0..300u64 {
-            u.observe(s, &rot_z(1e-4 + s as f64 * 2e-6));
+            u.observe(&rot_z(1e-4 + s as f64 * 2e-6));
         }
         // Truth of the next 20 packets against the UKF's open-loop predictions.
         let mut worst: f64 = 0.0;
@@ -262,8 +263,8 @@ mod tests {
     #[test]
     fn stays_finite_and_bounded_over_a_long_gap_and_recovers() {
         let mut u = UkfPredictor::new(UkfConfig::default(), KalmanConfig::default());
-        for s in 0..100u64 {
-            u.observe(s, &rot_z(2e-4));
+        for _ in 0..100 {
+            u.observe(&rot_z(2e-4));
         }
         let mut total = 0.0;
         for _ in 0..1000 {
@@ -274,8 +275,8 @@ mod tests {
         // Constant rate 2e-4 rad/packet: ≈ 0.2 rad over 1000 packets, no blow-up.
         assert!((total - 0.2).abs() < 0.05, "{total}");
         // Real packets return at a new rate: the filter follows them.
-        for s in 1100..1300u64 {
-            u.observe(s, &rot_z(-1e-4));
+        for _ in 1100..1300 {
+            u.observe(&rot_z(-1e-4));
         }
         let p = u.predict_next().unwrap();
         let (_, _, yaw) = p.arms[0].delta_orientation.euler_angles();

@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use patient_core::controller::ControllerConfig;
+use patient_core::in_sequence::DEFAULT_LATE_WINDOW_PACKETS;
 use patient_core::predictor::KalmanConfig;
 use patient_core::timer::AdaptiveTimerConfig;
 use patient_core::ukf::UkfConfig;
@@ -52,6 +53,10 @@ pub struct PredictorConfig {
     pub constant_velocity_history: usize,
     /// Time the long-term planner takes to bring the arm to rest, milliseconds.
     pub long_term_stop_ms: f64,
+    /// How far back, in sequence numbers, a late real command still reaches the predictor's
+    /// state (rewind and replay, `patient_core::in_sequence`); each replay costs at most this
+    /// many filter steps.
+    pub late_window_packets: u64,
     pub kalman: KalmanConfig,
     pub ukf: UkfConfig,
 }
@@ -62,6 +67,7 @@ impl Default for PredictorConfig {
             short_term: &registry::CONSTANT_VELOCITY,
             constant_velocity_history: 5,
             long_term_stop_ms: 300.0,
+            late_window_packets: DEFAULT_LATE_WINDOW_PACKETS,
             kalman: KalmanConfig::default(),
             ukf: UkfConfig::default(),
         }

@@ -17,6 +17,7 @@
 
 use std::fmt;
 
+use patient_core::in_sequence::InSequence;
 use patient_core::predictor::{ConstantVelocity, Hold, KalmanPredictor, ShortTermPredictor};
 use patient_core::timer::{AdaptiveTimer, MeanTimer, MedianStdTimer, MedianTimer, MinMargin, SwitchingTimer};
 use patient_core::ukf::UkfPredictor;
@@ -50,17 +51,17 @@ pub static HOLD: ShortTermKind = ShortTermKind {
 pub static CONSTANT_VELOCITY: ShortTermKind = ShortTermKind {
     name: "constant_velocity",
     summary: "the mean of the last `constant_velocity_history` real commands",
-    build: |c| Box::new(ConstantVelocity::new(c.constant_velocity_history)),
+    build: |c| Box::new(InSequence::new(ConstantVelocity::new(c.constant_velocity_history), c.late_window_packets)),
 };
 pub static KALMAN: ShortTermKind = ShortTermKind {
     name: "kalman",
     summary: "constant-acceleration Kalman filter on each command axis ([predictor.kalman])",
-    build: |c| Box::new(KalmanPredictor::new(c.kalman.clone())),
+    build: |c| Box::new(InSequence::new(KalmanPredictor::new(c.kalman.clone()), c.late_window_packets)),
 };
 pub static UKF: ShortTermKind = ShortTermKind {
     name: "ukf",
     summary: "Kalman position and gripper, quaternion UKF orientation ([predictor.ukf]): the paper's baseline",
-    build: |c| Box::new(UkfPredictor::new(c.ukf.clone(), c.kalman.clone())),
+    build: |c| Box::new(InSequence::new(UkfPredictor::new(c.ukf.clone(), c.kalman.clone()), c.late_window_packets)),
 };
 
 /// Every short-term predictor kind, in the order reports list them.

@@ -33,7 +33,9 @@
 //! remembered by sequence number. When the real packet of a predicted sequence number arrives
 //! late (delay, reordering, or the burst ending), the difference `real − predicted` is added
 //! to a pending correction that is blended in with time constant `handover_blend_ms`, so the
-//! arm returns to the surgeon's intended path without a jump. A packet whose sequence number
+//! arm returns to the surgeon's intended path without a jump; the predictor takes the late
+//! command in its slot too (`patient_core::in_sequence`), so it predicts from the real
+//! commands in sequence order, not only from those that arrived as a new highest number. A packet whose sequence number
 //! is at or below `head` and was not predicted is a duplicate or stale and is discarded.
 //!
 //! After a reset the stream is re-synchronised: the first packet newer than anything seen
@@ -48,7 +50,7 @@ use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
 
 use crate::monitor::{MonitorConfig, MonitorStats, NetworkMonitor};
-use crate::predictor::{LongTermPlanner, PlannerStart, PredictorError, ShortTermPredictor};
+use crate::predictor::{LongTermPlanner, Observation, PlannerStart, PredictorError, ShortTermPredictor};
 use crate::timer::SwitchingTimer;
 
 /// Floor on `T_expected`, the interval between predictions in Short-Term Recovery, ns.
@@ -160,6 +162,18 @@ pub enum CommandOrigin {
     Planner,
 }
 
+impl CommandOrigin {
+    /// The name in recordings and reports (as serialised).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Hold => "hold",
+            Self::Surgeon => "surgeon",
+            Self::Predicted => "predicted",
+            Self::Planner => "planner",
+        }
+    }
+}
+
 /// What one iteration has accumulated so far (the phases of [`RecoveryController::step`]).
 struct Iteration {
     delta: BimanualDelta,
@@ -208,6 +222,9 @@ pub struct ControllerCounters {
     pub out_of_order_fills: u64,
     pub predicted: u64,
     pub reconciled: u64,
+    /// Reconciled packets too late to revise the predictor's state (beyond
+    /// `[predictor] late_window_packets`); the arm still took their correction.
+    pub late_outside_predictor_window: u64,
     pub duplicate_or_stale: u64,
     pub foreign_session: u64,
     pub rejected_out_of_limits: u64,
@@ -460,14 +477,17 @@ impl RecoveryController {
     }
 
     /// A late real packet whose number was predicted: `real − predicted` becomes the pending
-    /// correction, applied after what was executed. False when `seq` was never predicted
-    /// (a duplicate or a stale packet).
+    /// correction, applied after what was executed, and the predictor takes the real command
+    /// in its slot. False when `seq` was never predicted (a duplicate or a stale packet).
     fn reconcile(&mut self, seq: u64, motion: &BimanualDelta) -> bool {
         let Ok(i) = self.predicted.binary_search_by_key(&seq, |e| e.0) else { return false };
         let (_, pred) = self.predicted.remove(i).unwrap_or((seq, BimanualDelta::zero()));
         let corr = pred.inverse().then(motion);
         self.pending_correction = self.pending_correction.then(&corr);
         self.counters.reconciled += 1;
+        if self.short_term.observe(seq, motion) == Observation::OutsideWindow {
+            self.counters.late_outside_predictor_window += 1;
+        }
         true
     }
 
@@ -646,7 +666,6 @@ impl RecoveryController {
 mod tests {
     use super::*;
     use crate::in_sequence::{InSequence, DEFAULT_LATE_WINDOW_PACKETS};
-    use crate::predictor::Observation;
     use crate::predictor::{ConstantVelocity, DecelerateToStop, Hold};
     use crate::timer::MedianStdTimer;
     use teleop_protocol::wire::flags;
@@ -739,6 +758,40 @@ mod tests {
         assert_eq!(c.counters().reconciled, 1);
         let intended = 400.0 * 1e-5 + 4e-5; // seqs 0..=399 at 1e-5, plus 50's extra 4e-5
         assert!((x - intended).abs() < 2e-6, "x = {x}, intended = {intended}");
+    }
+
+    #[test]
+    fn late_packets_reach_the_predictor_in_sequence_order() {
+        // Constant velocity over the last 5 real commands; corrections applied at once, so
+        // each output below is the prediction alone.
+        let cfg = ControllerConfig { handover_blend_ms: 0.0, ..ControllerConfig::default() };
+        let cv = InSequence::new(ConstantVelocity::new(5), DEFAULT_LATE_WINDOW_PACKETS);
+        let mut c = RecoveryController::new(
+            cfg,
+            1,
+            Box::new(MedianStdTimer),
+            Box::new(cv),
+            Box::new(DecelerateToStop::new(100.0)),
+        );
+        c.start(0);
+        run(&mut c, 0, 100, |_| true); // 0..=49 at 1e-5
+                                       // 50 and 51 are predicted; 52, 53 arrive; then 51 and 50, late, carry 4e-5 each.
+        c.step(104 * MS, &mut [pkt(52, 104 * MS, 1e-5)]);
+        c.step(106 * MS, &mut [pkt(53, 106 * MS, 1e-5)]);
+        c.step(107 * MS, &mut [pkt(51, 107 * MS, 4e-5), pkt(50, 107 * MS, 4e-5)]);
+        assert_eq!(c.counters().reconciled, 2);
+        assert_eq!(c.counters().late_outside_predictor_window, 0);
+        // Silence: the first predicted command is the mean of 49..=53 (in sequence order),
+        // (3·1e-5 + 2·4e-5) / 5, not of 47, 48, 49, 52, 53 (all 1e-5).
+        let mut first = None;
+        for t in 108..200u64 {
+            let out = c.step(t * MS, &mut []);
+            if out.origin == CommandOrigin::Predicted && first.is_none() {
+                first = Some(out.delta.arms[0].delta_position_m.x);
+            }
+        }
+        let first = first.expect("the timer expired and predicted");
+        assert!((first - 2.2e-5).abs() < 1e-12, "first prediction {first}");
     }
 
     #[test]

@@ -5,19 +5,22 @@
 //! known. On a reordering network the real command of a slot often arrives after the slot was
 //! predicted and after newer commands were executed. The controller reconciles the arm with it
 //! (the handover correction); [`InSequence`] makes the predictor see it too, as if it had
-//! arrived in order: it rewinds to a checkpoint taken before the oldest unresolved
-//! prediction and replays the steps since, with the late command in its slot.
+//! arrived in order: it rewinds to the state before the late command's slot and replays the
+//! steps since, with the late command in its slot.
 //!
 //! ## Cost and bounds
 //!
 //! - An in-order stream with no outstanding prediction costs nothing extra: no log is kept.
-//! - While predictions are outstanding, each step is logged (`seq`, the real command or
-//!   "predicted"). A late command marks the log dirty; the replay runs once, lazily, before the
-//!   next step, so a control iteration that takes many late packets replays once.
-//! - The log spans at most `window_packets` sequence numbers. Older steps are folded into the
-//!   checkpoint and final: a command later than that is not fed back
-//!   ([`Observation::OutsideWindow`], which the controller counts). The replay therefore costs
-//!   at most `window_packets` filter steps.
+//! - While predictions are outstanding, each step is logged with the state before it (`seq`,
+//!   the real command or "predicted", a copy of the filter). A late command marks the log
+//!   dirty from its slot; the replay runs once, lazily, before the next step, from the
+//!   earliest slot that changed. A control iteration that takes many late packets replays
+//!   once, and the work is the number of steps since the latest-arriving slot, not the log.
+//! - The log spans at most `window_packets` sequence numbers; older steps are final. A
+//!   command later than that is not fed back ([`Observation::OutsideWindow`], which the
+//!   controller counts). A replay therefore costs at most `window_packets` filter steps.
+//! - Log entries are reused, so a filter whose `clone_from` does not allocate (all of ours)
+//!   makes the steady state allocation-free.
 //! - A replayed prediction is recomputed from the corrected state; it changes the filter's
 //!   state only. What the arm executed was already corrected by the controller.
 
@@ -31,21 +34,26 @@ use crate::predictor::{Observation, PredictorError, SequentialPredictor, ShortTe
 /// paper's 50 ms exponential delay.
 pub const DEFAULT_LATE_WINDOW_PACKETS: u64 = 64;
 
-/// One logged step: its sequence number and the real command, or `None` while it is known
-/// only by its prediction.
-type Step = (u64, Option<BimanualDelta>);
+/// One logged step.
+struct Step<P> {
+    seq: u64,
+    /// The real command, or `None` while the step is known only by its prediction.
+    real: Option<BimanualDelta>,
+    /// The filter's state before this step.
+    before: P,
+}
 
 /// A [`SequentialPredictor`] fed in sequence order by rewind and replay (module docs).
 pub struct InSequence<P: SequentialPredictor> {
-    /// The state after every step so far (valid unless `dirty`).
+    /// The state after every step so far (valid unless `dirty_from` is set).
     current: P,
-    /// The state before `log`'s first step.
-    checkpoint: P,
-    log: VecDeque<Step>,
+    log: VecDeque<Step<P>>,
+    /// Entries taken out of the log, kept for reuse.
+    spare: Vec<Step<P>>,
     /// Steps in `log` still known only by their prediction.
     unresolved: usize,
-    /// A late command was placed in `log`; `current` must be replayed.
-    dirty: bool,
+    /// The earliest log index whose step changed since `current` was computed.
+    dirty_from: Option<usize>,
     /// The newest step's sequence number.
     newest_seq: Option<u64>,
     window_packets: u64,
@@ -54,15 +62,15 @@ pub struct InSequence<P: SequentialPredictor> {
 }
 
 impl<P: SequentialPredictor> InSequence<P> {
-    /// `window_packets` ≥ 1: how far back in sequence numbers a late command is still placed.
+    /// `window_packets`: how far back in sequence numbers a late command is still placed
+    /// (0: none is; the predictor then sees only the commands that arrived in order).
     pub fn new(predictor: P, window_packets: u64) -> Self {
-        let window_packets = window_packets.max(1);
         Self {
-            checkpoint: predictor.clone(),
             current: predictor,
             log: VecDeque::with_capacity(window_packets.min(4096) as usize),
+            spare: Vec::new(),
             unresolved: 0,
-            dirty: false,
+            dirty_from: None,
             newest_seq: None,
             window_packets,
             replay_faults: 0,
@@ -80,22 +88,16 @@ impl<P: SequentialPredictor> InSequence<P> {
         self.replay_faults
     }
 
-    /// Re-runs the log from the checkpoint after a late command was placed.
+    /// Re-runs the log from the earliest changed step after late commands were placed.
     fn replay_if_dirty(&mut self) {
-        if !self.dirty {
-            return;
-        }
-        self.dirty = false;
-        // Leading real steps are final: fold them into the checkpoint.
-        while let Some((_, Some(_))) = self.log.front() {
-            if let Some((_, Some(cmd))) = self.log.pop_front() {
-                self.checkpoint.observe(&cmd);
+        let Some(from) = self.dirty_from.take() else { return };
+        self.current.clone_from(&self.log[from].before);
+        for j in from..self.log.len() {
+            if j > from {
+                self.log[j].before.clone_from(&self.current);
             }
-        }
-        self.current.clone_from(&self.checkpoint);
-        for (_, step) in &self.log {
-            match step {
-                Some(cmd) => self.current.observe(cmd),
+            match self.log[j].real {
+                Some(cmd) => self.current.observe(&cmd),
                 None => {
                     if self.current.predict_next().is_err() {
                         self.replay_faults += 1;
@@ -103,29 +105,41 @@ impl<P: SequentialPredictor> InSequence<P> {
                 }
             }
         }
-        if self.unresolved == 0 {
-            self.log.clear();
+        self.trim();
+    }
+
+    /// Drops the steps no late command can change any more: leading real steps, those older
+    /// than the window from `newest`, and the whole log once nothing is outstanding.
+    fn trim(&mut self) {
+        if self.dirty_from.is_some() {
+            return; // A replay still needs the states in the log.
+        }
+        let newest = self.newest_seq.unwrap_or(0);
+        while let Some(front) = self.log.front() {
+            let outside = newest - front.seq >= self.window_packets;
+            if !(outside || front.real.is_some() || self.unresolved == 0) {
+                break;
+            }
+            if let Some(step) = self.log.pop_front() {
+                self.unresolved -= usize::from(step.real.is_none());
+                self.spare.push(step);
+            }
         }
     }
 
-    /// Folds steps older than the window (from `newest`) into the checkpoint; drops the log
-    /// once nothing in it is outstanding.
-    fn evict(&mut self, newest: u64) {
-        while self.log.front().is_some_and(|&(s, _)| newest - s >= self.window_packets) {
-            match self.log.pop_front() {
-                Some((_, Some(cmd))) => self.checkpoint.observe(&cmd),
-                Some((_, None)) => {
-                    self.unresolved -= 1;
-                    if self.checkpoint.predict_next().is_err() {
-                        self.replay_faults += 1;
-                    }
-                }
-                None => {}
+    /// Logs the step about to be taken from `current`.
+    fn log_step(&mut self, seq: u64, real: Option<BimanualDelta>) {
+        let step = match self.spare.pop() {
+            Some(mut step) => {
+                step.before.clone_from(&self.current);
+                step.seq = seq;
+                step.real = real;
+                step
             }
-        }
-        if self.unresolved == 0 && !self.dirty {
-            self.log.clear();
-        }
+            None => Step { seq, real, before: self.current.clone() },
+        };
+        self.unresolved += usize::from(real.is_none());
+        self.log.push_back(step);
     }
 
     fn is_new(&self, seq: u64) -> bool {
@@ -141,45 +155,59 @@ impl<P: SequentialPredictor> ShortTermPredictor for InSequence<P> {
     fn observe(&mut self, seq: u64, command: &BimanualDelta) -> Observation {
         if self.is_new(seq) {
             self.replay_if_dirty();
+            if !self.log.is_empty() {
+                self.log_step(seq, Some(*command));
+            }
             self.current.observe(command);
             self.newest_seq = Some(seq);
-            if !self.log.is_empty() {
-                self.log.push_back((seq, Some(*command)));
-                self.evict(seq);
-            }
+            self.trim();
             return Observation::Placed;
         }
-        match self.log.binary_search_by_key(&seq, |s| s.0) {
-            Ok(i) if self.log[i].1.is_none() => {
-                self.log[i].1 = Some(*command);
+        match self.log.binary_search_by_key(&seq, |s| s.seq) {
+            Ok(i) if self.log[i].real.is_none() => {
+                self.log[i].real = Some(*command);
                 self.unresolved -= 1;
-                self.dirty = true;
+                self.dirty_from = Some(self.dirty_from.map_or(i, |d| d.min(i)));
                 Observation::Placed
             }
             _ => Observation::OutsideWindow,
         }
     }
 
+    /// `seq` must be newer than every step so far; an older one is taken as the next number,
+    /// so the log stays in sequence order.
     fn predict(&mut self, seq: u64) -> Result<BimanualDelta, PredictorError> {
         self.replay_if_dirty();
         let seq = if self.is_new(seq) { seq } else { self.newest_seq.map_or(seq, |n| n + 1) };
-        if self.log.is_empty() {
-            self.checkpoint.clone_from(&self.current);
+        let logged = self.window_packets > 0;
+        if logged {
+            self.log_step(seq, None);
         }
-        let predicted = self.current.predict_next()?;
-        self.newest_seq = Some(seq);
-        self.log.push_back((seq, None));
-        self.unresolved += 1;
-        self.evict(seq);
-        Ok(predicted)
+        match self.current.predict_next() {
+            Ok(predicted) => {
+                self.newest_seq = Some(seq);
+                self.trim();
+                Ok(predicted)
+            }
+            Err(e) => {
+                if logged {
+                    // The step did not happen: restore the state before it and forget it.
+                    if let Some(step) = self.log.pop_back() {
+                        self.current.clone_from(&step.before);
+                        self.unresolved -= 1;
+                        self.spare.push(step);
+                    }
+                }
+                Err(e)
+            }
+        }
     }
 
     fn reset(&mut self) {
         self.current.reset();
-        self.checkpoint.reset();
-        self.log.clear();
+        self.spare.extend(self.log.drain(..));
         self.unresolved = 0;
-        self.dirty = false;
+        self.dirty_from = None;
         self.newest_seq = None;
     }
 }
@@ -236,19 +264,32 @@ mod tests {
         assert_ne!(run(make(), &lost), a);
     }
 
+    /// 12 lost for good, 13 late: the replay starts at 13's slot, after the still-predicted
+    /// 12, and gives the state of the stream where 13 arrived in time.
+    fn lost_then_late_against_in_time<P: SequentialPredictor>(make: impl Fn() -> P) {
+        let mut in_time: Vec<(u64, bool)> = (1..=11).map(|s| (s, true)).collect();
+        in_time.extend([(12, false), (13, true), (14, true), (15, true), (16, true)]);
+        let mut late: Vec<(u64, bool)> = (1..=11).map(|s| (s, true)).collect();
+        late.extend([(12, false), (13, false), (14, true), (15, true), (13, true), (16, true)]);
+        assert_eq!(run(make(), &in_time), run(make(), &late));
+    }
+
     #[test]
     fn late_commands_give_the_in_order_state_kalman() {
         late_against_in_order(|| KalmanPredictor::new(KalmanConfig::default()));
+        lost_then_late_against_in_time(|| KalmanPredictor::new(KalmanConfig::default()));
     }
 
     #[test]
     fn late_commands_give_the_in_order_state_ukf() {
         late_against_in_order(|| UkfPredictor::new(UkfConfig::default(), KalmanConfig::default()));
+        lost_then_late_against_in_time(|| UkfPredictor::new(UkfConfig::default(), KalmanConfig::default()));
     }
 
     #[test]
     fn late_commands_give_the_in_order_state_constant_velocity() {
         late_against_in_order(|| ConstantVelocity::new(5));
+        lost_then_late_against_in_time(|| ConstantVelocity::new(5));
     }
 
     #[test]
@@ -264,6 +305,15 @@ mod tests {
         assert_eq!(w.observe(2, &cmd(2)), Observation::OutsideWindow);
         // A duplicate of an executed command, or of one never predicted, is not placed either.
         assert_eq!(w.observe(39, &cmd(39)), Observation::OutsideWindow);
+    }
+
+    #[test]
+    fn window_zero_feeds_nothing_late_back() {
+        let mut w = InSequence::new(KalmanPredictor::new(KalmanConfig::default()), 0);
+        w.observe(1, &cmd(1));
+        w.predict(2).unwrap();
+        assert!(w.log.is_empty());
+        assert_eq!(w.observe(2, &cmd(2)), Observation::OutsideWindow);
     }
 
     #[test]

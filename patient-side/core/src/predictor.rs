@@ -238,10 +238,21 @@ impl ShortTermPredictor for Hold {
 
 /// Constant-velocity extrapolation: the mean position and gripper delta of the last
 /// `history` real commands, and the last real rotation delta.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct ConstantVelocity {
     history: usize,
     recent: VecDeque<BimanualDelta>,
+}
+
+impl Clone for ConstantVelocity {
+    fn clone(&self) -> Self {
+        Self { history: self.history, recent: self.recent.clone() }
+    }
+    /// Reuses the buffer: [`crate::in_sequence::InSequence`] copies states on the 1 kHz path.
+    fn clone_from(&mut self, source: &Self) {
+        self.history = source.history;
+        self.recent.clone_from(&source.recent);
+    }
 }
 
 impl ConstantVelocity {

@@ -7,6 +7,12 @@
 //! reconciliations all occur), timing every `step` call. Baseline in the same run: the
 //! network monitor's update alone (the least the controller must do per packet). Also times
 //! one simulated-arm PD period (IK, PD, dynamics) against one forward-kinematics evaluation.
+//!
+//! A second scenario is Table II's reordering network: 25 % independent loss and an
+//! exponential delay of 50 ms mean per packet, released in arrival order, so most packets
+//! arrive after newer ones and are reconciled. It times `step` for each stateful predictor
+//! with late commands fed back (`late_window_packets` = 64, rewind and replay) against the
+//! same predictor with a window of 0, which feeds nothing late back (the baseline).
 //! Prints JSON.
 
 use std::time::Instant;
@@ -21,6 +27,56 @@ fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
     v.sort_by(|a, b| a.total_cmp(b));
     let p = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize];
     serde_json::json!({"p50": p(0.5), "p90": p(0.9), "p99": p(0.99), "max": p(1.0), "n": v.len()})
+}
+
+/// A 500 Hz stream through 25 % loss and a 50 ms-mean exponential delay (seeded LCG), as
+/// the packets each 1 ms tick receives.
+fn reordering_arrivals(steps: u64, delta: BimanualDelta) -> Vec<Vec<ReceivedCommand>> {
+    let mut rng = 0x2545_f491_4f6c_dd1du64;
+    let mut uniform = move || {
+        rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((rng >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+    };
+    let mut ticks = vec![Vec::new(); steps as usize];
+    for seq in 0..steps / 2 {
+        if uniform() < 0.25 {
+            continue;
+        }
+        let sent_ms = seq * 2;
+        let arrive_ms = sent_ms + (-50.0 * uniform().ln()).ceil() as u64;
+        if let Some(tick) = ticks.get_mut(arrive_ms as usize) {
+            tick.push(ReceivedCommand {
+                recv_ns: arrive_ms * 1_000_000,
+                command: SurgeonCommand { session_id: 1, seq, sent_ns: 0, flags: flags::PEDAL_ENGAGED, delta },
+            });
+        }
+    }
+    ticks
+}
+
+/// Times every `step` of a controller with short-term predictor `kind` and the given late
+/// window on the reordering arrivals.
+fn reordering_step_us(kind: &str, window: u64, arrivals: &[Vec<ReceivedCommand>]) -> serde_json::Value {
+    let mut cfg = PatientConfig::default();
+    cfg.predictor.short_term = patient_stack::registry::lookup::<patient_stack::registry::ShortTermKind>(kind)
+        .unwrap_or(&patient_stack::registry::KALMAN);
+    cfg.predictor.late_window_packets = window;
+    let mut c = patient_stack::build_controller(&cfg, 1);
+    c.start(0);
+    let mut us = Vec::with_capacity(arrivals.len());
+    let mut pk = Vec::with_capacity(16);
+    for (t, tick) in arrivals.iter().enumerate() {
+        pk.clear();
+        pk.extend_from_slice(tick);
+        let t0 = Instant::now();
+        let out = c.step(t as u64 * 1_000_000, &mut pk);
+        us.push(t0.elapsed().as_nanos() as f64 / 1e3);
+        std::hint::black_box(out);
+    }
+    let mut v = percentiles(us);
+    v["reconciled"] = serde_json::json!(c.counters().reconciled);
+    v["late_outside_predictor_window"] = serde_json::json!(c.counters().late_outside_predictor_window);
+    v
 }
 
 fn main() {
@@ -95,8 +151,16 @@ fn main() {
         std::hint::black_box(patient_robot::psm::forward(std::hint::black_box(&q[..6])));
     }
     let fk_ns = t0.elapsed().as_nanos() as f64 / n as f64;
+    let arrivals = reordering_arrivals(steps, delta);
+    let mut reordering = serde_json::Map::new();
+    for kind in ["constant_velocity", "kalman", "ukf"] {
+        let fed = reordering_step_us(kind, patient_core::in_sequence::DEFAULT_LATE_WINDOW_PACKETS, &arrivals);
+        let baseline = reordering_step_us(kind, 0, &arrivals);
+        reordering.insert(kind.into(), serde_json::json!({"late_fed_back": fed, "baseline_not_fed_back": baseline}));
+    }
     let out = serde_json::json!({
         "controller_step_us": percentiles(step_us),
+        "reordering_network_step_us": reordering,
         "baseline_monitor_record_us": percentiles(mon_us),
         "codec_command_encode_ns": enc_ns,
         "codec_command_decode_ns": dec_ns,

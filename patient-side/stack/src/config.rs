@@ -55,7 +55,7 @@ pub struct PredictorConfig {
     pub long_term_stop_ms: f64,
     /// How far back, in sequence numbers, a late real command still reaches the predictor's
     /// state (rewind and replay, `patient_core::in_sequence`); each replay costs at most this
-    /// many filter steps.
+    /// many filter steps; 0 feeds no late command back.
     pub late_window_packets: u64,
     pub kalman: KalmanConfig,
     pub ukf: UkfConfig,

@@ -6,6 +6,7 @@
 
 use std::process::Command;
 use std::time::Duration;
+use teleop_record::records;
 
 use teleop_e2e::{binary, endpoint, free_ports, Proc};
 use teleop_node::net::{open_session, ZenohOptions};
@@ -176,14 +177,16 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     // The recording holds the same mode events and the poses.
     let rec = teleop_record::read_recording(&d.join("session.mcap")).expect("recording");
     assert!(rec.truncated.is_none());
-    assert_eq!(rec.on_topic("/patient/mode_event").count(), transitions.len());
-    assert!(rec.on_topic("/psm1/tool_pose").count() > 500);
-    assert!(rec.on_topic("/patient/malformed").count() >= 15);
+    // Every record reads back into its topic's type.
+    let events: Vec<_> = rec.records(&records::PATIENT_MODE_EVENT).collect::<Result<_, _>>().expect("mode events");
+    assert_eq!(events.len(), transitions.len());
+    assert!(rec.on_topic(records::TOOL_POSE[0].name).count() > 500);
+    assert!(rec.records(&records::MALFORMED).filter(|r| r.is_ok()).count() >= 15);
     // What the controller executed, one record per non-idle iteration.
-    let executed: Vec<&serde_json::Value> = rec.on_topic("/patient/command_executed").map(|m| &m.value).collect();
+    let executed: Vec<_> = rec.records(&records::COMMAND_EXECUTED).collect::<Result<_, _>>().expect("executed");
     assert!(executed.len() > 1000, "{}", executed.len());
-    assert!(executed.iter().all(|v| v["arms"].as_array().map(|a| a.len()) == Some(2) && v["mode"].is_string()));
-    assert!(executed.iter().any(|v| v["source"] == "surgeon") && executed.iter().any(|v| v["source"] == "planner"));
+    assert!(executed.iter().all(|(_, e)| records::delta_of(&e.arms).is_some()));
+    assert!(executed.iter().any(|(_, e)| e.source == "surgeon") && executed.iter().any(|(_, e)| e.source == "planner"));
     assert!(rec.metadata.contains_key("config_toml"));
 
     // The determinism gate: the recorded inputs, replayed through the same tick in virtual
@@ -202,9 +205,10 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
 
     // The relay's recording: one verdict per packet it received, its statistics, its profile.
     let relay_rec = teleop_record::read_recording(&d.join("relay.mcap")).expect("relay recording");
-    assert_eq!(relay_rec.on_topic("/netem/verdict").count() as u64, relay_stats["received"].as_u64().unwrap());
-    let outages = relay_rec.on_topic("/netem/verdict").filter(|m| m.value["outcome"] == "outage").count() as u64;
+    let verdicts: Vec<_> = relay_rec.records(&records::NETEM_VERDICT).collect::<Result<_, _>>().expect("verdicts");
+    assert_eq!(verdicts.len() as u64, relay_stats["received"].as_u64().unwrap());
+    let outages = verdicts.iter().filter(|(_, v)| v.outcome == "outage").count() as u64;
     assert_eq!(outages, relay_stats["drops_by_cause"]["outage"].as_u64().unwrap());
-    assert!(relay_rec.on_topic("/netem/stats").count() >= 5);
+    assert!(relay_rec.on_topic(records::NETEM_STATS.name).count() >= 5);
     assert!(relay_rec.metadata.get("profile_toml").is_some_and(|t| t.contains("duration_s")));
 }

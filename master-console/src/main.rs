@@ -20,7 +20,10 @@ use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, Message, Mode, ResetRequest, SurgeonCommand, ARM_COUNT};
-use teleop_record::{command_json, schemas, RecordSender, Recorder, RecorderThread};
+use teleop_record::records::{
+    self, CommandRecord, FeedbackRecord, ModeEventRecord, MotionPrimitiveRecord, ResetRecord,
+};
+use teleop_record::{RecordSender, Recorder, RecorderThread};
 use zenoh::Wait;
 
 #[derive(Parser)]
@@ -369,24 +372,22 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
             meta.insert("software_version".into(), env!("CARGO_PKG_VERSION").into());
             meta.insert("rate_hz".into(), rate_hz.to_string());
             let mut r = Recorder::create(path, time_offset_ns, meta)?;
-            r.add_channel("/console/command_sent", schemas::SURGEON_COMMAND)?;
-            r.add_channel("/console/reset_sent", schemas::RESET_REQUEST)?;
-            r.add_channel("/console/mode_event", schemas::MODE_EVENT)?;
-            r.add_channel("/console/feedback", schemas::STATS)?;
-            r.add_channel("/console/motion_primitive", schemas::MOTION_PRIMITIVE)?;
-            let (tx, thread) = RecorderThread::spawn::<serde_json::Value>(r)?;
+            r.add_topics(&[
+                records::COMMAND_SENT.channel(),
+                records::RESET_SENT.channel(),
+                records::CONSOLE_MODE_EVENT.channel(),
+                records::CONSOLE_FEEDBACK.channel(),
+                records::MOTION_PRIMITIVE.channel(),
+            ])?;
+            let (tx, thread) = RecorderThread::spawn(r)?;
             (tx, Some(thread))
         }
         None => (RecordSender::disabled(), None),
     };
-    let record = {
-        let tx = record_tx.clone();
-        move |topic: &'static str, t: u64, v: serde_json::Value| tx.send(topic, t, v)
-    };
 
     let observed = Arc::new(Observed::default());
     let obs = observed.clone();
-    let rec_mode = record.clone();
+    let rec_mode = record_tx.clone();
     let _mode_sub = session
         .declare_subscriber(keys.mode.clone())
         .callback(move |s| {
@@ -408,21 +409,34 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
                     }
                     tracing::warn!("patient is in E-STOP: a surgeon reset is needed to resume");
                 }
-                rec_mode("/console/mode_event", clock.now_ns(), json!({"event_seq": e.event_seq, "from": e.from.name(), "to": e.to.name(), "reason": format!("{:?}", e.reason), "head_seq": e.head_seq}));
+                let record = ModeEventRecord {
+                    event_seq: e.event_seq,
+                    time_ns: e.time_ns,
+                    from: e.from.name().into(),
+                    to: e.to.name().into(),
+                    reason: format!("{:?}", e.reason),
+                    head_seq: Some(e.head_seq),
+                };
+                rec_mode.send(&records::CONSOLE_MODE_EVENT, clock.now_ns(), record);
             }
         })
         .wait()
         .map_err(|e| anyhow!("subscriber {}: {e}", keys.mode))?;
     let obs = observed.clone();
-    let rec_fb = record.clone();
+    let rec_fb = record_tx.clone();
     let _fb_sub = session
         .declare_subscriber(keys.feedback.clone())
         .callback(move |s| {
             if let Ok(Message::RobotFeedback(f)) = Message::decode(&s.payload().to_bytes()) {
                 let n = obs.feedback.fetch_add(1, Ordering::Relaxed);
                 if n % 10 == 0 {
-                    let p: Vec<[f64; 3]> = f.measured.iter().map(|m| [m.position_m.x, m.position_m.y, m.position_m.z]).collect();
-                    rec_fb("/console/feedback", clock.now_ns(), json!({"feedback_seq": f.feedback_seq, "mode": f.mode.name(), "head_seq": f.head_seq, "measured_m": p}));
+                    let record = FeedbackRecord {
+                        feedback_seq: f.feedback_seq,
+                        mode: f.mode.name().into(),
+                        head_seq: f.head_seq,
+                        measured_m: f.measured.iter().map(|m| m.position_m.into()).collect(),
+                    };
+                    rec_fb.send(&records::CONSOLE_FEEDBACK, clock.now_ns(), record);
                 }
             }
         })
@@ -488,14 +502,13 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
             send_errors += 1;
         }
         if let Message::SurgeonCommand(c) = &msg {
-            record("/console/command_sent", clock.now_ns(), command_json(c, None));
+            record_tx.send(&records::COMMAND_SENT, clock.now_ns(), CommandRecord::new(c, None));
         }
         // The source's ground-truth motion primitives, when they change.
         if mp != last_mp {
             last_mp = mp;
-            let arms: Vec<serde_json::Value> =
-                mp.iter().map(|m| m.map_or(serde_json::Value::Null, |m| m.label().into())).collect();
-            record("/console/motion_primitive", clock.now_ns(), json!({"seq": seq, "arms": arms}));
+            let arms = mp.iter().map(|m| m.map(|m| m.label().to_string())).collect();
+            record_tx.send(&records::MOTION_PRIMITIVE, clock.now_ns(), MotionPrimitiveRecord { seq, arms });
         }
 
         // Resets.
@@ -519,7 +532,8 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
                 reset_send_errors += 1;
                 tracing::warn!(error = %e, request_id = r.request_id, "could not send the surgeon reset");
             }
-            record("/console/reset_sent", clock.now_ns(), json!({"request_id": r.request_id, "time_ns": r.time_ns}));
+            let record = ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns };
+            record_tx.send(&records::RESET_SENT, clock.now_ns(), record);
             tracing::info!(request_id = r.request_id, t_s, "sent surgeon reset");
         }
     }
@@ -549,7 +563,6 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
     }
     let mut stats = stats;
     stats["records_dropped"] = json!(record_tx.dropped());
-    drop(record);
     drop(record_tx);
     if let Some(thread) = recorder {
         let written = thread.finish().context("recording")?;

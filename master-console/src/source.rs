@@ -31,7 +31,7 @@ use teleop_data::labels::{load_labels, GrasperArms};
 use teleop_protocol::pose::{ArmDelta, ArmPose};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, ARM_COUNT};
-use teleop_record::{parse_command_full, read_recording, RecordError};
+use teleop_record::{read_recording, records, RecordError};
 use thiserror::Error;
 
 #[derive(Debug, Error)]
@@ -372,30 +372,38 @@ impl RecordedSource {
     pub fn from_mcap(path: &Path, looped: bool) -> Result<Self, SourceError> {
         let rec = read_recording(path)?;
         let mut notes = Vec::new();
-        let mut topic = "/console/command_sent";
-        if rec.on_topic(topic).next().is_none() {
-            topic = "/patient/command_received";
-        }
-        let want = teleop_record::schemas::SURGEON_COMMAND.name;
-        if let Some(m) = rec.on_topic(topic).find(|m| m.schema != want) {
+        let topic = if rec.on_topic(records::COMMAND_SENT.name).next().is_some() {
+            records::COMMAND_SENT
+        } else {
+            records::COMMAND_RECEIVED
+        };
+        let want = topic.schema.name;
+        if let Some(m) = rec.on_topic(topic.name).find(|m| m.schema != want) {
             return Err(SourceError::UnknownSchema {
                 path: path.display().to_string(),
-                topic: topic.into(),
+                topic: topic.name.into(),
                 sequence: m.sequence,
                 schema: m.schema.clone(),
             });
         }
-        let mut cmds: Vec<(u64, u64, u8, teleop_protocol::pose::BimanualDelta)> = rec
-            .on_topic(topic)
-            .filter_map(|m| parse_command_full(&m.value).map(|(seq, f, d)| (m.log_time_ns, seq, f, d)))
-            .collect();
+        let mut cmds: Vec<(u64, u64, u8, teleop_protocol::pose::BimanualDelta)> = Vec::new();
+        let mut invalid = 0u64;
+        for r in rec.records(&topic) {
+            match r.ok().and_then(|(t, c)| Some((t, c.seq, c.flags, c.delta_renormalised()?))) {
+                Some(c) => cmds.push(c),
+                None => invalid += 1,
+            }
+        }
         if cmds.is_empty() {
             return Err(SourceError::NoCommands { path: path.display().to_string() });
+        }
+        if invalid > 0 {
+            notes.push(format!("{invalid} records on {} were not valid commands and were skipped", topic.name));
         }
         if let Some(cut) = &rec.truncated {
             notes.push(format!("recording cut short ({cut}); read what was flushed"));
         }
-        notes.push(format!("topic: {topic}"));
+        notes.push(format!("topic: {}", topic.name));
         cmds.sort_by_key(|c| c.1);
         cmds.dedup_by_key(|c| c.1);
         let t0 = cmds.iter().map(|c| c.0).min().unwrap_or(0);

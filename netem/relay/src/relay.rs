@@ -14,6 +14,7 @@ use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
+use teleop_record::records;
 
 use serde::Serialize;
 use teleop_node::clock::{Clock, MonotonicClock};
@@ -178,15 +179,8 @@ impl Relay {
                 Some((path, meta)) => {
                     let mut r = teleop_record::Recorder::create(path, offset_ns, meta.clone())
                         .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
-                    for (topic, schema) in [
-                        ("/netem/verdict", teleop_record::schemas::NETEM_VERDICT),
-                        ("/netem/stats", teleop_record::schemas::STATS),
-                    ] {
-                        r.add_channel(topic, schema).map_err(|e| RelayError::Trace {
-                            path: path.display().to_string(),
-                            message: e.to_string(),
-                        })?;
-                    }
+                    r.add_topics(&[records::NETEM_VERDICT.channel(), records::NETEM_STATS.channel()])
+                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
                     Some((r, path.display().to_string()))
                 }
                 None => None,
@@ -202,17 +196,25 @@ impl Relay {
                             }
                             if let Some((m, p)) = mcap.as_mut() {
                                 let (outcome, delay_ns, copies) = match v.outcome {
-                                    netem::trace::Outcome::Deliver { delay_ns, copies } => ("deliver", delay_ns, copies),
+                                    netem::trace::Outcome::Deliver { delay_ns, copies } => {
+                                        ("deliver", delay_ns, copies)
+                                    }
                                     netem::trace::Outcome::Loss => ("loss", 0, 0),
                                     netem::trace::Outcome::Outage => ("outage", 0, 0),
                                 };
-                                m.write("/netem/verdict", v.arrival_ns, &serde_json::json!({"index": v.index, "outcome": outcome, "delay_ns": delay_ns, "copies": copies}))
+                                let record = records::VerdictRecord {
+                                    index: v.index,
+                                    outcome: outcome.into(),
+                                    delay_ns,
+                                    copies: copies.into(),
+                                };
+                                m.record(&records::NETEM_VERDICT, v.arrival_ns, &record)
                                     .map_err(|e| err(p, e.to_string()))?;
                             }
                         }
                         Record::Stats(t, json) => {
                             if let Some((m, p)) = mcap.as_mut() {
-                                m.write("/netem/stats", t, &json).map_err(|e| err(p, e.to_string()))?;
+                                m.record(&records::NETEM_STATS, t, &json).map_err(|e| err(p, e.to_string()))?;
                             }
                         }
                         Record::End => break,

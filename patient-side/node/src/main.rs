@@ -17,7 +17,7 @@ use patient_stack::config::PatientConfig;
 use serde_json::{json, Value};
 use teleop_node::cli::{init_logging, ZenohArgs};
 use teleop_protocol::wire::{flags, Mode, ARM_COUNT};
-use teleop_record::{parse_command_full, parse_vec3, read_recording, RecordingContents};
+use teleop_record::{read_recording, records, RecordingContents};
 
 #[derive(Parser)]
 #[command(
@@ -199,34 +199,56 @@ fn mode_from_name(name: &str) -> Option<Mode> {
     Mode::ALL.into_iter().find(|m| m.name() == name)
 }
 
-fn patient_samples(rec: &RecordingContents) -> (Vec<Anchor>, Vec<StateSample>) {
-    let arms3 = |v: &Value, key: &str| -> Option<[nalgebra::Vector3<f64>; ARM_COUNT]> {
-        let arms = v.get("arms")?.as_array()?;
-        let mut out = [nalgebra::Vector3::zeros(); ARM_COUNT];
-        for (i, slot) in out.iter_mut().enumerate() {
-            *slot = parse_vec3(arms.get(i)?.get(key)?)?;
+/// The anchors and 100 Hz states of a patient recording; records that do not have their
+/// topic's shape are counted in the last value.
+fn patient_samples(rec: &RecordingContents) -> (Vec<Anchor>, Vec<StateSample>, u64) {
+    let mut unreadable = 0u64;
+    let to3 = |v: &[f64; 3]| nalgebra::Vector3::from(*v);
+    let mut anchors = Vec::new();
+    for r in rec.records(&records::ANCHOR) {
+        match r {
+            Ok((_, a)) if a.arms.len() == ARM_COUNT => anchors
+                .push(Anchor { base_seq: a.base_seq, position_m: std::array::from_fn(|i| to3(&a.arms[i].position_m)) }),
+            _ => unreadable += 1,
         }
-        Some(out)
-    };
-    let anchors = rec
-        .on_topic("/patient/anchor")
-        .filter_map(|m| {
-            Some(Anchor { base_seq: m.value.get("base_seq")?.as_u64()?, position_m: arms3(&m.value, "position_m")? })
-        })
-        .collect();
-    let samples = rec
-        .on_topic("/patient/state")
-        .filter_map(|m| {
+    }
+    let mut samples = Vec::new();
+    for r in rec.records(&records::PATIENT_STATE) {
+        let sample = r.ok().and_then(|(time_ns, st)| {
+            (st.arms.len() == ARM_COUNT).then_some(())?;
             Some(StateSample {
-                time_ns: m.log_time_ns,
-                mode: mode_from_name(m.value.get("mode")?.as_str()?)?,
-                head_seq: m.value.get("head_seq")?.as_u64()?,
-                measured_m: arms3(&m.value, "measured_m")?,
-                reference_m: arms3(&m.value, "reference_m")?,
+                time_ns,
+                mode: mode_from_name(&st.mode)?,
+                head_seq: st.head_seq,
+                measured_m: std::array::from_fn(|i| to3(&st.arms[i].measured_m)),
+                reference_m: std::array::from_fn(|i| to3(&st.arms[i].reference_m)),
             })
-        })
-        .collect();
-    (anchors, samples)
+        });
+        match sample {
+            Some(s) => samples.push(s),
+            None => unreadable += 1,
+        }
+    }
+    (anchors, samples, unreadable)
+}
+
+/// The console's sent commands as `(seq, Δp per arm)`, zero where the pedal was released;
+/// with the number of records that were not valid commands.
+type SentMotion = (u64, [nalgebra::Vector3<f64>; ARM_COUNT]);
+
+fn sent_motion(rec: &RecordingContents) -> (Vec<SentMotion>, u64) {
+    let mut unreadable = 0u64;
+    let mut out = Vec::new();
+    for r in rec.records(&records::COMMAND_SENT) {
+        match r.ok().and_then(|(_, c)| Some((c.seq, c.flags, records::delta_of(&c.arms)?))) {
+            Some((seq, f, d)) => out.push((
+                seq,
+                d.arms.map(|a| if flags::drives_robot(f) { a.delta_position_m } else { nalgebra::Vector3::zeros() }),
+            )),
+            None => unreadable += 1,
+        }
+    }
+    (out, unreadable)
 }
 
 fn summarize(a: SummarizeArgs) -> Result<()> {
@@ -236,14 +258,10 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
     let console = a.console_summary.as_deref().map(read_json).transpose()?;
     let console_rec = a.console_mcap.as_deref().map(read_recording).transpose()?;
 
-    let (anchors, samples) = patient_samples(&patient_rec);
-    let path_report = console_rec.as_ref().map(|c| {
-        let path = IntendedPath::from_commands(c.on_topic("/console/command_sent").filter_map(|m| {
-            let (seq, f, d) = parse_command_full(&m.value)?;
-            let dp =
-                d.arms.map(|a| if flags::drives_robot(f) { a.delta_position_m } else { nalgebra::Vector3::zeros() });
-            Some((seq, dp))
-        }));
+    let (anchors, samples, unreadable_patient) = patient_samples(&patient_rec);
+    let sent_commands = console_rec.as_ref().map(sent_motion);
+    let path_report = sent_commands.as_ref().map(|(sent, _)| {
+        let path = IntendedPath::from_commands(sent.iter().copied());
         path_error(&path, &anchors, &samples)
     });
 
@@ -263,7 +281,7 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
         }
     }
     let g = |v: &Option<Value>, k: &str| v.as_ref().and_then(|v| v.get(k)).cloned().unwrap_or(Value::Null);
-    let sent = console_rec.as_ref().map(|c| c.on_topic("/console/command_sent").count());
+    let sent = console_rec.as_ref().map(|c| c.on_topic(records::COMMAND_SENT.name).count());
     let summary = json!({
         "packets": {
             "sent": sent.map(Value::from).unwrap_or_else(|| g(&console, "sent")),
@@ -276,7 +294,7 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
             "delivered": g(&relay, "delivered"),
             "relay_loss_rate": g(&relay, "loss_rate"),
             "relay_mean_burst_length": g(&relay, "mean_burst_length"),
-            "patient_received": patient_rec.on_topic("/patient/command_received").count(),
+            "patient_received": patient_rec.on_topic(records::COMMAND_RECEIVED.name).count(),
             "patient_malformed": patient.get("malformed_packets").cloned().unwrap_or(Value::Null),
         },
         "modes_visited": patient.get("modes_visited").cloned().unwrap_or(Value::Null),
@@ -295,6 +313,8 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
         "recordings": {
             "patient": a.patient_mcap.display().to_string(),
             "patient_truncated": patient_rec.truncated,
+            "patient_unreadable_records": unreadable_patient,
+            "console_unreadable_records": sent_commands.as_ref().map(|(_, n)| *n),
             "console": a.console_mcap.as_ref().map(|p| p.display().to_string()),
         },
         "duration_s": patient.get("duration_s").cloned().unwrap_or(Value::Null),

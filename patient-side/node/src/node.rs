@@ -23,7 +23,7 @@ use anyhow::{anyhow, Context, Result};
 use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand, RecoveryController};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::frames::{mode_event_json, world_from_base, ARM_FRAMES, TOOL_FRAMES};
+use patient_stack::frames::{mode_event_record, world_from_base, ARM_FRAMES, TOOL_FRAMES};
 use patient_stack::tick::{PatientLoop, TickOutput};
 
 use crate::resim;
@@ -31,13 +31,14 @@ use serde_json::{json, Value};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::{open_session, ZenohOptions};
 use teleop_protocol::keys::SessionKeys;
-use teleop_protocol::pose::{ArmPose, BimanualDelta};
+use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::{Message, Mode, ModeEvent, RobotFeedback, ARM_COUNT};
 use teleop_protocol::RateLimiter;
-use teleop_record::{
-    command_json, frame_transform, pose_in_frame, schemas, vec3_json, RecordPayload, RecordSender, Recorder,
-    RecorderThread,
+use teleop_record::records::{
+    self, AnchorArm, AnchorRecord, ArmStateRecord, CommandRecord, ExecutedRecord, LoopStartRecord, MalformedRecord,
+    MonitorRecord, PatientStateRecord, PoseRecord, ResetRecord, TickRecord,
 };
+use teleop_record::{frame_transform, pose_in_frame, RecordSender, Recorder, RecorderThread};
 use zenoh::Wait;
 
 /// What the node needs to run.
@@ -58,37 +59,6 @@ enum Input {
     Reset { request_id: u32, recv_ns: u64 },
 }
 
-/// What a loop hands the recorder. The 1 kHz control loop sends the typed `Executed`; only
-/// the recorder thread turns it into JSON, so the loop neither formats nor builds JSON.
-enum Payload {
-    Json(Value),
-    Executed {
-        mode: Mode,
-        origin: CommandOrigin,
-        head_seq: Option<u64>,
-        delta: BimanualDelta,
-    },
-    /// One control iteration's inputs, for `resim`.
-    Tick {
-        now_ns: u64,
-        packets: Vec<ReceivedCommand>,
-        resets: u32,
-        reanchored_at: Option<[ArmPose; ARM_COUNT]>,
-    },
-}
-
-impl RecordPayload for Payload {
-    fn into_json(self) -> Value {
-        match self {
-            Payload::Json(v) => v,
-            Payload::Executed { mode, origin, head_seq, delta } => resim::executed_json(mode, origin, head_seq, &delta),
-            Payload::Tick { now_ns, packets, resets, reanchored_at } => {
-                resim::tick_json(now_ns, &packets, resets, reanchored_at.as_ref())
-            }
-        }
-    }
-}
-
 #[derive(Clone, Copy)]
 struct RobotState {
     measured: [ArmPose; ARM_COUNT],
@@ -102,14 +72,9 @@ struct ControlStatus {
     reference: [ArmPose; ARM_COUNT],
 }
 
-/// Runs the node until `stop` is set or the duration passes; returns its summary.
-/// The patient's recording: typed payloads, turned into JSON in the recorder thread.
-type Recording = RecordSender<Payload>;
-
-/// Records a JSON value.
-fn record_json(recording: &Recording, topic: &'static str, time_ns: u64, value: Value) {
-    recording.send(topic, time_ns, Payload::Json(value));
-}
+/// The patient's recording: typed records (`teleop_record::records`), turned into JSON in
+/// the recorder thread.
+type Recording = RecordSender;
 
 /// Starts the recorder thread when `--record` was given.
 fn start_recording(opts: &NodeOptions, time_offset_ns: u64) -> Result<(Recording, Option<RecorderThread>)> {
@@ -120,23 +85,21 @@ fn start_recording(opts: &NodeOptions, time_offset_ns: u64) -> Result<(Recording
     meta.insert("config_toml".into(), opts.config_text.clone());
     meta.insert("timer".into(), format!("{:?}", opts.config.timer.kind));
     let mut rec = Recorder::create(path, time_offset_ns, meta)?;
-    for (topic, schema) in [
-        ("/patient/command_received", schemas::SURGEON_COMMAND),
-        (resim::EXECUTED_TOPIC, schemas::EXECUTED_COMMAND),
-        (resim::MODE_EVENT_TOPIC, schemas::MODE_EVENT),
-        (resim::TICK_TOPIC, schemas::PATIENT_TICK),
-        (resim::LOOP_START_TOPIC, schemas::STATS),
-        ("/patient/reset", schemas::RESET_REQUEST),
-        ("/patient/state", schemas::PATIENT_STATE),
-        ("/patient/anchor", schemas::ANCHOR),
-        ("/patient/monitor", schemas::STATS),
-        ("/patient/malformed", schemas::STATS),
-        ("/psm1/tool_pose", schemas::POSE_IN_FRAME),
-        ("/psm2/tool_pose", schemas::POSE_IN_FRAME),
-        ("/tf", schemas::FRAME_TRANSFORM),
-    ] {
-        rec.add_channel(topic, schema)?;
-    }
+    rec.add_topics(&[
+        records::COMMAND_RECEIVED.channel(),
+        records::COMMAND_EXECUTED.channel(),
+        records::PATIENT_MODE_EVENT.channel(),
+        records::PATIENT_TICK.channel(),
+        records::LOOP_START.channel(),
+        records::PATIENT_RESET.channel(),
+        records::PATIENT_STATE.channel(),
+        records::ANCHOR.channel(),
+        records::MONITOR.channel(),
+        records::MALFORMED.channel(),
+        records::TOOL_POSE[0].channel(),
+        records::TOOL_POSE[1].channel(),
+        records::TF.channel(),
+    ])?;
     let (sender, thread) = RecorderThread::spawn(rec)?;
     Ok((sender, Some(thread)))
 }
@@ -173,7 +136,7 @@ fn subscribe_inputs(
             let bytes = sample.payload().to_bytes();
             match Message::decode(&bytes) {
                 Ok(Message::SurgeonCommand(command)) => {
-                    record_json(&cmd_rec, "/patient/command_received", now, command_json(&command, Some(now)));
+                    cmd_rec.send(&records::COMMAND_RECEIVED, now, CommandRecord::new(&command, Some(now)));
                     if cmd_tx.send(Input::Command(ReceivedCommand { recv_ns: now, command })).is_err() {
                         cmd_undelivered.fetch_add(1, Ordering::Relaxed);
                     }
@@ -184,7 +147,7 @@ fn subscribe_inputs(
                         Ok(m) => format!("unexpected {:?} on the command key", m.kind()),
                     };
                     cmd_malformed.fetch_add(1, Ordering::Relaxed);
-                    record_json(&cmd_rec, "/patient/malformed", now, json!({"len": bytes.len(), "error": err}));
+                    cmd_rec.send(&records::MALFORMED, now, MalformedRecord { len: bytes.len(), error: err.clone() });
                     if let Some(suppressed) = warn.lock().ok().and_then(|mut w| w.allow(now)) {
                         tracing::warn!(error = %err, suppressed, "dropping malformed packet on the command key");
                     }
@@ -200,12 +163,8 @@ fn subscribe_inputs(
             let now = clock.now_ns();
             match Message::decode(&sample.payload().to_bytes()) {
                 Ok(Message::ResetRequest(r)) if r.session_id == session_id => {
-                    record_json(
-                        &reset_rec,
-                        "/patient/reset",
-                        now,
-                        json!({"request_id": r.request_id, "time_ns": r.time_ns}),
-                    );
+                    let record = ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns };
+                    reset_rec.send(&records::PATIENT_RESET, now, record);
                     if tx.send(Input::Reset { request_id: r.request_id, recv_ns: now }).is_err() {
                         reset_undelivered.fetch_add(1, Ordering::Relaxed);
                     }
@@ -287,12 +246,8 @@ fn spawn_feedback(
         let (mut seq, mut failed) = (0u64, 0u64);
         let mut next = clock.now_ns();
         for a in 0..ARM_COUNT {
-            record_json(
-                &recording,
-                "/tf",
-                0,
-                frame_transform(o.time_offset_ns, "world", ARM_FRAMES[a], &world_from_base(a)),
-            );
+            let world_from_base = frame_transform(o.time_offset_ns, "world", ARM_FRAMES[a], &world_from_base(a));
+            recording.send(&records::TF, 0, world_from_base);
         }
         while !sh.stop.load(Ordering::Relaxed) {
             next += o.period_ns;
@@ -326,26 +281,19 @@ fn spawn_feedback(
 
 /// The 100 Hz state, tool poses and transforms.
 fn record_state(recording: &Recording, now: u64, unix: u64, st: &RobotState, cs: &ControlStatus) {
-    let arms: Vec<Value> = (0..ARM_COUNT)
-        .map(|a| {
-            json!({
-                "reference_m": vec3_json(&cs.reference[a].position_m),
-                "measured_m": vec3_json(&st.measured[a].position_m),
-                "gripper_rad": st.measured[a].gripper_rad,
-                "joints": st.joints[a].to_vec(),
-            })
+    let arms = (0..ARM_COUNT)
+        .map(|a| ArmStateRecord {
+            reference_m: cs.reference[a].position_m.into(),
+            measured_m: st.measured[a].position_m.into(),
+            gripper_rad: st.measured[a].gripper_rad,
+            joints: st.joints[a].to_vec(),
         })
         .collect();
-    record_json(
-        recording,
-        "/patient/state",
-        now,
-        json!({"mode": cs.mode.name(), "head_seq": cs.head_seq, "arms": arms}),
-    );
-    record_json(recording, "/psm1/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[0], &st.measured[0]));
-    record_json(recording, "/psm2/tool_pose", now, pose_in_frame(unix, ARM_FRAMES[1], &st.measured[1]));
+    let state = PatientStateRecord { mode: cs.mode.name().into(), head_seq: cs.head_seq, arms };
+    recording.send(&records::PATIENT_STATE, now, state);
     for a in 0..ARM_COUNT {
-        record_json(recording, "/tf", now, frame_transform(unix, ARM_FRAMES[a], TOOL_FRAMES[a], &st.measured[a]));
+        recording.send(&records::TOOL_POSE[a], now, pose_in_frame(unix, ARM_FRAMES[a], &st.measured[a]));
+        recording.send(&records::TF, now, frame_transform(unix, ARM_FRAMES[a], TOOL_FRAMES[a], &st.measured[a]));
     }
 }
 
@@ -395,7 +343,7 @@ fn control_loop(
     let mut patient = PatientLoop::new(cfg, opts.session_id, [home; ARM_COUNT]);
     let start_ns = clock.now_ns();
     patient.start(start_ns);
-    record_json(recording, resim::LOOP_START_TOPIC, start_ns, json!({"start_ns": start_ns}));
+    recording.send(&records::LOOP_START, start_ns, LoopStartRecord { start_ns });
     let period_ns = cfg.control_period_us * 1000;
     let mut next = start_ns;
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(64);
@@ -417,7 +365,7 @@ fn control_loop(
             break;
         }
         let resets = drain_inputs(&inputs.rx, &mut packets, &mut out);
-        let consumed = if recording.on() { packets.clone() } else { Vec::new() };
+        let consumed = if recording.on() { resim::tick_packets(&packets) } else { Vec::new() };
         let tick = out
             .patient
             .tick(now, &mut packets, || sh.robot_state.lock().map(|s| s.measured).unwrap_or([home; ARM_COUNT]));
@@ -429,16 +377,14 @@ fn control_loop(
         }
         let s = &tick.step;
         if s.origin != CommandOrigin::Hold {
-            recording.send(
-                resim::EXECUTED_TOPIC,
-                now,
-                Payload::Executed { mode: s.mode, origin: s.origin, head_seq: s.head_seq, delta: s.delta },
-            );
+            let executed = ExecutedRecord::new(s.mode.name(), s.origin.name(), s.head_seq, &s.delta);
+            recording.send(&records::COMMAND_EXECUTED, now, executed);
         }
+        let reanchored_at = tick.reanchored_at.map(|m| m.each_ref().map(PoseRecord::from));
         recording.send(
-            resim::TICK_TOPIC,
+            &records::PATIENT_TICK,
             now,
-            Payload::Tick { now_ns: now, packets: consumed, resets, reanchored_at: tick.reanchored_at },
+            TickRecord { now_ns: now, packets: consumed, resets, reanchored_at },
         );
         if now.saturating_sub(last_monitor_record) >= MONITOR_RECORD_PERIOD_NS {
             last_monitor_record = now;
@@ -489,8 +435,8 @@ fn publish_tick(
     let s = &tick.step;
     let targets: [ArmPose; ARM_COUNT] = std::array::from_fn(|a| *out.patient.references()[a].target());
     if let Some(base_seq) = s.anchor_base_seq {
-        let arms: Vec<Value> = targets.iter().map(|p| json!({"position_m": vec3_json(&p.position_m)})).collect();
-        record_json(recording, "/patient/anchor", now, json!({"base_seq": base_seq, "arms": arms}));
+        let arms = targets.iter().map(|p| AnchorArm { position_m: p.position_m.into() }).collect();
+        recording.send(&records::ANCHOR, now, AnchorRecord { base_seq, arms });
     }
     if let Ok(mut sp) = sh.setpoints.lock() {
         *sp = tick.setpoints;
@@ -514,7 +460,7 @@ fn publish_tick(
         if mode_tx.send(ev).is_err() {
             out.mode_events_undelivered += 1;
         }
-        record_json(recording, resim::MODE_EVENT_TOPIC, now, mode_event_json(t, event_seq));
+        recording.send(&records::PATIENT_MODE_EVENT, now, mode_event_record(t, event_seq));
         let t_s = (t.time_ns - out.start_ns) as f64 / 1e9;
         if Mode::is_short_term_excursion(t.from, t.to) {
             tracing::debug!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
@@ -528,13 +474,15 @@ fn publish_tick(
 /// The network monitor's statistics, every [`MONITOR_RECORD_PERIOD_NS`].
 fn record_monitor(recording: &Recording, now: u64, c: &RecoveryController, mode: Mode) {
     let m = c.monitor_stats();
-    record_json(
-        recording,
-        "/patient/monitor",
-        now,
-        json!({"median_ms": m.median_ns / 1e6, "mean_ms": m.mean_ns / 1e6, "std_ms": m.std_ns / 1e6,
-               "t_switch_ms": c.t_switch_ns() / 1e6, "samples": m.samples, "mode": mode.name()}),
-    );
+    let record = MonitorRecord {
+        median_ms: m.median_ns / 1e6,
+        mean_ms: m.mean_ns / 1e6,
+        std_ms: m.std_ns / 1e6,
+        t_switch_ms: c.t_switch_ns() / 1e6,
+        samples: m.samples,
+        mode: mode.name().into(),
+    };
+    recording.send(&records::MONITOR, now, record);
 }
 
 /// Runs the node until `stop` is set (or `duration_s` passes); returns the exit summary.

@@ -3,11 +3,11 @@
 //! Foxglove.
 
 use nalgebra::{UnitQuaternion, Vector3};
-use serde_json::{json, Value};
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
 use patient_core::controller::ModeTransition;
+use teleop_record::records::ModeEventRecord;
 
 /// Frame of each arm's base (its remote centre of motion).
 pub const ARM_FRAMES: [&str; ARM_COUNT] = ["psm1_base", "psm2_base"];
@@ -25,14 +25,14 @@ pub fn world_from_base(a: usize) -> ArmPose {
     }
 }
 
-/// A mode transition as recorded on `/patient/mode_event` (schema `teleop.ModeEvent`).
-pub fn mode_event_json(t: &ModeTransition, event_seq: u32) -> Value {
-    json!({
-        "event_seq": event_seq,
-        "time_ns": t.time_ns,
-        "from": t.from.name(),
-        "to": t.to.name(),
-        "reason": format!("{:?}", t.reason),
-        "head_seq": t.head_seq,
-    })
+/// A mode transition as recorded on [`teleop_record::records::PATIENT_MODE_EVENT`].
+pub fn mode_event_record(t: &ModeTransition, event_seq: u32) -> ModeEventRecord {
+    ModeEventRecord {
+        event_seq,
+        time_ns: t.time_ns,
+        from: t.from.name().into(),
+        to: t.to.name().into(),
+        reason: format!("{:?}", t.reason),
+        head_seq: t.head_seq,
+    }
 }

@@ -34,10 +34,14 @@ pub enum RecordError {
     Read { path: PathBuf, message: String },
     #[error("recording: {0}")]
     Thread(String),
+    #[error("record {sequence} on {topic} does not have the topic's shape: {message}")]
+    Shape { topic: &'static str, sequence: u32, message: String },
 }
 
+pub mod records;
 mod thread;
-pub use thread::{RecordPayload, RecordSender, RecorderThread};
+pub use records::Topic;
+pub use thread::{RecordSender, RecorderThread};
 
 /// A jsonschema-described channel schema.
 #[derive(Clone, Copy, Debug)]
@@ -114,6 +118,17 @@ impl Recorder {
         Ok(())
     }
 
+    /// Declares every topic of `topics` (idempotent).
+    pub fn add_topics(&mut self, topics: &[(&'static str, SchemaDef)]) -> Result<(), RecordError> {
+        topics.iter().try_for_each(|(name, schema)| self.add_channel(name, *schema))
+    }
+
+    /// Writes `record` on its typed topic (declared first if it was not).
+    pub fn record<R: Serialize>(&mut self, topic: &Topic<R>, time_ns: u64, record: &R) -> Result<(), RecordError> {
+        self.add_channel(topic.name, topic.schema)?;
+        self.write(topic.name, time_ns, record)
+    }
+
     /// Writes `value` as JSON on `topic` at monotonic time `time_ns`; flushes the chunk when
     /// the flush period has passed.
     pub fn write<T: Serialize>(&mut self, topic: &str, time_ns: u64, value: &T) -> Result<(), RecordError> {
@@ -179,6 +194,21 @@ pub struct RecordingContents {
 impl RecordingContents {
     pub fn on_topic<'a>(&'a self, topic: &'a str) -> impl Iterator<Item = &'a RecordedMessage> + 'a {
         self.messages.iter().filter(move |m| m.topic == topic)
+    }
+
+    /// The records on a typed topic, in recording order, each with its log time; a record
+    /// that does not have the topic's shape is an error naming its channel sequence number.
+    pub fn records<'a, R: serde::de::DeserializeOwned + 'a>(
+        &'a self,
+        topic: &'a Topic<R>,
+    ) -> impl Iterator<Item = Result<(u64, R), RecordError>> + 'a {
+        self.on_topic(topic.name).map(move |m| {
+            R::deserialize(&m.value).map(|r| (m.log_time_ns, r)).map_err(|e| RecordError::Shape {
+                topic: topic.name,
+                sequence: m.sequence,
+                message: e.to_string(),
+            })
+        })
     }
 }
 
@@ -341,58 +371,6 @@ pub mod schemas {
     /// Free-form JSON statistics (network monitor, relay counters).
     pub const STATS: SchemaDef =
         SchemaDef { name: "teleop.Stats", jsonschema: r#"{"title":"teleop.Stats","type":"object"}"# };
-}
-
-/// JSON form of one arm's command: `dp_m` [x,y,z], `dq` [x,y,z,w], `dg_rad` (the arms of the
-/// `teleop.SurgeonCommand` and `teleop.ExecutedCommand` channels).
-pub fn arm_delta_json(a: &teleop_protocol::pose::ArmDelta) -> serde_json::Value {
-    let q = a.delta_orientation.quaternion();
-    serde_json::json!({
-        "dp_m": [a.delta_position_m.x, a.delta_position_m.y, a.delta_position_m.z],
-        "dq": [q.i, q.j, q.k, q.w],
-        "dg_rad": a.delta_gripper_rad,
-    })
-}
-
-/// JSON form of a surgeon command on the `teleop.SurgeonCommand` channels.
-pub fn command_json(c: &teleop_protocol::wire::SurgeonCommand, recv_ns: Option<u64>) -> serde_json::Value {
-    let arms: Vec<serde_json::Value> = c.delta.arms.iter().map(arm_delta_json).collect();
-    let mut v = serde_json::json!({ "seq": c.seq, "sent_ns": c.sent_ns, "flags": c.flags, "arms": arms });
-    if let (Some(r), Some(o)) = (recv_ns, v.as_object_mut()) {
-        o.insert("recv_ns".into(), r.into());
-    }
-    v
-}
-
-/// Reads back a whole command — `(seq, flags, deltas)` — from [`command_json`] output.
-pub fn parse_command_full(v: &serde_json::Value) -> Option<(u64, u8, teleop_protocol::pose::BimanualDelta)> {
-    let seq = v.get("seq")?.as_u64()?;
-    let flags = v.get("flags")?.as_u64()? as u8;
-    let arms = v.get("arms")?.as_array()?;
-    let mut d = teleop_protocol::pose::BimanualDelta::zero();
-    for (i, a) in arms.iter().enumerate().take(teleop_protocol::wire::ARM_COUNT) {
-        d.arms[i].delta_position_m = parse_vec3(a.get("dp_m")?)?;
-        let q = a.get("dq")?.as_array()?;
-        let (x, y, z, w) = (q.first()?.as_f64()?, q.get(1)?.as_f64()?, q.get(2)?.as_f64()?, q.get(3)?.as_f64()?);
-        let quat = nalgebra::Quaternion::new(w, x, y, z);
-        if !(quat.norm() > 0.5 && quat.norm().is_finite()) {
-            return None;
-        }
-        d.arms[i].delta_orientation = nalgebra::UnitQuaternion::from_quaternion(quat);
-        d.arms[i].delta_gripper_rad = a.get("dg_rad")?.as_f64()?;
-    }
-    d.is_finite().then_some((seq, flags, d))
-}
-
-/// `[x, y, z]` of a position.
-pub fn vec3_json(v: &nalgebra::Vector3<f64>) -> serde_json::Value {
-    serde_json::json!([v.x, v.y, v.z])
-}
-
-/// Parses `[x, y, z]`.
-pub fn parse_vec3(v: &serde_json::Value) -> Option<nalgebra::Vector3<f64>> {
-    let a = v.as_array()?;
-    Some(nalgebra::Vector3::new(a.first()?.as_f64()?, a.get(1)?.as_f64()?, a.get(2)?.as_f64()?))
 }
 
 #[cfg(test)]

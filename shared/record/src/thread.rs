@@ -2,8 +2,8 @@
 //! channel, so neither disk I/O nor JSON encoding runs in a control or send loop, and a
 //! record the thread can no longer take is counted, never silently lost.
 //!
-//! A payload is anything that becomes JSON in the recorder thread ([`RecordPayload`]): a
-//! `serde_json::Value`, or a node's own typed record that is cheap to move.
+//! What a loop hands over is a typed record for its [`Topic`] ([`crate::records`]); it
+//! becomes JSON in the recorder thread.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError};
@@ -11,38 +11,35 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use crate::{RecordError, Recorder};
+use serde::Serialize;
 
-/// What a loop hands the recorder thread; turned into JSON there.
-pub trait RecordPayload: Send + 'static {
-    fn into_json(self) -> serde_json::Value;
+use crate::{RecordError, Recorder, Topic};
+
+/// A record on its way to the recorder thread, where it becomes JSON.
+trait Pending: Send {
+    fn to_json(&self) -> Result<serde_json::Value, serde_json::Error>;
 }
 
-impl RecordPayload for serde_json::Value {
-    fn into_json(self) -> serde_json::Value {
-        self
+impl<R: Serialize + Send> Pending for R {
+    fn to_json(&self) -> Result<serde_json::Value, serde_json::Error> {
+        serde_json::to_value(self)
     }
 }
 
-struct Item<P> {
+struct Item {
     topic: &'static str,
     time_ns: u64,
-    payload: P,
+    record: Box<dyn Pending>,
 }
 
 /// The sending side, cloned into every loop and callback that records.
-pub struct RecordSender<P> {
-    tx: Option<mpsc::Sender<Item<P>>>,
+#[derive(Clone)]
+pub struct RecordSender {
+    tx: Option<mpsc::Sender<Item>>,
     dropped: Arc<AtomicU64>,
 }
 
-impl<P> Clone for RecordSender<P> {
-    fn clone(&self) -> Self {
-        Self { tx: self.tx.clone(), dropped: self.dropped.clone() }
-    }
-}
-
-impl<P: RecordPayload> RecordSender<P> {
+impl RecordSender {
     /// A sender that records nothing (no `--record`).
     pub fn disabled() -> Self {
         Self { tx: None, dropped: Arc::new(AtomicU64::new(0)) }
@@ -53,9 +50,11 @@ impl<P: RecordPayload> RecordSender<P> {
         self.tx.is_some()
     }
 
-    pub fn send(&self, topic: &'static str, time_ns: u64, payload: P) {
+    /// Hands `record` to the recorder thread for its typed topic. A record the thread can no
+    /// longer take (it ended) is counted in [`Self::dropped`].
+    pub fn send<R: Serialize + Send + 'static>(&self, topic: &Topic<R>, time_ns: u64, record: R) {
         if let Some(tx) = &self.tx {
-            if tx.send(Item { topic, time_ns, payload }).is_err() {
+            if tx.send(Item { topic: topic.name, time_ns, record: Box::new(record) }).is_err() {
                 self.dropped.fetch_add(1, Ordering::Relaxed);
             }
         }
@@ -74,8 +73,8 @@ pub struct RecorderThread {
 
 impl RecorderThread {
     /// Starts the thread that owns `rec`; it writes until every sender is dropped.
-    pub fn spawn<P: RecordPayload>(rec: Recorder) -> std::io::Result<(RecordSender<P>, RecorderThread)> {
-        let (tx, rx) = mpsc::channel::<Item<P>>();
+    pub fn spawn(rec: Recorder) -> std::io::Result<(RecordSender, RecorderThread)> {
+        let (tx, rx) = mpsc::channel::<Item>();
         let handle = std::thread::Builder::new().name("recorder".into()).spawn(move || run(rec, rx))?;
         Ok((RecordSender { tx: Some(tx), dropped: Arc::new(AtomicU64::new(0)) }, RecorderThread { handle }))
     }
@@ -87,12 +86,17 @@ impl RecorderThread {
     }
 }
 
-fn run<P: RecordPayload>(mut rec: Recorder, rx: Receiver<Item<P>>) -> Result<u64, RecordError> {
+fn run(mut rec: Recorder, rx: Receiver<Item>) -> Result<u64, RecordError> {
     let mut written = 0u64;
     let mut first_error: Option<RecordError> = None;
     loop {
         match rx.recv_timeout(Duration::from_millis(100)) {
-            Ok(item) => match rec.write(item.topic, item.time_ns, &item.payload.into_json()) {
+            Ok(item) => match item
+                .record
+                .to_json()
+                .map_err(RecordError::from)
+                .and_then(|v| rec.write(item.topic, item.time_ns, &v))
+            {
                 Ok(()) => written += 1,
                 Err(e) => {
                     first_error.get_or_insert(e);

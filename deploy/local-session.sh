@@ -17,7 +17,8 @@ Runs a whole teleoperation session on this machine and prints its summary.
   --out DIR            where the session's files go (default: runs/<timestamp>)
   --profile FILE       netem impairment profile (default configs/netem/default-session.toml:
                        bursty Markov/Lomax loss and a 4 s outage at 20 s)
-  --source SPEC        console source: scripted | compass:PATH (default scripted)
+  --source SPEC        console source: scripted | synthetic[:SEED] | compass:PATH |
+                       console-csv:FILE | mcap:FILE (default scripted)
   --rate-hz HZ         console send rate (default 500)
   --config FILE        patient config (default configs/patient.toml)
   --port-base PORT     first of three loopback TCP ports (default: picked free ports)

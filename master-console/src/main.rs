@@ -73,6 +73,23 @@ enum DatasetCommand {
         #[arg(long, value_name = "DIR")]
         out: PathBuf,
     },
+    /// Write a SYNTHETIC recorded console session (console-CSV in the study's device units: a
+    /// generated trial's path at --rate-hz with timing jitter, the clutch released 1 s in 15),
+    /// to try `--source console-csv:` and `eval --data console-csv:` without real data.
+    ConsoleCsv {
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 493.0)]
+        rate_hz: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Output file; name it so that it says synthetic.
+        #[arg(long, value_name = "FILE", default_value = "synthetic-console-session.csv")]
+        out: PathBuf,
+        /// Console configuration whose `[console_csv]` units to write in.
+        #[arg(long, value_name = "FILE")]
+        config: Option<PathBuf>,
+    },
 }
 
 /// Options of a live console node (stream and replay).
@@ -175,16 +192,7 @@ fn load_console_config(path: Option<&PathBuf>) -> Result<ConsoleConfig> {
     let Some(path) = path else { return Ok(ConsoleConfig::default()) };
     let text = std::fs::read_to_string(path).with_context(|| format!("reading console config {}", path.display()))?;
     let c: ConsoleConfig = toml::from_str(&text).with_context(|| format!("console config {}", path.display()))?;
-    let s = &c.console_csv;
-    for (k, v) in [
-        ("console_csv.position_m_per_unit", s.position_m_per_unit),
-        ("console_csv.rotation_rad_per_unit", s.rotation_rad_per_unit),
-        ("console_csv.gripper_rad_per_unit", s.gripper_rad_per_unit),
-    ] {
-        if !(v > 0.0 && v.is_finite()) {
-            return Err(anyhow!("console config {}: `{k}` must be a finite number > 0, got {v}", path.display()));
-        }
-    }
+    c.console_csv.validate().map_err(|e| anyhow!("console config {}: {e}", path.display()))?;
     Ok(c)
 }
 
@@ -306,6 +314,20 @@ fn main() -> Result<()> {
                 serde_json::json!({"out": out.display().to_string(), "trials": subjects * trials as usize,
                     "synthetic": manifest.synthetic, "generator": manifest.generator, "seed": seed,
                     "seconds": started.elapsed().as_secs_f64()})
+            );
+            Ok(())
+        }
+        Command::Dataset(DatasetCommand::ConsoleCsv { seconds, rate_hz, seed, out, config }) => {
+            if !(seconds > 0.0 && rate_hz > 0.0 && rate_hz <= 10_000.0) {
+                return Err(anyhow!("--seconds must be > 0 and --rate-hz in (0, 10000]"));
+            }
+            let scale = load_console_config(config.as_ref())?.console_csv;
+            let text = teleop_data::synthetic::console_session_csv(seconds, rate_hz, seed, &scale)?;
+            std::fs::write(&out, &text).with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "{}",
+                serde_json::json!({"out": out.display().to_string(), "synthetic": true, "packets": text.lines().count() - 1,
+                    "rate_hz": rate_hz, "seed": seed})
             );
             Ok(())
         }
@@ -574,4 +596,25 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         std::fs::write(p, &text).with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_console_config_documents_the_defaults() {
+        let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/console.toml");
+        let c = load_console_config(Some(&path)).unwrap();
+        assert_eq!(c.console_csv, ConsoleCsvScale::default());
+    }
+
+    #[test]
+    fn a_bad_axis_mapping_is_refused_with_the_key() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "[console_csv]\nrotation_axis_from = [0, 0, 2]\n").unwrap();
+        let e = load_console_config(Some(&path)).unwrap_err().to_string();
+        assert!(e.contains("rotation_axis_from") && e.contains("c.toml"), "{e}");
+    }
 }

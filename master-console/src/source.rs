@@ -362,8 +362,12 @@ impl RecordedSource {
         let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
         let mut s = Self::new("console-csv", name, samples, looped);
         s.notes.push(format!(
-            "scale: {} m, {} rad, {} rad (gripper) per unit",
-            scale.position_m_per_unit, scale.rotation_rad_per_unit, scale.gripper_rad_per_unit
+            "units: {} m per position count (axis signs {:?}), {} rad per rotation unit (axes from {:?}), {} rad per grasper count",
+            scale.position_m_per_unit,
+            scale.position_axis_sign,
+            scale.rotation_rad_per_unit,
+            scale.rotation_axis_from,
+            scale.gripper_rad_per_unit
         ));
         Ok(s)
     }

@@ -323,7 +323,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                 }
             }
             let cell = Cell {
-                deviation: path_deviation(&r.samples, sample_s),
+                deviation: path_deviation(&r.samples, sample_s, ds.trials[i].labels.is_some()),
                 detection: r.detection.clone(),
                 runs: 1,
                 simulated_s: r.simulated_s,

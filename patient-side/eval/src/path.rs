@@ -8,6 +8,11 @@
 //! with a Sakoe–Chiba band ([`DTW_BAND_S`]) and the same alignment is used for orientation.
 //! Squared errors are pooled over all aligned pairs of all segments of an MP, so long
 //! segments weigh more, as in the paper's per-sample RMSE.
+//!
+//! A trial without MP labels (a recorded console session, COMPASS kinematics without
+//! `motion_primitives/`) has no per-MP rows: its samples are cut into windows of
+//! [`UNLABELLED_SEGMENT_S`] wherever the arm follows the surgeon, and counted in the pooled
+//! row only.
 
 use std::collections::BTreeMap;
 
@@ -21,6 +26,10 @@ use crate::session::Sample;
 
 /// Half width of the DTW band, seconds: how far in time a point may be matched.
 pub const DTW_BAND_S: f64 = 0.5;
+
+/// Window of an unlabelled trial's segments, seconds: about the median MP duration in the
+/// four real DESK label files of `shared/data` (1.7 s over 115 MPs; mean 3.8 s).
+pub const UNLABELLED_SEGMENT_S: f64 = 2.0;
 
 /// Sums behind an RMSE.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
@@ -154,37 +163,52 @@ pub fn segment_errors(executed: &[ArmPose], intended: &[ArmPose], band: usize) -
 
 /// Path deviation of a session's samples (see the module docs). Only samples that follow
 /// the surgeon count (Teleoperation, Short-Term Recovery); a segment is also cut where the
-/// arm stops following.
-pub fn path_deviation(samples: &[Sample], sample_period_s: f64) -> PathDeviation {
+/// arm stops following. `labelled`: whether the trial has MP labels (otherwise windows).
+pub fn path_deviation(samples: &[Sample], sample_period_s: f64, labelled: bool) -> PathDeviation {
     let band = (DTW_BAND_S / sample_period_s).round().max(1.0) as usize;
+    let window = (UNLABELLED_SEGMENT_S / sample_period_s).round().max(2.0) as usize;
     let mut out = PathDeviation::default();
-    let flush = |mp: Option<MotionPrimitive>, run: &mut Vec<usize>, arm: usize, out: &mut PathDeviation| {
-        if let (Some(mp), true) = (mp, run.len() >= 2) {
+    let flush = |key: Option<SegmentKey>, run: &mut Vec<usize>, arm: usize, out: &mut PathDeviation| {
+        if let (Some(key), true) = (key, run.len() >= 2) {
             let exe: Vec<ArmPose> = run.iter().map(|&i| samples[i].executed[arm]).collect();
             let int: Vec<ArmPose> = run.iter().map(|&i| samples[i].intended[arm]).collect();
             let e = segment_errors(&exe, &int, band);
-            out.by_mp.entry(mp).or_default().merge(&e);
+            if let SegmentKey::Mp(mp) = key {
+                out.by_mp.entry(mp).or_default().merge(&e);
+            }
             out.all.merge(&e);
         }
         run.clear();
     };
     for arm in 0..ARM_COUNT {
         let mut run: Vec<usize> = Vec::new();
-        let mut run_mp: Option<MotionPrimitive> = None;
+        let mut run_key: Option<SegmentKey> = None;
         for (i, s) in samples.iter().enumerate() {
             let follows = matches!(s.mode, Mode::Teleoperation | Mode::ShortTermRecovery);
-            let mp = if follows { s.mp[arm] } else { None };
-            if mp != run_mp {
-                flush(run_mp, &mut run, arm, &mut out);
-                run_mp = mp;
+            let key = match (follows, labelled) {
+                (false, _) => None,
+                (true, true) => s.mp[arm].map(SegmentKey::Mp),
+                (true, false) => Some(SegmentKey::Window),
+            };
+            if key != run_key || (run.len() >= window && key == Some(SegmentKey::Window)) {
+                flush(run_key, &mut run, arm, &mut out);
+                run_key = key;
             }
-            if mp.is_some() {
+            if key.is_some() {
                 run.push(i);
             }
         }
-        flush(run_mp, &mut run, arm, &mut out);
+        flush(run_key, &mut run, arm, &mut out);
     }
     out
+}
+
+/// What a segment is cut by.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum SegmentKey {
+    Mp(MotionPrimitive),
+    /// A window of an unlabelled trial.
+    Window,
 }
 
 #[cfg(test)]

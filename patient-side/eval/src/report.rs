@@ -151,6 +151,13 @@ pub fn write_all(dir: &Path, res: &EvalResults, run: &RunDescription) -> Result<
             }
             let _ = writeln!(md, "{header}\n{rule}");
             for mp in FIG7_MPS.iter().map(|m| Some(*m)).chain([None]) {
+                // An MP no trial labels (an unlabelled data set) has no row; the pooled one stays.
+                let labelled = |mp: MotionPrimitive| {
+                    nets.iter().any(|n| cell(res, "fig7", n, m).is_some_and(|c| c.deviation.by_mp.contains_key(&mp)))
+                };
+                if mp.is_some_and(|mp| !labelled(mp)) {
+                    continue;
+                }
                 let name = mp.map_or("all MPs", |m| m.label());
                 let mut row = format!("| {name} |");
                 for n in &nets {

@@ -196,7 +196,7 @@ pub fn run_session(
         }
         // Samples stop with the stream: after the last packet the arm no longer follows anyone.
         if k % sample_every == 0 && now_ns <= stream.send_ns(stream.len().saturating_sub(1)) {
-            let i = ((now_ns / stream.period_ns.max(1)) as usize).min(stream.len().saturating_sub(1));
+            let i = stream.seq_sent_by(now_ns).min(stream.len().saturating_sub(1));
             let intended_trial = stream.poses.get(i).copied().unwrap_or(first);
             samples.push(Sample {
                 t_ns: now_ns,

@@ -3,8 +3,9 @@
 //! A trial's kinematics are streamed at the console rate exactly as `master-console` does,
 //! by the same sampler (`teleop_data::sampler`, through [`command_stream`]): index 0 is the trial's first pose (no packet carries it);
 //! packet `k ≥ 1`, sent at `k / rate`, carries the delta from pose `k − 1` to pose `k`. The
-//! intended path is the trial itself. The network is a [`netem::Pipeline`] run in virtual time on the packets'
-//! send times.
+//! intended path is the trial itself. A recorded console session (a trial with its own send
+//! times) is streamed frame by frame at those times instead: its own rate and timing. The
+//! network is a [`netem::Pipeline`] run in virtual time on the packets' send times.
 
 use netem::pipeline::{Pipeline, Verdict};
 use netem::profile::Profile;
@@ -17,7 +18,10 @@ use teleop_protocol::wire::ARM_COUNT;
 #[derive(Clone, Debug)]
 pub struct TrialStream {
     pub name: String,
+    /// The nominal (mean) packet period.
     pub period_ns: u64,
+    /// Send time of each sequence number (index 0, the start, at 0).
+    pub send_times_ns: Vec<u64>,
     /// Intended (recorded) poses by sequence number, in the data set's frame; index 0 is
     /// the start.
     pub poses: Vec<[ArmPose; ARM_COUNT]>,
@@ -28,8 +32,13 @@ pub struct TrialStream {
 }
 
 impl TrialStream {
+    /// Streams `trial` at `command_rate_hz`, or at its own send times when it has them.
     pub fn from_trial(trial: &Trial, command_rate_hz: f64) -> Self {
+        if let Some(times) = &trial.send_times_s {
+            return Self::at_own_times(trial, times);
+        }
         let (poses, commands) = command_stream(&trial.kinematics, command_rate_hz);
+        let period_ns = (1e9 / command_rate_hz).round() as u64;
         let frame_rate = trial.kinematics.rate_hz;
         let mp = (0..poses.len())
             .map(|k| {
@@ -39,11 +48,38 @@ impl TrialStream {
             .collect();
         Self {
             name: format!("{}_T{:02}", trial.subject, trial.trial),
-            period_ns: (1e9 / command_rate_hz).round() as u64,
+            period_ns,
+            send_times_ns: (0..poses.len() as u64).map(|k| k * period_ns).collect(),
             poses,
             commands,
             mp,
         }
+    }
+
+    /// A console session: frame `k ≥ 1` is packet `k`, sent at its recorded time.
+    fn at_own_times(trial: &Trial, times_s: &[f64]) -> Self {
+        let poses = trial.kinematics.frames.clone();
+        let commands = std::iter::once(BimanualDelta::zero())
+            .chain(
+                poses.windows(2).map(|w| BimanualDelta { arms: std::array::from_fn(|a| w[0][a].delta_to(&w[1][a])) }),
+            )
+            .collect();
+        let send_times_ns: Vec<u64> = times_s.iter().map(|t| (t.max(0.0) * 1e9).round() as u64).collect();
+        let span_ns = send_times_ns.last().copied().unwrap_or(0);
+        let period_ns = span_ns / (send_times_ns.len().saturating_sub(1) as u64).max(1);
+        Self {
+            name: format!("{}_T{:02}", trial.subject, trial.trial),
+            period_ns: period_ns.max(1),
+            send_times_ns,
+            mp: vec![[None; ARM_COUNT]; poses.len()],
+            poses,
+            commands,
+        }
+    }
+
+    /// The sequence number whose pose is the latest one sent by `t_ns`.
+    pub fn seq_sent_by(&self, t_ns: u64) -> usize {
+        self.send_times_ns.partition_point(|&s| s <= t_ns).saturating_sub(1)
     }
 
     /// One past the last sequence number (the packets are `1..len()`).
@@ -66,11 +102,11 @@ impl TrialStream {
     }
 
     pub fn send_ns(&self, seq: usize) -> u64 {
-        seq as u64 * self.period_ns
+        self.send_times_ns.get(seq).copied().unwrap_or_else(|| seq as u64 * self.period_ns)
     }
 
     pub fn duration_s(&self) -> f64 {
-        self.len().saturating_sub(1) as f64 * self.period_ns as f64 / 1e9
+        self.send_times_ns.last().copied().unwrap_or(0) as f64 / 1e9
     }
 }
 

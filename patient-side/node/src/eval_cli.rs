@@ -13,6 +13,7 @@ use patient_eval::session::SessionOptions;
 use patient_eval::tuning::TuningGrid;
 use patient_stack::config::PatientConfig;
 use patient_stack::registry::{self, ShortTermKind};
+use teleop_data::console_csv::ConsoleCsvScale;
 use teleop_data::dataset::Dataset;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
@@ -30,10 +31,17 @@ pub struct EvalArgs {
     /// Which experiment to run.
     #[arg(value_enum)]
     experiment: Experiment,
-    /// Data set in the COMPASS layout (kinematics/, motion_primitives/, optional manifest.json).
-    /// Default: a synthetic data set generated into OUT/synthetic-data (labelled synthetic).
-    #[arg(long, value_name = "DIR")]
+    /// Data set: a directory in the COMPASS layout (kinematics/, optional motion_primitives/
+    /// and manifest.json), or `console-csv:FILE_OR_DIR` for recorded console sessions
+    /// (streamed at their own rate and timing, unit conversion from --console-config).
+    /// Trials without MP labels give the pooled deviation only. Default: a synthetic data set
+    /// generated into OUT/synthetic-data (labelled synthetic).
+    #[arg(long, value_name = "DIR|console-csv:PATH")]
     data: Option<PathBuf>,
+    /// Console configuration whose `[console_csv]` table converts console-CSV units
+    /// (configs/console.toml; default: its documented defaults).
+    #[arg(long, value_name = "FILE")]
+    console_config: Option<PathBuf>,
     /// Output directory (results.md, CSV, PNG, summary.json).
     #[arg(long, value_name = "DIR", default_value = "runs/eval")]
     out: PathBuf,
@@ -97,6 +105,32 @@ fn load_profiles(dir: &std::path::Path) -> Result<Vec<NamedProfile>> {
         .collect()
 }
 
+/// The prefix of `--data` that names recorded console sessions.
+const CONSOLE_CSV_PREFIX: &str = "console-csv:";
+
+/// `--data`: a COMPASS directory or `console-csv:PATH`.
+fn load_dataset(root: &std::path::Path, console_config: Option<&std::path::Path>) -> Result<Dataset> {
+    let text = root.to_string_lossy();
+    let Some(path) = text.strip_prefix(CONSOLE_CSV_PREFIX) else {
+        return Dataset::load(root).with_context(|| format!("loading the data set at {}", root.display()));
+    };
+    let scale = match console_config {
+        None => ConsoleCsvScale::default(),
+        Some(p) => {
+            #[derive(serde::Deserialize, Default)]
+            #[serde(default)]
+            struct ConsoleToml {
+                console_csv: ConsoleCsvScale,
+            }
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let c: ConsoleToml = toml::from_str(&text).with_context(|| format!("console config {}", p.display()))?;
+            c.console_csv
+        }
+    };
+    Dataset::load_console_sessions(std::path::Path::new(path), &scale)
+        .with_context(|| format!("loading console sessions at {path}"))
+}
+
 pub fn run(a: EvalArgs) -> Result<()> {
     if !(a.command_rate_hz > 0.0 && a.command_rate_hz <= 10_000.0) {
         return Err(anyhow!("--command-rate-hz must be in (0, 10000], got {}", a.command_rate_hz));
@@ -124,7 +158,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
             d
         }
     };
-    let mut ds = Dataset::load(&root).with_context(|| format!("loading the data set at {}", root.display()))?;
+    let mut ds = load_dataset(&root, a.console_config.as_deref())?;
     if let Some(n) = a.max_trials {
         if n == 0 {
             return Err(anyhow!("--max-trials must be at least 1"));
@@ -141,10 +175,21 @@ pub fn run(a: EvalArgs) -> Result<()> {
             if let Some(l) = t.labels.as_mut() {
                 l.truncate(n);
             }
+            if let Some(times) = t.send_times_s.as_mut() {
+                times.truncate(n);
+            }
         }
     }
-    if ds.trials.iter().all(|t| t.labels.is_none()) {
-        tracing::warn!("no trial has motion-primitive labels: per-MP deviation will be empty");
+    let unlabelled = ds.trials.iter().filter(|t| t.labels.is_none()).count();
+    if unlabelled > 0 {
+        tracing::info!(
+            unlabelled,
+            "trials without motion-primitive labels count in the pooled deviation only ({} s windows)",
+            patient_eval::path::UNLABELLED_SEGMENT_S
+        );
+    }
+    if ds.trials.iter().any(|t| t.send_times_s.is_some()) {
+        tracing::info!("console sessions stream at their own rate and timing; --command-rate-hz applies to the others");
     }
     if let Some(t) = a.record_trial {
         if t >= ds.trials.len() {

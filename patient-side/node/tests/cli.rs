@@ -109,3 +109,39 @@ fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("/nonexistent/data"));
 }
+
+/// A SYNTHETIC console session in the study's device units (a synthetic trial's path at
+/// 493 Hz with timing jitter, the clutch released for a second) is evaluated without labels.
+#[test]
+fn eval_takes_console_sessions_without_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let scale = teleop_data::console_csv::ConsoleCsvScale::default();
+    let csv = dir.path().join("synthetic-console.csv");
+    std::fs::write(&csv, teleop_data::synthetic::console_session_csv(20.0, 493.0, 3, &scale).unwrap()).unwrap();
+
+    let out_dir = dir.path().join("eval");
+    let out = patient()
+        .args(["eval", "fig7", "--threads", "1", "--data"])
+        .arg(format!("console-csv:{}", csv.display()))
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap()).unwrap();
+    assert!(summary["simulated_s"].as_f64().unwrap() > 100.0, "{}", summary["simulated_s"]);
+    let fig7 = std::fs::read_to_string(out_dir.join("fig7.csv")).unwrap();
+    let rmse = |network: &str, method: &str| -> f64 {
+        let row = fig7
+            .lines()
+            .find(|l| l.starts_with(&format!("{network},")) && l.contains(&format!(",{method},\"all MPs\",")))
+            .unwrap_or_else(|| panic!("no pooled row for {network} {method}:\n{fig7}"));
+        let cols: Vec<&str> = row.split(',').collect();
+        cols[4].parse().unwrap()
+    };
+    // Pooled rows only (no labels), and recovery beats none at 25 % loss.
+    assert!(!fig7.contains("Touch("), "{fig7}");
+    let (none, cv) = (rmse("loss-25", "hold"), rmse("loss-25", "constant_velocity"));
+    assert!(none.is_finite() && cv.is_finite() && cv < none, "hold {none} mm, constant velocity {cv} mm");
+}

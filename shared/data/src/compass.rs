@@ -3,7 +3,9 @@
 //! Columns, per arm (PSM1 then PSM2): position x y z (m), orientation x y z w (unit
 //! quaternion), gripper angle (rad). A header line is recognised by non-numeric fields.
 //! Quaternion signs are made continuous across frames (q ≡ −q), so frame-to-frame deltas are
-//! the short rotation. Errors name the file and the 1-based line.
+//! the short rotation. Errors name the file and the 1-based line. A row with an empty field,
+//! a position beyond [`MAX_POSITION_M`] or a quaternion whose norm is off 1 by more than
+//! [`QUATERNION_NORM_TOLERANCE`] is refused, not repaired: such a file is not what it claims.
 
 use std::path::{Path, PathBuf};
 
@@ -17,6 +19,13 @@ use teleop_protocol::wire::ARM_COUNT;
 pub const COMPASS_RATE_HZ: f64 = 30.0;
 /// Columns per kinematics row.
 pub const COMPASS_COLUMNS: usize = 16;
+/// Largest |position| per axis a kinematics row may hold, metres. A PSM reaches about
+/// 0.25 m from its remote centre of motion; 1 m leaves room for any base frame but refuses
+/// files in millimetres.
+pub const MAX_POSITION_M: f64 = 1.0;
+/// How far a recorded quaternion's norm may be from 1 (rounding of 4–7 printed decimals is
+/// below 1e-4); beyond it the row is refused rather than renormalised.
+pub const QUATERNION_NORM_TOLERANCE: f64 = 0.01;
 
 #[derive(Debug, Error)]
 pub enum DataError {
@@ -28,6 +37,8 @@ pub enum DataError {
     Empty { path: PathBuf },
     #[error("{path}: no *.csv kinematics file in this directory")]
     NoTrial { path: PathBuf },
+    #[error("console-CSV units: {0}")]
+    Scale(String),
 }
 
 /// One trial's kinematics: a pose per arm per frame.
@@ -82,12 +93,22 @@ pub fn parse_kinematics(text: &str, path: &Path) -> Result<KinematicsTrial, Data
     let mut frames: Vec<[ArmPose; ARM_COUNT]> = Vec::new();
     for (idx, line) in text.lines().enumerate() {
         let line_no = idx + 1;
-        let trimmed = line.trim();
+        // Blank lines are skipped; a line of separators only is a row of empty fields.
+        let trimmed = line.trim_matches(|c| c == ' ' || c == '\r');
         if trimmed.is_empty() {
             continue;
         }
-        let fields: Vec<&str> = trimmed.split(['\t', ',', ' ']).filter(|s| !s.is_empty()).collect();
         let parse_err = |message: String| DataError::Parse { path: path.into(), line: line_no, message };
+        // Tab- or comma-separated (an empty field between separators is an error); otherwise
+        // runs of spaces.
+        let fields: Vec<&str> = match [('\t'), (',')].into_iter().find(|d| trimmed.contains(*d)) {
+            // One trailing separator (common in exported TSV) ends the row; it is not a field.
+            Some(d) => trimmed.strip_suffix(d).unwrap_or(trimmed).split(d).map(|f| f.trim_matches(' ')).collect(),
+            None => trimmed.split_whitespace().collect(),
+        };
+        if let Some(i) = fields.iter().position(|f| f.is_empty()) {
+            return Err(parse_err(format!("field {} is empty", i + 1)));
+        }
         let numbers: Result<Vec<f64>, _> = fields.iter().map(|f| f.parse::<f64>()).collect();
         let numbers = match numbers {
             Ok(n) => n,
@@ -107,6 +128,20 @@ pub fn parse_kinematics(text: &str, path: &Path) -> Result<KinematicsTrial, Data
             let norm = q.norm();
             if norm.is_nan() || norm <= 1e-6 {
                 return Err(parse_err(format!("PSM{} orientation has zero norm", a + 1)));
+            }
+            if (norm - 1.0).abs() > QUATERNION_NORM_TOLERANCE {
+                return Err(parse_err(format!(
+                    "PSM{} orientation has norm {norm:.4}, not a unit quaternion (tolerance {QUATERNION_NORM_TOLERANCE})",
+                    a + 1
+                )));
+            }
+            if let Some(i) = c[..3].iter().position(|p| p.abs() > MAX_POSITION_M) {
+                return Err(parse_err(format!(
+                    "PSM{} position {} = {} m is beyond {MAX_POSITION_M} m (millimetres?)",
+                    a + 1,
+                    ["x", "y", "z"][i],
+                    c[i]
+                )));
             }
             let mut uq = UnitQuaternion::from_quaternion(q);
             if let Some(prev) = frames.last() {
@@ -164,5 +199,24 @@ mod tests {
         assert!(e.to_string().contains("not finite"), "{e}");
 
         assert!(matches!(parse_kinematics(HEADER, Path::new("e.csv")), Err(DataError::Empty { .. })));
+
+        // An empty field, a row of separators only, a position in millimetres, a quaternion
+        // far from unit norm: refused with the line.
+        let empty = ROW1.replacen("-0.0478707", "", 1);
+        let tabs = "\t".repeat(15);
+        let trailing = format!("{ROW1}\t");
+        assert_eq!(parse_kinematics(&format!("{HEADER}\n{trailing}\n"), Path::new("t.csv")).unwrap().frames.len(), 1);
+        let mm = ROW1.replacen("0.0909959", "90.9959", 1);
+        let long_q = ROW1.replacen("0.6226055", "0.9226055", 1);
+        for (row, what) in [
+            (empty.as_str(), "field 2 is empty"),
+            (tabs.as_str(), "field 1 is empty"),
+            (mm.as_str(), "beyond 1 m"),
+            (long_q.as_str(), "not a unit quaternion"),
+        ] {
+            let e =
+                parse_kinematics(&format!("{HEADER}\n{ROW1}\n{row}\n"), Path::new("g.csv")).unwrap_err().to_string();
+            assert!(e.contains("g.csv:3") && e.contains(what), "{what}: {e}");
+        }
     }
 }

@@ -6,9 +6,13 @@
 //! ```
 //!
 //! `pos*` and `rot*` are per-packet increments of arm 0 and arm 1 in device units, `grasper*`
-//! absolute readings, `pedal` 1 when engaged. The device units are not published with the
-//! data, so the scale is configuration ([`ConsoleCsvScale`], `configs/console.toml`).
-//! Columns are found by name, so their order may differ. Errors name the file and the line.
+//! absolute readings, `pedal` 1 when engaged (0: the clutch is released and the robot must
+//! not follow). The units are configuration ([`ConsoleCsvScale`], `configs/console.toml`);
+//! the defaults are what the public study's own robot side does with these packets
+//! (`shared/data/README.md`, from its command log compared packet by packet with the console
+//! log): position × 0.01 mm with x and z negated, rotation × 0.2° with x and y swapped, the
+//! graspers absolute. Columns are found by name, so their order may differ. Errors name the
+//! file and the line.
 
 use std::path::{Path, PathBuf};
 
@@ -16,26 +20,81 @@ use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::compass::DataError;
+use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
-/// Device units to SI (`[console_csv]` in `configs/console.toml`).
+/// Device units and axes to SI in our frame (`[console_csv]` in `configs/console.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ConsoleCsvScale {
-    /// Metres per position unit.
+    /// Metres per position unit (0.01 mm, as the study's robot side scales them).
     pub position_m_per_unit: f64,
-    /// Radians per rotation unit (increments are Euler angles x, y, z).
+    /// Sign of each position axis x, y, z after scaling (x and z negated).
+    pub position_axis_sign: [f64; 3],
+    /// Radians per rotation unit (0.2°; the increments are Euler angles x, y, z).
     pub rotation_rad_per_unit: f64,
-    /// Radians per grasper unit (the reading is absolute).
+    /// Which logged rotation component becomes our x, y, z (`[1, 0, 2]`: x and y swapped).
+    pub rotation_axis_from: [usize; 3],
+    /// Radians per grasper unit. The reading is an absolute open/close value, not a delta;
+    /// the study does not give its angle, so 1 mrad per count (readings of a few hundred give
+    /// a few tenths of a radian) is our assumption.
     pub gripper_rad_per_unit: f64,
 }
 
+/// 0.2° in radians: the study's rotation unit.
+pub const STUDY_ROTATION_RAD_PER_UNIT: f64 = 0.2 * std::f64::consts::PI / 180.0;
+
 impl Default for ConsoleCsvScale {
     fn default() -> Self {
-        // Assumptions, documented in configs/console.toml: 10 µm per position count (a
-        // typical haptic-device resolution), rotations already in radians, 1 mrad per grasper
-        // count (readings of a few hundred give a few tenths of a radian).
-        Self { position_m_per_unit: 1e-5, rotation_rad_per_unit: 1.0, gripper_rad_per_unit: 1e-3 }
+        Self {
+            position_m_per_unit: 1e-5,
+            position_axis_sign: [-1.0, 1.0, -1.0],
+            rotation_rad_per_unit: STUDY_ROTATION_RAD_PER_UNIT,
+            rotation_axis_from: [1, 0, 2],
+            gripper_rad_per_unit: 1e-3,
+        }
+    }
+}
+
+impl ConsoleCsvScale {
+    /// Checks the scale: positive finite units, signs of ±1, a permutation of the axes.
+    pub fn validate(&self) -> Result<(), String> {
+        for (k, v) in [
+            ("position_m_per_unit", self.position_m_per_unit),
+            ("rotation_rad_per_unit", self.rotation_rad_per_unit),
+            ("gripper_rad_per_unit", self.gripper_rad_per_unit),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return Err(format!("`console_csv.{k}` must be a finite number > 0, got {v}"));
+            }
+        }
+        if self.position_axis_sign.iter().any(|s| s.abs() != 1.0) {
+            return Err(format!(
+                "`console_csv.position_axis_sign` must be ±1 per axis, got {:?}",
+                self.position_axis_sign
+            ));
+        }
+        let mut seen = [false; 3];
+        for &i in &self.rotation_axis_from {
+            if i > 2 || seen[i] {
+                return Err(format!(
+                    "`console_csv.rotation_axis_from` must be a permutation of 0, 1, 2, got {:?}",
+                    self.rotation_axis_from
+                ));
+            }
+            seen[i] = true;
+        }
+        Ok(())
+    }
+
+    /// A logged position increment in metres, in our axes.
+    pub fn position_m(&self, logged: [f64; 3]) -> Vector3<f64> {
+        Vector3::from(std::array::from_fn(|i| logged[i] * self.position_axis_sign[i] * self.position_m_per_unit))
+    }
+
+    /// A logged rotation increment in radians (Euler x, y, z), in our axes.
+    pub fn rotation_rad(&self, logged: [f64; 3]) -> Vector3<f64> {
+        Vector3::from(std::array::from_fn(|i| logged[self.rotation_axis_from[i]] * self.rotation_rad_per_unit))
     }
 }
 
@@ -82,6 +141,7 @@ const COLUMNS: [&str; 17] = [
 
 /// Parses console-session text; `path` names the file in errors.
 pub fn parse_console_csv(text: &str, path: &Path, scale: &ConsoleCsvScale) -> Result<ConsoleSession, DataError> {
+    scale.validate().map_err(DataError::Scale)?;
     let mut lines = text.lines().enumerate();
     let header = lines.next().map(|(_, l)| l).unwrap_or_default();
     let names: Vec<&str> = header.split(',').map(str::trim).collect();
@@ -130,8 +190,8 @@ pub fn parse_console_csv(text: &str, path: &Path, scale: &ConsoleCsvScale) -> Re
         };
         for a in 0..ARM_COUNT {
             let b = 2 + a * 6;
-            p.delta_position_m[a] = Vector3::new(num(b)?, num(b + 1)?, num(b + 2)?) * scale.position_m_per_unit;
-            p.delta_rotation_rad[a] = Vector3::new(num(b + 3)?, num(b + 4)?, num(b + 5)?) * scale.rotation_rad_per_unit;
+            p.delta_position_m[a] = scale.position_m([num(b)?, num(b + 1)?, num(b + 2)?]);
+            p.delta_rotation_rad[a] = scale.rotation_rad([num(b + 3)?, num(b + 4)?, num(b + 5)?]);
             p.gripper_rad[a] = num(14 + a)? * scale.gripper_rad_per_unit;
         }
         if let Some(prev) = packets.last().map(|q: &ConsolePacket| q.time_s) {
@@ -153,6 +213,50 @@ pub fn load_console_csv(path: &Path, scale: &ConsoleCsvScale) -> Result<ConsoleS
     parse_console_csv(&text, path, scale)
 }
 
+/// Writes poses sampled at `times_s` (seconds from `start_unix_s`) as a console-CSV session in
+/// device units: the inverse of the loader under `scale`. Each increment is rounded to whole
+/// counts with the rounding error carried to the next packet, so the integrated path stays
+/// within a count of the poses. For synthetic sessions (tests and demonstrations; name the
+/// file so that it says synthetic).
+pub fn write_console_csv(
+    times_s: &[f64],
+    poses: &[[ArmPose; ARM_COUNT]],
+    pedal: &[bool],
+    scale: &ConsoleCsvScale,
+    start_unix_s: f64,
+) -> String {
+    let mut out = COLUMNS.join(",");
+    out.push('\n');
+    let mut carry = [[0.0f64; 6]; ARM_COUNT];
+    for (k, (t, pose)) in times_s.iter().zip(poses).enumerate() {
+        let prev = if k == 0 { pose } else { &poses[k - 1] };
+        let mut fields = vec![format!("{:.7}", start_unix_s + t), k.to_string()];
+        for a in 0..ARM_COUNT {
+            let d = prev[a].delta_to(&pose[a]);
+            let (rx, ry, rz) = d.delta_orientation.euler_angles();
+            let ours_rot = [rx, ry, rz];
+            let mut logged = [0.0; 6];
+            for i in 0..3 {
+                logged[i] = d.delta_position_m[i] * scale.position_axis_sign[i] / scale.position_m_per_unit;
+                logged[3 + scale.rotation_axis_from[i]] = ours_rot[i] / scale.rotation_rad_per_unit;
+            }
+            for (c, v) in carry[a].iter_mut().zip(logged.iter()) {
+                let want = *c + v;
+                let counts = want.round();
+                *c = want - counts;
+                fields.push(format!("{}", counts as i64));
+            }
+        }
+        for arm in pose {
+            fields.push(format!("{}", (arm.gripper_rad / scale.gripper_rad_per_unit).round() as i64));
+        }
+        fields.push(if pedal.get(k).copied().unwrap_or(true) { "1".into() } else { "0".into() });
+        out.push_str(&fields.join(","));
+        out.push('\n');
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -169,9 +273,12 @@ mod tests {
         let p = &s.packets[1];
         assert!((p.time_s - 0.002).abs() < 1e-6);
         assert_eq!(p.seq, 20469);
+        // 0.01 mm per count, x and z negated.
         assert!((p.delta_position_m[0].y - 2e-5).abs() < 1e-15);
-        assert!((p.delta_position_m[1].z - 7e-5).abs() < 1e-15);
-        assert!((p.delta_rotation_rad[0].z - 0.01).abs() < 1e-15);
+        assert!((p.delta_position_m[1].x + 7e-5).abs() < 1e-15);
+        assert!((p.delta_position_m[1].z + 7e-5).abs() < 1e-15);
+        // 0.2° per unit; z stays z.
+        assert!((p.delta_rotation_rad[0].z - 0.01 * STUDY_ROTATION_RAD_PER_UNIT).abs() < 1e-15);
         assert!((p.gripper_rad[1] - 0.604).abs() < 1e-12);
         assert!(s.packets[0].pedal_engaged && !p.pedal_engaged);
     }

@@ -16,13 +16,14 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use crate::compass::{load_kinematics, DataError, KinematicsTrial};
+use crate::compass::{load_kinematics, DataError, KinematicsTrial, COMPASS_RATE_HZ};
+use crate::console_csv::{load_console_csv, ConsoleCsvScale, ConsoleSession};
 use crate::labels::{load_labels, FrameLabels, GrasperArms};
 use crate::sampler::CommandSampler;
-use teleop_protocol::pose::{ArmPose, BimanualDelta, COMMAND_AXES};
+use teleop_protocol::pose::{ArmDelta, ArmPose, BimanualDelta, COMMAND_AXES};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -55,6 +56,11 @@ pub struct Trial {
     /// Per-frame labels, when the label file exists.
     pub labels: Option<Vec<FrameLabels>>,
     pub skill: Option<Skill>,
+    /// The console's own send time of each frame, seconds from the first, for a recorded
+    /// console session: it is then streamed frame by frame at these times (its own rate and
+    /// timing) instead of being resampled at a command rate. `None` for kinematics at a fixed
+    /// frame rate.
+    pub send_times_s: Option<Vec<f64>>,
 }
 
 /// A contiguous run of one MP on one arm.
@@ -81,6 +87,38 @@ pub struct Dataset {
     pub root: PathBuf,
     pub trials: Vec<Trial>,
     pub manifest: Manifest,
+}
+
+/// One console session as an unlabelled trial (see [`Dataset::load_console_sessions`]).
+fn console_trial(session: &ConsoleSession, trial: u32) -> Trial {
+    let mut pose = [ArmPose::identity(); ARM_COUNT];
+    let mut frames = Vec::with_capacity(session.packets.len());
+    for p in &session.packets {
+        for (a, arm) in pose.iter_mut().enumerate() {
+            if p.pedal_engaged {
+                let r = p.delta_rotation_rad[a];
+                *arm = arm.apply(&ArmDelta {
+                    delta_position_m: p.delta_position_m[a],
+                    delta_orientation: UnitQuaternion::from_euler_angles(r.x, r.y, r.z),
+                    delta_gripper_rad: 0.0,
+                });
+            }
+            arm.gripper_rad = p.gripper_rad[a];
+        }
+        frames.push(pose);
+    }
+    let times: Vec<f64> = session.packets.iter().map(|p| p.time_s).collect();
+    let span_s = times.last().copied().unwrap_or(0.0);
+    let rate_hz = if span_s > 0.0 { (times.len() - 1) as f64 / span_s } else { COMPASS_RATE_HZ };
+    let name = session.path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    Trial {
+        subject: "console".into(),
+        trial,
+        kinematics: KinematicsTrial { name, rate_hz, frames },
+        labels: None,
+        skill: None,
+        send_times_s: Some(times),
+    }
 }
 
 /// `(subject, trial)` from a name such as `Peg_Transfer_S01_T02`.
@@ -132,9 +170,37 @@ impl Dataset {
                 None
             };
             let skill = manifest.skills.get(&subject).copied();
-            trials.push(Trial { subject, trial, kinematics, labels, skill });
+            trials.push(Trial { subject, trial, kinematics, labels, skill, send_times_s: None });
         }
         Ok(Dataset { root: root.into(), trials, manifest })
+    }
+
+    /// Recorded console sessions as a data set without labels: `path` is one console-CSV
+    /// file or a directory of them. Each session is one trial of subject `console`, numbered
+    /// in file-name order (so each is its own LOSO fold). The intended path is what the robot
+    /// should do: the increments integrated from the identity pose while the pedal is
+    /// engaged (with the clutch released the robot must not follow), the graspers absolute.
+    pub fn load_console_sessions(path: &Path, scale: &ConsoleCsvScale) -> Result<Dataset, DataError> {
+        let files: Vec<PathBuf> = if path.is_dir() {
+            let rd = std::fs::read_dir(path).map_err(|source| DataError::Io { path: path.into(), source })?;
+            let mut f: Vec<PathBuf> = rd
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "csv"))
+                .collect();
+            f.sort();
+            f
+        } else {
+            vec![path.to_path_buf()]
+        };
+        if files.is_empty() {
+            return Err(DataError::NoTrial { path: path.into() });
+        }
+        let mut trials = Vec::with_capacity(files.len());
+        for (i, f) in files.iter().enumerate() {
+            let session = load_console_csv(f, scale)?;
+            trials.push(console_trial(&session, i as u32 + 1));
+        }
+        Ok(Dataset { root: path.into(), trials, manifest: Manifest::default() })
     }
 
     pub fn subjects(&self) -> Vec<String> {
@@ -186,12 +252,20 @@ impl Dataset {
     }
 
     /// Per arm, per axis ([`ArmDelta::axes`]), the largest |command| over `trials` when each
-    /// trial is streamed at `command_rate_hz` (see [`command_poses`]) — the normalisation
-    /// `|ũ^i|_max` of the adaptive timer's `d_{k−1}` (paper eq. 1).
+    /// trial is streamed at `command_rate_hz` (see [`command_poses`]; a console session at its
+    /// own times, frame by frame) — the normalisation `|ũ^i|_max` of the adaptive timer's
+    /// `d_{k−1}` (paper eq. 1).
     pub fn command_axis_maxima(&self, trials: &[usize], command_rate_hz: f64) -> [[f64; COMMAND_AXES]; ARM_COUNT] {
         let mut m = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
         for &ti in trials {
-            let poses = command_poses(&self.trials[ti].kinematics, command_rate_hz);
+            let t = &self.trials[ti];
+            let resampled;
+            let poses = if t.send_times_s.is_some() {
+                &t.kinematics.frames
+            } else {
+                resampled = command_poses(&t.kinematics, command_rate_hz);
+                &resampled
+            };
             for w in poses.windows(2) {
                 for a in 0..ARM_COUNT {
                     for (k, v) in w[0][a].delta_to(&w[1][a]).axes().iter().enumerate() {

@@ -368,6 +368,33 @@ pub fn generate_dataset(out: &Path, subjects: usize, trials: u32, seed: u64) -> 
     Ok(manifest)
 }
 
+/// A SYNTHETIC recorded console session as console-CSV text in the study's device units: a
+/// generated trial's path (subject S01, intermediate, `seed`) sampled for `seconds` at
+/// `rate_hz` with ±0.2 ms of seeded timing jitter, the clutch released for 1 s every 15 s,
+/// written by [`crate::console_csv::write_console_csv`] under `scale`. For trying
+/// `--source console-csv:` and `--data console-csv:` without real data; the caller names the
+/// file so that it says synthetic.
+pub fn console_session_csv(
+    seconds: f64,
+    rate_hz: f64,
+    seed: u64,
+    scale: &crate::console_csv::ConsoleCsvScale,
+) -> Result<String, crate::compass::DataError> {
+    let g = generate_trial("S01", 1, Skill::Intermediate, seed);
+    let trial = crate::compass::parse_kinematics(&g.kinematics_tsv, Path::new(&g.name))?;
+    let span_s = seconds.min(trial.duration_s()).max(0.0);
+    let n = if rate_hz > 0.0 && rate_hz.is_finite() { (span_s * rate_hz).floor() as usize + 1 } else { 1 };
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xc0_501e);
+    let mut times: Vec<f64> = (0..n).map(|k| k as f64 / rate_hz + rng.random_range(-2e-4..2e-4)).collect();
+    times[0] = 0.0;
+    for k in 1..n {
+        times[k] = times[k].max(times[k - 1]);
+    }
+    let poses: Vec<_> = times.iter().map(|&t| crate::dataset::pose_at(&trial, t)).collect();
+    let pedal: Vec<bool> = times.iter().map(|&t| t % 15.0 < 14.0).collect();
+    Ok(crate::console_csv::write_console_csv(&times, &poses, &pedal, scale, 1.7e9))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

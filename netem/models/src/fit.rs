@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use thiserror::Error;
 
 use crate::pipeline::simulate;
-use crate::profile::{LossConfig, Profile};
+use crate::profile::{LossConfig, MarkovSemantics, Profile};
 
 /// The transition matrix held fixed while fitting (rows/columns: Good, Bad, Intermediate1,
 /// Intermediate2). Good is sticky (mean sojourn ≈ 17 steps); each other state returns to
@@ -30,6 +30,11 @@ pub struct FitOptions {
     pub mean_burst: Option<f64>,
     pub seed: u64,
     pub transition: [[f64; 4]; 4],
+    /// The reading of eq. 7–8 the fitted profile is for (its `[loss] semantics`).
+    pub semantics: MarkovSemantics,
+    /// `paper_code` only: the per-state burst-start probability, held fixed while the
+    /// Pareto parameters are fitted.
+    pub burst_start_probability: Option<[f64; 4]>,
     /// Cap on one burst, packets (a burst of 2 s or more is an outage, modelled separately).
     pub max_burst_packets: u64,
     pub packets_per_eval: u64,
@@ -47,6 +52,8 @@ impl FitOptions {
             mean_burst,
             seed,
             transition: default_transition(),
+            semantics: MarkovSemantics::Ours,
+            burst_start_probability: None,
             max_burst_packets: 1000,
             packets_per_eval: 200_000,
             verify_packets: 1_000_000,
@@ -95,6 +102,8 @@ fn profile_of(x: &[f64; 8], o: &FitOptions, seed: u64) -> Profile {
             lomax_shape: shape,
             lomax_scale: scale,
             max_burst_packets: o.max_burst_packets,
+            semantics: o.semantics,
+            burst_start_probability: o.burst_start_probability,
         },
         ..Default::default()
     }

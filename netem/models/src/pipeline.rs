@@ -213,6 +213,8 @@ mod tests {
                 lomax_shape: [3.0, 1.5, 2.0, 2.0],
                 lomax_scale: [0.05, 4.0, 0.5, 1.0],
                 max_burst_packets: 100_000,
+                semantics: Default::default(),
+                burst_start_probability: None,
             },
             ..Default::default()
         }

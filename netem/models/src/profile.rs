@@ -115,14 +115,81 @@ pub enum LossConfig {
     MarkovLomax {
         /// Row-stochastic 4×4 matrix, states Good, Bad, Intermediate1, Intermediate2.
         transition: [[f64; 4]; 4],
-        /// Lomax shape ν_i (tail heaviness) per state, > 0.
+        /// Lomax shape ν_i (tail heaviness) per state, > 0. Under `paper_code`: the Pareto
+        /// type I shape α_i.
         lomax_shape: [f64; 4],
-        /// Lomax scale λ_i per state, > 0.
+        /// Lomax scale λ_i per state, > 0. Under `paper_code`: the Pareto type I scale x_m
+        /// (a Pareto I draw is λ + a Lomax(ν, λ) draw).
         lomax_scale: [f64; 4],
         /// Upper bound on one burst, packets (the Lomax tail is unbounded).
         #[serde(default = "default_max_burst")]
         max_burst_packets: u64,
+        /// Which reading of eq. 7–8 turns the chain into packet fates
+        /// ([`MarkovSemantics`]); "ours" when absent.
+        #[serde(default, skip_serializing_if = "is_default")]
+        semantics: MarkovSemantics,
+        /// `paper_code` only: per state, the probability that a packet starts a burst (the
+        /// emulator's `loss_rates`).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        burst_start_probability: Option<[f64; 4]>,
     },
+}
+
+/// Three readings of the paper's eq. 7–8, each a packet-by-packet rule (`netem::loss`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MarkovSemantics {
+    /// Ours: the chain steps only between bursts; `n = ⌊X⌋`, `n = 0` delivers the packet,
+    /// `n ≥ 1` drops it and the next `n − 1`; back-to-back bursts merge.
+    #[default]
+    Ours,
+    /// NetFI's `GE_Pareto_BLL`: the chain steps on every packet; with no burst pending,
+    /// `n = int(X)` is drawn in the current state; `n` packets are dropped, then exactly one
+    /// passes.
+    Netfi,
+    /// The paper's own emulator (`network/interception.py` of its repository): the chain
+    /// steps on every packet; with no burst pending, a packet starts one with its state's
+    /// `burst_start_probability` and is dropped with the next `int(X)`, X Pareto type I.
+    PaperCode,
+}
+
+impl LossConfig {
+    /// The `model` name, as in profiles.
+    pub fn model_name(&self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Bernoulli { .. } => "bernoulli",
+            Self::GilbertElliott { .. } => "gilbert_elliott",
+            Self::Netem4state { .. } => "netem_4state",
+            Self::MarkovLomax { .. } => "markov_lomax",
+        }
+    }
+
+    /// The reading of eq. 7–8 a Markov/Lomax model uses; `None` for the other models.
+    pub fn semantics(&self) -> Option<MarkovSemantics> {
+        match self {
+            Self::MarkovLomax { semantics, .. } => Some(*semantics),
+            _ => None,
+        }
+    }
+
+    /// `model` or `model/semantics`, for reports.
+    pub fn describe(&self) -> String {
+        match self.semantics() {
+            Some(s) => format!("{} ({})", self.model_name(), s.name()),
+            None => self.model_name().to_string(),
+        }
+    }
+}
+
+impl MarkovSemantics {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Ours => "ours",
+            Self::Netfi => "netfi",
+            Self::PaperCode => "paper_code",
+        }
+    }
 }
 
 fn is_default<T: Default + PartialEq>(t: &T) -> bool {
@@ -367,7 +434,34 @@ impl Profile {
                     return Err(invalid("loss.p31", format!("p31 + p32 must not exceed 1 (is {})", q.p31 + q.p32)));
                 }
             }
-            LossConfig::MarkovLomax { transition, lomax_shape, lomax_scale, max_burst_packets } => {
+            LossConfig::MarkovLomax {
+                transition,
+                lomax_shape,
+                lomax_scale,
+                max_burst_packets,
+                semantics,
+                burst_start_probability,
+            } => {
+                match (semantics, burst_start_probability) {
+                    (MarkovSemantics::PaperCode, None) => {
+                        return Err(invalid(
+                            "loss.burst_start_probability",
+                            "semantics \"paper_code\" needs a burst-start probability per state".into(),
+                        ))
+                    }
+                    (MarkovSemantics::PaperCode, Some(p)) => {
+                        for (i, v) in p.iter().enumerate() {
+                            probability(w, &format!("loss.burst_start_probability[{i}]"), *v)?;
+                        }
+                    }
+                    (_, Some(_)) => {
+                        return Err(invalid(
+                            "loss.burst_start_probability",
+                            format!("only semantics \"paper_code\" uses it, not \"{}\"", semantics.name()),
+                        ))
+                    }
+                    (_, None) => {}
+                }
                 for (i, row) in transition.iter().enumerate() {
                     for (j, v) in row.iter().enumerate() {
                         probability(w, &format!("loss.transition[{i}][{j}]"), *v)?;

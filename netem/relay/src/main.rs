@@ -11,6 +11,7 @@ use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use netem::fit::{fit, FitOptions};
 use netem::histogram::LatencyHistogram;
+use netem::profile::MarkovSemantics;
 use netem::trace::{read_trace, TraceWriter};
 use netem::{Pipeline, Profile};
 use netem_relay::relay::{Relay, RelayConfig};
@@ -135,6 +136,45 @@ struct FitArgs {
     /// Packets simulated per candidate.
     #[arg(long, default_value_t = 200_000)]
     packets_per_eval: u64,
+    /// The reading of eq. 7–8 to fit under (written as `[loss] semantics`): ours (the chain
+    /// steps between bursts), netfi (NetFI's GE_Pareto_BLL: one pass after every burst) or
+    /// paper_code (the paper's emulator: per-state burst start, Pareto I lengths).
+    #[arg(long, value_enum, default_value_t = SemanticsArg::Ours)]
+    semantics: SemanticsArg,
+    /// paper_code: the burst-start probability per state (one value for all four states, or
+    /// four: Good, Bad, Intermediate1, Intermediate2), held fixed while the lengths are fitted.
+    #[arg(long, value_delimiter = ',', num_args = 1..=4)]
+    burst_start_probability: Vec<f64>,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum SemanticsArg {
+    Ours,
+    Netfi,
+    PaperCode,
+}
+
+impl SemanticsArg {
+    fn semantics(self) -> MarkovSemantics {
+        match self {
+            Self::Ours => MarkovSemantics::Ours,
+            Self::Netfi => MarkovSemantics::Netfi,
+            Self::PaperCode => MarkovSemantics::PaperCode,
+        }
+    }
+}
+
+/// `--burst-start-probability`: one value or four, only with paper_code.
+fn burst_start(a: &FitArgs) -> Result<Option<[f64; 4]>> {
+    match (a.semantics, a.burst_start_probability.as_slice()) {
+        (SemanticsArg::PaperCode, [p]) => Ok(Some([*p; 4])),
+        (SemanticsArg::PaperCode, [a0, a1, a2, a3]) => Ok(Some([*a0, *a1, *a2, *a3])),
+        (SemanticsArg::PaperCode, _) => {
+            Err(anyhow!("--semantics paper-code needs --burst-start-probability P (one value or four)"))
+        }
+        (_, []) => Ok(None),
+        (_, _) => Err(anyhow!("--burst-start-probability is for --semantics paper-code only")),
+    }
 }
 
 #[derive(Args)]
@@ -212,25 +252,42 @@ fn simulate(a: SimulateArgs) -> Result<()> {
     if let Some(w) = writer {
         w.finish()?;
     }
-    let _ = a.json;
-    println!("{}", serde_json::to_string_pretty(&p.report())?);
+    let mut report = serde_json::to_value(p.report())?;
+    report["loss_model"] = profile.loss.model_name().into();
+    report["semantics"] = profile.loss.semantics().map(|s| s.name()).into();
+    // `--json` is accepted for scripts: the output is JSON either way.
+    println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
 }
 
 fn fit_cmd(a: FitArgs) -> Result<()> {
     let mut o = FitOptions::new(a.target_loss, a.mean_burst, a.seed);
     o.packets_per_eval = a.packets_per_eval.max(1000);
+    o.semantics = a.semantics.semantics();
+    o.burst_start_probability = burst_start(&a)?;
     let started = Instant::now();
     let outcome = fit(&o, |generation, best| {
         eprint!("\rfit: generation {generation:4}, best loss {:.4} (target {:.4})", best, a.target_loss);
-        let _ = std::io::stderr().flush();
+        if let Err(e) = std::io::stderr().flush() {
+            tracing::debug!(%e, "progress line");
+        }
     })?;
     eprintln!();
     let mut profile = outcome.profile.clone();
+    let semantics_flags = match (o.semantics, o.burst_start_probability) {
+        (MarkovSemantics::Ours, _) => String::new(),
+        (s, None) => format!(" --semantics {}", s.name().replace('_', "-")),
+        (s, Some(p)) => format!(
+            " --semantics {} --burst-start-probability {}",
+            s.name().replace('_', "-"),
+            p.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",")
+        ),
+    };
     let command = format!(
-        "netem-relay fit --target-loss {}{} --seed {} --out {}",
+        "netem-relay fit --target-loss {}{}{} --seed {} --out {}",
         a.target_loss,
         a.mean_burst.map(|b| format!(" --mean-burst {b}")).unwrap_or_default(),
+        semantics_flags,
         a.seed,
         a.out.display()
     );
@@ -245,7 +302,8 @@ fn fit_cmd(a: FitArgs) -> Result<()> {
         .insert("measured_mean_burst".into(), toml::Value::Float((outcome.measured_mean_burst * 1e3).round() / 1e3));
     profile.meta.insert("measured_on_packets".into(), toml::Value::Integer(o.verify_packets as i64));
     let header = format!(
-        "# Markov/Lomax loss profile fitted to {:.1} % loss{}.\n# Made by: {}\n# Measured on {} packets (seed + 1): loss {:.3} %, mean burst {:.2} packets.\n# {} generations, {} evaluations, {:.1} s. Transition matrix: netem::fit::default_transition().\n\n",
+        "# Markov/Lomax loss profile ({} semantics) fitted to {:.1} % loss{}.\n# Made by: {}\n# Measured on {} packets (seed + 1): loss {:.3} %, mean burst {:.2} packets.\n# {} generations, {} evaluations, {:.1} s. Transition matrix: netem::fit::default_transition().\n\n",
+        o.semantics.name(),
         a.target_loss * 100.0,
         a.mean_burst.map(|b| format!(", mean burst {b} packets")).unwrap_or_default(),
         command,
@@ -262,8 +320,9 @@ fn fit_cmd(a: FitArgs) -> Result<()> {
     std::fs::write(&a.out, &text).with_context(|| format!("writing {}", a.out.display()))?;
     println!(
         "{}",
-        serde_json::json!({"out": a.out.display().to_string(), "measured_loss": outcome.measured_loss,
-            "measured_mean_burst": outcome.measured_mean_burst, "generations": outcome.generations})
+        serde_json::json!({"out": a.out.display().to_string(), "semantics": o.semantics.name(),
+            "measured_loss": outcome.measured_loss, "measured_mean_burst": outcome.measured_mean_burst,
+            "generations": outcome.generations})
     );
     Ok(())
 }

@@ -72,8 +72,62 @@ fn trace_recorded_by_simulate_replays_to_the_same_statistics() {
     for i in 0..20_000u64 {
         p.process(i * 2_000_000);
     }
-    let original: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let mut original: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // simulate adds what made the numbers: the model and its semantics.
+    assert_eq!(original["loss_model"], "markov_lomax");
+    assert_eq!(original["semantics"], "ours");
+    let o = original.as_object_mut().unwrap();
+    o.remove("loss_model");
+    o.remove("semantics");
     assert_eq!(serde_json::to_value(p.report()).unwrap(), original);
+}
+
+/// `fit` and `simulate` under NetFI's and the paper code's readings of eq. 7–8.
+#[test]
+fn fit_and_simulate_work_under_every_semantics() {
+    let dir = tempfile::tempdir().unwrap();
+    for (semantics, extra, name) in
+        [("netfi", vec![], "netfi"), ("paper-code", vec!["--burst-start-probability", "0.02"], "paper_code")]
+    {
+        let out_path = dir.path().join(format!("{name}.toml"));
+        let out = relay()
+            .args([
+                "fit",
+                "--target-loss",
+                "0.15",
+                "--seed",
+                "2",
+                "--packets-per-eval",
+                "20000",
+                "--semantics",
+                semantics,
+            ])
+            .args(&extra)
+            .arg("--out")
+            .arg(&out_path)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{semantics}: {}", String::from_utf8_lossy(&out.stderr));
+        let text = std::fs::read_to_string(&out_path).unwrap();
+        assert!(text.contains(&format!("semantics = \"{name}\"")), "{text}");
+        let out = relay().args(["simulate", "--packets", "200000", "--profile"]).arg(&out_path).output().unwrap();
+        assert!(out.status.success());
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["semantics"], name);
+        let loss = v["loss_rate"].as_f64().unwrap();
+        assert!((loss - 0.15).abs() < 0.015, "{name}: {loss}");
+    }
+    // paper_code needs its burst-start probability, and only it takes one.
+    let out = relay()
+        .args(["fit", "--target-loss", "0.1", "--semantics", "paper-code", "--out"])
+        .arg(dir.path().join("x"))
+        .output()
+        .unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--burst-start-probability"));
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[loss]\nmodel = \"markov_lomax\"\ntransition = [[1.0,0,0,0],[1.0,0,0,0],[1.0,0,0,0],[1.0,0,0,0]]\nlomax_shape = [2.0,2,2,2]\nlomax_scale = [1.0,1,1,1]\nsemantics = \"paper_code\"\n").unwrap();
+    let out = relay().args(["simulate", "--packets", "10", "--profile"]).arg(&bad).output().unwrap();
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("burst_start_probability"));
 }
 
 #[test]
@@ -88,7 +142,7 @@ fn fit_writes_a_profile_that_loads_and_says_how_it_was_made() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let p = netem::Profile::load(&out_path).unwrap();
     let text = std::fs::read_to_string(&out_path).unwrap();
-    assert!(text.starts_with("# Markov/Lomax loss profile fitted to 20.0 % loss"), "{text}");
+    assert!(text.starts_with("# Markov/Lomax loss profile (ours semantics) fitted to 20.0 % loss"), "{text}");
     assert!(p.meta.contains_key("command") && p.meta.contains_key("measured_loss"));
     let measured = p.meta["measured_loss"].as_float().unwrap();
     assert!((measured - 0.2).abs() <= 0.005, "{measured}");

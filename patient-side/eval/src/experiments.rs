@@ -222,7 +222,8 @@ fn parallel<T: Send>(n: usize, threads: usize, f: impl Fn(usize) -> T + Sync) ->
 
 /// The loss profile Table II adds its delay to: the plan's profile at
 /// [`TABLE2_TARGET_LOSS`], else the shipped one (a plan without it is told so in the log).
-fn table2_base_profile(plan_profiles: &[NamedProfile]) -> Profile {
+/// The loss profile Table II adds its delay to: the plan's 25 % one (else the shipped one).
+pub fn table2_base_profile(plan_profiles: &[NamedProfile]) -> Profile {
     let at_target = |ps: &[NamedProfile]| {
         ps.iter().find(|p| (p.target_loss - TABLE2_TARGET_LOSS).abs() < 1e-9).map(|p| p.profile.clone())
     };

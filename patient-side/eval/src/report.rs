@@ -60,6 +60,11 @@ pub struct RunDescription {
     pub table2_predictor: String,
     pub threads: usize,
     pub command: String,
+    /// Each Fig. 7 network and its loss model with the reading of eq. 7–8 it uses, e.g.
+    /// `("loss-25", "markov_lomax (ours)")`.
+    pub fig7_loss_models: Vec<(String, String)>,
+    /// Table II's loss model, likewise.
+    pub table2_loss_model: String,
 }
 
 fn write(path: &Path, text: &str) -> Result<(), ReportError> {
@@ -138,6 +143,8 @@ pub fn write_all(dir: &Path, res: &EvalResults, run: &RunDescription) -> Result<
             "Each MP's deviation is measured relative to the pose at its start (see `eval::path`). Timer: \
              Median+Std without margin floor. Paired: every method sees the same losses.\n"
         );
+        let models: Vec<String> = run.fig7_loss_models.iter().map(|(n, m)| format!("`{n}` {m}")).collect();
+        let _ = writeln!(md, "Loss models (semantics of eq. 7–8 in brackets): {}.\n", models.join(", "));
         for m in &methods {
             let _ = writeln!(md, "### {m}\n");
             let mut header = String::from("| MP |");
@@ -197,8 +204,8 @@ pub fn write_all(dir: &Path, res: &EvalResults, run: &RunDescription) -> Result<
             md,
             "Short-term predictor: `{}`. Detection counted per gap between arrivals (see `eval::detection`); RMSE \
              as in Fig. 7. `adaptive` is tuned per fold on the training trials (`eval::tuning`); \
-             `adaptive_untuned` uses the configured constants.\n",
-            run.table2_predictor
+             `adaptive_untuned` uses the configured constants. Loss model: {}.\n",
+            run.table2_predictor, run.table2_loss_model
         );
         let _ = writeln!(
             md,

@@ -94,11 +94,30 @@ fn short_term_kind_arg() -> impl clap::builder::TypedValueParser<Value = &'stati
         .try_map(|name| registry::lookup::<ShortTermKind>(&name))
 }
 
+/// `--profiles DIR`: for each network `loss-NN`, `DIR/loss-NN.toml` or the one file
+/// `DIR/loss-NN-*.toml` (e.g. `loss-25-netfi.toml`); the network keeps its name `loss-NN`
+/// and the report states each profile's loss semantics.
 fn load_profiles(dir: &std::path::Path) -> Result<Vec<NamedProfile>> {
+    let files: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("reading --profiles {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "toml"))
+        .collect();
     LOSS_PROFILES
         .iter()
         .map(|(name, loss)| {
-            let path = dir.join(format!("{name}.toml"));
+            let stem_of = |p: &std::path::PathBuf| p.file_stem().map(|s| s.to_string_lossy().into_owned());
+            let exact = files.iter().find(|p| stem_of(p).as_deref() == Some(*name));
+            let variants: Vec<&std::path::PathBuf> =
+                files.iter().filter(|p| stem_of(p).is_some_and(|s| s.starts_with(&format!("{name}-")))).collect();
+            let path = match (exact, variants.as_slice()) {
+                (Some(p), _) => p.clone(),
+                (None, [p]) => (*p).clone(),
+                (None, []) => return Err(anyhow!("--profiles {}: no {name}.toml or {name}-*.toml", dir.display())),
+                (None, many) => {
+                    return Err(anyhow!("--profiles {}: several {name}-*.toml ({many:?}); keep one", dir.display()))
+                }
+            };
             let profile = netem::Profile::load(&path).with_context(|| format!("loading {}", path.display()))?;
             Ok(NamedProfile { name: name.to_string(), target_loss: *loss, profile })
         })
@@ -200,6 +219,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
         Some(d) => load_profiles(d)?,
         None => default_loss_profiles(),
     };
+    let fig7_loss_models: Vec<(String, String)> =
+        loss_profiles.iter().map(|p| (p.name.clone(), p.profile.loss.describe())).collect();
+    let table2_loss_model = patient_eval::experiments::table2_base_profile(&loss_profiles).loss.describe();
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
     let plan = EvalPlan {
         fig7: matches!(a.experiment, Experiment::Fig7 | Experiment::All),
@@ -241,6 +263,8 @@ pub fn run(a: EvalArgs) -> Result<()> {
         table2_predictor: a.table2_predictor.name.into(),
         threads,
         command: std::env::args().collect::<Vec<_>>().join(" "),
+        fig7_loss_models,
+        table2_loss_model,
     };
     let files = write_all(&a.out, &res, &run)?;
     println!(

@@ -145,3 +145,27 @@ fn eval_takes_console_sessions_without_labels() {
     let (none, cv) = (rmse("loss-25", "hold"), rmse("loss-25", "constant_velocity"));
     assert!(none.is_finite() && cv.is_finite() && cv < none, "hold {none} mm, constant velocity {cv} mm");
 }
+
+/// COMPASS kinematics without `motion_primitives/` (SYNTHETIC here) give the pooled
+/// deviation only, not 0 s of evaluation.
+#[test]
+fn eval_takes_compass_trials_without_labels() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("syn");
+    teleop_data::synthetic::generate_dataset(&data, 1, 2, 5).unwrap();
+    std::fs::remove_dir_all(data.join("motion_primitives")).unwrap();
+    let out_dir = dir.path().join("eval");
+    let out = patient()
+        .args(["eval", "fig7", "--threads", "1", "--max-seconds", "20", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out_dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let fig7 = std::fs::read_to_string(out_dir.join("fig7.csv")).unwrap();
+    let pooled: Vec<&str> = fig7.lines().filter(|l| l.contains("\"all MPs\"")).collect();
+    assert_eq!(pooled.len(), 17, "one pooled row per network and method:\n{fig7}");
+    assert!(fig7.lines().count() == 18, "no per-MP rows without labels:\n{fig7}");
+    assert!(pooled.iter().all(|l| l.split(',').nth(6).is_some_and(|seg| seg.parse::<u64>().unwrap() > 0)), "{fig7}");
+}

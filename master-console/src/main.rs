@@ -253,7 +253,11 @@ impl Iterator for Replayed {
     }
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    teleop_node::cli::exit_code(dispatch())
+}
+
+fn dispatch() -> Result<()> {
     init_logging();
     match Cli::parse().command {
         Command::Stream(a) => {

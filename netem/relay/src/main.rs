@@ -222,7 +222,11 @@ fn positive(name: &str, v: f64) -> Result<()> {
     }
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    teleop_node::cli::exit_code(dispatch())
+}
+
+fn dispatch() -> Result<()> {
     init_logging();
     match Cli::parse().command {
         Command::Run(a) => run(a),

@@ -102,6 +102,15 @@ pub struct ControllerConfig {
     pub predicted_history: usize,
     /// Time constant of the tool-velocity estimate handed to the long-term planner, ms.
     pub velocity_time_constant_ms: f64,
+    /// The fastest a real stream's sequence numbers advance, per second of arrival time: a
+    /// packet further ahead of the newest one seen than this rate allows since that one
+    /// arrived (plus `sequence_jump_slack`) is implausible, counted and ignored, so a single
+    /// forged or corrupt number cannot make the real stream stale. Set above the console's
+    /// command rate.
+    pub max_sequence_rate_hz: f64,
+    /// Sequence numbers a packet may be ahead beyond `max_sequence_rate_hz`, for delay spread
+    /// and bunching (1024: 2 s at 500 Hz).
+    pub sequence_jump_slack: u64,
     pub limits: CommandLimits,
     pub monitor: MonitorConfig,
 }
@@ -114,6 +123,8 @@ impl Default for ControllerConfig {
             max_predictions_per_step: 16,
             predicted_history: 4096,
             velocity_time_constant_ms: 20.0,
+            max_sequence_rate_hz: 2000.0,
+            sequence_jump_slack: 1024,
             limits: CommandLimits::default(),
             monitor: MonitorConfig::default(),
         }
@@ -226,6 +237,12 @@ pub struct ControllerCounters {
     /// `[predictor] late_window_packets`); the arm still took their correction.
     pub late_outside_predictor_window: u64,
     pub duplicate_or_stale: u64,
+    /// Switches to Short-Term Recovery whose awaited packet (`s_last + 1` at the switch) then
+    /// arrived: the link was late, not lost.
+    pub false_triggers: u64,
+    /// Packets numbered further ahead than the stream can have advanced (see
+    /// `ControllerConfig::max_sequence_rate_hz`), ignored.
+    pub implausible_sequence_jump: u64,
     pub foreign_session: u64,
     pub rejected_out_of_limits: u64,
     pub ignored_in_long_term: u64,
@@ -249,6 +266,10 @@ pub struct RecoveryController {
     head: Option<u64>,
     /// Highest sequence number seen while not executing (E-Stop, long-term).
     seen_watermark: Option<u64>,
+    /// The newest plausible packet seen in any mode: its sequence number and arrival time.
+    newest_seen: Option<(u64, u64)>,
+    /// The packet the last switch to Short-Term Recovery was waiting for (`s_last + 1`).
+    awaited_at_trigger: Option<u64>,
     /// Start or reset time: stands in for `t_last` until the first packet of a stream.
     t_stream_start_ns: u64,
     next_prediction_ns: f64,
@@ -283,6 +304,8 @@ impl RecoveryController {
             time_in_mode_ns: [0; 4],
             head: None,
             seen_watermark: None,
+            newest_seen: None,
+            awaited_at_trigger: None,
             t_stream_start_ns: 0,
             next_prediction_ns: 0.0,
             predicted: VecDeque::new(),
@@ -422,6 +445,10 @@ impl RecoveryController {
             self.counters.rejected_out_of_limits += 1;
             return;
         }
+        if !self.plausible(c.seq, p.recv_ns) {
+            self.counters.implausible_sequence_jump += 1;
+            return;
+        }
         match self.mode {
             Mode::LongTermRecovery => {
                 self.counters.ignored_in_long_term += 1;
@@ -467,6 +494,23 @@ impl RecoveryController {
         }
     }
 
+    /// Whether `seq`, arriving at `recv_ns`, can follow the newest packet seen (and records it
+    /// as the newest when it is newer). The first packet of a stream cannot be judged.
+    fn plausible(&mut self, seq: u64, recv_ns: u64) -> bool {
+        if let Some((newest, at_ns)) = self.newest_seen {
+            if seq <= newest {
+                return true;
+            }
+            let elapsed_s = recv_ns.saturating_sub(at_ns) as f64 / 1e9;
+            let allowed = self.cfg.sequence_jump_slack as f64 + elapsed_s * self.cfg.max_sequence_rate_hz;
+            if (seq - newest) as f64 > allowed {
+                return false;
+            }
+        }
+        self.newest_seen = Some((seq, recv_ns));
+        true
+    }
+
     /// Executes real command `seq` as the new head.
     fn execute_real(&mut self, seq: u64, motion: &BimanualDelta, it: &mut Iteration) {
         self.head = Some(seq);
@@ -485,6 +529,10 @@ impl RecoveryController {
         let corr = pred.inverse().then(motion);
         self.pending_correction = self.pending_correction.then(&corr);
         self.counters.reconciled += 1;
+        if self.awaited_at_trigger == Some(seq) {
+            self.counters.false_triggers += 1;
+            self.awaited_at_trigger = None;
+        }
         if self.short_term.observe(seq, motion) == Observation::OutsideWindow {
             self.counters.late_outside_predictor_window += 1;
         }
@@ -524,6 +572,7 @@ impl RecoveryController {
             let t_switch = self.timer.t_switch_ns(&stats, &self.last_surgeon_command);
             if since_rx_ns >= t_switch {
                 self.transition(now_ns, Mode::ShortTermRecovery, TransitionReason::SwitchTimerExpired);
+                self.awaited_at_trigger = stats.s_last.map(|s| s + 1);
                 self.next_prediction_ns = now_ns as f64;
             }
         }
@@ -792,6 +841,42 @@ mod tests {
         }
         let first = first.expect("the timer expired and predicted");
         assert!((first - 2.2e-5).abs() < 1e-12, "first prediction {first}");
+    }
+
+    #[test]
+    fn one_forged_sequence_number_does_not_hijack_the_stream() {
+        let mut c = controller();
+        c.start(0);
+        run(&mut c, 0, 200, |_| true); // 0..=99
+                                       // A single packet numbered 10^12, as a forged or corrupt one might be.
+        c.step(200 * MS, &mut [pkt(1_000_000_000_000, 200 * MS, 1e-5)]);
+        assert_eq!(c.counters().implausible_sequence_jump, 1);
+        assert_eq!(c.counters().out_of_order_fills, 0, "no fill for it");
+        // The real stream goes on and is executed, not discarded as stale.
+        let stale_before = c.counters().duplicate_or_stale;
+        run(&mut c, 202, 400, |_| true);
+        assert_eq!(c.counters().duplicate_or_stale, stale_before);
+        assert_eq!(c.head_seq(), Some(199));
+        assert_eq!(c.mode(), Mode::Teleoperation);
+        // A real gap is believed: 3 s of silence, then a packet 1500 numbers on.
+        c.step(3400 * MS, &mut [pkt(1700, 3400 * MS, 1e-5)]);
+        assert_eq!(c.counters().implausible_sequence_jump, 1);
+    }
+
+    #[test]
+    fn a_trigger_whose_packet_then_arrives_is_counted_false() {
+        let mut c = controller();
+        c.start(0);
+        run(&mut c, 0, 100, |_| true); // 0..=49, every 2 ms
+                                       // Packet 50 is 10 ms late: the timer fires, then it arrives (a false trigger).
+        for t in 100..110u64 {
+            let mut pk = if t == 109 { vec![pkt(50, t * MS, 1e-5)] } else { vec![] };
+            c.step(t * MS, &mut pk);
+        }
+        assert_eq!(c.counters().false_triggers, 1, "{:?}", c.counters());
+        // Packets 51.. resume; then 60 and 61 are lost for good: a true trigger.
+        run(&mut c, 110, 200, |s| s != 60 && s != 61 && s > 50);
+        assert_eq!(c.counters().false_triggers, 1, "{:?}", c.counters());
     }
 
     #[test]

@@ -136,7 +136,11 @@ fn resim_command(a: ResimArgs) -> Result<()> {
     }
 }
 
-fn main() -> Result<()> {
+fn main() -> std::process::ExitCode {
+    teleop_node::cli::exit_code(dispatch())
+}
+
+fn dispatch() -> Result<()> {
     init_logging();
     match Cli::parse().command {
         Command::Run(a) => run(a),
@@ -234,6 +238,26 @@ fn patient_samples(rec: &RecordingContents) -> (Vec<Anchor>, Vec<StateSample>, u
 
 /// The console's sent commands as `(seq, Δp per arm)`, zero where the pedal was released;
 /// with the number of records that were not valid commands.
+/// From the recording's mode events: whether E-Stop was left by a surgeon reset, whether
+/// only by one, and how many event records were unreadable.
+fn estop_exits(rec: &RecordingContents) -> (bool, bool, u64) {
+    let (mut by_reset, mut only_by_reset, mut unreadable) = (false, true, 0u64);
+    for r in rec.records(&records::PATIENT_MODE_EVENT) {
+        match r {
+            Ok((_, e)) if e.from == Mode::EStop.name() => {
+                if e.reason == "SurgeonReset" {
+                    by_reset = true;
+                } else {
+                    only_by_reset = false;
+                }
+            }
+            Ok(_) => {}
+            Err(_) => unreadable += 1,
+        }
+    }
+    (by_reset, only_by_reset, unreadable)
+}
+
 type SentMotion = (u64, [nalgebra::Vector3<f64>; ARM_COUNT]);
 
 fn sent_motion(rec: &RecordingContents) -> (Vec<SentMotion>, u64) {
@@ -266,20 +290,9 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
     });
 
     let transitions = patient.get("mode_transitions").cloned().unwrap_or(json!([]));
-    // Was E-Stop left only by a reset?
-    let mut estop_left_only_by_reset = true;
-    let mut estop_left_by_reset = false;
-    if let Some(ts) = transitions.as_array() {
-        for t in ts {
-            if t.get("from").and_then(Value::as_str) == Some(Mode::EStop.name()) {
-                if t.get("reason").and_then(Value::as_str) == Some("SurgeonReset") {
-                    estop_left_by_reset = true;
-                } else {
-                    estop_left_only_by_reset = false;
-                }
-            }
-        }
-    }
+    // Was E-Stop left only by a reset? Every transition is in the recording (the exit
+    // summary lists only the newest).
+    let (estop_left_by_reset, estop_left_only_by_reset, unreadable_events) = estop_exits(&patient_rec);
     let g = |v: &Option<Value>, k: &str| v.as_ref().and_then(|v| v.get(k)).cloned().unwrap_or(Value::Null);
     let sent = console_rec.as_ref().map(|c| c.on_topic(records::COMMAND_SENT.name).count());
     let summary = json!({
@@ -310,10 +323,12 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
         "position_rmse_mm": path_report.as_ref().and_then(|r| r.position_rmse_mm),
         "path_error": path_report,
         "controller": patient.get("controller").cloned().unwrap_or(Value::Null),
+        // Switches to Short-Term Recovery whose awaited packet then arrived (late, not lost).
+        "false_triggers": patient.get("controller").and_then(|c| c.get("false_triggers")).cloned().unwrap_or(Value::Null),
         "recordings": {
             "patient": a.patient_mcap.display().to_string(),
             "patient_truncated": patient_rec.truncated,
-            "patient_unreadable_records": unreadable_patient,
+            "patient_unreadable_records": unreadable_patient + unreadable_events,
             "console_unreadable_records": sent_commands.as_ref().map(|(_, n)| *n),
             "console": a.console_mcap.as_ref().map(|p| p.display().to_string()),
         },

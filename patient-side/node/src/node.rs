@@ -32,7 +32,7 @@ use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::{open_session, ZenohOptions};
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::ArmPose;
-use teleop_protocol::wire::{Message, Mode, ModeEvent, RobotFeedback, ARM_COUNT};
+use teleop_protocol::wire::{Message, Mode, ModeEvent, RobotFeedback, ARM_COUNT, MAX_MESSAGE_LEN};
 use teleop_protocol::RateLimiter;
 use teleop_record::records::{
     self, AnchorArm, AnchorRecord, ArmStateRecord, CommandRecord, ExecutedRecord, LoopStartRecord, MalformedRecord,
@@ -133,6 +133,14 @@ fn subscribe_inputs(
         .declare_subscriber(cmd_key.to_string())
         .callback(move |sample| {
             let now = clock.now_ns();
+            let len = sample.payload().len();
+            if len > MAX_MESSAGE_LEN {
+                // Refused before it is copied: a huge payload cannot grow the node's memory.
+                cmd_malformed.fetch_add(1, Ordering::Relaxed);
+                let error = format!("payload of {len} bytes, larger than any message ({MAX_MESSAGE_LEN})");
+                cmd_rec.send(&records::MALFORMED, now, MalformedRecord { len, error });
+                return;
+            }
             let bytes = sample.payload().to_bytes();
             match Message::decode(&bytes) {
                 Ok(Message::SurgeonCommand(command)) => {
@@ -161,6 +169,10 @@ fn subscribe_inputs(
         .declare_subscriber(reset_key.to_string())
         .callback(move |sample| {
             let now = clock.now_ns();
+            if sample.payload().len() > MAX_MESSAGE_LEN {
+                tracing::warn!(len = sample.payload().len(), "ignoring an oversized payload on the reset key");
+                return;
+            }
             match Message::decode(&sample.payload().to_bytes()) {
                 Ok(Message::ResetRequest(r)) if r.session_id == session_id => {
                     let record = ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns };
@@ -318,12 +330,41 @@ fn spawn_mode_publisher(
     Ok((tx, h))
 }
 
+/// Mode transitions the exit summary lists: the newest ones (the recording keeps every one,
+/// on `/patient/mode_event`). A long session would otherwise grow the node's memory and its
+/// summary without bound (27 789 transitions, 5.4 MB, in a 10-minute session).
+const SUMMARY_TRANSITIONS: usize = 1000;
+
+/// The session's transitions: counts of all, the newest [`SUMMARY_TRANSITIONS`] in full.
+#[derive(Default)]
+struct TransitionLog {
+    recent: std::collections::VecDeque<(ModeTransition, u32)>,
+    total: u32,
+    visited: [bool; 4],
+}
+
+impl TransitionLog {
+    /// Records `t` and returns its event number.
+    fn push(&mut self, t: ModeTransition) -> u32 {
+        let event_seq = self.total;
+        self.total += 1;
+        self.visited[t.to as usize] = true;
+        if self.recent.len() == SUMMARY_TRANSITIONS {
+            self.recent.pop_front();
+        }
+        self.recent.push_back((t, event_seq));
+        event_seq
+    }
+}
+
 /// What the control loop leaves for the summary.
 struct LoopOutcome {
     patient: PatientLoop,
     start_ns: u64,
     end_ns: u64,
-    transitions: Vec<(ModeTransition, u32)>,
+    transitions: TransitionLog,
+    /// Resident memory when the control loop started, KiB (Linux; `None` elsewhere).
+    rss_kb_start: Option<u64>,
     resets_received: u64,
     mode_events_undelivered: u64,
 }
@@ -351,7 +392,8 @@ fn control_loop(
         patient,
         start_ns,
         end_ns: start_ns,
-        transitions: Vec::new(),
+        transitions: TransitionLog::default(),
+        rss_kb_start: rss_kb(),
         resets_received: 0,
         mode_events_undelivered: 0,
     };
@@ -447,7 +489,7 @@ fn publish_tick(
         st.reference = targets;
     }
     for t in &s.transitions {
-        let event_seq = out.transitions.len() as u32;
+        let event_seq = out.transitions.push(*t);
         let ev = ModeEvent {
             session_id,
             event_seq,
@@ -467,7 +509,6 @@ fn publish_tick(
         } else {
             tracing::info!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
         }
-        out.transitions.push((*t, event_seq));
     }
 }
 
@@ -574,16 +615,23 @@ fn finish_recording(recording: Recording, recorder: Option<RecorderThread>) -> R
     Ok(())
 }
 
+/// This process's resident set size, KiB, from `/proc/self/status` (`None` where there is
+/// no procfs).
+fn rss_kb() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmRSS:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
 /// The exit summary (stdout and `--summary-out`).
 fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &Shared, recording: &Recording) -> Value {
     let controller = o.patient.controller();
     let time_in_mode = controller.time_in_mode_ns(o.end_ns);
-    let mut visited: Vec<&str> = vec![Mode::Teleoperation.name()];
-    for (t, _) in &o.transitions {
-        if !visited.contains(&t.to.name()) {
-            visited.push(t.to.name());
-        }
-    }
+    let visited: Vec<&str> = Mode::ALL
+        .iter()
+        .filter(|m| **m == Mode::Teleoperation || o.transitions.visited[**m as usize])
+        .map(|m| m.name())
+        .collect();
     json!({
         "session_id": opts.session_id,
         "duration_s": (o.end_ns - o.start_ns) as f64 / 1e9,
@@ -591,7 +639,8 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "final_mode": controller.mode().name(),
         "modes_visited": visited,
         "time_in_mode_s": Mode::ALL.iter().map(|m| (m.name().to_string(), json!(time_in_mode[*m as usize] as f64 / 1e9))).collect::<serde_json::Map<_, _>>(),
-        "mode_transitions": o.transitions.iter().map(|(t, seq)| json!({
+        "mode_transitions_total": o.transitions.total,
+        "mode_transitions": o.transitions.recent.iter().map(|(t, seq)| json!({
             "event_seq": seq,
             "time_s": (t.time_ns.saturating_sub(o.start_ns)) as f64 / 1e9,
             "from": t.from.name(), "to": t.to.name(), "reason": format!("{:?}", t.reason), "head_seq": t.head_seq,
@@ -604,6 +653,8 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "records_dropped": recording.dropped(),
         "resets_received": o.resets_received,
         "max_ik_error_mm": sh.max_ik_error_m.lock().map(|m| *m * 1e3).unwrap_or(f64::NAN),
+        "rss_kb_start": o.rss_kb_start,
+        "rss_kb_end": rss_kb(),
         "recording": opts.record.as_ref().map(|p| p.display().to_string()),
     })
 }

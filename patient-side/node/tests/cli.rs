@@ -169,3 +169,16 @@ fn eval_takes_compass_trials_without_labels() {
     assert!(fig7.lines().count() == 18, "no per-MP rows without labels:\n{fig7}");
     assert!(pooled.iter().all(|l| l.split(',').nth(6).is_some_and(|seg| seg.parse::<u64>().unwrap() > 0)), "{fig7}");
 }
+
+/// A user error is one clear message, not a stack trace, even with RUST_BACKTRACE=1.
+#[test]
+fn user_errors_print_no_backtrace() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bad.toml");
+    std::fs::write(&p, "[robot]\nhome_joints = [0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.4]\n").unwrap();
+    let out = patient().env("RUST_BACKTRACE", "1").args(["run", "--config"]).arg(&p).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("error: ") && err.contains("robot.home_joints[2]") && err.contains("bad.toml"), "{err}");
+    assert!(!err.to_lowercase().contains("backtrace"), "{err}");
+}

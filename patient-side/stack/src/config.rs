@@ -21,8 +21,9 @@ pub enum ConfigError {
     Read { path: String, message: String },
     #[error("patient config{where_}: {message}")]
     Parse { where_: String, message: String },
-    #[error("patient config: `{key}` {message}")]
-    Invalid { key: String, message: String },
+    /// `where_` is " PATH" once the file is known (as for `Parse`).
+    #[error("patient config{where_}: `{key}` {message}")]
+    Invalid { where_: String, key: String, message: String },
 }
 
 /// `[timer]`
@@ -74,6 +75,11 @@ impl Default for PredictorConfig {
     }
 }
 
+/// The PD loop runs at least this many times faster than its closed-loop bandwidth: a
+/// critically damped PD discretised at rate `r` behaves as designed only for bandwidths well
+/// below `r / 2π`; 10 keeps the discretisation error small (20 Hz at 1 kHz is 50×).
+pub const PD_RATE_PER_BANDWIDTH: f64 = 10.0;
+
 /// The whole patient configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -109,6 +115,9 @@ impl PatientConfig {
             ConfigError::Parse { message, .. } => {
                 ConfigError::Parse { where_: format!(" {}", path.display()), message }
             }
+            ConfigError::Invalid { key, message, .. } => {
+                ConfigError::Invalid { where_: format!(" {}", path.display()), key, message }
+            }
             other => other,
         })
     }
@@ -123,7 +132,9 @@ impl PatientConfig {
     // Negated comparisons are deliberate: a NaN must fail validation.
     #[allow(clippy::neg_cmp_op_on_partial_ord)]
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let bad = |key: &str, message: &str| Err(ConfigError::Invalid { key: key.into(), message: message.into() });
+        let bad = |key: &str, message: &str| {
+            Err(ConfigError::Invalid { where_: String::new(), key: key.into(), message: message.into() })
+        };
         let positive = |v: f64| v > 0.0 && v.is_finite();
         if self.control_period_us == 0 || self.control_period_us > 100_000 {
             return bad("control_period_us", "must be in 1..=100000 microseconds");
@@ -140,8 +151,29 @@ impl PatientConfig {
         if self.robot.pd_period_us == 0 || self.robot.pd_period_us > 10_000 {
             return bad("robot.pd_period_us", "must be in 1..=10000 microseconds");
         }
-        if !positive(self.robot.pd_bandwidth_hz) {
-            return bad("robot.pd_bandwidth_hz", "must be > 0 Hz");
+        let pd_rate_hz = 1e6 / self.robot.pd_period_us as f64;
+        if !positive(self.robot.pd_bandwidth_hz) || self.robot.pd_bandwidth_hz > pd_rate_hz / PD_RATE_PER_BANDWIDTH {
+            return bad(
+                "robot.pd_bandwidth_hz",
+                &format!(
+                    "must be in (0, {:.0}] Hz: at most 1/{PD_RATE_PER_BANDWIDTH} of the PD loop's {pd_rate_hz:.0} Hz, \
+                     or the discrete loop is not the critically damped one it claims to be",
+                    pd_rate_hz / PD_RATE_PER_BANDWIDTH
+                ),
+            );
+        }
+        let home = &self.robot.home_joints;
+        let l = &self.robot.limits;
+        for i in 0..ARM_JOINTS {
+            if !(home[i].is_finite() && l.position_min[i] <= home[i] && home[i] <= l.position_max[i]) {
+                return bad(
+                    &format!("robot.home_joints[{i}]"),
+                    &format!(
+                        "must be a number within robot.limits [{}, {}], got {}",
+                        l.position_min[i], l.position_max[i], home[i]
+                    ),
+                );
+            }
         }
         let c = &self.controller;
         if !positive(c.t_max_ms) {
@@ -153,17 +185,23 @@ impl PatientConfig {
         if !positive(c.velocity_time_constant_ms) {
             return bad("controller.velocity_time_constant_ms", "must be > 0 milliseconds");
         }
+        if !positive(c.max_sequence_rate_hz) {
+            return bad("controller.max_sequence_rate_hz", "must be a finite number > 0 Hz");
+        }
         if c.monitor.window_packets < 2 {
             return bad("controller.monitor.window_packets", "must be at least 2");
         }
         if !positive(c.monitor.nominal_period_ms) {
             return bad("controller.monitor.nominal_period_ms", "must be > 0 milliseconds");
         }
-        if !(positive(c.limits.max_delta_position_m)
-            && positive(c.limits.max_delta_rotation_rad)
-            && positive(c.limits.max_delta_gripper_rad))
-        {
-            return bad("controller.limits", "every limit must be > 0");
+        for (key, v) in [
+            ("controller.limits.max_delta_position_m", c.limits.max_delta_position_m),
+            ("controller.limits.max_delta_rotation_rad", c.limits.max_delta_rotation_rad),
+            ("controller.limits.max_delta_gripper_rad", c.limits.max_delta_gripper_rad),
+        ] {
+            if !positive(v) {
+                return bad(key, &format!("must be a finite number > 0, got {v}"));
+            }
         }
         let k = &self.predictor.kalman;
         if !(k.process_noise >= 0.0
@@ -231,6 +269,21 @@ mod tests {
         let e = PatientConfig::parse("[timer.adaptive]\naxis_maxima = [[1, 1, 1, 1, 1, 1], [1, 1, 1, 1, 1, 1, 1]]\n")
             .unwrap_err();
         assert!(e.to_string().contains("axis_maxima"), "{e}");
+    }
+
+    /// What a new user tried (issue 17): each is refused at start, naming the key.
+    #[test]
+    fn physically_impossible_settings_are_refused_with_the_key() {
+        for (text, key) in [
+            ("[robot]\nhome_joints = [0.0, 0.0, nan, 0.0, 0.0, 0.0, 0.4]\n", "robot.home_joints[2]"),
+            ("[robot]\nhome_joints = [0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.4]\n", "robot.home_joints[2]"),
+            ("[robot]\npd_bandwidth_hz = 5000.0\n", "robot.pd_bandwidth_hz"),
+            ("[controller.limits]\nmax_delta_position_m = inf\n", "controller.limits.max_delta_position_m"),
+            ("[controller]\nmax_sequence_rate_hz = 0.0\n", "controller.max_sequence_rate_hz"),
+        ] {
+            let e = PatientConfig::parse(text).unwrap_err().to_string();
+            assert!(e.contains(key), "{text}: {e}");
+        }
     }
 
     #[test]

@@ -41,6 +41,11 @@ pub struct ConsoleCsvScale {
     pub gripper_rad_per_unit: f64,
 }
 
+/// Largest |value| a device-unit column may hold: 10^6 counts is 10 m of position or
+/// 200 000° of rotation in one packet, far past any hand; beyond it the file is refused with
+/// the line rather than streamed.
+pub const MAX_DEVICE_COUNT: f64 = 1e6;
+
 /// 0.2° in radians: the study's rotation unit.
 pub const STUDY_ROTATION_RAD_PER_UNIT: f64 = 0.2 * std::f64::consts::PI / 180.0;
 
@@ -168,10 +173,12 @@ pub fn parse_console_csv(text: &str, path: &Path, scale: &ConsoleCsvScale) -> Re
         let num = |k: usize| -> Result<f64, DataError> {
             let s = fields[col[k]];
             let v: f64 = s.parse().map_err(|_| err(format!("`{}` = `{s}` is not a number", COLUMNS[k])))?;
-            if v.is_finite() {
-                Ok(v)
-            } else {
+            if !v.is_finite() {
                 Err(err(format!("`{}` is not finite", COLUMNS[k])))
+            } else if (2..16).contains(&k) && v.abs() > MAX_DEVICE_COUNT {
+                Err(err(format!("`{}` = {v} is beyond {MAX_DEVICE_COUNT} device units", COLUMNS[k])))
+            } else {
+                Ok(v)
             }
         };
         let t = num(0)?;
@@ -290,6 +297,7 @@ mod tests {
             (format!("{HEADER}\n{good}\n1.1,2,0,0\n"), "s.csv:3", "fields"),
             (format!("{HEADER}\n{good}\n1.1,2,x,0,0,0,0,0,0,0,0,0,0,0,0,0,1\n"), "s.csv:3", "pos0_x"),
             (format!("{HEADER}\n{good}\n0.5,2,0,0,0,0,0,0,0,0,0,0,0,0,0,0,1\n"), "s.csv:3", "goes back"),
+            (format!("{HEADER}\n{good}\n1.1,2,1e30,0,0,0,0,0,0,0,0,0,0,0,0,0,1\n"), "s.csv:3", "pos0_x"),
             ("time_stamp,sequence_number\n1,2\n".to_string(), "s.csv:1", "missing column"),
         ];
         for (text, at, what) in cases {

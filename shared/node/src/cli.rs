@@ -38,3 +38,16 @@ pub fn init_logging() {
         .with_writer(std::io::stderr)
         .init();
 }
+
+/// Ends a node binary. An error the user can fix prints one clear message, its causes joined
+/// by ": " (`{:#}`), and exits 1. It never prints a stack trace, even with `RUST_BACKTRACE`
+/// set: backtraces are for bugs (panics).
+pub fn exit_code<E: std::fmt::Display>(result: Result<(), E>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

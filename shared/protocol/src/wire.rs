@@ -36,6 +36,22 @@ pub const HEADER_LEN: usize = 8;
 /// Largest accepted deviation of `|q|` from 1 for a decoded quaternion.
 pub const UNIT_QUATERNION_TOLERANCE: f32 = 1e-3;
 
+/// The longest message of any kind, bytes: a subscriber can refuse a larger payload before
+/// copying it.
+pub const MAX_MESSAGE_LEN: usize = {
+    let kinds =
+        [MessageKind::SurgeonCommand, MessageKind::RobotFeedback, MessageKind::ModeEvent, MessageKind::ResetRequest];
+    let mut max = 0;
+    let mut i = 0;
+    while i < kinds.len() {
+        if kinds[i].payload_len() > max {
+            max = kinds[i].payload_len();
+        }
+        i += 1;
+    }
+    HEADER_LEN + max
+};
+
 /// Number of arms every message carries (PSM1 = index 0, PSM2 = index 1).
 pub const ARM_COUNT: usize = 2;
 
@@ -602,10 +618,16 @@ mod tests {
     }
 
     #[test]
+    fn the_longest_message_is_max_message_len() {
+        assert_eq!(samples().iter().map(|m| m.encode().len()).max(), Some(MAX_MESSAGE_LEN));
+    }
+
+    #[test]
     fn round_trip_every_kind() {
         for m in samples() {
             let bytes = m.encode();
             assert_eq!(bytes.len(), HEADER_LEN + m.kind().payload_len());
+            assert!(bytes.len() <= MAX_MESSAGE_LEN);
             let back = Message::decode(&bytes).expect("valid message decodes");
             assert_eq!(back.kind(), m.kind());
             assert_close(&m, &back);

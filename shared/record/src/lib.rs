@@ -212,9 +212,18 @@ impl RecordingContents {
     }
 }
 
+/// The first bytes of every MCAP file.
+const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
 /// Reads every JSON message of an MCAP file, tolerating a file cut short.
 pub fn read_recording(path: &Path) -> Result<RecordingContents, RecordError> {
     let bytes = std::fs::read(path).map_err(|e| RecordError::Read { path: path.into(), message: e.to_string() })?;
+    if !bytes.starts_with(MCAP_MAGIC) {
+        return Err(RecordError::Read {
+            path: path.into(),
+            message: "not an MCAP file (it does not start with the MCAP magic bytes)".into(),
+        });
+    }
     let mut out = RecordingContents::default();
     let options = enumset::EnumSet::only(mcap::read::Options::IgnoreEndMagic);
     let stream = mcap::MessageStream::new_with_options(&bytes, options)
@@ -407,6 +416,11 @@ mod tests {
         std::fs::write(&cut_path, &cut[..cut.len()]).unwrap();
         let partial = read_recording(&cut_path).unwrap();
         assert_eq!(partial.on_topic("/a").count(), 100, "flushed messages must survive");
+        // A file that is not MCAP says so.
+        let junk = dir.path().join("junk.mcap");
+        std::fs::write(&junk, "hello").unwrap();
+        let e = read_recording(&junk).unwrap_err().to_string();
+        assert!(e.contains("not an MCAP file") && e.contains("junk.mcap"), "{e}");
         let chopped = dir.path().join("chopped.mcap");
         std::fs::write(&chopped, &cut[..cut.len() - 7]).unwrap();
         let p2 = read_recording(&chopped).unwrap();

@@ -189,6 +189,25 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     assert!(executed.iter().any(|(_, e)| e.source == "surgeon") && executed.iter().any(|(_, e)| e.source == "planner"));
     assert!(rec.metadata.contains_key("config_toml"));
 
+    // After a crash there is no exit summary: summarize reads the same from the recording.
+    let from_rec = d.join("summary-from-recording.json");
+    let out = Command::new(binary("patient-side"))
+        .args(["summarize", "--patient-mcap"])
+        .arg(d.join("session.mcap"))
+        .arg("--out")
+        .arg(&from_rec)
+        .output()
+        .expect("run patient-side summarize");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&from_rec).unwrap()).unwrap();
+    assert_eq!(s["modes_visited"], summary["modes_visited"]);
+    assert_eq!(s["mode_transitions"].as_array().map(Vec::len), Some(transitions.len()));
+    assert_eq!(s["reset"]["estop_left_only_by_reset"], true);
+    for m in ["teleoperation", "e_stop"] {
+        let (a, b) = (s["time_in_mode_s"][m].as_f64().unwrap(), summary["time_in_mode_s"][m].as_f64().unwrap());
+        assert!((a - b).abs() < 0.05, "{m}: {a} s from the recording, {b} s in the exit summary");
+    }
+
     // The determinism gate: the recorded inputs, replayed through the same tick in virtual
     // time, give every executed command and mode transition bit for bit.
     let out = Command::new(binary("patient-side"))

@@ -92,9 +92,11 @@ struct SummarizeArgs {
     /// The patient's recording (session.mcap).
     #[arg(long, value_name = "FILE")]
     patient_mcap: PathBuf,
-    /// The patient's exit summary (JSON from `run --summary-out`).
+    /// The patient's exit summary (JSON from `run --summary-out`). Optional: a node that
+    /// crashed never wrote one, and its modes, transitions, resets and duration are then
+    /// read from the recording (its controller counters are only in the summary).
     #[arg(long, value_name = "FILE")]
-    patient_summary: PathBuf,
+    patient_summary: Option<PathBuf>,
     /// The console's recording (gives the intended path, lost packets included).
     #[arg(long, value_name = "FILE")]
     console_mcap: Option<PathBuf>,
@@ -238,6 +240,47 @@ fn patient_samples(rec: &RecordingContents) -> (Vec<Anchor>, Vec<StateSample>, u
 
 /// The console's sent commands as `(seq, Δp per arm)`, zero where the pedal was released;
 /// with the number of records that were not valid commands.
+/// What the exit summary would say, from the patient's recording alone: the transitions,
+/// the modes visited, the final mode, the time in each mode, the resets and the duration.
+fn patient_from_recording(rec: &RecordingContents) -> Result<Value> {
+    let offset_ns: u64 = rec.metadata.get("time_offset_ns").and_then(|s| s.parse().ok()).unwrap_or(0);
+    let start_ns = rec
+        .records(&records::LOOP_START)
+        .next()
+        .transpose()?
+        .map(|(_, r)| r.start_ns)
+        .ok_or_else(|| anyhow!("the recording has no /patient/loop_start: give --patient-summary"))?;
+    let end_ns = rec.messages.last().map_or(start_ns, |m| m.log_time_ns.saturating_sub(offset_ns)).max(start_ns);
+    let events: Vec<records::ModeEventRecord> =
+        rec.records(&records::PATIENT_MODE_EVENT).filter_map(|r| r.ok().map(|(_, e)| e)).collect();
+    let mut time_in_mode = [0u64; 4];
+    let (mut mode, mut since) = (Mode::Teleoperation, start_ns);
+    let mut visited = vec![Mode::Teleoperation.name()];
+    for e in &events {
+        let Some(to) = mode_from_name(&e.to) else { continue };
+        time_in_mode[mode as usize] += e.time_ns.saturating_sub(since);
+        (mode, since) = (to, e.time_ns.max(since));
+        if !visited.contains(&to.name()) {
+            visited.push(to.name());
+        }
+    }
+    time_in_mode[mode as usize] += end_ns.saturating_sub(since);
+    Ok(json!({
+        "from_recording": true,
+        "duration_s": end_ns.saturating_sub(start_ns) as f64 / 1e9,
+        "final_mode": mode.name(),
+        "modes_visited": visited,
+        "time_in_mode_s": Mode::ALL.iter().map(|m| (m.name().to_string(), json!(time_in_mode[*m as usize] as f64 / 1e9))).collect::<serde_json::Map<_, _>>(),
+        "mode_transitions_total": events.len(),
+        "mode_transitions": events.iter().map(|e| json!({
+            "event_seq": e.event_seq, "time_s": e.time_ns.saturating_sub(start_ns) as f64 / 1e9,
+            "from": e.from, "to": e.to, "reason": e.reason, "head_seq": e.head_seq,
+        })).collect::<Vec<_>>(),
+        "resets_received": rec.on_topic(records::PATIENT_RESET.name).count(),
+        "malformed_packets": rec.on_topic(records::MALFORMED.name).count(),
+    }))
+}
+
 /// From the recording's mode events: whether E-Stop was left by a surgeon reset, whether
 /// only by one, and how many event records were unreadable.
 fn estop_exits(rec: &RecordingContents) -> (bool, bool, u64) {
@@ -276,8 +319,11 @@ fn sent_motion(rec: &RecordingContents) -> (Vec<SentMotion>, u64) {
 }
 
 fn summarize(a: SummarizeArgs) -> Result<()> {
-    let patient = read_json(&a.patient_summary)?;
     let patient_rec = read_recording(&a.patient_mcap)?;
+    let patient = match &a.patient_summary {
+        Some(p) => read_json(p)?,
+        None => patient_from_recording(&patient_rec)?,
+    };
     let relay = a.relay_stats.as_deref().map(read_json).transpose()?;
     let console = a.console_summary.as_deref().map(read_json).transpose()?;
     let console_rec = a.console_mcap.as_deref().map(read_recording).transpose()?;

@@ -357,6 +357,44 @@ fn positive(name: &str, v: f64) -> Result<()> {
     }
 }
 
+/// The patient's 100 Hz feedback silent this long means it may be gone.
+const PATIENT_SILENCE: Duration = Duration::from_secs(1);
+
+/// Watches the patient's feedback: says when it falls silent and when it is back, forgets
+/// the last mode while silent (it is not known any more), and counts the silences.
+struct PatientWatch {
+    last_count: u64,
+    last_change: Instant,
+    silent: bool,
+    silences: u64,
+}
+
+impl PatientWatch {
+    fn new() -> Self {
+        Self { last_count: 0, last_change: Instant::now(), silent: false, silences: 0 }
+    }
+
+    fn check(&mut self, observed: &Observed) {
+        let count = observed.feedback.load(Ordering::Relaxed);
+        if count != self.last_count {
+            if self.silent {
+                tracing::info!("the patient's feedback is back");
+            }
+            (self.last_count, self.last_change, self.silent) = (count, Instant::now(), false);
+        } else if !self.silent && count > 0 && self.last_change.elapsed() >= PATIENT_SILENCE {
+            self.silent = true;
+            self.silences += 1;
+            if let Ok(mut m) = observed.last_mode.lock() {
+                *m = None;
+            }
+            tracing::warn!(
+                silent_s = PATIENT_SILENCE.as_secs_f64(),
+                "no feedback from the patient: it may be gone; its mode is unknown"
+            );
+        }
+    }
+}
+
 #[derive(Default)]
 struct Observed {
     feedback: AtomicU64,
@@ -485,6 +523,19 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         })?;
     }
 
+    // A put with no subscriber succeeds and the command is gone: watch for the relay (or a
+    // direct patient), say when it goes and comes back, and count what nobody took.
+    let cmd_key = keys.console_cmd.clone();
+    let cmd_presence = teleop_node::net::SubscriberPresence::watch(&cmd_pub, move |present| {
+        if present {
+            tracing::info!(key = %cmd_key, "a subscriber takes the commands again");
+        } else {
+            tracing::warn!(key = %cmd_key, "nobody subscribes to the commands (relay or patient gone): they are lost and counted");
+        }
+    })?;
+    let mut sent_without_subscriber = 0u64;
+    let mut patient_watch = PatientWatch::new();
+
     // Wait for the relay (or a direct patient) to subscribe, so the session starts complete.
     let wait_until = Instant::now() + Duration::from_secs_f64(a.wait_for_subscriber_s.max(0.0));
     loop {
@@ -524,6 +575,9 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         buf.clear();
         let msg = Message::SurgeonCommand(cmd);
         msg.encode_into(&mut buf);
+        if !cmd_presence.present() {
+            sent_without_subscriber += 1;
+        }
         if cmd_pub.put(buf.clone()).wait().is_err() {
             send_errors += 1;
         }
@@ -536,6 +590,8 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
             let arms = mp.iter().map(|m| m.map(|m| m.label().to_string())).collect();
             record_tx.send(&records::MOTION_PRIMITIVE, clock.now_ns(), MotionPrimitiveRecord { seq, arms });
         }
+
+        patient_watch.check(&observed);
 
         // Resets.
         let mut reset_now = key_reset.swap(false, Ordering::SeqCst);
@@ -574,6 +630,8 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         "rate_hz": rate_hz,
         "sent": seq,
         "send_errors": send_errors,
+        "sent_without_subscriber": sent_without_subscriber,
+        "patient_silences": patient_watch.silences,
         "reset_send_errors": reset_send_errors,
         "duration_s": elapsed_s,
         "resets_sent": resets_sent,

@@ -79,6 +79,9 @@ pub struct RelayReport {
     pub release_error_us: Percentiles,
     pub published: u64,
     pub publish_errors: u64,
+    /// Packets published while nobody subscribed to the output key (the patient gone):
+    /// Zenoh accepts such a put, and the packet is lost.
+    pub published_without_subscriber: u64,
     pub max_queue_len: u64,
     /// Verdicts and statistics the trace/recording thread could no longer take.
     pub records_dropped: u64,
@@ -91,6 +94,9 @@ struct Shared {
     release_error: Mutex<LatencyHistogram>,
     published: AtomicU64,
     publish_errors: AtomicU64,
+    published_without_subscriber: AtomicU64,
+    /// A subscriber matches the output key (kept by `Relay::presence`).
+    output_present: AtomicBool,
     queue_len: AtomicUsize,
     max_queue_len: AtomicUsize,
     records_dropped: AtomicU64,
@@ -104,6 +110,7 @@ impl Shared {
             release_error_us: self.release_error.lock().map(|h| h.percentiles_us()).unwrap_or_default(),
             published: self.published.load(Ordering::Relaxed),
             publish_errors: self.publish_errors.load(Ordering::Relaxed),
+            published_without_subscriber: self.published_without_subscriber.load(Ordering::Relaxed),
             max_queue_len: self.max_queue_len.load(Ordering::Relaxed) as u64,
             records_dropped: self.records_dropped.load(Ordering::Relaxed),
             stats_publish_errors: self.stats_publish_errors.load(Ordering::Relaxed),
@@ -117,6 +124,8 @@ type TraceChannel = (mpsc::Sender<Record>, JoinHandle<Result<(), RelayError>>);
 /// A running relay.
 pub struct Relay {
     shared: Arc<Shared>,
+    /// Watches the output key's subscribers: a dead patient is noticed, said and counted.
+    _presence: teleop_node::net::SubscriberPresence,
     subscriber: Option<zenoh::pubsub::Subscriber<()>>,
     scheduler: Scheduler,
     trace: Option<TraceChannel>,
@@ -124,6 +133,9 @@ pub struct Relay {
 }
 
 fn put_copies(publisher: &zenoh::pubsub::Publisher<'static>, payload: ZBytes, copies: u8, shared: &Shared) {
+    if !shared.output_present.load(Ordering::Relaxed) {
+        shared.published_without_subscriber.fetch_add(u64::from(copies.max(1)), Ordering::Relaxed);
+    }
     for _ in 0..copies.max(1) {
         match publisher.put(payload.clone()).wait() {
             Ok(()) => shared.published.fetch_add(1, Ordering::Relaxed),
@@ -155,6 +167,8 @@ impl Relay {
             release_error: Mutex::new(LatencyHistogram::new()),
             published: AtomicU64::new(0),
             publish_errors: AtomicU64::new(0),
+            published_without_subscriber: AtomicU64::new(0),
+            output_present: AtomicBool::new(false),
             queue_len: AtomicUsize::new(0),
             max_queue_len: AtomicUsize::new(0),
             records_dropped: AtomicU64::new(0),
@@ -339,7 +353,18 @@ impl Relay {
             None => None,
         };
 
-        Ok(Relay { shared, subscriber: Some(subscriber), scheduler, trace, stats_thread })
+        let (flag, key) = (shared.clone(), cfg.output_key.clone());
+        let presence = teleop_node::net::SubscriberPresence::watch(&publisher, move |present| {
+            flag.output_present.store(present, Ordering::Relaxed);
+            if present {
+                tracing::info!(%key, "a subscriber takes the relayed packets again");
+            } else {
+                tracing::warn!(%key, "nobody subscribes to the relayed packets (patient gone): they are lost and counted");
+            }
+        })
+        .map_err(|e| RelayError::Zenoh(e.to_string()))?;
+        shared.output_present.store(presence.present(), Ordering::Relaxed);
+        Ok(Relay { shared, _presence: presence, subscriber: Some(subscriber), scheduler, trace, stats_thread })
     }
 
     /// The statistics so far.

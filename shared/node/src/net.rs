@@ -82,9 +82,77 @@ pub fn open_session(opts: &ZenohOptions) -> Result<zenoh::Session, NetError> {
     zenoh::open(config).wait().map_err(|e| NetError::Open(e.to_string()))
 }
 
+/// Whether a publisher has any subscriber right now, kept current by Zenoh's matching
+/// listener. A `put` with no subscriber succeeds and the sample is gone; this is how a node
+/// notices that its peer died and counts what it could not deliver.
+pub struct SubscriberPresence {
+    present: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    _listener: zenoh::matching::MatchingListener<()>,
+}
+
+impl SubscriberPresence {
+    /// Watches `publisher`; `on_change(present)` runs on every change (Zenoh's thread).
+    pub fn watch(
+        publisher: &zenoh::pubsub::Publisher<'_>,
+        on_change: impl Fn(bool) + Send + Sync + 'static,
+    ) -> Result<Self, NetError> {
+        use std::sync::atomic::Ordering;
+        use zenoh::Wait;
+        let initial =
+            publisher.matching_status().wait().map_err(|e| NetError::Open(format!("matching status: {e}")))?.matching();
+        let present = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(initial));
+        let flag = present.clone();
+        let listener = publisher
+            .matching_listener()
+            .callback(move |status| {
+                flag.store(status.matching(), Ordering::Relaxed);
+                on_change(status.matching());
+            })
+            .wait()
+            .map_err(|e| NetError::Open(format!("matching listener: {e}")))?;
+        Ok(Self { present, _listener: listener })
+    }
+
+    /// Some subscriber matches the publisher's key now.
+    pub fn present(&self) -> bool {
+        self.present.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Two real peers on loopback: the publisher sees a subscriber come and go.
+    #[test]
+    fn presence_follows_a_subscriber_coming_and_going() {
+        use zenoh::Wait;
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let a = open_session(&ZenohOptions { listen: vec![format!("tcp/127.0.0.1:{port}")], ..Default::default() })
+            .unwrap();
+        let b = open_session(&ZenohOptions { connect: vec![format!("tcp/127.0.0.1:{port}")], ..Default::default() })
+            .unwrap();
+        let publisher = a.declare_publisher("teleop/test/presence").wait().unwrap();
+        let changes = std::sync::Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let seen = changes.clone();
+        let presence = SubscriberPresence::watch(&publisher, move |_| {
+            seen.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        })
+        .unwrap();
+        let wait_for = |want: bool| {
+            let t0 = std::time::Instant::now();
+            while presence.present() != want && t0.elapsed() < std::time::Duration::from_secs(10) {
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
+            presence.present() == want
+        };
+        assert!(!presence.present());
+        let sub = b.declare_subscriber("teleop/test/presence").callback(|_| {}).wait().unwrap();
+        assert!(wait_for(true), "the subscriber was not seen");
+        drop(sub);
+        assert!(wait_for(false), "the subscriber's departure was not seen");
+        assert!(changes.load(std::sync::atomic::Ordering::Relaxed) >= 2);
+    }
 
     #[test]
     fn endpoint_validation_names_the_problem() {

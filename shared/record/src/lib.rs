@@ -77,7 +77,12 @@ impl Recorder {
                 .map_err(|e| RecordError::Create { path: path.into(), message: e.to_string() })?;
         }
         let file = File::create(path).map_err(|e| RecordError::Create { path: path.into(), message: e.to_string() })?;
+        // Chunks are built in memory and written whole (`disable_seeking`): a kill -9 leaves
+        // only complete chunks on disk, never one with a placeholder length of 2^64 − 1 that
+        // standard (seeking) readers cannot get past. `flush` ends a chunk every
+        // FLUSH_PERIOD, so a crash loses at most that much.
         let mut writer = mcap::WriteOptions::new()
+            .disable_seeking(true)
             .compression(Some(mcap::Compression::Zstd))
             .profile("")
             .library(concat!("teleop-record/", env!("CARGO_PKG_VERSION")))
@@ -403,12 +408,20 @@ mod tests {
         r.flush().unwrap();
         // Snapshot of the file after a flush, before finish: what a crash would leave.
         let cut = std::fs::read(&path).unwrap();
+        // More records after the flush, past the file buffer: still no chunk is open on disk
+        // (an open chunk's length field is 2^64 − 1).
+        for i in 0..2000u64 {
+            r.write("/a", 2_000 + i, &serde_json::json!({"i": i, "pad": "x".repeat(40)})).unwrap();
+        }
+        let mid = std::fs::read(&path).unwrap();
+        let open_chunk = [0x06u8, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff, 0xff];
+        assert!(!mid.windows(9).any(|w| w == open_chunk), "an open chunk is on disk");
         r.finish().unwrap();
 
         let full = read_recording(&path).unwrap();
         assert!(full.truncated.is_none());
-        assert_eq!(full.on_topic("/a").count(), 100);
-        assert_eq!(full.on_topic("/a").last().unwrap().log_time_ns, 1_000 + 990);
+        assert_eq!(full.on_topic("/a").count(), 2100);
+        assert_eq!(full.on_topic("/a").nth(99).unwrap().log_time_ns, 1_000 + 990);
         assert_eq!(full.metadata.get("session_id").map(String::as_str), Some("3"));
 
         let cut_path = dir.path().join("cut.mcap");

@@ -91,6 +91,7 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     let rogue_pub = rogue.declare_publisher(key).wait().expect("rogue publisher");
     std::thread::sleep(Duration::from_millis(1500));
     let foreign = Message::SurgeonCommand(SurgeonCommand {
+        stream_id: 0,
         session_id: 77,
         seq: 1,
         sent_ns: 0,

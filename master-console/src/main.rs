@@ -357,6 +357,16 @@ fn positive(name: &str, v: f64) -> Result<()> {
     }
 }
 
+/// A random, non-zero stream id for this run (the standard library's per-process random
+/// hash keys, mixed with the time and the process id).
+fn new_stream_id() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u128(std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos()));
+    h.write_u32(std::process::id());
+    h.finish().max(1)
+}
+
 /// The patient's 100 Hz feedback silent this long means it may be gone.
 const PATIENT_SILENCE: Duration = Duration::from_secs(1);
 
@@ -534,6 +544,10 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         }
     })?;
     let mut sent_without_subscriber = 0u64;
+    // This run's stream: a restarted console is a new stream to the patient, not a replay of
+    // sequence numbers it has already seen.
+    let stream_id = new_stream_id();
+    tracing::info!(stream_id = format!("{stream_id:016x}"), "console stream");
     let mut patient_watch = PatientWatch::new();
 
     // Wait for the relay (or a direct patient) to subscribe, so the session starts complete.
@@ -567,6 +581,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         seq += 1;
         let cmd = SurgeonCommand {
             session_id: a.session,
+            stream_id,
             seq,
             sent_ns: unix_time_ns(),
             flags: if pedal { flags::PEDAL_ENGAGED } else { 0 },

@@ -482,8 +482,15 @@ fn bench(a: BenchArgs) -> Result<()> {
         std::thread::sleep(Duration::from_millis(100)); // and the relay's own output route
     };
     let encode = |seq: u64, sent_ns: u64| {
-        Message::SurgeonCommand(SurgeonCommand { session_id: 0, seq, sent_ns, flags: 1, delta: BimanualDelta::zero() })
-            .encode()
+        Message::SurgeonCommand(SurgeonCommand {
+            session_id: 0,
+            stream_id: 1,
+            seq,
+            sent_ns,
+            flags: 1,
+            delta: BimanualDelta::zero(),
+        })
+        .encode()
     };
     // Puts the bench's sender could not make; reported beside the figures.
     let sender_put_errors = AtomicU64::new(0);

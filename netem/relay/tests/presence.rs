@@ -13,8 +13,15 @@ use zenoh::Wait;
 fn command(seq: u64) -> Vec<u8> {
     use teleop_protocol::pose::BimanualDelta;
     use teleop_protocol::wire::{Message, SurgeonCommand};
-    Message::SurgeonCommand(SurgeonCommand { session_id: 1, seq, sent_ns: 0, flags: 1, delta: BimanualDelta::zero() })
-        .encode()
+    Message::SurgeonCommand(SurgeonCommand {
+        session_id: 1,
+        stream_id: 1,
+        seq,
+        sent_ns: 0,
+        flags: 1,
+        delta: BimanualDelta::zero(),
+    })
+    .encode()
 }
 
 fn wait_until(mut f: impl FnMut() -> bool) -> bool {

@@ -59,6 +59,9 @@ use crate::timer::SwitchingTimer;
 /// a console streaming at up to 1 kHz needs (`max_predictions_per_step` caps one step too).
 pub const MIN_PREDICTION_INTERVAL_NS: f64 = 100_000.0;
 
+/// Replaced console streams remembered, so their late packets are recognised as stale.
+const RETIRED_STREAMS: usize = 8;
+
 /// Bounds on one incoming surgeon command; a packet beyond them is rejected as if lost.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -144,7 +147,14 @@ impl ReceivedCommand {
     pub fn engaged(session_id: u32, seq: u64, recv_ns: u64, delta: BimanualDelta) -> Self {
         Self {
             recv_ns,
-            command: SurgeonCommand { session_id, seq, sent_ns: recv_ns, flags: flags::PEDAL_ENGAGED, delta },
+            command: SurgeonCommand {
+                session_id,
+                stream_id: 0,
+                seq,
+                sent_ns: recv_ns,
+                flags: flags::PEDAL_ENGAGED,
+                delta,
+            },
         }
     }
 }
@@ -192,6 +202,7 @@ struct Iteration {
     reanchor: bool,
     anchor_base_seq: Option<u64>,
     fault: Option<PredictorError>,
+    new_stream: Option<u64>,
 }
 
 impl Default for Iteration {
@@ -201,6 +212,7 @@ impl Default for Iteration {
             origin: CommandOrigin::Hold,
             reanchor: false,
             anchor_base_seq: None,
+            new_stream: None,
             fault: None,
         }
     }
@@ -223,6 +235,8 @@ pub struct StepOutput {
     pub head_seq: Option<u64>,
     /// A predictor or planner failed this iteration (already handled by falling back).
     pub fault: Option<PredictorError>,
+    /// A new console stream (this id) replaced the followed one this iteration.
+    pub new_stream: Option<u64>,
 }
 
 /// Counters of everything the controller saw and did.
@@ -237,6 +251,10 @@ pub struct ControllerCounters {
     /// `[predictor] late_window_packets`); the arm still took their correction.
     pub late_outside_predictor_window: u64,
     pub duplicate_or_stale: u64,
+    /// New console streams taken over (a console restarted: the stream id changed).
+    pub new_streams: u64,
+    /// Packets of a stream that was replaced, dropped.
+    pub stale_stream: u64,
     /// Switches to Short-Term Recovery whose awaited packet (`s_last + 1` at the switch) then
     /// arrived: the link was late, not lost.
     pub false_triggers: u64,
@@ -270,6 +288,10 @@ pub struct RecoveryController {
     newest_seen: Option<(u64, u64)>,
     /// The packet the last switch to Short-Term Recovery was waiting for (`s_last + 1`).
     awaited_at_trigger: Option<u64>,
+    /// The console stream whose sequence numbers are followed (the first one seen).
+    stream_id: Option<u64>,
+    /// Streams replaced by a newer one: their late packets are stale.
+    retired_streams: VecDeque<u64>,
     /// Start or reset time: stands in for `t_last` until the first packet of a stream.
     t_stream_start_ns: u64,
     next_prediction_ns: f64,
@@ -306,6 +328,8 @@ impl RecoveryController {
             seen_watermark: None,
             newest_seen: None,
             awaited_at_trigger: None,
+            stream_id: None,
+            retired_streams: VecDeque::with_capacity(RETIRED_STREAMS),
             t_stream_start_ns: 0,
             next_prediction_ns: 0.0,
             predicted: VecDeque::new(),
@@ -445,6 +469,10 @@ impl RecoveryController {
             self.counters.rejected_out_of_limits += 1;
             return;
         }
+        if !self.follow_stream(c.stream_id, p.recv_ns, it) {
+            self.counters.stale_stream += 1;
+            return;
+        }
         if !self.plausible(c.seq, p.recv_ns) {
             self.counters.implausible_sequence_jump += 1;
             return;
@@ -492,6 +520,37 @@ impl RecoveryController {
         if it.origin == CommandOrigin::Hold {
             it.origin = CommandOrigin::Surgeon;
         }
+    }
+
+    /// Whether a packet of `stream_id` belongs to the followed stream. A stream not seen before
+    /// is a restarted console: it replaces the followed one, whose sequence numbers say
+    /// nothing about the new one's, and the stream is re-synchronised as after a reset
+    /// (without leaving the mode). A replaced stream's packets are stale (false).
+    fn follow_stream(&mut self, stream_id: u64, recv_ns: u64, it: &mut Iteration) -> bool {
+        match self.stream_id {
+            None => self.stream_id = Some(stream_id),
+            Some(cur) if cur == stream_id => {}
+            Some(_) if self.retired_streams.contains(&stream_id) => return false,
+            Some(cur) => {
+                if self.retired_streams.len() == RETIRED_STREAMS {
+                    self.retired_streams.pop_front();
+                }
+                self.retired_streams.push_back(cur);
+                self.stream_id = Some(stream_id);
+                self.counters.new_streams += 1;
+                it.new_stream = Some(stream_id);
+                self.head = None;
+                self.seen_watermark = None;
+                self.newest_seen = None;
+                self.awaited_at_trigger = None;
+                self.predicted.clear();
+                self.pending_correction = BimanualDelta::zero();
+                self.short_term.reset();
+                self.monitor.restart_stream();
+                self.t_stream_start_ns = recv_ns;
+            }
+        }
+        true
     }
 
     /// Whether `seq`, arriving at `recv_ns`, can follow the newest packet seen (and records it
@@ -686,6 +745,7 @@ impl RecoveryController {
             anchor_base_seq: it.anchor_base_seq,
             head_seq: self.head,
             fault: it.fault,
+            new_stream: it.new_stream,
         }
     }
 
@@ -877,6 +937,37 @@ mod tests {
         // Packets 51.. resume; then 60 and 61 are lost for good: a true trigger.
         run(&mut c, 110, 200, |s| s != 60 && s != 61 && s > 50);
         assert_eq!(c.counters().false_triggers, 1, "{:?}", c.counters());
+    }
+
+    #[test]
+    fn a_restarted_console_is_a_new_stream_not_a_replay() {
+        let in_stream = |stream_id: u64, seq: u64, t_ms: u64| {
+            let mut p = pkt(seq, t_ms * MS, 1e-5);
+            p.command.stream_id = stream_id;
+            p
+        };
+        let mut c = controller();
+        c.start(0);
+        for t in (0..200u64).step_by(2) {
+            c.step(t * MS, &mut [in_stream(7, t / 2, t)]);
+        }
+        assert_eq!(c.head_seq(), Some(99));
+        // The console restarts 100 ms later and numbers from 1 again, as a new stream.
+        let executed_before = c.counters().executed_in_order;
+        for (k, t) in (300..400u64).step_by(2).enumerate() {
+            let out = c.step(t * MS, &mut [in_stream(8, k as u64 + 1, t)]);
+            if k == 0 {
+                assert_eq!(out.new_stream, Some(8), "the patient says the stream changed");
+            }
+        }
+        assert_eq!(c.counters().new_streams, 1);
+        assert_eq!(c.counters().duplicate_or_stale, 0, "{:?}", c.counters());
+        assert_eq!(c.counters().executed_in_order - executed_before, 50);
+        assert_eq!(c.mode(), Mode::Teleoperation);
+        // A late packet of the old stream is stale, not a third stream.
+        c.step(400 * MS, &mut [in_stream(7, 100, 400)]);
+        assert_eq!(c.counters().stale_stream, 1);
+        assert_eq!(c.counters().new_streams, 1);
     }
 
     #[test]

@@ -138,6 +138,7 @@ pub fn run_session(
                 recv_ns,
                 command: SurgeonCommand {
                     session_id: SESSION_ID,
+                    stream_id: 0,
                     seq,
                     sent_ns: stream.send_ns(seq as usize),
                     flags: flags::PEDAL_ENGAGED,

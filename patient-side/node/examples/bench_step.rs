@@ -47,7 +47,14 @@ fn reordering_arrivals(steps: u64, delta: BimanualDelta) -> Vec<Vec<ReceivedComm
         if let Some(tick) = ticks.get_mut(arrive_ms as usize) {
             tick.push(ReceivedCommand {
                 recv_ns: arrive_ms * 1_000_000,
-                command: SurgeonCommand { session_id: 1, seq, sent_ns: 0, flags: flags::PEDAL_ENGAGED, delta },
+                command: SurgeonCommand {
+                    session_id: 1,
+                    stream_id: 1,
+                    seq,
+                    sent_ns: 0,
+                    flags: flags::PEDAL_ENGAGED,
+                    delta,
+                },
             });
         }
     }
@@ -101,7 +108,14 @@ fn main() {
         if t % 2 == 0 && seq % 100 >= 10 {
             pk.push(ReceivedCommand {
                 recv_ns: t * 1_000_000,
-                command: SurgeonCommand { session_id: 1, seq, sent_ns: 0, flags: flags::PEDAL_ENGAGED, delta },
+                command: SurgeonCommand {
+                    session_id: 1,
+                    stream_id: 1,
+                    seq,
+                    sent_ns: 0,
+                    flags: flags::PEDAL_ENGAGED,
+                    delta,
+                },
             });
         }
         let t0 = Instant::now();
@@ -117,7 +131,8 @@ fn main() {
         mon_us.push(t0.elapsed().as_nanos() as f64 / 1e3);
         std::hint::black_box(m.stats());
     }
-    let msg = Message::SurgeonCommand(SurgeonCommand { session_id: 1, seq: 42, sent_ns: 1, flags: 1, delta });
+    let msg =
+        Message::SurgeonCommand(SurgeonCommand { session_id: 1, stream_id: 1, seq: 42, sent_ns: 1, flags: 1, delta });
     let mut buf = Vec::with_capacity(128);
     let n = 1_000_000;
     let t0 = Instant::now();

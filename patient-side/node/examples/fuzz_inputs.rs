@@ -61,6 +61,7 @@ impl Tally {
 /// A valid message of each kind, encoded.
 fn seeds() -> Vec<Vec<u8>> {
     let cmd = SurgeonCommand {
+        stream_id: 3,
         session_id: 7,
         seq: 42,
         sent_ns: 9,

@@ -475,6 +475,12 @@ fn publish_tick(
     out: &mut LoopOutcome,
 ) {
     let s = &tick.step;
+    if let Some(stream_id) = s.new_stream {
+        tracing::warn!(
+            stream_id = format!("{stream_id:016x}"),
+            "a new console stream (the console restarted): following it, re-synchronised"
+        );
+    }
     let targets: [ArmPose; ARM_COUNT] = std::array::from_fn(|a| *out.patient.references()[a].target());
     if let Some(base_seq) = s.anchor_base_seq {
         let arms = targets.iter().map(|p| AnchorArm { position_m: p.position_m.into() }).collect();

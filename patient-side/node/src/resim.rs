@@ -229,7 +229,14 @@ mod tests {
                 let mut delta = BimanualDelta::zero();
                 delta.arms[0].delta_position_m.x = 1e-5 * ((k as f64) * 0.01).sin();
                 delta.arms[1].delta_orientation = UnitQuaternion::from_euler_angles(0.0, 0.0, 1e-4);
-                let command = SurgeonCommand { session_id: 1, seq, sent_ns: now, flags: flags::PEDAL_ENGAGED, delta };
+                let command = SurgeonCommand {
+                    session_id: 1,
+                    stream_id: 5,
+                    seq,
+                    sent_ns: now,
+                    flags: flags::PEDAL_ENGAGED,
+                    delta,
+                };
                 packets.push(ReceivedCommand { recv_ns: now - 300_000, command });
                 seq += 1;
             }

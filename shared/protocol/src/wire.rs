@@ -1,4 +1,8 @@
-//! Wire protocol v1: the messages that cross the network, and their binary codec.
+//! Wire protocol v2: the messages that cross the network, and their binary codec.
+//!
+//! v2 adds a stream id to the surgeon command: a console picks a random one per run, so a
+//! restarted console (whose numbering starts again) is a new stream the patient can tell
+//! from stale packets of the old one. v1 messages still decode (their stream id is 0).
 //!
 //! Every message is a fixed 8-byte header followed by a payload of a length fixed by the
 //! message kind:
@@ -29,8 +33,10 @@ use crate::task::MotionPrimitive;
 
 /// First two bytes of every message.
 pub const MAGIC: [u8; 2] = *b"TL";
-/// The protocol version this build speaks.
-pub const PROTOCOL_VERSION: u8 = 1;
+/// The protocol version this build writes.
+pub const PROTOCOL_VERSION: u8 = 2;
+/// The oldest version this build still decodes.
+pub const OLDEST_DECODED_VERSION: u8 = 1;
 /// Size of the fixed header.
 pub const HEADER_LEN: usize = 8;
 /// Largest accepted deviation of `|q|` from 1 for a decoded quaternion.
@@ -76,11 +82,16 @@ impl MessageKind {
         })
     }
 
-    /// The exact payload length of this kind.
+    /// The exact payload length of this kind in [`PROTOCOL_VERSION`].
     pub const fn payload_len(self) -> usize {
+        self.payload_len_in(PROTOCOL_VERSION)
+    }
+
+    /// The exact payload length of this kind in `version`.
+    pub const fn payload_len_in(self, version: u8) -> usize {
         match self {
-            // session u32, seq u64, sent_ns u64, flags u8, pad 3, 2 arms × 8 f32
-            Self::SurgeonCommand => 4 + 8 + 8 + 1 + 3 + ARM_COUNT * 8 * 4,
+            // session u32, seq u64, sent_ns u64, flags u8, pad 3, 2 arms × 8 f32; v2: stream u64
+            Self::SurgeonCommand => 4 + 8 + 8 + 1 + 3 + ARM_COUNT * 8 * 4 + if version >= 2 { 8 } else { 0 },
             // session u32, feedback seq u64, robot_time_ns u64, mode u8, mp ×2 u8, pad 1,
             // head seq u64, 2 arms × 8 f32
             Self::RobotFeedback => 4 + 8 + 8 + 4 + 8 + ARM_COUNT * 8 * 4,
@@ -99,7 +110,9 @@ pub enum DecodeError {
     TooShort { len: usize },
     #[error("bad magic {found:02x?}: not a teleop message")]
     BadMagic { found: [u8; 2] },
-    #[error("unsupported protocol version {found} (this build speaks {PROTOCOL_VERSION})")]
+    #[error(
+        "unsupported protocol version {found} (this build decodes {OLDEST_DECODED_VERSION} to {PROTOCOL_VERSION})"
+    )]
     UnsupportedVersion { found: u8 },
     #[error("unknown message kind {found}")]
     UnknownKind { found: u8 },
@@ -138,6 +151,9 @@ pub mod flags {
 #[derive(Clone, Debug, PartialEq)]
 pub struct SurgeonCommand {
     pub session_id: u32,
+    /// The console run this command belongs to (random per run; 0 in v1 messages). Sequence
+    /// numbers are compared within one stream only.
+    pub stream_id: u64,
     pub seq: u64,
     /// Sender's clock (Unix epoch), nanoseconds.
     pub sent_ns: u64,
@@ -315,6 +331,7 @@ impl Message {
                     w.quat(&arm.delta_orientation);
                     w.f32(arm.delta_gripper_rad as f32);
                 }
+                w.u64(c.stream_id);
             }
             Self::RobotFeedback(f) => {
                 w.u32(f.session_id);
@@ -359,16 +376,18 @@ impl Message {
         if bytes[0..2] != MAGIC {
             return Err(DecodeError::BadMagic { found: [bytes[0], bytes[1]] });
         }
-        if bytes[2] != PROTOCOL_VERSION {
-            return Err(DecodeError::UnsupportedVersion { found: bytes[2] });
+        let version = bytes[2];
+        if !(OLDEST_DECODED_VERSION..=PROTOCOL_VERSION).contains(&version) {
+            return Err(DecodeError::UnsupportedVersion { found: version });
         }
         let kind = MessageKind::from_u8(bytes[3]).ok_or(DecodeError::UnknownKind { found: bytes[3] })?;
         let declared = u16::from_le_bytes([bytes[4], bytes[5]]) as usize;
         if bytes[6] != 0 || bytes[7] != 0 {
             return Err(DecodeError::ReservedNotZero);
         }
-        if declared != kind.payload_len() {
-            return Err(DecodeError::WrongDeclaredLength { kind, expected: kind.payload_len(), declared });
+        let expected = kind.payload_len_in(version);
+        if declared != expected {
+            return Err(DecodeError::WrongDeclaredLength { kind, expected, declared });
         }
         let payload = &bytes[HEADER_LEN..];
         if payload.len() != declared {
@@ -390,8 +409,10 @@ impl Message {
                     arm.delta_orientation = r.unit_quat("delta_orientation")?;
                     arm.delta_gripper_rad = r.finite_f32("delta_gripper_rad")? as f64;
                 }
+                let stream_id = if version >= 2 { r.u64()? } else { 0 };
                 Message::SurgeonCommand(SurgeonCommand {
                     session_id,
+                    stream_id,
                     seq,
                     sent_ns,
                     flags,
@@ -575,6 +596,7 @@ mod tests {
         delta.arms[1].delta_position_m = Vector3::new(-5e-5, 0.0, 1e-4);
         Message::SurgeonCommand(SurgeonCommand {
             session_id: 7,
+            stream_id: 0x5eed_1234_abcd_0001,
             seq: 123_456,
             sent_ns: 1_700_000_000_123_456_789,
             flags: flags::PEDAL_ENGAGED,
@@ -615,6 +637,27 @@ mod tests {
     fn assert_close(a: &Message, b: &Message) {
         // f32 on the wire: compare re-encodings, which are exact after one round trip.
         assert_eq!(a.encode(), b.encode());
+    }
+
+    /// A v1 command (no stream id) still decodes, as stream 0.
+    #[test]
+    fn a_version_1_command_still_decodes() {
+        let v2 = sample_command().encode();
+        let mut v1 = v2[..v2.len() - 8].to_vec();
+        v1[2] = 1;
+        v1[4..6].copy_from_slice(&((v2.len() - 8 - HEADER_LEN) as u16).to_le_bytes());
+        let Ok(Message::SurgeonCommand(c)) = Message::decode(&v1) else { panic!("v1 does not decode") };
+        let Message::SurgeonCommand(orig) = sample_command() else { unreachable!() };
+        assert_eq!(c.stream_id, 0);
+        assert_eq!((c.seq, c.session_id, c.sent_ns), (orig.seq, orig.session_id, orig.sent_ns));
+        // A v1 header with a v2 length, and an unknown version, are refused.
+        let mut bad = v2.clone();
+        bad[2] = 1;
+        assert!(matches!(Message::decode(&bad), Err(DecodeError::WrongDeclaredLength { .. })));
+        bad[2] = 3;
+        assert!(matches!(Message::decode(&bad), Err(DecodeError::UnsupportedVersion { found: 3 })));
+        let Ok(Message::SurgeonCommand(c2)) = Message::decode(&v2) else { panic!() };
+        assert_eq!(c2.stream_id, orig.stream_id);
     }
 
     #[test]

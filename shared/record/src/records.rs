@@ -150,9 +150,16 @@ pub fn delta_of(arms: &[ArmDeltaRecord; ARM_COUNT]) -> Option<BimanualDelta> {
     Some(d)
 }
 
+fn is_zero(v: &u64) -> bool {
+    *v == 0
+}
+
 /// A surgeon command as sent or received (`recv_ns` on the receiver only).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CommandRecord {
+    /// The console stream (wire v2); absent, and 0, in recordings made before it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub stream_id: u64,
     pub seq: u64,
     pub sent_ns: u64,
     pub flags: u8,
@@ -163,7 +170,14 @@ pub struct CommandRecord {
 
 impl CommandRecord {
     pub fn new(c: &SurgeonCommand, recv_ns: Option<u64>) -> Self {
-        Self { seq: c.seq, sent_ns: c.sent_ns, flags: c.flags, arms: arms_of(&c.delta), recv_ns }
+        Self {
+            stream_id: c.stream_id,
+            seq: c.seq,
+            sent_ns: c.sent_ns,
+            flags: c.flags,
+            arms: arms_of(&c.delta),
+            recv_ns,
+        }
     }
 
     /// The deltas of a recording from elsewhere: each `dq` renormalised if its norm is
@@ -189,6 +203,7 @@ impl CommandRecord {
     pub fn to_command(&self, session_id: u32) -> Option<SurgeonCommand> {
         Some(SurgeonCommand {
             session_id,
+            stream_id: self.stream_id,
             seq: self.seq,
             sent_ns: self.sent_ns,
             flags: self.flags,
@@ -364,7 +379,7 @@ mod tests {
         d.arms[0].delta_position_m = Vector3::new(1e-5, -2.5e-6, 1.0 / 3.0 * 1e-4);
         d.arms[1].delta_orientation = UnitQuaternion::from_euler_angles(0.1, -0.2, 0.3);
         d.arms[1].delta_gripper_rad = 0.01;
-        let c = SurgeonCommand { session_id: 7, seq: 42, sent_ns: 9, flags: 1, delta: d };
+        let c = SurgeonCommand { session_id: 7, stream_id: 99, seq: 42, sent_ns: 9, flags: 1, delta: d };
         let v = serde_json::to_value(CommandRecord::new(&c, Some(5))).unwrap();
         let back: CommandRecord = serde_json::from_value(v).unwrap();
         assert_eq!(back.recv_ns, Some(5));

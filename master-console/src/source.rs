@@ -28,7 +28,7 @@ use serde::Serialize;
 use teleop_data::compass::{load_kinematics, resolve_trial, DataError, KinematicsTrial};
 use teleop_data::console_csv::{load_console_csv, ConsoleCsvScale};
 use teleop_data::labels::{load_labels, GrasperArms};
-use teleop_protocol::pose::{ArmDelta, ArmPose};
+use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, ARM_COUNT};
 use teleop_record::{read_recording, records, RecordError};
@@ -337,26 +337,16 @@ impl RecordedSource {
     /// A console session: increments integrated from the identity pose.
     pub fn from_console_csv(path: &Path, scale: &ConsoleCsvScale, looped: bool) -> Result<Self, SourceError> {
         let session = load_console_csv(path, scale)?;
-        let mut pose = [ArmPose::identity(); ARM_COUNT];
+        // The device's path, every increment; the pedal flag tells the patient when to follow.
         let samples = session
             .packets
             .iter()
-            .map(|p| {
-                for a in 0..ARM_COUNT {
-                    let r = p.delta_rotation_rad[a];
-                    pose[a] = pose[a].apply(&ArmDelta {
-                        delta_position_m: p.delta_position_m[a],
-                        delta_orientation: UnitQuaternion::from_euler_angles(r.x, r.y, r.z),
-                        delta_gripper_rad: 0.0,
-                    });
-                    pose[a].gripper_rad = p.gripper_rad[a];
-                }
-                TimedSample {
-                    t_s: p.time_s,
-                    poses: pose,
-                    pedal_engaged: p.pedal_engaged,
-                    motion_primitive: [None; ARM_COUNT],
-                }
+            .zip(session.integrated_poses(false))
+            .map(|(p, poses)| TimedSample {
+                t_s: p.time_s,
+                poses,
+                pedal_engaged: p.pedal_engaged,
+                motion_primitive: [None; ARM_COUNT],
             })
             .collect();
         let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();

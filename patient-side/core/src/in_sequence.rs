@@ -77,12 +77,6 @@ impl<P: SequentialPredictor> InSequence<P> {
         }
     }
 
-    /// The wrapped predictor's state after every step (replayed first if needed).
-    pub fn inner(&mut self) -> &P {
-        self.replay_if_dirty();
-        &self.current
-    }
-
     /// Predictions that failed when replayed.
     pub fn replay_faults(&self) -> u64 {
         self.replay_faults

@@ -21,7 +21,7 @@ use patient_core::controller::ReceivedCommand;
 use patient_core::monitor::{MonitorConfig, NetworkMonitor};
 use patient_stack::config::PatientConfig;
 use teleop_protocol::pose::BimanualDelta;
-use teleop_protocol::wire::{flags, Message, SurgeonCommand};
+use teleop_protocol::wire::{Message, SurgeonCommand};
 
 fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -45,17 +45,7 @@ fn reordering_arrivals(steps: u64, delta: BimanualDelta) -> Vec<Vec<ReceivedComm
         let sent_ms = seq * 2;
         let arrive_ms = sent_ms + (-50.0 * uniform().ln()).ceil() as u64;
         if let Some(tick) = ticks.get_mut(arrive_ms as usize) {
-            tick.push(ReceivedCommand {
-                recv_ns: arrive_ms * 1_000_000,
-                command: SurgeonCommand {
-                    session_id: 1,
-                    stream_id: 1,
-                    seq,
-                    sent_ns: 0,
-                    flags: flags::PEDAL_ENGAGED,
-                    delta,
-                },
-            });
+            tick.push(ReceivedCommand::engaged(1, seq, arrive_ms * 1_000_000, delta));
         }
     }
     ticks
@@ -106,17 +96,7 @@ fn main() {
         pk.clear();
         let seq = t / 2;
         if t % 2 == 0 && seq % 100 >= 10 {
-            pk.push(ReceivedCommand {
-                recv_ns: t * 1_000_000,
-                command: SurgeonCommand {
-                    session_id: 1,
-                    stream_id: 1,
-                    seq,
-                    sent_ns: 0,
-                    flags: flags::PEDAL_ENGAGED,
-                    delta,
-                },
-            });
+            pk.push(ReceivedCommand::engaged(1, seq, t * 1_000_000, delta));
         }
         let t0 = Instant::now();
         let out = c.step(t * 1_000_000, &mut pk);

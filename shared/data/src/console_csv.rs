@@ -16,11 +16,11 @@
 
 use std::path::{Path, PathBuf};
 
-use nalgebra::Vector3;
+use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
 use crate::compass::DataError;
-use teleop_protocol::pose::ArmPose;
+use teleop_protocol::pose::{ArmDelta, ArmPose};
 use teleop_protocol::wire::ARM_COUNT;
 
 /// Device units and axes to SI in our frame (`[console_csv]` in `configs/console.toml`).
@@ -143,6 +143,33 @@ const COLUMNS: [&str; 17] = [
     "grasper1",
     "pedal",
 ];
+
+impl ConsoleSession {
+    /// Both arms' poses after each packet, its increments integrated from the identity pose,
+    /// the graspers absolute. `engaged_only`: integrate only while the pedal is engaged (the
+    /// robot's path: with the clutch released it must not follow); otherwise every increment
+    /// (the console device's path).
+    pub fn integrated_poses(&self, engaged_only: bool) -> Vec<[ArmPose; ARM_COUNT]> {
+        let mut pose = [ArmPose::identity(); ARM_COUNT];
+        self.packets
+            .iter()
+            .map(|p| {
+                for (a, arm) in pose.iter_mut().enumerate() {
+                    if p.pedal_engaged || !engaged_only {
+                        let r = p.delta_rotation_rad[a];
+                        *arm = arm.apply(&ArmDelta {
+                            delta_position_m: p.delta_position_m[a],
+                            delta_orientation: UnitQuaternion::from_euler_angles(r.x, r.y, r.z),
+                            delta_gripper_rad: 0.0,
+                        });
+                    }
+                    arm.gripper_rad = p.gripper_rad[a];
+                }
+                pose
+            })
+            .collect()
+    }
+}
 
 /// Parses console-session text; `path` names the file in errors.
 pub fn parse_console_csv(text: &str, path: &Path, scale: &ConsoleCsvScale) -> Result<ConsoleSession, DataError> {

@@ -16,14 +16,14 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
 use crate::compass::{load_kinematics, DataError, KinematicsTrial, COMPASS_RATE_HZ};
 use crate::console_csv::{load_console_csv, ConsoleCsvScale, ConsoleSession};
 use crate::labels::{load_labels, FrameLabels, GrasperArms};
 use crate::sampler::CommandSampler;
-use teleop_protocol::pose::{ArmDelta, ArmPose, BimanualDelta, COMMAND_AXES};
+use teleop_protocol::pose::{ArmPose, BimanualDelta, COMMAND_AXES};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -91,22 +91,7 @@ pub struct Dataset {
 
 /// One console session as an unlabelled trial (see [`Dataset::load_console_sessions`]).
 fn console_trial(session: &ConsoleSession, trial: u32) -> Trial {
-    let mut pose = [ArmPose::identity(); ARM_COUNT];
-    let mut frames = Vec::with_capacity(session.packets.len());
-    for p in &session.packets {
-        for (a, arm) in pose.iter_mut().enumerate() {
-            if p.pedal_engaged {
-                let r = p.delta_rotation_rad[a];
-                *arm = arm.apply(&ArmDelta {
-                    delta_position_m: p.delta_position_m[a],
-                    delta_orientation: UnitQuaternion::from_euler_angles(r.x, r.y, r.z),
-                    delta_gripper_rad: 0.0,
-                });
-            }
-            arm.gripper_rad = p.gripper_rad[a];
-        }
-        frames.push(pose);
-    }
+    let frames = session.integrated_poses(true);
     let times: Vec<f64> = session.packets.iter().map(|p| p.time_s).collect();
     let span_s = times.last().copied().unwrap_or(0.0);
     let rate_hz = if span_s > 0.0 { (times.len() - 1) as f64 / span_s } else { COMPASS_RATE_HZ };

@@ -78,8 +78,8 @@ impl Recorder {
         }
         let file = File::create(path).map_err(|e| RecordError::Create { path: path.into(), message: e.to_string() })?;
         // Chunks are built in memory and written whole (`disable_seeking`): a kill -9 leaves
-        // only complete chunks on disk, never one with a placeholder length of 2^64 − 1 that
-        // standard (seeking) readers cannot get past. `flush` ends a chunk every
+        // only complete chunks on disk, never an open one whose length field still reads
+        // 2^64 − 1, which standard (seeking) readers cannot get past. `flush` ends a chunk every
         // FLUSH_PERIOD, so a crash loses at most that much.
         let mut writer = mcap::WriteOptions::new()
             .disable_seeking(true)

@@ -12,6 +12,7 @@ use clap::{Args, Parser, Subcommand};
 use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions};
 use serde_json::json;
 use teleop_data::console_csv::ConsoleCsvScale;
+use teleop_data::interpolation::Interpolation;
 use teleop_data::sampler::CommandSampler;
 use teleop_node::cli::{init_logging, ZenohArgs};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
@@ -134,6 +135,11 @@ struct SourceArgs {
     /// Console configuration (TOML; see configs/console.toml): device-unit scales.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
+    /// How a recorded source's poses between its samples are formed: `cubic` (continuous
+    /// velocity, the default) or `linear` (lerp and slerp: the velocity steps at every frame).
+    /// `patient-side eval --protocol live` streams trials the same way.
+    #[arg(long, default_value = "cubic", value_name = "KIND")]
+    interpolation: Interpolation,
 }
 
 #[derive(Args)]
@@ -198,7 +204,10 @@ fn load_console_config(path: Option<&PathBuf>) -> Result<ConsoleConfig> {
 
 fn open(src: &SourceArgs) -> Result<Box<dyn CommandSource>> {
     let cfg = load_console_config(src.config.as_ref())?;
-    Ok(open_source(&src.source, &SourceOptions { looped: src.looped, console_csv: cfg.console_csv })?)
+    Ok(open_source(
+        &src.source,
+        &SourceOptions { looped: src.looped, console_csv: cfg.console_csv, interpolation: src.interpolation },
+    )?)
 }
 
 /// One packet to send: when (seconds after streaming starts), what, pedal state.
@@ -336,7 +345,12 @@ fn dispatch() -> Result<()> {
             Ok(())
         }
         Command::Inspect(a) => {
-            let source = open(&SourceArgs { source: a.source.clone(), looped: false, config: a.config.clone() })?;
+            let source = open(&SourceArgs {
+                source: a.source.clone(),
+                looped: false,
+                config: a.config.clone(),
+                interpolation: Interpolation::default(),
+            })?;
             let info = source.info();
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&info)?);

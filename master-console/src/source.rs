@@ -2,8 +2,9 @@
 //!
 //! A source gives the absolute tool poses of both arms at any time `t` (seconds from the
 //! start); the console samples it at its send rate and sends the frame-to-frame deltas. One
-//! mechanism therefore serves every rate: a 30 Hz trial streamed at 500 Hz is interpolated
-//! (linear for position and gripper, slerp for orientation).
+//! mechanism therefore serves every rate: a 30 Hz trial streamed at 500 Hz is interpolated by
+//! `teleop_data::interpolation` (cubic by default, `--interpolation linear` for lerp and
+//! slerp), the same code the evaluation harness streams trials with.
 //!
 //! Sources (the `--source KIND[:PATH]` syntax):
 //! - `scripted`: a bimanual reach–grasp–lift–hand-over–place cycle (12 s, repeating), a
@@ -27,6 +28,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
 use teleop_data::compass::{load_kinematics, resolve_trial, DataError, KinematicsTrial};
 use teleop_data::console_csv::{load_console_csv, ConsoleCsvScale};
+use teleop_data::interpolation::{interpolate_frames, Interpolation};
 use teleop_data::labels::{load_labels, GrasperArms};
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
@@ -91,6 +93,8 @@ pub trait CommandSource: Send {
 pub struct SourceOptions {
     pub looped: bool,
     pub console_csv: ConsoleCsvScale,
+    /// How a recorded source interpolates between its samples.
+    pub interpolation: Interpolation,
 }
 
 /// Parses a `--source` spec.
@@ -103,18 +107,23 @@ pub fn open_source(spec: &str, opts: &SourceOptions) -> Result<Box<dyn CommandSo
             Some(s) => s.parse::<u64>().map_err(|_| SourceError::BadSeed(s.to_string()))?,
             None => 1,
         };
-        return Ok(Box::new(RecordedSource::synthetic(seed, opts.looped)?));
+        return Ok(Box::new(RecordedSource::synthetic(seed, opts.looped)?.with_interpolation(opts.interpolation)));
     }
     if let Some(path) = spec.strip_prefix("compass:") {
         let file = resolve_trial(&PathBuf::from(path))?;
         let trial = load_kinematics(&file)?;
-        return Ok(Box::new(RecordedSource::from_trial(trial, &file, opts.looped)?));
+        return Ok(Box::new(
+            RecordedSource::from_trial(trial, &file, opts.looped)?.with_interpolation(opts.interpolation),
+        ));
     }
     if let Some(path) = spec.strip_prefix("console-csv:") {
-        return Ok(Box::new(RecordedSource::from_console_csv(Path::new(path), &opts.console_csv, opts.looped)?));
+        let source = RecordedSource::from_console_csv(Path::new(path), &opts.console_csv, opts.looped)?;
+        return Ok(Box::new(source.with_interpolation(opts.interpolation)));
     }
     if let Some(path) = spec.strip_prefix("mcap:") {
-        return Ok(Box::new(RecordedSource::from_mcap(Path::new(path), opts.looped)?));
+        return Ok(Box::new(
+            RecordedSource::from_mcap(Path::new(path), opts.looped)?.with_interpolation(opts.interpolation),
+        ));
     }
     Err(SourceError::Unknown(spec.to_string()))
 }
@@ -277,10 +286,11 @@ fn trial_samples(trial: &KinematicsTrial, labels: Option<&[teleop_data::labels::
         .collect()
 }
 
-/// A recorded source: time-stamped poses, interpolated between samples (linear for position
-/// and gripper, slerp for orientation, the short way round).
+/// A recorded source: time-stamped poses, interpolated between samples by its
+/// [`Interpolation`] (cubic unless set).
 pub struct RecordedSource {
     kind: &'static str,
+    interpolation: Interpolation,
     name: String,
     samples: Vec<TimedSample>,
     looped: bool,
@@ -290,7 +300,21 @@ pub struct RecordedSource {
 
 impl RecordedSource {
     pub fn new(kind: &'static str, name: String, samples: Vec<TimedSample>, looped: bool) -> Self {
-        Self { kind, name, samples, looped, notes: Vec::new(), synthetic: false }
+        Self {
+            kind,
+            interpolation: Interpolation::default(),
+            name,
+            samples,
+            looped,
+            notes: Vec::new(),
+            synthetic: false,
+        }
+    }
+
+    /// The same source, interpolated by `interpolation`.
+    pub fn with_interpolation(mut self, interpolation: Interpolation) -> Self {
+        self.interpolation = interpolation;
+        self
     }
 
     /// A COMPASS trial at its frame rate, with its labels where they can be found.
@@ -446,7 +470,8 @@ impl CommandSource for RecordedSource {
         let j = (i + 1).min(self.samples.len() - 1);
         let (a, b) = (&self.samples[i], &self.samples[j]);
         let s = if b.t_s > a.t_s { ((t - a.t_s) / (b.t_s - a.t_s)).clamp(0.0, 1.0) } else { 0.0 };
-        let poses: [ArmPose; ARM_COUNT] = std::array::from_fn(|k| a.poses[k].interpolate(&b.poses[k], s));
+        let samples = &self.samples;
+        let poses = interpolate_frames(self.interpolation, samples.len(), |k| (samples[k].t_s, samples[k].poses), i, s);
         Some(SourceSample { poses, pedal_engaged: a.pedal_engaged, motion_primitive: a.motion_primitive })
     }
 

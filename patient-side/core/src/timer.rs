@@ -5,6 +5,10 @@
 //! - Mean: `T_switch = Ê(k)`;
 //! - Median: `T_switch = M̂(k)`;
 //! - Median+Std: `T_switch = M̂(k) + σ̂(k)` (the live node's default);
+//! - Median + c·σ: `T_switch = M̂(k) + c·σ̂(k)`, Median+Std with its margin as a constant, so
+//!   that tuning it gives the strongest statistical baseline the adaptive timer must beat;
+//! - Never fire: `T_switch = ∞`, a baseline: a gap is never predicted through while it lasts;
+//!   the next packet's out-of-order fill (`controller`) is the only recovery;
 //! - Adaptive (§III-B3): `T_switch = M̂(k) + c1·c2(ũ_{k−1})·σ̂(k)` with
 //!   `c2 = γ + (1 − γ)·tanh(δ(1 − d_{k−1}))`, where `d_{k−1}` is the largest normalised axis
 //!   of the last surgeon command: the bigger the last motion, the smaller the margin and the
@@ -131,6 +135,30 @@ pub trait SwitchingTimer: Send {
 pub struct MeanTimer;
 pub struct MedianTimer;
 pub struct MedianStdTimer;
+/// `T_switch = M̂ + c·σ̂`, `c ≥ 0`.
+pub struct MedianCSigmaTimer {
+    pub c: f64,
+}
+/// `T_switch = ∞`.
+pub struct NeverFire;
+
+impl SwitchingTimer for MedianCSigmaTimer {
+    fn name(&self) -> &'static str {
+        "median_c_sigma"
+    }
+    fn t_switch_ns(&self, s: &MonitorStats, _: &BimanualDelta) -> f64 {
+        s.median_ns + self.c * s.std_ns
+    }
+}
+
+impl SwitchingTimer for NeverFire {
+    fn name(&self) -> &'static str {
+        "never_fire"
+    }
+    fn t_switch_ns(&self, _: &MonitorStats, _: &BimanualDelta) -> f64 {
+        f64::INFINITY
+    }
+}
 
 impl SwitchingTimer for MeanTimer {
     fn name(&self) -> &'static str {
@@ -221,6 +249,9 @@ mod tests {
         assert_eq!(timer("median", 0.0).t_switch_ns(&s, &u), 2e6);
         assert_eq!(timer("median_std", 0.0).t_switch_ns(&s, &u), 2.5e6);
         assert_eq!(timer("median_std", 0.0).t_expected_ns(&s), 2e6);
+        assert_eq!(MedianCSigmaTimer { c: 3.0 }.t_switch_ns(&s, &u), 3.5e6);
+        assert_eq!(MedianCSigmaTimer { c: 1.0 }.t_switch_ns(&s, &u), timer("median_std", 0.0).t_switch_ns(&s, &u));
+        assert_eq!(MinMargin::wrap(Box::new(NeverFire), 1.0).t_switch_ns(&s, &u), f64::INFINITY);
         // Adaptive, no motion: c2 = γ + (1 − γ) tanh(δ) with the defaults c1 1.5, γ 0.3, δ 3.
         let c2 = 0.3 + 0.7 * 3f64.tanh();
         assert!((timer("adaptive", 0.0).t_switch_ns(&s, &u) - (2e6 + 1.5 * c2 * 0.5e6)).abs() < 1e-6);

@@ -23,6 +23,17 @@
 //!
 //! [`ClosedLoopScorer`] watches the real controller iteration by iteration; the tuning replay
 //! ([`crate::tuning`]) computes the same outcome analytically, and a test checks they agree.
+//!
+//! ## The paper's count, per control cycle
+//!
+//! The paper (§IV-E2) counts FN per *control cycle*: "a control cycle where at least one
+//! packet has been lost since its expected arrival time (`t_last + T_expected`), but the timer
+//! has not yet triggered", while TP and FP are per trigger. [`CycleCounts`] keeps that count
+//! beside ours, over the same scored gaps: per cycle of a gap before its trigger, an FN when
+//! packet `s_last + 1` is lost and overdue, else a TN (the paper names no TN; this is the
+//! per-cycle complement its FPR needs). Its rates therefore scale with the loop rate: at
+//! 1 kHz a 100 ms miss is 100 FNs where ours counts one, which is why the F1 goal is set on
+//! the per-gap count.
 
 use serde::Serialize;
 
@@ -49,7 +60,7 @@ impl DetectionCounts {
         self.latency_sum_ms += o.latency_sum_ms;
     }
 
-    fn ratio(a: u64, b: u64) -> f64 {
+    pub(crate) fn ratio(a: u64, b: u64) -> f64 {
         if b == 0 {
             0.0
         } else {
@@ -93,6 +104,34 @@ impl DetectionCounts {
     }
 }
 
+/// The paper's per-cycle FN and TN (module docs); TP and FP are [`DetectionCounts`]'.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct CycleCounts {
+    pub fn_cycles: u64,
+    pub tn_cycles: u64,
+}
+
+impl CycleCounts {
+    pub fn merge(&mut self, o: &CycleCounts) {
+        self.fn_cycles += o.fn_cycles;
+        self.tn_cycles += o.tn_cycles;
+    }
+
+    /// FP / (FP + per-cycle TN).
+    pub fn fpr(&self, d: &DetectionCounts) -> f64 {
+        DetectionCounts::ratio(d.fp, d.fp + self.tn_cycles)
+    }
+
+    /// Per-cycle FN / (TP + per-cycle FN).
+    pub fn fnr(&self, d: &DetectionCounts) -> f64 {
+        DetectionCounts::ratio(self.fn_cycles, d.tp + self.fn_cycles)
+    }
+
+    pub fn f1(&self, d: &DetectionCounts) -> f64 {
+        DetectionCounts::ratio(2 * d.tp, 2 * d.tp + d.fp + self.fn_cycles)
+    }
+}
+
 #[derive(Clone, Copy, Debug)]
 struct OpenGap {
     s_last: u64,
@@ -101,6 +140,7 @@ struct OpenGap {
     trigger_ns: Option<u64>,
     overdue_seen: bool,
     scored: bool,
+    cycles: CycleCounts,
 }
 
 /// Scores the controller's triggers iteration by iteration.
@@ -108,6 +148,7 @@ struct OpenGap {
 pub struct ClosedLoopScorer {
     gap: Option<OpenGap>,
     pub counts: DetectionCounts,
+    pub cycles: CycleCounts,
 }
 
 /// What the scorer needs to know about one control iteration, after the controller's step.
@@ -134,6 +175,7 @@ impl ClosedLoopScorer {
             if let Some(g) = self.gap.take() {
                 if g.scored {
                     self.counts.record(g.lost, g.trigger_ns, g.expected_ns, g.overdue_seen);
+                    self.cycles.merge(&g.cycles);
                 }
             }
             // The gap opens at the iteration that received `s_last`: nothing can fire here.
@@ -144,14 +186,23 @@ impl ClosedLoopScorer {
                 trigger_ns: None,
                 overdue_seen: false,
                 scored: it.in_teleoperation,
+                cycles: CycleCounts { tn_cycles: 1, fn_cycles: 0 },
             });
             return;
         }
         if let Some(g) = self.gap.as_mut() {
+            let overdue = it.now_ns as f64 >= g.expected_ns;
+            if g.trigger_ns.is_none() && !it.triggered {
+                if g.lost && overdue {
+                    g.cycles.fn_cycles += 1;
+                } else {
+                    g.cycles.tn_cycles += 1;
+                }
+            }
             if it.triggered && g.trigger_ns.is_none() {
                 g.trigger_ns = Some(it.now_ns);
             }
-            if it.now_ns as f64 >= g.expected_ns {
+            if overdue {
                 g.overdue_seen = true;
             }
         }
@@ -205,5 +256,9 @@ mod tests {
         s.observe(&view(8, 4, 8, false), lost);
         assert_eq!((s.counts.tp, s.counts.fp, s.counts.tn, s.counts.fn_), (1, 1, 1, 0));
         assert!((s.counts.mean_latency_ms() - 1.0).abs() < 1e-9);
+        // Per cycle: gap 0 (0–1 ms) two TN; gap 1: 2, 3 ms TN, 4 ms overdue FN, 5 ms fires;
+        // gap 2: 6 ms TN, 7 ms fires.
+        assert_eq!(s.cycles, CycleCounts { fn_cycles: 1, tn_cycles: 5 });
+        assert!((s.cycles.f1(&s.counts) - 2.0 / 4.0).abs() < 1e-12);
     }
 }

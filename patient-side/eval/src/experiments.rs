@@ -21,17 +21,22 @@ use std::time::Instant;
 
 use netem::profile::{DelayConfig, DelayModelKind, LossConfig, Profile};
 use serde::Serialize;
-use teleop_data::dataset::Dataset;
+use teleop_data::dataset::{command_axis_maxima, Dataset};
 use teleop_protocol::pose::COMMAND_AXES;
 use teleop_protocol::wire::ARM_COUNT;
 
-use crate::detection::DetectionCounts;
-use crate::path::{path_deviation, PathDeviation};
+use crate::detection::{CycleCounts, DetectionCounts};
+use crate::path::{path_deviation, ErrorSums, PathDeviation};
+use crate::protocol::StreamSpec;
 use crate::session::{run_session, SessionOptions, TimerTracePoint};
 use crate::stream::{Delivery, TrialStream};
-use crate::tuning::{gap_records, tune, GapRecord, TuningGrid, TuningResult};
+use crate::tuning::{
+    constant_wait_curve, gap_durations_ms, gap_records, tune_median_c_sigma, tune_widening, GapRecord, TuningGrid,
+    TuningResult,
+};
+use patient_core::monitor::MonitorConfig;
 use patient_core::timer::AdaptiveTimerConfig;
-use patient_stack::config::PatientConfig;
+use patient_stack::config::{MedianCSigmaConfig, PatientConfig, TimerConfig};
 use patient_stack::registry::{self, ShortTermKind, TimerKind};
 
 /// A loss profile of Fig. 7.
@@ -102,7 +107,8 @@ pub struct EvalPlan {
     /// Release Table II's delayed packets in order ([`table2_profile`]).
     pub table2_in_order: bool,
     pub base: PatientConfig,
-    pub command_rate_hz: f64,
+    /// How trials become packet streams (the protocol).
+    pub stream: StreamSpec,
     pub seed: u64,
     pub threads: usize,
     pub grid: TuningGrid,
@@ -119,6 +125,10 @@ pub struct EvalPlan {
 pub struct Cell {
     pub deviation: PathDeviation,
     pub detection: DetectionCounts,
+    /// The paper's per-cycle FN and TN.
+    pub cycles: CycleCounts,
+    /// The paper's Table II RMSE: Short-Term Recovery episodes after each trigger.
+    pub trigger_deviation: ErrorSums,
     pub runs: u64,
     pub simulated_s: f64,
     pub wall_s: f64,
@@ -132,6 +142,8 @@ impl Cell {
     fn add(&mut self, o: &Cell) {
         self.deviation.merge(&o.deviation);
         self.detection.merge(&o.detection);
+        self.cycles.merge(&o.cycles);
+        self.trigger_deviation.merge(&o.trigger_deviation);
         self.runs += o.runs;
         self.simulated_s += o.simulated_s;
         self.wall_s += o.wall_s;
@@ -159,7 +171,37 @@ pub struct FoldInfo {
     pub train_trials: usize,
     pub test_trials: usize,
     pub axis_maxima: [[f64; COMMAND_AXES]; ARM_COUNT],
+    /// The adaptive timer's `c1, γ, δ`.
     pub tuning: TuningResult,
+    /// Median + c·σ's `c` (as `c1`).
+    pub median_c_sigma: TuningResult,
+}
+
+/// The timer constants of one fold.
+struct FoldTimers {
+    /// The configured adaptive constants with the fold's axis maxima.
+    untuned: AdaptiveTimerConfig,
+    tuned: AdaptiveTimerConfig,
+    c_sigma: f64,
+}
+
+/// Table II's rows: every timer, the tuned ones with their fold's constants.
+fn table2_timers(base: &TimerConfig, fold: &FoldTimers) -> Vec<(&'static str, TimerConfig)> {
+    let with = |kind: &'static TimerKind, adaptive: &AdaptiveTimerConfig| TimerConfig {
+        kind,
+        adaptive: adaptive.clone(),
+        median_c_sigma: MedianCSigmaConfig { c: fold.c_sigma },
+        ..base.clone()
+    };
+    vec![
+        ("mean", with(&registry::MEAN, &fold.untuned)),
+        ("median", with(&registry::MEDIAN, &fold.untuned)),
+        ("median_std", with(&registry::MEDIAN_STD, &fold.untuned)),
+        ("median_c_sigma", with(&registry::MEDIAN_C_SIGMA, &fold.untuned)),
+        ("never_fire", with(&registry::NEVER_FIRE, &fold.untuned)),
+        ("adaptive_untuned", with(&registry::ADAPTIVE, &fold.untuned)),
+        ("adaptive", with(&registry::ADAPTIVE, &fold.tuned)),
+    ]
 }
 
 /// Everything an evaluation produced.
@@ -172,6 +214,11 @@ pub struct EvalResults {
     /// Fig. 8: `(seq, send ms, reception ms or None if lost)` of the traced trial.
     pub fig8_packets: Vec<(u64, f64, Option<f64>)>,
     pub fig8_trial_name: String,
+    /// Table II's network: a constant-wait timer at every wait of
+    /// [`crate::tuning::constant_waits_ms`], pooled over the test runs.
+    pub constant_wait: Vec<(f64, DetectionCounts)>,
+    /// Table II's network: gap durations (ms) of the test runs, `(lost, late)`.
+    pub gap_durations_ms: (Vec<f64>, Vec<f64>),
     pub wall_s: f64,
     pub simulated_s: f64,
 }
@@ -194,10 +241,20 @@ const TUNING_SEED_OFFSET: u64 = 1 << 40;
 /// exponential delay ([`table2_profile`]).
 pub const TABLE2_TARGET_LOSS: f64 = 0.25;
 
+/// Table II's network in reports: the loss profile's name and the delay.
+pub const TABLE2_NETWORK: &str = "loss-25+exp50ms";
+
 /// Fig. 8's window, seconds into [`EvalPlan::fig8_trial`]: past the monitor's start-up, long
 /// enough for several bursts at 25 % loss, short enough (750 packets at 500 Hz) to read
 /// single packets.
 pub const FIG8_WINDOW_S: (f64, f64) = (10.0, 11.5);
+
+/// The network monitor of a run on `stream`: the configured one, expecting the stream's own
+/// packet period before it has measured one (a 30 Hz paper-protocol stream is not the 2 ms
+/// the live default expects).
+fn monitor_for(stream: &TrialStream, base: &PatientConfig) -> MonitorConfig {
+    MonitorConfig { nominal_period_ms: stream.period_ns as f64 / 1e6, ..base.controller.monitor.clone() }
+}
 
 /// Runs `f` over `0..n` on `threads` workers; results in index order.
 fn parallel<T: Send>(n: usize, threads: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
@@ -245,15 +302,15 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
 
     // Phase 1: per-trial maxima and tuning gaps.
     let phase1: Vec<([[f64; COMMAND_AXES]; ARM_COUNT], Vec<GapRecord>)> = parallel(n, plan.threads, |i| {
-        let maxima = ds.command_axis_maxima(&[i], plan.command_rate_hz);
+        let stream = TrialStream::from_trial(&ds.trials[i], &plan.stream);
+        let maxima = command_axis_maxima(&stream.commands);
         if !plan.table2 {
             return (maxima, Vec::new());
         }
-        let stream = TrialStream::from_trial(&ds.trials[i], plan.command_rate_hz);
         let mut p = t2_profile.clone();
         p.seed = network_seed(plan.seed, i, TUNING_SEED_STREAM).wrapping_add(TUNING_SEED_OFFSET);
         let d = Delivery::through(&stream, &p);
-        (maxima, gap_records(&stream, &d, &plan.base.controller.monitor, period_ns))
+        (maxima, gap_records(&stream, &d, &monitor_for(&stream, &plan.base), period_ns))
     });
 
     // Phase 2: per fold (tuned in parallel).
@@ -264,55 +321,65 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
             fold_of_trial[t] = fi;
         }
     }
-    let tuned_folds: Vec<(FoldInfo, (AdaptiveTimerConfig, AdaptiveTimerConfig))> =
-        parallel(folds.len(), plan.threads, |fi| {
-            let f = &folds[fi];
-            let train = if f.train.is_empty() {
-                tracing::warn!(
-                    held_out = f.held_out_trial,
-                    "only one trial number in the data set: the adaptive timer is tuned on its own test trials"
-                );
-                &f.test
-            } else {
-                &f.train
-            };
-            let mut maxima = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
-            for &t in train {
-                for a in 0..ARM_COUNT {
-                    for k in 0..COMMAND_AXES {
-                        maxima[a][k] = maxima[a][k].max(phase1[t].0[a][k]);
-                    }
+    let tuned_folds: Vec<(FoldInfo, FoldTimers)> = parallel(folds.len(), plan.threads, |fi| {
+        let f = &folds[fi];
+        let train = if f.train.is_empty() {
+            tracing::warn!(
+                held_out = f.held_out_trial,
+                "only one trial number in the data set: the timers are tuned on its own test trials"
+            );
+            &f.test
+        } else {
+            &f.train
+        };
+        let mut maxima = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
+        for &t in train {
+            for a in 0..ARM_COUNT {
+                for k in 0..COMMAND_AXES {
+                    maxima[a][k] = maxima[a][k].max(phase1[t].0[a][k]);
                 }
             }
-            let base = AdaptiveTimerConfig { axis_maxima: maxima, ..plan.base.timer.adaptive.clone() };
-            let gaps: Vec<GapRecord> = train.iter().flat_map(|&t| phase1[t].1.iter().copied()).collect();
-            let tuning = tune(&gaps, &base, &plan.grid, period_ns);
-            let tuned = AdaptiveTimerConfig { c1: tuning.c1, gamma: tuning.gamma, delta: tuning.delta, ..base.clone() };
-            let info = FoldInfo {
-                held_out_trial: f.held_out_trial,
-                train_trials: f.train.len(),
-                test_trials: f.test.len(),
-                axis_maxima: maxima,
-                tuning,
-            };
-            (info, (base, tuned))
-        });
+        }
+        let base = AdaptiveTimerConfig { axis_maxima: maxima, ..plan.base.timer.adaptive.clone() };
+        let gaps: Vec<GapRecord> = train.iter().flat_map(|&t| phase1[t].1.iter().copied()).collect();
+        let tuning = tune_widening(&gaps, &base, &plan.grid, period_ns);
+        let c_sigma = tune_median_c_sigma(&gaps, &base, &plan.grid, period_ns);
+        let timers = FoldTimers {
+            tuned: AdaptiveTimerConfig { c1: tuning.c1, gamma: tuning.gamma, delta: tuning.delta, ..base.clone() },
+            untuned: base,
+            c_sigma: c_sigma.c1,
+        };
+        let info = FoldInfo {
+            held_out_trial: f.held_out_trial,
+            train_trials: f.train.len(),
+            test_trials: f.test.len(),
+            axis_maxima: maxima,
+            tuning,
+            median_c_sigma: c_sigma,
+        };
+        (info, timers)
+    });
     let (fold_infos, fold_timers): (Vec<FoldInfo>, Vec<_>) = tuned_folds.into_iter().unzip();
 
     // Phase 3: closed-loop runs.
     let done = AtomicUsize::new(0);
-    type TrialOut =
-        (Vec<(CellKey, Cell)>, Option<(BTreeMap<String, Vec<TimerTracePoint>>, Vec<(u64, f64, Option<f64>)>)>);
+    type TrialOut = (
+        Vec<(CellKey, Cell)>,
+        Option<(BTreeMap<String, Vec<TimerTracePoint>>, Vec<(u64, f64, Option<f64>)>)>,
+        Option<Vec<GapRecord>>,
+    );
     let per_trial: Vec<TrialOut> = parallel(n, plan.threads, |i| {
-        let stream = TrialStream::from_trial(&ds.trials[i], plan.command_rate_hz);
+        let stream = TrialStream::from_trial(&ds.trials[i], &plan.stream);
         let mut cells = Vec::new();
         let sample_s = plan.session.sample_period_ms as f64 / 1e3;
         let run = |cfg: &PatientConfig, delivery: &Delivery, opts: &SessionOptions, key: &CellKey| {
             let r = run_session(&stream, delivery, cfg, opts);
             if let Some((_, dir)) = plan.record_trial.as_ref().filter(|(t, _)| *t == i) {
-                let path = dir.join(format!("{}_{}_{}_{}.mcap", stream.name, key.0, key.1, key.2));
+                let protocol = plan.stream.protocol.name();
+                let path = dir.join(format!("{}_{protocol}_{}_{}_{}.mcap", stream.name, key.0, key.1, key.2));
                 let meta = BTreeMap::from([
                     ("trial".to_string(), stream.name.clone()),
+                    ("protocol".to_string(), plan.stream.describe()),
                     ("experiment".to_string(), key.0.clone()),
                     ("network".to_string(), key.1.clone()),
                     ("method".to_string(), key.2.clone()),
@@ -326,6 +393,8 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
             let cell = Cell {
                 deviation: path_deviation(&r.samples, sample_s, ds.trials[i].labels.is_some()),
                 detection: r.detection.clone(),
+                cycles: r.cycles,
+                trigger_deviation: r.trigger_deviation,
                 runs: 1,
                 simulated_s: r.simulated_s,
                 wall_s: r.wall_s,
@@ -337,6 +406,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
             (cell, r.timer_trace)
         };
         let mut paper = plan.base.clone();
+        paper.controller.monitor = monitor_for(&stream, &plan.base);
         paper.timer.min_margin_ms = 0.0; // the paper's timers exactly (module docs of timer)
         if plan.fig7 {
             let mut profiles = vec![lossless()];
@@ -358,30 +428,23 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
             }
         }
         let mut fig8 = None;
+        let mut table2_gaps = None;
         if plan.table2 {
             let mut p = t2_profile.clone();
             p.seed = network_seed(plan.seed, i, TABLE2_SEED_STREAM);
             let delivery = Delivery::through(&stream, &p);
-            let (untuned, tuned) = &fold_timers[fold_of_trial[i]];
+            table2_gaps = Some(gap_records(&stream, &delivery, &paper.controller.monitor, period_ns));
             let traced = i == plan.fig8_trial;
             let mut traces = BTreeMap::new();
-            let timers: [(&str, &'static TimerKind, &AdaptiveTimerConfig); 5] = [
-                ("mean", &registry::MEAN, untuned),
-                ("median", &registry::MEDIAN, untuned),
-                ("median_std", &registry::MEDIAN_STD, untuned),
-                ("adaptive_untuned", &registry::ADAPTIVE, untuned),
-                ("adaptive", &registry::ADAPTIVE, tuned),
-            ];
-            for (name, kind, adaptive) in timers {
+            for (name, timer) in table2_timers(&paper.timer, &fold_timers[fold_of_trial[i]]) {
                 let mut cfg = paper.clone();
-                cfg.timer.kind = kind;
-                cfg.timer.adaptive = adaptive.clone();
+                cfg.timer = timer;
                 cfg.predictor.short_term = plan.table2_predictor;
                 let mut opts = plan.session.clone();
                 if traced {
                     opts.timer_trace_s = Some(plan.fig8_window_s);
                 }
-                let key: CellKey = ("table2".into(), "loss-25+exp50ms".into(), name.into());
+                let key: CellKey = ("table2".into(), TABLE2_NETWORK.into(), name.into());
                 let (cell, trace) = run(&cfg, &delivery, &opts, &key);
                 if traced {
                     traces.insert(name.to_string(), trace);
@@ -406,12 +469,14 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
         }
         let k = done.fetch_add(1, Ordering::Relaxed) + 1;
         progress(k, n, &stream.name);
-        (cells, fig8)
+        (cells, fig8, table2_gaps)
     });
 
     // Phase 4: pool.
     let mut res = EvalResults { folds: fold_infos, ..Default::default() };
-    for (i, (cells, fig8)) in per_trial.into_iter().enumerate() {
+    let mut all_gaps: Vec<GapRecord> = Vec::new();
+    for (i, (cells, fig8, gaps)) in per_trial.into_iter().enumerate() {
+        all_gaps.extend(gaps.unwrap_or_default());
         for (key, c) in cells {
             res.simulated_s += c.simulated_s;
             res.cells.entry(key).or_default().add(&c);
@@ -421,6 +486,10 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
             res.fig8_packets = packets;
             res.fig8_trial_name = format!("{}_T{:02}", ds.trials[i].subject, ds.trials[i].trial);
         }
+    }
+    if plan.table2 {
+        res.constant_wait = constant_wait_curve(&all_gaps, period_ns);
+        res.gap_durations_ms = gap_durations_ms(&all_gaps);
     }
     res.wall_s = wall.elapsed().as_secs_f64();
     res

@@ -14,6 +14,7 @@
 //!                                     detection metrics <── timer triggers vs. lost packets
 //! ```
 //!
+//! - [`protocol`]: the paper and live protocols (which stream the network impairs);
 //! - [`stream`]: a trial as the console streams it, and the network's verdicts;
 //! - [`session`]: one closed-loop run in virtual time;
 //! - [`detection`]: TP/FP/FN of the switching timer, per gap between arrivals;
@@ -32,6 +33,7 @@ pub mod detection;
 pub mod experiments;
 pub mod metrics;
 pub mod path;
+pub mod protocol;
 pub mod record;
 pub mod report;
 pub mod session;

@@ -1,7 +1,9 @@
-//! Output of an evaluation: `results.md` (every table, with the paper's numbers beside ours
-//! and the data set named), `fig7.csv`, `table2.csv`, `fig8_timers.csv`, `fig8_packets.csv`,
-//! `summary.json` (data set, manifest, seeds, folds, tuned constants, timings) and, when a
-//! TrueType font is found, `fig7.png` and `fig8.png`.
+//! Output of an evaluation under one or both protocols (`crate::protocol`): `results.md`
+//! (every table, each naming its protocol, with the paper's numbers beside ours and the data
+//! set named), `fig7.csv`, `table2.csv`, `fig8_timers.csv`, `fig8_packets.csv` (each row ends
+//! with its `protocol` and its network's loss `semantics`), `summary.json` (data set,
+//! manifest, seeds, folds, tuned constants, timings, per protocol) and, when a TrueType font
+//! is found, `fig7_<protocol>.png` and `fig8_<protocol>.png`.
 //!
 //! Fonts: PNG text is drawn with a TTF read at run time: `TELEOP_PLOT_FONT` if set, else the
 //! first of a few common system paths (DejaVu, Liberation, Arial). Without one the PNGs are
@@ -12,10 +14,14 @@ use std::path::{Path, PathBuf};
 
 use plotters::prelude::*;
 use serde_json::json;
+use teleop_data::dataset::Dataset;
+use teleop_data::durations::{dataset_durations_s, real_label_durations_s, table1_mean_s, DurationStats};
 use teleop_protocol::task::MotionPrimitive;
 use thiserror::Error;
 
-use crate::experiments::{Cell, EvalResults};
+use crate::detection::DetectionCounts;
+use crate::experiments::{Cell, EvalResults, TABLE2_NETWORK};
+use crate::protocol::StreamSpec;
 
 #[derive(Debug, Error)]
 pub enum ReportError {
@@ -56,15 +62,90 @@ pub struct RunDescription {
     pub manifest: serde_json::Value,
     pub trials: usize,
     pub seed: u64,
-    pub command_rate_hz: f64,
     pub table2_predictor: String,
     pub threads: usize,
     pub command: String,
     /// Each Fig. 7 network and its loss model with the reading of eq. 7–8 it uses, e.g.
     /// `("loss-25", "markov_lomax (ours)")`.
-    pub fig7_loss_models: Vec<(String, String)>,
+    pub loss_models: Vec<(String, String)>,
     /// Table II's loss model, likewise.
     pub table2_loss_model: String,
+    /// Each network's `semantics` column (see [`RunDescription::semantics_of`]), Table II's
+    /// included.
+    pub network_semantics: Vec<(String, String)>,
+    /// The data set's MP durations beside Table I and the real label files ([`duration_rows`]).
+    pub durations: Vec<DurationRow>,
+}
+
+/// One MP's durations: the data set's, the paper's Table I mean, the real label files'.
+#[derive(Clone, Debug)]
+pub struct DurationRow {
+    pub mp: MotionPrimitive,
+    pub table1_mean_s: Option<f64>,
+    pub dataset: Option<DurationStats>,
+    pub real: Option<DurationStats>,
+}
+
+/// [`DurationRow`]s of Fig. 7's MPs for `ds`.
+pub fn duration_rows(ds: &Dataset) -> Vec<DurationRow> {
+    FIG7_MPS
+        .iter()
+        .map(|&mp| DurationRow {
+            mp,
+            table1_mean_s: table1_mean_s(mp),
+            dataset: DurationStats::of(&dataset_durations_s(ds, mp)),
+            real: DurationStats::of(&real_label_durations_s(mp)),
+        })
+        .collect()
+}
+
+/// How the data set's MP durations compare with Table I and the real label files.
+fn durations_section(run: &RunDescription) -> String {
+    let mut md = String::new();
+    if run.durations.iter().all(|r| r.dataset.is_none()) {
+        return md;
+    }
+    let _ = writeln!(
+        md,
+        "## The data set's MP durations beside Table I and the four real DESK label files
+
+         Seconds per contiguous run of the MP on one arm (`teleop_data::durations`). Table I gives means only          (per-grasper rows averaged); the real label files are four trials, so their tails are rough.
+"
+    );
+    let _ = writeln!(
+        md,
+        "| MP | Table I mean | data set mean | median | p90 | p90 / median | runs | real mean | real median | real p90 / median | real runs |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|");
+    let st = |s: &Option<DurationStats>| {
+        s.map_or("– | – | – | – | –".to_string(), |s| {
+            format!(
+                "{:.2} | {:.2} | {:.2} | {:.2} | {}",
+                s.mean_s,
+                s.median_s,
+                s.p90_s,
+                s.p90_over_median(),
+                s.segments
+            )
+        })
+    };
+    let real = |s: &Option<DurationStats>| {
+        s.map_or("– | – | – | –".to_string(), |s| {
+            format!("{:.2} | {:.2} | {:.2} | {}", s.mean_s, s.median_s, s.p90_over_median(), s.segments)
+        })
+    };
+    for r in &run.durations {
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} |",
+            r.mp.label(),
+            r.table1_mean_s.map_or("–".into(), |v| format!("{v:.2}")),
+            st(&r.dataset),
+            real(&r.real)
+        );
+    }
+    let _ = writeln!(md);
+    md
 }
 
 fn write(path: &Path, text: &str) -> Result<(), ReportError> {
@@ -100,27 +181,90 @@ fn cell<'a>(res: &'a EvalResults, exp: &str, net: &str, method: &str) -> Option<
     res.cells.get(&(exp.to_string(), net.to_string(), method.to_string()))
 }
 
+/// One protocol's results.
+#[derive(Debug)]
+pub struct ProtocolResults {
+    pub spec: StreamSpec,
+    pub results: EvalResults,
+}
+
+impl RunDescription {
+    /// The `semantics` column of a network: the reading of eq. 7–8 of its Markov/Lomax loss
+    /// model, else its loss model's name (`none`, `bernoulli`).
+    pub fn semantics_of(&self, network: &str) -> &str {
+        self.network_semantics.iter().find(|(n, _)| n == network).map_or("", |(_, s)| s.as_str())
+    }
+}
+
+/// The CSV files, one text each, filled protocol by protocol.
+#[derive(Default)]
+struct Csvs {
+    fig7: String,
+    table2: String,
+    fig8_timers: String,
+    fig8_packets: String,
+}
+
 /// Writes every output under `dir`; returns the files written.
-pub fn write_all(dir: &Path, res: &EvalResults, run: &RunDescription) -> Result<Vec<PathBuf>, ReportError> {
+pub fn write_all(dir: &Path, runs: &[ProtocolResults], run: &RunDescription) -> Result<Vec<PathBuf>, ReportError> {
     std::fs::create_dir_all(dir).map_err(|source| ReportError::Io { path: dir.into(), source })?;
     let mut files = Vec::new();
+    let mut md = header(runs, run);
+    let mut csv = Csvs {
+        fig7: "network,measured_loss,method,mp,position_rmse_mm,orientation_rmse_rad,segments,pairs,predicted_commands,protocol,semantics\n".into(),
+        table2: format!("{TABLE2_CSV_HEADER}\n"),
+        fig8_timers: "timer,t_ms,t_switch_ms,t_expected_ms,since_last_packet_ms,triggered,protocol,semantics\n".into(),
+        fig8_packets: "seq,send_ms,recv_ms,lost,protocol,semantics\n".into(),
+    };
+    for p in runs {
+        fig7_section(&mut md, &mut csv.fig7, p, run);
+        table2_section(&mut md, &mut csv.table2, p, run);
+        fig8_section(&mut md, &mut csv, p, run);
+    }
+    let any = |exp: &str| runs.iter().any(|p| p.results.cells.keys().any(|k| k.0 == exp));
+    let wanted = [
+        ("fig7.csv", any("fig7"), &csv.fig7),
+        ("table2.csv", any("table2"), &csv.table2),
+        ("fig8_timers.csv", runs.iter().any(|p| !p.results.fig8_traces.is_empty()), &csv.fig8_timers),
+        ("fig8_packets.csv", runs.iter().any(|p| !p.results.fig8_traces.is_empty()), &csv.fig8_packets),
+    ];
+    for (name, present, text) in wanted {
+        if present {
+            let p = dir.join(name);
+            write(&p, text)?;
+            files.push(p);
+        }
+    }
+    files.extend(plot_all(dir, runs, run)?);
+    let p = dir.join("results.md");
+    write(&p, &md)?;
+    files.push(p);
+    let p = dir.join("summary.json");
+    write(&p, &serde_json::to_string_pretty(&summary(runs, run)).unwrap_or_default())?;
+    files.push(p);
+    Ok(files)
+}
+
+/// The top of `results.md`: data set, command, speed, protocols.
+fn header(runs: &[ProtocolResults], run: &RunDescription) -> String {
     let mut md = String::new();
     let data_kind = if run.synthetic { "SYNTHETIC" } else { "real" };
+    let (simulated_s, wall_s) =
+        runs.iter().fold((0.0, 0.0), |(s, w), p| (s + p.results.simulated_s, w + p.results.wall_s));
     let _ = writeln!(md, "# Evaluation results\n");
     let _ = writeln!(
         md,
-        "Data set: **{data_kind}**, `{}` ({} trials); command rate {} Hz; seed {}; {} worker threads.\n\
+        "Data set: **{data_kind}**, `{}` ({} trials); seed {}; {} worker threads.\n\
          Command: `{}`\n\n\
          Virtual time: {:.0} s simulated in {:.1} s wall, **{:.0}× real time**.\n",
         run.dataset_root.display(),
         run.trials,
-        run.command_rate_hz,
         run.seed,
         run.threads,
         run.command,
-        res.simulated_s,
-        res.wall_s,
-        res.simulated_s / res.wall_s.max(1e-9)
+        simulated_s,
+        wall_s,
+        simulated_s / wall_s.max(1e-9)
     );
     let _ = writeln!(md, "Manifest: `{}`\n", run.manifest);
     if run.synthetic {
@@ -130,236 +274,454 @@ pub fn write_all(dir: &Path, res: &EvalResults, run: &RunDescription) -> Result<
              it, not on surgeons' data. The paper's numbers are from the real DESK/COMPASS data.\n"
         );
     }
+    let _ = writeln!(md, "Protocols (`eval::protocol`; each table names its own):\n");
+    for p in runs {
+        let _ = writeln!(md, "- {}", p.spec.describe());
+    }
+    let _ = writeln!(md);
+    let models: Vec<String> = run.loss_models.iter().map(|(n, m)| format!("`{n}` {m}")).collect();
+    let _ = writeln!(md, "Loss models (semantics of eq. 7–8 in brackets): {}.\n", models.join(", "));
+    md.push_str(&durations_section(run));
+    md
+}
 
-    // Fig. 7.
+/// `(protocol, semantics)` as the last two CSV fields of a row.
+fn tail(p: &ProtocolResults, run: &RunDescription, net: &str) -> String {
+    format!("{},{}", p.spec.protocol, run.semantics_of(net))
+}
+
+/// Fig. 7 of one protocol.
+fn fig7_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &RunDescription) {
+    let res = &p.results;
     let (nets, methods) = axes_of(res, "fig7");
-    if !nets.is_empty() {
-        let mut csv = String::from(
-            "network,measured_loss,method,mp,position_rmse_mm,orientation_rmse_rad,segments,pairs,predicted_commands\n",
-        );
-        let _ = writeln!(md, "## Fig. 7: path deviation per MP (position RMSE after DTW, mm)\n");
-        let _ = writeln!(
-            md,
-            "Each MP's deviation is measured relative to the pose at its start (see `eval::path`). Timer: \
-             Median+Std without margin floor. Paired: every method sees the same losses.\n"
-        );
-        let models: Vec<String> = run.fig7_loss_models.iter().map(|(n, m)| format!("`{n}` {m}")).collect();
-        let _ = writeln!(md, "Loss models (semantics of eq. 7–8 in brackets): {}.\n", models.join(", "));
-        for m in &methods {
-            let _ = writeln!(md, "### {m}\n");
-            let mut header = String::from("| MP |");
-            let mut rule = String::from("|---|");
+    if nets.is_empty() {
+        return;
+    }
+    let _ =
+        writeln!(md, "## Fig. 7, {} protocol: path deviation per MP (position RMSE after DTW, mm)\n", p.spec.protocol);
+    let _ = writeln!(
+        md,
+        "Protocol {}. Each MP's deviation is measured relative to the pose at its start (see `eval::path`). \
+         Timer: Median+Std without margin floor. Paired: every method sees the same losses.\n",
+        p.spec.describe()
+    );
+    for m in &methods {
+        let _ = writeln!(md, "### {m}\n");
+        let mut header = String::from("| MP |");
+        let mut rule = String::from("|---|");
+        for n in &nets {
+            if let Some(c) = cell(res, "fig7", n, m) {
+                let _ = write!(header, " {n} ({:.1} %) |", c.measured_loss() * 100.0);
+                rule.push_str("---|");
+            }
+        }
+        let _ = writeln!(md, "{header}\n{rule}");
+        for mp in FIG7_MPS.iter().map(|m| Some(*m)).chain([None]) {
+            // An MP no trial labels (an unlabelled data set) has no row; the pooled one stays.
+            let labelled = |mp: MotionPrimitive| {
+                nets.iter().any(|n| cell(res, "fig7", n, m).is_some_and(|c| c.deviation.by_mp.contains_key(&mp)))
+            };
+            if mp.is_some_and(|mp| !labelled(mp)) {
+                continue;
+            }
+            let name = mp.map_or("all MPs", |m| m.label());
+            let mut row = format!("| {name} |");
             for n in &nets {
-                if cell(res, "fig7", n, m).is_some() {
-                    let loss = cell(res, "fig7", n, m).map_or(0.0, Cell::measured_loss);
-                    let _ = write!(header, " {n} ({:.1} %) |", loss * 100.0);
-                    rule.push_str("---|");
-                }
-            }
-            let _ = writeln!(md, "{header}\n{rule}");
-            for mp in FIG7_MPS.iter().map(|m| Some(*m)).chain([None]) {
-                // An MP no trial labels (an unlabelled data set) has no row; the pooled one stays.
-                let labelled = |mp: MotionPrimitive| {
-                    nets.iter().any(|n| cell(res, "fig7", n, m).is_some_and(|c| c.deviation.by_mp.contains_key(&mp)))
+                let Some(c) = cell(res, "fig7", n, m) else { continue };
+                let e = match mp {
+                    Some(mp) => c.deviation.by_mp.get(&mp).copied().unwrap_or_default(),
+                    None => c.deviation.all,
                 };
-                if mp.is_some_and(|mp| !labelled(mp)) {
-                    continue;
-                }
-                let name = mp.map_or("all MPs", |m| m.label());
-                let mut row = format!("| {name} |");
-                for n in &nets {
-                    let Some(c) = cell(res, "fig7", n, m) else { continue };
-                    let e = match mp {
-                        Some(mp) => c.deviation.by_mp.get(&mp).copied().unwrap_or_default(),
-                        None => c.deviation.all,
-                    };
-                    let _ = write!(row, " {} |", f(e.position_rmse_mm(), 2));
-                    let _ = writeln!(
-                        csv,
-                        "{n},{:.5},{m},\"{}\",{},{},{},{},{}",
-                        c.measured_loss(),
-                        name,
-                        f(e.position_rmse_mm(), 4),
-                        f(e.orientation_rmse_rad(), 5),
-                        e.segments,
-                        e.pairs,
-                        c.predicted
-                    );
-                }
-                let _ = writeln!(md, "{row}");
-            }
-            let _ = writeln!(md);
-        }
-        let _ = writeln!(md, "Paper (real data): {PAPER_FIG7}\n");
-        let p = dir.join("fig7.csv");
-        write(&p, &csv)?;
-        files.push(p);
-    }
-
-    // Table II.
-    let (nets, methods) = axes_of(res, "table2");
-    if let Some(net) = nets.first() {
-        let _ = writeln!(md, "## Table II: switching timers at 25 % loss + 50 ms mean exponential delay\n");
-        let _ = writeln!(
-            md,
-            "Short-term predictor: `{}`. Detection counted per gap between arrivals (see `eval::detection`); RMSE \
-             as in Fig. 7. `adaptive` is tuned per fold on the training trials (`eval::tuning`); \
-             `adaptive_untuned` uses the configured constants. Loss model: {}.\n",
-            run.table2_predictor, run.table2_loss_model
-        );
-        let _ = writeln!(
-            md,
-            "| Timer | FPR | FNR | F1 | Latency (ms) | RMSE (mm) | Ori. RMSE (rad) | TP | FP | FN | TN | masked | paper FPR / FNR / F1 / ms / mm |"
-        );
-        let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
-        let mut csv = String::from(
-            "timer,fpr,fnr,f1,latency_ms,position_rmse_mm,orientation_rmse_rad,tp,fp,fn,tn,masked,measured_loss,paper_fpr,paper_fnr,paper_f1,paper_latency_ms,paper_rmse_mm\n",
-        );
-        for m in &methods {
-            let Some(c) = cell(res, "table2", net, m) else { continue };
-            let d = &c.detection;
-            let paper = PAPER_TABLE2.iter().find(|p| p.0 == m).map(|p| p.1);
-            let paper_md = paper.map_or("–".to_string(), |p| {
-                format!("{:.3} / {:.2} / {:.2} / {:.0} / {:.2}", p[0], p[1], p[2], p[3], p[4])
-            });
-            let _ = writeln!(
-                md,
-                "| {m} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {paper_md} |",
-                f(d.fpr(), 4),
-                f(d.fnr(), 3),
-                f(d.f1(), 3),
-                f(d.mean_latency_ms(), 1),
-                f(c.deviation.all.position_rmse_mm(), 2),
-                f(c.deviation.all.orientation_rmse_rad(), 4),
-                d.tp,
-                d.fp,
-                d.fn_,
-                d.tn,
-                d.masked
-            );
-            let pp = paper.map_or(",,,,".to_string(), |p| format!("{},{},{},{},{}", p[0], p[1], p[2], p[3], p[4]));
-            let _ = writeln!(
-                csv,
-                "{m},{:.6},{:.6},{:.6},{:.3},{:.4},{:.5},{},{},{},{},{},{:.5},{pp}",
-                d.fpr(),
-                d.fnr(),
-                d.f1(),
-                d.mean_latency_ms(),
-                c.deviation.all.position_rmse_mm(),
-                c.deviation.all.orientation_rmse_rad(),
-                d.tp,
-                d.fp,
-                d.fn_,
-                d.tn,
-                d.masked,
-                c.measured_loss()
-            );
-        }
-        let _ = writeln!(md, "\nTuned constants per fold (`c1`, `γ`, `δ`; training F1 / FPR):\n");
-        let _ = writeln!(md, "| held-out trial | train trials | c1 | γ | δ | train F1 | train FPR | FPR ≤ bound |");
-        let _ = writeln!(md, "|---|---|---|---|---|---|---|---|");
-        for fo in &res.folds {
-            let t = &fo.tuning;
-            let _ = writeln!(
-                md,
-                "| T{:02} | {} | {} | {} | {} | {:.3} | {:.4} | {} |",
-                fo.held_out_trial, fo.train_trials, t.c1, t.gamma, t.delta, t.train_f1, t.train_fpr, t.met_max_fpr
-            );
-        }
-        let _ = writeln!(md);
-        let p = dir.join("table2.csv");
-        write(&p, &csv)?;
-        files.push(p);
-    }
-
-    // Fig. 8 data.
-    if !res.fig8_traces.is_empty() {
-        let mut csv = String::from("timer,t_ms,t_switch_ms,t_expected_ms,since_last_packet_ms,triggered\n");
-        for (name, tr) in &res.fig8_traces {
-            for p in tr {
+                let _ = write!(row, " {} |", f(e.position_rmse_mm(), 2));
                 let _ = writeln!(
                     csv,
-                    "{name},{:.3},{:.4},{:.4},{:.4},{}",
-                    p.t_ns as f64 / 1e6,
-                    p.t_switch_ms,
-                    p.t_expected_ms,
-                    p.since_last_packet_ms,
-                    p.triggered as u8
+                    "{n},{:.5},{m},\"{}\",{},{},{},{},{},{}",
+                    c.measured_loss(),
+                    name,
+                    f(e.position_rmse_mm(), 4),
+                    f(e.orientation_rmse_rad(), 5),
+                    e.segments,
+                    e.pairs,
+                    c.predicted,
+                    tail(p, run, n)
                 );
             }
+            let _ = writeln!(md, "{row}");
         }
-        let p = dir.join("fig8_timers.csv");
-        write(&p, &csv)?;
-        files.push(p);
-        let mut csv = String::from("seq,send_ms,recv_ms,lost\n");
-        for (s, send, recv) in &res.fig8_packets {
-            let _ = writeln!(
-                csv,
-                "{s},{send:.3},{},{}",
-                recv.map_or(String::new(), |r| format!("{r:.3}")),
-                recv.is_none() as u8
-            );
+        let _ = writeln!(md);
+    }
+    let _ = writeln!(md, "Paper (real data, paper protocol): {PAPER_FIG7}\n");
+}
+
+const TABLE2_CSV_HEADER: &str = "timer,fpr,fnr,f1,latency_ms,position_rmse_mm,orientation_rmse_rad,tp,fp,fn,tn,masked,measured_loss,paper_fpr,paper_fnr,paper_f1,paper_latency_ms,paper_rmse_mm,per_cycle_fpr,per_cycle_fnr,per_cycle_f1,fn_cycles,tn_cycles,trigger_position_rmse_mm,trigger_orientation_rmse_rad,trigger_episodes,empty_because,protocol,semantics";
+
+/// A CSV field that is empty when `v` has no value (see the row's `empty_because`).
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.filter(|v| v.is_finite()).map_or(String::new(), |v| format!("{v:.digits$}"))
+}
+
+/// A Markdown cell: the value, or `–` when it has none.
+fn opt_md(v: Option<f64>, digits: usize) -> String {
+    v.filter(|v| v.is_finite()).map_or("–".to_string(), |v| format!("{v:.digits$}"))
+}
+
+/// The values of one Table II row, under both definitions.
+struct Table2Row<'a> {
+    c: &'a Cell,
+    /// Mean detection latency, when the timer fired on a loss.
+    latency_ms: Option<f64>,
+    trigger_pos_mm: Option<f64>,
+    trigger_ori_rad: Option<f64>,
+    empty_because: &'static str,
+}
+
+impl<'a> Table2Row<'a> {
+    fn new(c: &'a Cell) -> Self {
+        let triggers = c.detection.tp + c.detection.fp;
+        let episodes = c.trigger_deviation.pairs > 0;
+        Self {
+            c,
+            latency_ms: (c.detection.tp > 0).then(|| c.detection.mean_latency_ms()),
+            trigger_pos_mm: episodes.then(|| c.trigger_deviation.position_rmse_mm()),
+            trigger_ori_rad: episodes.then(|| c.trigger_deviation.orientation_rmse_rad()),
+            empty_because: match (triggers, c.detection.tp) {
+                (0, _) => "no triggers: no latency and no per-trigger RMSE",
+                (_, 0) => "no true positive: no latency",
+                _ => "",
+            },
         }
-        let p = dir.join("fig8_packets.csv");
-        write(&p, &csv)?;
-        files.push(p);
+    }
+}
+
+/// Table II of one protocol: ours (per gap, whole session) and the paper's definitions (per
+/// cycle, per trigger), then the tuned constants and what an elapsed-time timer could reach.
+fn table2_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &RunDescription) {
+    let res = &p.results;
+    let (nets, methods) = axes_of(res, "table2");
+    let Some(net) = nets.first() else { return };
+    let _ = writeln!(
+        md,
+        "## Table II, {} protocol: switching timers at 25 % loss + 50 ms mean exponential delay\n",
+        p.spec.protocol
+    );
+    let _ = writeln!(
+        md,
+        "Protocol {}. Short-term predictor: `{}`. Loss model: {}. `adaptive` and `median_c_sigma` are tuned \
+         per fold on the training trials with one objective (`eval::tuning`); `adaptive_untuned` uses the \
+         configured constants; `never_fire` never switches (the out-of-order fill only). A `–` has no value \
+         under that definition (the CSV's `empty_because` says why).\n",
+        p.spec.describe(),
+        run.table2_predictor,
+        run.table2_loss_model
+    );
+    let _ = writeln!(
+        md,
+        "**Ours**: detection per gap between arrivals (`eval::detection`); RMSE of the whole session as in Fig. 7.\n"
+    );
+    let _ = writeln!(
+        md,
+        "| Timer | FPR | FNR | F1 | Latency (ms) | RMSE (mm) | Ori. RMSE (rad) | TP | FP | FN | TN | masked |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let rows: Vec<(&String, Table2Row)> =
+        methods.iter().filter_map(|m| cell(res, "table2", net, m).map(|c| (m, Table2Row::new(c)))).collect();
+    for (m, r) in &rows {
+        let (c, d) = (r.c, &r.c.detection);
         let _ = writeln!(
             md,
-            "## Fig. 8: inter-arrival times and timers, trial {}\n\nSee `fig8.png`, `fig8_timers.csv`, `fig8_packets.csv`.\n",
-            res.fig8_trial_name
+            "| {m} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            f(d.fpr(), 4),
+            f(d.fnr(), 3),
+            f(d.f1(), 3),
+            opt_md(r.latency_ms, 1),
+            f(c.deviation.all.position_rmse_mm(), 2),
+            f(c.deviation.all.orientation_rmse_rad(), 4),
+            d.tp,
+            d.fp,
+            d.fn_,
+            d.tn,
+            d.masked
         );
     }
-
-    // Figures.
-    match load_font() {
-        Some(font) => {
-            if plotters::style::register_font("sans-serif", FontStyle::Normal, font).is_ok() {
-                if res.cells.keys().any(|k| k.0 == "fig7") {
-                    let p = dir.join("fig7.png");
-                    plot_fig7(&p, res, run.synthetic)?;
-                    files.push(p);
-                }
-                if !res.fig8_traces.is_empty() {
-                    let p = dir.join("fig8.png");
-                    plot_fig8(&p, res, run.synthetic)?;
-                    files.push(p);
-                }
-            }
-        }
-        None => tracing::warn!(
-            "no TrueType font found: PNG figures skipped; set TELEOP_PLOT_FONT=/path/to/font.ttf to draw them"
-        ),
+    paper_definitions(md, &rows, p.spec.protocol);
+    for (m, r) in &rows {
+        let (c, d, y) = (r.c, &r.c.detection, &r.c.cycles);
+        let paper = PAPER_TABLE2.iter().find(|p| p.0 == m.as_str()).map(|p| p.1);
+        let pp = paper.map_or(",,,,".to_string(), |p| format!("{},{},{},{},{}", p[0], p[1], p[2], p[3], p[4]));
+        let _ = writeln!(
+            csv,
+            "{m},{:.6},{:.6},{:.6},{},{:.4},{:.5},{},{},{},{},{},{:.5},{pp},{:.6},{:.6},{:.6},{},{},{},{},{},{},{}",
+            d.fpr(),
+            d.fnr(),
+            d.f1(),
+            opt(r.latency_ms, 3),
+            c.deviation.all.position_rmse_mm(),
+            c.deviation.all.orientation_rmse_rad(),
+            d.tp,
+            d.fp,
+            d.fn_,
+            d.tn,
+            d.masked,
+            c.measured_loss(),
+            y.fpr(d),
+            y.fnr(d),
+            y.f1(d),
+            y.fn_cycles,
+            y.tn_cycles,
+            opt(r.trigger_pos_mm, 4),
+            opt(r.trigger_ori_rad, 5),
+            c.trigger_deviation.segments / 2,
+            r.empty_because,
+            tail(p, run, net)
+        );
     }
+    tuned_constants(md, res);
+    constant_wait_bound(md, res);
+}
 
-    let p = dir.join("results.md");
-    write(&p, &md)?;
-    files.push(p);
+/// The second Table II: the paper's definitions, beside the paper's numbers.
+fn paper_definitions(md: &mut String, rows: &[(&String, Table2Row)], protocol: crate::protocol::Protocol) {
+    let _ = writeln!(
+        md,
+        "\n**The paper's definitions** (§IV-E2): TP and FP per trigger, FN per control cycle (1 kHz) with a loss \
+         past `t_last + T_expected` and no trigger yet, TN per such cycle without one (the paper names no TN); \
+         latency from the missed packet's expected arrival `t_last + T_expected` to the trigger, which is our \
+         definition too; RMSE of the Short-Term Recovery episode after each trigger against the intended path, \
+         both from their pose at the trigger, after DTW. The paper's numbers are beside ours only here{}.\n",
+        if protocol == crate::protocol::Protocol::Paper {
+            ", under the paper protocol"
+        } else {
+            "; they were measured under the paper protocol, not this one"
+        }
+    );
+    let _ = writeln!(
+        md,
+        "| Timer | FPR | FNR | F1 | Latency (ms) | RMSE after trigger (mm) | Ori. (rad) | FN cycles | episodes | paper FPR / FNR / F1 / ms / mm |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|");
+    for (m, r) in rows {
+        let (d, y) = (&r.c.detection, &r.c.cycles);
+        let paper = PAPER_TABLE2.iter().find(|p| p.0 == m.as_str()).map(|p| p.1);
+        let paper_md = paper.map_or("–".to_string(), |p| {
+            format!("{:.3} / {:.2} / {:.2} / {:.0} / {:.2}", p[0], p[1], p[2], p[3], p[4])
+        });
+        let _ = writeln!(
+            md,
+            "| {m} | {} | {} | {} | {} | {} | {} | {} | {} | {paper_md} |",
+            f(y.fpr(d), 4),
+            f(y.fnr(d), 3),
+            f(y.f1(d), 3),
+            opt_md(r.latency_ms, 1),
+            opt_md(r.trigger_pos_mm, 2),
+            opt_md(r.trigger_ori_rad, 4),
+            y.fn_cycles,
+            r.c.trigger_deviation.segments / 2
+        );
+    }
+}
 
-    let summary = json!({
+/// The tuned constants per fold, under Table II.
+fn tuned_constants(md: &mut String, res: &EvalResults) {
+    let _ = writeln!(
+        md,
+        "\nTuned constants per fold (adaptive `c1`, `γ`, `δ`; Median + c·σ's `c`; training F1 / FPR; grid \
+         widenings; a constant still on the grid's edge is flagged):\n"
+    );
+    let _ = writeln!(
+        md,
+        "| held-out trial | train trials | c1 | γ | δ | train F1 | train FPR | FPR ≤ bound | widened | c | c: train F1 | c: widened | on an edge |"
+    );
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for fo in &res.folds {
+        let (t, m) = (&fo.tuning, &fo.median_c_sigma);
+        let edges: Vec<String> = t.edges.iter().chain(&m.edges).cloned().collect();
+        let _ = writeln!(
+            md,
+            "| T{:02} | {} | {} | {} | {} | {:.3} | {:.4} | {} | {} | {} | {:.3} | {} | {} |",
+            fo.held_out_trial,
+            fo.train_trials,
+            t.c1,
+            t.gamma,
+            t.delta,
+            t.train_f1,
+            t.train_fpr,
+            t.met_max_fpr,
+            t.widenings,
+            m.c1,
+            m.train_f1,
+            m.widenings,
+            if edges.is_empty() { "no".to_string() } else { format!("**{}**", edges.join(", ")) }
+        );
+    }
+    let _ = writeln!(md);
+}
+
+/// The value at quantile `q` of `v` (sorted copy), or NaN for none.
+fn quantile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    s[((s.len() - 1) as f64 * q).round() as usize]
+}
+
+/// What any timer that waits for a fixed time could reach on Table II's network: the F1
+/// goal's feasibility, with numbers.
+fn constant_wait_bound(md: &mut String, res: &EvalResults) {
+    if res.constant_wait.is_empty() {
+        return;
+    }
+    let (lost, late) = &res.gap_durations_ms;
+    let best = |ok: &dyn Fn(&DetectionCounts) -> bool| {
+        res.constant_wait
+            .iter()
+            .filter(|(_, c)| ok(c))
+            .max_by(|a, b| a.1.f1().total_cmp(&b.1.f1()))
+            .map(|(ms, c)| (*ms, c.clone()))
+    };
+    let _ = writeln!(
+        md,
+        "**Can a timer reach F1 ≥ 0.90 at FPR ≤ 0.01 on this network?** A switching timer sees only the time \
+         since the newest packet (the statistics barely move on a stationary network), so a gap whose next \
+         packet was lost is told from one whose next packet is merely late only by how long it lasts. A timer \
+         that waits a fixed time, swept from 0.5 ms to 1 s on the test runs (per gap, as ours), bounds them:\n"
+    );
+    let _ = writeln!(md, "| constant wait | wait (ms) | FPR | FNR | F1 |");
+    let _ = writeln!(md, "|---|---|---|---|---|");
+    let bounded: &dyn Fn(&DetectionCounts) -> bool = &|c| c.fpr() <= 0.01;
+    for (name, b) in [("best with FPR ≤ 0.01", best(bounded)), ("best at any FPR", best(&|_| true))] {
+        if let Some((ms, c)) = b {
+            let _ = writeln!(md, "| {name} | {ms:.1} | {:.4} | {:.3} | {:.3} |", c.fpr(), c.fnr(), c.f1());
+        }
+    }
+    let p99_late = quantile(late, 0.99);
+    let beyond = lost.iter().filter(|d| **d > p99_late).count() as f64 / lost.len().max(1) as f64;
+    // F1 of a timer with recall 1 and FPR 0.01: 2N / (2N + 0.01·N_late), N the loss gaps.
+    let (n_lost, n_late) = (lost.len() as f64, late.len() as f64);
+    let perfect_recall_f1 = 2.0 * n_lost / (2.0 * n_lost + 0.01 * n_late).max(1e-12);
+    let _ = writeln!(
+        md,
+        "\nGap durations (ms), from the newest packet to the next one: lost next packet ({} gaps) median {:.1}, \
+         p10 {:.1}, p90 {:.1}; late next packet ({} gaps) median {:.1}, p90 {:.1}, p99 {:.1}. Only {:.1} % of the \
+         loss gaps outlast the late gaps' 99th percentile, so at FPR ≤ 0.01 a fixed wait catches at most about \
+         that share of the losses, and a timer whose wait follows the statistics behaves like a fixed wait on a \
+         stationary network. The classes are also unbalanced: with {:.0} late gaps per loss gap, even a timer \
+         that caught every loss at FPR 0.01 would score F1 {:.3}. For F1 ≥ 0.90 at FPR ≤ 0.01 a timer would need \
+         both a lower false-positive rate than the bound and about 90 % of the loss gaps to outlast nearly all \
+         late ones, which needs information beyond arrival times (a sequence-aware transport, or a network \
+         that keeps packets in order).\n",
+        lost.len(),
+        quantile(lost, 0.5),
+        quantile(lost, 0.1),
+        quantile(lost, 0.9),
+        late.len(),
+        quantile(late, 0.5),
+        quantile(late, 0.9),
+        p99_late,
+        beyond * 100.0,
+        n_late / n_lost.max(1.0),
+        perfect_recall_f1
+    );
+}
+
+/// Fig. 8's data of one protocol.
+fn fig8_section(md: &mut String, csv: &mut Csvs, p: &ProtocolResults, run: &RunDescription) {
+    let res = &p.results;
+    if res.fig8_traces.is_empty() {
+        return;
+    }
+    let t = tail(p, run, TABLE2_NETWORK);
+    for (name, tr) in &res.fig8_traces {
+        for q in tr {
+            let _ = writeln!(
+                csv.fig8_timers,
+                "{name},{:.3},{:.4},{:.4},{:.4},{},{t}",
+                q.t_ns as f64 / 1e6,
+                q.t_switch_ms,
+                q.t_expected_ms,
+                q.since_last_packet_ms,
+                q.triggered as u8
+            );
+        }
+    }
+    for (s, send, recv) in &res.fig8_packets {
+        let _ = writeln!(
+            csv.fig8_packets,
+            "{s},{send:.3},{},{},{t}",
+            recv.map_or(String::new(), |r| format!("{r:.3}")),
+            recv.is_none() as u8
+        );
+    }
+    let _ = writeln!(
+        md,
+        "## Fig. 8, {} protocol: inter-arrival times and timers, trial {}\n\nSee `fig8_{}.png`, and the rows of \
+         `fig8_timers.csv` and `fig8_packets.csv` with protocol `{}`.\n",
+        p.spec.protocol, res.fig8_trial_name, p.spec.protocol, p.spec.protocol
+    );
+}
+
+/// The PNG figures, per protocol (`fig7_<protocol>.png`, `fig8_<protocol>.png`).
+fn plot_all(dir: &Path, runs: &[ProtocolResults], run: &RunDescription) -> Result<Vec<PathBuf>, ReportError> {
+    let Some(font) = load_font() else {
+        tracing::warn!(
+            "no TrueType font found: PNG figures skipped; set TELEOP_PLOT_FONT=/path/to/font.ttf to draw them"
+        );
+        return Ok(Vec::new());
+    };
+    if plotters::style::register_font("sans-serif", FontStyle::Normal, font).is_err() {
+        return Ok(Vec::new());
+    }
+    let mut files = Vec::new();
+    for p in runs {
+        let label = format!("{} protocol{}", p.spec.protocol, if run.synthetic { ", SYNTHETIC data" } else { "" });
+        if p.results.cells.keys().any(|k| k.0 == "fig7") {
+            let path = dir.join(format!("fig7_{}.png", p.spec.protocol));
+            plot_fig7(&path, &p.results, &label)?;
+            files.push(path);
+        }
+        if !p.results.fig8_traces.is_empty() {
+            let path = dir.join(format!("fig8_{}.png", p.spec.protocol));
+            plot_fig8(&path, &p.results, &label)?;
+            files.push(path);
+        }
+    }
+    Ok(files)
+}
+
+/// `summary.json`.
+fn summary(runs: &[ProtocolResults], run: &RunDescription) -> serde_json::Value {
+    let protocols: Vec<serde_json::Value> = runs
+        .iter()
+        .map(|p| {
+            let res = &p.results;
+            json!({
+                "protocol": p.spec,
+                "simulated_s": res.simulated_s,
+                "wall_s": res.wall_s,
+                "speed_vs_real_time": res.simulated_s / res.wall_s.max(1e-9),
+                "folds": res.folds,
+                "cells": res.cells.iter().map(|((e, n, m), c)| json!({
+                    "experiment": e, "network": n, "method": m, "runs": c.runs,
+                    "semantics": run.semantics_of(n),
+                    "measured_loss": c.measured_loss(),
+                    "position_rmse_mm": nan_to_null(c.deviation.all.position_rmse_mm()),
+                    "orientation_rmse_rad": nan_to_null(c.deviation.all.orientation_rmse_rad()),
+                    "detection": c.detection, "fpr": c.detection.fpr(), "fnr": c.detection.fnr(), "f1": c.detection.f1(),
+                    "latency_ms": c.detection.mean_latency_ms(),
+                    "predicted_commands": c.predicted, "estops": c.estops,
+                    "simulated_s": c.simulated_s, "wall_s": c.wall_s,
+                })).collect::<Vec<_>>(),
+            })
+        })
+        .collect();
+    json!({
         "dataset": {"root": run.dataset_root, "synthetic": run.synthetic, "trials": run.trials, "manifest": run.manifest},
         "seed": run.seed,
-        "command_rate_hz": run.command_rate_hz,
         "threads": run.threads,
         "command": run.command,
-        "simulated_s": res.simulated_s,
-        "wall_s": res.wall_s,
-        "speed_vs_real_time": res.simulated_s / res.wall_s.max(1e-9),
-        "folds": res.folds,
-        "cells": res.cells.iter().map(|((e, n, m), c)| json!({
-            "experiment": e, "network": n, "method": m, "runs": c.runs,
-            "measured_loss": c.measured_loss(),
-            "position_rmse_mm": nan_to_null(c.deviation.all.position_rmse_mm()),
-            "orientation_rmse_rad": nan_to_null(c.deviation.all.orientation_rmse_rad()),
-            "detection": c.detection, "fpr": c.detection.fpr(), "fnr": c.detection.fnr(), "f1": c.detection.f1(),
-            "latency_ms": c.detection.mean_latency_ms(),
-            "predicted_commands": c.predicted, "estops": c.estops,
-            "simulated_s": c.simulated_s, "wall_s": c.wall_s,
-        })).collect::<Vec<_>>(),
-    });
-    let p = dir.join("summary.json");
-    write(&p, &serde_json::to_string_pretty(&summary).unwrap_or_default())?;
-    files.push(p);
-    Ok(files)
+        "protocols": protocols,
+    })
 }
 
 fn nan_to_null(v: f64) -> serde_json::Value {
@@ -402,7 +764,7 @@ const PALETTE: [RGBColor; 6] = [
 ];
 
 /// Fig. 7: one panel per method; per MP a group of bars, one per loss rate.
-fn plot_fig7(path: &Path, res: &EvalResults, synthetic: bool) -> Result<(), ReportError> {
+fn plot_fig7(path: &Path, res: &EvalResults, label: &str) -> Result<(), ReportError> {
     let (nets, methods) = axes_of(res, "fig7");
     let nets: Vec<String> = nets.into_iter().filter(|n| n != "loss-00").collect();
     let methods: Vec<String> =
@@ -425,7 +787,7 @@ fn plot_fig7(path: &Path, res: &EvalResults, synthetic: bool) -> Result<(), Repo
     let rows = methods.len().div_ceil(cols).max(1);
     let root = BitMapBackend::new(path, (760 * cols as u32, 40 + 420 * rows as u32)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
-    let title = format!("Path deviation per MP and loss rate{}", if synthetic { " (SYNTHETIC data)" } else { "" });
+    let title = format!("Path deviation per MP and loss rate ({label})");
     let root = root.titled(&title, ("sans-serif", 22)).map_err(|e| plot_err(path, e))?;
     let panels = root.split_evenly((rows, cols));
     let groups = FIG7_MPS.len();
@@ -481,14 +843,10 @@ fn plot_fig7(path: &Path, res: &EvalResults, synthetic: bool) -> Result<(), Repo
 }
 
 /// Fig. 8: inter-arrival times (lost packets marked), each timer's `T_switch`, and triggers.
-fn plot_fig8(path: &Path, res: &EvalResults, synthetic: bool) -> Result<(), ReportError> {
+fn plot_fig8(path: &Path, res: &EvalResults, label: &str) -> Result<(), ReportError> {
     let root = BitMapBackend::new(path, (1200, 900)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
-    let title = format!(
-        "Trial {}: 25 % loss + 50 ms exponential delay{}",
-        res.fig8_trial_name,
-        if synthetic { " (SYNTHETIC data)" } else { "" }
-    );
+    let title = format!("Trial {}: 25 % loss + 50 ms exponential delay ({label})", res.fig8_trial_name);
     let root = root.titled(&title, ("sans-serif", 20)).map_err(|e| plot_err(path, e))?;
     let rows = root.split_evenly((3, 1));
     let traces: Vec<(&String, &Vec<_>)> = res.fig8_traces.iter().collect();

@@ -6,6 +6,13 @@
 //! The harness plays the surgeon: it does not move during E-Stop and presses reset at the
 //! next iteration (a long burst can exceed `T_max`); samples in Long-Term Recovery and
 //! E-Stop are marked and left out of the path metrics, as in the live metrics.
+//!
+//! Beside the sampled poses of the whole session, every Short-Term Recovery episode that a
+//! timer trigger starts is kept at every control iteration until the mode changes, and scored
+//! as the paper scores Table II's RMSE (§IV-E2: "once a timer is triggered, … the resulting
+//! (predicted) trajectory's deviation from the ground-truth (intended) trajectory"): the
+//! executed against the intended path of the episode, both relative to their pose at the
+//! trigger, after DTW ([`crate::path::segment_errors`]).
 
 use std::time::Instant;
 
@@ -13,7 +20,8 @@ use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
 
-use crate::detection::{ClosedLoopScorer, DetectionCounts, IterationView};
+use crate::detection::{ClosedLoopScorer, CycleCounts, DetectionCounts, IterationView};
+use crate::path::{segment_errors, ErrorSums, DTW_BAND_S};
 use crate::stream::{Delivery, TrialStream};
 use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand};
 use patient_robot::arm::SimulatedArm;
@@ -65,6 +73,10 @@ impl Default for SessionOptions {
 pub struct SessionResult {
     pub samples: Vec<Sample>,
     pub detection: DetectionCounts,
+    /// The paper's per-cycle FN and TN ([`crate::detection`]).
+    pub cycles: CycleCounts,
+    /// Deviation of the Short-Term Recovery episodes that timer triggers started (module docs).
+    pub trigger_deviation: ErrorSums,
     pub counters: ControllerCounters,
     pub time_in_mode_ns: [u64; 4],
     pub estops: u32,
@@ -123,6 +135,7 @@ pub fn run_session(
     let mut transitions = Vec::new();
     let mut next_arrival = 0;
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(16);
+    let mut episode = TriggerEpisode::new(period_ns);
     patient.start(0);
 
     for k in 0..iterations {
@@ -184,6 +197,17 @@ pub fn run_session(
             },
             |s| delivery.is_dropped(s),
         );
+        let intended_at = |now_ns: u64| {
+            let i = stream.seq_sent_by(now_ns).min(stream.len().saturating_sub(1));
+            let intended_trial = stream.poses.get(i).copied().unwrap_or(first);
+            (i, std::array::from_fn(|a| anchors[a].map(&intended_trial[a])))
+        };
+        if triggered || out.mode != Mode::ShortTermRecovery {
+            episode.close();
+        }
+        if (triggered || episode.is_open()) && out.mode == Mode::ShortTermRecovery {
+            episode.push(std::array::from_fn(|a| arms[a].measured()), intended_at(now_ns).1);
+        }
         if let Some((from, to)) = trace_ns {
             if (from..to).contains(&now_ns) {
                 trace.push(TimerTracePoint {
@@ -197,21 +221,23 @@ pub fn run_session(
         }
         // Samples stop with the stream: after the last packet the arm no longer follows anyone.
         if k % sample_every == 0 && now_ns <= stream.send_ns(stream.len().saturating_sub(1)) {
-            let i = stream.seq_sent_by(now_ns).min(stream.len().saturating_sub(1));
-            let intended_trial = stream.poses.get(i).copied().unwrap_or(first);
+            let (i, intended) = intended_at(now_ns);
             samples.push(Sample {
                 t_ns: now_ns,
                 mode: out.mode,
                 executed: std::array::from_fn(|a| arms[a].measured()),
-                intended: std::array::from_fn(|a| anchors[a].map(&intended_trial[a])),
+                intended,
                 mp: stream.mp.get(i).copied().unwrap_or([None; ARM_COUNT]),
             });
         }
     }
+    episode.close();
     let controller = patient.controller();
     SessionResult {
         samples,
         detection: scorer.counts,
+        cycles: scorer.cycles,
+        trigger_deviation: episode.errors,
         counters: controller.counters().clone(),
         time_in_mode_ns: controller.time_in_mode_ns(end_ns),
         estops,
@@ -219,5 +245,43 @@ pub fn run_session(
         wall_s: wall.elapsed().as_secs_f64(),
         timer_trace: trace,
         transitions,
+    }
+}
+
+/// The Short-Term Recovery episode a trigger started, at every control iteration, and the
+/// errors of the episodes closed so far (module docs).
+struct TriggerEpisode {
+    executed: Vec<[ArmPose; ARM_COUNT]>,
+    intended: Vec<[ArmPose; ARM_COUNT]>,
+    band: usize,
+    errors: ErrorSums,
+}
+
+impl TriggerEpisode {
+    fn new(period_ns: u64) -> Self {
+        let band = ((DTW_BAND_S * 1e9 / period_ns.max(1) as f64).round() as usize).max(1);
+        Self { executed: Vec::new(), intended: Vec::new(), band, errors: ErrorSums::default() }
+    }
+
+    fn is_open(&self) -> bool {
+        !self.executed.is_empty()
+    }
+
+    fn push(&mut self, executed: [ArmPose; ARM_COUNT], intended: [ArmPose; ARM_COUNT]) {
+        self.executed.push(executed);
+        self.intended.push(intended);
+    }
+
+    /// Scores the open episode, if it has two poses or more, and clears it.
+    fn close(&mut self) {
+        if self.executed.len() >= 2 {
+            for a in 0..ARM_COUNT {
+                let e: Vec<ArmPose> = self.executed.iter().map(|p| p[a]).collect();
+                let i: Vec<ArmPose> = self.intended.iter().map(|p| p[a]).collect();
+                self.errors.merge(&segment_errors(&e, &i, self.band));
+            }
+        }
+        self.executed.clear();
+        self.intended.clear();
     }
 }

@@ -1,11 +1,13 @@
 //! What the console would send for one trial, and what the network does to it.
 //!
-//! A trial's kinematics are streamed at the console rate exactly as `master-console` does,
-//! by the same sampler (`teleop_data::sampler`, through [`command_stream`]): index 0 is the trial's first pose (no packet carries it);
-//! packet `k ≥ 1`, sent at `k / rate`, carries the delta from pose `k − 1` to pose `k`. The
+//! Under the live protocol ([`crate::protocol`]) a trial's kinematics are streamed at the
+//! console rate exactly as `master-console` does, by the same sampler and interpolation
+//! (`teleop_data::sampler`, through [`command_stream`]): index 0 is the trial's first pose (no
+//! packet carries it); packet `k ≥ 1`, sent at `k / rate`, carries the delta from pose `k − 1`
+//! to pose `k`. Under the paper protocol packet `k` is frame `k`, sent at `k / frame rate`. The
 //! intended path is the trial itself. A recorded console session (a trial with its own send
-//! times) is streamed frame by frame at those times instead: its own rate and timing. The
-//! network is a [`netem::Pipeline`] run in virtual time on the packets' send times.
+//! times) is streamed frame by frame at those times under either: its own rate and timing.
+//! The network is a [`netem::Pipeline`] run in virtual time on the packets' send times.
 
 use netem::pipeline::{Pipeline, Verdict};
 use netem::profile::Profile;
@@ -13,6 +15,8 @@ use teleop_data::dataset::{command_stream, Trial};
 use teleop_protocol::pose::{ArmPose, BimanualDelta};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
+
+use crate::protocol::{Protocol, StreamSpec};
 
 /// One trial as the console streams it.
 #[derive(Clone, Debug)]
@@ -32,12 +36,25 @@ pub struct TrialStream {
 }
 
 impl TrialStream {
-    /// Streams `trial` at `command_rate_hz`, or at its own send times when it has them.
-    pub fn from_trial(trial: &Trial, command_rate_hz: f64) -> Self {
+    /// Streams `trial` as `spec` says, or at its own send times when it has them.
+    pub fn from_trial(trial: &Trial, spec: &StreamSpec) -> Self {
         if let Some(times) = &trial.send_times_s {
             return Self::at_own_times(trial, times);
         }
-        let (poses, commands) = command_stream(&trial.kinematics, command_rate_hz);
+        let rate = trial.kinematics.rate_hz;
+        if spec.protocol == Protocol::Paper && rate > 0.0 && rate.is_finite() {
+            let frame_times: Vec<f64> = (0..trial.kinematics.frames.len()).map(|k| k as f64 / rate).collect();
+            let mut s = Self::at_own_times(trial, &frame_times);
+            s.period_ns = (1e9 / rate).round() as u64;
+            s.mp = trial
+                .labels
+                .as_ref()
+                .map(|l| (0..s.len()).map(|k| l.get(k).map_or([None; ARM_COUNT], |f| f.arm.map(Some))).collect())
+                .unwrap_or(s.mp);
+            return s;
+        }
+        let command_rate_hz = spec.command_rate_hz;
+        let (poses, commands) = command_stream(&trial.kinematics, command_rate_hz, spec.interpolation);
         let period_ns = (1e9 / command_rate_hz).round() as u64;
         let frame_rate = trial.kinematics.rate_hz;
         let mp = (0..poses.len())

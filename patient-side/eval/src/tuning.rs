@@ -11,8 +11,15 @@
 //!
 //! The objective is the detection quality the paper tunes for: the highest F1 among the
 //! candidates whose false-positive rate is at most `max_fpr` (ties: lower latency); if none
-//! meets it, the lowest FPR. The grid includes `γ = 1` (no motion term), so the tuned timer
-//! can only match or beat Median+Std and Median (`c1 = 0`) on the training data.
+//! meets it, the lowest FPR. Every tuned timer is tuned on the same gaps with the same
+//! objective: the adaptive timer over `c1, γ, δ` ([`tune_widening`]) and Median + c·σ over
+//! `c` ([`tune_median_c_sigma`], the adaptive family at `γ = 1`), so the statistical baseline
+//! gets the same chance as the motion-aware timer.
+//!
+//! When the optimum lies on the edge of the grid, the grid is widened on that side and the
+//! search runs again, up to [`MAX_WIDENINGS`] times. A parameter still on an edge afterwards is
+//! named in [`TuningResult::edges`] and flagged in the report. The natural bounds (`c1 = 0`,
+//! `γ = 1`, `δ = 0`) are not edges.
 //!
 //! The replay is exact for in-order delivery without duplication (the evaluation's
 //! profiles); a test checks it against the closed-loop controller.
@@ -83,8 +90,12 @@ pub fn gap_records(
 }
 
 /// First control iteration after `after_ns` at which `t − t_last ≥ threshold_ns`, computed
-/// with the controller's own arithmetic.
+/// with the controller's own arithmetic; `u64::MAX` (never) for a threshold beyond any
+/// session (`never_fire`'s infinity).
 fn first_tick_at_least(t_last_ns: u64, threshold_ns: f64, after_ns: u64, period_ns: u64) -> u64 {
+    if threshold_ns >= 1e18 || threshold_ns.is_nan() {
+        return u64::MAX;
+    }
     let p = period_ns as f64;
     let mut k = (((t_last_ns as f64 + threshold_ns) / p).ceil().max(0.0) as u64).max(after_ns / period_ns + 1);
     while k > after_ns / period_ns + 1 && ((k - 1) * period_ns).saturating_sub(t_last_ns) as f64 >= threshold_ns {
@@ -165,6 +176,112 @@ pub struct TuningResult {
     pub train_latency_ms: f64,
     pub train_counts: DetectionCounts,
     pub met_max_fpr: bool,
+    /// How many times the grid was widened because the optimum lay on its edge.
+    pub widenings: u32,
+    /// Parameters still on a widenable edge of the grid (e.g. `c1 = 54 (grid max)`).
+    pub edges: Vec<String>,
+}
+
+/// Most widenings of the grid per tuning.
+pub const MAX_WIDENINGS: u32 = 6;
+
+/// A side of the grid the optimum may lie on.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Edge {
+    C1Low,
+    C1High,
+    GammaLow,
+    GammaHigh,
+    DeltaLow,
+    DeltaHigh,
+}
+
+fn min_max(v: &[f64]) -> (f64, f64) {
+    v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(*x), b.max(*x)))
+}
+
+impl TuningGrid {
+    /// The widenable edges `(c1, γ, δ)` lies on. An axis of one value is fixed, not searched.
+    fn edges_at(&self, c1: f64, gamma: f64, delta: f64) -> Vec<Edge> {
+        let mut out = Vec::new();
+        let mut check = |values: &[f64], v: f64, low: (Edge, bool), high: (Edge, bool)| {
+            let (lo, hi) = min_max(values);
+            if values.len() > 1 && v == lo && low.1 {
+                out.push(low.0);
+            }
+            if values.len() > 1 && v == hi && high.1 {
+                out.push(high.0);
+            }
+        };
+        check(&self.c1, c1, (Edge::C1Low, c1 > 0.0), (Edge::C1High, true));
+        check(&self.gamma, gamma, (Edge::GammaLow, gamma > 1e-3), (Edge::GammaHigh, gamma < 1.0));
+        check(&self.delta, delta, (Edge::DeltaLow, delta > 0.0), (Edge::DeltaHigh, true));
+        out
+    }
+
+    /// The grid with two more values beyond each edge in `edges`.
+    fn widen(&mut self, edges: &[Edge]) {
+        for e in edges {
+            let (c1, gamma, delta) = (min_max(&self.c1), min_max(&self.gamma), min_max(&self.delta));
+            let (axis, new): (&mut Vec<f64>, [f64; 2]) = match e {
+                Edge::C1Low => (&mut self.c1, [0.0, c1.0 / 2.0]),
+                Edge::C1High => (&mut self.c1, [c1.1 * 1.5, c1.1 * 2.25]),
+                Edge::GammaLow => (&mut self.gamma, [gamma.0 / 2.0, gamma.0 / 4.0]),
+                Edge::GammaHigh => (&mut self.gamma, [(gamma.1 + 1.0) / 2.0, 1.0]),
+                Edge::DeltaLow => (&mut self.delta, [delta.0 / 2.0, 0.0]),
+                Edge::DeltaHigh => (&mut self.delta, [delta.1 * 2.0, delta.1 * 4.0]),
+            };
+            for v in new {
+                if !axis.contains(&v) {
+                    axis.push(v);
+                }
+            }
+        }
+    }
+}
+
+/// [`tune`], widening the grid while the optimum lies on its edge (module docs).
+pub fn tune_widening(
+    gaps: &[GapRecord],
+    base: &AdaptiveTimerConfig,
+    grid: &TuningGrid,
+    period_ns: u64,
+) -> TuningResult {
+    let mut grid = grid.clone();
+    let mut widenings = 0;
+    loop {
+        let mut r = tune(gaps, base, &grid, period_ns);
+        let edges = grid.edges_at(r.c1, r.gamma, r.delta);
+        if edges.is_empty() || widenings >= MAX_WIDENINGS {
+            r.widenings = widenings;
+            r.edges = edges
+                .iter()
+                .map(|e| match e {
+                    Edge::C1Low => format!("c1 = {} (grid min)", r.c1),
+                    Edge::C1High => format!("c1 = {} (grid max)", r.c1),
+                    Edge::GammaLow => format!("γ = {} (grid min)", r.gamma),
+                    Edge::GammaHigh => format!("γ = {} (grid max)", r.gamma),
+                    Edge::DeltaLow => format!("δ = {} (grid min)", r.delta),
+                    Edge::DeltaHigh => format!("δ = {} (grid max)", r.delta),
+                })
+                .collect();
+            return r;
+        }
+        grid.widen(&edges);
+        widenings += 1;
+    }
+}
+
+/// Median + c·σ tuned over `c` (the grid's `c1` values) with the same gaps and objective:
+/// the adaptive family at `γ = 1`, where `c2 = 1` exactly. The result's `c1` is `c`.
+pub fn tune_median_c_sigma(
+    gaps: &[GapRecord],
+    base: &AdaptiveTimerConfig,
+    grid: &TuningGrid,
+    period_ns: u64,
+) -> TuningResult {
+    let grid = TuningGrid { gamma: vec![1.0], delta: vec![0.0], ..grid.clone() };
+    tune_widening(gaps, base, &grid, period_ns)
 }
 
 /// One gap reduced to what the adaptive timer's outcome depends on.
@@ -256,5 +373,122 @@ pub fn tune(gaps: &[GapRecord], base: &AdaptiveTimerConfig, grid: &TuningGrid, p
         train_latency_ms: counts.mean_latency_ms(),
         train_counts: counts,
         met_max_fpr: ok,
+        widenings: 0,
+        edges: Vec::new(),
+    }
+}
+
+/// A timer that waits a fixed time: `T_switch = t_switch_ns` whatever the statistics. Not a
+/// candidate for the robot; the yardstick of [`constant_wait_curve`].
+pub struct ConstantWait {
+    pub t_switch_ns: f64,
+}
+
+impl SwitchingTimer for ConstantWait {
+    fn name(&self) -> &'static str {
+        "constant_wait"
+    }
+    fn t_switch_ns(&self, _: &MonitorStats, _: &BimanualDelta) -> f64 {
+        self.t_switch_ns
+    }
+}
+
+/// The waits of [`constant_wait_curve`], milliseconds: 0.5 ms to 1 s, logarithmic.
+pub fn constant_waits_ms() -> Vec<f64> {
+    (0..=40).map(|k| 0.5 * 2f64.powf(k as f64 * 11.0 / 40.0)).collect()
+}
+
+/// What a timer that fires after a fixed wait scores on `gaps`, for every wait of
+/// [`constant_waits_ms`]. A timer sees only the time since the newest packet (and statistics
+/// that barely move on a stationary network), so the best of these bounds what an
+/// elapsed-time timer can reach on this network: loss gaps are told from late packets only
+/// by how long they last.
+pub fn constant_wait_curve(gaps: &[GapRecord], period_ns: u64) -> Vec<(f64, DetectionCounts)> {
+    constant_waits_ms()
+        .into_iter()
+        .map(|ms| (ms, score(gaps, &ConstantWait { t_switch_ns: ms * 1e6 }, period_ns)))
+        .collect()
+}
+
+/// How long each scored gap lasted (from `t_last` to the iteration that took the next
+/// packet), milliseconds: `(gaps whose next packet was lost, gaps whose next packet was late)`.
+pub fn gap_durations_ms(gaps: &[GapRecord]) -> (Vec<f64>, Vec<f64>) {
+    let mut lost = Vec::new();
+    let mut late = Vec::new();
+    for g in gaps {
+        let (Some(next), Some(t_last)) = (g.next_tick_ns, g.stats.t_last_ns) else { continue };
+        let ms = next.saturating_sub(t_last) as f64 / 1e6;
+        if g.lost {
+            lost.push(ms);
+        } else {
+            late.push(ms);
+        }
+    }
+    (lost, late)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Late packets up to 30 ms after the newest one, losses that last 100 ms; σ̂ = 1 ms.
+    fn gaps() -> Vec<GapRecord> {
+        const MS: u64 = 1_000_000;
+        (0..400u64)
+            .map(|i| {
+                let t_last = i * 200 * MS;
+                let lost = i % 4 == 0;
+                let wait_ms = if lost { 100 } else { 2 + (i % 29) };
+                GapRecord {
+                    open_tick_ns: t_last,
+                    stats: MonitorStats {
+                        median_ns: 2e6,
+                        mean_ns: 2e6,
+                        std_ns: 1e6,
+                        samples: 32,
+                        s_last: Some(i),
+                        t_last_ns: Some(t_last),
+                    },
+                    last_command: BimanualDelta::zero(),
+                    next_tick_ns: Some(t_last + wait_ms * MS),
+                    lost,
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn an_optimum_on_the_grid_edge_widens_the_grid() {
+        let grid = TuningGrid { c1: vec![0.0, 1.0, 2.0], gamma: vec![1.0], delta: vec![0.0], max_fpr: 0.0 };
+        let base = AdaptiveTimerConfig::default();
+        let narrow = tune(&gaps(), &base, &grid, 1_000_000);
+        assert_eq!(narrow.c1, 2.0, "the narrow grid's best is its edge");
+        let wide = tune_widening(&gaps(), &base, &grid, 1_000_000);
+        assert!(wide.widenings >= 1 && wide.c1 > 28.0, "{wide:?}");
+        assert!(wide.edges.is_empty(), "{:?}", wide.edges);
+        assert!(wide.train_f1 > 0.99 && wide.train_fpr == 0.0, "{wide:?}");
+        // Median + c·σ tunes over the same grid and reaches the same optimum here.
+        let c = tune_median_c_sigma(&gaps(), &base, &grid, 1_000_000);
+        assert_eq!(c.c1, wide.c1);
+    }
+
+    #[test]
+    fn fixed_axes_and_natural_bounds_are_not_edges() {
+        let grid = TuningGrid { c1: vec![0.0, 4.0], gamma: vec![0.5, 1.0], delta: vec![0.0, 2.0], max_fpr: 0.01 };
+        assert!(grid.edges_at(0.0, 1.0, 0.0).is_empty());
+        assert_eq!(grid.edges_at(4.0, 0.5, 2.0), vec![Edge::C1High, Edge::GammaLow, Edge::DeltaHigh]);
+        let fixed = TuningGrid { gamma: vec![0.3], ..grid };
+        assert!(!fixed.edges_at(4.0, 0.3, 0.0).contains(&Edge::GammaLow));
+    }
+
+    #[test]
+    fn a_constant_wait_sweeps_from_always_to_never() {
+        let curve = constant_wait_curve(&gaps(), 1_000_000);
+        let (first, last) = (&curve[0].1, &curve[curve.len() - 1].1);
+        assert!(first.fpr() > 0.99, "0.5 ms fires in every gap: {first:?}");
+        assert_eq!(last.tp + last.fp, 0, "1 s never fires: {last:?}");
+        let (lost, late) = gap_durations_ms(&gaps());
+        assert_eq!((lost.len(), late.len()), (100, 300));
+        assert!(lost.iter().all(|d| *d == 100.0));
     }
 }

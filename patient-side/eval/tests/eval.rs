@@ -4,12 +4,14 @@
 use netem::Profile;
 use patient_core::timer::{AdaptiveTimer, AdaptiveTimerConfig};
 use patient_eval::experiments::{default_loss_profiles, evaluate, table2_profile, EvalPlan};
+use patient_eval::protocol::StreamSpec;
 use patient_eval::session::{run_session, SessionOptions};
 use patient_eval::stream::{Delivery, TrialStream};
 use patient_eval::tuning::{gap_records, score, tune, TuningGrid};
 use patient_stack::config::{PatientConfig, TimerConfig};
 use patient_stack::registry::{self, build_timer, ShortTermKind, TIMER_KINDS};
 use teleop_data::dataset::Dataset;
+use teleop_data::interpolation::Interpolation;
 
 /// A synthetic data set of `subjects × trials`, each cut to `seconds`.
 fn dataset(subjects: usize, trials: u32, seconds: f64) -> (tempfile::TempDir, Dataset) {
@@ -33,7 +35,7 @@ fn loss25() -> Profile {
 #[test]
 fn tuning_replay_scores_exactly_what_the_closed_loop_controller_does() {
     let (_dir, ds) = dataset(1, 1, 40.0);
-    let stream = TrialStream::from_trial(&ds.trials[0], 500.0);
+    let stream = TrialStream::from_trial(&ds.trials[0], &StreamSpec::live(500.0, Interpolation::Cubic));
     // Reordering delay (Table II's network) and plain bursty loss.
     for (name, mut profile) in [("table2", table2_profile(&loss25(), false)), ("loss-25", loss25())] {
         profile.seed = 3;
@@ -45,7 +47,11 @@ fn tuning_replay_scores_exactly_what_the_closed_loop_controller_does() {
             cfg.timer = TimerConfig { kind, min_margin_ms: 0.0, ..TimerConfig::default() };
             let closed = run_session(&stream, &delivery, &cfg, &SessionOptions::default()).detection;
             let replay = score(&gaps, build_timer(&cfg.timer).as_ref(), 1_000_000);
-            assert!(closed.tp + closed.fp > 50, "{kind:?}: too few triggers to compare: {closed:?}");
+            if kind == &registry::NEVER_FIRE {
+                assert_eq!(closed.tp + closed.fp, 0, "never_fire fired: {closed:?}");
+            } else {
+                assert!(closed.tp + closed.fp > 50, "{kind:?}: too few triggers to compare: {closed:?}");
+            }
             assert_eq!(
                 (closed.tp, closed.fp, closed.fn_, closed.tn, closed.masked),
                 (replay.tp, replay.fp, replay.fn_, replay.tn, replay.masked),
@@ -71,7 +77,7 @@ fn plan(fig7: bool, table2: bool, predictors: Vec<&'static ShortTermKind>) -> Ev
         table2_predictor: &registry::KALMAN,
         table2_in_order: false,
         base: PatientConfig::default(),
-        command_rate_hz: 500.0,
+        stream: StreamSpec::live(500.0, Interpolation::Cubic),
         seed: 11,
         threads: 2,
         grid: TuningGrid::default(),

@@ -6,15 +6,17 @@ use anyhow::{anyhow, Context, Result};
 use clap::builder::TypedValueParser as _;
 use clap::{Args, ValueEnum};
 use patient_eval::experiments::{
-    default_loss_profiles, evaluate, EvalPlan, NamedProfile, FIG8_WINDOW_S, LOSS_PROFILES,
+    default_loss_profiles, evaluate, EvalPlan, NamedProfile, FIG8_WINDOW_S, LOSS_PROFILES, TABLE2_NETWORK,
 };
-use patient_eval::report::{write_all, RunDescription};
+use patient_eval::protocol::{Protocol, StreamSpec};
+use patient_eval::report::{duration_rows, write_all, ProtocolResults, RunDescription};
 use patient_eval::session::SessionOptions;
 use patient_eval::tuning::TuningGrid;
 use patient_stack::config::PatientConfig;
 use patient_stack::registry::{self, ShortTermKind};
 use teleop_data::console_csv::ConsoleCsvScale;
 use teleop_data::dataset::Dataset;
+use teleop_data::interpolation::Interpolation;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Experiment {
@@ -24,6 +26,22 @@ pub enum Experiment {
     Table2,
     /// Both.
     All,
+}
+
+/// `--protocol`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ProtocolArg {
+    Paper,
+    Live,
+}
+
+impl ProtocolArg {
+    fn protocol(self) -> Protocol {
+        match self {
+            ProtocolArg::Paper => Protocol::Paper,
+            ProtocolArg::Live => Protocol::Live,
+        }
+    }
 }
 
 #[derive(Args)]
@@ -63,9 +81,20 @@ pub struct EvalArgs {
     /// Worker threads (default: the machine's cores).
     #[arg(long)]
     threads: Option<usize>,
-    /// Console command rate, Hz.
+    /// Which stream the network impairs, repeatable; default both. `paper`: one packet per
+    /// recorded frame at the data set's frame rate (DESK: 30 Hz; a burst of 8 packets is
+    /// 267 ms), as the paper does. `live`: the console's stream at --command-rate-hz with
+    /// --interpolation between frames (a burst of 8 is 16 ms at 500 Hz).
+    #[arg(long, value_enum, value_name = "PROTOCOL")]
+    protocol: Vec<ProtocolArg>,
+    /// Console command rate of the live protocol, Hz.
     #[arg(long, default_value_t = 500.0)]
     command_rate_hz: f64,
+    /// Between frames under the live protocol: `cubic` (continuous velocity) or `linear`
+    /// (lerp and slerp; its piecewise-constant velocity flatters constant-velocity and Kalman
+    /// prediction), as `master-console stream --interpolation`.
+    #[arg(long, default_value = "cubic", value_name = "KIND")]
+    interpolation: Interpolation,
     /// Short-term predictor of Table II (any registered kind; Fig. 7 runs them all).
     #[arg(long, default_value = "kalman", value_parser = short_term_kind_arg())]
     table2_predictor: &'static ShortTermKind,
@@ -219,11 +248,24 @@ pub fn run(a: EvalArgs) -> Result<()> {
         Some(d) => load_profiles(d)?,
         None => default_loss_profiles(),
     };
-    let fig7_loss_models: Vec<(String, String)> =
+    let loss_models: Vec<(String, String)> =
         loss_profiles.iter().map(|p| (p.name.clone(), p.profile.loss.describe())).collect();
-    let table2_loss_model = patient_eval::experiments::table2_base_profile(&loss_profiles).loss.describe();
+    let table2_base = patient_eval::experiments::table2_base_profile(&loss_profiles);
+    let semantics = |l: &netem::profile::LossConfig| l.semantics().map_or(l.model_name(), |s| s.name()).to_string();
+    let mut network_semantics: Vec<(String, String)> =
+        loss_profiles.iter().map(|p| (p.name.clone(), semantics(&p.profile.loss))).collect();
+    network_semantics.push(("loss-00".into(), "none".into()));
+    network_semantics.push((TABLE2_NETWORK.into(), semantics(&table2_base.loss)));
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
-    let plan = EvalPlan {
+    let specs: Vec<StreamSpec> = Protocol::ALL
+        .into_iter()
+        .filter(|p| a.protocol.is_empty() || a.protocol.iter().any(|q| q.protocol() == *p))
+        .map(|p| match p {
+            Protocol::Paper => StreamSpec::paper(),
+            Protocol::Live => StreamSpec::live(a.command_rate_hz, a.interpolation),
+        })
+        .collect();
+    let mut plan = EvalPlan {
         fig7: matches!(a.experiment, Experiment::Fig7 | Experiment::All),
         table2: matches!(a.experiment, Experiment::Table2 | Experiment::All),
         fig7_predictors: registry::SHORT_TERM_KINDS.to_vec(),
@@ -231,7 +273,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         table2_predictor: a.table2_predictor,
         table2_in_order: a.table2_in_order,
         base,
-        command_rate_hz: a.command_rate_hz,
+        stream: specs[0],
         seed: a.seed,
         threads,
         grid: TuningGrid { max_fpr: a.max_fpr, ..TuningGrid::default() },
@@ -242,39 +284,48 @@ pub fn run(a: EvalArgs) -> Result<()> {
     };
     let total_s: f64 = ds.trials.iter().map(|t| t.kinematics.frames.len() as f64 / t.kinematics.rate_hz).sum();
     tracing::info!(
-        "evaluating {:?} on {} trials ({:.0} s of data, {}), {} threads",
+        "evaluating {:?} on {} trials ({:.0} s of data, {}), {} threads, per protocol",
         a.experiment,
         ds.trials.len(),
         total_s,
         if ds.manifest.synthetic { "SYNTHETIC" } else { "real" },
         threads
     );
-    let progress = |done: usize, total: usize, name: &str| {
-        tracing::info!("[{done}/{total}] {name}");
-    };
-    let res = evaluate(&ds, &plan, &progress);
+    let mut runs = Vec::new();
+    for spec in specs {
+        plan.stream = spec;
+        tracing::info!("protocol {}", spec.describe());
+        let progress = |done: usize, total: usize, name: &str| {
+            tracing::info!("[{}: {done}/{total}] {name}", spec.protocol);
+        };
+        runs.push(ProtocolResults { spec, results: evaluate(&ds, &plan, &progress) });
+    }
     let run = RunDescription {
         dataset_root: root,
         synthetic: ds.manifest.synthetic,
         manifest: serde_json::to_value(&ds.manifest).unwrap_or_default(),
         trials: ds.trials.len(),
         seed: a.seed,
-        command_rate_hz: a.command_rate_hz,
         table2_predictor: a.table2_predictor.name.into(),
         threads,
         command: std::env::args().collect::<Vec<_>>().join(" "),
-        fig7_loss_models,
-        table2_loss_model,
+        loss_models,
+        table2_loss_model: table2_base.loss.describe(),
+        network_semantics,
+        durations: duration_rows(&ds),
     };
-    let files = write_all(&a.out, &res, &run)?;
+    let files = write_all(&a.out, &runs, &run)?;
+    let (simulated_s, wall_s) =
+        runs.iter().fold((0.0, 0.0), |(s, w), p| (s + p.results.simulated_s, w + p.results.wall_s));
     println!(
         "{}",
         serde_json::json!({
             "out": a.out,
             "files": files,
-            "simulated_s": res.simulated_s,
-            "wall_s": res.wall_s,
-            "speed_vs_real_time": res.simulated_s / res.wall_s.max(1e-9),
+            "protocols": runs.iter().map(|p| p.spec.protocol.name()).collect::<Vec<_>>(),
+            "simulated_s": simulated_s,
+            "wall_s": wall_s,
+            "speed_vs_real_time": simulated_s / wall_s.max(1e-9),
             "synthetic": ds.manifest.synthetic,
         })
     );

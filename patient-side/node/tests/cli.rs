@@ -69,10 +69,20 @@ fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
     assert!(md.contains("SYNTHETIC") && md.contains("Table II") && md.contains("Fig. 7"), "{md}");
     assert!(md.contains("Manifest:") && md.contains("teleop-synthetic-peg-transfer"), "the manifest is named");
     assert!(md.contains("0.008 / 0.19 / 0.83 / 94 / 3.62"), "the paper's adaptive row beside ours");
+    assert!(md.contains("Table II, paper protocol") && md.contains("Table II, live protocol"), "both protocols");
+    assert!(md.contains("The paper's definitions") && md.contains("Can a timer reach F1"), "{md}");
     let table2 = std::fs::read_to_string(out.join("table2.csv")).unwrap();
-    for timer in ["mean", "median", "median_std", "adaptive", "adaptive_untuned"] {
-        assert!(table2.lines().any(|l| l.starts_with(&format!("{timer},"))), "{timer} missing:\n{table2}");
+    for protocol in ["paper", "live"] {
+        for timer in ["mean", "median", "median_std", "median_c_sigma", "never_fire", "adaptive", "adaptive_untuned"] {
+            let row = table2
+                .lines()
+                .find(|l| l.starts_with(&format!("{timer},")) && l.ends_with(&format!(",{protocol},ours")));
+            assert!(row.is_some(), "{timer} ({protocol}) missing:\n{table2}");
+        }
     }
+    // never_fire has no triggers: its latency is empty, with the reason, not 0.
+    let never = table2.lines().find(|l| l.starts_with("never_fire,")).unwrap();
+    assert!(never.contains(",,") && never.contains("no triggers"), "{never}");
     let fig7 = std::fs::read_to_string(out.join("fig7.csv")).unwrap();
     for m in ["hold", "constant_velocity", "kalman", "ukf"] {
         assert!(fig7.contains(&format!(",{m},")), "{m} missing from fig7.csv");
@@ -80,16 +90,21 @@ fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
     // MP names contain commas: quoted, so every row has the header's nine fields.
     assert!(fig7.contains(",\"Touch(Grasper, Peg)\","), "{fig7}");
     let unquoted_fields = |l: &str| l.split('"').step_by(2).map(|p| p.matches(',').count()).sum::<usize>();
-    assert!(fig7.lines().all(|l| unquoted_fields(l) == 8), "{fig7}");
+    assert!(fig7.lines().all(|l| unquoted_fields(l) == 10), "{fig7}");
+    assert!(fig7
+        .lines()
+        .skip(1)
+        .all(|l| l.ends_with(",paper,ours") || l.ends_with(",live,ours") || l.ends_with(",none")));
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert_eq!(summary["dataset"]["synthetic"], true);
-    assert_eq!(summary["folds"].as_array().unwrap().len(), 2);
+    assert_eq!(summary["protocols"].as_array().unwrap().len(), 2);
+    assert_eq!(summary["protocols"][0]["folds"].as_array().unwrap().len(), 2);
 
     // Every run of the recorded trial is an MCAP with executed and intended poses and modes.
     let recs: Vec<_> = std::fs::read_dir(out.join("recordings")).unwrap().map(|e| e.unwrap().path()).collect();
-    assert_eq!(recs.len(), 17 + 5, "Fig. 7's 17 runs and Table II's 5: {recs:?}");
-    let table2 = recs.iter().find(|p| p.to_string_lossy().contains("table2_loss-25+exp50ms_median.mcap")).unwrap();
+    assert_eq!(recs.len(), 2 * (17 + 7), "per protocol, Fig. 7's 17 runs and Table II's 7: {recs:?}");
+    let table2 = recs.iter().find(|p| p.to_string_lossy().contains("live_table2_loss-25+exp50ms_median.mcap")).unwrap();
     let rec = teleop_record::read_recording(table2).unwrap();
     let n = |topic: &str| rec.on_topic(topic).count();
     assert!(n("/psm1/tool_pose") > 1000 && n("/psm2/intended_pose") == n("/psm1/tool_pose"));
@@ -130,12 +145,18 @@ fn eval_takes_console_sessions_without_labels() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap()).unwrap();
-    assert!(summary["simulated_s"].as_f64().unwrap() > 100.0, "{}", summary["simulated_s"]);
+    let live = &summary["protocols"][1];
+    assert_eq!(live["protocol"]["protocol"], "live");
+    assert!(live["simulated_s"].as_f64().unwrap() > 100.0, "{}", live["simulated_s"]);
     let fig7 = std::fs::read_to_string(out_dir.join("fig7.csv")).unwrap();
     let rmse = |network: &str, method: &str| -> f64 {
         let row = fig7
             .lines()
-            .find(|l| l.starts_with(&format!("{network},")) && l.contains(&format!(",{method},\"all MPs\",")))
+            .find(|l| {
+                l.starts_with(&format!("{network},"))
+                    && l.contains(&format!(",{method},\"all MPs\","))
+                    && l.contains(",live,")
+            })
             .unwrap_or_else(|| panic!("no pooled row for {network} {method}:\n{fig7}"));
         let cols: Vec<&str> = row.split(',').collect();
         cols[4].parse().unwrap()
@@ -165,8 +186,8 @@ fn eval_takes_compass_trials_without_labels() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let fig7 = std::fs::read_to_string(out_dir.join("fig7.csv")).unwrap();
     let pooled: Vec<&str> = fig7.lines().filter(|l| l.contains("\"all MPs\"")).collect();
-    assert_eq!(pooled.len(), 17, "one pooled row per network and method:\n{fig7}");
-    assert!(fig7.lines().count() == 18, "no per-MP rows without labels:\n{fig7}");
+    assert_eq!(pooled.len(), 2 * 17, "one pooled row per protocol, network and method:\n{fig7}");
+    assert!(fig7.lines().count() == 2 * 17 + 1, "no per-MP rows without labels:\n{fig7}");
     assert!(pooled.iter().all(|l| l.split(',').nth(6).is_some_and(|seg| seg.parse::<u64>().unwrap() > 0)), "{fig7}");
 }
 

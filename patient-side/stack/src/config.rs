@@ -30,16 +30,37 @@ pub enum ConfigError {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TimerConfig {
-    /// A name in [`registry::TIMER_KINDS`]: "mean" | "median" | "median_std" | "adaptive".
+    /// A name in [`registry::TIMER_KINDS`]: "mean" | "median" | "median_std" |
+    /// "median_c_sigma" | "adaptive" | "never_fire".
     pub kind: &'static TimerKind,
     /// Floor on the margin: `T_switch ≥ M̂ + min_margin_ms` (see `patient_core::timer`).
     pub min_margin_ms: f64,
+    pub median_c_sigma: MedianCSigmaConfig,
     pub adaptive: AdaptiveTimerConfig,
 }
 
 impl Default for TimerConfig {
     fn default() -> Self {
-        Self { kind: &registry::MEDIAN_STD, min_margin_ms: 1.0, adaptive: AdaptiveTimerConfig::default() }
+        Self {
+            kind: &registry::MEDIAN_STD,
+            min_margin_ms: 1.0,
+            median_c_sigma: MedianCSigmaConfig::default(),
+            adaptive: AdaptiveTimerConfig::default(),
+        }
+    }
+}
+
+/// `[timer.median_c_sigma]`: `T_switch = M̂ + c·σ̂`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MedianCSigmaConfig {
+    /// The margin in standard deviations, `c ≥ 0` (1 is Median+Std).
+    pub c: f64,
+}
+
+impl Default for MedianCSigmaConfig {
+    fn default() -> Self {
+        Self { c: 2.0 }
     }
 }
 
@@ -144,6 +165,9 @@ impl PatientConfig {
         }
         if !(self.timer.min_margin_ms >= 0.0 && self.timer.min_margin_ms.is_finite()) {
             return bad("timer.min_margin_ms", "must be ≥ 0 milliseconds");
+        }
+        if !(self.timer.median_c_sigma.c >= 0.0 && self.timer.median_c_sigma.c.is_finite()) {
+            return bad("timer.median_c_sigma.c", "must be ≥ 0 standard deviations");
         }
         if let Err((key, rule)) = self.timer.adaptive.validate() {
             return bad(key, rule);

@@ -19,7 +19,9 @@ use std::fmt;
 
 use patient_core::in_sequence::InSequence;
 use patient_core::predictor::{ConstantVelocity, Hold, KalmanPredictor, ShortTermPredictor};
-use patient_core::timer::{AdaptiveTimer, MeanTimer, MedianStdTimer, MedianTimer, MinMargin, SwitchingTimer};
+use patient_core::timer::{
+    AdaptiveTimer, MeanTimer, MedianCSigmaTimer, MedianStdTimer, MedianTimer, MinMargin, NeverFire, SwitchingTimer,
+};
 use patient_core::ukf::UkfPredictor;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
@@ -76,14 +78,24 @@ pub static MEDIAN: TimerKind = TimerKind {
 };
 pub static MEDIAN_STD: TimerKind =
     TimerKind { name: "median_std", summary: "T_switch = M̂ + σ̂", build: |_| Box::new(MedianStdTimer) };
+pub static MEDIAN_C_SIGMA: TimerKind = TimerKind {
+    name: "median_c_sigma",
+    summary: "T_switch = M̂ + c·σ̂ ([timer.median_c_sigma])",
+    build: |c| Box::new(MedianCSigmaTimer { c: c.median_c_sigma.c }),
+};
 pub static ADAPTIVE: TimerKind = TimerKind {
     name: "adaptive",
     summary: "T_switch = M̂ + c1·c2(ũ)·σ̂, the paper's motion-aware timer ([timer.adaptive])",
     build: |c| Box::new(AdaptiveTimer { cfg: c.adaptive.clone() }),
 };
+pub static NEVER_FIRE: TimerKind = TimerKind {
+    name: "never_fire",
+    summary: "never switches: a baseline whose only recovery is the out-of-order fill when the next packet comes",
+    build: |_| Box::new(NeverFire),
+};
 
 /// Every switching-timer kind, in the order reports list them.
-pub static TIMER_KINDS: &[&TimerKind] = &[&MEAN, &MEDIAN, &MEDIAN_STD, &ADAPTIVE];
+pub static TIMER_KINDS: &[&TimerKind] = &[&MEAN, &MEDIAN, &MEDIAN_STD, &MEDIAN_C_SIGMA, &ADAPTIVE, &NEVER_FIRE];
 
 /// The timer `cfg` names, with `T_switch ≥ M̂ + min_margin_ms`.
 pub fn build_timer(cfg: &TimerConfig) -> Box<dyn SwitchingTimer> {

@@ -9,8 +9,8 @@
 //! Subjects and trial numbers come from the `_Sxx_Tyy` part of the names. The data set gives
 //! leave-one-super-trial-out folds (fold k holds out the k-th trial of every subject), per-MP
 //! segments of each arm, resampling of a segment to a given length (slerp for orientation),
-//! the per-axis command maxima of a training set at a command rate (the adaptive timer's
-//! normalisation), the poses a console streams at its rate, and the
+//! the per-axis command maxima of a command stream (the adaptive timer's normalisation), the
+//! poses a console streams at its rate, and the
 //! paper's K11 features (p, q, g, v per arm).
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -21,6 +21,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::compass::{load_kinematics, DataError, KinematicsTrial, COMPASS_RATE_HZ};
 use crate::console_csv::{load_console_csv, ConsoleCsvScale, ConsoleSession};
+use crate::interpolation::{interpolate_frames, Interpolation};
 use crate::labels::{load_labels, FrameLabels, GrasperArms};
 use crate::sampler::CommandSampler;
 use teleop_protocol::pose::{ArmPose, BimanualDelta, COMMAND_AXES};
@@ -212,19 +213,8 @@ impl Dataset {
         for (ti, t) in self.trials.iter().enumerate() {
             let Some(labels) = &t.labels else { continue };
             for arm in 0..ARM_COUNT {
-                let mut start = None;
-                for (f, l) in labels.iter().enumerate() {
-                    match (l.arm[arm] == mp, start) {
-                        (true, None) => start = Some(f),
-                        (false, Some(s)) => {
-                            out.push(Segment { trial: ti, arm, mp, start: s, stop: f - 1 });
-                            start = None;
-                        }
-                        _ => {}
-                    }
-                }
-                if let Some(s) = start {
-                    out.push(Segment { trial: ti, arm, mp, start: s, stop: labels.len() - 1 });
+                for (start, stop) in label_runs(labels, arm, mp) {
+                    out.push(Segment { trial: ti, arm, mp, start, stop });
                 }
             }
         }
@@ -235,71 +225,76 @@ impl Dataset {
     pub fn segment_poses(&self, s: &Segment) -> Vec<ArmPose> {
         self.trials[s.trial].kinematics.frames[s.start..=s.stop].iter().map(|f| f[s.arm]).collect()
     }
+}
 
-    /// Per arm, per axis ([`ArmDelta::axes`]), the largest |command| over `trials` when each
-    /// trial is streamed at `command_rate_hz` (see [`command_poses`]; a console session at its
-    /// own times, frame by frame) — the normalisation `|ũ^i|_max` of the adaptive timer's
-    /// `d_{k−1}` (paper eq. 1).
-    pub fn command_axis_maxima(&self, trials: &[usize], command_rate_hz: f64) -> [[f64; COMMAND_AXES]; ARM_COUNT] {
-        let mut m = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
-        for &ti in trials {
-            let t = &self.trials[ti];
-            let resampled;
-            let poses = if t.send_times_s.is_some() {
-                &t.kinematics.frames
-            } else {
-                resampled = command_poses(&t.kinematics, command_rate_hz);
-                &resampled
-            };
-            for w in poses.windows(2) {
-                for a in 0..ARM_COUNT {
-                    for (k, v) in w[0][a].delta_to(&w[1][a]).axes().iter().enumerate() {
-                        m[a][k] = m[a][k].max(v.abs());
-                    }
-                }
+/// Per arm, per axis ([`ArmDelta::axes`]), the largest |command| of a command stream: the
+/// normalisation `|ũ^i|_max` of the adaptive timer's `d_{k−1}` (paper eq. 1).
+pub fn command_axis_maxima<'a>(
+    commands: impl IntoIterator<Item = &'a BimanualDelta>,
+) -> [[f64; COMMAND_AXES]; ARM_COUNT] {
+    let mut m = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
+    for c in commands {
+        for a in 0..ARM_COUNT {
+            for (k, v) in c.arms[a].axes().iter().enumerate() {
+                m[a][k] = m[a][k].max(v.abs());
             }
         }
-        m
     }
+    m
+}
+
+/// The contiguous runs `(start, stop)` (inclusive frames) of `mp` on `arm` in per-frame labels.
+pub fn label_runs(labels: &[FrameLabels], arm: usize, mp: MotionPrimitive) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    let mut start = None;
+    for (f, l) in labels.iter().enumerate() {
+        match (l.arm[arm] == mp, start) {
+            (true, None) => start = Some(f),
+            (false, Some(s)) => {
+                out.push((s, f - 1));
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    if let Some(s) = start {
+        out.push((s, labels.len() - 1));
+    }
+    out
 }
 
 /// Both arms' poses at `t_s` seconds into a trial, interpolated between frames
-/// ([`ArmPose::interpolate`]); held at the ends.
-pub fn pose_at(trial: &KinematicsTrial, t_s: f64) -> [ArmPose; ARM_COUNT] {
+/// ([`interpolate_frames`]); held at the ends.
+pub fn pose_at(trial: &KinematicsTrial, t_s: f64, interpolation: Interpolation) -> [ArmPose; ARM_COUNT] {
     let f = &trial.frames;
     if f.is_empty() {
         return [ArmPose::identity(); ARM_COUNT];
     }
     let x = (t_s * trial.rate_hz).clamp(0.0, (f.len() - 1) as f64);
     let i = (x.floor() as usize).min(f.len() - 1);
-    let j = (i + 1).min(f.len() - 1);
-    let s = x - i as f64;
-    std::array::from_fn(|a| f[i][a].interpolate(&f[j][a], s))
-}
-
-/// The poses a console streaming `trial` at `command_rate_hz` samples, by sequence number
-/// ([`CommandSampler`]): index 0 is the start, packet `k` is sent at `k / command_rate_hz`
-/// up to the trial's end and carries the delta from pose `k − 1` to pose `k`.
-pub fn command_poses(trial: &KinematicsTrial, command_rate_hz: f64) -> Vec<[ArmPose; ARM_COUNT]> {
-    command_stream(trial, command_rate_hz).0
+    let rate = trial.rate_hz;
+    interpolate_frames(interpolation, f.len(), |k| (k as f64 / rate, f[k]), i, x - i as f64)
 }
 
 /// The poses and commands, by sequence number, of `trial` streamed at `command_rate_hz`
-/// ([`CommandSampler`]; index 0 is the start and its command zero). Empty for an empty trial
-/// or a rate that is not positive.
+/// ([`CommandSampler`]; index 0 is the start and its command zero; packet `k` is sent at
+/// `k / command_rate_hz` up to the trial's end and carries the delta from pose `k − 1` to
+/// pose `k`), interpolated between frames by `interpolation`. Empty for an empty trial or a
+/// rate that is not positive.
 pub fn command_stream(
     trial: &KinematicsTrial,
     command_rate_hz: f64,
+    interpolation: Interpolation,
 ) -> (Vec<[ArmPose; ARM_COUNT]>, Vec<BimanualDelta>) {
     let positive = |v: f64| v > 0.0 && v.is_finite();
     if trial.frames.is_empty() || !positive(command_rate_hz) || !positive(trial.rate_hz) {
         return (Vec::new(), Vec::new());
     }
     let span_s = (trial.frames.len() - 1) as f64 / trial.rate_hz;
-    let start = pose_at(trial, 0.0);
+    let start = pose_at(trial, 0.0, interpolation);
     let mut sampler = CommandSampler::new(command_rate_hz, start);
     let (mut poses, mut commands) = (vec![start], vec![BimanualDelta::zero()]);
-    while let Some(c) = sampler.next_command(|t| (t <= span_s).then(|| pose_at(trial, t))) {
+    while let Some(c) = sampler.next_command(|t| (t <= span_s).then(|| pose_at(trial, t, interpolation))) {
         poses.push(c.poses);
         commands.push(c.delta);
     }

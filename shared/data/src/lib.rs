@@ -7,6 +7,10 @@
 //! - [`console_csv`]: recorded surgeon-console sessions (dVTrainer CSV);
 //! - [`dataset`]: a data set of trials: LOSO folds, per-MP segments, slerp resampling, K11
 //!   features, command maxima;
+//! - [`durations`]: MP durations of a data set beside the paper's Table I and the four real
+//!   DESK label files;
+//! - [`interpolation`]: the one interpolation between frames (linear or cubic) of the
+//!   console and the harness;
 //! - [`sampler`]: the one command sampler (numbering, timing, deltas) of the console and
 //!   the harness;
 //! - [`synthetic`]: the synthetic peg-transfer demonstration generator (the embedded default
@@ -20,6 +24,8 @@
 pub mod compass;
 pub mod console_csv;
 pub mod dataset;
+pub mod durations;
+pub mod interpolation;
 pub mod labels;
 pub mod sampler;
 pub mod synthetic;

@@ -390,7 +390,10 @@ pub fn console_session_csv(
     for k in 1..n {
         times[k] = times[k].max(times[k - 1]);
     }
-    let poses: Vec<_> = times.iter().map(|&t| crate::dataset::pose_at(&trial, t)).collect();
+    let poses: Vec<_> = times
+        .iter()
+        .map(|&t| crate::dataset::pose_at(&trial, t, crate::interpolation::Interpolation::Linear))
+        .collect();
     let pedal: Vec<bool> = times.iter().map(|&t| t % 15.0 < 14.0).collect();
     Ok(crate::console_csv::write_console_csv(&times, &poses, &pedal, scale, 1.7e9))
 }

@@ -5,6 +5,7 @@
 use std::path::Path;
 
 use teleop_data::dataset::{resample, Dataset, Skill};
+use teleop_data::interpolation::Interpolation;
 use teleop_protocol::task::MotionPrimitive as Mp;
 
 const REAL_LABELS: &str =
@@ -76,11 +77,16 @@ fn folds_segments_maxima_and_skills() {
     assert_eq!(k11[5][0][7], 0.5);
 
     // At 300 Hz a packet carries a tenth of a 30 Hz frame's motion.
-    let m = ds.command_axis_maxima(&folds[0].train, 300.0);
+    let streams: Vec<_> = folds[0]
+        .train
+        .iter()
+        .map(|&t| teleop_data::dataset::command_stream(&ds.trials[t].kinematics, 300.0, Interpolation::Linear))
+        .collect();
+    let m = teleop_data::dataset::command_axis_maxima(streams.iter().flat_map(|s| &s.1));
     assert!((m[0][0] - 1e-5).abs() < 1e-12, "PSM1 Δx max {}", m[0][0]);
     assert!((m[1][1] - 2e-5).abs() < 1e-12, "PSM2 Δy max {}", m[1][1]);
     assert!(m[0][1] < 1e-15 && m[0][6] < 1e-15);
-    let poses = teleop_data::dataset::command_poses(&ds.trials[0].kinematics, 300.0);
+    let (poses, _) = teleop_data::dataset::command_stream(&ds.trials[0].kinematics, 300.0, Interpolation::Cubic);
     assert_eq!(poses.len(), 3399 * 10 + 1, "one pose per packet to the last frame");
 }
 

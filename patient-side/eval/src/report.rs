@@ -107,10 +107,10 @@ fn durations_section(run: &RunDescription) -> String {
     }
     let _ = writeln!(
         md,
-        "## The data set's MP durations beside Table I and the four real DESK label files
-
-         Seconds per contiguous run of the MP on one arm (`teleop_data::durations`). Table I gives means only          (per-grasper rows averaged); the real label files are four trials, so their tails are rough.
-"
+        "## The data set's MP durations beside Table I and the four real DESK label files\n\n\
+         Seconds per contiguous run of the MP on one arm (`teleop_data::durations`). Table I gives means \
+         only (its per-grasper rows averaged); the four real label files are four trials, so their tails are \
+         rough. The spread that matters for recovery is p90 / median: a long Touch is where losses pile up.\n"
     );
     let _ = writeln!(
         md,
@@ -583,9 +583,11 @@ fn constant_wait_bound(md: &mut String, res: &EvalResults) {
     let _ = writeln!(
         md,
         "**Can a timer reach F1 ≥ 0.90 at FPR ≤ 0.01 on this network?** A switching timer sees only the time \
-         since the newest packet (the statistics barely move on a stationary network), so a gap whose next \
-         packet was lost is told from one whose next packet is merely late only by how long it lasts. A timer \
-         that waits a fixed time, swept from 0.5 ms to 1 s on the test runs (per gap, as ours), bounds them:\n"
+         since the newest packet and the monitor's statistics, which barely move on a stationary network, so a \
+         gap whose next packet was lost is told from one whose next packet is merely late only by how long it \
+         lasts. The yardstick is a timer that waits a fixed time, swept from 0.5 ms to 1 s on the test runs \
+         (scored per gap, as ours); a statistics-driven wait differs from it mainly by the noise of its \
+         estimates (compare the tuned rows above):\n"
     );
     let _ = writeln!(md, "| constant wait | wait (ms) | FPR | FNR | F1 |");
     let _ = writeln!(md, "|---|---|---|---|---|");
@@ -597,20 +599,26 @@ fn constant_wait_bound(md: &mut String, res: &EvalResults) {
     }
     let p99_late = quantile(late, 0.99);
     let beyond = lost.iter().filter(|d| **d > p99_late).count() as f64 / lost.len().max(1) as f64;
-    // F1 of a timer with recall 1 and FPR 0.01: 2N / (2N + 0.01·N_late), N the loss gaps.
-    let (n_lost, n_late) = (lost.len() as f64, late.len() as f64);
-    let perfect_recall_f1 = 2.0 * n_lost / (2.0 * n_lost + 0.01 * n_late).max(1e-12);
+    // At FPR f with M late gaps per loss gap, F1 = 0.9 needs recall r = (0.9 / 1.1)(1 + f·M).
+    let late_per_loss = late.len() as f64 / (lost.len() as f64).max(1.0);
+    let needed_recall = 0.9 / 1.1 * (1.0 + 0.01 * late_per_loss);
+    let need = if needed_recall > 1.0 {
+        format!(
+            "more than every loss ({:.2} of them), so the goal is out of reach at that FPR whatever the timer",
+            needed_recall
+        )
+    } else {
+        format!("{:.0} % of the losses", needed_recall * 100.0)
+    };
     let _ = writeln!(
         md,
         "\nGap durations (ms), from the newest packet to the next one: lost next packet ({} gaps) median {:.1}, \
-         p10 {:.1}, p90 {:.1}; late next packet ({} gaps) median {:.1}, p90 {:.1}, p99 {:.1}. Only {:.1} % of the \
-         loss gaps outlast the late gaps' 99th percentile, so at FPR ≤ 0.01 a fixed wait catches at most about \
-         that share of the losses, and a timer whose wait follows the statistics behaves like a fixed wait on a \
-         stationary network. The classes are also unbalanced: with {:.0} late gaps per loss gap, even a timer \
-         that caught every loss at FPR 0.01 would score F1 {:.3}. For F1 ≥ 0.90 at FPR ≤ 0.01 a timer would need \
-         both a lower false-positive rate than the bound and about 90 % of the loss gaps to outlast nearly all \
-         late ones, which needs information beyond arrival times (a sequence-aware transport, or a network \
-         that keeps packets in order).\n",
+         p10 {:.1}, p90 {:.1}; late next packet ({} gaps) median {:.1}, p90 {:.1}, p99 {:.1}. With {:.1} late \
+         gaps per loss gap, F1 ≥ 0.90 at FPR 0.01 needs a recall of {need}. A fixed wait that keeps FPR ≤ 0.01 \
+         must outlast about 99 % of the late gaps, and only {:.1} % of the loss gaps outlast the late gaps' \
+         99th percentile; a timer whose wait follows the statistics behaves like a fixed wait on a stationary \
+         network. Reaching the goal needs information beyond arrival times: a transport that tells loss from \
+         delay (sequence gaps acknowledged by the sender), or a network that keeps packets in order.\n",
         lost.len(),
         quantile(lost, 0.5),
         quantile(lost, 0.1),
@@ -619,9 +627,8 @@ fn constant_wait_bound(md: &mut String, res: &EvalResults) {
         quantile(late, 0.5),
         quantile(late, 0.9),
         p99_late,
+        late_per_loss,
         beyond * 100.0,
-        n_late / n_lost.max(1.0),
-        perfect_recall_f1
     );
 }
 
@@ -754,13 +761,15 @@ fn plot_err(path: &Path, e: impl std::fmt::Display) -> ReportError {
     ReportError::Plot { path: path.into(), message: e.to_string() }
 }
 
-const PALETTE: [RGBColor; 6] = [
+const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
     RGBColor(214, 39, 40),
     RGBColor(148, 103, 189),
     RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
 ];
 
 /// Fig. 7: one panel per method; per MP a group of bars, one per loss rate.
@@ -888,7 +897,9 @@ fn plot_fig8(path: &Path, res: &EvalResults, label: &str) -> Result<(), ReportEr
     // 2. T_switch of each timer and the time since the last packet.
     let y2 = traces
         .iter()
-        .flat_map(|(_, t)| t.iter().map(|p| p.t_switch_ms.max(p.since_last_packet_ms)))
+        .flat_map(|(_, t)| {
+            t.iter().map(|p| p.since_last_packet_ms.max(if p.t_switch_ms.is_finite() { p.t_switch_ms } else { 0.0 }))
+        })
         .fold(5.0f64, f64::max)
         .min(500.0)
         * 1.05;
@@ -910,6 +921,9 @@ fn plot_fig8(path: &Path, res: &EvalResults, label: &str) -> Result<(), ReportEr
     }
     for (i, (name, tr)) in traces.iter().enumerate() {
         let color = PALETTE[(i + 1) % PALETTE.len()];
+        if tr.iter().all(|p| !p.t_switch_ms.is_finite()) {
+            continue; // never_fire: T_switch = ∞ has no line
+        }
         c.draw_series(LineSeries::new(tr.iter().map(|p| (p.t_ns as f64 / 1e6, p.t_switch_ms.min(y2))), color))
             .map_err(|e| plot_err(path, e))?
             .label(format!("T_switch {name}"))

@@ -132,6 +132,22 @@ fn durations_of_intermediates_are_near_table_i() {
 }
 
 #[test]
+fn touch_durations_are_heavy_tailed_like_the_real_label_files() {
+    // In the four real DESK label files Touch(grasper, peg) lasts 6.1 s at the median and
+    // 23–30 s at the 90th percentile; the generator's 0.1 gave 1.75×.
+    let (_dir, ds) = generated();
+    let mut d: Vec<f64> = ds
+        .segments(Mp::TouchGrasperPeg)
+        .iter()
+        .map(|s| (s.stop - s.start + 1) as f64 / teleop_data::synthetic::RATE_HZ)
+        .collect();
+    d.sort_by(|a, b| a.total_cmp(b));
+    let q = |f: f64| d[((d.len() - 1) as f64 * f).round() as usize];
+    let ratio = q(0.9) / q(0.5);
+    assert!(ratio > 2.5 && ratio < 5.0, "Touch p90 / median = {ratio:.2} over {} segments", d.len());
+}
+
+#[test]
 fn same_seed_same_bytes() {
     let a = tempfile::tempdir().unwrap();
     let b = tempfile::tempdir().unwrap();

@@ -851,6 +851,43 @@ fn plot_fig7(path: &Path, res: &EvalResults, label: &str) -> Result<(), ReportEr
     root.present().map_err(|e| plot_err(path, e))
 }
 
+/// A training run's loss per epoch: `(epoch, training loss, validation loss)`, as a PNG.
+/// Without a font (see the module docs) nothing is drawn and a warning says so.
+pub fn plot_loss_curve(path: &Path, title: &str, points: &[(f64, f64, f64)]) -> Result<(), ReportError> {
+    let Some(font) = load_font() else {
+        tracing::warn!("no TrueType font found: {} skipped; set TELEOP_PLOT_FONT", path.display());
+        return Ok(());
+    };
+    if plotters::style::register_font("sans-serif", FontStyle::Normal, font).is_err() || points.is_empty() {
+        return Ok(());
+    }
+    let root = BitMapBackend::new(path, (720, 420)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_err(path, e))?;
+    let x1 = points.iter().map(|p| p.0).fold(1.0f64, f64::max);
+    let y1 = points.iter().map(|p| p.1.max(p.2)).filter(|v| v.is_finite()).fold(0.1f64, f64::max) * 1.1;
+    let mut c = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(55)
+        .build_cartesian_2d(1.0..x1.max(2.0), 0.0..y1)
+        .map_err(|e| plot_err(path, e))?;
+    c.configure_mesh().x_desc("epoch").y_desc("cross-entropy").draw().map_err(|e| plot_err(path, e))?;
+    for (name, color, pick) in [("training", PALETTE[0], 1usize), ("validation", PALETTE[1], 2usize)] {
+        let series = points.iter().map(move |p| (p.0, if pick == 1 { p.1 } else { p.2 }));
+        c.draw_series(LineSeries::new(series, color.stroke_width(2)))
+            .map_err(|e| plot_err(path, e))?
+            .label(name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color));
+    }
+    c.configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| plot_err(path, e))?;
+    root.present().map_err(|e| plot_err(path, e))
+}
+
 /// Fig. 8: inter-arrival times (lost packets marked), each timer's `T_switch`, and triggers.
 fn plot_fig8(path: &Path, res: &EvalResults, label: &str) -> Result<(), ReportError> {
     let root = BitMapBackend::new(path, (1200, 900)).into_drawing_area();

@@ -26,6 +26,9 @@ pub enum Experiment {
     Table2,
     /// Both.
     All,
+    /// The motion-primitive recognizer, trained and scored per fold: frame accuracy, macro-F1
+    /// and edit score (OUT/recognition.json).
+    Recognition,
 }
 
 /// `--protocol`.
@@ -49,35 +52,11 @@ pub struct EvalArgs {
     /// Which experiment to run.
     #[arg(value_enum)]
     experiment: Experiment,
-    /// Data set: a directory in the COMPASS layout (kinematics/, optional motion_primitives/
-    /// and manifest.json), or `console-csv:FILE_OR_DIR` for recorded console sessions
-    /// (streamed at their own rate and timing, unit conversion from --console-config).
-    /// Trials without MP labels give the pooled deviation only. Default: a synthetic data set
-    /// generated into OUT/synthetic-data (labelled synthetic).
-    #[arg(long, value_name = "DIR|console-csv:PATH")]
-    data: Option<PathBuf>,
-    /// Console configuration whose `[console_csv]` table converts console-CSV units
-    /// (configs/console.toml; default: its documented defaults).
-    #[arg(long, value_name = "FILE")]
-    console_config: Option<PathBuf>,
+    #[command(flatten)]
+    pub data: DataArgs,
     /// Output directory (results.md, CSV, PNG, summary.json).
     #[arg(long, value_name = "DIR", default_value = "runs/eval")]
     out: PathBuf,
-    /// Seed of every network draw (and of the generated data set).
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Subjects of the generated synthetic data set (skills in DESK's 2 : 4 : 2 proportions).
-    #[arg(long, default_value_t = 8)]
-    subjects: usize,
-    /// Trials per subject of the generated synthetic data set (one LOSO fold per trial number).
-    #[arg(long, default_value_t = 6)]
-    trials_per_subject: u32,
-    /// Use only the first N trials (quick runs; LOSO folds are formed from these).
-    #[arg(long, value_name = "N")]
-    max_trials: Option<usize>,
-    /// Cut every trial to its first S seconds (quick runs).
-    #[arg(long, value_name = "S")]
-    max_seconds: Option<f64>,
     /// Worker threads (default: the machine's cores).
     #[arg(long)]
     threads: Option<usize>,
@@ -115,6 +94,82 @@ pub struct EvalArgs {
     /// Highest false-positive rate the adaptive timer's tuning accepts.
     #[arg(long, default_value_t = 0.01)]
     max_fpr: f64,
+}
+
+/// Which data set: `--data`, or a generated synthetic one; shared by `eval` and `train`.
+#[derive(Args)]
+pub struct DataArgs {
+    /// Data set: a directory in the COMPASS layout (kinematics/, optional motion_primitives/
+    /// and manifest.json), or `console-csv:FILE_OR_DIR` for recorded console sessions
+    /// (streamed at their own rate and timing, unit conversion from --console-config).
+    /// Trials without MP labels give the pooled deviation only. Default: a synthetic data set
+    /// generated into OUT/synthetic-data (labelled synthetic).
+    #[arg(long, value_name = "DIR|console-csv:PATH")]
+    data: Option<PathBuf>,
+    /// Console configuration whose `[console_csv]` table converts console-CSV units
+    /// (configs/console.toml; default: its documented defaults).
+    #[arg(long, value_name = "FILE")]
+    console_config: Option<PathBuf>,
+    /// Seed of every random draw: the networks, the generated data set, the models' training.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Subjects of the generated synthetic data set (skills in DESK's 2 : 4 : 2 proportions).
+    #[arg(long, default_value_t = 8)]
+    subjects: usize,
+    /// Trials per subject of the generated synthetic data set (one LOSO fold per trial number).
+    #[arg(long, default_value_t = 6)]
+    trials_per_subject: u32,
+    /// Use only the first N trials (quick runs; LOSO folds are formed from these).
+    #[arg(long, value_name = "N")]
+    max_trials: Option<usize>,
+    /// Cut every trial to its first S seconds (quick runs).
+    #[arg(long, value_name = "S")]
+    max_seconds: Option<f64>,
+}
+
+impl DataArgs {
+    /// The data set: `--data`, or a synthetic one generated into `out/synthetic-data`; cut
+    /// to `--max-trials` and `--max-seconds`. Returns its root and the loaded set.
+    pub fn load(&self, out: &std::path::Path) -> Result<(PathBuf, Dataset)> {
+        let root = match &self.data {
+            Some(d) => d.clone(),
+            None => {
+                let d = out.join("synthetic-data");
+                tracing::info!(
+                    "generating a synthetic data set ({} × {} trials) in {}",
+                    self.subjects,
+                    self.trials_per_subject,
+                    d.display()
+                );
+                teleop_data::synthetic::generate_dataset(&d, self.subjects, self.trials_per_subject, self.seed)
+                    .with_context(|| format!("writing the synthetic data set to {}", d.display()))?;
+                d
+            }
+        };
+        let mut ds = load_dataset(&root, self.console_config.as_deref())?;
+        if let Some(n) = self.max_trials {
+            if n == 0 {
+                return Err(anyhow!("--max-trials must be at least 1"));
+            }
+            ds.trials.truncate(n);
+        }
+        if let Some(s) = self.max_seconds {
+            if !(s > 0.0 && s.is_finite()) {
+                return Err(anyhow!("--max-seconds must be a positive number, got {s}"));
+            }
+            for t in &mut ds.trials {
+                let n = ((s * t.kinematics.rate_hz).ceil() as usize).max(2);
+                t.kinematics.frames.truncate(n);
+                if let Some(l) = t.labels.as_mut() {
+                    l.truncate(n);
+                }
+                if let Some(times) = t.send_times_s.as_mut() {
+                    times.truncate(n);
+                }
+            }
+        }
+        Ok((root, ds))
+    }
 }
 
 /// `--table2-predictor`: the registry's names, listed in `--help`.
@@ -191,42 +246,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
         None => PatientConfig::default(),
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let root = match &a.data {
-        Some(d) => d.clone(),
-        None => {
-            let d = a.out.join("synthetic-data");
-            tracing::info!(
-                "generating a synthetic data set ({} × {} trials) in {}",
-                a.subjects,
-                a.trials_per_subject,
-                d.display()
-            );
-            teleop_data::synthetic::generate_dataset(&d, a.subjects, a.trials_per_subject, a.seed)
-                .with_context(|| format!("writing the synthetic data set to {}", d.display()))?;
-            d
-        }
-    };
-    let mut ds = load_dataset(&root, a.console_config.as_deref())?;
-    if let Some(n) = a.max_trials {
-        if n == 0 {
-            return Err(anyhow!("--max-trials must be at least 1"));
-        }
-        ds.trials.truncate(n);
-    }
-    if let Some(s) = a.max_seconds {
-        if !(s > 0.0 && s.is_finite()) {
-            return Err(anyhow!("--max-seconds must be a positive number, got {s}"));
-        }
-        for t in &mut ds.trials {
-            let n = ((s * t.kinematics.rate_hz).ceil() as usize).max(2);
-            t.kinematics.frames.truncate(n);
-            if let Some(l) = t.labels.as_mut() {
-                l.truncate(n);
-            }
-            if let Some(times) = t.send_times_s.as_mut() {
-                times.truncate(n);
-            }
-        }
+    let (root, ds) = a.data.load(&a.out)?;
+    if a.experiment == Experiment::Recognition {
+        return crate::learn_cli::eval_recognition(&ds, &root, &a.out, a.data.seed, a.threads);
     }
     let unlabelled = ds.trials.iter().filter(|t| t.labels.is_none()).count();
     if unlabelled > 0 {
@@ -274,7 +296,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         table2_in_order: a.table2_in_order,
         base,
         stream: specs[0],
-        seed: a.seed,
+        seed: a.data.seed,
         threads,
         grid: TuningGrid { max_fpr: a.max_fpr, ..TuningGrid::default() },
         fig8_trial: 0,
@@ -305,7 +327,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         synthetic: ds.manifest.synthetic,
         manifest: serde_json::to_value(&ds.manifest).unwrap_or_default(),
         trials: ds.trials.len(),
-        seed: a.seed,
+        seed: a.data.seed,
         table2_predictor: a.table2_predictor.name.into(),
         threads,
         command: std::env::args().collect::<Vec<_>>().join(" "),

@@ -3,6 +3,7 @@
 #![allow(clippy::needless_range_loop)] // per-arm parallel arrays
 
 mod eval_cli;
+mod learn_cli;
 mod node;
 mod resim;
 
@@ -47,8 +48,11 @@ enum Command {
     Summarize(SummarizeArgs),
     /// Print the default configuration (TOML) and exit.
     DefaultConfig,
-    /// Run the paper's experiments in virtual time (Fig. 7, Table II, Fig. 8) on a data set.
+    /// Run the paper's experiments in virtual time (Fig. 7, Table II, Fig. 8) on a data set,
+    /// or score the MP recognizer per fold (`eval recognition`).
     Eval(eval_cli::EvalArgs),
+    /// Train a learned model (`train recognizer`) on a data set, seeded and reproducible.
+    Train(learn_cli::TrainArgs),
     /// Replay a live session's recorded inputs through the same control loop in virtual time
     /// and check that every executed command and mode transition comes out bit for bit.
     Resim(ResimArgs),
@@ -148,6 +152,7 @@ fn dispatch() -> Result<()> {
         Command::Run(a) => run(a),
         Command::Summarize(a) => summarize(a),
         Command::Eval(a) => eval_cli::run(a),
+        Command::Train(a) => learn_cli::train(a),
         Command::Resim(a) => resim_command(a),
         Command::DefaultConfig => {
             print!("{}", toml::to_string_pretty(&PatientConfig::default())?);

@@ -191,6 +191,60 @@ fn eval_takes_compass_trials_without_labels() {
     assert!(pooled.iter().all(|l| l.split(',').nth(6).is_some_and(|seg| seg.parse::<u64>().unwrap() > 0)), "{fig7}");
 }
 
+/// `train recognizer` on a tiny SYNTHETIC set writes the weights, a header that says where
+/// they come from, and the loss curve; a second run with the seed gives the same bytes.
+#[test]
+fn train_recognizer_writes_weights_header_and_curve_reproducibly() {
+    let dir = tempfile::tempdir().unwrap();
+    let train = |out: &std::path::Path| {
+        let run = patient()
+            .args(["train", "recognizer", "--subjects", "4", "--trials-per-subject", "1", "--max-seconds", "20"])
+            .args(["--max-epochs", "2", "--seed", "5", "--out"])
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+        let printed: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
+        assert_eq!(printed["synthetic"], true);
+        std::fs::read(out.join("recognizer_all.safetensors")).unwrap()
+    };
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    assert_eq!(train(&a), train(&b), "same data, seed and threads: the same weights");
+    let header: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(a.join("recognizer_all.json")).unwrap()).unwrap();
+    assert_eq!(header["model"], "teleop-mp-recognizer");
+    assert_eq!(header["training"]["train"]["seed"], 5);
+    assert_eq!(header["training"]["fold"], "all");
+    assert!(header["training"]["data_set"]["manifest"]["synthetic"].as_bool().unwrap());
+    assert!(header["training"]["revision"].as_str().is_some_and(|r| !r.is_empty()));
+    let curve = std::fs::read_to_string(a.join("recognizer_all_curve.csv")).unwrap();
+    assert_eq!(curve.lines().count(), 3, "a header and two epochs:\n{curve}");
+    // A fold that the data set does not have is an error that lists the ones it has.
+    let bad = patient()
+        .args([
+            "train",
+            "recognizer",
+            "--subjects",
+            "1",
+            "--trials-per-subject",
+            "2",
+            "--max-seconds",
+            "5",
+            "--fold",
+            "7",
+            "--out",
+        ])
+        .arg(dir.path().join("c"))
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("trial numbers are [1, 2]"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
+}
+
 /// A user error is one clear message, not a stack trace, even with RUST_BACKTRACE=1.
 #[test]
 fn user_errors_print_no_backtrace() {

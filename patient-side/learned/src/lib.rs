@@ -1,0 +1,36 @@
+//! # patient-learned
+//!
+//! Learned models of the recovery framework, on candle's CPU backend, trained by our own code.
+//!
+//! - [`seeded`]: the parameter store with our own seeded initialisation and dropout (candle
+//!   cannot seed its CPU random generator), so the same data, seed and revision give
+//!   bitwise-identical weights;
+//! - [`windows`]: a data set's trials as K11 feature windows and per-arm MP labels;
+//! - [`recognizer`]: the motion-primitive recognizer, a small Transformer encoder in the
+//!   spirit of MTRSAP over both arms' K11 features in a 1 s window;
+//! - [`train`]: training with early stopping on a validation split of the training subjects;
+//! - [`metrics`]: frame accuracy, macro-F1 and the segmental edit score;
+//! - [`experiment`]: the recognizer over the leave-one-super-trial-out folds.
+//!
+//! The crate sits above the pure core: nothing in `patient-core` depends on candle
+//! (`.ci/check-layers`).
+
+pub mod experiment;
+pub mod metrics;
+pub mod recognizer;
+pub mod seeded;
+pub mod train;
+pub mod windows;
+
+/// Errors of the learned models.
+#[derive(Debug, thiserror::Error)]
+pub enum LearnedError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("{path}: {message}")]
+    Model { path: String, message: String },
+    #[error("{0}")]
+    Data(String),
+}
+
+pub type Result<T> = std::result::Result<T, LearnedError>;

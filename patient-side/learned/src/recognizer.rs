@@ -1,0 +1,316 @@
+//! The motion-primitive recognizer: a small Transformer encoder in the spirit of MTRSAP over
+//! both arms' K11 features in a window of [`RecognizerConfig::window`] frames (1 s at the
+//! kinematic frame rate), with one classification head per arm for the MP of the window's
+//! last frame.
+//!
+//! ```text
+//! (B, W, 22) ─ embed ─> (B, W, d) + position ─ [pre-norm encoder layer] × L ─ norm ─ last frame
+//!   ─> head ─> (B, 2 arms, 7 MPs) logits; softmax gives the MP per arm and its confidence
+//! ```
+//!
+//! Each encoder layer is multi-head self-attention and a ReLU feed-forward block, each with a
+//! residual connection and dropout (our seeded [`crate::seeded::dropout`]) in training.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use candle_core::{Device, Tensor, D};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::ARM_COUNT;
+
+use crate::seeded::{dropout, Init, Params};
+use crate::windows::{mp_of, vocabulary, Normalizer, CLASSES, FEATURES};
+use crate::{LearnedError, Result};
+
+/// The recognizer's shape and regularisation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecognizerConfig {
+    /// Frames in the input window (30 = 1 s at 30 Hz).
+    pub window: usize,
+    pub d_model: usize,
+    pub heads: usize,
+    pub layers: usize,
+    /// Width of the feed-forward block.
+    pub ffn: usize,
+    /// Dropout probability in training.
+    pub dropout: f64,
+}
+
+impl Default for RecognizerConfig {
+    fn default() -> Self {
+        Self { window: 30, d_model: 32, heads: 2, layers: 1, ffn: 64, dropout: 0.1 }
+    }
+}
+
+/// `y = x·Wᵀ + b`.
+struct Linear {
+    w: Tensor,
+    b: Tensor,
+}
+
+impl Linear {
+    fn new(p: &mut Params, name: &str, inputs: usize, outputs: usize) -> Result<Self> {
+        let bound = 1.0 / (inputs as f64).sqrt();
+        Ok(Self {
+            w: p.get(&format!("{name}.weight"), &[outputs, inputs], Init::Uniform { bound })?,
+            b: p.get(&format!("{name}.bias"), &[outputs], Init::Uniform { bound })?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.broadcast_matmul(&self.w.t()?)?.broadcast_add(&self.b)?)
+    }
+}
+
+/// Layer normalisation over the last axis.
+struct LayerNorm {
+    gain: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    fn new(p: &mut Params, name: &str, d: usize) -> Result<Self> {
+        Ok(Self {
+            gain: p.get(&format!("{name}.weight"), &[d], Init::Constant(1.0))?,
+            bias: p.get(&format!("{name}.bias"), &[d], Init::Constant(0.0))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
+        Ok(normed.broadcast_mul(&self.gain)?.broadcast_add(&self.bias)?)
+    }
+}
+
+/// One pre-norm encoder layer.
+struct EncoderLayer {
+    norm1: LayerNorm,
+    qkv: Linear,
+    out: Linear,
+    norm2: LayerNorm,
+    ff1: Linear,
+    ff2: Linear,
+    heads: usize,
+}
+
+/// Dropout in training (with its stream), none in inference.
+pub struct Mode<'a> {
+    pub dropout: f64,
+    pub rng: Option<&'a mut ChaCha8Rng>,
+}
+
+impl Mode<'_> {
+    fn drop(&mut self, x: &Tensor) -> Result<Tensor> {
+        match self.rng.as_deref_mut() {
+            Some(rng) => dropout(x, self.dropout, rng),
+            None => Ok(x.clone()),
+        }
+    }
+}
+
+impl EncoderLayer {
+    fn new(p: &mut Params, name: &str, cfg: &RecognizerConfig) -> Result<Self> {
+        let d = cfg.d_model;
+        Ok(Self {
+            norm1: LayerNorm::new(p, &format!("{name}.norm1"), d)?,
+            qkv: Linear::new(p, &format!("{name}.qkv"), d, 3 * d)?,
+            out: Linear::new(p, &format!("{name}.out"), d, d)?,
+            norm2: LayerNorm::new(p, &format!("{name}.norm2"), d)?,
+            ff1: Linear::new(p, &format!("{name}.ff1"), d, cfg.ffn)?,
+            ff2: Linear::new(p, &format!("{name}.ff2"), cfg.ffn, d)?,
+            heads: cfg.heads,
+        })
+    }
+
+    fn attention(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let (b, t, d) = x.dims3()?;
+        let dh = d / self.heads;
+        let qkv = self.qkv.forward(x)?.reshape((b, t, 3, self.heads, dh))?.permute((2, 0, 3, 1, 4))?;
+        let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
+        let scores = q.matmul(&k.t()?.contiguous()?)?.affine(1.0 / (dh as f64).sqrt(), 0.0)?;
+        let weights = mode.drop(&candle_nn::ops::softmax(&scores, D::Minus1)?)?;
+        let y = weights.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
+        self.out.forward(&y)
+    }
+
+    fn forward(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let attended = self.attention(&self.norm1.forward(x)?, mode)?;
+        let h = (x + mode.drop(&attended)?)?;
+        let ff = self.ff2.forward(&self.ff1.forward(&self.norm2.forward(&h)?)?.relu()?)?;
+        Ok((&h + mode.drop(&ff)?)?)
+    }
+}
+
+/// The network (module docs).
+struct Net {
+    embed: Linear,
+    position: Tensor,
+    layers: Vec<EncoderLayer>,
+    norm: LayerNorm,
+    head: Linear,
+}
+
+impl Net {
+    fn new(p: &mut Params, cfg: &RecognizerConfig) -> Result<Self> {
+        if cfg.window == 0 || cfg.heads == 0 || !cfg.d_model.is_multiple_of(cfg.heads) || cfg.layers == 0 {
+            return Err(LearnedError::Data(format!(
+                "recognizer: window, heads and layers must be ≥ 1 and d_model a multiple of heads: {cfg:?}"
+            )));
+        }
+        let d = cfg.d_model;
+        Ok(Self {
+            embed: Linear::new(p, "embed", FEATURES, d)?,
+            position: p.get("position", &[cfg.window, d], Init::Uniform { bound: 0.1 })?,
+            layers: (0..cfg.layers).map(|l| EncoderLayer::new(p, &format!("layer{l}"), cfg)).collect::<Result<_>>()?,
+            norm: LayerNorm::new(p, "norm", d)?,
+            head: Linear::new(p, "head", d, ARM_COUNT * CLASSES)?,
+        })
+    }
+
+    /// `(B, W, FEATURES)` standardised features → `(B, ARM_COUNT, CLASSES)` logits.
+    fn forward(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        let mut h = self.embed.forward(x)?.broadcast_add(&self.position)?;
+        h = mode.drop(&h)?;
+        for layer in &self.layers {
+            h = layer.forward(&h, mode)?;
+        }
+        let last = self.norm.forward(&h)?.narrow(1, t - 1, 1)?.squeeze(1)?;
+        Ok(self.head.forward(&last)?.reshape((b, ARM_COUNT, CLASSES))?)
+    }
+}
+
+/// One arm's recognized MP.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Recognized {
+    pub mp: MotionPrimitive,
+    /// The softmax probability of `mp`.
+    pub confidence: f32,
+}
+
+/// A recognizer: its configuration, normalisation and weights.
+pub struct Recognizer {
+    pub cfg: RecognizerConfig,
+    pub norm: Normalizer,
+    params: Params,
+    net: Net,
+}
+
+/// What a saved recognizer says about itself (`<name>.json` beside `<name>.safetensors`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ModelHeader {
+    pub model: String,
+    pub config: RecognizerConfig,
+    pub features: usize,
+    pub vocabulary: Vec<String>,
+    /// Everything else the trainer records (data set, seed, fold, revision, metrics).
+    #[serde(default)]
+    pub training: serde_json::Value,
+}
+
+/// The `model` of a recognizer's header.
+pub const MODEL_NAME: &str = "teleop-mp-recognizer";
+
+impl Recognizer {
+    /// A fresh recognizer with weights drawn from `seed`.
+    pub fn new(cfg: RecognizerConfig, norm: Normalizer, seed: u64) -> Result<Self> {
+        let mut params = Params::new(seed);
+        let net = Net::new(&mut params, &cfg)?;
+        Ok(Self { cfg, norm, params, net })
+    }
+
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    /// Logits `(B, ARM_COUNT, CLASSES)` of standardised windows `(B, W, FEATURES)`.
+    pub fn logits(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
+        self.net.forward(x, mode)
+    }
+
+    /// The MP per arm of each window, with its confidence.
+    pub fn recognize(&self, x: &Tensor) -> Result<Vec<[Recognized; ARM_COUNT]>> {
+        let probs = candle_nn::ops::softmax(&self.logits(x, &mut Mode { dropout: 0.0, rng: None })?, D::Minus1)?;
+        let probs: Vec<Vec<Vec<f32>>> = probs.to_vec3()?;
+        Ok(probs
+            .iter()
+            .map(|arms| {
+                std::array::from_fn(|a| {
+                    let (class, p) =
+                        arms[a]
+                            .iter()
+                            .enumerate()
+                            .fold((0, f32::MIN), |best, (i, p)| if *p > best.1 { (i, *p) } else { best });
+                    Recognized { mp: mp_of(class as u32), confidence: p }
+                })
+            })
+            .collect())
+    }
+
+    /// Writes `<stem>.safetensors` (weights and normalisation) and `<stem>.json` (header).
+    pub fn save(&self, stem: &Path, training: serde_json::Value) -> Result<()> {
+        let mut tensors: std::collections::HashMap<String, Tensor> = self.params.tensors().into_iter().collect();
+        tensors.insert("norm.mean".into(), Tensor::from_slice(&self.norm.mean, FEATURES, &Device::Cpu)?);
+        tensors.insert("norm.std".into(), Tensor::from_slice(&self.norm.std, FEATURES, &Device::Cpu)?);
+        candle_core::safetensors::save(&tensors, stem.with_extension("safetensors"))?;
+        let header = ModelHeader {
+            model: MODEL_NAME.into(),
+            config: self.cfg.clone(),
+            features: FEATURES,
+            vocabulary: vocabulary(),
+            training,
+        };
+        let json = serde_json::to_string_pretty(&header).map_err(|e| LearnedError::Data(e.to_string()))?;
+        let path = stem.with_extension("json");
+        std::fs::write(&path, json)
+            .map_err(|e| LearnedError::Model { path: path.display().to_string(), message: e.to_string() })
+    }
+
+    /// Reads a recognizer [`Recognizer::save`] wrote; a missing, corrupt or mismatched file
+    /// (feature count, MP vocabulary, tensor shapes) is an error that names it.
+    pub fn load(stem: &Path) -> Result<(Self, ModelHeader)> {
+        let json_path = stem.with_extension("json");
+        let bad = |path: &Path, message: String| LearnedError::Model { path: path.display().to_string(), message };
+        let text = std::fs::read_to_string(&json_path).map_err(|e| bad(&json_path, e.to_string()))?;
+        let header: ModelHeader =
+            serde_json::from_str(&text).map_err(|e| bad(&json_path, format!("not a recognizer header: {e}")))?;
+        if header.model != MODEL_NAME || header.features != FEATURES || header.vocabulary != vocabulary() {
+            return Err(bad(
+                &json_path,
+                format!(
+                    "model `{}` with {} features and MPs {:?}; this build reads `{MODEL_NAME}` with {FEATURES} and {:?}",
+                    header.model,
+                    header.features,
+                    header.vocabulary,
+                    vocabulary()
+                ),
+            ));
+        }
+        let st_path = stem.with_extension("safetensors");
+        let mut tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load(&st_path, &Device::Cpu)
+            .map_err(|e| bad(&st_path, e.to_string()))?
+            .into_iter()
+            .collect();
+        let vec_of = |t: Option<Tensor>, name: &str| -> Result<[f32; FEATURES]> {
+            let v: Vec<f32> = t.ok_or_else(|| bad(&st_path, format!("no `{name}`")))?.to_vec1()?;
+            v.try_into().map_err(|_| bad(&st_path, format!("`{name}` is not {FEATURES} values")))
+        };
+        let norm = Normalizer {
+            mean: vec_of(tensors.remove("norm.mean"), "norm.mean")?,
+            std: vec_of(tensors.remove("norm.std"), "norm.std")?,
+        };
+        let expected = Recognizer::new(header.config.clone(), norm.clone(), 0)?.params.tensors();
+        if let Some(missing) = expected.keys().find(|k| !tensors.contains_key(*k)) {
+            return Err(bad(&st_path, format!("no tensor `{missing}`")));
+        }
+        let mut params = Params::from_tensors(tensors)?;
+        let net = Net::new(&mut params, &header.config).map_err(|e| bad(&st_path, e.to_string()))?;
+        Ok((Self { cfg: header.config.clone(), norm, params, net }, header))
+    }
+}

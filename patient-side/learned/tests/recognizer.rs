@@ -79,3 +79,28 @@ fn the_loss_falls_in_a_few_steps_and_the_model_round_trips() {
     assert!(e.contains("recognizer.json") && e.contains("Reach"), "{e}");
     assert!(Recognizer::load(&dir.path().join("missing")).is_err());
 }
+
+/// The shipped weights (`models/recognizer/`, made by `patient-side eval recognition` on the
+/// default SYNTHETIC set) load, say where they come from, and label a held-out trial of that
+/// set as well as their header claims.
+#[test]
+fn the_shipped_weights_load_and_recognize_their_held_out_trial() {
+    let dir = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/recognizer"));
+    let (model, header) = Recognizer::load(&dir.join("recognizer_T01")).unwrap();
+    let training = &header.training;
+    assert_eq!(training["data_set"]["manifest"]["generator"], teleop_data::synthetic::GENERATOR);
+    assert_eq!(training["data_set"]["manifest"]["seed"], 1);
+    assert!(training["revision"].as_str().is_some_and(|r| r.len() >= 40 && !r.ends_with("-dirty")), "{training}");
+    // Fold T01's model never saw trial number 1: label S03_T01 of the same set.
+    let data = tempfile::tempdir().unwrap();
+    teleop_data::synthetic::generate_dataset(data.path(), 8, 6, 1).unwrap();
+    let ds = Dataset::load(data.path()).unwrap();
+    let trial = ds.trials.iter().find(|t| t.subject == "S03" && t.trial == 1).unwrap();
+    let r = recognize_trial(&model, &trial_features(trial), 256).unwrap();
+    let accuracy = r.confusion().accuracy();
+    assert!(accuracy > 0.85, "held-out accuracy {accuracy}");
+    for fold in 1..=6 {
+        assert!(Recognizer::load(&dir.join(format!("recognizer_T{fold:02}"))).is_ok(), "fold {fold}");
+    }
+    assert!(Recognizer::load(&dir.join("recognizer_all")).is_ok());
+}

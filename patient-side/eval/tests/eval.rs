@@ -18,13 +18,7 @@ fn dataset(subjects: usize, trials: u32, seconds: f64) -> (tempfile::TempDir, Da
     let dir = tempfile::tempdir().unwrap();
     teleop_data::synthetic::generate_dataset(dir.path(), subjects, trials, 7).unwrap();
     let mut ds = Dataset::load(dir.path()).unwrap();
-    for t in &mut ds.trials {
-        let n = (seconds * t.kinematics.rate_hz) as usize;
-        t.kinematics.frames.truncate(n);
-        if let Some(l) = t.labels.as_mut() {
-            l.truncate(n);
-        }
-    }
+    ds.truncate_to_seconds(seconds);
     (dir, ds)
 }
 

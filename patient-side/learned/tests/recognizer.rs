@@ -11,13 +11,7 @@ fn features(subjects: usize, trials: u32, seconds: f64) -> (tempfile::TempDir, V
     let dir = tempfile::tempdir().unwrap();
     teleop_data::synthetic::generate_dataset(dir.path(), subjects, trials, 3).unwrap();
     let mut ds = Dataset::load(dir.path()).unwrap();
-    for t in &mut ds.trials {
-        let n = (seconds * t.kinematics.rate_hz) as usize;
-        t.kinematics.frames.truncate(n);
-        if let Some(l) = t.labels.as_mut() {
-            l.truncate(n);
-        }
-    }
+    ds.truncate_to_seconds(seconds);
     let f = ds.trials.iter().map(trial_features).collect();
     (dir, f)
 }

@@ -157,16 +157,7 @@ impl DataArgs {
             if !(s > 0.0 && s.is_finite()) {
                 return Err(anyhow!("--max-seconds must be a positive number, got {s}"));
             }
-            for t in &mut ds.trials {
-                let n = ((s * t.kinematics.rate_hz).ceil() as usize).max(2);
-                t.kinematics.frames.truncate(n);
-                if let Some(l) = t.labels.as_mut() {
-                    l.truncate(n);
-                }
-                if let Some(times) = t.send_times_s.as_mut() {
-                    times.truncate(n);
-                }
-            }
+            ds.truncate_to_seconds(s);
         }
         Ok((root, ds))
     }

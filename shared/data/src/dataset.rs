@@ -221,6 +221,21 @@ impl Dataset {
         out
     }
 
+    /// Cuts every trial to its first `seconds` (at least two frames): kinematics, labels and
+    /// send times alike. For quick runs (`--max-seconds`) and tests.
+    pub fn truncate_to_seconds(&mut self, seconds: f64) {
+        for t in &mut self.trials {
+            let n = ((seconds * t.kinematics.rate_hz).ceil().max(0.0) as usize).max(2);
+            t.kinematics.frames.truncate(n);
+            if let Some(l) = t.labels.as_mut() {
+                l.truncate(n);
+            }
+            if let Some(times) = t.send_times_s.as_mut() {
+                times.truncate(n);
+            }
+        }
+    }
+
     /// The poses of a segment.
     pub fn segment_poses(&self, s: &Segment) -> Vec<ArmPose> {
         self.trials[s.trial].kinematics.frames[s.start..=s.stop].iter().map(|f| f[s.arm]).collect()

@@ -362,7 +362,7 @@ fn opt(v: Option<f64>, digits: usize) -> String {
 
 /// A Markdown cell: the value, or `–` when it has none.
 fn opt_md(v: Option<f64>, digits: usize) -> String {
-    v.filter(|v| v.is_finite()).map_or("–".to_string(), |v| format!("{v:.digits$}"))
+    f(v.unwrap_or(f64::NAN), digits)
 }
 
 /// The values of one Table II row, under both definitions.

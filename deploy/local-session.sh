@@ -147,4 +147,11 @@ r = s["reset"]
 print(f"  resets sent {r['resets_sent']}, received {r['resets_received']}; E-Stop left only by reset: {r['estop_left_only_by_reset']}")
 rmse = s["position_rmse_mm"]
 print(f"  position RMSE vs commanded path (teleoperation + short-term): {rmse:.3f} mm" if rmse is not None else "  position RMSE: n/a")
+rec = s.get("recognition")
+if rec and rec["all"]["accuracy"] is not None:
+    t = rec["teleoperation"]["accuracy"]
+    print(f"  live MP recognition vs the console's labels: accuracy {rec['all']['accuracy']:.3f} over {rec['all']['scored']} arm-frames"
+          + (f", {t:.3f} in teleoperation" if t is not None else ""))
+else:
+    print("  live MP recognition: none (recognizer off, or an unlabelled source)")
 PY

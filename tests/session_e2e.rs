@@ -174,6 +174,12 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     // Bad input was counted and dropped.
     assert!(summary["malformed_packets"].as_u64().unwrap() >= 15, "{}", ctx());
     assert!(ctl["foreign_session"].as_u64().unwrap() >= 15, "{}", ctx());
+    // The recognizer ran on the measured poses, emptied its window at the reset, and the
+    // resim below applies each context at the tick that took it.
+    let recognizer = &summary["recognizer"]["counters"];
+    assert!(recognizer["recognitions"].as_u64().unwrap() > 100, "{}", ctx());
+    assert_eq!(recognizer["resets"].as_u64(), Some(1), "{}", ctx());
+    assert_eq!(summary["recognizer"]["errors"].as_u64(), Some(0), "{}", ctx());
 
     // The recording holds the same mode events and the poses.
     let rec = teleop_record::read_recording(&d.join("session.mcap")).expect("recording");

@@ -49,6 +49,7 @@ use serde::{Deserialize, Serialize};
 use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
 
+use crate::context::{ContextSlot, MotionContext};
 use crate::monitor::{MonitorConfig, MonitorStats, NetworkMonitor};
 use crate::predictor::{LongTermPlanner, Observation, PlannerStart, PredictorError, ShortTermPredictor};
 use crate::timer::SwitchingTimer;
@@ -304,6 +305,8 @@ pub struct RecoveryController {
     reset_requested: bool,
     counters: ControllerCounters,
     transitions: Vec<ModeTransition>,
+    /// The latest recognized activity (`crate::context`); cleared when a reset is honoured.
+    context: ContextSlot,
 }
 
 impl RecoveryController {
@@ -340,7 +343,19 @@ impl RecoveryController {
             reset_requested: false,
             counters: ControllerCounters::default(),
             transitions: Vec::new(),
+            context: ContextSlot::default(),
         }
+    }
+
+    /// Offers the recognizer's newest output to the `MotionContext` slot (between steps; the
+    /// controller never waits for one). Returns whether it was kept.
+    pub fn set_motion_context(&mut self, ctx: MotionContext) -> bool {
+        self.context.offer(ctx)
+    }
+
+    /// The `MotionContext` slot.
+    pub fn motion_context(&self) -> &ContextSlot {
+        &self.context
     }
 
     pub fn mode(&self) -> Mode {
@@ -433,6 +448,7 @@ impl RecoveryController {
         self.pending_correction = BimanualDelta::zero();
         self.velocity_m_s = [Vector3::zeros(); ARM_COUNT];
         self.short_term.reset();
+        self.context.clear();
         self.monitor.restart_stream();
         self.t_stream_start_ns = now_ns;
         it.reanchor = true;

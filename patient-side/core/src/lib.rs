@@ -11,6 +11,7 @@
 //! - [`in_sequence`]: feeds a recursive predictor every real command in sequence order, late
 //!   ones by rewind and replay;
 //! - [`ukf`]: the paper's baseline predictor (Kalman position, quaternion-UKF orientation);
+//! - [`context`]: the controller's `MotionContext` slot (the recognized MP per arm);
 //! - [`controller`]: the four-mode recovery controller of the paper's Fig. 3.
 //!
 //! Which predictor or timer a configuration names is decided one layer up, in
@@ -19,6 +20,7 @@
 // Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
 #![allow(clippy::needless_range_loop)]
 
+pub mod context;
 pub mod controller;
 pub mod in_sequence;
 pub mod monitor;

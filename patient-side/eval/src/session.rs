@@ -16,6 +16,7 @@
 
 use std::time::Instant;
 
+use nalgebra::UnitQuaternion;
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
@@ -61,11 +62,15 @@ pub struct SessionOptions {
     pub timer_trace_s: Option<(f64, f64)>,
     /// Virtual time simulated after the last packet's arrival, milliseconds.
     pub tail_ms: u64,
+    /// The trial's poses are in the task frame (its data set's manifest says so): the arms
+    /// start at the registered first pose (`[task_frame]`) instead of the trial's start being
+    /// put on the home pose.
+    pub poses_in_task_frame: bool,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        Self { sample_period_ms: 10, timer_trace_s: None, tail_ms: 200 }
+        Self { sample_period_ms: 10, timer_trace_s: None, tail_ms: 200, poses_in_task_frame: false }
     }
 }
 
@@ -87,23 +92,69 @@ pub struct SessionResult {
     pub transitions: Vec<ModeTransition>,
 }
 
-/// Maps intended poses from the data set's frame into the arm's: both paths start together
-/// (and restart together after a reset).
+/// Maps intended poses from the data set's frame into the arm's: `trial` (data set) and `arm`
+/// (base frame) are one pose seen from each side, and a displacement from `trial` is turned by
+/// `rotation` (the registration's `R`) and applied to `arm`. For a data set in the task frame
+/// the first anchor is the registration itself (`arm = to_base(trial)`); otherwise, and after
+/// every reset (the surgeon re-clutches), both paths start together at the arm's pose.
 #[derive(Clone, Copy)]
 struct Anchor {
     trial: ArmPose,
     arm: ArmPose,
+    rotation: UnitQuaternion<f64>,
 }
 
 impl Anchor {
     fn map(&self, p: &ArmPose) -> ArmPose {
+        let r = self.rotation;
+        let (dp, dq) = if r == UnitQuaternion::identity() {
+            (p.position_m - self.trial.position_m, p.orientation * self.trial.orientation.inverse())
+        } else {
+            (
+                r * (p.position_m - self.trial.position_m),
+                r * p.orientation * self.trial.orientation.inverse() * r.inverse(),
+            )
+        };
         ArmPose {
-            position_m: self.arm.position_m + (p.position_m - self.trial.position_m),
-            orientation: p.orientation * self.trial.orientation.inverse() * self.arm.orientation,
+            position_m: self.arm.position_m + dp,
+            orientation: dq * self.arm.orientation,
             gripper_rad: self.arm.gripper_rad + (p.gripper_rad - self.trial.gripper_rad),
         }
     }
 }
+
+/// Places the arms for a session and returns the anchors that map the trial onto them: at
+/// the registered first pose when the poses are in the task frame and the arm reaches it
+/// (within [`PLACE_TOLERANCE_M`]), else at home with the trial's start on the home pose.
+fn place_arms(
+    arms: &mut [SimulatedArm; ARM_COUNT],
+    first: &[ArmPose; ARM_COUNT],
+    cfg: &PatientConfig,
+    in_task_frame: bool,
+) -> [Anchor; ARM_COUNT] {
+    let frame = cfg.task_frame.task_frame();
+    std::array::from_fn(|a| {
+        let rotation = frame.arms[a].base_from_task.rotation;
+        if in_task_frame {
+            let registered = frame.arms[a].to_base(&first[a]);
+            let mut placed = arms[a].clone();
+            let residual_m = placed.place_at(&registered);
+            if residual_m <= PLACE_TOLERANCE_M {
+                arms[a] = placed;
+                return Anchor { trial: first[a], arm: registered, rotation };
+            }
+            tracing::warn!(
+                arm = a,
+                residual_mm = residual_m * 1e3,
+                "the trial's first pose, registered by [task_frame], is out of the arm's reach: starting it at home"
+            );
+        }
+        Anchor { trial: first[a], arm: arms[a].measured(), rotation }
+    })
+}
+
+/// Largest IK residual at which an arm counts as placed at a registered pose, metres.
+pub const PLACE_TOLERANCE_M: f64 = 1e-4;
 
 /// Runs one session of the patient loop `cfg` describes.
 pub fn run_session(
@@ -119,9 +170,9 @@ pub fn run_session(
     let sample_every = (opts.sample_period_ms * 1_000_000 / period_ns).max(1);
 
     let mut arms: [SimulatedArm; ARM_COUNT] = std::array::from_fn(|_| SimulatedArm::new(cfg.robot.clone()));
-    let mut patient = PatientLoop::new(cfg, SESSION_ID, std::array::from_fn(|a| arms[a].measured()));
     let first = stream.poses.first().copied().unwrap_or([ArmPose::identity(); ARM_COUNT]);
-    let mut anchors: [Anchor; ARM_COUNT] = std::array::from_fn(|a| Anchor { trial: first[a], arm: arms[a].measured() });
+    let mut anchors = place_arms(&mut arms, &first, cfg, opts.poses_in_task_frame);
+    let mut patient = PatientLoop::new(cfg, SESSION_ID, std::array::from_fn(|a| arms[a].measured()));
     let mut reset_pending = false;
 
     let end_ns = delivery.arrivals.last().map_or(0, |a| a.0).max(stream.send_ns(stream.len().saturating_sub(1)))
@@ -167,7 +218,7 @@ pub fn run_session(
         let controller = patient.controller();
         if let (Some(base), true) = (out.anchor_base_seq, k > 0 && controller.counters().resets_honoured > 0) {
             let trial = stream.poses.get(base as usize).copied().unwrap_or(first);
-            anchors = std::array::from_fn(|a| Anchor { trial: trial[a], arm: arms[a].measured() });
+            anchors = std::array::from_fn(|a| Anchor { trial: trial[a], arm: arms[a].measured(), ..anchors[a] });
         }
         let triggered = out
             .transitions

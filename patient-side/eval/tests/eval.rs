@@ -124,3 +124,20 @@ fn table2_tuned_adaptive_timer_meets_its_false_positive_bound() {
     assert!(cell("median").detection.fnr() <= cell("mean").detection.fnr());
     assert!(!res.fig8_traces.is_empty() && !res.fig8_packets.is_empty());
 }
+
+/// The default `[task_frame]` registration puts each synthetic grasper's rest pose on the
+/// simulated PSM's home pose: a synthetic trial starts where the arms are.
+#[test]
+fn the_default_registration_puts_the_synthetic_rest_pose_on_home() {
+    let cfg = patient_stack::config::PatientConfig::default();
+    let frame = cfg.task_frame.task_frame();
+    let home = patient_robot::arm::SimulatedArm::new(cfg.robot.clone()).measured();
+    for a in 0..teleop_protocol::wire::ARM_COUNT {
+        let rest = teleop_data::synthetic::rest_pose(a);
+        let registered = frame.arms[a].to_base(&rest);
+        assert!((registered.position_m - home.position_m).norm() < 1e-9, "arm {a}: {registered:?} vs {home:?}");
+        assert!(registered.orientation.angle_to(&home.orientation) < 1e-9, "arm {a}");
+        let back = frame.arms[a].to_task(&home);
+        assert!((back.position_m - rest.position_m).norm() < 1e-9, "arm {a}");
+    }
+}

@@ -64,27 +64,35 @@ pub fn run_fold(
 ) -> Result<(Recognizer, FoldRecognition)> {
     let (train, validation) = split_by_subject(features, &fold.train);
     let (model, history) = train_recognizer(&train, &validation, cfg, tc, progress)?;
+    let mut out = score_fold(&model, features, fold)?;
+    (out.train_trials, out.validation_trials, out.epochs) = (train.len(), validation.len(), history.len());
+    out.history = history;
+    Ok((model, out))
+}
+
+/// Scores `model` on the test trials of `fold` (a shipped or saved model of that fold: its
+/// training numbers are then not known here, and are 0).
+pub fn score_fold(model: &Recognizer, features: &[TrialFeatures], fold: &Fold) -> Result<FoldRecognition> {
     let mut confusion = Confusion::new();
     let mut edits = Vec::new();
     for &t in &fold.test {
-        let r = recognize_trial(&model, &features[t], 256)?;
+        let r = recognize_trial(model, &features[t], 256)?;
         confusion.merge(&r.confusion());
         edits.push(r.edit_score());
     }
-    let out = FoldRecognition {
+    Ok(FoldRecognition {
         held_out_trial: fold.held_out_trial,
-        train_trials: train.len(),
-        validation_trials: validation.len(),
+        train_trials: 0,
+        validation_trials: 0,
         test_trials: fold.test.len(),
         frames: confusion.total(),
         accuracy: confusion.accuracy(),
         macro_f1: confusion.macro_f1(),
         edit_score: edits.iter().sum::<f64>() / edits.len().max(1) as f64,
-        epochs: history.len(),
-        history,
+        epochs: 0,
+        history: Vec::new(),
         confusion,
-    };
-    Ok((model, out))
+    })
 }
 
 /// Every fold's outcome and the pooled numbers (`recognition.json`).

@@ -10,15 +10,19 @@
 //!   spirit of MTRSAP over both arms' K11 features in a 1 s window;
 //! - [`train`]: training with early stopping on a validation split of the training subjects;
 //! - [`metrics`]: frame accuracy, macro-F1 and the segmental edit score;
-//! - [`experiment`]: the recognizer over the leave-one-super-trial-out folds.
+//! - [`experiment`]: the recognizer over the leave-one-super-trial-out folds;
+//! - [`live`]: the recognizer online, over a sliding window of measured poses (sans-IO);
+//! - [`shipped`]: the shipped live recognizer, embedded in the binary.
 //!
 //! The crate sits above the pure core: nothing in `patient-core` depends on candle
 //! (`.ci/check-layers`).
 
 pub mod experiment;
+pub mod live;
 pub mod metrics;
 pub mod recognizer;
 pub mod seeded;
+pub mod shipped;
 pub mod train;
 pub mod windows;
 

@@ -198,6 +198,8 @@ pub struct Recognized {
 pub struct Recognizer {
     pub cfg: RecognizerConfig,
     pub norm: Normalizer,
+    /// The training data's frame rate, Hz, saved in the header.
+    pub frame_rate_hz: Option<f64>,
     params: Params,
     net: Net,
 }
@@ -209,9 +211,17 @@ pub struct ModelHeader {
     pub config: RecognizerConfig,
     pub features: usize,
     pub vocabulary: Vec<String>,
+    /// The kinematic frame rate the model was trained at, Hz: live, the window is sampled at
+    /// it. (Added to the shipped headers after their training; the weights did not change.)
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frame_rate_hz: Option<f64>,
     /// Everything else the trainer records (data set, seed, fold, revision, metrics).
     #[serde(default)]
     pub training: serde_json::Value,
+}
+
+fn model_error(path: &Path, message: String) -> LearnedError {
+    LearnedError::Model { path: path.display().to_string(), message }
 }
 
 /// The `model` of a recognizer's header.
@@ -222,7 +232,7 @@ impl Recognizer {
     pub fn new(cfg: RecognizerConfig, norm: Normalizer, seed: u64) -> Result<Self> {
         let mut params = Params::new(seed);
         let net = Net::new(&mut params, &cfg)?;
-        Ok(Self { cfg, norm, params, net })
+        Ok(Self { cfg, norm, frame_rate_hz: None, params, net })
     }
 
     pub fn params(&self) -> &Params {
@@ -264,6 +274,7 @@ impl Recognizer {
             config: self.cfg.clone(),
             features: FEATURES,
             vocabulary: vocabulary(),
+            frame_rate_hz: self.frame_rate_hz,
             training,
         };
         let json = serde_json::to_string_pretty(&header).map_err(|e| LearnedError::Data(e.to_string()))?;
@@ -276,13 +287,25 @@ impl Recognizer {
     /// (feature count, MP vocabulary, tensor shapes) is an error that names it.
     pub fn load(stem: &Path) -> Result<(Self, ModelHeader)> {
         let json_path = stem.with_extension("json");
-        let bad = |path: &Path, message: String| LearnedError::Model { path: path.display().to_string(), message };
-        let text = std::fs::read_to_string(&json_path).map_err(|e| bad(&json_path, e.to_string()))?;
-        let header: ModelHeader =
-            serde_json::from_str(&text).map_err(|e| bad(&json_path, format!("not a recognizer header: {e}")))?;
+        let st_path = stem.with_extension("safetensors");
+        let text = std::fs::read_to_string(&json_path).map_err(|e| model_error(&json_path, e.to_string()))?;
+        let weights = std::fs::read(&st_path).map_err(|e| model_error(&st_path, e.to_string()))?;
+        Self::from_bytes(&text, &weights, &json_path, &st_path)
+    }
+
+    /// A recognizer from its header text and safetensors bytes (a file's, or ones embedded in
+    /// the binary); `json_path` and `st_path` name them in errors.
+    pub fn from_bytes(
+        header_text: &str,
+        weights: &[u8],
+        json_path: &Path,
+        st_path: &Path,
+    ) -> Result<(Self, ModelHeader)> {
+        let header: ModelHeader = serde_json::from_str(header_text)
+            .map_err(|e| model_error(json_path, format!("not a recognizer header: {e}")))?;
         if header.model != MODEL_NAME || header.features != FEATURES || header.vocabulary != vocabulary() {
-            return Err(bad(
-                &json_path,
+            return Err(model_error(
+                json_path,
                 format!(
                     "model `{}` with {} features and MPs {:?}; this build reads `{MODEL_NAME}` with {FEATURES} and {:?}",
                     header.model,
@@ -292,14 +315,13 @@ impl Recognizer {
                 ),
             ));
         }
-        let st_path = stem.with_extension("safetensors");
-        let mut tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load(&st_path, &Device::Cpu)
-            .map_err(|e| bad(&st_path, e.to_string()))?
+        let mut tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load_buffer(weights, &Device::Cpu)
+            .map_err(|e| model_error(st_path, e.to_string()))?
             .into_iter()
             .collect();
         let vec_of = |t: Option<Tensor>, name: &str| -> Result<[f32; FEATURES]> {
-            let v: Vec<f32> = t.ok_or_else(|| bad(&st_path, format!("no `{name}`")))?.to_vec1()?;
-            v.try_into().map_err(|_| bad(&st_path, format!("`{name}` is not {FEATURES} values")))
+            let v: Vec<f32> = t.ok_or_else(|| model_error(st_path, format!("no `{name}`")))?.to_vec1()?;
+            v.try_into().map_err(|_| model_error(st_path, format!("`{name}` is not {FEATURES} values")))
         };
         let norm = Normalizer {
             mean: vec_of(tensors.remove("norm.mean"), "norm.mean")?,
@@ -307,10 +329,11 @@ impl Recognizer {
         };
         let expected = Recognizer::new(header.config.clone(), norm.clone(), 0)?.params.tensors();
         if let Some(missing) = expected.keys().find(|k| !tensors.contains_key(*k)) {
-            return Err(bad(&st_path, format!("no tensor `{missing}`")));
+            return Err(model_error(st_path, format!("no tensor `{missing}`")));
         }
         let mut params = Params::from_tensors(tensors)?;
-        let net = Net::new(&mut params, &header.config).map_err(|e| bad(&st_path, e.to_string()))?;
-        Ok((Self { cfg: header.config.clone(), norm, params, net }, header))
+        let net = Net::new(&mut params, &header.config).map_err(|e| model_error(st_path, e.to_string()))?;
+        let frame_rate_hz = header.frame_rate_hz;
+        Ok((Self { cfg: header.config.clone(), norm, frame_rate_hz, params, net }, header))
     }
 }

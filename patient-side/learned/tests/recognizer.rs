@@ -98,3 +98,71 @@ fn the_shipped_weights_load_and_recognize_their_held_out_trial() {
     }
     assert!(Recognizer::load(&dir.join("recognizer_all")).is_ok());
 }
+
+/// The online recognizer on a trial it never saw, as the live node feeds it: poses that went
+/// through the arm's base frame and back (default registration), with the quaternion sign
+/// flipped as forward kinematics may, one frame at a time. It recognizes nothing until its
+/// window is full, again after a reset and after a NaN pose, and labels the frames about as
+/// well as the offline pass.
+#[test]
+fn the_online_recognizer_labels_a_held_out_trial_frame_by_frame() {
+    use nalgebra::UnitQuaternion;
+    use patient_learned::live::OnlineRecognizer;
+    use teleop_protocol::frame::{RegistrationConfig, TaskFrame};
+    let dir = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/recognizer"));
+    let (model, _) = Recognizer::load(&dir.join("recognizer_T01")).unwrap();
+    let mut online = OnlineRecognizer::new(model).unwrap();
+    assert_eq!(online.frame_period_ns(), 33_333_333);
+    let data = tempfile::tempdir().unwrap();
+    teleop_data::synthetic::generate_dataset(data.path(), 8, 6, 1).unwrap();
+    let ds = Dataset::load(data.path()).unwrap();
+    let trial = ds.trials.iter().find(|t| t.subject == "S03" && t.trial == 1).unwrap();
+    let labels = trial.labels.as_ref().unwrap();
+    let reg = RegistrationConfig {
+        base_from_task_translation_m: [0.02, -0.01, -0.17],
+        base_from_task_rpy_rad: [0.1, -0.2, 0.5],
+        tool_correction_rpy_rad: [0.0, 0.0, -1.8],
+    };
+    let frame = TaskFrame::from_config(&[reg, reg]);
+    let w = online.window_frames();
+    let (mut right, mut scored) = (0usize, 0usize);
+    for (k, poses) in trial.kinematics.frames.iter().enumerate() {
+        let mut base = frame.to_base(poses);
+        if k % 2 == 1 {
+            base[0].orientation = UnitQuaternion::new_unchecked(-base[0].orientation.into_inner());
+        }
+        let out = online.push(k as u64 * 33_333_333, frame.to_task(&base)).unwrap();
+        assert_eq!(out.is_some(), k + 1 >= w, "frame {k}");
+        if let Some(o) = out {
+            for a in 0..2 {
+                scored += 1;
+                right += usize::from(o.arms[a].mp == labels[k].arm[a]);
+                assert!((0.0..=1.0).contains(&o.arms[a].confidence));
+            }
+        }
+    }
+    let accuracy = right as f64 / scored as f64;
+    assert!(accuracy > 0.85, "online accuracy {accuracy}");
+    let c = online.counters;
+    assert_eq!((c.warming_frames, c.recognitions), (w as u64 - 1, (trial.kinematics.frames.len() + 1 - w) as u64));
+    // A reset, then a NaN pose: each empties the window.
+    let first = trial.kinematics.frames[0];
+    online.reset();
+    for k in 0..w - 1 {
+        assert!(online.push(k as u64, first).unwrap().is_none());
+    }
+    let mut bad = first;
+    bad[1].position_m.y = f64::NAN;
+    assert!(online.push(0, bad).unwrap().is_none());
+    assert!(online.push(1, first).unwrap().is_none(), "the NaN emptied the window");
+    assert_eq!(online.counters.non_finite_frames, 1);
+}
+
+/// The model embedded in the binary is the shipped `recognizer_all` and says its frame rate.
+#[test]
+fn the_embedded_live_recognizer_is_the_shipped_one() {
+    let (model, header) = patient_learned::shipped::live_recognizer().unwrap();
+    assert_eq!(header.frame_rate_hz, Some(30.0));
+    assert_eq!(header.training["fold"], "all");
+    assert!(patient_learned::live::OnlineRecognizer::new(model).is_ok());
+}

@@ -94,6 +94,15 @@ pub struct EvalArgs {
     /// Highest false-positive rate the adaptive timer's tuning accepts.
     #[arg(long, default_value_t = 0.01)]
     max_fpr: f64,
+    /// `eval recognition`: score the fold models DIR/recognizer_T0k (from `train recognizer
+    /// --fold k` or an earlier run's OUT/models) instead of training. By default the shipped
+    /// fold models are scored when the data set is the one they were trained on (the default
+    /// synthetic set), and every fold is trained otherwise.
+    #[arg(long, value_name = "DIR")]
+    models: Option<PathBuf>,
+    /// `eval recognition`: train every fold even where a shipped model matches.
+    #[arg(long)]
+    retrain: bool,
 }
 
 /// Which data set: `--data`, or a generated synthetic one; shared by `eval` and `train`.
@@ -239,7 +248,13 @@ pub fn run(a: EvalArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let (root, ds) = a.data.load(&a.out)?;
     if a.experiment == Experiment::Recognition {
-        return crate::learn_cli::eval_recognition(&ds, &root, &a.out, a.data.seed, a.threads);
+        let source = match (&a.models, a.retrain) {
+            (Some(_), true) => return Err(anyhow!("--models and --retrain exclude each other")),
+            (Some(d), false) => crate::learn_cli::FoldModels::Dir(d.clone()),
+            (None, true) => crate::learn_cli::FoldModels::Train,
+            (None, false) => crate::learn_cli::FoldModels::Auto,
+        };
+        return crate::learn_cli::eval_recognition(&ds, &root, &a.out, a.data.seed, a.threads, &source);
     }
     let unlabelled = ds.trials.iter().filter(|t| t.labels.is_none()).count();
     if unlabelled > 0 {
@@ -292,7 +307,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         grid: TuningGrid { max_fpr: a.max_fpr, ..TuningGrid::default() },
         fig8_trial: 0,
         fig8_window_s: FIG8_WINDOW_S,
-        session: SessionOptions::default(),
+        session: SessionOptions { poses_in_task_frame: ds.manifest.in_task_frame(), ..SessionOptions::default() },
         record_trial: a.record_trial.map(|t| (t, a.out.join("recordings"))),
     };
     let total_s: f64 = ds.trials.iter().map(|t| t.kinematics.frames.len() as f64 / t.kinematics.rate_hz).sum();

@@ -7,11 +7,17 @@ use std::path::{Path, PathBuf};
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use patient_learned::experiment::{dataset_features, run_fold, split_by_subject, FoldRecognition, RecognitionReport};
+use patient_learned::experiment::{
+    dataset_features, run_fold, score_fold, split_by_subject, FoldRecognition, RecognitionReport,
+};
+use patient_learned::recognizer::Recognizer;
 use patient_learned::recognizer::RecognizerConfig;
+use patient_learned::shipped;
 use patient_learned::train::{train_recognizer, EpochRecord, Progress, TrainConfig};
+use patient_learned::windows::TrialFeatures;
+use serde::Serialize;
 use serde_json::json;
-use teleop_data::dataset::Dataset;
+use teleop_data::dataset::{Dataset, Fold};
 
 use crate::eval_cli::DataArgs;
 
@@ -101,6 +107,17 @@ fn write_curve(stem: &Path, title: &str, history: &[EpochRecord]) -> Result<()> 
     Ok(())
 }
 
+/// The data set's one kinematic frame rate, Hz (saved with each model: the live recognizer
+/// samples its window at it).
+fn frame_rate_hz(ds: &Dataset) -> Result<f64> {
+    let rates: Vec<f64> = ds.trials.iter().map(|t| t.kinematics.rate_hz).collect();
+    let first = *rates.first().ok_or_else(|| anyhow!("the data set has no trials"))?;
+    if rates.iter().any(|r| (r - first).abs() > 1e-9 * first) {
+        return Err(anyhow!("the data set's trials have different frame rates ({rates:?} Hz): a recognizer needs one"));
+    }
+    Ok(first)
+}
+
 /// What every saved model records about its training.
 fn training_record(ds: &Dataset, root: &Path, fold: &str, tc: &TrainConfig, threads: usize) -> serde_json::Value {
     json!({
@@ -137,6 +154,8 @@ pub fn train(a: TrainArgs) -> Result<()> {
         (model, history, serde_json::to_value(without_history(outcome))?)
     };
     pb.finish_and_clear();
+    let mut model = model;
+    model.frame_rate_hz = Some(frame_rate_hz(&ds)?);
     let stem = a.out.join(format!("recognizer_{}", fold_name(&a.fold)));
     let mut training = training_record(&ds, &root, &a.fold, &tc, threads);
     training["history"] = serde_json::to_value(&record)?;
@@ -166,21 +185,92 @@ fn without_history(mut f: FoldRecognition) -> FoldRecognition {
     f
 }
 
-/// `eval recognition`: trains and scores the recognizer on every fold; writes
-/// `recognition.json` (pooled `accuracy` on top), each fold's model and loss curve.
-pub fn eval_recognition(ds: &Dataset, root: &Path, out: &Path, seed: u64, threads: Option<usize>) -> Result<()> {
+/// Where `eval recognition` takes each fold's model from.
+#[derive(Clone, Debug)]
+pub enum FoldModels {
+    /// The shipped fold models when they were trained on this data set, else train.
+    Auto,
+    /// `DIR/recognizer_T0k` from `train recognizer --fold k` or an earlier `eval recognition`.
+    Dir(PathBuf),
+    /// Train every fold.
+    Train,
+}
+
+/// The model of `fold` that `source` gives without training, and how to name it; `None` to
+/// train. A named file that is missing, corrupt or of another shape is an error.
+fn given_model(source: &FoldModels, ds: &Dataset, held_out: u32) -> Result<Option<(Recognizer, String)>> {
+    match source {
+        FoldModels::Train => Ok(None),
+        FoldModels::Dir(dir) => {
+            let stem = dir.join(format!("recognizer_T{held_out:02}"));
+            let (model, header) = Recognizer::load(&stem).with_context(|| format!("--models {}", dir.display()))?;
+            if !shipped::trained_on(&header, ds) {
+                tracing::warn!(model = %stem.display(), "this model's header names another data set than the one scored");
+            }
+            Ok(Some((model, stem.display().to_string())))
+        }
+        FoldModels::Auto => match shipped::fold_recognizer(held_out) {
+            Some(loaded) => {
+                let (model, header) = loaded.context("a shipped fold model")?;
+                let name = format!("models/recognizer/recognizer_T{held_out:02} (embedded)");
+                Ok(shipped::trained_on(&header, ds).then_some((model, name)))
+            }
+            None => Ok(None),
+        },
+    }
+}
+
+/// `recognition.json`: the pooled numbers on top, then where they come from.
+#[derive(Serialize)]
+struct RecognitionFile<'a> {
+    #[serde(flatten)]
+    report: &'a RecognitionReport,
+    synthetic: bool,
+    data_set: serde_json::Value,
+    /// Per fold: the model file scored, or "trained" (this run trained it).
+    models: Vec<String>,
+    model: RecognizerConfig,
+    train: TrainConfig,
+    threads: usize,
+    revision: String,
+}
+
+/// `eval recognition`: scores the recognizer on every fold, with the fold models `source`
+/// gives or trained here; writes `recognition.json` (pooled `accuracy` on top), and each
+/// trained fold's model and loss curve under `models/`.
+pub fn eval_recognition(
+    ds: &Dataset,
+    root: &Path,
+    out: &Path,
+    seed: u64,
+    threads: Option<usize>,
+    source: &FoldModels,
+) -> Result<()> {
     let threads = fix_threads(threads.unwrap_or(2));
     let features = dataset_features(ds)?;
     let tc = TrainConfig { seed, ..TrainConfig::default() };
     let cfg = RecognizerConfig::default();
     let models = out.join("models");
-    std::fs::create_dir_all(&models).with_context(|| format!("creating {}", models.display()))?;
-    let mut folds = Vec::new();
-    for fold in ds.loso_folds() {
+    // Every given model is read before any work: a bad file fails at start.
+    let folds_and_models = ds
+        .loso_folds()
+        .into_iter()
+        .map(|f| given_model(source, ds, f.held_out_trial).map(|m| (f, m)))
+        .collect::<Result<Vec<_>>>()?;
+    let (mut folds, mut used) = (Vec::new(), Vec::new());
+    for (fold, given) in folds_and_models {
         let name = format!("T{:02}", fold.held_out_trial);
-        let pb = progress_bar(&format!("recognizer, fold {name}"));
-        let (model, outcome) = run_fold(&features, &fold, &cfg, &tc, &mut |p| tick(&pb, p))?;
-        pb.finish_and_clear();
+        let outcome = match given {
+            Some((model, file)) => {
+                tracing::info!(fold = %name, model = %file, "scoring a given model (no training)");
+                used.push(file);
+                score_fold(&model, &features, &fold)?
+            }
+            None => {
+                used.push("trained".into());
+                train_and_save_fold(ds, root, &features, &fold, &models, (&cfg, &tc, threads))?
+            }
+        };
         tracing::info!(
             fold = %name,
             accuracy = format!("{:.3}", outcome.accuracy),
@@ -189,30 +279,22 @@ pub fn eval_recognition(ds: &Dataset, root: &Path, out: &Path, seed: u64, thread
             epochs = outcome.epochs,
             "fold scored"
         );
-        let stem = models.join(format!("recognizer_{name}"));
-        let mut training = training_record(ds, root, &fold.held_out_trial.to_string(), &tc, threads);
-        training["history"] = serde_json::to_value(&outcome.history)?;
-        model.save(&stem, training).with_context(|| format!("saving {}", stem.display()))?;
-        write_curve(&stem, &format!("recognizer, fold {name}"), &outcome.history)?;
         folds.push(outcome);
     }
     let report = RecognitionReport::new(folds);
     let path = out.join("recognition.json");
-    let body = json!({
-        "accuracy": report.accuracy,
-        "accuracy_std_over_folds": report.accuracy_std_over_folds,
-        "macro_f1": report.macro_f1,
-        "edit_score": report.edit_score,
-        "frames": report.frames,
-        "synthetic": ds.manifest.synthetic,
-        "data_set": {"root": root, "manifest": ds.manifest},
-        "model": cfg,
-        "train": tc,
-        "threads": threads,
-        "revision": git_revision(),
-        "folds": report.folds,
-    });
-    std::fs::write(&path, serde_json::to_string_pretty(&body)?)
+    let file = RecognitionFile {
+        report: &report,
+        synthetic: ds.manifest.synthetic,
+        data_set: json!({"root": root, "manifest": ds.manifest}),
+        models: used,
+        model: cfg,
+        train: tc,
+        threads,
+        revision: git_revision(),
+    };
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::write(&path, serde_json::to_string_pretty(&file)?)
         .with_context(|| format!("writing {}", path.display()))?;
     println!(
         "{}",
@@ -220,4 +302,28 @@ pub fn eval_recognition(ds: &Dataset, root: &Path, out: &Path, seed: u64, thread
                "accuracy_std_over_folds": report.accuracy_std_over_folds, "synthetic": ds.manifest.synthetic})
     );
     Ok(())
+}
+
+/// Trains the model of `fold` (with a progress bar), saves it with its loss curve under
+/// `models`, and scores it.
+fn train_and_save_fold(
+    ds: &Dataset,
+    root: &Path,
+    features: &[TrialFeatures],
+    fold: &Fold,
+    models: &Path,
+    (cfg, tc, threads): (&RecognizerConfig, &TrainConfig, usize),
+) -> Result<FoldRecognition> {
+    let name = format!("T{:02}", fold.held_out_trial);
+    std::fs::create_dir_all(models).with_context(|| format!("creating {}", models.display()))?;
+    let pb = progress_bar(&format!("recognizer, fold {name}"));
+    let (mut model, outcome) = run_fold(features, fold, cfg, tc, &mut |p| tick(&pb, p))?;
+    pb.finish_and_clear();
+    model.frame_rate_hz = Some(frame_rate_hz(ds)?);
+    let stem = models.join(format!("recognizer_{name}"));
+    let mut training = training_record(ds, root, &fold.held_out_trial.to_string(), tc, threads);
+    training["history"] = serde_json::to_value(&outcome.history)?;
+    model.save(&stem, training).with_context(|| format!("saving {}", stem.display()))?;
+    write_curve(&stem, &format!("recognizer, fold {name}"), &outcome.history)?;
+    Ok(outcome)
 }

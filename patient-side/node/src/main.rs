@@ -4,6 +4,8 @@
 
 mod eval_cli;
 mod learn_cli;
+mod live_accuracy;
+mod live_recognizer;
 mod node;
 mod resim;
 
@@ -177,6 +179,10 @@ fn run(a: RunArgs) -> Result<()> {
         if !(d > 0.0 && d.is_finite()) {
             return Err(anyhow!("--duration-s must be a positive number of seconds, got {d}"));
         }
+    }
+    // The recognizer's matrix products on one thread: the other core is the control loop's.
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
     }
     let stop = Arc::new(AtomicBool::new(false));
     let handler_stop = stop.clone();
@@ -372,6 +378,7 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
             "estop_left_only_by_reset": estop_left_only_by_reset,
         },
         "position_rmse_mm": path_report.as_ref().and_then(|r| r.position_rmse_mm),
+        "recognition": console_rec.as_ref().and_then(|c| live_accuracy::live_accuracy(&patient_rec, c)),
         "path_error": path_report,
         "controller": patient.get("controller").cloned().unwrap_or(Value::Null),
         // Switches to Short-Term Recovery whose awaited packet then arrived (late, not lost).

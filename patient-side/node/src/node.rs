@@ -20,18 +20,20 @@ use std::sync::mpsc::{self, Receiver};
 use std::sync::{Arc, Mutex};
 
 use anyhow::{anyhow, Context, Result};
+use patient_core::context::MotionContext;
 use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand, RecoveryController};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::frames::{mode_event_record, world_from_base, ARM_FRAMES, TOOL_FRAMES};
+use patient_stack::frames::{mode_event_record, motion_context_record, world_from_base, ARM_FRAMES, TOOL_FRAMES};
 use patient_stack::tick::{PatientLoop, TickOutput};
 
-use crate::resim;
+use crate::{live_recognizer, resim};
 use serde_json::{json, Value};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::{open_session, ZenohOptions};
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::ArmPose;
+use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{Message, Mode, ModeEvent, RobotFeedback, ARM_COUNT, MAX_MESSAGE_LEN};
 use teleop_protocol::RateLimiter;
 use teleop_record::records::{
@@ -96,6 +98,7 @@ fn start_recording(opts: &NodeOptions, time_offset_ns: u64) -> Result<(Recording
         records::ANCHOR.channel(),
         records::MONITOR.channel(),
         records::MALFORMED.channel(),
+        records::RECOGNIZED_MP.channel(),
         records::TOOL_POSE[0].channel(),
         records::TOOL_POSE[1].channel(),
         records::TF.channel(),
@@ -197,6 +200,12 @@ struct Shared {
     setpoints: Arc<Mutex<[ArmPose; ARM_COUNT]>>,
     status: Arc<Mutex<ControlStatus>>,
     max_ik_error_m: Arc<Mutex<f64>>,
+    /// The recognizer's newest output, taken by the control loop (which never waits for it).
+    context_slot: Arc<Mutex<Option<MotionContext>>>,
+    /// The MP per arm the feedback carries (the latest recognized; `None` until trusted).
+    recognized: Arc<Mutex<[Option<MotionPrimitive>; ARM_COUNT]>>,
+    /// Resets the controller honoured so far: the recognizer empties its window on each.
+    resets_honoured: Arc<AtomicU64>,
 }
 
 /// The robot thread: both simulated PSMs' IK, joint PD and dynamics at the PD rate, tracking
@@ -266,13 +275,14 @@ fn spawn_feedback(
             let now = clock.now_ns();
             let st = sh.robot_state.lock().map(|s| *s).ok();
             let cs = sh.status.lock().map(|s| *s).ok();
+            let motion_primitive = sh.recognized.lock().map(|r| *r).unwrap_or([None; ARM_COUNT]);
             if let (Some(st), Some(cs)) = (st, cs) {
                 let fb = Message::RobotFeedback(RobotFeedback {
                     session_id: o.session_id,
                     feedback_seq: seq,
                     robot_time_ns: now,
                     mode: cs.mode,
-                    motion_primitive: [None; ARM_COUNT],
+                    motion_primitive,
                     head_seq: cs.head_seq,
                     measured: st.measured,
                 });
@@ -408,10 +418,15 @@ fn control_loop(
         }
         let resets = drain_inputs(&inputs.rx, &mut packets, &mut out);
         let consumed = if recording.on() { resim::tick_packets(&packets) } else { Vec::new() };
+        let context = sh.context_slot.try_lock().ok().and_then(|mut slot| slot.take());
+        if let Some(ctx) = context {
+            out.patient.set_motion_context(ctx);
+        }
         let tick = out
             .patient
             .tick(now, &mut packets, || sh.robot_state.lock().map(|s| s.measured).unwrap_or([home; ARM_COUNT]));
         publish_tick(&tick, now, opts.session_id, sh, recording, mode_tx, &mut out);
+        sh.resets_honoured.store(out.patient.controller().counters().resets_honoured, Ordering::Relaxed);
         if let Some(f) = &tick.step.fault {
             if let Some(suppressed) = fault_log.allow(now) {
                 tracing::warn!(fault = %f, suppressed, "predictor fault: fell back to a safer behaviour");
@@ -426,7 +441,13 @@ fn control_loop(
         recording.send(
             &records::PATIENT_TICK,
             now,
-            TickRecord { now_ns: now, packets: consumed, resets, reanchored_at },
+            TickRecord {
+                now_ns: now,
+                packets: consumed,
+                resets,
+                reanchored_at,
+                motion_context: context.as_ref().map(motion_context_record),
+            },
         );
         if now.saturating_sub(last_monitor_record) >= MONITOR_RECORD_PERIOD_NS {
             last_monitor_record = now;
@@ -539,6 +560,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     let time_offset_ns = unix_time_ns();
     let (recording, recorder) = start_recording(&opts, time_offset_ns)?;
 
+    let recognizer = live_recognizer::load(&opts.config.recognizer, opts.config.task_frame.task_frame())?;
     let session = open_session(&opts.zenoh)?;
     let cmd_key = if opts.direct { keys.console_cmd.clone() } else { keys.patient_cmd.clone() };
     // Feedback is periodic and superseded by the next one: Zenoh's default (drop under
@@ -570,6 +592,9 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
             reference: [home; ARM_COUNT],
         })),
         max_ik_error_m: Arc::new(Mutex::new(0.0f64)),
+        context_slot: Arc::new(Mutex::new(None)),
+        recognized: Arc::new(Mutex::new([None; ARM_COUNT])),
+        resets_honoured: Arc::new(AtomicU64::new(0)),
     };
     let robot = spawn_robot(&opts.config, home, clock, sh.clone())?;
     let fo = FeedbackOptions {
@@ -578,6 +603,25 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         time_offset_ns,
     };
     let feedback = spawn_feedback(feedback_pub, fo, clock, sh.clone(), recording.clone())?;
+    let recognizer_thread = match recognizer {
+        Some(r) => {
+            tracing::info!(model = %r.name, "MP recognizer running on the measured poses");
+            let publisher = session
+                .declare_publisher(keys.recognized_mp.clone())
+                .wait()
+                .map_err(|e| anyhow!("publisher {}: {e}", keys.recognized_mp))?;
+            let state = sh.robot_state.clone();
+            let links = live_recognizer::Links {
+                stop: stop.clone(),
+                measured: Box::new(move || state.lock().map(|s| s.measured).ok()),
+                context_slot: sh.context_slot.clone(),
+                recognized: sh.recognized.clone(),
+                resets_honoured: sh.resets_honoured.clone(),
+            };
+            Some(live_recognizer::spawn(r, publisher, clock, links, recording.clone())?)
+        }
+        None => None,
+    };
 
     tracing::info!(session = opts.session_id, command_key = %cmd_key, timer = ?opts.config.timer.kind, "patient side running");
     let outcome = control_loop(&opts, &inputs, clock, home, &sh, &recording, &mode_tx);
@@ -585,12 +629,15 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     drop(mode_tx);
     let robot_result = robot.join();
     let feedback_failed = feedback.join().map_err(|_| anyhow!("the feedback thread panicked"));
+    let recognizer_outcome =
+        recognizer_thread.map(|h| h.join().map_err(|_| anyhow!("the recognizer thread panicked"))).transpose()?;
     let mode_failed = mode_thread.join().map_err(|_| anyhow!("the mode-event thread panicked"));
     let counters = ThreadCounters {
         malformed: inputs.malformed.load(Ordering::Relaxed),
         inputs_undelivered: inputs.undelivered.load(Ordering::Relaxed),
         feedback_failed: feedback_failed?,
         mode_events_failed: mode_failed?,
+        recognizer: recognizer_outcome,
     };
     drop(inputs);
     if let Err(e) = session.close().wait() {
@@ -608,6 +655,7 @@ struct ThreadCounters {
     inputs_undelivered: u64,
     feedback_failed: u64,
     mode_events_failed: u64,
+    recognizer: Option<live_recognizer::RecognizerOutcome>,
 }
 
 /// Closes the recording: the recorder thread drains its channel, finishes the file.
@@ -658,6 +706,8 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "mode_events_publish_failed": tc.mode_events_failed + o.mode_events_undelivered,
         "records_dropped": recording.dropped(),
         "resets_received": o.resets_received,
+        "recognizer": tc.recognizer,
+        "motion_context_refused": controller.motion_context().refused,
         "max_ik_error_mm": sh.max_ik_error_m.lock().map(|m| *m * 1e3).unwrap_or(f64::NAN),
         "rss_kb_start": o.rss_kb_start,
         "rss_kb_end": rss_kb(),

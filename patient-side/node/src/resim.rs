@@ -11,10 +11,11 @@
 use std::path::Path;
 
 use anyhow::{anyhow, Context, Result};
+use patient_core::context::MotionContext;
 use patient_core::controller::{CommandOrigin, ReceivedCommand};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::frames::mode_event_record;
+use patient_stack::frames::{mode_event_record, motion_context_of};
 use patient_stack::tick::PatientLoop;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
@@ -41,6 +42,7 @@ struct TickInput {
     packets: Vec<ReceivedCommand>,
     resets: u32,
     reanchored_at: Option<[ArmPose; ARM_COUNT]>,
+    motion_context: Option<MotionContext>,
 }
 
 /// Decodes a tick record, `None` if a command or pose in it is not valid.
@@ -54,7 +56,11 @@ fn tick_input(t: &TickRecord) -> Option<TickInput> {
         None => None,
         Some([a, b]) => Some([a.to_pose()?, b.to_pose()?]),
     };
-    Some(TickInput { now_ns: t.now_ns, packets, resets: t.resets, reanchored_at })
+    let motion_context = match &t.motion_context {
+        None => None,
+        Some(r) => Some(motion_context_of(r)?),
+    };
+    Some(TickInput { now_ns: t.now_ns, packets, resets: t.resets, reanchored_at, motion_context })
 }
 
 /// One output of the loop, in the form the live node recorded it. Records compare by value:
@@ -137,6 +143,9 @@ pub fn resim(path: &Path) -> Result<ResimReport> {
             .ok_or_else(|| anyhow!("{}: tick record {i} holds an invalid command or pose", path.display()))?;
         for _ in 0..input.resets {
             patient.request_reset();
+        }
+        if let Some(ctx) = input.motion_context {
+            patient.set_motion_context(ctx);
         }
         let recorded_measured = input.reanchored_at;
         let out = patient.tick(input.now_ns, &mut input.packets, || {
@@ -260,7 +269,7 @@ mod tests {
                 executed += 1;
             }
             let reanchored_at = out.reanchored_at.map(|m| m.each_ref().map(records::PoseRecord::from));
-            let tick = TickRecord { now_ns: now, packets: consumed, resets, reanchored_at };
+            let tick = TickRecord { now_ns: now, packets: consumed, resets, reanchored_at, motion_context: None };
             rec.record(&records::PATIENT_TICK, now, &tick).unwrap();
         }
         rec.finish().unwrap();

@@ -245,6 +245,124 @@ fn train_recognizer_writes_weights_header_and_curve_reproducibly() {
     );
 }
 
+/// A COMPASS-layout set in the real format: the four **real** DESK label files of
+/// `shared/data` (COMPASS object names, two-label lines, irregularities), each used for two
+/// of eight trials (S01–S04 × T01–T02), beside kinematics in
+/// the real 16-column layout, scaled like the real first row and with its quaternion sign
+/// flips, but whose motion is **synthetic** (a pattern per labelled MP), and no manifest.
+fn real_format_set(root: &std::path::Path) {
+    let fixtures = concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared/data/tests/fixtures/motion_primitives");
+    std::fs::create_dir_all(root.join("kinematics")).unwrap();
+    std::fs::create_dir_all(root.join("motion_primitives")).unwrap();
+    // First data row of the real Peg_Transfer_S01_T01.csv, for scale.
+    let base = [
+        [0.0909959, -0.0478707, 0.0816966, 0.2208655, -0.184743, 0.7276337, 0.6226055, 0.98496472],
+        [-0.0340709, -0.0472889, 0.0906154, -0.2631081, -0.2482106, 0.6702761, -0.6479935, 0.57513446],
+    ];
+    let real = ["Peg_Transfer_S01_T02", "Peg_Transfer_S04_T01", "Peg_Transfer_S06_T01", "Peg_Transfer_S08_T01"];
+    // Four subjects × trial numbers 1 and 2, each taking one of the real label files.
+    for (i, name) in (1..=4).flat_map(|s| (1..=2).map(move |t| format!("Peg_Transfer_S0{s}_T0{t}"))).enumerate() {
+        let labels = std::fs::read_to_string(format!("{fixtures}/{}.txt", real[i % 4])).unwrap();
+        std::fs::write(root.join("motion_primitives").join(format!("{name}.txt")), &labels).unwrap();
+        let ranges: Vec<(usize, usize, u8)> = labels
+            .lines()
+            .skip(1)
+            .filter_map(|line| {
+                let f: Vec<&str> = line.split_whitespace().collect();
+                Some((f.first()?.parse().ok()?, f.get(1)?.parse().ok()?, 1 + (f.get(2)?.len() % 5) as u8))
+            })
+            .collect();
+        let frames = ranges.iter().map(|r| r.1 + 1).max().unwrap() + 30;
+        let mut phase = vec![0u8; frames];
+        for (a, b, code) in ranges {
+            phase[a..=b].fill(code);
+        }
+        let mut kin = String::from("PSM1_position_x\tPSM1_position_y\tPSM1_position_z\tPSM1_orientation_x\tPSM1_orientation_y\tPSM1_orientation_z\tPSM1_orientation_w\tPSM1_gripper_angle\tPSM2_position_x\tPSM2_position_y\tPSM2_position_z\tPSM2_orientation_x\tPSM2_orientation_y\tPSM2_orientation_z\tPSM2_orientation_w\tPSM2_gripper_angle\n");
+        for (k, code) in phase.iter().enumerate() {
+            let t = k as f64 / 30.0;
+            let row: Vec<String> = (0..2)
+                .flat_map(|a| {
+                    let c = f64::from(*code);
+                    let sign = if (k / 97) % 2 == 1 { -1.0 } else { 1.0 };
+                    let b = base[a];
+                    let v = [
+                        b[0] + 0.004 * c * (0.7 * t).sin(),
+                        b[1] + 0.002 * c,
+                        b[2] + 0.003 * (c * t).cos(),
+                        sign * b[3],
+                        sign * b[4],
+                        sign * b[5],
+                        sign * b[6],
+                        0.2 * c,
+                    ];
+                    v.into_iter().map(|x| format!("{x:.7}")).collect::<Vec<_>>()
+                })
+                .collect();
+            kin.push_str(&row.join("\t"));
+            kin.push('\n');
+        }
+        std::fs::write(root.join("kinematics").join(format!("{name}.csv")), kin).unwrap();
+    }
+}
+
+/// The same commands train and evaluate the recognizer unchanged on a set in the real COMPASS
+/// format ([`real_format_set`]): the folds are the trial numbers, nothing matches the shipped
+/// models, so every fold trains; results say they are not synthetic.
+#[test]
+fn the_recognizer_trains_and_evaluates_on_the_real_compass_format() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("compass");
+    real_format_set(&data);
+    let out = dir.path().join("models");
+    let run = patient()
+        .args(["train", "recognizer", "--fold", "1", "--max-epochs", "2", "--max-seconds", "30", "--data"])
+        .arg(&data)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let header: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("recognizer_T01.json")).unwrap()).unwrap();
+    assert_eq!(header["frame_rate_hz"], 30.0);
+    assert_eq!(header["training"]["data_set"]["manifest"]["synthetic"], false);
+    assert!(out.join("recognizer_T01.safetensors").exists() && out.join("recognizer_T01_curve.png").exists());
+    let eval_dir = dir.path().join("recognition");
+    let recognition = |out: &std::path::Path, models: Option<&std::path::Path>| {
+        let mut cmd = patient();
+        cmd.args(["eval", "recognition", "--max-seconds", "30", "--data"]).arg(&data).arg("--out").arg(out);
+        if let Some(m) = models {
+            cmd.arg("--models").arg(m);
+        }
+        cmd.output().unwrap()
+    };
+    let read = |out: &std::path::Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(out.join("recognition.json")).unwrap()).unwrap()
+    };
+    let run = recognition(&eval_dir, None);
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let r = read(&eval_dir);
+    assert!(r["accuracy"].as_f64().is_some_and(|a| (0.0..=1.0).contains(&a)), "{r}");
+    assert_eq!(r["synthetic"], false);
+    assert_eq!(r["models"], serde_json::json!(["trained", "trained"]), "trial numbers 1 and 2, both trained");
+    assert_eq!(r["folds"].as_array().map(Vec::len), Some(2));
+    // Scoring the saved fold models again, without training, gives the same numbers.
+    let saved = eval_dir.join("models");
+    let again = dir.path().join("again");
+    let run = recognition(&again, Some(&saved));
+    assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    let r2 = read(&again);
+    assert_eq!(r2["accuracy"], r["accuracy"]);
+    assert!(r2["models"][0].as_str().is_some_and(|m| m.ends_with("recognizer_T01")), "{r2}");
+    // A corrupt model file is an error at start that names it.
+    std::fs::write(saved.join("recognizer_T02.safetensors"), b"not safetensors").unwrap();
+    let run = recognition(&dir.path().join("bad"), Some(&saved));
+    assert!(!run.status.success());
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    assert!(stderr.contains("recognizer_T02.safetensors"), "{stderr}");
+    assert!(!dir.path().join("bad").join("recognition.json").exists(), "nothing scored before the error");
+}
+
 /// A user error is one clear message, not a stack trace, even with RUST_BACKTRACE=1.
 #[test]
 fn user_errors_print_no_backtrace() {

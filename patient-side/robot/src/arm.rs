@@ -172,6 +172,41 @@ impl SimulatedArm {
         }
     }
 
+    /// Puts the arm at rest at `pose` (inverse kinematics from the current joints), as if it
+    /// had been driven there before the session; returns the IK residual, metres (an
+    /// unreachable or non-finite pose leaves the arm where it is and returns infinity).
+    pub fn place_at(&mut self, pose: &ArmPose) -> f64 {
+        if !pose.is_finite() {
+            return f64::INFINITY;
+        }
+        let (q, error_m) = self.joints_for(pose, &self.q);
+        if !error_m.is_finite() {
+            return f64::INFINITY;
+        }
+        self.q = q;
+        self.q_des = q;
+        self.qd = [0.0; ARM_JOINTS];
+        self.q_des_prev = None;
+        error_m
+    }
+
+    /// The joints (within limits) that put the tool at `pose`, by IK from `start`, and the IK
+    /// residual, metres. `pose` must be finite.
+    fn joints_for(&self, pose: &ArmPose, start: &[f64; ARM_JOINTS]) -> ([f64; ARM_JOINTS], f64) {
+        let target = Isometry3::from_parts(
+            Translation3::from(pose.position_m),
+            UnitQuaternion::new_normalize(pose.orientation.into_inner()),
+        );
+        let mut q0 = [0.0; DH_JOINTS];
+        q0.copy_from_slice(&start[..DH_JOINTS]);
+        let sol = inverse(&target, &q0, &self.cfg.limits, &self.ik);
+        let mut q = *start;
+        q[..DH_JOINTS].copy_from_slice(&sol.q);
+        q[6] = pose.gripper_rad;
+        self.cfg.limits.clamp(&mut q);
+        (q, sol.position_error_m)
+    }
+
     /// Measured tool pose (forward kinematics of the joint state).
     pub fn measured(&self) -> ArmPose {
         forward_pose(&self.q)
@@ -184,17 +219,9 @@ impl SimulatedArm {
     /// One PD period towards the Cartesian `setpoint`.
     pub fn step(&mut self, setpoint: &ArmPose, dt_s: f64) {
         if setpoint.is_finite() {
-            let target = Isometry3::from_parts(
-                Translation3::from(setpoint.position_m),
-                UnitQuaternion::new_normalize(setpoint.orientation.into_inner()),
-            );
-            let mut q0 = [0.0; DH_JOINTS];
-            q0.copy_from_slice(&self.q_des[..DH_JOINTS]);
-            let sol = inverse(&target, &q0, &self.cfg.limits, &self.ik);
-            self.max_ik_error_m = self.max_ik_error_m.max(sol.position_error_m);
-            self.q_des[..DH_JOINTS].copy_from_slice(&sol.q);
-            self.q_des[6] = setpoint.gripper_rad;
-            self.cfg.limits.clamp(&mut self.q_des);
+            let (q, error_m) = self.joints_for(setpoint, &self.q_des);
+            self.max_ik_error_m = self.max_ik_error_m.max(error_m);
+            self.q_des = q;
         }
         let qd_des = match self.q_des_prev {
             Some(prev) if dt_s > 0.0 => std::array::from_fn(|i| (self.q_des[i] - prev[i]) / dt_s),
@@ -221,6 +248,25 @@ impl SimulatedArm {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn placing_the_arm_puts_its_tool_at_the_pose() {
+        let mut arm = SimulatedArm::new(RobotConfig::default());
+        let mut target = arm.measured();
+        target.position_m += Vector3::new(0.01, -0.005, 0.008);
+        target.orientation = UnitQuaternion::from_euler_angles(0.0, 0.0, 0.4) * target.orientation;
+        target.gripper_rad = 0.7;
+        let residual = arm.place_at(&target);
+        let m = arm.measured();
+        assert!(residual < 1e-6, "IK residual {residual}");
+        assert!((m.position_m - target.position_m).norm() < 1e-6);
+        assert!(m.orientation.angle_to(&target.orientation) < 1e-4);
+        assert!((m.gripper_rad - 0.7).abs() < 1e-12);
+        let mut bad = target;
+        bad.position_m.x = f64::NAN;
+        assert_eq!(arm.place_at(&bad), f64::INFINITY);
+        assert!((arm.measured().position_m - target.position_m).norm() < 1e-6, "a bad pose leaves it");
+    }
 
     #[test]
     fn arm_tracks_a_moving_setpoint_within_a_millimetre() {

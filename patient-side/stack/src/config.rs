@@ -14,6 +14,7 @@ use patient_core::ukf::UkfConfig;
 use crate::registry::{self, ShortTermKind, TimerKind};
 use patient_robot::arm::RobotConfig;
 use patient_robot::psm::ARM_JOINTS;
+use teleop_protocol::frame::{RegistrationConfig, TaskFrame};
 
 #[derive(Debug, Error)]
 pub enum ConfigError {
@@ -101,6 +102,67 @@ impl Default for PredictorConfig {
 /// below `r / 2π`; 10 keeps the discretisation error small (20 Hz at 1 kHz is 50×).
 pub const PD_RATE_PER_BANDWIDTH: f64 = 10.0;
 
+/// `[task_frame]`: the pegboard frame's registration to each PSM's base
+/// (`teleop_protocol::frame`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskFrameConfig {
+    /// PSM1 (arm 0, the right grasper of the synthetic set).
+    pub psm1: RegistrationConfig,
+    /// PSM2 (arm 1, the left grasper).
+    pub psm2: RegistrationConfig,
+}
+
+impl Default for TaskFrameConfig {
+    /// The synthetic board's rest pose of each grasper (`teleop_data::synthetic::rest_pose`:
+    /// (±0.030, 0, 0.050) m, tool rolled by π and yawed by ∓0.3 rad) on the simulated PSM's
+    /// home pose (forward kinematics of the default `home_joints`: (0, 0, −0.1237) m, rolled
+    /// by −π and yawed by π/2), board axes parallel to the bases': `t = home − rest`, `R = I`,
+    /// `C = Rz(−(π/2 ± 0.3))`. A test checks the match.
+    fn default() -> Self {
+        let arm = |x: f64, yaw: f64| RegistrationConfig {
+            base_from_task_translation_m: [x, 0.0, -0.1737],
+            base_from_task_rpy_rad: [0.0; 3],
+            tool_correction_rpy_rad: [0.0, 0.0, yaw],
+        };
+        Self {
+            psm1: arm(-0.030, -(std::f64::consts::FRAC_PI_2 + 0.3)),
+            psm2: arm(0.030, -(std::f64::consts::FRAC_PI_2 - 0.3)),
+        }
+    }
+}
+
+impl TaskFrameConfig {
+    /// The registrations, ready to map poses.
+    pub fn task_frame(&self) -> TaskFrame {
+        TaskFrame::from_config(&[self.psm1, self.psm2])
+    }
+}
+
+/// `[recognizer]`: the live node's MP recognizer (`patient-learned`), run off the control
+/// thread on the measured poses in the task frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecognizerSettings {
+    /// [`RecognizerSettings::SHIPPED`], the path of a saved model without its extension
+    /// (`DIR/recognizer_all` for `DIR/recognizer_all.safetensors` and `.json`), or
+    /// [`RecognizerSettings::OFF`].
+    pub model: String,
+}
+
+impl RecognizerSettings {
+    /// The shipped model embedded in the binary (`models/recognizer/recognizer_all`).
+    pub const SHIPPED: &'static str = "shipped";
+    /// No recognizer: the `MotionContext` slot stays empty.
+    pub const OFF: &'static str = "off";
+}
+
+impl Default for RecognizerSettings {
+    fn default() -> Self {
+        Self { model: Self::SHIPPED.into() }
+    }
+}
+
 /// The whole patient configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -113,6 +175,8 @@ pub struct PatientConfig {
     pub predictor: PredictorConfig,
     pub controller: ControllerConfig,
     pub robot: RobotConfig,
+    pub task_frame: TaskFrameConfig,
+    pub recognizer: RecognizerSettings,
 }
 
 impl Default for PatientConfig {
@@ -124,6 +188,8 @@ impl Default for PatientConfig {
             predictor: PredictorConfig::default(),
             controller: ControllerConfig::default(),
             robot: RobotConfig::default(),
+            task_frame: TaskFrameConfig::default(),
+            recognizer: RecognizerSettings::default(),
         }
     }
 }
@@ -241,6 +307,14 @@ impl PatientConfig {
         if !(self.predictor.long_term_stop_ms >= 0.0 && self.predictor.long_term_stop_ms.is_finite()) {
             return bad("predictor.long_term_stop_ms", "must be ≥ 0 milliseconds");
         }
+        for (key, r) in [("task_frame.psm1", &self.task_frame.psm1), ("task_frame.psm2", &self.task_frame.psm2)] {
+            if !r.is_finite() {
+                return bad(key, "every translation and angle must be a finite number");
+            }
+        }
+        if self.recognizer.model.trim().is_empty() {
+            return bad("recognizer.model", "must be \"shipped\", \"off\" or a model path (without extension)");
+        }
         let e = &self.robot.envelope;
         if !e.workspace_half_extent_m.iter().all(|v| positive(*v)) {
             return bad("robot.envelope.workspace_half_extent_m", "every extent must be > 0 metres");
@@ -304,6 +378,10 @@ mod tests {
             ("[robot]\npd_bandwidth_hz = 5000.0\n", "robot.pd_bandwidth_hz"),
             ("[controller.limits]\nmax_delta_position_m = inf\n", "controller.limits.max_delta_position_m"),
             ("[controller]\nmax_sequence_rate_hz = 0.0\n", "controller.max_sequence_rate_hz"),
+            (
+                "[task_frame.psm2]\nbase_from_task_translation_m = [0.0, nan, 0.0]\nbase_from_task_rpy_rad = [0.0, 0.0, 0.0]\ntool_correction_rpy_rad = [0.0, 0.0, 0.0]\n",
+                "task_frame.psm2",
+            ),
         ] {
             let e = PatientConfig::parse(text).unwrap_err().to_string();
             assert!(e.contains(key), "{text}: {e}");

@@ -6,8 +6,10 @@ use nalgebra::{UnitQuaternion, Vector3};
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
+use patient_core::context::{ArmActivity, MotionContext};
 use patient_core::controller::ModeTransition;
-use teleop_record::records::ModeEventRecord;
+use teleop_protocol::task::MotionPrimitive;
+use teleop_record::records::{ModeEventRecord, RecognizedArmRecord, RecognizedMpRecord};
 
 /// Frame of each arm's base (its remote centre of motion).
 pub const ARM_FRAMES: [&str; ARM_COUNT] = ["psm1_base", "psm2_base"];
@@ -35,4 +37,26 @@ pub fn mode_event_record(t: &ModeTransition, event_seq: u32) -> ModeEventRecord 
         reason: format!("{:?}", t.reason),
         head_seq: t.head_seq,
     }
+}
+
+/// A motion context as recorded on [`teleop_record::records::RECOGNIZED_MP`] (and in a tick
+/// record, for resim).
+pub fn motion_context_record(ctx: &MotionContext) -> RecognizedMpRecord {
+    RecognizedMpRecord {
+        window_end_ns: ctx.time_ns,
+        arms: ctx
+            .arms
+            .iter()
+            .map(|a| RecognizedArmRecord { mp: a.mp.label().into(), confidence: a.confidence })
+            .collect(),
+    }
+}
+
+/// The motion context a record holds; `None` if an MP label is unknown or an arm is missing.
+pub fn motion_context_of(r: &RecognizedMpRecord) -> Option<MotionContext> {
+    let arm = |a: usize| {
+        let rec = r.arms.get(a)?;
+        Some(ArmActivity { mp: MotionPrimitive::from_label(&rec.mp)?, confidence: rec.confidence })
+    };
+    Some(MotionContext { time_ns: r.window_end_ns, arms: [arm(0)?, arm(1)?] })
 }

@@ -1,14 +1,17 @@
 //! One control iteration of the patient side, the same for the live node (its 1 kHz thread)
 //! and the virtual-time harness (its counter): the recovery controller's step, re-anchoring
 //! after a reset, the Cartesian reference with its envelope, and the setpoint the PD loop
-//! tracks until the next iteration.
+//! tracks until the next iteration. The console's deltas are in the task frame's axes; the
+//! loop turns them into each arm's base frame (`[task_frame]`) before the reference.
 //!
 //! The caller owns time and the arms: it passes `now`, the packets that arrived since the
 //! last tick, and a way to read the arms' measured poses (asked for only when a reset
 //! re-anchors the reference, so the harness does not pay forward kinematics every tick).
 
+use patient_core::context::MotionContext;
 use patient_core::controller::{ReceivedCommand, RecoveryController, StepOutput};
 use patient_robot::arm::CartesianReference;
+use teleop_protocol::frame::TaskFrame;
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -30,6 +33,8 @@ pub struct TickOutput {
 pub struct PatientLoop {
     controller: RecoveryController,
     references: [CartesianReference; ARM_COUNT],
+    /// Turns the console's task-frame deltas into each base frame's axes.
+    task_frame: TaskFrame,
     period_ns: u64,
     /// `None` until the first tick, which advances the reference by one period.
     last_tick_ns: Option<u64>,
@@ -41,6 +46,7 @@ impl PatientLoop {
         Self {
             controller: crate::build_controller(cfg, session_id),
             references: std::array::from_fn(|a| CartesianReference::new(cfg.robot.envelope.clone(), home[a])),
+            task_frame: cfg.task_frame.task_frame(),
             period_ns: cfg.control_period_us * 1000,
             last_tick_ns: None,
         }
@@ -77,10 +83,15 @@ impl PatientLoop {
         let dt_s = dt_ns as f64 / 1e9;
         self.last_tick_ns = Some(now_ns);
         let setpoints = std::array::from_fn(|a| {
-            self.references[a].apply(&step.delta.arms[a]);
+            self.references[a].apply(&self.task_frame.arms[a].delta_to_base(&step.delta.arms[a]));
             self.references[a].advance(dt_s)
         });
         TickOutput { step, setpoints, reanchored_at }
+    }
+
+    /// Offers the recognizer's newest output to the controller's `MotionContext` slot.
+    pub fn set_motion_context(&mut self, ctx: MotionContext) -> bool {
+        self.controller.set_motion_context(ctx)
     }
 
     pub fn controller(&self) -> &RecoveryController {

@@ -46,6 +46,18 @@ pub struct Manifest {
     pub seed: Option<u64>,
     /// Subject (e.g. "S01") → skill.
     pub skills: BTreeMap<String, Skill>,
+    /// The frame the poses are in: `"task"` (`teleop_protocol::frame::TASK_FRAME`) for the
+    /// pegboard frame the patient's `[task_frame]` registers; absent when unknown (the
+    /// harness then starts each trial at the arm's home pose, by offset).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub frame: Option<String>,
+}
+
+impl Manifest {
+    /// Whether the poses are in the task frame.
+    pub fn in_task_frame(&self) -> bool {
+        self.frame.as_deref() == Some(teleop_protocol::frame::TASK_FRAME)
+    }
 }
 
 /// One trial.

@@ -57,6 +57,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::dataset::{Manifest, Skill};
+use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
 /// Generator name and version (in the manifest); the version changes whenever the same seed
@@ -97,6 +98,25 @@ const RELAXED: f64 = 0.5;
 /// Arm indices (COMPASS: PSM1 = right grasper, PSM2 = left).
 const R: usize = 0;
 const L: usize = 1;
+
+/// Each grasper's tool orientation at wrist yaw 0: pointing down (rolled by π), turned
+/// inwards by 0.3 rad.
+fn base_orientation(arm: usize) -> UnitQuaternion<f64> {
+    let yaw = if arm == R { -0.3 } else { 0.3 };
+    UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, yaw)
+}
+
+/// The tool orientation of `arm` at wrist yaw `yaw_rad` about the board's z.
+fn tool_orientation(arm: usize, yaw_rad: f64) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw_rad) * base_orientation(arm)
+}
+
+/// Where each grasper rests, in the board (task) frame: the pose every trial starts from.
+/// The patient's default `[task_frame]` registration puts it on the arm's home pose.
+pub fn rest_pose(arm: usize) -> ArmPose {
+    let arm = arm.min(ARM_COUNT - 1);
+    ArmPose { position_m: Vector3::from(REST[arm]), orientation: tool_orientation(arm, 0.0), gripper_rad: RELAXED }
+}
 
 fn source_pole(i: usize) -> Vector3<f64> {
     Vector3::new(-0.040 + 0.012 * (i % 2) as f64, -0.012 + 0.012 * (i / 2) as f64, 0.0)
@@ -400,10 +420,6 @@ pub fn generate_trial(subject: &str, trial: u32, skill: Skill, seed: u64) -> Gen
     }
     let envelope: [(f64, f64); ARM_COUNT] =
         std::array::from_fn(|_| (b.rng.random_range(0.1..0.5), b.rng.random_range(0.0..std::f64::consts::TAU)));
-    let base_q = [
-        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, -0.3),
-        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.3),
-    ];
     let mut kin = String::with_capacity(frames * 180);
     kin.push_str("PSM1_position_x\tPSM1_position_y\tPSM1_position_z\tPSM1_orientation_x\tPSM1_orientation_y\tPSM1_orientation_z\tPSM1_orientation_w\tPSM1_gripper_angle\tPSM2_position_x\tPSM2_position_y\tPSM2_position_z\tPSM2_orientation_x\tPSM2_orientation_y\tPSM2_orientation_z\tPSM2_orientation_w\tPSM2_gripper_angle\n");
     for k in 0..frames {
@@ -417,7 +433,7 @@ pub fn generate_trial(subject: &str, trial: u32, skill: Skill, seed: u64) -> Gen
                     * amplitude
                     / 3.0;
             }
-            let q = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), yaw) * base_q[arm];
+            let q = tool_orientation(arm, yaw);
             let q = q.quaternion();
             let sep = if arm == R { '\t' } else { '\n' };
             let _ = write!(
@@ -455,8 +471,13 @@ pub fn generate_dataset(out: &Path, subjects: usize, trials: u32, seed: u64) -> 
     for d in ["kinematics", "motion_primitives", "outcomes"] {
         std::fs::create_dir_all(out.join(d))?;
     }
-    let mut manifest =
-        Manifest { synthetic: true, generator: Some(GENERATOR.into()), seed: Some(seed), ..Default::default() };
+    let mut manifest = Manifest {
+        synthetic: true,
+        generator: Some(GENERATOR.into()),
+        seed: Some(seed),
+        frame: Some(teleop_protocol::frame::TASK_FRAME.into()),
+        ..Default::default()
+    };
     for s in 0..subjects {
         let subject = format!("S{:02}", s + 1);
         let skill = skill_of(s, subjects);

@@ -62,6 +62,21 @@ pub fn sleep_until(deadline: Instant, spin_ns: u64) {
     }
 }
 
+/// Makes the calling thread a background thread: on Linux `SCHED_IDLE`, which runs only when
+/// no normal thread wants its core, so a waking control loop always preempts it at once. For
+/// work beside the 1 kHz loop that must never delay it (the MP recognizer); elsewhere a no-op.
+pub fn make_current_thread_background() -> std::io::Result<()> {
+    #[cfg(target_os = "linux")]
+    {
+        let param = libc::sched_param { sched_priority: 0 };
+        // SAFETY: pid 0 is the calling thread; `param` is a valid, initialised struct.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) } != 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -75,5 +90,20 @@ mod tests {
         let deadline = c.instant_at(a + 2_000_000);
         sleep_until(deadline, 200_000);
         assert!(c.now_ns() >= a + 2_000_000);
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_background_thread_runs_under_sched_idle() {
+        let policy = std::thread::spawn(|| {
+            make_current_thread_background().expect("SCHED_IDLE needs no privilege");
+            // SAFETY: querying the calling thread's policy.
+            unsafe { libc::sched_getscheduler(0) }
+        })
+        .join()
+        .expect("thread");
+        assert_eq!(policy, libc::SCHED_IDLE);
+        // SAFETY: as above; this thread is untouched.
+        assert_ne!(unsafe { libc::sched_getscheduler(0) }, libc::SCHED_IDLE);
     }
 }

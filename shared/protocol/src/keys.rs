@@ -5,6 +5,7 @@
 //! teleop/<session>/patient/cmd        surgeon commands as delivered to the patient (relay output)
 //! teleop/<session>/patient/feedback   robot feedback, 100 Hz
 //! teleop/<session>/patient/mode       mode events
+//! teleop/<session>/patient/mp         the recognized motion primitive per arm, JSON
 //! teleop/<session>/console/reset      surgeon reset requests
 //! teleop/<session>/netem/stats        relay statistics, JSON, once a second
 //! ```
@@ -18,6 +19,7 @@ pub struct SessionKeys {
     pub patient_cmd: String,
     pub feedback: String,
     pub mode: String,
+    pub recognized_mp: String,
     pub reset: String,
     pub netem_stats: String,
 }
@@ -30,6 +32,7 @@ impl SessionKeys {
             patient_cmd: format!("{p}/patient/cmd"),
             feedback: format!("{p}/patient/feedback"),
             mode: format!("{p}/patient/mode"),
+            recognized_mp: format!("{p}/patient/mp"),
             reset: format!("{p}/console/reset"),
             netem_stats: format!("{p}/netem/stats"),
         }
@@ -43,7 +46,7 @@ mod tests {
     #[test]
     fn keys_are_distinct_and_carry_the_session() {
         let k = SessionKeys::new(42);
-        let all = [&k.console_cmd, &k.patient_cmd, &k.feedback, &k.mode, &k.reset, &k.netem_stats];
+        let all = [&k.console_cmd, &k.patient_cmd, &k.feedback, &k.mode, &k.recognized_mp, &k.reset, &k.netem_stats];
         for (i, a) in all.iter().enumerate() {
             assert!(a.starts_with("teleop/42/"));
             for b in &all[i + 1..] {

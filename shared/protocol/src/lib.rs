@@ -8,11 +8,13 @@
 //! - [`keys`]: the Zenoh key expressions of a session (strings only; no Zenoh dependency);
 //! - [`pose`]: arm poses and incremental commands (nalgebra, SI units, `base_from_tool`);
 //! - [`task`]: the peg-transfer task model (motion primitives);
+//! - [`frame`]: the task (pegboard) frame and its registration to each PSM's base;
 //! - [`RateLimiter`]: log throttling that takes `now`.
 
 // Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
 #![allow(clippy::needless_range_loop)]
 
+pub mod frame;
 pub mod keys;
 pub mod pose;
 pub mod task;

@@ -50,6 +50,11 @@ impl MotionPrimitive {
         Self::ALL.get(code as usize).copied()
     }
 
+    /// The MP whose [`MotionPrimitive::label`] is `label`.
+    pub fn from_label(label: &str) -> Option<Self> {
+        Self::ALL.iter().copied().find(|m| m.label() == label)
+    }
+
     /// The label as the paper and COMPASS write it (without the grasper side).
     pub fn label(self) -> &'static str {
         match self {
@@ -74,5 +79,9 @@ mod tests {
             assert_eq!(MotionPrimitive::from_code(mp.code()), Some(mp));
         }
         assert_eq!(MotionPrimitive::from_code(MotionPrimitive::UNKNOWN_CODE), None);
+        for mp in MotionPrimitive::ALL {
+            assert_eq!(MotionPrimitive::from_label(mp.label()), Some(mp));
+        }
+        assert_eq!(MotionPrimitive::from_label("Grasp"), None);
     }
 }

@@ -341,7 +341,13 @@ pub mod schemas {
     /// surgeon `resets` it honoured the request of, and the measured poses it re-anchored at.
     pub const PATIENT_TICK: SchemaDef = SchemaDef {
         name: "teleop.PatientTick",
-        jsonschema: r#"{"title":"teleop.PatientTick","type":"object","properties":{"now_ns":{"type":"integer"},"packets":{"type":"array"},"resets":{"type":"integer"},"reanchored_at":{"type":["array","null"]}}}"#,
+        jsonschema: r#"{"title":"teleop.PatientTick","type":"object","properties":{"now_ns":{"type":"integer"},"packets":{"type":"array"},"resets":{"type":"integer"},"reanchored_at":{"type":["array","null"]},"motion_context":{"type":["object","null"]}}}"#,
+    };
+
+    /// The live recognizer's output: the window's end and, per arm, the MP and its confidence.
+    pub const RECOGNIZED_MP: SchemaDef = SchemaDef {
+        name: "teleop.RecognizedMotionPrimitive",
+        jsonschema: r#"{"title":"teleop.RecognizedMotionPrimitive","type":"object","properties":{"window_end_ns":{"type":"integer"},"arms":{"type":"array","items":{"type":"object","properties":{"mp":{"type":"string"},"confidence":{"type":"number"}}}}}}"#,
     };
 
     /// A mode transition: `from`, `to`, `reason`, `head_seq`, `time_ns`.

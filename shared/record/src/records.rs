@@ -66,6 +66,8 @@ pub const PATIENT_STATE: Topic<PatientStateRecord> = Topic::new("/patient/state"
 pub const ANCHOR: Topic<AnchorRecord> = Topic::new("/patient/anchor", schemas::ANCHOR);
 /// The network monitor's statistics.
 pub const MONITOR: Topic<MonitorRecord> = Topic::new("/patient/monitor", schemas::STATS);
+/// The live recognizer's output (also published on `teleop/<s>/patient/mp`, as JSON).
+pub const RECOGNIZED_MP: Topic<RecognizedMpRecord> = Topic::new("/patient/recognized_mp", schemas::RECOGNIZED_MP);
 /// A packet that did not decode.
 pub const MALFORMED: Topic<MalformedRecord> = Topic::new("/patient/malformed", schemas::STATS);
 /// Each PSM's measured tool pose (Foxglove `PoseInFrame`, [`crate::pose_in_frame`]).
@@ -281,6 +283,25 @@ pub struct TickRecord {
     pub packets: Vec<TickPacket>,
     pub resets: u32,
     pub reanchored_at: Option<[PoseRecord; ARM_COUNT]>,
+    /// The recognizer output the controller's `MotionContext` slot took before this
+    /// iteration, if a new one came (absent in recordings from before the recognizer).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub motion_context: Option<RecognizedMpRecord>,
+}
+
+/// One arm's recognized MP: its label (`MotionPrimitive::label`) and confidence.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RecognizedArmRecord {
+    pub mp: String,
+    pub confidence: f32,
+}
+
+/// The live recognizer's output for the window ending at `window_end_ns` (the patient's
+/// clock), PSM1 first.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RecognizedMpRecord {
+    pub window_end_ns: u64,
+    pub arms: Vec<RecognizedArmRecord>,
 }
 
 /// The control loop's start time.

@@ -1,0 +1,68 @@
+//! The shipped recognizers, embedded in the binary (`models/recognizer/`, trained on the
+//! default SYNTHETIC set; `models/README.md` says how): `recognizer_all` for the live node,
+//! and one per LOSO fold for the harness. The live node uses the first unless its
+//! configuration names another model, so the README's one command runs activity-aware with
+//! no file to fetch; `eval recognition` scores the fold models when the data set is the one
+//! they were trained on (`matches`), and trains otherwise.
+
+use std::path::Path;
+
+use teleop_data::dataset::{Dataset, Manifest};
+
+use crate::recognizer::{ModelHeader, Recognizer};
+use crate::Result;
+
+macro_rules! shipped {
+    ($name:literal) => {
+        (
+            concat!("models/recognizer/", $name, " (embedded)"),
+            include_str!(concat!("../../../models/recognizer/", $name, ".json")),
+            include_bytes!(concat!("../../../models/recognizer/", $name, ".safetensors")).as_slice(),
+        )
+    };
+}
+
+/// One embedded model: how it is named, its header text, its weights.
+type Embedded = (&'static str, &'static str, &'static [u8]);
+
+/// The live recognizer (trained on every trial number).
+const LIVE: Embedded = shipped!("recognizer_all");
+/// The fold models, by held-out trial number 1…6.
+const FOLDS: [Embedded; 6] = [
+    shipped!("recognizer_T01"),
+    shipped!("recognizer_T02"),
+    shipped!("recognizer_T03"),
+    shipped!("recognizer_T04"),
+    shipped!("recognizer_T05"),
+    shipped!("recognizer_T06"),
+];
+
+/// How errors and logs name the live recognizer.
+pub const LIVE_RECOGNIZER_NAME: &str = LIVE.0;
+
+fn load((name, header, weights): Embedded) -> Result<(Recognizer, ModelHeader)> {
+    Recognizer::from_bytes(header, weights, Path::new(name), Path::new(name))
+}
+
+/// The shipped live recognizer.
+pub fn live_recognizer() -> Result<(Recognizer, ModelHeader)> {
+    load(LIVE)
+}
+
+/// The shipped model of the fold that holds out trial number `held_out`, if there is one.
+pub fn fold_recognizer(held_out: u32) -> Option<Result<(Recognizer, ModelHeader)>> {
+    let i = usize::try_from(held_out).ok()?.checked_sub(1)?;
+    FOLDS.get(i).map(|e| load(*e))
+}
+
+/// Whether a model's header says it was trained on `ds` as loaded: the same manifest
+/// (generator, seed, skills, synthetic; `frame` is not compared, older headers lack it) and
+/// the same number of trials. A data set without a manifest never matches.
+pub fn trained_on(header: &ModelHeader, ds: &Dataset) -> bool {
+    let data = &header.training["data_set"];
+    let Ok(m) = serde_json::from_value::<Manifest>(data["manifest"].clone()) else { return false };
+    let same = |a: &Manifest, b: &Manifest| {
+        a.synthetic == b.synthetic && a.generator == b.generator && a.seed == b.seed && a.skills == b.skills
+    };
+    ds.manifest.generator.is_some() && same(&m, &ds.manifest) && data["trials"] == ds.trials.len()
+}

@@ -353,6 +353,16 @@ impl RecoveryController {
         self.context.offer(ctx)
     }
 
+    /// Offers a learned model's horizon to the short-term predictor (`crate::horizon`).
+    pub fn offer_horizon(&mut self, h: crate::horizon::Horizon) -> bool {
+        self.short_term.offer_horizon(h)
+    }
+
+    /// What the short-term predictor did with horizons, if it uses them.
+    pub fn horizon_counters(&self) -> Option<crate::horizon::HorizonCounters> {
+        self.short_term.horizon_counters()
+    }
+
     /// The `MotionContext` slot.
     pub fn motion_context(&self) -> &ContextSlot {
         &self.context

@@ -8,6 +8,8 @@
 //! - [`timer`]: switching timers (`T_switch`, `T_expected`);
 //! - [`predictor`]: short-term predictor and long-term planner interfaces, with the
 //!   constant-velocity, hold, Kalman and decelerate-to-stop implementations;
+//! - [`horizon`]: short-term recovery from a learned model's predicted horizon, with the
+//!   Kalman filter behind it;
 //! - [`in_sequence`]: feeds a recursive predictor every real command in sequence order, late
 //!   ones by rewind and replay;
 //! - [`ukf`]: the paper's baseline predictor (Kalman position, quaternion-UKF orientation);
@@ -22,6 +24,7 @@
 
 pub mod context;
 pub mod controller;
+pub mod horizon;
 pub mod in_sequence;
 pub mod monitor;
 pub mod predictor;

@@ -51,6 +51,15 @@ pub trait ShortTermPredictor: Send {
     fn predict(&mut self, seq: u64) -> Result<BimanualDelta, PredictorError>;
     /// Forgets the history (after an E-Stop reset).
     fn reset(&mut self);
+    /// Offers a learned model's predicted horizon (`crate::horizon`); returns whether it was
+    /// kept. Predictors that do not use horizons refuse it.
+    fn offer_horizon(&mut self, _horizon: crate::horizon::Horizon) -> bool {
+        false
+    }
+    /// What a horizon-driven predictor did with its horizons; `None` for the others.
+    fn horizon_counters(&self) -> Option<crate::horizon::HorizonCounters> {
+        None
+    }
 }
 
 /// A predictor that is a recursion over the command stream in sequence order: one step per

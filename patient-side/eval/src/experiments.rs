@@ -26,6 +26,7 @@ use teleop_protocol::pose::COMMAND_AXES;
 use teleop_protocol::wire::ARM_COUNT;
 
 use crate::detection::{CycleCounts, DetectionCounts};
+use crate::horizon_feed::HorizonSource;
 use crate::path::{path_deviation, ErrorSums, PathDeviation};
 use crate::protocol::StreamSpec;
 use crate::session::{run_session, SessionOptions, TimerTracePoint};
@@ -118,6 +119,10 @@ pub struct EvalPlan {
     pub session: SessionOptions,
     /// Record every run of this trial (index) as MCAP into this directory.
     pub record_trial: Option<(usize, std::path::PathBuf)>,
+    /// The learned models of the horizon-driven kinds (`transformer`, `transformer_no_mp`),
+    /// by kind name and the held-out trial number of their fold; a trial whose fold has no
+    /// model runs no row of that kind.
+    pub horizon_sources: BTreeMap<(String, u32), HorizonSource>,
 }
 
 /// One cell of a results table, pooled over trials.
@@ -421,8 +426,14 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                     let mut cfg = paper.clone();
                     cfg.timer.kind = &registry::MEDIAN_STD;
                     cfg.predictor.short_term = pred;
+                    let mut opts = plan.session.clone();
+                    if pred.horizon.is_some() {
+                        let fold_model = plan.horizon_sources.get(&(pred.name.to_string(), ds.trials[i].trial));
+                        let Some(src) = fold_model else { continue };
+                        opts.horizon_source = Some(src.clone());
+                    }
                     let key: CellKey = ("fig7".into(), np.name.clone(), pred.name.into());
-                    let (cell, _) = run(&cfg, &delivery, &plan.session, &key);
+                    let (cell, _) = run(&cfg, &delivery, &opts, &key);
                     cells.push((key, cell));
                 }
             }

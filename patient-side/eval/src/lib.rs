@@ -17,6 +17,7 @@
 //! - [`protocol`]: the paper and live protocols (which stream the network impairs);
 //! - [`stream`]: a trial as the console streams it, and the network's verdicts;
 //! - [`session`]: one closed-loop run in virtual time;
+//! - [`horizon_feed`]: the learned predictor in virtual time, with its latency modelled;
 //! - [`detection`]: TP/FP/FN of the switching timer, per gap between arrivals;
 //! - [`path`]: DTW-aligned position and orientation RMSE per motion primitive;
 //! - [`tuning`]: the adaptive timer's constants tuned on training data;
@@ -31,6 +32,7 @@
 
 pub mod detection;
 pub mod experiments;
+pub mod horizon_feed;
 pub mod metrics;
 pub mod path;
 pub mod protocol;

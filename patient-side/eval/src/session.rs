@@ -22,6 +22,7 @@ use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
 
 use crate::detection::{ClosedLoopScorer, CycleCounts, DetectionCounts, IterationView};
+use crate::horizon_feed::{HorizonFeed, HorizonSource};
 use crate::path::{segment_errors, ErrorSums, DTW_BAND_S};
 use crate::stream::{Delivery, TrialStream};
 use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand};
@@ -66,11 +67,21 @@ pub struct SessionOptions {
     /// start at the registered first pose (`[task_frame]`) instead of the trial's start being
     /// put on the home pose.
     pub poses_in_task_frame: bool,
+    /// The learned predictor behind `predictor.short_term = "transformer"` (and
+    /// `"transformer_no_mp"`): its horizons are computed from the executed path and offered
+    /// after its latency (`crate::horizon_feed`).
+    pub horizon_source: Option<HorizonSource>,
 }
 
 impl Default for SessionOptions {
     fn default() -> Self {
-        Self { sample_period_ms: 10, timer_trace_s: None, tail_ms: 200, poses_in_task_frame: false }
+        Self {
+            sample_period_ms: 10,
+            timer_trace_s: None,
+            tail_ms: 200,
+            poses_in_task_frame: false,
+            horizon_source: None,
+        }
     }
 }
 
@@ -119,6 +130,26 @@ impl Anchor {
             position_m: self.arm.position_m + dp,
             orientation: dq * self.arm.orientation,
             gripper_rad: self.arm.gripper_rad + (p.gripper_rad - self.trial.gripper_rad),
+        }
+    }
+}
+
+impl Anchor {
+    /// The inverse of [`Anchor::map`]: a base-frame pose in the data set's frame.
+    fn unmap(&self, p: &ArmPose) -> ArmPose {
+        let r_inv = self.rotation.inverse();
+        let (dp, dq) = if self.rotation == UnitQuaternion::identity() {
+            (p.position_m - self.arm.position_m, p.orientation * self.arm.orientation.inverse())
+        } else {
+            (
+                r_inv * (p.position_m - self.arm.position_m),
+                r_inv * p.orientation * self.arm.orientation.inverse() * self.rotation,
+            )
+        };
+        ArmPose {
+            position_m: self.trial.position_m + dp,
+            orientation: dq * self.trial.orientation,
+            gripper_rad: self.trial.gripper_rad + (p.gripper_rad - self.arm.gripper_rad),
         }
     }
 }
@@ -187,6 +218,7 @@ pub fn run_session(
     let mut next_arrival = 0;
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(16);
     let mut episode = TriggerEpisode::new(period_ns);
+    let mut feed = opts.horizon_source.clone().map(|src| HorizonFeed::new(src, stream.period_ns));
     patient.start(0);
 
     for k in 0..iterations {
@@ -213,7 +245,17 @@ pub fn run_session(
         if std::mem::take(&mut reset_pending) {
             patient.request_reset();
         }
+        for h in feed.as_mut().map(|f| f.ready(now_ns)).unwrap_or_default() {
+            patient.offer_horizon(h);
+        }
         let tick = patient.tick(now_ns, &mut packets, || std::array::from_fn(|a| arms[a].measured()));
+        if let Some(f) = feed.as_mut() {
+            let executed = std::array::from_fn(|a| anchors[a].unmap(patient.references()[a].target()));
+            let known = stream.mp.get(patient.controller().monitor_stats().s_last.unwrap_or(0) as usize);
+            let mp =
+                known.map_or([MotionPrimitive::Idle; ARM_COUNT], |m| m.map(|x| x.unwrap_or(MotionPrimitive::Idle)));
+            f.after_tick(now_ns, tick.step.head_seq.unwrap_or(0), executed, mp);
+        }
         let out = &tick.step;
         let controller = patient.controller();
         if let (Some(base), true) = (out.anchor_base_seq, k > 0 && controller.counters().resets_honoured > 0) {

@@ -79,6 +79,7 @@ fn plan(fig7: bool, table2: bool, predictors: Vec<&'static ShortTermKind>) -> Ev
         fig8_window_s: (2.0, 4.0),
         session: SessionOptions::default(),
         record_trial: None,
+        horizon_sources: Default::default(),
     }
 }
 

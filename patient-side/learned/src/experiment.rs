@@ -17,16 +17,25 @@ use crate::{LearnedError, Result};
 
 /// The training trials of `fold` split into (train, validation) by subject (module docs).
 pub fn split_by_subject(features: &[TrialFeatures], train: &[usize]) -> (Vec<TrialFeatures>, Vec<TrialFeatures>) {
-    let mut subjects: Vec<&str> = train.iter().map(|&i| features[i].subject.as_str()).collect();
+    split_items_by_subject(features, |f| &f.subject, train)
+}
+
+/// [`split_by_subject`] for any per-trial item with a subject.
+pub fn split_items_by_subject<T: Clone>(
+    items: &[T],
+    subject: impl Fn(&T) -> &str,
+    train: &[usize],
+) -> (Vec<T>, Vec<T>) {
+    let mut subjects: Vec<&str> = train.iter().map(|&i| subject(&items[i])).collect();
     subjects.sort_unstable();
     subjects.dedup();
     let validation: Vec<&str> = subjects.iter().copied().skip(3).step_by(4).collect();
     let (mut tr, mut va) = (Vec::new(), Vec::new());
     for &i in train {
-        if validation.contains(&features[i].subject.as_str()) {
-            va.push(features[i].clone());
+        if validation.contains(&subject(&items[i])) {
+            va.push(items[i].clone());
         } else {
-            tr.push(features[i].clone());
+            tr.push(items[i].clone());
         }
     }
     if va.is_empty() {

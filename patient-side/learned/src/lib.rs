@@ -5,10 +5,15 @@
 //! - [`seeded`]: the parameter store with our own seeded initialisation and dropout (candle
 //!   cannot seed its CPU random generator), so the same data, seed and revision give
 //!   bitwise-identical weights;
+//! - [`encoder`]: the Transformer blocks the models share (linear, layer norm, encoder layer);
 //! - [`windows`]: a data set's trials as K11 feature windows and per-arm MP labels;
 //! - [`recognizer`]: the motion-primitive recognizer, a small Transformer encoder in the
 //!   spirit of MTRSAP over both arms' K11 features in a 1 s window;
 //! - [`train`]: training with early stopping on a validation split of the training subjects;
+//! - [`predictor`]: the MP-conditioned short-term predictor, a small Transformer that predicts
+//!   1 s of both arms' poses from 1 s of K11 and the MP labels;
+//! - [`train_predictor`]: its training (random-walk input noise, skill curriculum) and its
+//!   open-loop horizon error;
 //! - [`metrics`]: frame accuracy, macro-F1 and the segmental edit score;
 //! - [`experiment`]: the recognizer over the leave-one-super-trial-out folds;
 //! - [`live`]: the recognizer online, over a sliding window of measured poses (sans-IO);
@@ -17,13 +22,16 @@
 //! The crate sits above the pure core: nothing in `patient-core` depends on candle
 //! (`.ci/check-layers`).
 
+pub mod encoder;
 pub mod experiment;
 pub mod live;
 pub mod metrics;
+pub mod predictor;
 pub mod recognizer;
 pub mod seeded;
 pub mod shipped;
 pub mod train;
+pub mod train_predictor;
 pub mod windows;
 
 /// Errors of the learned models.

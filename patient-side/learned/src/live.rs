@@ -17,15 +17,12 @@
 use std::collections::VecDeque;
 
 use candle_core::{Device, Tensor};
-use nalgebra::UnitQuaternion;
 use serde::Serialize;
-use teleop_data::compass::KinematicsTrial;
-use teleop_data::dataset::k11_features;
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
 use crate::recognizer::{Recognized, Recognizer};
-use crate::windows::{FEATURES, FEATURES_PER_ARM};
+use crate::windows::{window_features, FEATURES};
 use crate::{LearnedError, Result};
 
 /// What the online recognizer counted.
@@ -104,7 +101,7 @@ impl OnlineRecognizer {
             return Ok(None);
         }
         let w = self.model.cfg.window;
-        self.window.push_back(std::array::from_fn(|a| self.in_training_hemisphere(a, poses[a])));
+        self.window.push_back(poses);
         while self.window.len() > w {
             self.window.pop_front();
         }
@@ -120,36 +117,13 @@ impl OnlineRecognizer {
         Ok(Some(OnlineOutput { time_ns, arms }))
     }
 
-    /// `pose` with its quaternion's sign on the side of the training data's mean quaternion
-    /// (`q` and `−q` are one rotation, but not one feature vector: forward kinematics and a
-    /// data set may pick either).
-    fn in_training_hemisphere(&self, a: usize, mut pose: ArmPose) -> ArmPose {
-        let o = a * FEATURES_PER_ARM + 3;
-        let m = &self.model.norm.mean[o..o + 4];
-        let q = pose.orientation.coords;
-        let dot = q.x * m[0] as f64 + q.y * m[1] as f64 + q.z * m[2] as f64 + q.w * m[3] as f64;
-        if dot < 0.0 {
-            pose.orientation = UnitQuaternion::new_unchecked(-pose.orientation.into_inner());
-        }
-        pose
-    }
-
     /// The window's standardised K11 features into `self.input`.
     fn fill_input(&mut self) {
-        let trial = KinematicsTrial {
-            name: String::new(),
-            rate_hz: self.frame_rate_hz,
-            frames: self.window.iter().copied().collect(),
-        };
-        let mut frame = [0f32; FEATURES];
-        for (k, arms) in k11_features(&trial).iter().enumerate() {
-            for (a, f) in arms.iter().enumerate() {
-                for (i, v) in f.iter().enumerate() {
-                    frame[a * FEATURES_PER_ARM + i] = *v as f32;
-                }
-            }
+        let frames: Vec<[ArmPose; ARM_COUNT]> = self.window.iter().copied().collect();
+        let norm = &self.model.norm;
+        for (k, frame) in window_features(&frames, self.frame_rate_hz, norm).iter().enumerate() {
             let out = &mut self.input[k * FEATURES..(k + 1) * FEATURES];
-            self.counters.clamped_values += self.model.norm.apply(&frame, out) as u64;
+            self.counters.clamped_values += norm.apply(frame, out) as u64;
         }
     }
 }

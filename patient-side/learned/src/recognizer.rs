@@ -15,12 +15,13 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor, D};
-use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
-use crate::seeded::{dropout, Init, Params};
+pub use crate::encoder::Mode;
+use crate::encoder::{EncoderLayer, LayerNorm, Linear};
+use crate::seeded::{Init, Params};
 use crate::windows::{mp_of, vocabulary, Normalizer, CLASSES, FEATURES};
 use crate::{LearnedError, Result};
 
@@ -45,108 +46,6 @@ impl Default for RecognizerConfig {
     }
 }
 
-/// `y = x·Wᵀ + b`.
-struct Linear {
-    w: Tensor,
-    b: Tensor,
-}
-
-impl Linear {
-    fn new(p: &mut Params, name: &str, inputs: usize, outputs: usize) -> Result<Self> {
-        let bound = 1.0 / (inputs as f64).sqrt();
-        Ok(Self {
-            w: p.get(&format!("{name}.weight"), &[outputs, inputs], Init::Uniform { bound })?,
-            b: p.get(&format!("{name}.bias"), &[outputs], Init::Uniform { bound })?,
-        })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.broadcast_matmul(&self.w.t()?)?.broadcast_add(&self.b)?)
-    }
-}
-
-/// Layer normalisation over the last axis.
-struct LayerNorm {
-    gain: Tensor,
-    bias: Tensor,
-}
-
-impl LayerNorm {
-    fn new(p: &mut Params, name: &str, d: usize) -> Result<Self> {
-        Ok(Self {
-            gain: p.get(&format!("{name}.weight"), &[d], Init::Constant(1.0))?,
-            bias: p.get(&format!("{name}.bias"), &[d], Init::Constant(0.0))?,
-        })
-    }
-
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let normed = centred.broadcast_div(&(var + 1e-5)?.sqrt()?)?;
-        Ok(normed.broadcast_mul(&self.gain)?.broadcast_add(&self.bias)?)
-    }
-}
-
-/// One pre-norm encoder layer.
-struct EncoderLayer {
-    norm1: LayerNorm,
-    qkv: Linear,
-    out: Linear,
-    norm2: LayerNorm,
-    ff1: Linear,
-    ff2: Linear,
-    heads: usize,
-}
-
-/// Dropout in training (with its stream), none in inference.
-pub struct Mode<'a> {
-    pub dropout: f64,
-    pub rng: Option<&'a mut ChaCha8Rng>,
-}
-
-impl Mode<'_> {
-    fn drop(&mut self, x: &Tensor) -> Result<Tensor> {
-        match self.rng.as_deref_mut() {
-            Some(rng) => dropout(x, self.dropout, rng),
-            None => Ok(x.clone()),
-        }
-    }
-}
-
-impl EncoderLayer {
-    fn new(p: &mut Params, name: &str, cfg: &RecognizerConfig) -> Result<Self> {
-        let d = cfg.d_model;
-        Ok(Self {
-            norm1: LayerNorm::new(p, &format!("{name}.norm1"), d)?,
-            qkv: Linear::new(p, &format!("{name}.qkv"), d, 3 * d)?,
-            out: Linear::new(p, &format!("{name}.out"), d, d)?,
-            norm2: LayerNorm::new(p, &format!("{name}.norm2"), d)?,
-            ff1: Linear::new(p, &format!("{name}.ff1"), d, cfg.ffn)?,
-            ff2: Linear::new(p, &format!("{name}.ff2"), cfg.ffn, d)?,
-            heads: cfg.heads,
-        })
-    }
-
-    fn attention(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let (b, t, d) = x.dims3()?;
-        let dh = d / self.heads;
-        let qkv = self.qkv.forward(x)?.reshape((b, t, 3, self.heads, dh))?.permute((2, 0, 3, 1, 4))?;
-        let (q, k, v) = (qkv.get(0)?.contiguous()?, qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
-        let scores = q.matmul(&k.t()?.contiguous()?)?.affine(1.0 / (dh as f64).sqrt(), 0.0)?;
-        let weights = mode.drop(&candle_nn::ops::softmax(&scores, D::Minus1)?)?;
-        let y = weights.matmul(&v)?.transpose(1, 2)?.reshape((b, t, d))?;
-        self.out.forward(&y)
-    }
-
-    fn forward(&self, x: &Tensor, mode: &mut Mode) -> Result<Tensor> {
-        let attended = self.attention(&self.norm1.forward(x)?, mode)?;
-        let h = (x + mode.drop(&attended)?)?;
-        let ff = self.ff2.forward(&self.ff1.forward(&self.norm2.forward(&h)?)?.relu()?)?;
-        Ok((&h + mode.drop(&ff)?)?)
-    }
-}
-
 /// The network (module docs).
 struct Net {
     embed: Linear,
@@ -167,7 +66,9 @@ impl Net {
         Ok(Self {
             embed: Linear::new(p, "embed", FEATURES, d)?,
             position: p.get("position", &[cfg.window, d], Init::Uniform { bound: 0.1 })?,
-            layers: (0..cfg.layers).map(|l| EncoderLayer::new(p, &format!("layer{l}"), cfg)).collect::<Result<_>>()?,
+            layers: (0..cfg.layers)
+                .map(|l| EncoderLayer::new(p, &format!("layer{l}"), d, cfg.heads, cfg.ffn))
+                .collect::<Result<_>>()?,
             norm: LayerNorm::new(p, "norm", d)?,
             head: Linear::new(p, "head", d, ARM_COUNT * CLASSES)?,
         })

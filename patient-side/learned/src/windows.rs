@@ -8,7 +8,10 @@
 //! [`Normalizer::CLAMP`] deviations out, is replaced or clamped and counted, so it never
 //! reaches the model as it is.
 
+use nalgebra::UnitQuaternion;
+use teleop_data::compass::KinematicsTrial;
 use teleop_data::dataset::{k11_features, Trial};
+use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -125,6 +128,44 @@ impl Normalizer {
         }
         fixed
     }
+}
+
+/// `pose` with its quaternion's sign on the side of `norm`'s mean quaternion for arm `a`
+/// (`q` and `−q` are one rotation, but not one feature vector: forward kinematics and a data
+/// set may pick either).
+pub fn in_training_hemisphere(norm: &Normalizer, a: usize, mut pose: ArmPose) -> ArmPose {
+    let o = a * FEATURES_PER_ARM + 3;
+    let m = &norm.mean[o..o + 4];
+    let q = pose.orientation.coords;
+    let dot = q.x * m[0] as f64 + q.y * m[1] as f64 + q.z * m[2] as f64 + q.w * m[3] as f64;
+    if dot < 0.0 {
+        pose.orientation = UnitQuaternion::new_unchecked(-pose.orientation.into_inner());
+    }
+    pose
+}
+
+/// K11 features of a window of consecutive frames at `rate_hz`, from the window alone (central
+/// differences inside it, a backward one at its newest frame: nothing after the window enters),
+/// each quaternion in `norm`'s hemisphere. What the online models see, and what the predictor
+/// trains on (a central difference at the last frame would show it the future).
+pub fn window_features(frames: &[[ArmPose; ARM_COUNT]], rate_hz: f64, norm: &Normalizer) -> Vec<[f32; FEATURES]> {
+    let trial = KinematicsTrial {
+        name: String::new(),
+        rate_hz,
+        frames: frames.iter().map(|f| std::array::from_fn(|a| in_training_hemisphere(norm, a, f[a]))).collect(),
+    };
+    k11_features(&trial)
+        .iter()
+        .map(|arms| {
+            let mut f = [0f32; FEATURES];
+            for (a, k) in arms.iter().enumerate() {
+                for (i, v) in k.iter().enumerate() {
+                    f[a * FEATURES_PER_ARM + i] = *v as f32;
+                }
+            }
+            f
+        })
+        .collect()
 }
 
 /// The windows of labelled trials a pass trains or evaluates on: `(trial index, end frame)`,

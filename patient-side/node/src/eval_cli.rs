@@ -103,6 +103,15 @@ pub struct EvalArgs {
     /// `eval recognition`: train every fold even where a shipped model matches.
     #[arg(long)]
     retrain: bool,
+    /// Fig. 7's `transformer` and `transformer_no_mp` rows: the fold models
+    /// DIR/predictor_T0k and DIR/predictor_no_mp_T0k (`train predictor --fold k`). Without
+    /// it, or for a fold without a model, those rows are not run.
+    #[arg(long, value_name = "DIR")]
+    predictor_models: Option<PathBuf>,
+    /// The predictor's inference latency the harness models: a horizon reaches the
+    /// controller this long after its window ends (BENCHMARKS.md, the predictor's p99).
+    #[arg(long, default_value_t = 1.0, value_name = "MS")]
+    predictor_latency_ms: f64,
 }
 
 /// Which data set: `--data`, or a generated synthetic one; shared by `eval` and `train`.
@@ -293,10 +302,22 @@ pub fn run(a: EvalArgs) -> Result<()> {
             Protocol::Live => StreamSpec::live(a.command_rate_hz, a.interpolation),
         })
         .collect();
+    if a.table2_predictor.horizon.is_some() {
+        return Err(anyhow!(
+            "--table2-predictor {}: Table II does not run the learned predictors yet; use a filter (kalman, ukf)",
+            a.table2_predictor.name
+        ));
+    }
+    let horizon_sources =
+        crate::learn_cli::horizon_sources(a.predictor_models.as_deref(), a.predictor_latency_ms, &ds)?;
     let mut plan = EvalPlan {
         fig7: matches!(a.experiment, Experiment::Fig7 | Experiment::All),
         table2: matches!(a.experiment, Experiment::Table2 | Experiment::All),
-        fig7_predictors: registry::SHORT_TERM_KINDS.to_vec(),
+        fig7_predictors: registry::SHORT_TERM_KINDS
+            .iter()
+            .copied()
+            .filter(|k| k.horizon.is_none() || horizon_sources.keys().any(|(name, _)| name == k.name))
+            .collect(),
         loss_profiles,
         table2_predictor: a.table2_predictor,
         table2_in_order: a.table2_in_order,
@@ -309,6 +330,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         fig8_window_s: FIG8_WINDOW_S,
         session: SessionOptions { poses_in_task_frame: ds.manifest.in_task_frame(), ..SessionOptions::default() },
         record_trial: a.record_trial.map(|t| (t, a.out.join("recordings"))),
+        horizon_sources,
     };
     let total_s: f64 = ds.trials.iter().map(|t| t.kinematics.frames.len() as f64 / t.kinematics.rate_hz).sum();
     tracing::info!(

@@ -10,6 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use patient_learned::experiment::{
     dataset_features, run_fold, score_fold, split_by_subject, FoldRecognition, RecognitionReport,
 };
+use patient_learned::predictor::Predictor;
 use patient_learned::recognizer::Recognizer;
 use patient_learned::recognizer::RecognizerConfig;
 use patient_learned::shipped;
@@ -26,6 +27,8 @@ use crate::eval_cli::DataArgs;
 pub enum Model {
     /// The motion-primitive recognizer (a small Transformer over both arms' K11 features).
     Recognizer,
+    /// The MP-conditioned short-term predictor (1 s of poses from 1 s of K11 and MP labels).
+    Predictor,
 }
 
 #[derive(Args)]
@@ -34,33 +37,43 @@ pub struct TrainArgs {
     #[arg(value_enum)]
     model: Model,
     #[command(flatten)]
-    data: DataArgs,
-    /// The held-out trial number of a LOSO fold (its model never sees that trial number), or
-    /// `all` (every trial number trains: the live node's model).
-    #[arg(long, default_value = "all", value_name = "K|all")]
-    fold: String,
+    pub(crate) data: DataArgs,
+    /// The held-out trial number of a LOSO fold (its model never sees that trial number),
+    /// `all` (every trial number trains: the live node's model), or `every` (each LOSO fold in
+    /// turn: what `eval --predictor-models` reads).
+    #[arg(long, default_value = "all", value_name = "K|all|every")]
+    pub(crate) fold: String,
     /// Output directory: `recognizer_<fold>.safetensors` and `.json` (weights, header with
     /// the data set, seed, fold, hyper-parameters, git revision and metrics), `_curve.csv`
     /// and `_curve.png` (loss per epoch).
     #[arg(long, value_name = "DIR", default_value = "runs/models")]
-    out: PathBuf,
+    pub(crate) out: PathBuf,
     /// Most training epochs (training stops earlier when the validation loss stops falling).
     #[arg(long, default_value_t = 20)]
-    max_epochs: usize,
+    pub(crate) max_epochs: usize,
     /// Threads of candle's matrix products; fixed so that a seed gives the same weights.
     #[arg(long, default_value_t = 2)]
-    threads: usize,
+    pub(crate) threads: usize,
+    /// The predictor: without MP labels (`transformer_no_mp`; files `predictor_no_mp_*`).
+    #[arg(long)]
+    pub(crate) no_mp: bool,
+    /// The predictor: without the random-walk input noise (an ablation; `*_no_noise_*`).
+    #[arg(long)]
+    pub(crate) no_noise: bool,
+    /// The predictor: without the skill curriculum (an ablation; `*_no_curriculum_*`).
+    #[arg(long)]
+    pub(crate) no_curriculum: bool,
 }
 
 /// Fixes candle's CPU thread count (it reads `RAYON_NUM_THREADS`); before any model runs.
-fn fix_threads(threads: usize) -> usize {
+pub(crate) fn fix_threads(threads: usize) -> usize {
     let n = threads.max(1);
     std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     n
 }
 
 /// The revision the weights come from: `git rev-parse HEAD`, `-dirty` if the tree has changes.
-fn git_revision() -> String {
+pub(crate) fn git_revision() -> String {
     let run = |args: &[&str]| std::process::Command::new("git").args(args).output().ok().filter(|o| o.status.success());
     let Some(head) = run(&["rev-parse", "HEAD"]) else { return "unknown".into() };
     let head = String::from_utf8_lossy(&head.stdout).trim().to_string();
@@ -73,7 +86,7 @@ fn git_revision() -> String {
 }
 
 /// A progress bar over every batch of every epoch (hidden when stderr is not a terminal).
-fn progress_bar(label: &str) -> ProgressBar {
+pub(crate) fn progress_bar(label: &str) -> ProgressBar {
     let pb = ProgressBar::new(0);
     pb.set_style(
         ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} batches, {msg} ({elapsed})")
@@ -84,7 +97,7 @@ fn progress_bar(label: &str) -> ProgressBar {
     pb
 }
 
-fn tick(pb: &ProgressBar, p: &Progress) {
+pub(crate) fn tick(pb: &ProgressBar, p: &Progress) {
     pb.set_length((p.max_epochs * p.batches) as u64);
     pb.set_position(((p.epoch - 1) * p.batches + p.batch) as u64);
     pb.set_message(format!("epoch {}/{}, loss {:.3}", p.epoch, p.max_epochs, p.train_loss));
@@ -109,7 +122,7 @@ fn write_curve(stem: &Path, title: &str, history: &[EpochRecord]) -> Result<()> 
 
 /// The data set's one kinematic frame rate, Hz (saved with each model: the live recognizer
 /// samples its window at it).
-fn frame_rate_hz(ds: &Dataset) -> Result<f64> {
+pub(crate) fn frame_rate_hz(ds: &Dataset) -> Result<f64> {
     let rates: Vec<f64> = ds.trials.iter().map(|t| t.kinematics.rate_hz).collect();
     let first = *rates.first().ok_or_else(|| anyhow!("the data set has no trials"))?;
     if rates.iter().any(|r| (r - first).abs() > 1e-9 * first) {
@@ -119,7 +132,13 @@ fn frame_rate_hz(ds: &Dataset) -> Result<f64> {
 }
 
 /// What every saved model records about its training.
-fn training_record(ds: &Dataset, root: &Path, fold: &str, tc: &TrainConfig, threads: usize) -> serde_json::Value {
+pub(crate) fn training_record(
+    ds: &Dataset,
+    root: &Path,
+    fold: &str,
+    tc: &impl Serialize,
+    threads: usize,
+) -> serde_json::Value {
     json!({
         "data_set": {"root": root, "manifest": ds.manifest, "trials": ds.trials.len()},
         "fold": fold,
@@ -129,8 +148,16 @@ fn training_record(ds: &Dataset, root: &Path, fold: &str, tc: &TrainConfig, thre
     })
 }
 
-/// `train recognizer`.
+/// `train recognizer` or `train predictor`.
 pub fn train(a: TrainArgs) -> Result<()> {
+    match a.model {
+        Model::Recognizer => train_recognizer_command(a),
+        Model::Predictor => crate::predictor_cli::train_predictor_command(a),
+    }
+}
+
+/// `train recognizer`.
+fn train_recognizer_command(a: TrainArgs) -> Result<()> {
     let threads = fix_threads(a.threads);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let (root, ds) = a.data.load(&a.out)?;
@@ -171,7 +198,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
-fn fold_name(fold: &str) -> String {
+pub(crate) fn fold_name(fold: &str) -> String {
     if fold == "all" {
         "all".into()
     } else {
@@ -326,4 +353,48 @@ fn train_and_save_fold(
     model.save(&stem, training).with_context(|| format!("saving {}", stem.display()))?;
     write_curve(&stem, &format!("recognizer, fold {name}"), &outcome.history)?;
     Ok(outcome)
+}
+
+/// The horizon sources of Fig. 7's learned rows: for each horizon-driven kind of the registry
+/// and each fold of `ds`, `dir/<prefix>_T0k` if it exists (a corrupt or mismatched file is an
+/// error). No `dir`: none, and those rows are not run.
+pub fn horizon_sources(
+    dir: Option<&Path>,
+    latency_ms: f64,
+    ds: &Dataset,
+) -> Result<std::collections::BTreeMap<(String, u32), patient_eval::horizon_feed::HorizonSource>> {
+    let mut out = std::collections::BTreeMap::new();
+    if !(latency_ms >= 0.0 && latency_ms.is_finite()) {
+        return Err(anyhow!("--predictor-latency-ms must be ≥ 0, got {latency_ms}"));
+    }
+    let Some(dir) = dir else {
+        tracing::info!("no --predictor-models: Fig. 7 runs no transformer rows");
+        return Ok(out);
+    };
+    for kind in patient_stack::registry::SHORT_TERM_KINDS {
+        let Some(input) = kind.horizon else { continue };
+        for fold in ds.loso_folds() {
+            let stem = dir.join(format!("{}_T{:02}", input.model_prefix, fold.held_out_trial));
+            if !stem.with_extension("safetensors").exists() {
+                tracing::warn!(model = %stem.display(), kind = kind.name, "no model for this fold: its rows are not run");
+                continue;
+            }
+            let (model, _) = Predictor::load(&stem).with_context(|| format!("--predictor-models {}", dir.display()))?;
+            if model.cfg.use_mp != input.use_mp {
+                return Err(anyhow!(
+                    "{}: use_mp = {}, but `{}` needs {}",
+                    stem.display(),
+                    model.cfg.use_mp,
+                    kind.name,
+                    input.use_mp
+                ));
+            }
+            let src = patient_eval::horizon_feed::HorizonSource {
+                model: std::sync::Arc::new(model),
+                latency_ns: (latency_ms * 1e6).round() as u64,
+            };
+            out.insert((kind.name.to_string(), fold.held_out_trial), src);
+        }
+    }
+    Ok(out)
 }

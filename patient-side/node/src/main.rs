@@ -7,6 +7,7 @@ mod learn_cli;
 mod live_accuracy;
 mod live_recognizer;
 mod node;
+mod predictor_cli;
 mod resim;
 
 use std::path::{Path, PathBuf};
@@ -175,6 +176,13 @@ fn run(a: RunArgs) -> Result<()> {
             (c, t)
         }
     };
+    if config.predictor.short_term.horizon.is_some() {
+        return Err(anyhow!(
+            "[predictor] short_term = \"{}\": the live node does not run the learned predictor yet (only \
+             `patient-side eval` does); use \"kalman\", \"ukf\" or \"constant_velocity\"",
+            config.predictor.short_term.name
+        ));
+    }
     if let Some(d) = a.duration_s {
         if !(d > 0.0 && d.is_finite()) {
             return Err(anyhow!("--duration-s must be a positive number of seconds, got {d}"));

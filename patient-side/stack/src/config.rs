@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use patient_core::controller::ControllerConfig;
+use patient_core::horizon::HorizonConfig;
 use patient_core::in_sequence::DEFAULT_LATE_WINDOW_PACKETS;
 use patient_core::predictor::KalmanConfig;
 use patient_core::timer::AdaptiveTimerConfig;
@@ -70,7 +71,7 @@ impl Default for MedianCSigmaConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct PredictorConfig {
     /// A name in [`registry::SHORT_TERM_KINDS`]: "hold" (no recovery) | "constant_velocity" |
-    /// "kalman" | "ukf".
+    /// "kalman" | "ukf" | "transformer" | "transformer_no_mp".
     pub short_term: &'static ShortTermKind,
     /// Real commands averaged by the constant-velocity predictor.
     pub constant_velocity_history: usize,
@@ -82,6 +83,7 @@ pub struct PredictorConfig {
     pub late_window_packets: u64,
     pub kalman: KalmanConfig,
     pub ukf: UkfConfig,
+    pub transformer: HorizonConfig,
 }
 
 impl Default for PredictorConfig {
@@ -93,6 +95,7 @@ impl Default for PredictorConfig {
             late_window_packets: DEFAULT_LATE_WINDOW_PACKETS,
             kalman: KalmanConfig::default(),
             ukf: UkfConfig::default(),
+            transformer: HorizonConfig::default(),
         }
     }
 }
@@ -311,6 +314,10 @@ impl PatientConfig {
             if !r.is_finite() {
                 return bad(key, "every translation and angle must be a finite number");
             }
+        }
+        let h = &self.predictor.transformer;
+        if !(positive(h.max_age_ms) && positive(h.max_speed_m_s) && positive(h.max_excursion_m)) {
+            return bad("predictor.transformer", "max_age_ms, max_speed_m_s and max_excursion_m must be > 0");
         }
         if self.recognizer.model.trim().is_empty() {
             return bad("recognizer.model", "must be \"shipped\", \"off\" or a model path (without extension)");

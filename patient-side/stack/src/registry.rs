@@ -17,6 +17,7 @@
 
 use std::fmt;
 
+use patient_core::horizon::HorizonPredictor;
 use patient_core::in_sequence::InSequence;
 use patient_core::predictor::{ConstantVelocity, Hold, KalmanPredictor, ShortTermPredictor};
 use patient_core::timer::{
@@ -35,6 +36,18 @@ pub struct ShortTermKind {
     pub summary: &'static str,
     /// Builds the predictor from `[predictor]` (and the kind's own table in it).
     pub build: fn(&PredictorConfig) -> Box<dyn ShortTermPredictor>,
+    /// The learned model whose horizons drive it, if any: the harness and the node attach a
+    /// horizon source for these (`patient_core::horizon`).
+    pub horizon: Option<HorizonInput>,
+}
+
+/// What a horizon-driven kind needs of its learned model.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct HorizonInput {
+    /// The model takes the MP labels.
+    pub use_mp: bool,
+    /// Saved models are `<prefix>_<fold>.safetensors` (`patient-side train predictor`).
+    pub model_prefix: &'static str,
 }
 
 /// A switching-timer kind (`[timer] kind`).
@@ -49,25 +62,49 @@ pub static HOLD: ShortTermKind = ShortTermKind {
     name: "hold",
     summary: "no recovery: predicted commands carry no motion",
     build: |_| Box::new(Hold),
+    horizon: None,
 };
 pub static CONSTANT_VELOCITY: ShortTermKind = ShortTermKind {
     name: "constant_velocity",
     summary: "the mean of the last `constant_velocity_history` real commands",
     build: |c| Box::new(InSequence::new(ConstantVelocity::new(c.constant_velocity_history), c.late_window_packets)),
+    horizon: None,
 };
 pub static KALMAN: ShortTermKind = ShortTermKind {
     name: "kalman",
     summary: "constant-acceleration Kalman filter on each command axis ([predictor.kalman])",
     build: |c| Box::new(InSequence::new(KalmanPredictor::new(c.kalman.clone()), c.late_window_packets)),
+    horizon: None,
 };
 pub static UKF: ShortTermKind = ShortTermKind {
     name: "ukf",
     summary: "Kalman position and gripper, quaternion UKF orientation ([predictor.ukf]): the paper's baseline",
     build: |c| Box::new(InSequence::new(UkfPredictor::new(c.ukf.clone(), c.kalman.clone()), c.late_window_packets)),
+    horizon: None,
+};
+
+/// The Kalman filter a horizon-driven predictor falls back on.
+fn kalman_fallback(c: &PredictorConfig) -> Box<dyn ShortTermPredictor> {
+    Box::new(InSequence::new(KalmanPredictor::new(c.kalman.clone()), c.late_window_packets))
+}
+
+pub static TRANSFORMER: ShortTermKind = ShortTermKind {
+    name: "transformer",
+    summary:
+        "the MP-conditioned Transformer's horizons, the Kalman filter when none is valid ([predictor.transformer])",
+    build: |c| Box::new(HorizonPredictor::new("transformer", c.transformer.clone(), kalman_fallback(c))),
+    horizon: Some(HorizonInput { use_mp: true, model_prefix: "predictor" }),
+};
+pub static TRANSFORMER_NO_MP: ShortTermKind = ShortTermKind {
+    name: "transformer_no_mp",
+    summary: "the Transformer without MP labels (for unlabelled motion), Kalman behind it",
+    build: |c| Box::new(HorizonPredictor::new("transformer_no_mp", c.transformer.clone(), kalman_fallback(c))),
+    horizon: Some(HorizonInput { use_mp: false, model_prefix: "predictor_no_mp" }),
 };
 
 /// Every short-term predictor kind, in the order reports list them.
-pub static SHORT_TERM_KINDS: &[&ShortTermKind] = &[&HOLD, &CONSTANT_VELOCITY, &KALMAN, &UKF];
+pub static SHORT_TERM_KINDS: &[&ShortTermKind] =
+    &[&HOLD, &CONSTANT_VELOCITY, &KALMAN, &UKF, &TRANSFORMER, &TRANSFORMER_NO_MP];
 
 pub static MEAN: TimerKind =
     TimerKind { name: "mean", summary: "T_switch = Ê, the mean inter-arrival time", build: |_| Box::new(MeanTimer) };
@@ -217,7 +254,7 @@ mod tests {
         let e = lookup::<ShortTermKind>("kalmann").unwrap_err();
         assert_eq!(
             e.to_string(),
-            "unknown short-term predictor `kalmann`; known: hold, constant_velocity, kalman, ukf"
+            "unknown short-term predictor `kalmann`; known: hold, constant_velocity, kalman, ukf, transformer, transformer_no_mp"
         );
         assert!(lookup::<TimerKind>("adaptive").is_ok());
     }

@@ -89,6 +89,11 @@ impl PatientLoop {
         TickOutput { step, setpoints, reanchored_at }
     }
 
+    /// Offers a learned predictor's horizon to the controller's short-term predictor.
+    pub fn offer_horizon(&mut self, h: patient_core::horizon::Horizon) -> bool {
+        self.controller.offer_horizon(h)
+    }
+
     /// Offers the recognizer's newest output to the controller's `MotionContext` slot.
     pub fn set_motion_context(&mut self, ctx: MotionContext) -> bool {
         self.controller.set_motion_context(ctx)

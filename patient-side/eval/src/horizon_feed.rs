@@ -1,0 +1,122 @@
+//! The learned predictor in virtual time: what the live node's background thread does, with
+//! its latency modelled so that virtual time does not flatter it.
+//!
+//! At every frame period of the model (30 Hz) the feed samples the executed reference of both
+//! arms (real and predicted commands alike, mapped back into the data set's frame) and the MP
+//! labels, and once it holds a full window it computes the horizon of that window. The
+//! horizon is offered to the controller `latency_ns` later (the bench's measured inference
+//! time), before that tick's step. During a gap the window fills with the predictor's own
+//! executed predictions, so past its first second the horizon rolls out on them.
+//!
+//! MP labels: the data set's own labels, up to the newest real packet; after it (in a gap)
+//! the last one known is held, as the surgeon's MP cannot be read from packets that did not
+//! come. (Live, the recognizer gives them from the measured state.)
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+
+use patient_core::horizon::Horizon;
+use patient_learned::predictor::{Predictor, WindowInput};
+use teleop_protocol::pose::ArmPose;
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::ARM_COUNT;
+
+/// A trained predictor and the latency the harness gives it.
+#[derive(Clone)]
+pub struct HorizonSource {
+    pub model: Arc<Predictor>,
+    /// From the end of a window to its horizon reaching the controller, nanoseconds.
+    pub latency_ns: u64,
+}
+
+impl std::fmt::Debug for HorizonSource {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HorizonSource").field("config", &self.model.cfg).field("latency_ns", &self.latency_ns).finish()
+    }
+}
+
+/// One session's feed (module docs).
+pub struct HorizonFeed {
+    src: HorizonSource,
+    frame_period_ns: u64,
+    command_period_ns: u64,
+    next_frame_ns: u64,
+    window: VecDeque<([ArmPose; ARM_COUNT], [MotionPrimitive; ARM_COUNT])>,
+    pending: VecDeque<(u64, Horizon)>,
+    /// Horizons computed, and those whose inference failed.
+    pub inferences: u64,
+    pub errors: u64,
+}
+
+impl HorizonFeed {
+    pub fn new(src: HorizonSource, command_period_ns: u64) -> Self {
+        let frame_period_ns = (1e9 / src.model.frame_rate_hz).round() as u64;
+        Self {
+            window: VecDeque::with_capacity(src.model.cfg.window + 1),
+            src,
+            frame_period_ns,
+            command_period_ns,
+            next_frame_ns: 0,
+            pending: VecDeque::new(),
+            inferences: 0,
+            errors: 0,
+        }
+    }
+
+    /// The horizons whose latency has passed at `now_ns`, oldest first.
+    pub fn ready(&mut self, now_ns: u64) -> Vec<Horizon> {
+        let mut out = Vec::new();
+        while self.pending.front().is_some_and(|(t, _)| *t <= now_ns) {
+            if let Some((_, h)) = self.pending.pop_front() {
+                out.push(h);
+            }
+        }
+        out
+    }
+
+    /// After the tick at `now_ns`: at a frame boundary, samples `executed` (both arms in the
+    /// data set's frame, after command `head_seq`) with the MP `mp`, and computes the window's
+    /// horizon, ready at `now_ns + latency`.
+    pub fn after_tick(
+        &mut self,
+        now_ns: u64,
+        head_seq: u64,
+        executed: [ArmPose; ARM_COUNT],
+        mp: [MotionPrimitive; ARM_COUNT],
+    ) {
+        if now_ns < self.next_frame_ns {
+            return;
+        }
+        self.next_frame_ns = now_ns + self.frame_period_ns;
+        let w = self.src.model.cfg.window;
+        self.window.push_back((executed, mp));
+        while self.window.len() > w {
+            self.window.pop_front();
+        }
+        if self.window.len() < w {
+            return;
+        }
+        let poses: Vec<[ArmPose; ARM_COUNT]> = self.window.iter().map(|(p, _)| *p).collect();
+        let labels: Vec<[MotionPrimitive; ARM_COUNT]> = self.window.iter().map(|(_, m)| *m).collect();
+        let input = WindowInput { poses: &poses, mp: self.src.model.cfg.use_mp.then_some(labels.as_slice()) };
+        match self.src.model.predict(&input) {
+            Ok(future) => {
+                self.inferences += 1;
+                let mut all = Vec::with_capacity(future.len() + 1);
+                all.push(executed);
+                all.extend(future);
+                let h = Horizon {
+                    end_seq: head_seq,
+                    frame_period_ns: self.frame_period_ns,
+                    command_period_ns: self.command_period_ns,
+                    poses: all,
+                };
+                self.pending.push_back((now_ns + self.src.latency_ns, h));
+            }
+            Err(e) => {
+                self.errors += 1;
+                tracing::warn!(error = %e, "the predictor failed on a window");
+            }
+        }
+    }
+}

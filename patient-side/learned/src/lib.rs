@@ -14,6 +14,7 @@
 //!   1 s of both arms' poses from 1 s of K11 and the MP labels;
 //! - [`train_predictor`]: its training (random-walk input noise, skill curriculum) and its
 //!   open-loop horizon error;
+//! - [`model_file`]: what every saved model shares (header identity, normalisation, errors);
 //! - [`metrics`]: frame accuracy, macro-F1 and the segmental edit score;
 //! - [`experiment`]: the recognizer over the leave-one-super-trial-out folds;
 //! - [`live`]: the recognizer online, over a sliding window of measured poses (sans-IO);
@@ -26,6 +27,7 @@ pub mod encoder;
 pub mod experiment;
 pub mod live;
 pub mod metrics;
+pub mod model_file;
 pub mod predictor;
 pub mod recognizer;
 pub mod seeded;

@@ -13,7 +13,6 @@
 //! come from the window alone (`windows::window_features`): the last frame's velocity is a
 //! backward difference, so no future frame leaks into the input.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
@@ -24,6 +23,7 @@ use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
 use crate::encoder::{EncoderLayer, LayerNorm, Linear, Mode};
+use crate::model_file::{self, model_error};
 use crate::seeded::{Init, Params};
 use crate::windows::{class_of, vocabulary, window_features, Normalizer, CLASSES, FEATURES};
 use crate::{LearnedError, Result};
@@ -252,10 +252,7 @@ impl Predictor {
     /// Writes `<stem>.safetensors` (weights, normalisation, target scale) and `<stem>.json`.
     pub fn save(&self, stem: &Path, training: serde_json::Value) -> Result<()> {
         let mut tensors: std::collections::HashMap<String, Tensor> = self.params.tensors().into_iter().collect();
-        tensors.insert("norm.mean".into(), Tensor::from_slice(&self.norm.mean, FEATURES, &Device::Cpu)?);
-        tensors.insert("norm.std".into(), Tensor::from_slice(&self.norm.std, FEATURES, &Device::Cpu)?);
         tensors.insert("target.std".into(), Tensor::from_slice(&self.target_std, self.cfg.outputs(), &Device::Cpu)?);
-        candle_core::safetensors::save(&tensors, stem.with_extension("safetensors"))?;
         let header = PredictorHeader {
             model: PREDICTOR_NAME.into(),
             config: self.cfg.clone(),
@@ -264,18 +261,13 @@ impl Predictor {
             frame_rate_hz: self.frame_rate_hz,
             training,
         };
-        let json = serde_json::to_string_pretty(&header).map_err(|e| LearnedError::Data(e.to_string()))?;
-        let path = stem.with_extension("json");
-        std::fs::write(&path, json).map_err(|e| model_error(&path, e.to_string()))
+        model_file::write_files(stem, tensors, &self.norm, &header)
     }
 
     /// Reads a predictor [`Predictor::save`] wrote; a missing, corrupt or mismatched file is an
     /// error that names it.
     pub fn load(stem: &Path) -> Result<(Self, PredictorHeader)> {
-        let json_path = stem.with_extension("json");
-        let st_path = stem.with_extension("safetensors");
-        let text = std::fs::read_to_string(&json_path).map_err(|e| model_error(&json_path, e.to_string()))?;
-        let weights = std::fs::read(&st_path).map_err(|e| model_error(&st_path, e.to_string()))?;
+        let (text, weights, json_path, st_path) = model_file::read_files(stem)?;
         Self::from_bytes(&text, &weights, &json_path, &st_path)
     }
 
@@ -283,52 +275,15 @@ impl Predictor {
     pub fn from_bytes(text: &str, weights: &[u8], json_path: &Path, st_path: &Path) -> Result<(Self, PredictorHeader)> {
         let header: PredictorHeader =
             serde_json::from_str(text).map_err(|e| model_error(json_path, format!("not a predictor header: {e}")))?;
-        if header.model != PREDICTOR_NAME || header.features != FEATURES || header.vocabulary != vocabulary() {
-            return Err(model_error(
-                json_path,
-                format!(
-                    "model `{}` with {} features and MPs {:?}; this build reads `{PREDICTOR_NAME}` with {FEATURES} and {:?}",
-                    header.model,
-                    header.features,
-                    header.vocabulary,
-                    vocabulary()
-                ),
-            ));
-        }
-        let mut tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load_buffer(weights, &Device::Cpu)
-            .map_err(|e| model_error(st_path, e.to_string()))?
-            .into_iter()
-            .collect();
-        let mut take = |name: &str| -> Result<Vec<f32>> {
-            tensors
-                .remove(name)
-                .ok_or_else(|| model_error(st_path, format!("no `{name}`")))?
-                .to_vec1()
-                .map_err(Into::into)
-        };
-        let as_features = |v: Vec<f32>, name: &str| -> Result<[f32; FEATURES]> {
-            v.try_into().map_err(|_| model_error(st_path, format!("`{name}` is not {FEATURES} values")))
-        };
-        let norm = Normalizer {
-            mean: as_features(take("norm.mean")?, "norm.mean")?,
-            std: as_features(take("norm.std")?, "norm.std")?,
-        };
-        let target_std = take("target.std")?;
-        let expected = Predictor::new(header.config.clone(), norm.clone(), target_std.clone(), header.frame_rate_hz, 0)
-            .map_err(|e| model_error(st_path, e.to_string()))?
-            .params
-            .tensors();
-        if let Some(missing) = expected.keys().find(|k| !tensors.contains_key(*k)) {
-            return Err(model_error(st_path, format!("no tensor `{missing}`")));
-        }
-        let mut params = Params::from_tensors(tensors)?;
-        let net = Net::new(&mut params, &header.config).map_err(|e| model_error(st_path, e.to_string()))?;
-        let model =
-            Self { cfg: header.config.clone(), norm, target_std, frame_rate_hz: header.frame_rate_hz, params, net };
-        Ok((model, header))
+        model_file::check_identity(json_path, PREDICTOR_NAME, &header.model, header.features, &header.vocabulary)?;
+        let mut tensors = model_file::load_tensors(weights, st_path)?;
+        let norm = model_file::take_normalizer(&mut tensors, st_path)?;
+        let target_std = model_file::take_vec(&mut tensors, "target.std", st_path)?;
+        let (cfg, rate) = (header.config.clone(), header.frame_rate_hz);
+        let expected = Predictor::new(cfg.clone(), norm.clone(), target_std.clone(), rate, 0)
+            .map_err(|e| model_error(st_path, e.to_string()))?;
+        let mut params = model_file::params_from(tensors, &expected.params, st_path)?;
+        let net = Net::new(&mut params, &cfg).map_err(|e| model_error(st_path, e.to_string()))?;
+        Ok((Self { cfg, norm, target_std, frame_rate_hz: rate, params, net }, header))
     }
-}
-
-fn model_error(path: &Path, message: String) -> LearnedError {
-    LearnedError::Model { path: path.display().to_string(), message }
 }

@@ -11,16 +11,16 @@
 //! Each encoder layer is multi-head self-attention and a ReLU feed-forward block, each with a
 //! residual connection and dropout (our seeded [`crate::seeded::dropout`]) in training.
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
-use candle_core::{Device, Tensor, D};
+use candle_core::{Tensor, D};
 use serde::{Deserialize, Serialize};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
 pub use crate::encoder::Mode;
 use crate::encoder::{EncoderLayer, LayerNorm, Linear};
+use crate::model_file::{self, model_error};
 use crate::seeded::{Init, Params};
 use crate::windows::{mp_of, vocabulary, Normalizer, CLASSES, FEATURES};
 use crate::{LearnedError, Result};
@@ -121,10 +121,6 @@ pub struct ModelHeader {
     pub training: serde_json::Value,
 }
 
-fn model_error(path: &Path, message: String) -> LearnedError {
-    LearnedError::Model { path: path.display().to_string(), message }
-}
-
 /// The `model` of a recognizer's header.
 pub const MODEL_NAME: &str = "teleop-mp-recognizer";
 
@@ -166,10 +162,7 @@ impl Recognizer {
 
     /// Writes `<stem>.safetensors` (weights and normalisation) and `<stem>.json` (header).
     pub fn save(&self, stem: &Path, training: serde_json::Value) -> Result<()> {
-        let mut tensors: std::collections::HashMap<String, Tensor> = self.params.tensors().into_iter().collect();
-        tensors.insert("norm.mean".into(), Tensor::from_slice(&self.norm.mean, FEATURES, &Device::Cpu)?);
-        tensors.insert("norm.std".into(), Tensor::from_slice(&self.norm.std, FEATURES, &Device::Cpu)?);
-        candle_core::safetensors::save(&tensors, stem.with_extension("safetensors"))?;
+        let tensors: std::collections::HashMap<String, Tensor> = self.params.tensors().into_iter().collect();
         let header = ModelHeader {
             model: MODEL_NAME.into(),
             config: self.cfg.clone(),
@@ -178,19 +171,13 @@ impl Recognizer {
             frame_rate_hz: self.frame_rate_hz,
             training,
         };
-        let json = serde_json::to_string_pretty(&header).map_err(|e| LearnedError::Data(e.to_string()))?;
-        let path = stem.with_extension("json");
-        std::fs::write(&path, json)
-            .map_err(|e| LearnedError::Model { path: path.display().to_string(), message: e.to_string() })
+        model_file::write_files(stem, tensors, &self.norm, &header)
     }
 
     /// Reads a recognizer [`Recognizer::save`] wrote; a missing, corrupt or mismatched file
     /// (feature count, MP vocabulary, tensor shapes) is an error that names it.
     pub fn load(stem: &Path) -> Result<(Self, ModelHeader)> {
-        let json_path = stem.with_extension("json");
-        let st_path = stem.with_extension("safetensors");
-        let text = std::fs::read_to_string(&json_path).map_err(|e| model_error(&json_path, e.to_string()))?;
-        let weights = std::fs::read(&st_path).map_err(|e| model_error(&st_path, e.to_string()))?;
+        let (text, weights, json_path, st_path) = model_file::read_files(stem)?;
         Self::from_bytes(&text, &weights, &json_path, &st_path)
     }
 
@@ -204,35 +191,11 @@ impl Recognizer {
     ) -> Result<(Self, ModelHeader)> {
         let header: ModelHeader = serde_json::from_str(header_text)
             .map_err(|e| model_error(json_path, format!("not a recognizer header: {e}")))?;
-        if header.model != MODEL_NAME || header.features != FEATURES || header.vocabulary != vocabulary() {
-            return Err(model_error(
-                json_path,
-                format!(
-                    "model `{}` with {} features and MPs {:?}; this build reads `{MODEL_NAME}` with {FEATURES} and {:?}",
-                    header.model,
-                    header.features,
-                    header.vocabulary,
-                    vocabulary()
-                ),
-            ));
-        }
-        let mut tensors: BTreeMap<String, Tensor> = candle_core::safetensors::load_buffer(weights, &Device::Cpu)
-            .map_err(|e| model_error(st_path, e.to_string()))?
-            .into_iter()
-            .collect();
-        let vec_of = |t: Option<Tensor>, name: &str| -> Result<[f32; FEATURES]> {
-            let v: Vec<f32> = t.ok_or_else(|| model_error(st_path, format!("no `{name}`")))?.to_vec1()?;
-            v.try_into().map_err(|_| model_error(st_path, format!("`{name}` is not {FEATURES} values")))
-        };
-        let norm = Normalizer {
-            mean: vec_of(tensors.remove("norm.mean"), "norm.mean")?,
-            std: vec_of(tensors.remove("norm.std"), "norm.std")?,
-        };
-        let expected = Recognizer::new(header.config.clone(), norm.clone(), 0)?.params.tensors();
-        if let Some(missing) = expected.keys().find(|k| !tensors.contains_key(*k)) {
-            return Err(model_error(st_path, format!("no tensor `{missing}`")));
-        }
-        let mut params = Params::from_tensors(tensors)?;
+        model_file::check_identity(json_path, MODEL_NAME, &header.model, header.features, &header.vocabulary)?;
+        let mut tensors = model_file::load_tensors(weights, st_path)?;
+        let norm = model_file::take_normalizer(&mut tensors, st_path)?;
+        let expected = Recognizer::new(header.config.clone(), norm.clone(), 0)?;
+        let mut params = model_file::params_from(tensors, &expected.params, st_path)?;
         let net = Net::new(&mut params, &header.config).map_err(|e| model_error(st_path, e.to_string()))?;
         let frame_rate_hz = header.frame_rate_hz;
         Ok((Self { cfg: header.config.clone(), norm, frame_rate_hz, params, net }, header))

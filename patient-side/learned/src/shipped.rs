@@ -3,21 +3,26 @@
 //! and one per LOSO fold for the harness. The live node uses the first unless its
 //! configuration names another model, so the README's one command runs activity-aware with
 //! no file to fetch; `eval recognition` scores the fold models when the data set is the one
-//! they were trained on (`matches`), and trains otherwise.
+//! they were trained on ([`trained_on`]), and trains otherwise. The predictor's fold models
+//! (`models/predictor/`) give `eval`'s `transformer` rows on that data set the same way.
 
 use std::path::Path;
 
 use teleop_data::dataset::{Dataset, Manifest};
 
+use crate::predictor::{Predictor, PredictorHeader};
 use crate::recognizer::{ModelHeader, Recognizer};
 use crate::Result;
 
 macro_rules! shipped {
     ($name:literal) => {
+        shipped!("recognizer", $name)
+    };
+    ($dir:literal, $name:literal) => {
         (
-            concat!("models/recognizer/", $name, " (embedded)"),
-            include_str!(concat!("../../../models/recognizer/", $name, ".json")),
-            include_bytes!(concat!("../../../models/recognizer/", $name, ".safetensors")).as_slice(),
+            concat!("models/", $dir, "/", $name, " (embedded)"),
+            include_str!(concat!("../../../models/", $dir, "/", $name, ".json")),
+            include_bytes!(concat!("../../../models/", $dir, "/", $name, ".safetensors")).as_slice(),
         )
     };
 }
@@ -35,6 +40,16 @@ const FOLDS: [Embedded; 6] = [
     shipped!("recognizer_T04"),
     shipped!("recognizer_T05"),
     shipped!("recognizer_T06"),
+];
+
+/// The MP-conditioned predictor's fold models (`models/predictor/`), by held-out trial number.
+const PREDICTOR_FOLDS: [Embedded; 6] = [
+    shipped!("predictor", "predictor_T01"),
+    shipped!("predictor", "predictor_T02"),
+    shipped!("predictor", "predictor_T03"),
+    shipped!("predictor", "predictor_T04"),
+    shipped!("predictor", "predictor_T05"),
+    shipped!("predictor", "predictor_T06"),
 ];
 
 /// How errors and logs name the live recognizer.
@@ -55,11 +70,24 @@ pub fn fold_recognizer(held_out: u32) -> Option<Result<(Recognizer, ModelHeader)
     FOLDS.get(i).map(|e| load(*e))
 }
 
+/// The shipped predictor (with MP labels) of the fold that holds out trial number `held_out`.
+pub fn fold_predictor(held_out: u32) -> Option<Result<(Predictor, PredictorHeader)>> {
+    let i = usize::try_from(held_out).ok()?.checked_sub(1)?;
+    PREDICTOR_FOLDS
+        .get(i)
+        .map(|(name, header, weights)| Predictor::from_bytes(header, weights, Path::new(name), Path::new(name)))
+}
+
 /// Whether a model's header says it was trained on `ds` as loaded: the same manifest
 /// (generator, seed, skills, synthetic; `frame` is not compared, older headers lack it) and
 /// the same number of trials. A data set without a manifest never matches.
 pub fn trained_on(header: &ModelHeader, ds: &Dataset) -> bool {
-    let data = &header.training["data_set"];
+    training_matches(&header.training, ds)
+}
+
+/// [`trained_on`] for any model's `training` record.
+pub fn training_matches(training: &serde_json::Value, ds: &Dataset) -> bool {
+    let data = &training["data_set"];
     let Ok(m) = serde_json::from_value::<Manifest>(data["manifest"].clone()) else { return false };
     let same = |a: &Manifest, b: &Manifest| {
         a.synthetic == b.synthetic && a.generator == b.generator && a.seed == b.seed && a.skills == b.skills

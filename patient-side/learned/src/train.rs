@@ -131,7 +131,7 @@ pub fn train_recognizer(
     )?;
     let mut order_rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0x0bad_cafe);
     let mut dropout_rng = ChaCha8Rng::seed_from_u64(tc.seed ^ 0xd50_0007);
-    let (mut history, mut best) = (Vec::new(), None::<(f64, std::collections::BTreeMap<String, Tensor>)>);
+    let (mut history, mut best) = (Vec::new(), BestWeights::default());
     let batches = index.len().div_ceil(tc.batch.max(1));
     for epoch in 1..=tc.max_epochs {
         index.shuffle(&mut order_rng);
@@ -153,21 +153,51 @@ pub fn train_recognizer(
         }
         let (validation_loss, validation_accuracy) = validate(&model, validation, &val_index, tc.batch)?;
         history.push(EpochRecord { epoch, train_loss: sum / batches as f64, validation_loss, validation_accuracy });
-        if best.as_ref().is_none_or(|(l, _)| validation_loss < *l) {
-            let snapshot =
-                model.params().tensors().into_iter().map(|(k, t)| Ok((k, t.copy()?))).collect::<Result<_>>()?;
-            best = Some((validation_loss, snapshot));
-        }
-        let best_epoch =
-            history.iter().min_by(|a, b| a.validation_loss.total_cmp(&b.validation_loss)).map_or(epoch, |r| r.epoch);
-        if epoch - best_epoch >= tc.patience {
+        best.offer(epoch, validation_loss, model.params())?;
+        if best.epochs_since(epoch) >= tc.patience {
             break;
         }
     }
-    if let Some((_, weights)) = best {
-        model.params().assign(&weights)?;
-    }
+    best.restore(model.params())?;
     Ok((model, history))
+}
+
+/// Early stopping's memory: the weights of the epoch with the lowest validation loss so far
+/// (the first such epoch on a tie).
+pub struct BestWeights {
+    epoch: usize,
+    loss: f64,
+    weights: Option<std::collections::BTreeMap<String, Tensor>>,
+}
+
+impl Default for BestWeights {
+    fn default() -> Self {
+        Self { epoch: 0, loss: f64::INFINITY, weights: None }
+    }
+}
+
+impl BestWeights {
+    /// Keeps a copy of `params` if `loss` is lower than every loss before.
+    pub fn offer(&mut self, epoch: usize, loss: f64, params: &crate::seeded::Params) -> Result<()> {
+        if self.weights.is_none() || loss < self.loss {
+            let copy = params.tensors().into_iter().map(|(k, t)| Ok((k, t.copy()?))).collect::<Result<_>>()?;
+            (self.epoch, self.loss, self.weights) = (epoch, loss, Some(copy));
+        }
+        Ok(())
+    }
+
+    /// Epochs since the best one.
+    pub fn epochs_since(&self, epoch: usize) -> usize {
+        epoch.saturating_sub(self.epoch)
+    }
+
+    /// Puts the best weights back into `params`.
+    pub fn restore(self, params: &crate::seeded::Params) -> Result<()> {
+        match self.weights {
+            Some(w) => params.assign(&w),
+            None => Ok(()),
+        }
+    }
 }
 
 /// A recognizer's labels for one trial, per arm, from frame `window − 1` on (the window must

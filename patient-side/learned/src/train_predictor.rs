@@ -18,7 +18,7 @@ use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use teleop_data::dataset::{Skill, Trial};
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
@@ -26,7 +26,7 @@ use teleop_protocol::wire::ARM_COUNT;
 
 use crate::encoder::Mode;
 use crate::predictor::{Predictor, PredictorConfig, WindowInput};
-use crate::train::Progress;
+use crate::train::{BestWeights, Progress, TrainConfig};
 use crate::windows::{trial_features, Normalizer, FEATURES};
 use crate::{LearnedError, Result};
 
@@ -57,18 +57,12 @@ impl PredictionTrial {
     }
 }
 
-/// How to train the predictor.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// How to train the predictor: the recognizer's settings (`base`, shown flat in the saved
+/// header) and the predictor's own.
+#[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct PredictorTrainConfig {
-    pub seed: u64,
-    pub max_epochs: usize,
-    pub patience: usize,
-    pub batch: usize,
-    pub learning_rate: f64,
-    pub weight_decay: f64,
-    /// Every `stride`-th window of a training trial is used per epoch.
-    pub stride: usize,
+    #[serde(flatten)]
+    pub base: TrainConfig,
     /// σ_v of the random-walk input noise; 0 turns it off.
     pub noise_sigma: f64,
     /// Novices, intermediates, experts, then all (module docs); false trains on all from the start.
@@ -80,15 +74,9 @@ pub struct PredictorTrainConfig {
 impl Default for PredictorTrainConfig {
     fn default() -> Self {
         Self {
-            seed: 1,
-            max_epochs: 20,
-            patience: 3,
-            batch: 128,
-            learning_rate: 2e-3,
-            weight_decay: 1e-4,
             // Every 8th window (0.27 s apart at 30 Hz): at 4, fold T01 took 304 s for 20 epochs
-            // on this machine (BENCHMARKS.md, training the predictor).
-            stride: 8,
+            // on this machine (BENCHMARKS.md, the MP-conditioned predictor).
+            base: TrainConfig { stride: 8, ..TrainConfig::default() },
             noise_sigma: 0.0003,
             curriculum: true,
             stage_epochs: 2,
@@ -250,8 +238,8 @@ pub fn train_predictor(
     tc: &PredictorTrainConfig,
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<(Predictor, Vec<PredictorEpoch>)> {
-    let all = prediction_windows(train, cfg, tc.stride);
-    let val_index = prediction_windows(validation, cfg, tc.stride);
+    let all = prediction_windows(train, cfg, tc.base.stride);
+    let val_index = prediction_windows(validation, cfg, tc.base.stride);
     if all.is_empty() || val_index.is_empty() {
         return Err(LearnedError::Data(format!(
             "no windows of {} + {} frames to train ({}) or validate ({}) on",
@@ -269,11 +257,11 @@ pub fn train_predictor(
     let model = new_model(train, cfg, tc, &all)?;
     let mut opt = AdamW::new(
         model.params().vars(),
-        ParamsAdamW { lr: tc.learning_rate, weight_decay: tc.weight_decay, ..Default::default() },
+        ParamsAdamW { lr: tc.base.learning_rate, weight_decay: tc.base.weight_decay, ..Default::default() },
     )?;
-    let mut rngs = Rngs::new(tc.seed);
-    let (mut history, mut best) = (Vec::new(), None::<(f64, std::collections::BTreeMap<String, Tensor>)>);
-    for epoch in 1..=tc.max_epochs {
+    let mut rngs = Rngs::new(tc.base.seed);
+    let (mut history, mut best) = (Vec::new(), BestWeights::default());
+    for epoch in 1..=tc.base.max_epochs {
         let (stage_name, mut index) = stage(epoch, tc, train, &all);
         index.shuffle(&mut rngs.order);
         let train_loss = run_epoch(&model, &mut opt, train, &index, (epoch, tc), &mut rngs, progress)?;
@@ -285,20 +273,12 @@ pub fn train_predictor(
             validation_loss,
             validation_position_rmse_mm: rmse_mm,
         });
-        if best.as_ref().is_none_or(|(l, _)| validation_loss < *l) {
-            let snapshot =
-                model.params().tensors().into_iter().map(|(k, t)| Ok((k, t.copy()?))).collect::<Result<_>>()?;
-            best = Some((validation_loss, snapshot));
-        }
-        let best_epoch =
-            history.iter().min_by(|a, b| a.validation_loss.total_cmp(&b.validation_loss)).map_or(epoch, |r| r.epoch);
-        if stage_name == "all" && epoch - best_epoch >= tc.patience {
+        best.offer(epoch, validation_loss, model.params())?;
+        if stage_name == "all" && best.epochs_since(epoch) >= tc.base.patience {
             break;
         }
     }
-    if let Some((_, weights)) = best {
-        model.params().assign(&weights)?;
-    }
+    best.restore(model.params())?;
     Ok((model, history))
 }
 
@@ -346,7 +326,7 @@ fn new_model(
         .collect();
     let norm = Normalizer::fit(&features.iter().collect::<Vec<_>>());
     let rate = train.first().map_or(30.0, |t| t.rate_hz);
-    Predictor::new(cfg.clone(), norm, fit_target_std(train, cfg, all), rate, tc.seed)
+    Predictor::new(cfg.clone(), norm, fit_target_std(train, cfg, all), rate, tc.base.seed)
 }
 
 /// One epoch over `index`; returns the mean training loss.
@@ -359,9 +339,9 @@ fn run_epoch(
     rngs: &mut Rngs,
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<f64> {
-    let batches = index.len().div_ceil(tc.batch.max(1));
+    let batches = index.len().div_ceil(tc.base.batch.max(1));
     let mut sum = 0.0;
-    for (bi, chunk) in index.chunks(tc.batch.max(1)).enumerate() {
+    for (bi, chunk) in index.chunks(tc.base.batch.max(1)).enumerate() {
         let noise = (tc.noise_sigma > 0.0).then_some((&mut rngs.noise, tc.noise_sigma));
         let (x, y) = batch(model, train, chunk, noise)?;
         let mut mode = Mode { dropout: model.cfg.dropout, rng: Some(&mut rngs.dropout) };
@@ -370,7 +350,7 @@ fn run_epoch(
         sum += loss.to_scalar::<f32>()? as f64;
         progress(&Progress {
             epoch,
-            max_epochs: tc.max_epochs,
+            max_epochs: tc.base.max_epochs,
             batch: bi + 1,
             batches,
             train_loss: sum / (bi + 1) as f64,

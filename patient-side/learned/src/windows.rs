@@ -10,7 +10,7 @@
 
 use nalgebra::UnitQuaternion;
 use teleop_data::compass::KinematicsTrial;
-use teleop_data::dataset::{k11_features, Trial};
+use teleop_data::dataset::{k11_features, Trial, K11};
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
@@ -50,18 +50,7 @@ pub struct TrialFeatures {
 
 /// The features and labels of `trial`.
 pub fn trial_features(trial: &Trial) -> TrialFeatures {
-    let frames = k11_features(&trial.kinematics)
-        .iter()
-        .map(|arms| {
-            let mut f = [0f32; FEATURES];
-            for (a, k) in arms.iter().enumerate() {
-                for (i, v) in k.iter().enumerate() {
-                    f[a * FEATURES_PER_ARM + i] = *v as f32;
-                }
-            }
-            f
-        })
-        .collect();
+    let frames = k11_features(&trial.kinematics).iter().map(frame_of).collect();
     let labels = trial.labels.as_ref().map(|l| l.iter().map(|f| f.arm.map(class_of)).collect());
     TrialFeatures {
         name: format!("{}_T{:02}", trial.subject, trial.trial),
@@ -154,18 +143,18 @@ pub fn window_features(frames: &[[ArmPose; ARM_COUNT]], rate_hz: f64, norm: &Nor
         rate_hz,
         frames: frames.iter().map(|f| std::array::from_fn(|a| in_training_hemisphere(norm, a, f[a]))).collect(),
     };
-    k11_features(&trial)
-        .iter()
-        .map(|arms| {
-            let mut f = [0f32; FEATURES];
-            for (a, k) in arms.iter().enumerate() {
-                for (i, v) in k.iter().enumerate() {
-                    f[a * FEATURES_PER_ARM + i] = *v as f32;
-                }
-            }
-            f
-        })
-        .collect()
+    k11_features(&trial).iter().map(frame_of).collect()
+}
+
+/// Both arms' K11 features as one frame of the models' input.
+fn frame_of(arms: &[K11; ARM_COUNT]) -> [f32; FEATURES] {
+    let mut f = [0f32; FEATURES];
+    for (a, k) in arms.iter().enumerate() {
+        for (i, v) in k.iter().enumerate() {
+            f[a * FEATURES_PER_ARM + i] = *v as f32;
+        }
+    }
+    f
 }
 
 /// The windows of labelled trials a pass trains or evaluates on: `(trial index, end frame)`,

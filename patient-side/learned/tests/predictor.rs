@@ -3,6 +3,7 @@
 //! saved model predicts as the one in memory.
 
 use patient_learned::predictor::{Predictor, PredictorConfig, WindowInput};
+use patient_learned::train::TrainConfig;
 use patient_learned::train_predictor::{
     prediction_windows, train_predictor, validate_predictor, PredictionTrial, PredictorTrainConfig,
 };
@@ -42,14 +43,8 @@ fn targets_and_poses_invert() {
 #[test]
 fn seeded_training_repeats_bit_for_bit_learns_and_round_trips() {
     let (_dir, t) = trials(4, 20.0);
-    let tc = PredictorTrainConfig {
-        max_epochs: 8,
-        batch: 32,
-        stride: 3,
-        seed: 7,
-        stage_epochs: 1,
-        ..PredictorTrainConfig::default()
-    };
+    let base = TrainConfig { max_epochs: 8, batch: 32, stride: 3, seed: 7, ..TrainConfig::default() };
+    let tc = PredictorTrainConfig { base, stage_epochs: 1, ..PredictorTrainConfig::default() };
     let run = |tc: &PredictorTrainConfig| train_predictor(&t[..3], &t[3..], &tiny(true), tc, &mut |_| {}).unwrap();
     let (a, ha) = run(&tc);
     let (b, hb) = run(&tc);
@@ -58,8 +53,8 @@ fn seeded_training_repeats_bit_for_bit_learns_and_round_trips() {
     };
     assert_eq!(weights(&a), weights(&b), "same data, seed and threads: the same bits");
     assert_eq!(ha, hb);
-    // The curriculum ran its stages (the four subjects: 2 novices … of 4: S01 novice, S02–S03
-    // intermediate, S04 expert is validation), then all.
+    // The curriculum ran its stages (of four subjects S01 is a novice, S02–S03 intermediates,
+    // S04 an expert and the validation split), then all.
     let stages: Vec<&str> = ha.iter().map(|e| e.stage.as_str()).collect();
     assert_eq!(stages.first(), Some(&"novice"), "{stages:?}");
     assert!(stages.contains(&"all"), "{stages:?}");
@@ -79,4 +74,30 @@ fn seeded_training_repeats_bit_for_bit_learns_and_round_trips() {
     // A corrupt file is an error that names it.
     std::fs::write(stem.with_extension("safetensors"), b"junk").unwrap();
     assert!(Predictor::load(&stem).err().unwrap().to_string().contains("p.safetensors"));
+}
+
+/// The shipped fold predictors (trained on the default SYNTHETIC set) load from the binary,
+/// say they were trained on that set, and beat holding the last velocity open loop on a trial
+/// their fold never saw.
+#[test]
+fn the_shipped_predictors_load_and_beat_constant_velocity_on_a_held_out_trial() {
+    use patient_learned::shipped::{fold_predictor, training_matches};
+    use patient_learned::train_predictor::constant_velocity_rmse_mm;
+    let data = tempfile::tempdir().unwrap();
+    teleop_data::synthetic::generate_dataset(data.path(), 8, 6, 1).unwrap();
+    let ds = Dataset::load(data.path()).unwrap();
+    for k in 1..=6 {
+        let (model, header) = fold_predictor(k).unwrap().unwrap();
+        assert!(training_matches(&header.training, &ds), "fold {k}");
+        assert_eq!(header.training["fold"], k.to_string());
+        assert!(model.cfg.use_mp);
+    }
+    assert!(fold_predictor(7).is_none());
+    let (model, _) = fold_predictor(1).unwrap().unwrap();
+    let trial = ds.trials.iter().find(|t| t.subject == "S03" && t.trial == 1).unwrap();
+    let test = vec![PredictionTrial::of(trial)];
+    let index = prediction_windows(&test, &model.cfg, 3);
+    let (_, rmse_mm) = validate_predictor(&model, &test, &index).unwrap();
+    let cv_mm = constant_velocity_rmse_mm(&test, &model.cfg, &index);
+    assert!(rmse_mm < 0.7 * cv_mm, "horizon RMSE {rmse_mm:.2} mm against constant velocity {cv_mm:.2} mm");
 }

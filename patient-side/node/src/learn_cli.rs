@@ -367,8 +367,9 @@ pub fn horizon_sources(
     if !(latency_ms >= 0.0 && latency_ms.is_finite()) {
         return Err(anyhow!("--predictor-latency-ms must be ≥ 0, got {latency_ms}"));
     }
+    let latency_ns = (latency_ms * 1e6).round() as u64;
     let Some(dir) = dir else {
-        tracing::info!("no --predictor-models: Fig. 7 runs no transformer rows");
+        shipped_horizon_sources(ds, latency_ns, &mut out)?;
         return Ok(out);
     };
     for kind in patient_stack::registry::SHORT_TERM_KINDS {
@@ -389,12 +390,30 @@ pub fn horizon_sources(
                     input.use_mp
                 ));
             }
-            let src = patient_eval::horizon_feed::HorizonSource {
-                model: std::sync::Arc::new(model),
-                latency_ns: (latency_ms * 1e6).round() as u64,
-            };
+            let src = patient_eval::horizon_feed::HorizonSource { model: std::sync::Arc::new(model), latency_ns };
             out.insert((kind.name.to_string(), fold.held_out_trial), src);
         }
     }
     Ok(out)
+}
+
+/// The shipped predictor fold models (`transformer`), when `ds` is the data set they were
+/// trained on; otherwise none, and Fig. 7 runs no transformer rows.
+fn shipped_horizon_sources(
+    ds: &Dataset,
+    latency_ns: u64,
+    out: &mut std::collections::BTreeMap<(String, u32), patient_eval::horizon_feed::HorizonSource>,
+) -> Result<()> {
+    for fold in ds.loso_folds() {
+        let Some(loaded) = shipped::fold_predictor(fold.held_out_trial) else { continue };
+        let (model, header) = loaded.context("a shipped predictor")?;
+        if !shipped::training_matches(&header.training, ds) {
+            tracing::info!("the shipped predictors were trained on another data set: Fig. 7 runs no transformer rows (train them, then --predictor-models DIR)");
+            out.clear();
+            return Ok(());
+        }
+        let src = patient_eval::horizon_feed::HorizonSource { model: std::sync::Arc::new(model), latency_ns };
+        out.insert((patient_stack::registry::TRANSFORMER.name.to_string(), fold.held_out_trial), src);
+    }
+    Ok(())
 }

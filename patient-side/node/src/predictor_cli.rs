@@ -6,6 +6,7 @@ use std::path::Path;
 use anyhow::{anyhow, Context, Result};
 use patient_learned::experiment::split_items_by_subject;
 use patient_learned::predictor::PredictorConfig;
+use patient_learned::train::TrainConfig;
 use patient_learned::train_predictor::{
     constant_velocity_rmse_mm, prediction_windows, train_predictor, validate_predictor, PredictionTrial,
     PredictorEpoch, PredictorTrainConfig,
@@ -53,12 +54,12 @@ pub fn train_predictor_command(a: TrainArgs) -> Result<()> {
     if cfg.use_mp && trials.iter().any(|t| t.mp.is_none()) {
         return Err(anyhow!("the data set has trials without MP labels: train the unlabelled variant with --no-mp"));
     }
+    let defaults = PredictorTrainConfig::default();
     let tc = PredictorTrainConfig {
-        seed: a.data.seed,
-        max_epochs: a.max_epochs,
-        noise_sigma: if a.no_noise { 0.0 } else { PredictorTrainConfig::default().noise_sigma },
+        base: TrainConfig { seed: a.data.seed, max_epochs: a.max_epochs, ..defaults.base },
+        noise_sigma: if a.no_noise { 0.0 } else { defaults.noise_sigma },
         curriculum: !a.no_curriculum,
-        ..PredictorTrainConfig::default()
+        ..defaults
     };
     let prefix = model_prefix(a.no_mp, a.no_noise, a.no_curriculum);
     for fold in folds_of(&ds, &a.fold)? {

@@ -83,6 +83,16 @@ pub struct HorizonCounters {
     pub fallback: u64,
 }
 
+impl HorizonCounters {
+    /// Adds `other`'s counts (pooling runs).
+    pub fn merge(&mut self, other: &Self) {
+        self.offered += other.offered;
+        self.rejected += other.rejected;
+        self.from_horizon += other.from_horizon;
+        self.fallback += other.fallback;
+    }
+}
+
 /// Short-term recovery from horizons, with a fallback (module docs).
 pub struct HorizonPredictor {
     name: &'static str,

@@ -134,6 +134,8 @@ pub struct Cell {
     pub cycles: CycleCounts,
     /// The paper's Table II RMSE: Short-Term Recovery episodes after each trigger.
     pub trigger_deviation: ErrorSums,
+    /// The learned predictor's horizons: used, refused, and commands from the fallback.
+    pub horizon: Option<patient_core::horizon::HorizonCounters>,
     pub runs: u64,
     pub simulated_s: f64,
     pub wall_s: f64,
@@ -149,6 +151,9 @@ impl Cell {
         self.detection.merge(&o.detection);
         self.cycles.merge(&o.cycles);
         self.trigger_deviation.merge(&o.trigger_deviation);
+        if let Some(h) = &o.horizon {
+            self.horizon.get_or_insert_with(Default::default).merge(h);
+        }
         self.runs += o.runs;
         self.simulated_s += o.simulated_s;
         self.wall_s += o.wall_s;
@@ -400,6 +405,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                 detection: r.detection.clone(),
                 cycles: r.cycles,
                 trigger_deviation: r.trigger_deviation,
+                horizon: r.horizon,
                 runs: 1,
                 simulated_s: r.simulated_s,
                 wall_s: r.wall_s,

@@ -160,6 +160,15 @@ fn f(v: f64, digits: usize) -> String {
     }
 }
 
+/// A cell's JSON with its horizon counters, for the learned predictor's cells only (the
+/// others stay as they were).
+fn with_horizon(mut cell: serde_json::Value, c: &Cell) -> serde_json::Value {
+    if let (Some(h), Some(map)) = (&c.horizon, cell.as_object_mut()) {
+        map.insert("horizon".into(), json!(h));
+    }
+    cell
+}
+
 /// Networks and methods of an experiment, in first-seen order of the cell keys.
 fn axes_of(res: &EvalResults, exp: &str) -> (Vec<String>, Vec<String>) {
     let mut nets = Vec::new();
@@ -708,7 +717,7 @@ fn summary(runs: &[ProtocolResults], run: &RunDescription) -> serde_json::Value 
                 "wall_s": res.wall_s,
                 "speed_vs_real_time": res.simulated_s / res.wall_s.max(1e-9),
                 "folds": res.folds,
-                "cells": res.cells.iter().map(|((e, n, m), c)| json!({
+                "cells": res.cells.iter().map(|((e, n, m), c)| with_horizon(json!({
                     "experiment": e, "network": n, "method": m, "runs": c.runs,
                     "semantics": run.semantics_of(n),
                     "measured_loss": c.measured_loss(),
@@ -718,7 +727,7 @@ fn summary(runs: &[ProtocolResults], run: &RunDescription) -> serde_json::Value 
                     "latency_ms": c.detection.mean_latency_ms(),
                     "predicted_commands": c.predicted, "estops": c.estops,
                     "simulated_s": c.simulated_s, "wall_s": c.wall_s,
-                })).collect::<Vec<_>>(),
+                }), c)).collect::<Vec<_>>(),
             })
         })
         .collect();

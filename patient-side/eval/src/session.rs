@@ -26,6 +26,7 @@ use crate::horizon_feed::{HorizonFeed, HorizonSource};
 use crate::path::{segment_errors, ErrorSums, DTW_BAND_S};
 use crate::stream::{Delivery, TrialStream};
 use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand};
+use patient_core::horizon::HorizonCounters;
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
 use patient_stack::tick::PatientLoop;
@@ -101,6 +102,8 @@ pub struct SessionResult {
     pub timer_trace: Vec<TimerTracePoint>,
     /// Every mode change, in order.
     pub transitions: Vec<ModeTransition>,
+    /// What a horizon-driven predictor did with its horizons (`None` for the others).
+    pub horizon: Option<HorizonCounters>,
 }
 
 /// Maps intended poses from the data set's frame into the arm's: `trial` (data set) and `arm`
@@ -338,6 +341,7 @@ pub fn run_session(
         wall_s: wall.elapsed().as_secs_f64(),
         timer_trace: trace,
         transitions,
+        horizon: controller.horizon_counters(),
     }
 }
 

@@ -604,25 +604,9 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     };
     let feedback = spawn_feedback(feedback_pub, fo, clock, sh.clone(), recording.clone())?;
     let recognizer_thread = match recognizer {
-        Some(r) => {
-            tracing::info!(model = %r.name, "MP recognizer running on the measured poses");
-            let publisher = session
-                .declare_publisher(keys.recognized_mp.clone())
-                .wait()
-                .map_err(|e| anyhow!("publisher {}: {e}", keys.recognized_mp))?;
-            let state = sh.robot_state.clone();
-            let links = live_recognizer::Links {
-                stop: stop.clone(),
-                measured: Box::new(move || state.lock().map(|s| s.measured).ok()),
-                context_slot: sh.context_slot.clone(),
-                recognized: sh.recognized.clone(),
-                resets_honoured: sh.resets_honoured.clone(),
-            };
-            Some(live_recognizer::spawn(r, publisher, clock, links, recording.clone())?)
-        }
+        Some(r) => Some(start_recognizer(r, &session, &keys, clock, &sh, &recording)?),
         None => None,
     };
-
     tracing::info!(session = opts.session_id, command_key = %cmd_key, timer = ?opts.config.timer.kind, "patient side running");
     let outcome = control_loop(&opts, &inputs, clock, home, &sh, &recording, &mode_tx);
     stop.store(true, Ordering::SeqCst);
@@ -647,6 +631,31 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     let summary = summary_json(&opts, &outcome, &counters, &sh, &recording);
     finish_recording(recording, recorder)?;
     Ok(summary)
+}
+
+/// Starts the recognizer thread on the measured poses, publishing on the session's MP key.
+fn start_recognizer(
+    r: live_recognizer::LiveRecognizer,
+    session: &zenoh::Session,
+    keys: &SessionKeys,
+    clock: MonotonicClock,
+    sh: &Shared,
+    recording: &Recording,
+) -> Result<std::thread::JoinHandle<live_recognizer::RecognizerOutcome>> {
+    tracing::info!(model = %r.name, "MP recognizer running on the measured poses");
+    let publisher = session
+        .declare_publisher(keys.recognized_mp.clone())
+        .wait()
+        .map_err(|e| anyhow!("publisher {}: {e}", keys.recognized_mp))?;
+    let state = sh.robot_state.clone();
+    let links = live_recognizer::Links {
+        stop: sh.stop.clone(),
+        measured: Box::new(move || state.lock().map(|s| s.measured).ok()),
+        context_slot: sh.context_slot.clone(),
+        recognized: sh.recognized.clone(),
+        resets_honoured: sh.resets_honoured.clone(),
+    };
+    live_recognizer::spawn(r, publisher, clock, links, recording.clone())
 }
 
 /// Counters the threads return at the end.

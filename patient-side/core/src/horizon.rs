@@ -9,6 +9,21 @@
 //! of `seq` as the pose step of the horizon between the times of `seq − 1` and `seq`
 //! (`command_period_ns` apart), interpolated between frames.
 //!
+//! Which horizon serves a gap: the model is re-run every frame, but a horizon whose window
+//! holds predicted commands (its `end_seq` is past the newest real command) does not replace
+//! the current one at once. The gap is served by the horizon of the last real window, as one
+//! forecast, and it is *rolled out* (replaced by the newest horizon, whose window holds its own
+//! predictions) only once it is `rollout_after_ms` old or about to run out. Re-anchoring on
+//! every frame would instead chain the first steps of many horizons, and a model's error on
+//! one frame's step, small against a second's motion, compounds over the chain. Horizons
+//! held back are counted (`deferred`).
+//!
+//! The handover: for the first `handover_ms` after the newest real command the command is a
+//! blend, `(1 − w)·fallback + w·horizon` with `w` rising linearly from 0 to 1 (slerp for the
+//! rotation). The filter, fed by every real command up to the gap, knows the last few
+//! milliseconds better than a horizon computed up to one model frame earlier; the horizon
+//! knows the next second better.
+//!
 //! A horizon is refused when offered if a pose is not finite, a quaternion is off the unit
 //! sphere, or its motion leaves the envelope (a step faster than `max_speed_m_s`, or farther
 //! than `max_excursion_m` from its start). It cannot serve `seq` when it is late: older than
@@ -17,7 +32,7 @@
 //! state is always current) gives the command, and the fallback is counted.
 
 use serde::{Deserialize, Serialize};
-use teleop_protocol::pose::{ArmPose, BimanualDelta};
+use teleop_protocol::pose::{align_quaternion_sign, ArmPose, BimanualDelta};
 use teleop_protocol::wire::ARM_COUNT;
 
 use crate::predictor::{Observation, PredictorError, ShortTermPredictor};
@@ -63,11 +78,24 @@ pub struct HorizonConfig {
     pub max_speed_m_s: f64,
     /// Farthest a horizon may move a tool from its start, metres.
     pub max_excursion_m: f64,
+    /// In a gap, how long the current horizon serves before the newest one (whose window
+    /// holds predictions) takes over, milliseconds (module docs).
+    pub rollout_after_ms: f64,
+    /// At the start of a gap, the command fades from the fallback's to the horizon's over
+    /// this long after the newest real command, milliseconds; 0 gives the horizon at once
+    /// (module docs).
+    pub handover_ms: f64,
 }
 
 impl Default for HorizonConfig {
     fn default() -> Self {
-        Self { max_age_ms: 100.0, max_speed_m_s: 0.3, max_excursion_m: 0.08 }
+        Self {
+            max_age_ms: 100.0,
+            max_speed_m_s: 0.3,
+            max_excursion_m: 0.08,
+            rollout_after_ms: 1000.0,
+            handover_ms: 100.0,
+        }
     }
 }
 
@@ -77,6 +105,8 @@ pub struct HorizonCounters {
     pub offered: u64,
     /// Refused when offered: non-finite, off the unit quaternion, or outside the envelope.
     pub rejected: u64,
+    /// Valid, but held back: the current horizon still serves the gap (module docs).
+    pub deferred: u64,
     /// Commands the horizon gave.
     pub from_horizon: u64,
     /// Commands the fallback gave because no horizon could serve them (none, or late).
@@ -88,6 +118,7 @@ impl HorizonCounters {
     pub fn merge(&mut self, other: &Self) {
         self.offered += other.offered;
         self.rejected += other.rejected;
+        self.deferred += other.deferred;
         self.from_horizon += other.from_horizon;
         self.fallback += other.fallback;
     }
@@ -122,6 +153,29 @@ impl HorizonPredictor {
         finite && near && slow && h.frame_period_ns > 0 && h.command_period_ns > 0
     }
 
+    /// Whether `h` takes over from the current horizon (module docs): a horizon of real
+    /// commands only, if not older; one that holds predictions, once the current one is
+    /// `rollout_after_ms` old or about to run out.
+    fn takes_over(&self, h: &Horizon) -> bool {
+        let Some(cur) = &self.horizon else { return true };
+        if self.newest_real.is_none_or(|real| h.end_seq <= real) {
+            return h.end_seq >= cur.end_seq;
+        }
+        let rollout = (self.cfg.rollout_after_ms * 1e6 / h.command_period_ns.max(1) as f64).ceil() as u64;
+        let last_served = cur.end_seq + cur.reach_commands();
+        h.end_seq >= cur.end_seq + rollout || last_served <= h.end_seq + 1
+    }
+
+    /// The horizon's share of the command of `seq` (the handover, module docs).
+    fn horizon_weight(&self, seq: u64) -> f64 {
+        let (Some(h), Some(real)) = (&self.horizon, self.newest_real) else { return 1.0 };
+        if self.cfg.handover_ms <= 0.0 {
+            return 1.0;
+        }
+        let since_real_ms = seq.saturating_sub(real) as f64 * h.command_period_ns as f64 / 1e6;
+        (since_real_ms / self.cfg.handover_ms).clamp(0.0, 1.0)
+    }
+
     /// The horizon's command for `seq`, if it can serve it.
     fn command_from_horizon(&self, seq: u64) -> Option<BimanualDelta> {
         let h = self.horizon.as_ref()?;
@@ -140,6 +194,18 @@ impl HorizonPredictor {
     }
 }
 
+/// `(1 − w)·a + w·b`, the rotation by slerp the short way round.
+fn blend(a: &BimanualDelta, b: &BimanualDelta, w: f64) -> BimanualDelta {
+    let mut out = *b;
+    for (o, (a, b)) in out.arms.iter_mut().zip(a.arms.iter().zip(&b.arms)) {
+        o.delta_position_m = a.delta_position_m.lerp(&b.delta_position_m, w);
+        o.delta_orientation =
+            a.delta_orientation.slerp(&align_quaternion_sign(b.delta_orientation, &a.delta_orientation), w);
+        o.delta_gripper_rad = a.delta_gripper_rad + (b.delta_gripper_rad - a.delta_gripper_rad) * w;
+    }
+    out
+}
+
 impl ShortTermPredictor for HorizonPredictor {
     fn name(&self) -> &'static str {
         self.name
@@ -155,7 +221,11 @@ impl ShortTermPredictor for HorizonPredictor {
         match self.command_from_horizon(seq) {
             Some(d) => {
                 self.counters.from_horizon += 1;
-                Ok(d)
+                let w = self.horizon_weight(seq);
+                Ok(match &fallback {
+                    Ok(f) if w < 1.0 => blend(f, &d, w),
+                    _ => d,
+                })
             }
             None => {
                 self.counters.fallback += 1;
@@ -174,6 +244,10 @@ impl ShortTermPredictor for HorizonPredictor {
         self.counters.offered += 1;
         if !self.valid(&h) {
             self.counters.rejected += 1;
+            return false;
+        }
+        if !self.takes_over(&h) {
+            self.counters.deferred += 1;
             return false;
         }
         self.horizon = Some(h);
@@ -202,8 +276,10 @@ mod tests {
         Horizon { end_seq, frame_period_ns: 33_333_333, command_period_ns: 2_000_000, poses }
     }
 
+    /// The defaults without the handover blend: the horizon's own commands.
     fn predictor() -> HorizonPredictor {
-        HorizonPredictor::new("transformer", HorizonConfig::default(), Box::new(Hold))
+        let cfg = HorizonConfig { handover_ms: 0.0, ..HorizonConfig::default() };
+        HorizonPredictor::new("transformer", cfg, Box::new(Hold))
     }
 
     #[test]
@@ -240,5 +316,55 @@ mod tests {
         assert_eq!(p.counters.fallback, 1);
         p.reset();
         assert_eq!(p.predict(12).unwrap(), BimanualDelta::zero(), "a reset forgets the horizon");
+    }
+
+    #[test]
+    fn a_gap_is_served_by_the_last_real_horizon_until_it_is_rolled_out() {
+        // 2 ms commands: rollout_after_ms = 500 is 250 commands.
+        let cfg = HorizonConfig { rollout_after_ms: 500.0, handover_ms: 0.0, ..HorizonConfig::default() };
+        let mut p = HorizonPredictor::new("transformer", cfg, Box::new(Hold));
+        p.observe(100, &BimanualDelta::zero());
+        assert!(p.offer_horizon(line(100, 0.05)), "the first horizon is taken");
+        assert!(p.offer_horizon(line(100, 0.05)), "a horizon of real commands only is taken");
+        assert!(!p.offer_horizon(line(90, 0.05)), "but not an older one");
+        // The gap: horizons whose windows hold predicted commands are held back...
+        assert!(!p.offer_horizon(line(117, 0.02)));
+        assert!(!p.offer_horizon(line(349, 0.02)));
+        assert_eq!(p.counters.deferred, 3);
+        let d = p.predict(120).unwrap();
+        assert!((d.arms[0].delta_position_m.x - 1e-4).abs() < 1e-9, "the real window's forecast serves: {d:?}");
+        // ...until the current one is 500 ms old; then the newest rolls it out.
+        assert!(p.offer_horizon(line(350, 0.02)));
+        let d = p.predict(351).unwrap();
+        assert!((d.arms[0].delta_position_m.x - 4e-5).abs() < 1e-9, "the rolled-out horizon serves: {d:?}");
+        // A real command ends the gap: the next horizon of real commands takes over at once.
+        p.observe(360, &BimanualDelta::zero());
+        assert!(p.offer_horizon(line(360, 0.05)));
+    }
+
+    #[test]
+    fn by_default_a_horizon_is_rolled_out_when_it_runs_out() {
+        let mut p = predictor();
+        p.observe(100, &BimanualDelta::zero());
+        assert!(p.offer_horizon(line(100, 0.05)));
+        // It serves up to seq 599 (499 commands): a horizon after 597 could not take over in
+        // time for 599's successor; one after 598 does.
+        assert!(!p.offer_horizon(line(597, 0.02)));
+        assert!(p.offer_horizon(line(598, 0.02)));
+    }
+
+    #[test]
+    fn the_handover_fades_from_the_fallback_to_the_horizon() {
+        let cfg = HorizonConfig { handover_ms: 10.0, ..HorizonConfig::default() };
+        let mut p = HorizonPredictor::new("transformer", cfg, Box::new(Hold));
+        p.observe(100, &BimanualDelta::zero());
+        assert!(p.offer_horizon(line(98, 0.05)));
+        // Hold gives zero; the horizon 0.1 mm per command. 2 ms after the newest real command
+        // the horizon has 2/10 of the command, from 10 ms on all of it.
+        let x = |p: &mut HorizonPredictor, seq| p.predict(seq).unwrap().arms[0].delta_position_m.x;
+        assert!((x(&mut p, 101) - 0.2e-4).abs() < 1e-9);
+        assert!((x(&mut p, 103) - 0.6e-4).abs() < 1e-9);
+        assert!((x(&mut p, 105) - 1e-4).abs() < 1e-9);
+        assert!((x(&mut p, 120) - 1e-4).abs() < 1e-9);
     }
 }

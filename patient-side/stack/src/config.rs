@@ -316,8 +316,15 @@ impl PatientConfig {
             }
         }
         let h = &self.predictor.transformer;
-        if !(positive(h.max_age_ms) && positive(h.max_speed_m_s) && positive(h.max_excursion_m)) {
-            return bad("predictor.transformer", "max_age_ms, max_speed_m_s and max_excursion_m must be > 0");
+        let limits = [h.max_age_ms, h.max_speed_m_s, h.max_excursion_m, h.rollout_after_ms];
+        if !limits.into_iter().all(positive) {
+            return bad(
+                "predictor.transformer",
+                "max_age_ms, max_speed_m_s, max_excursion_m and rollout_after_ms must be > 0",
+            );
+        }
+        if !(h.handover_ms >= 0.0 && h.handover_ms.is_finite()) {
+            return bad("predictor.transformer", "handover_ms must be ≥ 0 (0: no handover blend)");
         }
         if self.recognizer.model.trim().is_empty() {
             return bad("recognizer.model", "must be \"shipped\", \"off\" or a model path (without extension)");

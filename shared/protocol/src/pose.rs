@@ -20,11 +20,19 @@ impl ArmPose {
         Self { position_m: Vector3::zeros(), orientation: UnitQuaternion::identity(), gripper_rad: 0.0 }
     }
 
-    /// Applies a delta: `p += Δp`, `q = Δq * q`, `g += Δg`.
+    /// Applies a delta: `p += Δp`, `q = Δq * q` (renormalised), `g += Δg`.
+    ///
+    /// The product is renormalised because a pose integrated command by command would
+    /// otherwise leave the unit sphere: nalgebra's product and inverse assume unit inputs, so
+    /// rounding accumulates, and a loop that predicts deltas from the integrated pose itself
+    /// (a horizon computed from the executed reference, `patient_core::horizon`) multiplies the
+    /// error (norm `n` → `n³` per command: 0.4 % after seconds, enough to refuse every horizon).
     pub fn apply(&self, d: &ArmDelta) -> ArmPose {
+        let mut orientation = d.delta_orientation * self.orientation;
+        orientation.renormalize();
         ArmPose {
             position_m: self.position_m + d.delta_position_m,
-            orientation: d.delta_orientation * self.orientation,
+            orientation,
             gripper_rad: self.gripper_rad + d.delta_gripper_rad,
         }
     }
@@ -187,6 +195,20 @@ mod tests {
         let back = b.apply(&d.inverse());
         assert!((back.position_m - a.position_m).norm() < 1e-12);
         assert!(back.orientation.angle_to(&a.orientation) < 1e-9);
+    }
+
+    #[test]
+    fn a_pose_fed_back_into_its_own_deltas_stays_on_the_unit_sphere() {
+        // The horizon loop: the next pose is predicted from the integrated one, and the delta
+        // between them is integrated again. Without renormalising, rounding grows threefold
+        // per step and leaves the sphere within a hundred steps.
+        let step = UnitQuaternion::from_euler_angles(1e-3, -2e-3, 3e-3);
+        let mut p = ArmPose { orientation: UnitQuaternion::from_euler_angles(3.0, 0.3, -1.2), ..ArmPose::identity() };
+        for _ in 0..10_000 {
+            let next = ArmPose { orientation: step * p.orientation, ..p };
+            p = p.apply(&p.delta_to(&next));
+            assert!((p.orientation.norm() - 1.0).abs() < 1e-12, "norm {}", p.orientation.norm());
+        }
     }
 
     #[test]

@@ -4,7 +4,8 @@
 //! configuration names another model, so the README's one command runs activity-aware with
 //! no file to fetch; `eval recognition` scores the fold models when the data set is the one
 //! they were trained on ([`trained_on`]), and trains otherwise. The predictor's fold models
-//! (`models/predictor/`) give `eval`'s `transformer` rows on that data set the same way.
+//! (`models/predictor/`, with and without MP labels) give `eval`'s `transformer` and
+//! `transformer_no_mp` rows on that data set the same way.
 
 use std::path::Path;
 
@@ -42,7 +43,9 @@ const FOLDS: [Embedded; 6] = [
     shipped!("recognizer_T06"),
 ];
 
-/// The MP-conditioned predictor's fold models (`models/predictor/`), by held-out trial number.
+/// The predictor's fold models (`models/predictor/`), by held-out trial number: with MP
+/// labels (`predictor_T0k`, `eval`'s `transformer` rows) and without (`predictor_no_mp_T0k`,
+/// `transformer_no_mp`).
 const PREDICTOR_FOLDS: [Embedded; 6] = [
     shipped!("predictor", "predictor_T01"),
     shipped!("predictor", "predictor_T02"),
@@ -50,6 +53,14 @@ const PREDICTOR_FOLDS: [Embedded; 6] = [
     shipped!("predictor", "predictor_T04"),
     shipped!("predictor", "predictor_T05"),
     shipped!("predictor", "predictor_T06"),
+];
+const PREDICTOR_NO_MP_FOLDS: [Embedded; 6] = [
+    shipped!("predictor", "predictor_no_mp_T01"),
+    shipped!("predictor", "predictor_no_mp_T02"),
+    shipped!("predictor", "predictor_no_mp_T03"),
+    shipped!("predictor", "predictor_no_mp_T04"),
+    shipped!("predictor", "predictor_no_mp_T05"),
+    shipped!("predictor", "predictor_no_mp_T06"),
 ];
 
 /// How errors and logs name the live recognizer.
@@ -70,12 +81,17 @@ pub fn fold_recognizer(held_out: u32) -> Option<Result<(Recognizer, ModelHeader)
     FOLDS.get(i).map(|e| load(*e))
 }
 
-/// The shipped predictor (with MP labels) of the fold that holds out trial number `held_out`.
-pub fn fold_predictor(held_out: u32) -> Option<Result<(Predictor, PredictorHeader)>> {
+/// The shipped predictor whose files start with `model_prefix` (the registry's
+/// `HorizonInput::model_prefix`: `predictor` or `predictor_no_mp`) of the fold that holds out
+/// trial number `held_out`; `None` for another prefix or fold.
+pub fn fold_predictor(model_prefix: &str, held_out: u32) -> Option<Result<(Predictor, PredictorHeader)>> {
+    let folds = match model_prefix {
+        "predictor" => &PREDICTOR_FOLDS,
+        "predictor_no_mp" => &PREDICTOR_NO_MP_FOLDS,
+        _ => return None,
+    };
     let i = usize::try_from(held_out).ok()?.checked_sub(1)?;
-    PREDICTOR_FOLDS
-        .get(i)
-        .map(|(name, header, weights)| Predictor::from_bytes(header, weights, Path::new(name), Path::new(name)))
+    folds.get(i).map(|(name, header, weights)| Predictor::from_bytes(header, weights, Path::new(name), Path::new(name)))
 }
 
 /// Whether a model's header says it was trained on `ds` as loaded: the same manifest

@@ -86,14 +86,17 @@ fn the_shipped_predictors_load_and_beat_constant_velocity_on_a_held_out_trial() 
     let data = tempfile::tempdir().unwrap();
     teleop_data::synthetic::generate_dataset(data.path(), 8, 6, 1).unwrap();
     let ds = Dataset::load(data.path()).unwrap();
-    for k in 1..=6 {
-        let (model, header) = fold_predictor(k).unwrap().unwrap();
-        assert!(training_matches(&header.training, &ds), "fold {k}");
-        assert_eq!(header.training["fold"], k.to_string());
-        assert!(model.cfg.use_mp);
+    for (prefix, use_mp) in [("predictor", true), ("predictor_no_mp", false)] {
+        for k in 1..=6 {
+            let (model, header) = fold_predictor(prefix, k).unwrap().unwrap();
+            assert!(training_matches(&header.training, &ds), "{prefix} fold {k}");
+            assert_eq!(header.training["fold"], k.to_string());
+            assert_eq!(model.cfg.use_mp, use_mp, "{prefix} fold {k}");
+        }
+        assert!(fold_predictor(prefix, 7).is_none());
     }
-    assert!(fold_predictor(7).is_none());
-    let (model, _) = fold_predictor(1).unwrap().unwrap();
+    assert!(fold_predictor("recognizer", 1).is_none());
+    let (model, _) = fold_predictor("predictor", 1).unwrap().unwrap();
     let trial = ds.trials.iter().find(|t| t.subject == "S03" && t.trial == 1).unwrap();
     let test = vec![PredictionTrial::of(trial)];
     let index = prediction_windows(&test, &model.cfg, 3);

@@ -397,23 +397,26 @@ pub fn horizon_sources(
     Ok(out)
 }
 
-/// The shipped predictor fold models (`transformer`), when `ds` is the data set they were
-/// trained on; otherwise none, and Fig. 7 runs no transformer rows.
+/// The shipped predictor fold models (`transformer`, `transformer_no_mp`), when `ds` is the
+/// data set they were trained on; otherwise none, and Fig. 7 runs no learned rows.
 fn shipped_horizon_sources(
     ds: &Dataset,
     latency_ns: u64,
     out: &mut std::collections::BTreeMap<(String, u32), patient_eval::horizon_feed::HorizonSource>,
 ) -> Result<()> {
-    for fold in ds.loso_folds() {
-        let Some(loaded) = shipped::fold_predictor(fold.held_out_trial) else { continue };
-        let (model, header) = loaded.context("a shipped predictor")?;
-        if !shipped::training_matches(&header.training, ds) {
-            tracing::info!("the shipped predictors were trained on another data set: Fig. 7 runs no transformer rows (train them, then --predictor-models DIR)");
-            out.clear();
-            return Ok(());
+    for kind in patient_stack::registry::SHORT_TERM_KINDS {
+        let Some(input) = kind.horizon else { continue };
+        for fold in ds.loso_folds() {
+            let Some(loaded) = shipped::fold_predictor(input.model_prefix, fold.held_out_trial) else { continue };
+            let (model, header) = loaded.context("a shipped predictor")?;
+            if !shipped::training_matches(&header.training, ds) {
+                tracing::info!("the shipped predictors were trained on another data set: Fig. 7 runs no learned rows (train them, then --predictor-models DIR)");
+                out.clear();
+                return Ok(());
+            }
+            let src = patient_eval::horizon_feed::HorizonSource { model: std::sync::Arc::new(model), latency_ns };
+            out.insert((kind.name.to_string(), fold.held_out_trial), src);
         }
-        let src = patient_eval::horizon_feed::HorizonSource { model: std::sync::Arc::new(model), latency_ns };
-        out.insert((patient_stack::registry::TRANSFORMER.name.to_string(), fold.held_out_trial), src);
     }
     Ok(())
 }

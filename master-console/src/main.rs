@@ -337,6 +337,17 @@ fn dispatch() -> Result<()> {
             let scale = load_console_config(config.as_ref())?.console_csv;
             let text = teleop_data::synthetic::console_session_csv(seconds, rate_hz, seed, &scale)?;
             std::fs::write(&out, &text).with_context(|| format!("writing {}", out.display()))?;
+            // The CSV format has no room to say it is synthetic: the manifest beside it does, so
+            // that `eval --data console-csv:` labels its results synthetic.
+            let manifest = teleop_data::dataset::Manifest {
+                synthetic: true,
+                generator: Some(teleop_data::synthetic::GENERATOR.into()),
+                seed: Some(seed),
+                ..Default::default()
+            };
+            let manifest_path = teleop_data::dataset::console_manifest_path(&out);
+            std::fs::write(&manifest_path, serde_json::to_string_pretty(&manifest)?)
+                .with_context(|| format!("writing {}", manifest_path.display()))?;
             println!(
                 "{}",
                 serde_json::json!({"out": out.display().to_string(), "synthetic": true, "packets": text.lines().count() - 1,

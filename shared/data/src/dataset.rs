@@ -143,15 +143,7 @@ impl Dataset {
         if files.is_empty() {
             return Err(DataError::NoTrial { path: kin_dir });
         }
-        let manifest_path = root.join("manifest.json");
-        let manifest: Manifest = match std::fs::read_to_string(&manifest_path) {
-            Ok(text) => serde_json::from_str(&text).map_err(|e| DataError::Parse {
-                path: manifest_path.clone(),
-                line: e.line(),
-                message: e.to_string(),
-            })?,
-            Err(_) => Manifest::default(),
-        };
+        let manifest = read_manifest(&root.join("manifest.json"))?.unwrap_or_default();
         let mut trials = Vec::with_capacity(files.len());
         for f in files {
             let stem = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
@@ -175,7 +167,9 @@ impl Dataset {
 
     /// Recorded console sessions as a data set without labels: `path` is one console-CSV
     /// file or a directory of them. Each session is one trial of subject `console`, numbered
-    /// in file-name order (so each is its own LOSO fold). The intended path is what the robot
+    /// in file-name order (so each is its own LOSO fold). A session may have a manifest
+    /// beside it ([`console_manifest_path`]; the synthetic generator writes one), and the
+    /// set is synthetic if any of its sessions is. The intended path is what the robot
     /// should do: the increments integrated from the identity pose while the pedal is
     /// engaged (with the clutch released the robot must not follow), the graspers absolute.
     pub fn load_console_sessions(path: &Path, scale: &ConsoleCsvScale) -> Result<Dataset, DataError> {
@@ -194,11 +188,18 @@ impl Dataset {
             return Err(DataError::NoTrial { path: path.into() });
         }
         let mut trials = Vec::with_capacity(files.len());
+        let mut manifest = Manifest::default();
         for (i, f) in files.iter().enumerate() {
             let session = load_console_csv(f, scale)?;
             trials.push(console_trial(&session, i as u32 + 1));
+            if let Some(m) = read_manifest(&console_manifest_path(f))? {
+                // One synthetic session makes the set synthetic: its results must say so.
+                manifest.synthetic |= m.synthetic;
+                manifest.generator = manifest.generator.or(m.generator);
+                manifest.seed = manifest.seed.or(m.seed);
+            }
         }
-        Ok(Dataset { root: path.into(), trials, manifest: Manifest::default() })
+        Ok(Dataset { root: path.into(), trials, manifest })
     }
 
     pub fn subjects(&self) -> Vec<String> {
@@ -368,6 +369,21 @@ pub fn resample(poses: &[ArmPose], n: usize) -> Vec<ArmPose> {
             poses[i].interpolate(&poses[i + 1], s)
         })
         .collect()
+}
+
+/// The manifest beside a console-CSV session: `NAME.csv` → `NAME.manifest.json`.
+pub fn console_manifest_path(csv: &Path) -> PathBuf {
+    csv.with_extension("manifest.json")
+}
+
+/// A manifest file, if there is one; a malformed one is an error that names it.
+fn read_manifest(path: &Path) -> Result<Option<Manifest>, DataError> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Ok(None) };
+    serde_json::from_str(&text).map(Some).map_err(|e| DataError::Parse {
+        path: path.into(),
+        line: e.line(),
+        message: e.to_string(),
+    })
 }
 
 #[cfg(test)]

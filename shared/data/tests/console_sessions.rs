@@ -3,7 +3,7 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 use teleop_data::console_csv::{parse_console_csv, write_console_csv, ConsoleCsvScale};
-use teleop_data::dataset::Dataset;
+use teleop_data::dataset::{console_manifest_path, Dataset};
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -72,6 +72,30 @@ fn the_study_units_round_trip_and_the_clutch_is_not_followed() {
     let k9 = times.iter().position(|&x| x >= 9.0).unwrap();
     assert_eq!(f[k8 + 10][0].position_m, f[k9 - 1][0].position_m);
     assert!((f[k9 + 500][0].position_m - f[k9][0].position_m).norm() > 1e-4);
+}
+
+#[test]
+fn a_session_is_synthetic_when_the_manifest_beside_it_says_so() {
+    let (times, poses, pedal) = session();
+    let scale = ConsoleCsvScale::default();
+    let text = write_console_csv(&times[..500], &poses[..500], &pedal[..500], &scale, 0.0);
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("a.csv"), dir.path().join("b.csv"));
+    std::fs::write(&a, &text).unwrap();
+    std::fs::write(&b, &text).unwrap();
+    // No manifest: nothing says synthetic (a real recording).
+    assert!(!Dataset::load_console_sessions(dir.path(), &scale).unwrap().manifest.synthetic);
+    // One synthetic session makes the set synthetic.
+    let m = teleop_data::dataset::Manifest { synthetic: true, seed: Some(3), ..Default::default() };
+    std::fs::write(console_manifest_path(&b), serde_json::to_string(&m).unwrap()).unwrap();
+    assert_eq!(console_manifest_path(&b), dir.path().join("b.manifest.json"));
+    let ds = Dataset::load_console_sessions(dir.path(), &scale).unwrap();
+    assert!(ds.manifest.synthetic && ds.manifest.seed == Some(3));
+    assert!(Dataset::load_console_sessions(&a, &scale).is_ok_and(|d| !d.manifest.synthetic));
+    // A malformed manifest is an error that names it.
+    std::fs::write(console_manifest_path(&b), "{ not json").unwrap();
+    let err = Dataset::load_console_sessions(dir.path(), &scale).unwrap_err().to_string();
+    assert!(err.contains("b.manifest.json"), "{err}");
 }
 
 #[test]

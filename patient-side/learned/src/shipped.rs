@@ -19,12 +19,26 @@ macro_rules! shipped {
     ($name:literal) => {
         shipped!("recognizer", $name)
     };
-    ($dir:literal, $name:literal) => {
+    ($dir:literal, $name:expr) => {
         (
             concat!("models/", $dir, "/", $name, " (embedded)"),
             include_str!(concat!("../../../models/", $dir, "/", $name, ".json")),
             include_bytes!(concat!("../../../models/", $dir, "/", $name, ".safetensors")).as_slice(),
         )
+    };
+}
+
+/// The six LOSO fold models `<prefix>_T01` … `<prefix>_T06` of `models/<dir>/`.
+macro_rules! shipped_folds {
+    ($dir:literal, $prefix:literal) => {
+        [
+            shipped!($dir, concat!($prefix, "_T01")),
+            shipped!($dir, concat!($prefix, "_T02")),
+            shipped!($dir, concat!($prefix, "_T03")),
+            shipped!($dir, concat!($prefix, "_T04")),
+            shipped!($dir, concat!($prefix, "_T05")),
+            shipped!($dir, concat!($prefix, "_T06")),
+        ]
     };
 }
 
@@ -34,34 +48,13 @@ type Embedded = (&'static str, &'static str, &'static [u8]);
 /// The live recognizer (trained on every trial number).
 const LIVE: Embedded = shipped!("recognizer_all");
 /// The fold models, by held-out trial number 1…6.
-const FOLDS: [Embedded; 6] = [
-    shipped!("recognizer_T01"),
-    shipped!("recognizer_T02"),
-    shipped!("recognizer_T03"),
-    shipped!("recognizer_T04"),
-    shipped!("recognizer_T05"),
-    shipped!("recognizer_T06"),
-];
+const FOLDS: [Embedded; 6] = shipped_folds!("recognizer", "recognizer");
 
 /// The predictor's fold models (`models/predictor/`), by held-out trial number: with MP
 /// labels (`predictor_T0k`, `eval`'s `transformer` rows) and without (`predictor_no_mp_T0k`,
 /// `transformer_no_mp`).
-const PREDICTOR_FOLDS: [Embedded; 6] = [
-    shipped!("predictor", "predictor_T01"),
-    shipped!("predictor", "predictor_T02"),
-    shipped!("predictor", "predictor_T03"),
-    shipped!("predictor", "predictor_T04"),
-    shipped!("predictor", "predictor_T05"),
-    shipped!("predictor", "predictor_T06"),
-];
-const PREDICTOR_NO_MP_FOLDS: [Embedded; 6] = [
-    shipped!("predictor", "predictor_no_mp_T01"),
-    shipped!("predictor", "predictor_no_mp_T02"),
-    shipped!("predictor", "predictor_no_mp_T03"),
-    shipped!("predictor", "predictor_no_mp_T04"),
-    shipped!("predictor", "predictor_no_mp_T05"),
-    shipped!("predictor", "predictor_no_mp_T06"),
-];
+const PREDICTOR_FOLDS: [Embedded; 6] = shipped_folds!("predictor", "predictor");
+const PREDICTOR_NO_MP_FOLDS: [Embedded; 6] = shipped_folds!("predictor", "predictor_no_mp");
 
 /// How errors and logs name the live recognizer.
 pub const LIVE_RECOGNIZER_NAME: &str = LIVE.0;

@@ -51,6 +51,21 @@ pub struct Horizon {
 }
 
 impl Horizon {
+    /// The horizon of a forecast made after command `end_seq`: `start` (the pose after it),
+    /// then `future`, one frame period apart.
+    pub fn of_forecast(
+        end_seq: u64,
+        start: [ArmPose; ARM_COUNT],
+        future: Vec<[ArmPose; ARM_COUNT]>,
+        frame_period_ns: u64,
+        command_period_ns: u64,
+    ) -> Self {
+        let mut poses = Vec::with_capacity(future.len() + 1);
+        poses.push(start);
+        poses.extend(future);
+        Self { end_seq, frame_period_ns, command_period_ns, poses }
+    }
+
     /// The pose `t_ns` after `end_seq`, linear between frames; `None` past the last one.
     fn at(&self, t_ns: u64) -> Option<[ArmPose; ARM_COUNT]> {
         let x = t_ns as f64 / self.frame_period_ns.max(1) as f64;

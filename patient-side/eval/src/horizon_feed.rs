@@ -16,7 +16,8 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 
 use patient_core::horizon::Horizon;
-use patient_learned::predictor::{Predictor, WindowInput};
+use patient_learned::live::OnlinePredictor;
+use patient_learned::predictor::Predictor;
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
@@ -37,11 +38,11 @@ impl std::fmt::Debug for HorizonSource {
 
 /// One session's feed (module docs).
 pub struct HorizonFeed {
-    src: HorizonSource,
+    online: OnlinePredictor,
+    latency_ns: u64,
     frame_period_ns: u64,
     command_period_ns: u64,
     next_frame_ns: u64,
-    window: VecDeque<([ArmPose; ARM_COUNT], [MotionPrimitive; ARM_COUNT])>,
     pending: VecDeque<(u64, Horizon)>,
     /// Horizons computed, and those whose inference failed.
     pub inferences: u64,
@@ -50,11 +51,11 @@ pub struct HorizonFeed {
 
 impl HorizonFeed {
     pub fn new(src: HorizonSource, command_period_ns: u64) -> Self {
-        let frame_period_ns = (1e9 / src.model.frame_rate_hz).round() as u64;
+        let online = OnlinePredictor::new(src.model);
         Self {
-            window: VecDeque::with_capacity(src.model.cfg.window + 1),
-            src,
-            frame_period_ns,
+            frame_period_ns: online.frame_period_ns(),
+            online,
+            latency_ns: src.latency_ns,
             command_period_ns,
             next_frame_ns: 0,
             pending: VecDeque::new(),
@@ -88,31 +89,13 @@ impl HorizonFeed {
             return;
         }
         self.next_frame_ns = now_ns + self.frame_period_ns;
-        let w = self.src.model.cfg.window;
-        self.window.push_back((executed, mp));
-        while self.window.len() > w {
-            self.window.pop_front();
-        }
-        if self.window.len() < w {
-            return;
-        }
-        let poses: Vec<[ArmPose; ARM_COUNT]> = self.window.iter().map(|(p, _)| *p).collect();
-        let labels: Vec<[MotionPrimitive; ARM_COUNT]> = self.window.iter().map(|(_, m)| *m).collect();
-        let input = WindowInput { poses: &poses, mp: self.src.model.cfg.use_mp.then_some(labels.as_slice()) };
-        match self.src.model.predict(&input) {
-            Ok(future) => {
+        match self.online.push(executed, mp) {
+            Ok(Some(future)) => {
                 self.inferences += 1;
-                let mut all = Vec::with_capacity(future.len() + 1);
-                all.push(executed);
-                all.extend(future);
-                let h = Horizon {
-                    end_seq: head_seq,
-                    frame_period_ns: self.frame_period_ns,
-                    command_period_ns: self.command_period_ns,
-                    poses: all,
-                };
-                self.pending.push_back((now_ns + self.src.latency_ns, h));
+                let h = Horizon::of_forecast(head_seq, executed, future, self.frame_period_ns, self.command_period_ns);
+                self.pending.push_back((now_ns + self.latency_ns, h));
             }
+            Ok(None) => {}
             Err(e) => {
                 self.errors += 1;
                 tracing::warn!(error = %e, "the predictor failed on a window");

@@ -29,6 +29,9 @@ pub enum Experiment {
     /// The motion-primitive recognizer, trained and scored per fold: frame accuracy, macro-F1
     /// and edit score (OUT/recognition.json).
     Recognition,
+    /// The predictor's ablation over training seeds: the full model, without MP labels,
+    /// without noise, without curriculum, from --predictor-models DIR/seed<S>/ (OUT/ablation.md).
+    Ablation,
 }
 
 /// `--protocol`.
@@ -105,7 +108,8 @@ pub struct EvalArgs {
     retrain: bool,
     /// Fig. 7's `transformer` and `transformer_no_mp` rows: the fold models
     /// DIR/predictor_T0k and DIR/predictor_no_mp_T0k (`train predictor --fold k`). Without
-    /// it, or for a fold without a model, those rows are not run.
+    /// it, or for a fold without a model, those rows are not run. `eval ablation`: DIR/seed<S>/
+    /// with the four variants' fold models of each training seed S.
     #[arg(long, value_name = "DIR")]
     predictor_models: Option<PathBuf>,
     /// The predictor's inference latency the harness models: a horizon reaches the
@@ -308,8 +312,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
             a.table2_predictor.name
         ));
     }
-    let horizon_sources =
-        crate::learn_cli::horizon_sources(a.predictor_models.as_deref(), a.predictor_latency_ms, &ds)?;
+    let horizon_sources = match a.experiment {
+        Experiment::Ablation => Default::default(), // per variant, in ablation_cli
+        _ => crate::learn_cli::horizon_sources(a.predictor_models.as_deref(), a.predictor_latency_ms, &ds)?,
+    };
     let mut plan = EvalPlan {
         fig7: matches!(a.experiment, Experiment::Fig7 | Experiment::All),
         table2: matches!(a.experiment, Experiment::Table2 | Experiment::All),
@@ -341,6 +347,13 @@ pub fn run(a: EvalArgs) -> Result<()> {
         if ds.manifest.synthetic { "SYNTHETIC" } else { "real" },
         threads
     );
+    if a.experiment == Experiment::Ablation {
+        if !(a.predictor_latency_ms >= 0.0 && a.predictor_latency_ms.is_finite()) {
+            return Err(anyhow!("--predictor-latency-ms must be ≥ 0, got {}", a.predictor_latency_ms));
+        }
+        let latency_ns = (a.predictor_latency_ms * 1e6).round() as u64;
+        return crate::ablation_cli::run(&ds, plan, &a.out, a.predictor_models.as_deref(), latency_ns);
+    }
     let mut runs = Vec::new();
     for spec in specs {
         plan.stream = spec;

@@ -2,6 +2,7 @@
 
 #![allow(clippy::needless_range_loop)] // per-arm parallel arrays
 
+mod ablation_cli;
 mod eval_cli;
 mod learn_cli;
 mod live_accuracy;

@@ -5,7 +5,8 @@
 //! no file to fetch; `eval recognition` scores the fold models when the data set is the one
 //! they were trained on ([`trained_on`]), and trains otherwise. The predictor's fold models
 //! (`models/predictor/`, with and without MP labels) give `eval`'s `transformer` and
-//! `transformer_no_mp` rows on that data set the same way.
+//! `transformer_no_mp` rows on that data set the same way, and `predictor_all` /
+//! `predictor_no_mp_all` are the live node's `transformer` and `transformer_no_mp`.
 
 use std::path::Path;
 
@@ -56,6 +57,12 @@ const FOLDS: [Embedded; 6] = shipped_folds!("recognizer", "recognizer");
 const PREDICTOR_FOLDS: [Embedded; 6] = shipped_folds!("predictor", "predictor");
 const PREDICTOR_NO_MP_FOLDS: [Embedded; 6] = shipped_folds!("predictor", "predictor_no_mp");
 
+/// The live node's predictors (trained on every trial number), by model prefix.
+const PREDICTOR_LIVE: [(&str, Embedded); 2] = [
+    ("predictor", shipped!("predictor", "predictor_all")),
+    ("predictor_no_mp", shipped!("predictor", "predictor_no_mp_all")),
+];
+
 /// How errors and logs name the live recognizer.
 pub const LIVE_RECOGNIZER_NAME: &str = LIVE.0;
 
@@ -85,6 +92,13 @@ pub fn fold_predictor(model_prefix: &str, held_out: u32) -> Option<Result<(Predi
     };
     let i = usize::try_from(held_out).ok()?.checked_sub(1)?;
     folds.get(i).map(|(name, header, weights)| Predictor::from_bytes(header, weights, Path::new(name), Path::new(name)))
+}
+
+/// The shipped live predictor (`<model_prefix>_all`) and how it is named; `None` for a
+/// prefix with none.
+pub fn live_predictor(model_prefix: &str) -> Option<(&'static str, Result<(Predictor, PredictorHeader)>)> {
+    let (_, (name, header, weights)) = PREDICTOR_LIVE.iter().find(|(p, _)| *p == model_prefix)?;
+    Some((name, Predictor::from_bytes(header, weights, Path::new(name), Path::new(name))))
 }
 
 /// Whether a model's header says it was trained on `ds` as loaded: the same manifest

@@ -76,8 +76,8 @@ fn seeded_training_repeats_bit_for_bit_learns_and_round_trips() {
     assert!(Predictor::load(&stem).err().unwrap().to_string().contains("p.safetensors"));
 }
 
-/// The shipped fold predictors (trained on the default SYNTHETIC set) load from the binary,
-/// say they were trained on that set, and beat holding the last velocity open loop on a trial
+/// The shipped fold and live predictors (trained on the default SYNTHETIC set) load from the
+/// binary, say they were trained on that set, and the fold models beat holding the last velocity open loop on a trial
 /// their fold never saw.
 #[test]
 fn the_shipped_predictors_load_and_beat_constant_velocity_on_a_held_out_trial() {
@@ -96,6 +96,14 @@ fn the_shipped_predictors_load_and_beat_constant_velocity_on_a_held_out_trial() 
         assert!(fold_predictor(prefix, 7).is_none());
     }
     assert!(fold_predictor("recognizer", 1).is_none());
+    for (prefix, use_mp) in [("predictor", true), ("predictor_no_mp", false)] {
+        let (name, loaded) = patient_learned::shipped::live_predictor(prefix).unwrap();
+        let (model, header) = loaded.unwrap();
+        assert!(name.contains(&format!("{prefix}_all")), "{name}");
+        assert!(training_matches(&header.training, &ds), "{name}");
+        assert_eq!((header.training["fold"].as_str(), model.cfg.use_mp), (Some("all"), use_mp), "{name}");
+    }
+    assert!(patient_learned::shipped::live_predictor("predictor_no_noise").is_none());
     let (model, _) = fold_predictor("predictor", 1).unwrap().unwrap();
     let trial = ds.trials.iter().find(|t| t.subject == "S03" && t.trial == 1).unwrap();
     let test = vec![PredictionTrial::of(trial)];

@@ -6,6 +6,7 @@ mod ablation_cli;
 mod eval_cli;
 mod learn_cli;
 mod live_accuracy;
+mod live_predictor;
 mod live_recognizer;
 mod node;
 mod predictor_cli;
@@ -177,19 +178,12 @@ fn run(a: RunArgs) -> Result<()> {
             (c, t)
         }
     };
-    if config.predictor.short_term.horizon.is_some() {
-        return Err(anyhow!(
-            "[predictor] short_term = \"{}\": the live node does not run the learned predictor yet (only \
-             `patient-side eval` does); use \"kalman\", \"ukf\" or \"constant_velocity\"",
-            config.predictor.short_term.name
-        ));
-    }
     if let Some(d) = a.duration_s {
         if !(d > 0.0 && d.is_finite()) {
             return Err(anyhow!("--duration-s must be a positive number of seconds, got {d}"));
         }
     }
-    // The recognizer's matrix products on one thread: the other core is the control loop's.
+    // The learned models' matrix products on one thread: the other core is the control loop's.
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }

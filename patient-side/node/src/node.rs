@@ -8,6 +8,9 @@
 //!   and state;
 //! - **mode-events**: publishes every mode transition reliably (congestion control Block
 //!   here, never in the control loop); a failed put is counted;
+//! - **recognizer** and **predictor** (30 Hz, `SCHED_IDLE`): the learned models, off the
+//!   control thread (`live_recognizer`, `live_predictor`); their outputs reach the loop
+//!   through slots it takes without waiting, and it records what it took, for resim;
 //! - **recorder**: the only thread that touches the MCAP file (no disk I/O in the loops).
 //!
 //! [`run`] is these phases in order: recording, Zenoh inputs, the robot, feedback and mode
@@ -22,12 +25,15 @@ use std::sync::{Arc, Mutex};
 use anyhow::{anyhow, Context, Result};
 use patient_core::context::MotionContext;
 use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand, RecoveryController};
+use patient_core::horizon::Horizon;
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::frames::{mode_event_record, motion_context_record, world_from_base, ARM_FRAMES, TOOL_FRAMES};
+use patient_stack::frames::{
+    horizon_record, mode_event_record, motion_context_record, world_from_base, ARM_FRAMES, TOOL_FRAMES,
+};
 use patient_stack::tick::{PatientLoop, TickOutput};
 
-use crate::{live_recognizer, resim};
+use crate::{live_predictor, live_recognizer, resim};
 use serde_json::{json, Value};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::{open_session, ZenohOptions};
@@ -72,6 +78,8 @@ struct ControlStatus {
     mode: Mode,
     head_seq: u64,
     reference: [ArmPose; ARM_COUNT],
+    /// The network monitor's median inter-arrival time, if it has samples.
+    command_period_ns: Option<u64>,
 }
 
 /// The patient's recording: typed records (`teleop_record::records`), turned into JSON in
@@ -204,8 +212,10 @@ struct Shared {
     context_slot: Arc<Mutex<Option<MotionContext>>>,
     /// The MP per arm the feedback carries (the latest recognized; `None` until trusted).
     recognized: Arc<Mutex<[Option<MotionPrimitive>; ARM_COUNT]>>,
-    /// Resets the controller honoured so far: the recognizer empties its window on each.
+    /// Resets the controller honoured so far: the learned models empty their windows on each.
     resets_honoured: Arc<AtomicU64>,
+    /// The predictor's newest horizon, taken by the control loop (which never waits for it).
+    horizon_slot: Arc<Mutex<Option<Horizon>>>,
 }
 
 /// The robot thread: both simulated PSMs' IK, joint PD and dynamics at the PD rate, tracking
@@ -422,6 +432,12 @@ fn control_loop(
         if let Some(ctx) = context {
             out.patient.set_motion_context(ctx);
         }
+        let horizon = sh.horizon_slot.try_lock().ok().and_then(|mut slot| slot.take());
+        let horizon_record = horizon.map(|h| {
+            let record = recording.on().then(|| horizon_record(&h));
+            out.patient.offer_horizon(h);
+            record
+        });
         let tick = out
             .patient
             .tick(now, &mut packets, || sh.robot_state.lock().map(|s| s.measured).unwrap_or([home; ARM_COUNT]));
@@ -447,6 +463,7 @@ fn control_loop(
                 resets,
                 reanchored_at,
                 motion_context: context.as_ref().map(motion_context_record),
+                horizon: horizon_record.flatten(),
             },
         );
         if now.saturating_sub(last_monitor_record) >= MONITOR_RECORD_PERIOD_NS {
@@ -514,6 +531,8 @@ fn publish_tick(
         st.mode = s.mode;
         st.head_seq = s.head_seq.unwrap_or(0);
         st.reference = targets;
+        let stats = out.patient.controller().monitor_stats();
+        st.command_period_ns = (stats.samples > 0 && stats.median_ns > 0.0).then(|| stats.median_ns.round() as u64);
     }
     for t in &s.transitions {
         let event_seq = out.transitions.push(*t);
@@ -561,6 +580,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     let (recording, recorder) = start_recording(&opts, time_offset_ns)?;
 
     let recognizer = live_recognizer::load(&opts.config.recognizer, opts.config.task_frame.task_frame())?;
+    let predictor = live_predictor::load(&opts.config)?;
     let session = open_session(&opts.zenoh)?;
     let cmd_key = if opts.direct { keys.console_cmd.clone() } else { keys.patient_cmd.clone() };
     // Feedback is periodic and superseded by the next one: Zenoh's default (drop under
@@ -590,11 +610,13 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
             mode: Mode::Teleoperation,
             head_seq: 0,
             reference: [home; ARM_COUNT],
+            command_period_ns: None,
         })),
         max_ik_error_m: Arc::new(Mutex::new(0.0f64)),
         context_slot: Arc::new(Mutex::new(None)),
         recognized: Arc::new(Mutex::new([None; ARM_COUNT])),
         resets_honoured: Arc::new(AtomicU64::new(0)),
+        horizon_slot: Arc::new(Mutex::new(None)),
     };
     let robot = spawn_robot(&opts.config, home, clock, sh.clone())?;
     let fo = FeedbackOptions {
@@ -607,6 +629,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         Some(r) => Some(start_recognizer(r, &session, &keys, clock, &sh, &recording)?),
         None => None,
     };
+    let predictor_thread = predictor.map(|p| start_predictor(p, clock, &sh)).transpose()?;
     tracing::info!(session = opts.session_id, command_key = %cmd_key, timer = ?opts.config.timer.kind, "patient side running");
     let outcome = control_loop(&opts, &inputs, clock, home, &sh, &recording, &mode_tx);
     stop.store(true, Ordering::SeqCst);
@@ -615,6 +638,8 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     let feedback_failed = feedback.join().map_err(|_| anyhow!("the feedback thread panicked"));
     let recognizer_outcome =
         recognizer_thread.map(|h| h.join().map_err(|_| anyhow!("the recognizer thread panicked"))).transpose()?;
+    let predictor_outcome =
+        predictor_thread.map(|h| h.join().map_err(|_| anyhow!("the predictor thread panicked"))).transpose()?;
     let mode_failed = mode_thread.join().map_err(|_| anyhow!("the mode-event thread panicked"));
     let counters = ThreadCounters {
         malformed: inputs.malformed.load(Ordering::Relaxed),
@@ -622,6 +647,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         feedback_failed: feedback_failed?,
         mode_events_failed: mode_failed?,
         recognizer: recognizer_outcome,
+        predictor: predictor_outcome,
     };
     drop(inputs);
     if let Err(e) = session.close().wait() {
@@ -658,6 +684,31 @@ fn start_recognizer(
     live_recognizer::spawn(r, publisher, clock, links, recording.clone())
 }
 
+/// Starts the predictor thread on the loop's executed reference.
+fn start_predictor(
+    p: live_predictor::LivePredictor,
+    clock: MonotonicClock,
+    sh: &Shared,
+) -> Result<std::thread::JoinHandle<live_predictor::PredictorOutcome>> {
+    tracing::info!(model = %p.name, "learned short-term predictor running on the executed reference");
+    let status = sh.status.clone();
+    let links = live_predictor::Links {
+        stop: sh.stop.clone(),
+        view: Box::new(move || {
+            let st = status.lock().ok()?;
+            Some(live_predictor::LoopView {
+                head_seq: st.head_seq,
+                reference: st.reference,
+                command_period_ns: st.command_period_ns,
+            })
+        }),
+        recognized: sh.recognized.clone(),
+        horizon_slot: sh.horizon_slot.clone(),
+        resets_honoured: sh.resets_honoured.clone(),
+    };
+    live_predictor::spawn(p, clock, links)
+}
+
 /// Counters the threads return at the end.
 struct ThreadCounters {
     malformed: u64,
@@ -665,6 +716,7 @@ struct ThreadCounters {
     feedback_failed: u64,
     mode_events_failed: u64,
     recognizer: Option<live_recognizer::RecognizerOutcome>,
+    predictor: Option<live_predictor::PredictorOutcome>,
 }
 
 /// Closes the recording: the recorder thread drains its channel, finishes the file.
@@ -717,6 +769,8 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "resets_received": o.resets_received,
         "recognizer": tc.recognizer,
         "motion_context_refused": controller.motion_context().refused,
+        "horizon_predictor": tc.predictor,
+        "horizons": controller.horizon_counters(),
         "max_ik_error_mm": sh.max_ik_error_m.lock().map(|m| *m * 1e3).unwrap_or(f64::NAN),
         "rss_kb_start": o.rss_kb_start,
         "rss_kb_end": rss_kb(),

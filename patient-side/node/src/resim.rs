@@ -15,7 +15,7 @@ use patient_core::context::MotionContext;
 use patient_core::controller::{CommandOrigin, ReceivedCommand};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::frames::{mode_event_record, motion_context_of};
+use patient_stack::frames::{horizon_of, mode_event_record, motion_context_of};
 use patient_stack::tick::PatientLoop;
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
@@ -43,6 +43,7 @@ struct TickInput {
     resets: u32,
     reanchored_at: Option<[ArmPose; ARM_COUNT]>,
     motion_context: Option<MotionContext>,
+    horizon: Option<patient_core::horizon::Horizon>,
 }
 
 /// Decodes a tick record, `None` if a command or pose in it is not valid.
@@ -60,7 +61,11 @@ fn tick_input(t: &TickRecord) -> Option<TickInput> {
         None => None,
         Some(r) => Some(motion_context_of(r)?),
     };
-    Some(TickInput { now_ns: t.now_ns, packets, resets: t.resets, reanchored_at, motion_context })
+    let horizon = match &t.horizon {
+        None => None,
+        Some(r) => Some(horizon_of(r)?),
+    };
+    Some(TickInput { now_ns: t.now_ns, packets, resets: t.resets, reanchored_at, motion_context, horizon })
 }
 
 /// One output of the loop, in the form the live node recorded it. Records compare by value:
@@ -147,6 +152,9 @@ pub fn resim(path: &Path) -> Result<ResimReport> {
         if let Some(ctx) = input.motion_context {
             patient.set_motion_context(ctx);
         }
+        if let Some(h) = input.horizon.take() {
+            patient.offer_horizon(h);
+        }
         let recorded_measured = input.reanchored_at;
         let out = patient.tick(input.now_ns, &mut input.packets, || {
             recorded_measured.unwrap_or_else(|| {
@@ -217,10 +225,35 @@ mod tests {
 
     const MS: u64 = 1_000_000;
 
+    /// Whether the loop runs on horizons (`short_term = "transformer"`, one offered every
+    /// 33 ms as the predictor thread does), and whether the tick records keep them.
+    #[derive(Clone, Copy, PartialEq)]
+    enum Horizons {
+        Off,
+        Recorded,
+        Unrecorded,
+    }
+
+    /// A horizon after command `end_seq` whose tools drift at 3 mm/s along x and y.
+    fn drifting_horizon(end_seq: u64) -> patient_core::horizon::Horizon {
+        let poses = (0..31)
+            .map(|i| {
+                let mut p = ArmPose::identity();
+                p.position_m.x = i as f64 * 1e-4;
+                p.position_m.y = -(i as f64) * 1e-4;
+                [p; ARM_COUNT]
+            })
+            .collect();
+        patient_core::horizon::Horizon { end_seq, frame_period_ns: 33_333_333, command_period_ns: 2 * MS, poses }
+    }
+
     /// Records a loop the way the live node does: 2 s of 500 Hz packets, a 3 s silence
     /// (Long-Term Recovery, E-Stop), a reset, 1 s more. `tamper` may alter one executed record.
-    fn record_session(path: &Path, tamper: Option<usize>) {
-        let cfg = PatientConfig::default();
+    fn record_session(path: &Path, tamper: Option<usize>, horizons: Horizons) {
+        let mut cfg = PatientConfig::default();
+        if horizons != Horizons::Off {
+            cfg.predictor.short_term = &patient_stack::registry::TRANSFORMER;
+        }
         let toml = toml::to_string(&cfg).unwrap();
         let meta = BTreeMap::from([("config_toml".to_string(), toml), ("session_id".to_string(), "1".to_string())]);
         let mut rec = Recorder::create(path, 5_000, meta).unwrap();
@@ -254,6 +287,12 @@ mod tests {
                 patient.request_reset();
             }
             let consumed = tick_packets(&packets);
+            let mut horizon = None;
+            if horizons != Horizons::Off && k % 33 == 0 {
+                let h = drifting_horizon(patient.controller().head_seq().unwrap_or(0));
+                horizon = (horizons == Horizons::Recorded).then(|| patient_stack::frames::horizon_record(&h));
+                patient.offer_horizon(h);
+            }
             let out = patient.tick(now, &mut packets, || [home; ARM_COUNT]);
             for (i, t) in out.step.transitions.iter().enumerate() {
                 rec.record(&records::PATIENT_MODE_EVENT, now, &mode_event_record(t, i as u32 + 7)).unwrap();
@@ -269,7 +308,8 @@ mod tests {
                 executed += 1;
             }
             let reanchored_at = out.reanchored_at.map(|m| m.each_ref().map(records::PoseRecord::from));
-            let tick = TickRecord { now_ns: now, packets: consumed, resets, reanchored_at, motion_context: None };
+            let tick =
+                TickRecord { now_ns: now, packets: consumed, resets, reanchored_at, motion_context: None, horizon };
             rec.record(&records::PATIENT_TICK, now, &tick).unwrap();
         }
         rec.finish().unwrap();
@@ -279,16 +319,35 @@ mod tests {
     fn a_recorded_loop_resims_identically_and_one_ulp_is_caught() {
         let dir = tempfile::tempdir().unwrap();
         let good = dir.path().join("good.mcap");
-        record_session(&good, None);
+        record_session(&good, None, Horizons::Off);
         let r = resim(&good).unwrap();
         assert!(r.identical, "{r:#?}");
         assert!(r.executed_commands > 1000 && r.transitions >= 4, "{r:#?}");
 
         let bad = dir.path().join("bad.mcap");
-        record_session(&bad, Some(500));
+        record_session(&bad, Some(500), Horizons::Off);
         let r = resim(&bad).unwrap();
         assert!(!r.identical);
         assert_eq!(r.mismatches, 1, "{r:#?}");
         assert!(r.first_mismatch.is_some());
+    }
+
+    #[test]
+    fn the_recorded_horizons_make_a_learned_predictor_loop_resim_identically() {
+        let dir = tempfile::tempdir().unwrap();
+        let with = dir.path().join("with.mcap");
+        record_session(&with, None, Horizons::Recorded);
+        let r = resim(&with).unwrap();
+        assert!(r.identical, "{r:#?}");
+        assert!(r.executed_commands > 1000 && r.transitions >= 4, "{r:#?}");
+        let rec = read_recording(&with).unwrap();
+        let ticks: Vec<TickRecord> = rec.records(&records::PATIENT_TICK).map(|t| t.unwrap().1).collect();
+        assert!(ticks.iter().filter(|t| t.horizon.is_some()).count() > 100);
+
+        // Without them the replayed loop predicts from the filter alone, and differs.
+        let without = dir.path().join("without.mcap");
+        record_session(&without, None, Horizons::Unrecorded);
+        let r = resim(&without).unwrap();
+        assert!(!r.identical && r.mismatches > 0, "{r:#?}");
     }
 }

@@ -81,9 +81,19 @@ pub struct PredictorConfig {
     /// state (rewind and replay, `patient_core::in_sequence`); each replay costs at most this
     /// many filter steps; 0 feeds no late command back.
     pub late_window_packets: u64,
+    /// The live node's model for a horizon-driven `short_term` (`transformer`,
+    /// `transformer_no_mp`): [`PredictorConfig::SHIPPED`] (the embedded `predictor_all` or
+    /// `predictor_no_mp_all`) or the path of a saved model without its extension (from
+    /// `train predictor --fold all`). The harness uses fold models instead (`eval`).
+    pub horizon_model: String,
     pub kalman: KalmanConfig,
     pub ukf: UkfConfig,
     pub transformer: HorizonConfig,
+}
+
+impl PredictorConfig {
+    /// `horizon_model`: the model embedded in the binary (`models/predictor/`).
+    pub const SHIPPED: &'static str = "shipped";
 }
 
 impl Default for PredictorConfig {
@@ -93,6 +103,7 @@ impl Default for PredictorConfig {
             constant_velocity_history: 5,
             long_term_stop_ms: 300.0,
             late_window_packets: DEFAULT_LATE_WINDOW_PACKETS,
+            horizon_model: Self::SHIPPED.into(),
             kalman: KalmanConfig::default(),
             ukf: UkfConfig::default(),
             transformer: HorizonConfig::default(),
@@ -325,6 +336,9 @@ impl PatientConfig {
         }
         if !(h.handover_ms >= 0.0 && h.handover_ms.is_finite()) {
             return bad("predictor.transformer", "handover_ms must be ≥ 0 (0: no handover blend)");
+        }
+        if self.predictor.horizon_model.trim().is_empty() {
+            return bad("predictor.horizon_model", "must be \"shipped\" or a model path (without extension)");
         }
         if self.recognizer.model.trim().is_empty() {
             return bad("recognizer.model", "must be \"shipped\", \"off\" or a model path (without extension)");

@@ -287,6 +287,20 @@ pub struct TickRecord {
     /// iteration, if a new one came (absent in recordings from before the recognizer).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub motion_context: Option<RecognizedMpRecord>,
+    /// The learned predictor's horizon offered to the controller before this iteration, if
+    /// a new one came (absent in recordings from before the live predictor).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub horizon: Option<HorizonRecord>,
+}
+
+/// A predicted horizon (`patient_core::horizon::Horizon`): both arms' poses in the task
+/// frame, one every `frame_period_ns`, the first after command `end_seq`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HorizonRecord {
+    pub end_seq: u64,
+    pub frame_period_ns: u64,
+    pub command_period_ns: u64,
+    pub poses: Vec<[PoseRecord; ARM_COUNT]>,
 }
 
 /// One arm's recognized MP: its label (`MotionPrimitive::label`) and confidence.

@@ -30,15 +30,63 @@ use crate::windows::{window_features, FEATURES};
 use crate::{LearnedError, Result};
 use teleop_protocol::task::MotionPrimitive;
 
-/// What the online recognizer counted.
+/// What a window counted of the frames pushed into it.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
-pub struct OnlineCounters {
+pub struct WindowCounters {
     /// Frames pushed.
     pub frames: u64,
     /// Frames refused because a pose was not finite (each empties the window).
     pub non_finite_frames: u64,
     /// Frames pushed while the window was filling (no output).
     pub warming_frames: u64,
+}
+
+/// The newest `len` frames of both arms' poses, each with a payload `T`; a pose that is not
+/// finite empties it (a window with a hole is not the window a model was trained on).
+struct PoseWindow<T> {
+    len: usize,
+    frames: VecDeque<([ArmPose; ARM_COUNT], T)>,
+    counters: WindowCounters,
+}
+
+impl<T: Copy> PoseWindow<T> {
+    fn new(len: usize) -> Self {
+        Self { len, frames: VecDeque::with_capacity(len + 1), counters: WindowCounters::default() }
+    }
+
+    /// Adds a frame; whether the window is now full.
+    fn push(&mut self, poses: [ArmPose; ARM_COUNT], payload: T) -> bool {
+        self.counters.frames += 1;
+        if !poses.iter().all(ArmPose::is_finite) {
+            self.counters.non_finite_frames += 1;
+            self.frames.clear();
+            return false;
+        }
+        self.frames.push_back((poses, payload));
+        while self.frames.len() > self.len {
+            self.frames.pop_front();
+        }
+        let full = self.frames.len() == self.len;
+        if !full {
+            self.counters.warming_frames += 1;
+        }
+        full
+    }
+
+    fn poses(&self) -> Vec<[ArmPose; ARM_COUNT]> {
+        self.frames.iter().map(|(p, _)| *p).collect()
+    }
+
+    fn payloads(&self) -> Vec<T> {
+        self.frames.iter().map(|(_, t)| *t).collect()
+    }
+}
+
+/// What the online recognizer counted.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct OnlineCounters {
+    #[serde(flatten)]
+    pub window: WindowCounters,
     /// Feature values clamped to the normaliser's range.
     pub clamped_values: u64,
     /// Windows recognized.
@@ -58,7 +106,7 @@ pub struct OnlineOutput {
 pub struct OnlineRecognizer {
     model: Recognizer,
     frame_rate_hz: f64,
-    window: VecDeque<[ArmPose; ARM_COUNT]>,
+    window: PoseWindow<()>,
     input: Vec<f32>,
     pub counters: OnlineCounters,
 }
@@ -73,7 +121,7 @@ impl OnlineRecognizer {
         let w = model.cfg.window;
         Ok(Self {
             frame_rate_hz,
-            window: VecDeque::with_capacity(w + 1),
+            window: PoseWindow::new(w),
             input: vec![0.0; w * FEATURES],
             model,
             counters: OnlineCounters::default(),
@@ -92,28 +140,19 @@ impl OnlineRecognizer {
 
     /// Empties the window: nothing is recognized until it is full again.
     pub fn reset(&mut self) {
-        self.window.clear();
+        self.window.frames.clear();
         self.counters.resets += 1;
     }
 
     /// Adds the frame at `time_ns` (both arms' tool poses in the task frame) and, once the
     /// window is full, recognizes it.
     pub fn push(&mut self, time_ns: u64, poses: [ArmPose; ARM_COUNT]) -> Result<Option<OnlineOutput>> {
-        self.counters.frames += 1;
-        if !poses.iter().all(ArmPose::is_finite) {
-            self.counters.non_finite_frames += 1;
-            self.window.clear();
+        let full = self.window.push(poses, ());
+        self.counters.window = self.window.counters;
+        if !full {
             return Ok(None);
         }
         let w = self.model.cfg.window;
-        self.window.push_back(poses);
-        while self.window.len() > w {
-            self.window.pop_front();
-        }
-        if self.window.len() < w {
-            self.counters.warming_frames += 1;
-            return Ok(None);
-        }
         self.fill_input();
         let x = Tensor::from_slice(&self.input, (1, w, FEATURES), &Device::Cpu)?;
         let recognized = self.model.recognize(&x)?;
@@ -124,7 +163,7 @@ impl OnlineRecognizer {
 
     /// The window's standardised K11 features into `self.input`.
     fn fill_input(&mut self) {
-        let frames: Vec<[ArmPose; ARM_COUNT]> = self.window.iter().copied().collect();
+        let frames = self.window.poses();
         let norm = &self.model.norm;
         for (k, frame) in window_features(&frames, self.frame_rate_hz, norm).iter().enumerate() {
             let out = &mut self.input[k * FEATURES..(k + 1) * FEATURES];
@@ -136,12 +175,8 @@ impl OnlineRecognizer {
 /// What the online predictor counted.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
 pub struct OnlinePredictorCounters {
-    /// Frames pushed.
-    pub frames: u64,
-    /// Frames refused because a pose was not finite (each empties the window).
-    pub non_finite_frames: u64,
-    /// Frames pushed while the window was filling (no output).
-    pub warming_frames: u64,
+    #[serde(flatten)]
+    pub window: WindowCounters,
     /// Horizons computed.
     pub horizons: u64,
     /// Resets (each empties the window).
@@ -158,13 +193,13 @@ pub struct OnlinePredictorCounters {
 /// newest frame. The labels reach the model only when it was trained with them.
 pub struct OnlinePredictor {
     model: Arc<Predictor>,
-    window: VecDeque<([ArmPose; ARM_COUNT], [MotionPrimitive; ARM_COUNT])>,
+    window: PoseWindow<[MotionPrimitive; ARM_COUNT]>,
     pub counters: OnlinePredictorCounters,
 }
 
 impl OnlinePredictor {
     pub fn new(model: Arc<Predictor>) -> Self {
-        Self { window: VecDeque::with_capacity(model.cfg.window + 1), model, counters: Default::default() }
+        Self { window: PoseWindow::new(model.cfg.window), model, counters: Default::default() }
     }
 
     /// The period at which [`OnlinePredictor::push`] is to be called, nanoseconds.
@@ -178,7 +213,7 @@ impl OnlinePredictor {
 
     /// Empties the window: nothing is predicted until it is full again.
     pub fn reset(&mut self) {
-        self.window.clear();
+        self.window.frames.clear();
         self.counters.resets += 1;
     }
 
@@ -188,23 +223,12 @@ impl OnlinePredictor {
         poses: [ArmPose; ARM_COUNT],
         mp: [MotionPrimitive; ARM_COUNT],
     ) -> Result<Option<Vec<[ArmPose; ARM_COUNT]>>> {
-        self.counters.frames += 1;
-        if !poses.iter().all(ArmPose::is_finite) {
-            self.counters.non_finite_frames += 1;
-            self.window.clear();
+        let full = self.window.push(poses, mp);
+        self.counters.window = self.window.counters;
+        if !full {
             return Ok(None);
         }
-        let w = self.model.cfg.window;
-        self.window.push_back((poses, mp));
-        while self.window.len() > w {
-            self.window.pop_front();
-        }
-        if self.window.len() < w {
-            self.counters.warming_frames += 1;
-            return Ok(None);
-        }
-        let poses: Vec<[ArmPose; ARM_COUNT]> = self.window.iter().map(|(p, _)| *p).collect();
-        let labels: Vec<[MotionPrimitive; ARM_COUNT]> = self.window.iter().map(|(_, m)| *m).collect();
+        let (poses, labels) = (self.window.poses(), self.window.payloads());
         let input = WindowInput { poses: &poses, mp: self.model.cfg.use_mp.then_some(labels.as_slice()) };
         let future = self.model.predict(&input)?;
         self.counters.horizons += 1;
@@ -247,7 +271,7 @@ mod tests {
         let mut nan = pose(0.0);
         nan[1].position_m.y = f64::NAN;
         assert!(p.push(nan, idle).unwrap().is_none());
-        assert_eq!(p.counters.non_finite_frames, 1);
+        assert_eq!(p.counters.window.non_finite_frames, 1);
         for k in 0..3 {
             assert!(p.push(pose(k as f64 * 1e-3), idle).unwrap().is_none(), "the window refills after a NaN");
         }

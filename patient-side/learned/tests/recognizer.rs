@@ -144,7 +144,10 @@ fn the_online_recognizer_labels_a_held_out_trial_frame_by_frame() {
     let accuracy = right as f64 / scored as f64;
     assert!(accuracy > 0.85, "online accuracy {accuracy}");
     let c = online.counters;
-    assert_eq!((c.warming_frames, c.recognitions), (w as u64 - 1, (trial.kinematics.frames.len() + 1 - w) as u64));
+    assert_eq!(
+        (c.window.warming_frames, c.recognitions),
+        (w as u64 - 1, (trial.kinematics.frames.len() + 1 - w) as u64)
+    );
     // A reset, then a NaN pose: each empties the window.
     let first = trial.kinematics.frames[0];
     online.reset();
@@ -155,7 +158,7 @@ fn the_online_recognizer_labels_a_held_out_trial_frame_by_frame() {
     bad[1].position_m.y = f64::NAN;
     assert!(online.push(0, bad).unwrap().is_none());
     assert!(online.push(1, first).unwrap().is_none(), "the NaN emptied the window");
-    assert_eq!(online.counters.non_finite_frames, 1);
+    assert_eq!(online.counters.window.non_finite_frames, 1);
 }
 
 /// The model embedded in the binary is the shipped `recognizer_all` and says its frame rate.

@@ -16,11 +16,11 @@
 //!
 //! The command period the horizon is cut into is the network monitor's median inter-arrival
 //! time, which the loop publishes in its status; before the monitor has samples no horizon is
-//! made (counted). The thread runs under `SCHED_IDLE`, as the recognizer's does. A reset the
-//! controller honours empties the window.
+//! made (counted). The thread is a `model_thread` (`SCHED_IDLE`), as the recognizer's is. A
+//! reset the controller honours empties the window.
 
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64};
 use std::sync::{Arc, Mutex};
 
 use anyhow::{anyhow, Context, Result};
@@ -29,12 +29,14 @@ use patient_learned::live::{OnlinePredictor, OnlinePredictorCounters};
 use patient_learned::predictor::Predictor;
 use patient_stack::config::PatientConfig;
 use serde::Serialize;
-use teleop_node::clock::{make_current_thread_background, sleep_until, Clock, MonotonicClock};
+use teleop_node::clock::MonotonicClock;
 use teleop_protocol::frame::TaskFrame;
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 use teleop_protocol::RateLimiter;
+
+use crate::model_thread::{self, FrameTimes, Periodic};
 
 /// A loaded predictor and the frame it reads poses in.
 pub struct LivePredictor {
@@ -96,9 +98,6 @@ pub struct Links {
     pub resets_honoured: Arc<AtomicU64>,
 }
 
-/// Inference times kept for the summary (the newest ones).
-const LATENCY_SAMPLES: usize = 4096;
-
 /// What the thread reports at the end (the exit summary's `horizon_predictor`).
 #[derive(Debug, Default, Serialize)]
 pub struct PredictorOutcome {
@@ -112,52 +111,41 @@ pub struct PredictorOutcome {
     /// inter-arrival samples yet.
     pub unreadable_state: u64,
     pub no_command_period: u64,
-    /// Push and inference time per frame, microseconds, over the newest frames.
-    pub infer_p50_us: Option<f64>,
-    pub infer_p99_us: Option<f64>,
-    pub infer_max_us: Option<f64>,
+    /// Push and inference time per frame, over the newest frames.
+    #[serde(flatten)]
+    pub times: FrameTimes,
 }
 
 /// Starts the thread; it runs until `links.stop`.
 pub fn spawn(
-    mut p: LivePredictor,
+    p: LivePredictor,
     clock: MonotonicClock,
     links: Links,
 ) -> Result<std::thread::JoinHandle<PredictorOutcome>> {
-    Ok(std::thread::Builder::new().name("predictor".into()).spawn(move || {
-        if let Err(e) = make_current_thread_background() {
-            tracing::warn!(error = %e, "could not make the predictor a background (SCHED_IDLE) thread");
-        }
-        let period_ns = p.online.frame_period_ns();
-        let mut out = PredictorOutcome { model: p.name.clone(), ..Default::default() };
-        let mut times_us = std::collections::VecDeque::with_capacity(LATENCY_SAMPLES);
-        let (mut resets_seen, mut warn) = (0u64, RateLimiter::new(1_000_000_000));
-        let mut next = clock.now_ns();
-        while !links.stop.load(Ordering::Relaxed) {
-            next += period_ns;
-            let resets = links.resets_honoured.load(Ordering::Relaxed);
-            if resets != resets_seen {
-                resets_seen = resets;
+    let periodic = Periodic {
+        name: "predictor",
+        period_ns: p.online.frame_period_ns(),
+        clock,
+        stop: links.stop.clone(),
+        resets_honoured: links.resets_honoured.clone(),
+    };
+    let out = PredictorOutcome { model: p.name.clone(), ..Default::default() };
+    let state = (p, out, RateLimiter::new(1_000_000_000));
+    model_thread::spawn(
+        periodic,
+        state,
+        move |(p, out, warn), now, reset| {
+            if reset {
                 p.online.reset();
             }
-            let t0 = clock.now_ns();
-            frame(&mut p, t0, &links, &mut out, &mut warn);
-            if times_us.len() == LATENCY_SAMPLES {
-                times_us.pop_front();
-            }
-            times_us.push_back(clock.now_ns().saturating_sub(t0) as f64 / 1e3);
-            if next < clock.now_ns() {
-                next = clock.now_ns();
-            }
-            sleep_until(clock.instant_at(next), 0);
-        }
-        out.counters = p.online.counters;
-        let mut sorted: Vec<f64> = times_us.into_iter().collect();
-        sorted.sort_by(f64::total_cmp);
-        let pick = |q: f64| sorted.get(((sorted.len() as f64 - 1.0) * q).round() as usize).copied();
-        (out.infer_p50_us, out.infer_p99_us, out.infer_max_us) = (pick(0.5), pick(0.99), sorted.last().copied());
-        out
-    })?)
+            frame(p, now, &links, out, warn);
+        },
+        |(p, mut out, _), times| {
+            out.counters = p.online.counters;
+            out.times = times;
+            out
+        },
+    )
 }
 
 /// One frame: the loop's reference → task frame → window → (when full) a horizon in the slot.

@@ -9,12 +9,12 @@
 //! - to Zenoh, `teleop/<s>/patient/mp` (the record as JSON), and the recording,
 //!   `/patient/recognized_mp`.
 //!
-//! The thread runs under `SCHED_IDLE` (`make_current_thread_background`): a waking control
+//! The thread is a `model_thread`, under `SCHED_IDLE`: a waking control
 //! loop always preempts it. It never runs on the network's commands. A reset the controller honours empties the
 //! window, and the feedback's MP is cleared until the window is full again.
 
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64};
 use std::sync::{Arc, Mutex};
 
 use anyhow::{anyhow, Context, Result};
@@ -23,8 +23,10 @@ use patient_learned::live::{OnlineCounters, OnlineRecognizer};
 use patient_learned::recognizer::Recognizer;
 use patient_stack::config::RecognizerSettings;
 use patient_stack::frames::motion_context_record;
+
+use crate::model_thread::{self, FrameTimes, Periodic};
 use serde::Serialize;
-use teleop_node::clock::{make_current_thread_background, sleep_until, Clock, MonotonicClock};
+use teleop_node::clock::MonotonicClock;
 use teleop_protocol::frame::TaskFrame;
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
@@ -72,11 +74,8 @@ pub struct Links {
     pub resets_honoured: Arc<AtomicU64>,
 }
 
-/// Inference times kept for the summary (the newest ones).
-const LATENCY_SAMPLES: usize = 4096;
-
 /// What the thread reports at the end (the exit summary's `recognizer`).
-#[derive(Debug, Serialize)]
+#[derive(Debug, Default, Serialize)]
 pub struct RecognizerOutcome {
     pub model: String,
     pub counters: OnlineCounters,
@@ -86,67 +85,46 @@ pub struct RecognizerOutcome {
     pub publish_failed: u64,
     /// Frames skipped because the measured poses could not be read.
     pub unreadable_state: u64,
-    /// Push and inference time per frame, microseconds, over the newest frames.
-    pub infer_p50_us: Option<f64>,
-    pub infer_p99_us: Option<f64>,
-    pub infer_max_us: Option<f64>,
+    /// Push and inference time per frame, over the newest frames.
+    #[serde(flatten)]
+    pub times: FrameTimes,
 }
 
 /// Starts the thread; it runs until `links.stop`.
 pub fn spawn(
-    mut r: LiveRecognizer,
+    r: LiveRecognizer,
     publisher: zenoh::pubsub::Publisher<'static>,
     clock: MonotonicClock,
     links: Links,
     recording: RecordSender,
 ) -> Result<std::thread::JoinHandle<RecognizerOutcome>> {
-    Ok(std::thread::Builder::new().name("recognizer".into()).spawn(move || {
-        // Beside the 1 kHz loop on two cores: never delay it (BENCHMARKS.md, the recognizer).
-        if let Err(e) = make_current_thread_background() {
-            tracing::warn!(error = %e, "could not make the recognizer a background (SCHED_IDLE) thread");
-        }
-        let period_ns = r.online.frame_period_ns();
-        let mut out = RecognizerOutcome {
-            model: r.name.clone(),
-            counters: OnlineCounters::default(),
-            errors: 0,
-            publish_failed: 0,
-            unreadable_state: 0,
-            infer_p50_us: None,
-            infer_p99_us: None,
-            infer_max_us: None,
-        };
-        let mut times_us = std::collections::VecDeque::with_capacity(LATENCY_SAMPLES);
-        let (mut resets_seen, mut warn) = (0u64, RateLimiter::new(1_000_000_000));
-        let mut next = clock.now_ns();
-        while !links.stop.load(Ordering::Relaxed) {
-            next += period_ns;
-            let resets = links.resets_honoured.load(Ordering::Relaxed);
-            if resets != resets_seen {
-                resets_seen = resets;
+    let periodic = Periodic {
+        name: "recognizer",
+        period_ns: r.online.frame_period_ns(),
+        clock,
+        stop: links.stop.clone(),
+        resets_honoured: links.resets_honoured.clone(),
+    };
+    let out = RecognizerOutcome { model: r.name.clone(), ..Default::default() };
+    let state = (r, out, RateLimiter::new(1_000_000_000));
+    model_thread::spawn(
+        periodic,
+        state,
+        move |(r, out, warn), now, reset| {
+            if reset {
                 r.online.reset();
                 if let Ok(mut m) = links.recognized.lock() {
                     *m = [None; ARM_COUNT];
                 }
             }
-            let t0 = clock.now_ns();
-            frame(&mut r, t0, &links, &publisher, &recording, &mut out, &mut warn);
-            if times_us.len() == LATENCY_SAMPLES {
-                times_us.pop_front();
-            }
-            times_us.push_back(clock.now_ns().saturating_sub(t0) as f64 / 1e3);
-            if next < clock.now_ns() {
-                next = clock.now_ns();
-            }
-            sleep_until(clock.instant_at(next), 0);
-        }
-        out.counters = r.online.counters;
-        let mut sorted: Vec<f64> = times_us.into_iter().collect();
-        sorted.sort_by(f64::total_cmp);
-        let pick = |q: f64| sorted.get(((sorted.len() as f64 - 1.0) * q).round() as usize).copied();
-        (out.infer_p50_us, out.infer_p99_us, out.infer_max_us) = (pick(0.5), pick(0.99), sorted.last().copied());
-        out
-    })?)
+            frame(r, now, &links, &publisher, &recording, out, warn);
+        },
+        |(r, mut out, _), times| {
+            out.counters = r.online.counters;
+            out.times = times;
+            out
+        },
+    )
 }
 
 /// One frame: measured poses → task frame → window → (when full) the MP per arm, handed on.

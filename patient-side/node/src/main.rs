@@ -8,6 +8,7 @@ mod learn_cli;
 mod live_accuracy;
 mod live_predictor;
 mod live_recognizer;
+mod model_thread;
 mod node;
 mod predictor_cli;
 mod resim;

@@ -1,0 +1,547 @@
+//! Cartesian dynamic movement primitives (paper eqs. 2–4, after Ude et al. 2014).
+//!
+//! One DMP per MP holds a forcing term for the tool position and the gripper (a linear DMP
+//! on four axes) and one for the orientation (a DMP on the unit quaternions):
+//!
+//! - position and gripper: `τ v̇ = α (β (g − y) − v) + f(θ)`, `τ ẏ = v`;
+//! - orientation: `τ η̇ = α (β log(q_g ∗ q⁻¹) − η) + f_q(θ)`, `τ q̇ = ½ η ∗ q`, with `log` the
+//!   rotation vector (axis × angle) of a unit quaternion, so `η / τ` is the angular velocity;
+//! - phase: `τ θ̇ = −α_θ θ`;
+//! - forcing: `f(θ) = Σ wᵢ ψᵢ(θ) θ / Σ ψᵢ(θ)`, `ψᵢ(θ) = exp(−hᵢ (θ − cᵢ)²)`.
+//!
+//! The paper's constants are the defaults ([`DmpConfig`]): 100 Gaussian bases whose centres
+//! are spread uniformly in *time* over the MP's median duration (so `cᵢ = exp(−α_θ tᵢ / τ)`),
+//! `αβ = 3000` with critical damping (`β = α / 4`, so `α = 2 √3000 ≈ 109.5`), `α_θ = 4`.
+//!
+//! **Learning.** The demonstrations of an MP are resampled to their median length (linear
+//! interpolation, slerp for orientation; the paper's step), their velocities and
+//! accelerations taken by central differences, and the forcing term each one needs is
+//! regressed on the bases by ridge least squares over all demonstrations together (one
+//! solve, shared by the seven axes). The forcing term is not scaled by `g − y₀`: on an axis
+//! the MP barely moves along, that factor is close to zero and the weights it divides by
+//! explode; without it the spring term alone carries the movement to a new goal.
+//!
+//! **Running.** [`CartesianDmp::start`] gives a [`DmpRollout`] from any start pose and
+//! velocity (so a hand-over from short-term recovery has no jump in pose or velocity) to any
+//! goal; [`DmpRollout::step`] integrates it by `dt` (semi-implicit Euler, in sub-steps of at
+//! most [`MAX_SUBSTEP_S`] so that a coarse `dt` stays stable).
+
+use nalgebra::{DMatrix, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+use teleop_protocol::pose::ArmPose;
+
+use crate::{PrimitiveError, Result};
+
+/// The integrator's largest step, seconds: `α dt / τ` must stay well below 1 (at 1 ms and a
+/// 1 s MP it is 0.11).
+pub const MAX_SUBSTEP_S: f64 = 1e-3;
+
+/// Axes of the linear part: position x, y, z and the gripper.
+const LINEAR_AXES: usize = 4;
+
+/// A DMP's constants (module docs; the paper's values by default).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DmpConfig {
+    /// Gaussian basis functions of each forcing term.
+    pub basis: usize,
+    /// `α β` of the transformation system (critically damped: `β = α / 4`).
+    pub alpha_beta: f64,
+    /// Decay of the phase `θ`.
+    pub alpha_theta: f64,
+    /// Ridge regularisation of the weight regression, relative to the mean diagonal.
+    pub ridge: f64,
+}
+
+impl Default for DmpConfig {
+    fn default() -> Self {
+        Self { basis: 100, alpha_beta: 3000.0, alpha_theta: 4.0, ridge: 1e-8 }
+    }
+}
+
+impl DmpConfig {
+    /// `α`, from `α β` with `β = α / 4`.
+    pub fn alpha(&self) -> f64 {
+        2.0 * self.alpha_beta.sqrt()
+    }
+
+    pub fn beta(&self) -> f64 {
+        self.alpha() / 4.0
+    }
+
+    fn validate(&self) -> Result<()> {
+        let ok = self.basis >= 2
+            && self.alpha_beta > 0.0
+            && self.alpha_beta.is_finite()
+            && self.alpha_theta > 0.0
+            && self.alpha_theta.is_finite()
+            && self.ridge >= 0.0
+            && self.ridge.is_finite();
+        if ok {
+            Ok(())
+        } else {
+            Err(PrimitiveError::Config(format!(
+                "basis ≥ 2, alpha_beta > 0, alpha_theta > 0 and ridge ≥ 0 (finite), got {self:?}"
+            )))
+        }
+    }
+}
+
+/// One demonstration: the tool poses of one arm through one MP, at `rate_hz`.
+#[derive(Clone, Copy, Debug)]
+pub struct Demonstration<'a> {
+    pub poses: &'a [ArmPose],
+    pub rate_hz: f64,
+}
+
+/// A learned Cartesian DMP (module docs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct CartesianDmp {
+    pub cfg: DmpConfig,
+    /// `τ`: the demonstrations' median duration, seconds.
+    pub duration_s: f64,
+    centers: Vec<f64>,
+    widths: Vec<f64>,
+    /// Forcing weights of position x, y, z and the gripper.
+    linear_weights: [Vec<f64>; LINEAR_AXES],
+    /// Forcing weights of the orientation's rotation-vector axes.
+    rotation_weights: [Vec<f64>; 3],
+    /// The demonstrations' mean start and end poses (the end: a goal learned from data).
+    pub mean_start: ArmPose,
+    pub mean_goal: ArmPose,
+}
+
+/// A demonstration resampled and differentiated: what the regression reads.
+struct Kinematics {
+    poses: Vec<ArmPose>,
+    linear_velocity: Vec<[f64; LINEAR_AXES]>,
+    linear_acceleration: Vec<[f64; LINEAR_AXES]>,
+    angular_velocity: Vec<Vector3<f64>>,
+    angular_acceleration: Vec<Vector3<f64>>,
+}
+
+fn linear(p: &ArmPose) -> [f64; LINEAR_AXES] {
+    [p.position_m.x, p.position_m.y, p.position_m.z, p.gripper_rad]
+}
+
+/// The rotation vector taking `from` to `to` (`log(to ∗ from⁻¹)`), the short way round.
+fn rotation_between(from: &UnitQuaternion<f64>, to: &UnitQuaternion<f64>) -> Vector3<f64> {
+    (to * from.inverse()).scaled_axis()
+}
+
+impl CartesianDmp {
+    /// Learns one DMP from the demonstrations of an MP (module docs).
+    pub fn learn(cfg: DmpConfig, demos: &[Demonstration]) -> Result<Self> {
+        cfg.validate()?;
+        if demos.is_empty() {
+            return Err(PrimitiveError::NoDemonstrations);
+        }
+        for (index, d) in demos.iter().enumerate() {
+            let reason = if d.poses.len() < 3 {
+                Some(format!("{} poses; a DMP needs at least 3", d.poses.len()))
+            } else if !(d.rate_hz > 0.0 && d.rate_hz.is_finite()) {
+                Some(format!("rate {} Hz", d.rate_hz))
+            } else if !d.poses.iter().all(ArmPose::is_finite) {
+                Some("a pose is not finite".into())
+            } else {
+                None
+            };
+            if let Some(reason) = reason {
+                return Err(PrimitiveError::BadDemonstration { index, reason });
+            }
+        }
+        let mut lengths: Vec<usize> = demos.iter().map(|d| d.poses.len()).collect();
+        lengths.sort_unstable();
+        let frames = lengths[lengths.len() / 2];
+        let mut rates: Vec<f64> = demos.iter().map(|d| d.rate_hz).collect();
+        rates.sort_by(f64::total_cmp);
+        let rate_hz = rates[rates.len() / 2];
+        let duration_s = (frames - 1) as f64 / rate_hz;
+        let (centers, widths) = basis(&cfg, duration_s);
+        let kin: Vec<Kinematics> = demos.iter().map(|d| kinematics(&resample(d.poses, frames), rate_hz)).collect();
+        let mut dmp = Self {
+            cfg,
+            duration_s,
+            centers,
+            widths,
+            linear_weights: Default::default(),
+            rotation_weights: Default::default(),
+            mean_start: mean_pose(demos.iter().map(|d| d.poses[0])),
+            mean_goal: mean_pose(demos.iter().map(|d| d.poses[d.poses.len() - 1])),
+        };
+        dmp.fit(&kin, rate_hz)?;
+        Ok(dmp)
+    }
+
+    /// The ridge regression of the seven forcing terms over every demonstration frame.
+    fn fit(&mut self, kin: &[Kinematics], rate_hz: f64) -> Result<()> {
+        let (alpha, beta, tau) = (self.cfg.alpha(), self.cfg.beta(), self.duration_s);
+        let rows: usize = kin.iter().map(|k| k.poses.len()).sum();
+        let n = self.cfg.basis;
+        let mut phi = DMatrix::<f64>::zeros(rows, n);
+        let mut targets = DMatrix::<f64>::zeros(rows, LINEAR_AXES + 3);
+        let mut r = 0;
+        for k in kin {
+            let goal = k.poses[k.poses.len() - 1];
+            let (g_lin, g_q) = (linear(&goal), goal.orientation);
+            for (t, pose) in k.poses.iter().enumerate() {
+                let theta = (-self.cfg.alpha_theta * (t as f64 / rate_hz) / tau).exp();
+                for (i, v) in self.features(theta).into_iter().enumerate() {
+                    phi[(r, i)] = v;
+                }
+                let y = linear(pose);
+                for a in 0..LINEAR_AXES {
+                    let v = tau * k.linear_velocity[t][a];
+                    targets[(r, a)] = tau * tau * k.linear_acceleration[t][a] - alpha * (beta * (g_lin[a] - y[a]) - v);
+                }
+                let spring = rotation_between(&pose.orientation, &g_q);
+                let f_q =
+                    k.angular_acceleration[t] * (tau * tau) - (spring * beta - k.angular_velocity[t] * tau) * alpha;
+                for a in 0..3 {
+                    targets[(r, LINEAR_AXES + a)] = f_q[a];
+                }
+                r += 1;
+            }
+        }
+        let mut gram = phi.transpose() * &phi;
+        let scale = gram.diagonal().mean().max(f64::MIN_POSITIVE);
+        for i in 0..n {
+            gram[(i, i)] += self.cfg.ridge * scale;
+        }
+        let chol = gram.cholesky().ok_or(PrimitiveError::Singular)?;
+        let w = chol.solve(&(phi.transpose() * targets));
+        for a in 0..LINEAR_AXES {
+            self.linear_weights[a] = w.column(a).iter().copied().collect();
+        }
+        for a in 0..3 {
+            self.rotation_weights[a] = w.column(LINEAR_AXES + a).iter().copied().collect();
+        }
+        Ok(())
+    }
+
+    /// `ψᵢ(θ) θ / Σ ψ(θ)` for every basis.
+    fn features(&self, theta: f64) -> Vec<f64> {
+        let psi: Vec<f64> =
+            self.centers.iter().zip(&self.widths).map(|(c, h)| (-h * (theta - c).powi(2)).exp()).collect();
+        let sum = psi.iter().sum::<f64>().max(1e-300);
+        psi.into_iter().map(|p| p * theta / sum).collect()
+    }
+
+    /// A rollout from `start` (moving at `start_velocity`) to `goal`, over the learned
+    /// duration.
+    pub fn start(&self, start: &ArmPose, start_velocity: &PoseVelocity, goal: &ArmPose) -> DmpRollout<'_> {
+        let tau = self.duration_s;
+        let lin_v = [
+            start_velocity.linear_m_s.x,
+            start_velocity.linear_m_s.y,
+            start_velocity.linear_m_s.z,
+            start_velocity.gripper_rad_s,
+        ];
+        DmpRollout {
+            dmp: self,
+            y: linear(start),
+            v: lin_v.map(|x| x * tau),
+            q: start.orientation,
+            eta: start_velocity.angular_rad_s * tau,
+            theta: 1.0,
+            goal_linear: linear(goal),
+            goal_orientation: goal.orientation,
+            elapsed_s: 0.0,
+        }
+    }
+
+    /// The whole trajectory from `start` at rest to `goal`, one pose every `1 / rate_hz`
+    /// seconds, until the learned duration has passed and the tool is within `tolerance_m` of
+    /// the goal and nearly at rest (at most twice the duration).
+    pub fn generate(&self, start: &ArmPose, goal: &ArmPose, rate_hz: f64, tolerance_m: f64) -> Vec<ArmPose> {
+        let dt = 1.0 / rate_hz;
+        let mut r = self.start(start, &PoseVelocity::default(), goal);
+        let mut out = vec![*start];
+        while r.elapsed_s < 2.0 * self.duration_s {
+            out.push(r.step(dt));
+            if r.elapsed_s >= self.duration_s && r.settled(tolerance_m) {
+                break;
+            }
+        }
+        out
+    }
+}
+
+/// A tool's velocity: linear (m/s), angular (rad/s, world frame) and the gripper's (rad/s).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PoseVelocity {
+    pub linear_m_s: Vector3<f64>,
+    pub angular_rad_s: Vector3<f64>,
+    pub gripper_rad_s: f64,
+}
+
+/// A DMP running from one start to one goal (sans-IO: the caller passes `dt`).
+#[derive(Clone, Debug)]
+pub struct DmpRollout<'a> {
+    dmp: &'a CartesianDmp,
+    y: [f64; LINEAR_AXES],
+    /// `τ ẏ`.
+    v: [f64; LINEAR_AXES],
+    q: UnitQuaternion<f64>,
+    /// `τ ω`.
+    eta: Vector3<f64>,
+    theta: f64,
+    goal_linear: [f64; LINEAR_AXES],
+    goal_orientation: UnitQuaternion<f64>,
+    pub elapsed_s: f64,
+}
+
+impl DmpRollout<'_> {
+    /// Advances by `dt` seconds and returns the pose reached.
+    pub fn step(&mut self, dt_s: f64) -> ArmPose {
+        let substeps = (dt_s / MAX_SUBSTEP_S).ceil().max(1.0) as usize;
+        let h = dt_s / substeps as f64;
+        for _ in 0..substeps {
+            self.substep(h);
+        }
+        self.elapsed_s += dt_s;
+        self.pose()
+    }
+
+    fn substep(&mut self, h: f64) {
+        let d = self.dmp;
+        let (alpha, beta, tau) = (d.cfg.alpha(), d.cfg.beta(), d.duration_s);
+        let features = d.features(self.theta);
+        let force = |w: &[f64]| w.iter().zip(&features).map(|(w, f)| w * f).sum::<f64>();
+        for a in 0..LINEAR_AXES {
+            let dv =
+                (alpha * (beta * (self.goal_linear[a] - self.y[a]) - self.v[a]) + force(&d.linear_weights[a])) / tau;
+            self.v[a] += dv * h;
+            self.y[a] += self.v[a] / tau * h;
+        }
+        let f_q =
+            Vector3::new(force(&d.rotation_weights[0]), force(&d.rotation_weights[1]), force(&d.rotation_weights[2]));
+        let spring = rotation_between(&self.q, &self.goal_orientation);
+        self.eta += ((spring * beta - self.eta) * alpha + f_q) / tau * h;
+        self.q = UnitQuaternion::from_scaled_axis(self.eta / tau * h) * self.q;
+        self.theta -= d.cfg.alpha_theta * self.theta / tau * h;
+    }
+
+    /// The pose now.
+    pub fn pose(&self) -> ArmPose {
+        ArmPose {
+            position_m: Vector3::new(self.y[0], self.y[1], self.y[2]),
+            orientation: self.q,
+            gripper_rad: self.y[3],
+        }
+    }
+
+    /// The velocity now.
+    pub fn velocity(&self) -> PoseVelocity {
+        let tau = self.dmp.duration_s;
+        PoseVelocity {
+            linear_m_s: Vector3::new(self.v[0], self.v[1], self.v[2]) / tau,
+            angular_rad_s: self.eta / tau,
+            gripper_rad_s: self.v[3] / tau,
+        }
+    }
+
+    /// Within `tolerance_m` of the goal (position) and moving slower than `tolerance_m` per
+    /// second.
+    pub fn settled(&self, tolerance_m: f64) -> bool {
+        let p = self.pose().position_m;
+        let g = Vector3::new(self.goal_linear[0], self.goal_linear[1], self.goal_linear[2]);
+        (p - g).norm() < tolerance_m && self.velocity().linear_m_s.norm() < tolerance_m
+    }
+}
+
+/// Basis centres (uniform in time over `duration_s`, mapped to the phase) and widths (each
+/// Gaussian falls to about half at its neighbours).
+fn basis(cfg: &DmpConfig, duration_s: f64) -> (Vec<f64>, Vec<f64>) {
+    let n = cfg.basis;
+    let centers: Vec<f64> =
+        (0..n).map(|i| (-cfg.alpha_theta * (i as f64 / (n - 1) as f64 * duration_s) / duration_s).exp()).collect();
+    let widths = (0..n)
+        .map(|i| {
+            let gap = if i + 1 < n { centers[i] - centers[i + 1] } else { centers[i - 1] - centers[i] };
+            (2.0f64).ln() / gap.powi(2)
+        })
+        .collect();
+    (centers, widths)
+}
+
+/// `poses` resampled to `frames` frames, uniformly in time (lerp and slerp).
+fn resample(poses: &[ArmPose], frames: usize) -> Vec<ArmPose> {
+    if poses.len() == frames {
+        return poses.to_vec();
+    }
+    let last = poses.len() - 1;
+    (0..frames)
+        .map(|k| {
+            let x = k as f64 * last as f64 / (frames - 1) as f64;
+            let i = (x.floor() as usize).min(last - 1);
+            poses[i].interpolate(&poses[i + 1], x - i as f64)
+        })
+        .collect()
+}
+
+/// Central differences (one-sided at the ends) of the resampled poses.
+fn kinematics(poses: &[ArmPose], rate_hz: f64) -> Kinematics {
+    let n = poses.len();
+    let diff = |i: usize| (i.saturating_sub(1), (i + 1).min(n - 1));
+    let span = |(a, b): (usize, usize)| (b - a) as f64 / rate_hz;
+    let linear_velocity: Vec<[f64; LINEAR_AXES]> = (0..n)
+        .map(|i| {
+            let (a, b) = diff(i);
+            let (ya, yb) = (linear(&poses[a]), linear(&poses[b]));
+            std::array::from_fn(|k| (yb[k] - ya[k]) / span((a, b)))
+        })
+        .collect();
+    let linear_acceleration = (0..n)
+        .map(|i| {
+            let (a, b) = diff(i);
+            std::array::from_fn(|k| (linear_velocity[b][k] - linear_velocity[a][k]) / span((a, b)))
+        })
+        .collect();
+    let angular_velocity: Vec<Vector3<f64>> = (0..n)
+        .map(|i| {
+            let (a, b) = diff(i);
+            rotation_between(&poses[a].orientation, &poses[b].orientation) / span((a, b))
+        })
+        .collect();
+    let angular_acceleration = (0..n)
+        .map(|i| {
+            let (a, b) = diff(i);
+            (angular_velocity[b] - angular_velocity[a]) / span((a, b))
+        })
+        .collect();
+    Kinematics { poses: poses.to_vec(), linear_velocity, linear_acceleration, angular_velocity, angular_acceleration }
+}
+
+/// The mean of poses: arithmetic for position and gripper, the normalised sum of
+/// sign-aligned quaternions for orientation (close to the Karcher mean for nearby ones).
+fn mean_pose(poses: impl Iterator<Item = ArmPose>) -> ArmPose {
+    let (mut p, mut g, mut q, mut n) = (Vector3::zeros(), 0.0f64, nalgebra::Vector4::zeros(), 0.0f64);
+    let mut first: Option<nalgebra::Vector4<f64>> = None;
+    for pose in poses {
+        p += pose.position_m;
+        g += pose.gripper_rad;
+        let c = pose.orientation.coords;
+        let reference = *first.get_or_insert(c);
+        q += if c.dot(&reference) < 0.0 { -c } else { c };
+        n += 1.0;
+    }
+    let orientation = UnitQuaternion::try_new(nalgebra::Quaternion::from(q), 1e-12).unwrap_or_default();
+    ArmPose { position_m: p / n.max(1.0), orientation, gripper_rad: g / n.max(1.0) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Minimum-jerk progress 0 → 1.
+    fn min_jerk(s: f64) -> f64 {
+        10.0 * s.powi(3) - 15.0 * s.powi(4) + 6.0 * s.powi(5)
+    }
+
+    /// A reach of 40 mm along x with a 10 mm sideways arc, a 0.6 rad turn about z and the
+    /// gripper closing, over `frames` frames at 30 Hz.
+    fn demo(frames: usize, start: Vector3<f64>) -> Vec<ArmPose> {
+        (0..frames)
+            .map(|k| {
+                let s = k as f64 / (frames - 1) as f64;
+                let m = min_jerk(s);
+                ArmPose {
+                    position_m: start + Vector3::new(0.04 * m, 0.01 * (std::f64::consts::PI * m).sin(), -0.005 * m),
+                    orientation: UnitQuaternion::from_euler_angles(0.1, 0.0, 0.6 * m),
+                    gripper_rad: 0.5 * (1.0 - m),
+                }
+            })
+            .collect()
+    }
+
+    fn learn(demos: &[Vec<ArmPose>]) -> CartesianDmp {
+        let d: Vec<Demonstration> = demos.iter().map(|p| Demonstration { poses: p, rate_hz: 30.0 }).collect();
+        CartesianDmp::learn(DmpConfig::default(), &d).unwrap()
+    }
+
+    #[test]
+    fn it_reproduces_its_demonstration() {
+        let shown = demo(46, Vector3::new(0.0, 0.0, -0.1));
+        let dmp = learn(std::slice::from_ref(&shown));
+        assert!((dmp.duration_s - 1.5).abs() < 1e-12);
+        let made = dmp.generate(&shown[0], &shown[45], 30.0, 1e-4);
+        assert!(made.len() >= 46, "{} poses", made.len());
+        let sq: f64 = shown.iter().zip(&made).map(|(a, b)| (a.position_m - b.position_m).norm_squared()).sum();
+        let rmse_mm = (sq / 46.0).sqrt() * 1e3;
+        assert!(rmse_mm < 0.5, "position RMSE {rmse_mm:.3} mm over a 40 mm reach");
+        let worst_rad =
+            shown.iter().zip(&made).map(|(a, b)| a.orientation.angle_to(&b.orientation)).fold(0.0, f64::max);
+        assert!(worst_rad < 0.01, "orientation off by {worst_rad} rad");
+        let worst_grip =
+            shown.iter().zip(&made).map(|(a, b)| (a.gripper_rad - b.gripper_rad).abs()).fold(0.0, f64::max);
+        assert!(worst_grip < 0.01, "gripper off by {worst_grip} rad");
+    }
+
+    #[test]
+    fn it_carries_the_shape_to_a_new_goal_and_ends_there() {
+        let shown = demo(46, Vector3::zeros());
+        let dmp = learn(std::slice::from_ref(&shown));
+        let mut goal = shown[45];
+        goal.position_m += Vector3::new(0.02, -0.01, 0.0);
+        goal.orientation = UnitQuaternion::from_euler_angles(0.1, 0.0, 0.9);
+        let made = dmp.generate(&shown[0], &goal, 30.0, 1e-4);
+        let end = made[made.len() - 1];
+        assert!((end.position_m - goal.position_m).norm() < 1e-4, "ends {:?}", end.position_m);
+        assert!(end.orientation.angle_to(&goal.orientation) < 1e-3);
+        // The sideways arc survives: halfway, the tool is well off the straight line.
+        let mid = made[made.len() / 2].position_m;
+        let line = goal.position_m - shown[0].position_m;
+        let off = (mid - shown[0].position_m).cross(&line).norm() / line.norm();
+        assert!(off > 0.005, "the arc is gone: {off} m off the line");
+        assert!(made.iter().all(ArmPose::is_finite));
+    }
+
+    #[test]
+    fn demonstrations_are_resampled_to_their_median_length_and_give_a_mean_goal() {
+        let a = demo(40, Vector3::zeros());
+        let b = demo(50, Vector3::new(0.002, 0.0, 0.0));
+        let c = demo(61, Vector3::new(-0.002, 0.0, 0.0));
+        let dmp = learn(&[a.clone(), b.clone(), c]);
+        assert!((dmp.duration_s - 49.0 / 30.0).abs() < 1e-12, "median length 50 frames");
+        let expected = (a[39].position_m + b[49].position_m + Vector3::new(0.038, 0.0, -0.005)) / 3.0;
+        assert!((dmp.mean_goal.position_m - expected).norm() < 1e-9, "{:?}", dmp.mean_goal.position_m);
+        let made = dmp.generate(&b[0], &b[49], 30.0, 1e-4);
+        let err = (made[25].position_m - b[25].position_m).norm();
+        assert!(err < 1e-3, "halfway {err} m from the median demonstration");
+    }
+
+    #[test]
+    fn a_rollout_starts_at_the_velocity_it_is_handed() {
+        let shown = demo(46, Vector3::zeros());
+        let dmp = learn(std::slice::from_ref(&shown));
+        let v0 = PoseVelocity {
+            linear_m_s: Vector3::new(0.0, 0.02, 0.0),
+            angular_rad_s: Vector3::new(0.0, 0.0, -0.3),
+            gripper_rad_s: 0.0,
+        };
+        let mut r = dmp.start(&shown[0], &v0, &shown[45]);
+        r.step(1e-3);
+        let v = r.velocity();
+        assert!((v.linear_m_s.y - 0.02).abs() < 0.002, "{:?}", v.linear_m_s);
+        assert!((v.angular_rad_s.z + 0.3).abs() < 0.03, "{:?}", v.angular_rad_s);
+        assert!((r.pose().position_m - shown[0].position_m).norm() < 1e-4, "no jump in pose");
+    }
+
+    #[test]
+    fn bad_demonstrations_and_settings_are_refused_with_the_reason() {
+        let good = demo(10, Vector3::zeros());
+        let mut nan = good.clone();
+        nan[3].position_m.x = f64::NAN;
+        let cases: [(&[ArmPose], f64, &str); 3] =
+            [(&nan, 30.0, "not finite"), (&good[..2], 30.0, "at least 3"), (&good, 0.0, "rate")];
+        for (poses, rate_hz, want) in cases {
+            let e = CartesianDmp::learn(DmpConfig::default(), &[Demonstration { poses, rate_hz }]).unwrap_err();
+            assert!(e.to_string().contains(want), "{e}");
+        }
+        assert!(matches!(CartesianDmp::learn(DmpConfig::default(), &[]), Err(PrimitiveError::NoDemonstrations)));
+        let bad = DmpConfig { basis: 1, ..DmpConfig::default() };
+        let e = CartesianDmp::learn(bad, &[Demonstration { poses: &good, rate_hz: 30.0 }]).unwrap_err();
+        assert!(e.to_string().contains("basis"), "{e}");
+    }
+}

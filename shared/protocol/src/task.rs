@@ -1,5 +1,9 @@
 //! The peg-transfer task model: motion primitives (MPs) as action triplets, after the paper's
-//! Fig. 1 and Table I. The grammar graph and the safe state will live here as well.
+//! Fig. 1 and Table I, and the grammar of one transfer ([`TRANSFER`]): which grasper does
+//! which MP toward which target, and who holds the peg after each step ([`PegState`]). From
+//! the MP under way and the peg's state, [`remaining_steps`] gives the steps that complete the
+//! transfer: long-term recovery's plan, before geometry turns each target into a pose. The
+//! geometric safe state (where the pegs and tools are) is checked elsewhere, from poses.
 
 use serde::{Deserialize, Serialize};
 
@@ -69,6 +73,93 @@ impl MotionPrimitive {
     }
 }
 
+/// Where a step of a transfer ends, named by its meaning; the pegboard's geometry turns it
+/// into a pose.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum StepTarget {
+    /// The peg on its source pole, at grasp height.
+    PegOnSource,
+    /// The peg lifted clear of its source pole.
+    PegLifted,
+    /// The exchange zone between the graspers.
+    Exchange,
+    /// The grasper's rest pose.
+    Rest,
+    /// The target pole, at grasp height.
+    TargetPole,
+}
+
+/// Who holds the peg of the transfer under way.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum PegState {
+    /// On its source pole, held by neither grasper.
+    OnSource,
+    HeldBy(Grasper),
+    /// Both graspers hold it (during the exchange).
+    HeldByBoth,
+    /// Released on its target pole: the transfer is complete.
+    OnTarget,
+}
+
+/// One step of a transfer: an MP, the grasper doing it, where it ends, and who holds the peg
+/// once it is done.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Step {
+    pub mp: MotionPrimitive,
+    pub grasper: Grasper,
+    pub target: StepTarget,
+    /// The peg's state before and after the step.
+    pub before: PegState,
+    pub after: PegState,
+}
+
+const fn step(mp: MotionPrimitive, grasper: Grasper, target: StepTarget, before: PegState, after: PegState) -> Step {
+    Step { mp, grasper, target, before, after }
+}
+
+/// The grammar of one peg transfer, in order (Fig. 1; the order of the four real COMPASS
+/// label files, where the left grasper picks and the right places).
+pub const TRANSFER: [Step; 9] = {
+    use Grasper::{Left as L, Right as R};
+    use MotionPrimitive as M;
+    use PegState::{HeldBy, HeldByBoth, OnSource, OnTarget};
+    use StepTarget as T;
+    [
+        step(M::TouchGrasperPeg, L, T::PegOnSource, OnSource, OnSource),
+        step(M::GraspGrasperPeg, L, T::PegOnSource, OnSource, HeldBy(L)),
+        step(M::UntouchPegPole, L, T::PegLifted, HeldBy(L), HeldBy(L)),
+        step(M::TouchGrasperPeg, R, T::Exchange, HeldBy(L), HeldBy(L)),
+        step(M::GraspGrasperPeg, R, T::Exchange, HeldBy(L), HeldByBoth),
+        step(M::ReleaseGrasperPeg, L, T::Exchange, HeldByBoth, HeldBy(R)),
+        step(M::UntouchGrasperPeg, L, T::Rest, HeldBy(R), HeldBy(R)),
+        step(M::TouchPegPole, R, T::TargetPole, HeldBy(R), HeldBy(R)),
+        step(M::ReleaseGrasperPeg, R, T::TargetPole, HeldBy(R), OnTarget),
+    ]
+};
+
+/// The steps that complete the transfer when `grasper` is doing `mp` and the peg is in
+/// `peg`, the step under way first; empty once the peg is on its target pole.
+///
+/// The step is the one of [`TRANSFER`] with that MP and grasper whose `before` state is
+/// `peg`, which also places the irregular MPs of real demonstrations: an `Untouch(Grasper,
+/// Peg)` of the left grasper with the peg still on its pole is a Touch broken off (the
+/// transfer goes on from its Touch), and a `Release` of the left grasper with the peg on its
+/// pole is a failed grasp (it goes on from the Grasp). `None` when the triple fits no step:
+/// the plan cannot be derived (for example `Idle`, or a state the grammar does not know), and
+/// long-term recovery must stop instead.
+pub fn remaining_steps(mp: MotionPrimitive, grasper: Grasper, peg: PegState) -> Option<&'static [Step]> {
+    if peg == PegState::OnTarget {
+        return Some(&[]);
+    }
+    let exact = TRANSFER.iter().position(|s| s.mp == mp && s.grasper == grasper && s.before == peg);
+    let retry = match (mp, grasper, peg) {
+        (MotionPrimitive::UntouchGrasperPeg, Grasper::Left, PegState::OnSource) => Some(0),
+        (MotionPrimitive::ReleaseGrasperPeg, Grasper::Left, PegState::OnSource) => Some(1),
+        _ => None,
+    };
+    exact.or(retry).map(|i| &TRANSFER[i..])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -83,5 +174,42 @@ mod tests {
             assert_eq!(MotionPrimitive::from_label(mp.label()), Some(mp));
         }
         assert_eq!(MotionPrimitive::from_label("Grasp"), None);
+    }
+
+    #[test]
+    fn the_transfer_chains_its_peg_states_and_ends_on_the_target_pole() {
+        assert_eq!(TRANSFER[0].before, PegState::OnSource);
+        for w in TRANSFER.windows(2) {
+            assert_eq!(w[0].after, w[1].before, "{:?} then {:?}", w[0], w[1]);
+        }
+        assert_eq!(TRANSFER[TRANSFER.len() - 1].after, PegState::OnTarget);
+    }
+
+    #[test]
+    fn the_plan_goes_on_from_the_step_under_way() {
+        use Grasper::{Left, Right};
+        use MotionPrimitive as M;
+        let plan = remaining_steps(M::TouchGrasperPeg, Right, PegState::HeldBy(Left)).unwrap();
+        assert_eq!(plan.len(), 6);
+        assert_eq!((plan[0].mp, plan[0].target), (M::TouchGrasperPeg, StepTarget::Exchange));
+        // The same MP and grasper in another peg state is another step.
+        let release_l = remaining_steps(M::ReleaseGrasperPeg, Left, PegState::HeldByBoth).unwrap();
+        assert_eq!(release_l.len(), 4);
+        let release_r = remaining_steps(M::ReleaseGrasperPeg, Right, PegState::HeldBy(Right)).unwrap();
+        assert_eq!((release_r.len(), release_r[0].target), (1, StepTarget::TargetPole));
+        assert_eq!(remaining_steps(M::TouchPegPole, Right, PegState::OnTarget), Some(&[][..]));
+    }
+
+    #[test]
+    fn irregular_mps_resume_the_transfer_and_nonsense_has_no_plan() {
+        use Grasper::{Left, Right};
+        use MotionPrimitive as M;
+        let broken_touch = remaining_steps(M::UntouchGrasperPeg, Left, PegState::OnSource).unwrap();
+        assert_eq!(broken_touch, &TRANSFER[..]);
+        let failed_grasp = remaining_steps(M::ReleaseGrasperPeg, Left, PegState::OnSource).unwrap();
+        assert_eq!(failed_grasp[0].mp, M::GraspGrasperPeg);
+        assert_eq!(remaining_steps(M::Idle, Left, PegState::OnSource), None);
+        assert_eq!(remaining_steps(M::TouchPegPole, Left, PegState::HeldBy(Right)), None);
+        assert_eq!(remaining_steps(M::GraspGrasperPeg, Right, PegState::OnSource), None);
     }
 }

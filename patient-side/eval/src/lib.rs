@@ -22,6 +22,7 @@
 //! - [`path`]: DTW-aligned position and orientation RMSE per motion primitive;
 //! - [`tuning`]: the adaptive timer's constants tuned on training data;
 //! - [`experiments`]: Fig. 7, Table II and Fig. 8 over leave-one-super-trial-out folds;
+//! - [`primitives`]: the DMP library's whole-MP trajectories against the test segments;
 //! - [`report`]: Markdown, CSV, JSON and PNG output;
 //! - [`record`]: a run as an MCAP file for Foxglove (`--record-trial`);
 //! - [`metrics`]: a live session's executed path against the surgeon's intended path
@@ -35,6 +36,7 @@ pub mod experiments;
 pub mod horizon_feed;
 pub mod metrics;
 pub mod path;
+pub mod primitives;
 pub mod protocol;
 pub mod record;
 pub mod report;

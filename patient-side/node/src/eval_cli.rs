@@ -29,6 +29,10 @@ pub enum Experiment {
     /// The motion-primitive recognizer, trained and scored per fold: frame accuracy, macro-F1
     /// and edit score (OUT/recognition.json).
     Recognition,
+    /// The DMP library offline: per fold, one Cartesian DMP per MP learned from the training
+    /// trials, every test segment generated whole beside a straight line and no recovery
+    /// (OUT/primitives.csv, OUT/primitives.md).
+    Primitives,
     /// The predictor's ablation over training seeds: the full model, without MP labels,
     /// without noise, without curriculum, from --predictor-models DIR/seed<S>/ (OUT/ablation.md).
     Ablation,
@@ -269,6 +273,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
         };
         return crate::learn_cli::eval_recognition(&ds, &root, &a.out, a.data.seed, a.threads, &source);
     }
+    if a.experiment == Experiment::Primitives {
+        return run_primitives(&ds, &a.out);
+    }
     let unlabelled = ds.trials.iter().filter(|t| t.labels.is_none()).count();
     if unlabelled > 0 {
         tracing::info!(
@@ -391,6 +398,27 @@ pub fn run(a: EvalArgs) -> Result<()> {
             "speed_vs_real_time": simulated_s / wall_s.max(1e-9),
             "synthetic": ds.manifest.synthetic,
         })
+    );
+    Ok(())
+}
+
+/// `eval primitives` (`patient_eval::primitives`).
+fn run_primitives(ds: &Dataset, out: &std::path::Path) -> Result<()> {
+    if ds.trials.iter().all(|t| t.labels.is_none()) {
+        return Err(anyhow!("eval primitives needs MP labels (motion_primitives/); this data set has none"));
+    }
+    let wall = std::time::Instant::now();
+    let cfg = patient_primitives::dmp::DmpConfig::default();
+    let res = patient_eval::primitives::evaluate_primitives(ds, &cfg).context("learning the DMP library")?;
+    let wall_s = wall.elapsed().as_secs_f64();
+    let csv = out.join("primitives.csv");
+    std::fs::write(&csv, patient_eval::primitives::csv(&res)).with_context(|| format!("writing {}", csv.display()))?;
+    let md = out.join("primitives.md");
+    let text = patient_eval::primitives::markdown(&res, ds.manifest.synthetic);
+    std::fs::write(&md, &text).with_context(|| format!("writing {}", md.display()))?;
+    println!(
+        "{}",
+        serde_json::json!({"out": out, "files": [csv, md], "folds": res.folds, "wall_s": wall_s, "synthetic": ds.manifest.synthetic})
     );
     Ok(())
 }

@@ -17,9 +17,19 @@
 //! interpolation, slerp for orientation; the paper's step), their velocities and
 //! accelerations taken by central differences, and the forcing term each one needs is
 //! regressed on the bases by ridge least squares over all demonstrations together (one
-//! solve, shared by the seven axes). The forcing term is not scaled by `g − y₀`: on an axis
-//! the MP barely moves along, that factor is close to zero and the weights it divides by
-//! explode; without it the spring term alone carries the movement to a new goal.
+//! solve, shared by the seven axes).
+//!
+//! **Invariance.** The same MP moves in many directions (Touch(Grasper, Peg) reaches six
+//! poles from two sides; a wrist turns either way), and a forcing term averaged over them
+//! would cancel out and leave only the spring, which reaches the goal far too early. So each
+//! demonstration's forcing term is learned in a *movement frame*: rotated by the smallest
+//! rotation that takes its displacement (goal − start; for orientation the rotation vector
+//! `log(q_g ∗ q₀⁻¹)`) onto the MP's reference displacement, and divided by its length over
+//! the reference's; a rollout rotates and scales it back onto its own displacement. This is
+//! the classic DMP's goal scaling made rotation-invariant; scaling each axis by `g − y₀`
+//! instead fails on axes the MP barely moves along, where that factor is near zero. A
+//! displacement shorter than [`MIN_DISPLACEMENT_M`] (or [`MIN_ROTATION_RAD`]) has no
+//! direction and keeps the world frame, unscaled. The gripper is not scaled.
 //!
 //! **Running.** [`CartesianDmp::start`] gives a [`DmpRollout`] from any start pose and
 //! velocity (so a hand-over from short-term recovery has no jump in pose or velocity) to any
@@ -38,6 +48,11 @@ pub const MAX_SUBSTEP_S: f64 = 1e-3;
 
 /// Axes of the linear part: position x, y, z and the gripper.
 const LINEAR_AXES: usize = 4;
+
+/// Below this displacement a movement has no direction: world frame, unscaled (metres).
+pub const MIN_DISPLACEMENT_M: f64 = 1e-3;
+/// The same for orientation (radians).
+pub const MIN_ROTATION_RAD: f64 = 0.02;
 
 /// A DMP's constants (module docs; the paper's values by default).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -106,6 +121,10 @@ pub struct CartesianDmp {
     linear_weights: [Vec<f64>; LINEAR_AXES],
     /// Forcing weights of the orientation's rotation-vector axes.
     rotation_weights: [Vec<f64>; 3],
+    /// The reference displacements of the movement frames (module docs): position, metres,
+    /// and orientation, a rotation vector.
+    position_reference: Vector3<f64>,
+    rotation_reference: Vector3<f64>,
     /// The demonstrations' mean start and end poses (the end: a goal learned from data).
     pub mean_start: ArmPose,
     pub mean_goal: ArmPose,
@@ -159,7 +178,13 @@ impl CartesianDmp {
         let duration_s = (frames - 1) as f64 / rate_hz;
         let (centers, widths) = basis(&cfg, duration_s);
         let kin: Vec<Kinematics> = demos.iter().map(|d| kinematics(&resample(d.poses, frames), rate_hz)).collect();
+        let ends = |k: &Kinematics| (k.poses[0], k.poses[k.poses.len() - 1]);
+        let position_reference = reference(kin.iter().map(ends).map(|(a, b)| b.position_m - a.position_m));
+        let rotation_reference =
+            reference(kin.iter().map(ends).map(|(a, b)| rotation_between(&a.orientation, &b.orientation)));
         let mut dmp = Self {
+            position_reference,
+            rotation_reference,
             cfg,
             duration_s,
             centers,
@@ -182,24 +207,29 @@ impl CartesianDmp {
         let mut targets = DMatrix::<f64>::zeros(rows, LINEAR_AXES + 3);
         let mut r = 0;
         for k in kin {
-            let goal = k.poses[k.poses.len() - 1];
+            let (start, goal) = (k.poses[0], k.poses[k.poses.len() - 1]);
             let (g_lin, g_q) = (linear(&goal), goal.orientation);
+            let frame = self.frames(&start, &goal);
             for (t, pose) in k.poses.iter().enumerate() {
                 let theta = (-self.cfg.alpha_theta * (t as f64 / rate_hz) / tau).exp();
                 for (i, v) in self.features(theta).into_iter().enumerate() {
                     phi[(r, i)] = v;
                 }
                 let y = linear(pose);
-                for a in 0..LINEAR_AXES {
+                let f: [f64; LINEAR_AXES] = std::array::from_fn(|a| {
                     let v = tau * k.linear_velocity[t][a];
-                    targets[(r, a)] = tau * tau * k.linear_acceleration[t][a] - alpha * (beta * (g_lin[a] - y[a]) - v);
-                }
+                    tau * tau * k.linear_acceleration[t][a] - alpha * (beta * (g_lin[a] - y[a]) - v)
+                });
+                let f_p = frame.local_position(&Vector3::new(f[0], f[1], f[2]));
                 let spring = rotation_between(&pose.orientation, &g_q);
-                let f_q =
-                    k.angular_acceleration[t] * (tau * tau) - (spring * beta - k.angular_velocity[t] * tau) * alpha;
+                let f_q = frame.local_rotation(
+                    &(k.angular_acceleration[t] * (tau * tau) - (spring * beta - k.angular_velocity[t] * tau) * alpha),
+                );
                 for a in 0..3 {
+                    targets[(r, a)] = f_p[a];
                     targets[(r, LINEAR_AXES + a)] = f_q[a];
                 }
+                targets[(r, 3)] = f[3];
                 r += 1;
             }
         }
@@ -217,6 +247,22 @@ impl CartesianDmp {
             self.rotation_weights[a] = w.column(LINEAR_AXES + a).iter().copied().collect();
         }
         Ok(())
+    }
+
+    /// The movement frames of a movement from `start` to `goal` (module docs).
+    fn frames(&self, start: &ArmPose, goal: &ArmPose) -> MovementFrames {
+        MovementFrames {
+            position: movement_frame(
+                &(goal.position_m - start.position_m),
+                &self.position_reference,
+                MIN_DISPLACEMENT_M,
+            ),
+            rotation: movement_frame(
+                &rotation_between(&start.orientation, &goal.orientation),
+                &self.rotation_reference,
+                MIN_ROTATION_RAD,
+            ),
+        }
     }
 
     /// `ψᵢ(θ) θ / Σ ψ(θ)` for every basis.
@@ -239,6 +285,7 @@ impl CartesianDmp {
         ];
         DmpRollout {
             dmp: self,
+            frames: self.frames(start, goal),
             y: linear(start),
             v: lin_v.map(|x| x * tau),
             q: start.orientation,
@@ -279,6 +326,7 @@ pub struct PoseVelocity {
 #[derive(Clone, Debug)]
 pub struct DmpRollout<'a> {
     dmp: &'a CartesianDmp,
+    frames: MovementFrames,
     y: [f64; LINEAR_AXES],
     /// `τ ẏ`.
     v: [f64; LINEAR_AXES],
@@ -308,14 +356,14 @@ impl DmpRollout<'_> {
         let (alpha, beta, tau) = (d.cfg.alpha(), d.cfg.beta(), d.duration_s);
         let features = d.features(self.theta);
         let force = |w: &[f64]| w.iter().zip(&features).map(|(w, f)| w * f).sum::<f64>();
+        let f_p = self.frames.world_position(&Vector3::from_fn(|a, _| force(&d.linear_weights[a])));
+        let f_lin = [f_p.x, f_p.y, f_p.z, force(&d.linear_weights[3])];
         for a in 0..LINEAR_AXES {
-            let dv =
-                (alpha * (beta * (self.goal_linear[a] - self.y[a]) - self.v[a]) + force(&d.linear_weights[a])) / tau;
+            let dv = (alpha * (beta * (self.goal_linear[a] - self.y[a]) - self.v[a]) + f_lin[a]) / tau;
             self.v[a] += dv * h;
             self.y[a] += self.v[a] / tau * h;
         }
-        let f_q =
-            Vector3::new(force(&d.rotation_weights[0]), force(&d.rotation_weights[1]), force(&d.rotation_weights[2]));
+        let f_q = self.frames.world_rotation(&Vector3::from_fn(|a, _| force(&d.rotation_weights[a])));
         let spring = rotation_between(&self.q, &self.goal_orientation);
         self.eta += ((spring * beta - self.eta) * alpha + f_q) / tau * h;
         self.q = UnitQuaternion::from_scaled_axis(self.eta / tau * h) * self.q;
@@ -350,6 +398,64 @@ impl DmpRollout<'_> {
     }
 }
 
+/// A movement frame: the rotation taking a movement's displacement onto the reference, and
+/// the displacement's length over the reference's.
+#[derive(Clone, Copy, Debug)]
+struct MovementFrame {
+    to_reference: UnitQuaternion<f64>,
+    scale: f64,
+}
+
+/// The frames of a movement's position and orientation.
+#[derive(Clone, Copy, Debug)]
+struct MovementFrames {
+    position: MovementFrame,
+    rotation: MovementFrame,
+}
+
+impl MovementFrames {
+    fn local_position(&self, f: &Vector3<f64>) -> Vector3<f64> {
+        self.position.to_reference * f / self.position.scale
+    }
+    fn local_rotation(&self, f: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation.to_reference * f / self.rotation.scale
+    }
+    fn world_position(&self, f: &Vector3<f64>) -> Vector3<f64> {
+        self.position.to_reference.inverse() * f * self.position.scale
+    }
+    fn world_rotation(&self, f: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation.to_reference.inverse() * f * self.rotation.scale
+    }
+}
+
+/// The frame of `displacement` against `reference` (identity and 1 when either is shorter
+/// than `min`).
+fn movement_frame(displacement: &Vector3<f64>, reference: &Vector3<f64>, min: f64) -> MovementFrame {
+    let (n, r) = (displacement.norm(), reference.norm());
+    if n < min || r < min {
+        return MovementFrame { to_reference: UnitQuaternion::identity(), scale: 1.0 };
+    }
+    let to_reference = UnitQuaternion::rotation_between(displacement, reference).unwrap_or_else(|| {
+        // Opposite directions: half a turn about any axis perpendicular to them.
+        let any = if reference.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+        UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(reference.cross(&any)), std::f64::consts::PI)
+    });
+    MovementFrame { to_reference, scale: n / r }
+}
+
+/// The reference displacement of a set of movements: the mean length, along the mean
+/// direction of the displacements each turned to agree in sign with the longest one (so
+/// movements to either side do not cancel).
+fn reference(displacements: impl Iterator<Item = Vector3<f64>>) -> Vector3<f64> {
+    let d: Vec<Vector3<f64>> = displacements.collect();
+    let Some(longest) = d.iter().copied().max_by(|a, b| a.norm().total_cmp(&b.norm())) else {
+        return Vector3::zeros();
+    };
+    let mean_length = d.iter().map(|v| v.norm()).sum::<f64>() / d.len() as f64;
+    let direction: Vector3<f64> = d.iter().map(|v| if v.dot(&longest) < 0.0 { -v } else { *v }).sum();
+    direction.try_normalize(1e-12).map_or(Vector3::zeros(), |u| u * mean_length)
+}
+
 /// Basis centres (uniform in time over `duration_s`, mapped to the phase) and widths (each
 /// Gaussian falls to about half at its neighbours).
 fn basis(cfg: &DmpConfig, duration_s: f64) -> (Vec<f64>, Vec<f64>) {
@@ -366,7 +472,7 @@ fn basis(cfg: &DmpConfig, duration_s: f64) -> (Vec<f64>, Vec<f64>) {
 }
 
 /// `poses` resampled to `frames` frames, uniformly in time (lerp and slerp).
-fn resample(poses: &[ArmPose], frames: usize) -> Vec<ArmPose> {
+pub fn resample(poses: &[ArmPose], frames: usize) -> Vec<ArmPose> {
     if poses.len() == frames {
         return poses.to_vec();
     }
@@ -495,6 +601,48 @@ mod tests {
         let off = (mid - shown[0].position_m).cross(&line).norm() / line.norm();
         assert!(off > 0.005, "the arc is gone: {off} m off the line");
         assert!(made.iter().all(ArmPose::is_finite));
+    }
+
+    #[test]
+    fn reaches_in_every_direction_teach_one_shape_that_turns_to_a_new_direction() {
+        // Minimum-jerk reaches of 40 mm along +x, −x, +y and −y, with turns of ±0.5 rad.
+        let reach = |dir: Vector3<f64>, turn: f64| -> Vec<ArmPose> {
+            (0..46)
+                .map(|k| {
+                    let m = min_jerk(k as f64 / 45.0);
+                    ArmPose {
+                        position_m: dir * 0.04 * m,
+                        orientation: UnitQuaternion::from_euler_angles(0.0, 0.0, turn * m),
+                        gripper_rad: 0.0,
+                    }
+                })
+                .collect()
+        };
+        let demos = [
+            reach(Vector3::x(), 0.5),
+            reach(-Vector3::x(), -0.5),
+            reach(Vector3::y(), -0.5),
+            reach(-Vector3::y(), 0.5),
+        ];
+        let dmp = learn(&demos);
+        // A diagonal reach of 30 mm with a 0.3 rad turn: the same minimum-jerk course.
+        let dir = Vector3::new(1.0, 1.0, 0.0).normalize();
+        let want: Vec<ArmPose> = (0..46)
+            .map(|k| {
+                let m = min_jerk(k as f64 / 45.0);
+                ArmPose {
+                    position_m: dir * 0.03 * m,
+                    orientation: UnitQuaternion::from_euler_angles(0.0, 0.0, 0.3 * m),
+                    gripper_rad: 0.0,
+                }
+            })
+            .collect();
+        let made = dmp.generate(&want[0], &want[45], 30.0, 1e-4);
+        let sq: f64 = want.iter().zip(&made).map(|(a, b)| (a.position_m - b.position_m).norm_squared()).sum();
+        let rmse_mm = (sq / 46.0).sqrt() * 1e3;
+        assert!(rmse_mm < 0.5, "position RMSE {rmse_mm:.3} mm on a 30 mm reach in a new direction");
+        let worst_rad = want.iter().zip(&made).map(|(a, b)| a.orientation.angle_to(&b.orientation)).fold(0.0, f64::max);
+        assert!(worst_rad < 0.02, "orientation off by {worst_rad} rad");
     }
 
     #[test]

@@ -7,6 +7,9 @@
 //! code serves the 1 kHz loop and virtual time. The crate is pure (no I/O crate;
 //! `.ci/check-layers`).
 
+// Per-axis code indexes parallel arrays; index loops read clearer there.
+#![allow(clippy::needless_range_loop)]
+
 pub mod dmp;
 
 /// What can go wrong learning or running a primitive.
@@ -23,3 +26,4 @@ pub enum PrimitiveError {
 }
 
 pub type Result<T> = std::result::Result<T, PrimitiveError>;
+pub mod library;

@@ -15,7 +15,9 @@
 //! Six source poles on the left at x = −0.040 / −0.028, y = −0.012 / 0 / +0.012, six target
 //! poles mirrored on the right; poles 25 mm tall, a peg grasped 22 mm up; the exchange zone at
 //! (0, 0, 0.035); the graspers rest at (∓0.030, 0, 0.050). Every pose stays inside
-//! ±(0.08, 0.08, 0.06) m of the arm's rest pose, the patient's default workspace box.
+//! ±(0.08, 0.08, 0.06) m of the arm's rest pose, the patient's default workspace box. The
+//! poles, heights, exchange centre and rest positions are `teleop_protocol::task::PegBoard`'s
+//! defaults, the board long-term recovery plans on.
 //!
 //! ## Task
 //!
@@ -58,6 +60,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::dataset::{Manifest, Skill};
 use teleop_protocol::pose::ArmPose;
+use teleop_protocol::task::PegBoard;
 use teleop_protocol::wire::ARM_COUNT;
 
 /// Generator name and version (in the manifest); the version changes whenever the same seed
@@ -88,10 +91,11 @@ pub mod table1 {
     pub const RELEASE_R: f64 = 0.33;
 }
 
-const REST: [[f64; 3]; ARM_COUNT] = [[0.030, 0.0, 0.050], [-0.030, 0.0, 0.050]]; // PSM1 = R, PSM2 = L
-const EXCHANGE: [f64; 3] = [0.0, 0.0, 0.035];
-const GRASP_HEIGHT: f64 = 0.022;
-const LIFT: f64 = 0.030;
+/// The board's rest positions by arm (PSM1 = R, PSM2 = L).
+fn rest(arm: usize) -> Vector3<f64> {
+    let b = PegBoard::default();
+    Vector3::from(if arm == R { b.rest_right_m } else { b.rest_left_m })
+}
 const OPEN: f64 = 0.95;
 const CLOSED: f64 = 0.15;
 const RELAXED: f64 = 0.5;
@@ -115,16 +119,15 @@ fn tool_orientation(arm: usize, yaw_rad: f64) -> UnitQuaternion<f64> {
 /// The patient's default `[task_frame]` registration puts it on the arm's home pose.
 pub fn rest_pose(arm: usize) -> ArmPose {
     let arm = arm.min(ARM_COUNT - 1);
-    ArmPose { position_m: Vector3::from(REST[arm]), orientation: tool_orientation(arm, 0.0), gripper_rad: RELAXED }
+    ArmPose { position_m: rest(arm), orientation: tool_orientation(arm, 0.0), gripper_rad: RELAXED }
 }
 
-fn source_pole(i: usize) -> Vector3<f64> {
-    Vector3::new(-0.040 + 0.012 * (i % 2) as f64, -0.012 + 0.012 * (i / 2) as f64, 0.0)
+fn source_pole(board: &PegBoard, i: usize) -> Vector3<f64> {
+    Vector3::from(board.source_poles_m[i])
 }
 
-fn target_pole(i: usize) -> Vector3<f64> {
-    let p = source_pole(i);
-    Vector3::new(-p.x, p.y, 0.0)
+fn target_pole(board: &PegBoard, i: usize) -> Vector3<f64> {
+    Vector3::from(board.target_poles_m[i])
 }
 
 /// Skill of subject `s` (0-based) of `n`, in DESK's 2 : 4 : 2 proportions.
@@ -335,15 +338,16 @@ pub fn generate_trial(subject: &str, trial: u32, skill: Skill, seed: u64) -> Gen
         primary_share: primary_share(skill),
     };
     for arm in [R, L] {
-        b.keys[arm].push(Key { t: 0.0, p: Vector3::from(REST[arm]), yaw: 0.0, g: RELAXED, sub: Submovements::SINGLE });
+        b.keys[arm].push(Key { t: 0.0, p: rest(arm), yaw: 0.0, g: RELAXED, sub: Submovements::SINGLE });
     }
+    let board = PegBoard::default();
     let mut sources: Vec<usize> = (0..6).collect();
     let mut targets: Vec<usize> = (0..6).collect();
     for transfer in 0..3 {
         let si = sources.swap_remove(b.rng.random_range(0..sources.len()));
         let ti = targets.swap_remove(b.rng.random_range(0..targets.len()));
-        let peg = source_pole(si) + Vector3::new(0.0, 0.0, GRASP_HEIGHT);
-        let pole = target_pole(ti) + Vector3::new(0.0, 0.0, GRASP_HEIGHT);
+        let peg = source_pole(&board, si) + Vector3::new(0.0, 0.0, board.grasp_height_m);
+        let pole = target_pole(&board, ti) + Vector3::new(0.0, 0.0, board.grasp_height_m);
         let jitter = |b: &mut Builder, s: f64| Vector3::new(b.rng.random_range(-s..s), b.rng.random_range(-s..s), 0.0);
         let yaw_l = b.rng.random_range(-0.5..0.5);
         let yaw_r = b.rng.random_range(-0.5..0.5);
@@ -376,9 +380,9 @@ pub fn generate_trial(subject: &str, trial: u32, skill: Skill, seed: u64) -> Gen
         b.mp(format!("Grasp(L, {OBJ})"), true, L, d, (peg, yaw_l, CLOSED));
         // Untouch(peg, pole): straight up.
         let d = b.duration_light(table1::UNTOUCH_PEG_POLE);
-        b.mp(format!("Untouch({OBJ}, Pole)"), true, L, d, (peg + Vector3::new(0.0, 0.0, LIFT), yaw_l, CLOSED));
+        b.mp(format!("Untouch({OBJ}, Pole)"), true, L, d, (peg + Vector3::new(0.0, 0.0, board.lift_m), yaw_l, CLOSED));
         // Touch(R, peg): R comes to the exchange zone while L brings the peg there.
-        let ex = Vector3::from(EXCHANGE);
+        let ex = Vector3::from(board.exchange_m);
         let d = b.duration(table1::TOUCH_R_PEG);
         let t0 = b.t;
         b.hold_until(L, t0);
@@ -390,10 +394,10 @@ pub fn generate_trial(subject: &str, trial: u32, skill: Skill, seed: u64) -> Gen
         let d = b.duration(table1::RELEASE_L);
         b.mp(format!("Release(L, {OBJ})"), true, L, d, (ex + Vector3::new(-0.006, 0.0, 0.0), 0.0, OPEN));
         let d = b.duration_light(table1::UNTOUCH_L_PEG);
-        b.mp(format!("Untouch(L, {OBJ})"), true, L, d, (Vector3::from(REST[L]), 0.0, RELAXED));
+        b.mp(format!("Untouch(L, {OBJ})"), true, L, d, (rest(L), 0.0, RELAXED));
         // Touch(peg, pole): up and over, then down onto the target pole.
         let d = b.duration(table1::TOUCH_PEG_POLE);
-        let above = pole + Vector3::new(0.0, 0.0, LIFT);
+        let above = pole + Vector3::new(0.0, 0.0, board.lift_m);
         let t0 = b.t;
         b.hold_until(R, t0);
         let k = b.key(t0 + 0.65 * d, above, yaw_r, CLOSED);
@@ -403,7 +407,7 @@ pub fn generate_trial(subject: &str, trial: u32, skill: Skill, seed: u64) -> Gen
         b.mp(format!("Release(R, {OBJ})"), true, R, d, (pole, yaw_r, OPEN));
         // R returns to rest (Idle, as in the real labels).
         let d = b.duration_light(1.0);
-        let k = b.key(b.t + d, Vector3::from(REST[R]), 0.0, RELAXED);
+        let k = b.key(b.t + d, rest(R), 0.0, RELAXED);
         b.keys[R].push(k);
         b.idle(d);
     }

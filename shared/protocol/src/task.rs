@@ -160,6 +160,102 @@ pub fn remaining_steps(mp: MotionPrimitive, grasper: Grasper, peg: PegState) -> 
     exact.or(retry).map(|i| &TRANSFER[i..])
 }
 
+/// The pegboard in the task frame, metres: six source poles on the left, six target poles
+/// mirrored on the right (x to the right, y away from the camera, z up), the exchange zone
+/// and each grasper's rest. The default is the geometry the synthetic generator builds
+/// (`teleop_data::synthetic`, which reads it from here); a real board goes in config.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PegBoard {
+    /// The source poles' bases.
+    pub source_poles_m: Vec<[f64; 3]>,
+    /// The target poles' bases.
+    pub target_poles_m: Vec<[f64; 3]>,
+    /// Pole height above its base.
+    pub pole_height_m: f64,
+    /// Height above a pole's base at which a peg on it is grasped.
+    pub grasp_height_m: f64,
+    /// How far a peg is lifted to clear its pole.
+    pub lift_m: f64,
+    /// The centre of the exchange zone.
+    pub exchange_m: [f64; 3],
+    /// Each grasper stops this far along x from the exchange centre (the left one on −x).
+    pub exchange_offset_m: f64,
+    /// The rest poses' positions of the left and the right grasper.
+    pub rest_left_m: [f64; 3],
+    pub rest_right_m: [f64; 3],
+}
+
+impl Default for PegBoard {
+    fn default() -> Self {
+        let source: Vec<[f64; 3]> =
+            (0..6).map(|i| [-0.040 + 0.012 * (i % 2) as f64, -0.012 + 0.012 * (i / 2) as f64, 0.0]).collect();
+        let target = source.iter().map(|p| [-p[0], p[1], 0.0]).collect();
+        Self {
+            source_poles_m: source,
+            target_poles_m: target,
+            pole_height_m: 0.025,
+            grasp_height_m: 0.022,
+            lift_m: 0.030,
+            exchange_m: [0.0, 0.0, 0.035],
+            exchange_offset_m: 0.006,
+            rest_left_m: [-0.030, 0.0, 0.050],
+            rest_right_m: [0.030, 0.0, 0.050],
+        }
+    }
+}
+
+impl PegBoard {
+    /// Where a step toward `target` ends for `grasper` (tool position, task frame), with the
+    /// peg of the transfer on source pole `source` and bound for target pole `destination`;
+    /// `None` for a pole the board does not have.
+    pub fn position(
+        &self,
+        target: StepTarget,
+        grasper: Grasper,
+        source: usize,
+        destination: usize,
+    ) -> Option<nalgebra::Vector3<f64>> {
+        use nalgebra::Vector3;
+        let up = |h: f64| Vector3::new(0.0, 0.0, h);
+        let side = match grasper {
+            Grasper::Left => -1.0,
+            Grasper::Right => 1.0,
+        };
+        Some(match target {
+            StepTarget::PegOnSource => Vector3::from(*self.source_poles_m.get(source)?) + up(self.grasp_height_m),
+            StepTarget::PegLifted => {
+                Vector3::from(*self.source_poles_m.get(source)?) + up(self.grasp_height_m + self.lift_m)
+            }
+            StepTarget::Exchange => {
+                Vector3::from(self.exchange_m) + Vector3::new(side * self.exchange_offset_m, 0.0, 0.0)
+            }
+            StepTarget::Rest => Vector3::from(match grasper {
+                Grasper::Left => self.rest_left_m,
+                Grasper::Right => self.rest_right_m,
+            }),
+            StepTarget::TargetPole => Vector3::from(*self.target_poles_m.get(destination)?) + up(self.grasp_height_m),
+        })
+    }
+
+    /// Every value finite, heights positive, at least one pole of each kind.
+    pub fn validate(&self) -> Result<(), String> {
+        let finite = |p: &[f64; 3]| p.iter().all(|v| v.is_finite());
+        let poles = self.source_poles_m.iter().chain(&self.target_poles_m);
+        if self.source_poles_m.is_empty() || self.target_poles_m.is_empty() {
+            return Err("source_poles_m and target_poles_m need at least one pole each".into());
+        }
+        if !poles.clone().all(finite) || ![self.exchange_m, self.rest_left_m, self.rest_right_m].iter().all(finite) {
+            return Err("every position must be finite".into());
+        }
+        let heights = [self.pole_height_m, self.grasp_height_m, self.lift_m];
+        if !heights.iter().all(|h| h.is_finite() && *h > 0.0) || !self.exchange_offset_m.is_finite() {
+            return Err("pole_height_m, grasp_height_m and lift_m must be > 0 (finite)".into());
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -211,5 +307,22 @@ mod tests {
         assert_eq!(remaining_steps(M::Idle, Left, PegState::OnSource), None);
         assert_eq!(remaining_steps(M::TouchPegPole, Left, PegState::HeldBy(Right)), None);
         assert_eq!(remaining_steps(M::GraspGrasperPeg, Right, PegState::OnSource), None);
+    }
+
+    #[test]
+    fn every_step_of_a_transfer_has_a_goal_on_the_board() {
+        let board = PegBoard::default();
+        assert!(board.validate().is_ok());
+        let goals: Vec<[f64; 3]> =
+            TRANSFER.iter().map(|s| board.position(s.target, s.grasper, 2, 5).unwrap().into()).collect();
+        let close = |a: [f64; 3], b: [f64; 3]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+        assert!(close(goals[0], [-0.040, 0.0, 0.022]), "the peg on source pole 2: {:?}", goals[0]);
+        assert!(close(goals[2], [-0.040, 0.0, 0.052]), "lifted clear: {:?}", goals[2]);
+        assert!(close(goals[3], [0.006, 0.0, 0.035]) && close(goals[5], [-0.006, 0.0, 0.035]), "exchange");
+        assert!(close(goals[6], [-0.030, 0.0, 0.050]), "the left grasper rests on the left");
+        assert!(close(goals[8], [0.028, 0.012, 0.022]), "target pole 5: {:?}", goals[8]);
+        assert_eq!(board.position(StepTarget::TargetPole, Grasper::Right, 0, 6), None);
+        let bad = PegBoard { lift_m: f64::NAN, ..PegBoard::default() };
+        assert!(bad.validate().unwrap_err().contains("lift_m"));
     }
 }

@@ -190,7 +190,16 @@ pub struct PatientConfig {
     pub controller: ControllerConfig,
     pub robot: RobotConfig,
     pub task_frame: TaskFrameConfig,
+    pub task: TaskConfig,
     pub recognizer: RecognizerSettings,
+}
+
+/// `[task]`: the task long-term recovery plans on.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TaskConfig {
+    /// `[task.board]`: the pegboard in the task frame (`teleop_protocol::task::PegBoard`).
+    pub board: teleop_protocol::task::PegBoard,
 }
 
 impl Default for PatientConfig {
@@ -203,6 +212,7 @@ impl Default for PatientConfig {
             controller: ControllerConfig::default(),
             robot: RobotConfig::default(),
             task_frame: TaskFrameConfig::default(),
+            task: TaskConfig::default(),
             recognizer: RecognizerSettings::default(),
         }
     }
@@ -337,6 +347,9 @@ impl PatientConfig {
         if !(h.handover_ms >= 0.0 && h.handover_ms.is_finite()) {
             return bad("predictor.transformer", "handover_ms must be ≥ 0 (0: no handover blend)");
         }
+        if let Err(e) = self.task.board.validate() {
+            return bad("task.board", &e);
+        }
         if self.predictor.horizon_model.trim().is_empty() {
             return bad("predictor.horizon_model", "must be \"shipped\" or a model path (without extension)");
         }
@@ -410,6 +423,12 @@ mod tests {
                 "[task_frame.psm2]\nbase_from_task_translation_m = [0.0, nan, 0.0]\nbase_from_task_rpy_rad = [0.0, 0.0, 0.0]\ntool_correction_rpy_rad = [0.0, 0.0, 0.0]\n",
                 "task_frame.psm2",
             ),
+            ("[task.board]
+lift_m = nan
+", "task.board"),
+            ("[task.board]
+target_poles_m = []
+", "task.board"),
         ] {
             let e = PatientConfig::parse(text).unwrap_err().to_string();
             assert!(e.contains(key), "{text}: {e}");

@@ -30,7 +30,7 @@ use teleop_data::compass::{load_kinematics, resolve_trial, DataError, Kinematics
 use teleop_data::console_csv::{load_console_csv, ConsoleCsvScale};
 use teleop_data::interpolation::{interpolate_frames, Interpolation};
 use teleop_data::labels::{load_labels, GrasperArms};
-use teleop_protocol::pose::ArmPose;
+use teleop_protocol::pose::{min_jerk, ArmPose};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, ARM_COUNT};
 use teleop_record::{read_recording, records, RecordError};
@@ -182,12 +182,6 @@ const RIGHT: &[Keyframe] = &[
     kf(10.8, [-0.03, -0.01, -0.025], [0.0, 0.0, -0.3], 0.8, Mp::ReleaseGrasperPeg),
     kf(12.0, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 0.3, Mp::UntouchGrasperPeg),
 ];
-
-/// Minimum-jerk blend `10s³ − 15s⁴ + 6s⁵`.
-fn min_jerk(s: f64) -> f64 {
-    let s = s.clamp(0.0, 1.0);
-    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
-}
 
 fn rpy(r: [f64; 3]) -> UnitQuaternion<f64> {
     UnitQuaternion::from_euler_angles(r[0], r[1], r[2])

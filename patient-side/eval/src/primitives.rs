@@ -99,7 +99,7 @@ fn min_jerk_line(a: &ArmPose, b: &ArmPose, n: usize) -> Vec<ArmPose> {
     (0..n)
         .map(|k| {
             let s = k as f64 / (n.max(2) - 1) as f64;
-            a.interpolate(b, 10.0 * s.powi(3) - 15.0 * s.powi(4) + 6.0 * s.powi(5))
+            a.interpolate(b, teleop_protocol::pose::min_jerk(s))
         })
         .collect()
 }

@@ -540,10 +540,7 @@ fn mean_pose(poses: impl Iterator<Item = ArmPose>) -> ArmPose {
 mod tests {
     use super::*;
 
-    /// Minimum-jerk progress 0 → 1.
-    fn min_jerk(s: f64) -> f64 {
-        10.0 * s.powi(3) - 15.0 * s.powi(4) + 6.0 * s.powi(5)
-    }
+    use teleop_protocol::pose::min_jerk;
 
     /// A reach of 40 mm along x with a 10 mm sideways arc, a 0.6 rad turn about z and the
     /// gripper closing, over `frames` frames at 30 Hz.

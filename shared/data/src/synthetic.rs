@@ -59,7 +59,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::dataset::{Manifest, Skill};
-use teleop_protocol::pose::ArmPose;
+use teleop_protocol::pose::{min_jerk, ArmPose};
 use teleop_protocol::task::PegBoard;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -290,11 +290,6 @@ impl Builder {
     fn idle(&mut self, d: f64) {
         self.t += d;
     }
-}
-
-fn min_jerk(s: f64) -> f64 {
-    let s = s.clamp(0.0, 1.0);
-    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 }
 
 fn sample(keys: &[Key], t: f64) -> (Vector3<f64>, f64, f64) {

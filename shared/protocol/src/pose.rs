@@ -163,6 +163,13 @@ impl BimanualDelta {
 
 /// Makes `q` lie in the same hemisphere as `reference` (q ≡ −q), so that consecutive samples of
 /// a recorded orientation can be differenced, averaged or interpolated.
+/// The minimum-jerk blend `10s³ − 15s⁴ + 6s⁵` of progress `s` (clamped to [0, 1]): 0 → 1
+/// with zero velocity and acceleration at both ends.
+pub fn min_jerk(s: f64) -> f64 {
+    let s = s.clamp(0.0, 1.0);
+    s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+}
+
 pub fn align_quaternion_sign(q: UnitQuaternion<f64>, reference: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
     if q.coords.dot(&reference.coords) < 0.0 {
         UnitQuaternion::new_unchecked(-q.into_inner())

@@ -267,15 +267,23 @@ impl CartesianDmp {
 
     /// `ψᵢ(θ) θ / Σ ψ(θ)` for every basis.
     fn features(&self, theta: f64) -> Vec<f64> {
-        let psi: Vec<f64> =
-            self.centers.iter().zip(&self.widths).map(|(c, h)| (-h * (theta - c).powi(2)).exp()).collect();
-        let sum = psi.iter().sum::<f64>().max(1e-300);
-        psi.into_iter().map(|p| p * theta / sum).collect()
+        let mut out = Vec::with_capacity(self.centers.len());
+        self.features_into(theta, &mut out);
+        out
     }
 
-    /// A rollout from `start` (moving at `start_velocity`) to `goal`, over the learned
-    /// duration.
-    pub fn start(&self, start: &ArmPose, start_velocity: &PoseVelocity, goal: &ArmPose) -> DmpRollout<'_> {
+    /// [`Self::features`] into `out`, which keeps its allocation (the 1 kHz loop's path).
+    fn features_into(&self, theta: f64, out: &mut Vec<f64>) {
+        out.clear();
+        out.extend(self.centers.iter().zip(&self.widths).map(|(c, h)| (-h * (theta - c).powi(2)).exp()));
+        let sum = out.iter().sum::<f64>().max(1e-300);
+        out.iter_mut().for_each(|p| *p = *p * theta / sum);
+    }
+
+    /// The state of a movement from `start` (moving at `start_velocity`) to `goal` over the
+    /// learned duration, for a caller that owns it and steps it with this DMP
+    /// ([`DmpState::step`]).
+    pub fn start_state(&self, start: &ArmPose, start_velocity: &PoseVelocity, goal: &ArmPose) -> DmpState {
         let tau = self.duration_s;
         let lin_v = [
             start_velocity.linear_m_s.x,
@@ -283,8 +291,7 @@ impl CartesianDmp {
             start_velocity.linear_m_s.z,
             start_velocity.gripper_rad_s,
         ];
-        DmpRollout {
-            dmp: self,
+        DmpState {
             frames: self.frames(start, goal),
             y: linear(start),
             v: lin_v.map(|x| x * tau),
@@ -294,7 +301,14 @@ impl CartesianDmp {
             goal_linear: linear(goal),
             goal_orientation: goal.orientation,
             elapsed_s: 0.0,
+            features: Vec::with_capacity(self.centers.len()),
         }
+    }
+
+    /// A rollout from `start` (moving at `start_velocity`) to `goal`, over the learned
+    /// duration.
+    pub fn start(&self, start: &ArmPose, start_velocity: &PoseVelocity, goal: &ArmPose) -> DmpRollout<'_> {
+        DmpRollout { dmp: self, state: self.start_state(start, start_velocity, goal) }
     }
 
     /// The whole trajectory from `start` at rest to `goal`, one pose every `1 / rate_hz`
@@ -304,9 +318,9 @@ impl CartesianDmp {
         let dt = 1.0 / rate_hz;
         let mut r = self.start(start, &PoseVelocity::default(), goal);
         let mut out = vec![*start];
-        while r.elapsed_s < 2.0 * self.duration_s {
+        while r.state.elapsed_s < 2.0 * self.duration_s {
             out.push(r.step(dt));
-            if r.elapsed_s >= self.duration_s && r.settled(tolerance_m) {
+            if r.state.elapsed_s >= self.duration_s && r.settled(tolerance_m) {
                 break;
             }
         }
@@ -322,10 +336,24 @@ pub struct PoseVelocity {
     pub gripper_rad_s: f64,
 }
 
-/// A DMP running from one start to one goal (sans-IO: the caller passes `dt`).
+/// A repulsion from obstacles: the extra acceleration (m/s²) at a tool position and velocity.
+pub trait Repulsion {
+    fn acceleration(&self, position_m: &Vector3<f64>, velocity_m_s: &Vector3<f64>) -> Vector3<f64>;
+}
+
+/// No obstacles.
+pub struct NoObstacles;
+
+impl Repulsion for NoObstacles {
+    fn acceleration(&self, _: &Vector3<f64>, _: &Vector3<f64>) -> Vector3<f64> {
+        Vector3::zeros()
+    }
+}
+
+/// A DMP's integration state from one start to one goal (sans-IO: the caller passes `dt` and
+/// the DMP it was started by). It allocates nothing after [`CartesianDmp::start_state`].
 #[derive(Clone, Debug)]
-pub struct DmpRollout<'a> {
-    dmp: &'a CartesianDmp,
+pub struct DmpState {
     frames: MovementFrames,
     y: [f64; LINEAR_AXES],
     /// `τ ẏ`.
@@ -337,29 +365,35 @@ pub struct DmpRollout<'a> {
     goal_linear: [f64; LINEAR_AXES],
     goal_orientation: UnitQuaternion<f64>,
     pub elapsed_s: f64,
+    /// The basis activations' buffer.
+    features: Vec<f64>,
 }
 
-impl DmpRollout<'_> {
-    /// Advances by `dt` seconds and returns the pose reached.
-    pub fn step(&mut self, dt_s: f64) -> ArmPose {
+impl DmpState {
+    /// Advances by `dt` seconds with `dmp` (the one that started it), the tool pushed by
+    /// `repulsion`, and returns the pose reached.
+    pub fn step(&mut self, dmp: &CartesianDmp, dt_s: f64, repulsion: &dyn Repulsion) -> ArmPose {
         let substeps = (dt_s / MAX_SUBSTEP_S).ceil().max(1.0) as usize;
         let h = dt_s / substeps as f64;
         for _ in 0..substeps {
-            self.substep(h);
+            self.substep(dmp, h, repulsion);
         }
         self.elapsed_s += dt_s;
         self.pose()
     }
 
-    fn substep(&mut self, h: f64) {
-        let d = self.dmp;
+    fn substep(&mut self, d: &CartesianDmp, h: f64, repulsion: &dyn Repulsion) {
         let (alpha, beta, tau) = (d.cfg.alpha(), d.cfg.beta(), d.duration_s);
-        let features = d.features(self.theta);
-        let force = |w: &[f64]| w.iter().zip(&features).map(|(w, f)| w * f).sum::<f64>();
+        d.features_into(self.theta, &mut self.features);
+        let features = &self.features;
+        let force = |w: &[f64]| w.iter().zip(features).map(|(w, f)| w * f).sum::<f64>();
         let f_p = self.frames.world_position(&Vector3::from_fn(|a, _| force(&d.linear_weights[a])));
         let f_lin = [f_p.x, f_p.y, f_p.z, force(&d.linear_weights[3])];
+        let position = Vector3::new(self.y[0], self.y[1], self.y[2]);
+        let push = repulsion.acceleration(&position, &(Vector3::new(self.v[0], self.v[1], self.v[2]) / tau));
         for a in 0..LINEAR_AXES {
-            let dv = (alpha * (beta * (self.goal_linear[a] - self.y[a]) - self.v[a]) + f_lin[a]) / tau;
+            let obstacle = if a < 3 { tau * push[a] } else { 0.0 };
+            let dv = (alpha * (beta * (self.goal_linear[a] - self.y[a]) - self.v[a]) + f_lin[a]) / tau + obstacle;
             self.v[a] += dv * h;
             self.y[a] += self.v[a] / tau * h;
         }
@@ -379,22 +413,55 @@ impl DmpRollout<'_> {
         }
     }
 
+    /// The velocity now, for a DMP of duration `tau_s`.
+    pub fn velocity(&self, tau_s: f64) -> PoseVelocity {
+        PoseVelocity {
+            linear_m_s: Vector3::new(self.v[0], self.v[1], self.v[2]) / tau_s,
+            angular_rad_s: self.eta / tau_s,
+            gripper_rad_s: self.v[3] / tau_s,
+        }
+    }
+
+    /// The goal's position.
+    pub fn goal_position(&self) -> Vector3<f64> {
+        Vector3::new(self.goal_linear[0], self.goal_linear[1], self.goal_linear[2])
+    }
+
+    /// Within `tolerance_m` of the goal (position) and moving slower than `tolerance_m` per
+    /// second, for a DMP of duration `tau_s`.
+    pub fn settled(&self, tau_s: f64, tolerance_m: f64) -> bool {
+        (self.pose().position_m - self.goal_position()).norm() < tolerance_m
+            && self.velocity(tau_s).linear_m_s.norm() < tolerance_m
+    }
+}
+
+/// A [`DmpState`] with the DMP it runs.
+#[derive(Clone, Debug)]
+pub struct DmpRollout<'a> {
+    dmp: &'a CartesianDmp,
+    pub state: DmpState,
+}
+
+impl DmpRollout<'_> {
+    /// Advances by `dt` seconds and returns the pose reached.
+    pub fn step(&mut self, dt_s: f64) -> ArmPose {
+        self.state.step(self.dmp, dt_s, &NoObstacles)
+    }
+
+    /// The pose now.
+    pub fn pose(&self) -> ArmPose {
+        self.state.pose()
+    }
+
     /// The velocity now.
     pub fn velocity(&self) -> PoseVelocity {
-        let tau = self.dmp.duration_s;
-        PoseVelocity {
-            linear_m_s: Vector3::new(self.v[0], self.v[1], self.v[2]) / tau,
-            angular_rad_s: self.eta / tau,
-            gripper_rad_s: self.v[3] / tau,
-        }
+        self.state.velocity(self.dmp.duration_s)
     }
 
     /// Within `tolerance_m` of the goal (position) and moving slower than `tolerance_m` per
     /// second.
     pub fn settled(&self, tolerance_m: f64) -> bool {
-        let p = self.pose().position_m;
-        let g = Vector3::new(self.goal_linear[0], self.goal_linear[1], self.goal_linear[2]);
-        (p - g).norm() < tolerance_m && self.velocity().linear_m_s.norm() < tolerance_m
+        self.state.settled(self.dmp.duration_s, tolerance_m)
     }
 }
 

@@ -27,3 +27,5 @@ pub enum PrimitiveError {
 
 pub type Result<T> = std::result::Result<T, PrimitiveError>;
 pub mod library;
+pub mod safe_state;
+pub mod task_state;

@@ -27,6 +27,7 @@
 use std::path::{Path, PathBuf};
 
 use crate::compass::DataError;
+pub use teleop_protocol::task::GrasperArms;
 use teleop_protocol::task::{Grasper, MotionPrimitive};
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -60,28 +61,6 @@ pub struct LabelSegment {
 pub struct LabelFile {
     pub path: PathBuf,
     pub segments: Vec<LabelSegment>,
-}
-
-/// Which arm (index into per-arm arrays) each grasper is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct GrasperArms {
-    pub left: usize,
-    pub right: usize,
-}
-
-impl Default for GrasperArms {
-    fn default() -> Self {
-        Self { left: 1, right: 0 }
-    }
-}
-
-impl GrasperArms {
-    pub fn arm(&self, g: Grasper) -> usize {
-        match g {
-            Grasper::Left => self.left,
-            Grasper::Right => self.right,
-        }
-    }
 }
 
 /// The labels of one frame.

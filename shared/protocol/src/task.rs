@@ -14,6 +14,40 @@ pub enum Grasper {
     Right,
 }
 
+/// Which arm (index into per-arm arrays) each grasper is; the default is COMPASS's (PSM1 = the
+/// right grasper, PSM2 = the left).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct GrasperArms {
+    pub left: usize,
+    pub right: usize,
+}
+
+impl Default for GrasperArms {
+    fn default() -> Self {
+        Self { left: 1, right: 0 }
+    }
+}
+
+impl GrasperArms {
+    pub fn arm(&self, g: Grasper) -> usize {
+        match g {
+            Grasper::Left => self.left,
+            Grasper::Right => self.right,
+        }
+    }
+}
+
+impl GrasperArms {
+    /// The grasper `arm` is.
+    pub fn grasper(&self, arm: usize) -> Grasper {
+        if arm == self.left {
+            Grasper::Left
+        } else {
+            Grasper::Right
+        }
+    }
+}
+
 /// The six motion primitives of the peg-transfer task, plus Idle.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 pub enum MotionPrimitive {
@@ -111,10 +145,13 @@ pub struct Step {
     /// The peg's state before and after the step.
     pub before: PegState,
     pub after: PegState,
+    /// The other grasper's move during the step, unlabelled in the demonstrations: while the
+    /// right grasper reaches the exchange zone, the left one brings the peg there.
+    pub companion: Option<(Grasper, StepTarget)>,
 }
 
 const fn step(mp: MotionPrimitive, grasper: Grasper, target: StepTarget, before: PegState, after: PegState) -> Step {
-    Step { mp, grasper, target, before, after }
+    Step { mp, grasper, target, before, after, companion: None }
 }
 
 /// The grammar of one peg transfer, in order (Fig. 1; the order of the four real COMPASS
@@ -128,7 +165,7 @@ pub const TRANSFER: [Step; 9] = {
         step(M::TouchGrasperPeg, L, T::PegOnSource, OnSource, OnSource),
         step(M::GraspGrasperPeg, L, T::PegOnSource, OnSource, HeldBy(L)),
         step(M::UntouchPegPole, L, T::PegLifted, HeldBy(L), HeldBy(L)),
-        step(M::TouchGrasperPeg, R, T::Exchange, HeldBy(L), HeldBy(L)),
+        Step { companion: Some((L, T::Exchange)), ..step(M::TouchGrasperPeg, R, T::Exchange, HeldBy(L), HeldBy(L)) },
         step(M::GraspGrasperPeg, R, T::Exchange, HeldBy(L), HeldByBoth),
         step(M::ReleaseGrasperPeg, L, T::Exchange, HeldByBoth, HeldBy(R)),
         step(M::UntouchGrasperPeg, L, T::Rest, HeldBy(R), HeldBy(R)),

@@ -46,7 +46,7 @@ use std::collections::VecDeque;
 
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
-use teleop_protocol::pose::BimanualDelta;
+use teleop_protocol::pose::{ArmPose, BimanualDelta};
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
 
 use crate::context::{ContextSlot, MotionContext};
@@ -364,6 +364,17 @@ impl RecoveryController {
     }
 
     /// The `MotionContext` slot.
+    /// Hands the executed tool poses (task frame) of the iteration just run to the long-term
+    /// planner ([`LongTermPlanner::observe_executed`]).
+    pub fn observe_executed(&mut self, now_ns: u64, poses: &[ArmPose; ARM_COUNT]) {
+        self.long_term.observe_executed(now_ns, poses);
+    }
+
+    /// The long-term planner's last plan, if it plans.
+    pub fn long_term_report(&self) -> Option<crate::predictor::PlanReport> {
+        self.long_term.report()
+    }
+
     pub fn motion_context(&self) -> &ContextSlot {
         &self.context
     }
@@ -667,7 +678,8 @@ impl RecoveryController {
         if since_rx_ns >= self.cfg.t_max_ms * 1e6 {
             self.transition(now_ns, Mode::LongTermRecovery, TransitionReason::CommunicationLost);
             self.pending_correction = BimanualDelta::zero();
-            let start = PlannerStart { now_ns, velocity_m_s: self.velocity_m_s };
+            let start =
+                PlannerStart { now_ns, velocity_m_s: self.velocity_m_s, context: self.context.latest().copied() };
             if let Err(e) = self.long_term.start(&start) {
                 self.counters.predictor_faults += 1;
                 it.fault = Some(e);

@@ -19,9 +19,11 @@ use std::collections::VecDeque;
 
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
-use teleop_protocol::pose::{ArmDelta, BimanualDelta};
+use teleop_protocol::pose::{ArmDelta, ArmPose, BimanualDelta};
 use teleop_protocol::wire::ARM_COUNT;
 use thiserror::Error;
+
+use crate::context::MotionContext;
 
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum PredictorError {
@@ -82,6 +84,39 @@ pub struct PlannerStart {
     pub now_ns: u64,
     /// Recent tool velocity of each arm, m/s, in the base frame.
     pub velocity_m_s: [Vector3<f64>; ARM_COUNT],
+    /// The latest recognized activity (`crate::context`), however old: the planner judges
+    /// its age against `now_ns`.
+    pub context: Option<MotionContext>,
+}
+
+/// What a long-term planner planned and did, for the session summary (`long_term.plan`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct PlanReport {
+    /// The planner's name.
+    pub planner: &'static str,
+    pub started_ns: u64,
+    /// When the plan ended (its last step done, or a fault).
+    pub ended_ns: Option<u64>,
+    pub steps: Vec<PlannedStepReport>,
+    /// Why the plan could not be made and the planner decelerated to a stop instead.
+    pub fallback_reason: Option<String>,
+}
+
+/// One step of a plan.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PlannedStepReport {
+    /// The MP's label.
+    pub mp: &'static str,
+    /// The arm (index) that does it.
+    pub arm: usize,
+    /// The model that generates it (`dmp`, `min_jerk`).
+    pub model: &'static str,
+    /// The step's goal position in the task frame, metres.
+    pub goal_m: [f64; 3],
+    /// How long the step ran, seconds (`None` while under way or not begun).
+    pub ran_s: Option<f64>,
+    /// Whether it settled on its goal (false: it ran out of time and the plan went on).
+    pub settled: Option<bool>,
 }
 
 /// One control iteration of a long-term plan.
@@ -97,6 +132,13 @@ pub trait LongTermPlanner: Send {
     fn name(&self) -> &'static str;
     fn start(&mut self, start: &PlannerStart) -> Result<(), PredictorError>;
     fn step(&mut self, now_ns: u64) -> Result<PlannerStep, PredictorError>;
+    /// The executed tool poses (setpoints, task frame) after every iteration, in every mode:
+    /// a planner that tracks the task reads them. The default ignores them.
+    fn observe_executed(&mut self, _now_ns: u64, _poses: &[ArmPose; ARM_COUNT]) {}
+    /// The last plan, for planners that plan.
+    fn report(&self) -> Option<PlanReport> {
+        None
+    }
 }
 
 /// `[predictor.kalman]`
@@ -435,7 +477,7 @@ mod tests {
         let mut d = DecelerateToStop::new(100.0);
         let mut v = [Vector3::zeros(); ARM_COUNT];
         v[0] = Vector3::new(0.1, 0.0, 0.0);
-        d.start(&PlannerStart { now_ns: 0, velocity_m_s: v }).unwrap();
+        d.start(&PlannerStart { now_ns: 0, velocity_m_s: v, context: None }).unwrap();
         let mut x = 0.0;
         let mut reached_at = None;
         for k in 1..=150u64 {
@@ -449,6 +491,6 @@ mod tests {
         assert_eq!(reached_at, Some(100));
         let mut bad = v;
         bad[1].y = f64::NAN;
-        assert!(d.start(&PlannerStart { now_ns: 0, velocity_m_s: bad }).is_err());
+        assert!(d.start(&PlannerStart { now_ns: 0, velocity_m_s: bad, context: None }).is_err());
     }
 }

@@ -84,7 +84,7 @@ impl DmpConfig {
         self.alpha() / 4.0
     }
 
-    fn validate(&self) -> Result<()> {
+    pub fn validate(&self) -> Result<()> {
         let ok = self.basis >= 2
             && self.alpha_beta > 0.0
             && self.alpha_beta.is_finite()
@@ -128,6 +128,96 @@ pub struct CartesianDmp {
     /// The demonstrations' mean start and end poses (the end: a goal learned from data).
     pub mean_start: ArmPose,
     pub mean_goal: ArmPose,
+}
+
+/// A pose as plain numbers (position, quaternion x y z w, jaw), for files.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PoseFile {
+    pub position_m: [f64; 3],
+    pub orientation_xyzw: [f64; 4],
+    pub gripper_rad: f64,
+}
+
+impl From<&ArmPose> for PoseFile {
+    fn from(p: &ArmPose) -> Self {
+        let q = p.orientation.coords;
+        Self { position_m: p.position_m.into(), orientation_xyzw: [q.x, q.y, q.z, q.w], gripper_rad: p.gripper_rad }
+    }
+}
+
+impl PoseFile {
+    fn pose(&self) -> ArmPose {
+        let [x, y, z, w] = self.orientation_xyzw;
+        ArmPose {
+            position_m: Vector3::from(self.position_m),
+            orientation: UnitQuaternion::new_normalize(nalgebra::Quaternion::new(w, x, y, z)),
+            gripper_rad: self.gripper_rad,
+        }
+    }
+}
+
+/// A learned DMP as plain numbers: what a library file holds, bit for bit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DmpFile {
+    pub cfg: DmpConfig,
+    pub duration_s: f64,
+    pub centers: Vec<f64>,
+    pub widths: Vec<f64>,
+    pub linear_weights: [Vec<f64>; LINEAR_AXES],
+    pub rotation_weights: [Vec<f64>; 3],
+    pub position_reference: [f64; 3],
+    pub rotation_reference: [f64; 3],
+    pub mean_start: PoseFile,
+    pub mean_goal: PoseFile,
+}
+
+impl From<&CartesianDmp> for DmpFile {
+    fn from(d: &CartesianDmp) -> Self {
+        Self {
+            cfg: d.cfg.clone(),
+            duration_s: d.duration_s,
+            centers: d.centers.clone(),
+            widths: d.widths.clone(),
+            linear_weights: d.linear_weights.clone(),
+            rotation_weights: d.rotation_weights.clone(),
+            position_reference: d.position_reference.into(),
+            rotation_reference: d.rotation_reference.into(),
+            mean_start: (&d.mean_start).into(),
+            mean_goal: (&d.mean_goal).into(),
+        }
+    }
+}
+
+impl TryFrom<DmpFile> for CartesianDmp {
+    type Error = PrimitiveError;
+
+    /// Refuses a file whose arrays disagree with its basis count or hold a non-finite value.
+    fn try_from(f: DmpFile) -> Result<Self> {
+        f.cfg.validate()?;
+        let n = f.cfg.basis;
+        let arrays = [&f.centers, &f.widths].into_iter().chain(&f.linear_weights).chain(&f.rotation_weights);
+        let lengths_ok = arrays.clone().all(|a| a.len() == n);
+        let finite = arrays.flatten().chain(&f.position_reference).chain(&f.rotation_reference).all(|v| v.is_finite());
+        let poses_ok = [f.mean_start, f.mean_goal].iter().all(|p| p.pose().is_finite());
+        if !(lengths_ok && finite && poses_ok && f.duration_s > 0.0 && f.duration_s.is_finite()) {
+            return Err(PrimitiveError::Config(format!(
+                "a DMP file needs {n} finite values per array, a positive duration and finite poses"
+            )));
+        }
+        Ok(Self {
+            cfg: f.cfg,
+            duration_s: f.duration_s,
+            centers: f.centers,
+            widths: f.widths,
+            linear_weights: f.linear_weights,
+            rotation_weights: f.rotation_weights,
+            position_reference: Vector3::from(f.position_reference),
+            rotation_reference: Vector3::from(f.rotation_reference),
+            mean_start: f.mean_start.pose(),
+            mean_goal: f.mean_goal.pose(),
+        })
+    }
 }
 
 /// A demonstration resampled and differentiated: what the regression reads.

@@ -1,11 +1,18 @@
 //! The movement-primitive library of long-term recovery (paper III-D): models that generate a
 //! whole MP's trajectory from a start pose to a goal pose, learned from demonstrations.
 //!
-//! So far: Cartesian DMPs ([`dmp`]), after Ude et al. (2014) as the paper uses them, with
-//! position and gripper as a linear DMP and orientation on the unit quaternions through the
-//! log and exp maps. Sans-IO: a [`dmp::DmpRollout`] steps with the caller's `dt`, so the same
-//! code serves the 1 kHz loop and virtual time. The crate is pure (no I/O crate;
-//! `.ci/check-layers`).
+//! - [`dmp`]: Cartesian DMPs after Ude et al. (2014), as the paper uses them: position and
+//!   gripper as a linear DMP, orientation on the unit quaternions through the log and exp
+//!   maps, in movement frames, with a repulsion term for obstacles;
+//! - [`library`]: one DMP per MP learned from labelled segments, and its file format;
+//! - [`task_state`]: which peg is where and who holds it, from the executed poses and jaws;
+//! - [`safe_state`]: the geometric safe state, checked from the executed poses;
+//! - [`planner`]: long-term recovery that completes the transfer under way with the library
+//!   (a `patient_core::predictor::LongTermPlanner`), falling back to a stop when no plan can
+//!   be made.
+//!
+//! Sans-IO: everything steps with the caller's `now` or `dt`, so the same code serves the
+//! 1 kHz loop and virtual time. The crate is pure (no I/O crate; `.ci/check-layers`).
 
 // Per-axis code indexes parallel arrays; index loops read clearer there.
 #![allow(clippy::needless_range_loop)]
@@ -27,5 +34,6 @@ pub enum PrimitiveError {
 
 pub type Result<T> = std::result::Result<T, PrimitiveError>;
 pub mod library;
+pub mod planner;
 pub mod safe_state;
 pub mod task_state;

@@ -11,8 +11,10 @@ use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
-use crate::dmp::{CartesianDmp, Demonstration, DmpConfig};
-use crate::Result;
+use serde::{Deserialize, Serialize};
+
+use crate::dmp::{CartesianDmp, Demonstration, DmpConfig, DmpFile};
+use crate::{PrimitiveError, Result};
 
 /// One arm doing one MP, frames `start..start + poses.len()` of its trial.
 #[derive(Clone, Debug, PartialEq)]
@@ -75,6 +77,61 @@ impl DmpLibrary {
     }
 }
 
+/// A library as a file holds it: what it was learned from, then one DMP per MP.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LibraryFile {
+    /// [`LIBRARY_FORMAT`].
+    pub format: String,
+    /// Where it came from: the data set's manifest, the fold, the git revision, the command.
+    pub made_from: BTreeMap<String, String>,
+    pub by_mp: Vec<LibraryEntry>,
+}
+
+/// One MP's DMP in a [`LibraryFile`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LibraryEntry {
+    /// The MP's label ([`MotionPrimitive::label`]).
+    pub mp: String,
+    pub demonstrations: usize,
+    pub dmp: DmpFile,
+}
+
+/// The format a [`LibraryFile`] names.
+pub const LIBRARY_FORMAT: &str = "teleop-dmp-library/1";
+
+impl DmpLibrary {
+    /// The library as a file holds it.
+    pub fn to_file(&self, made_from: BTreeMap<String, String>) -> LibraryFile {
+        let by_mp = self
+            .by_mp
+            .iter()
+            .map(|(mp, d)| LibraryEntry {
+                mp: mp.label().to_string(),
+                demonstrations: self.demonstrations.get(mp).copied().unwrap_or(0),
+                dmp: d.into(),
+            })
+            .collect();
+        LibraryFile { format: LIBRARY_FORMAT.into(), made_from, by_mp }
+    }
+
+    /// The library a file holds; refuses another format, an unknown MP or a bad DMP.
+    pub fn from_file(f: LibraryFile) -> Result<Self> {
+        if f.format != LIBRARY_FORMAT {
+            return Err(PrimitiveError::Config(format!("format `{}`, expected `{LIBRARY_FORMAT}`", f.format)));
+        }
+        let mut lib = Self::default();
+        for e in f.by_mp {
+            let mp = MotionPrimitive::from_label(&e.mp)
+                .ok_or_else(|| PrimitiveError::Config(format!("unknown MP `{}`", e.mp)))?;
+            lib.demonstrations.insert(mp, e.demonstrations);
+            lib.by_mp.insert(mp, CartesianDmp::try_from(e.dmp)?);
+        }
+        Ok(lib)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -97,5 +154,32 @@ mod tests {
         assert_eq!(found, vec![(T, 0, 0, 3), (G, 0, 3, 3), (T, 1, 2, 3)]);
         assert_eq!(s[1].poses[0].position_m.x, 3.0);
         assert_eq!(segments(&frames, &labels, 30.0, 4).len(), 0);
+    }
+
+    #[test]
+    fn a_library_file_round_trips_bit_for_bit_and_bad_files_are_refused() {
+        let poses: Vec<ArmPose> = (0..20)
+            .map(|k| {
+                let mut p = ArmPose::identity();
+                p.position_m = Vector3::new(k as f64 * 1e-3, 0.0, 0.0);
+                p.orientation = nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, k as f64 * 0.01);
+                p
+            })
+            .collect();
+        let s = vec![Segment { mp: MotionPrimitive::TouchGrasperPeg, arm: 0, start: 0, poses, rate_hz: 30.0 }];
+        let lib = DmpLibrary::learn(&DmpConfig::default(), &s).unwrap();
+        let file = lib.to_file(BTreeMap::from([("fold".into(), "all".into())]));
+        let back = DmpLibrary::from_file(file.clone()).unwrap();
+        assert_eq!(back.by_mp, lib.by_mp);
+        assert_eq!(back.demonstrations, lib.demonstrations);
+        let mut wrong = file.clone();
+        wrong.format = "other".into();
+        assert!(DmpLibrary::from_file(wrong).is_err());
+        let mut short = file.clone();
+        short.by_mp[0].dmp.centers.pop();
+        assert!(DmpLibrary::from_file(short).is_err());
+        let mut nan = file;
+        nan.by_mp[0].dmp.linear_weights[2][5] = f64::NAN;
+        assert!(DmpLibrary::from_file(nan).is_err());
     }
 }

@@ -231,6 +231,16 @@ impl TaskTracker {
         }
     }
 
+    /// The index of the peg of the transfer under way (or the last one let go).
+    pub fn current_index(&self) -> Option<usize> {
+        self.current
+    }
+
+    /// The peg resting on `pole`.
+    pub fn peg_on(&self, pole: Pole) -> Option<usize> {
+        self.pegs.iter().position(|p| p.pole == Some(pole))
+    }
+
     /// The peg of the transfer under way, if a grasper took one.
     pub fn current_peg(&self) -> Option<&Peg> {
         self.current.map(|i| &self.pegs[i])

@@ -1,0 +1,786 @@
+//! Long-term recovery with the movement-primitive library (paper III-D): when the link is
+//! gone, complete the transfer under way, then move every grasper clear, then stop.
+//!
+//! **Plan.** At the start the planner reads its own task state ([`TaskTracker`], fed the
+//! executed poses every iteration) and the recognized MP of each arm. The step under way is
+//! the grammar's step for that MP, grasper and peg state ([`remaining_steps`]); with no
+//! usable MP (none recognized, too old, Idle, or a triple the grammar does not know) it is the
+//! first step from the peg's state whose goal is not reached yet, and with no peg in hand
+//! there is no transfer under way. Each step's goal position comes from the board
+//! ([`PegBoard::position`]) with the source and destination poles the tracker reads; its
+//! orientation is the arm's own (the synthetic demonstrations turn the wrist within an MP
+//! and back, so no net turn is known in advance); its jaw angle is the learned mean end jaw
+//! of the MP. After the transfer, every grasper within [`PlannerConfig::clear_distance_m`]
+//! of a pole or peg moves to its rest with `Untouch(Grasper, Peg)`. Every goal must be
+//! reachable (the envelope and the arm's inverse kinematics, a check the assembly supplies);
+//! a plan that cannot be made says why in [`PlanReport::fallback_reason`] and the planner
+//! decelerates to a stop instead ([`DecelerateToStop`]), which ends in E-Stop as every plan
+//! does.
+//!
+//! **Execution**, one step at a time: the step's arm runs the MP's DMP ([`DmpState`]) from
+//! where it is to the goal, pushed away from the poles and the other tool
+//! ([`ObstacleConfig`]; poles near the step's start or goal and, at the exchange, the other
+//! tool are not obstacles, since the step must reach them); the grammar's companion move (the
+//! left grasper bringing the peg to the exchange) is a minimum-jerk line over the step's
+//! duration; an arm with nothing to do coasts to a stop from the velocity it had. The first
+//! step starts at the executed pose and velocity, so the handover from short-term recovery has
+//! no jump in pose or in the driven arm's velocity. A step ends when it has run its duration
+//! and settled on its goal, or after [`PlannerConfig::max_duration_factor`] × its duration
+//! (reported as not settled). An MP the library has no DMP for runs as a minimum-jerk line.
+//!
+//! The planner's report is what it did; whether the result is safe is checked elsewhere, from
+//! the executed poses ([`crate::safe_state`]).
+
+use std::sync::Arc;
+
+use nalgebra::Vector3;
+use patient_core::context::MotionContext;
+use patient_core::predictor::{
+    DecelerateToStop, LongTermPlanner, PlanReport, PlannedStepReport, PlannerStart, PlannerStep, PredictorError,
+};
+use serde::{Deserialize, Serialize};
+use teleop_protocol::pose::{min_jerk, ArmPose, BimanualDelta};
+use teleop_protocol::task::{remaining_steps, Grasper, MotionPrimitive, PegBoard, PegState, StepTarget, TRANSFER};
+use teleop_protocol::wire::ARM_COUNT;
+
+use crate::dmp::{DmpState, PoseVelocity, Repulsion};
+use crate::library::DmpLibrary;
+use crate::safe_state::{closest_on_segment, poles};
+use crate::task_state::{Pole, TaskTracker, TrackerConfig};
+
+/// Khatib's repulsive potential around the poles and the other tool:
+/// `a = η (1/d − 1/ρ₀) / d²` away from the nearest point, for `d < ρ₀`, at most `a_max`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObstacleConfig {
+    /// ρ₀: the distance beyond which an obstacle does not push, metres.
+    pub influence_m: f64,
+    /// η, m³/s².
+    pub gain_m3_s2: f64,
+    /// The largest push, m/s².
+    pub max_acceleration_m_s2: f64,
+    /// Poles within this distance (in the board plane) of a step's start or goal are the
+    /// step's own and do not push, metres.
+    pub own_pole_radius_m: f64,
+}
+
+impl Default for ObstacleConfig {
+    fn default() -> Self {
+        Self { influence_m: 0.010, gain_m3_s2: 2.5e-7, max_acceleration_m_s2: 2.0, own_pole_radius_m: 0.006 }
+    }
+}
+
+/// `[long_term.primitives]`: how the plan runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PlannerConfig {
+    /// A step has settled within this distance of its goal (and below this speed per s), m.
+    pub settle_tolerance_m: f64,
+    /// A step that has not settled after this many times its duration ends anyway.
+    pub max_duration_factor: f64,
+    /// An arm with nothing to do slows with this time constant, milliseconds.
+    pub coast_time_constant_ms: f64,
+    /// Time constant of the executed-velocity estimate handed to the first step, ms.
+    pub velocity_time_constant_ms: f64,
+    /// A recognized MP older than this is not used, milliseconds.
+    pub context_max_age_ms: f64,
+    /// After the transfer, a tool nearer than this to a pole or a peg moves to its rest, m.
+    pub clear_distance_m: f64,
+    /// A step whose goal is nearer than this is reached already (when choosing the step from
+    /// the peg's state alone), metres.
+    pub reached_m: f64,
+    pub obstacles: ObstacleConfig,
+}
+
+impl Default for PlannerConfig {
+    fn default() -> Self {
+        Self {
+            settle_tolerance_m: 0.001,
+            max_duration_factor: 2.5,
+            coast_time_constant_ms: 100.0,
+            velocity_time_constant_ms: 20.0,
+            context_max_age_ms: 500.0,
+            clear_distance_m: 0.015,
+            reached_m: 0.003,
+            obstacles: ObstacleConfig::default(),
+        }
+    }
+}
+
+impl PlannerConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let o = &self.obstacles;
+        let values = [
+            self.settle_tolerance_m,
+            self.coast_time_constant_ms,
+            self.velocity_time_constant_ms,
+            self.context_max_age_ms,
+            self.clear_distance_m,
+            self.reached_m,
+            o.influence_m,
+            o.gain_m3_s2,
+            o.max_acceleration_m_s2,
+            o.own_pole_radius_m,
+        ];
+        if !values.iter().all(|v| v.is_finite() && *v >= 0.0) {
+            return Err("every value must be finite and ≥ 0".into());
+        }
+        if !(self.max_duration_factor.is_finite() && self.max_duration_factor >= 1.0) {
+            return Err("max_duration_factor must be ≥ 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Whether an arm may be sent to a pose (task frame): the assembly checks the envelope and
+/// the inverse kinematics.
+pub type Reachable = Box<dyn Fn(usize, &ArmPose) -> bool + Send>;
+
+/// What the planner is built from (shared, read-only).
+pub struct PlannerParts {
+    pub library: Arc<DmpLibrary>,
+    pub board: PegBoard,
+    pub tracker: TrackerConfig,
+    pub planner: PlannerConfig,
+    pub arms: teleop_protocol::task::GrasperArms,
+    /// `[predictor] long_term_stop_ms`: the fallback's ramp.
+    pub stop_ms: f64,
+}
+
+/// Why no plan could be made.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    #[error("no executed pose was observed before the plan")]
+    NoPose,
+    #[error("the board has no free {0} pole")]
+    NoPole(&'static str),
+    #[error("the goal of step {step} ({mp}, arm {arm}) at {goal_m:?} m is outside the envelope or the arm's reach")]
+    Unreachable { step: usize, mp: &'static str, arm: usize, goal_m: [f64; 3] },
+}
+
+/// One step of a plan: its MP, arm and goal, and the companion's move.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlannedStep {
+    pub mp: MotionPrimitive,
+    pub target: StepTarget,
+    pub arm: usize,
+    pub goal: ArmPose,
+    pub companion: Option<(usize, ArmPose)>,
+}
+
+/// A plan and the peg it transfers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Plan {
+    pub steps: Vec<PlannedStep>,
+    /// The peg to end on a target pole (`None`: no transfer was under way).
+    pub transfer_peg: Option<usize>,
+}
+
+/// A minimum-jerk move of one arm.
+#[derive(Clone, Copy, Debug)]
+struct Line {
+    start: ArmPose,
+    goal: ArmPose,
+    duration_s: f64,
+}
+
+impl Line {
+    fn at(&self, t_s: f64) -> ArmPose {
+        self.start.interpolate(&self.goal, min_jerk((t_s / self.duration_s.max(1e-9)).clamp(0.0, 1.0)))
+    }
+}
+
+/// The step under way.
+struct Active {
+    index: usize,
+    /// The DMP's state, or a line for an MP without one.
+    dmp: Option<DmpState>,
+    line: Option<Line>,
+    companion: Option<(usize, Line)>,
+    duration_s: f64,
+    elapsed_s: f64,
+    /// The poles that push this step's tool.
+    obstacles: Vec<(Vector3<f64>, Vector3<f64>)>,
+    avoid_other_tool: bool,
+}
+
+struct Run {
+    plan: Plan,
+    active: Option<Active>,
+    commanded: [ArmPose; ARM_COUNT],
+    coast_m_s: [Vector3<f64>; ARM_COUNT],
+    last_ns: u64,
+}
+
+/// The planner (module docs).
+pub struct PrimitivePlanner {
+    parts: Arc<PlannerParts>,
+    reachable: Reachable,
+    tracker: Option<TaskTracker>,
+    executed: Option<(u64, [ArmPose; ARM_COUNT])>,
+    velocity: [PoseVelocity; ARM_COUNT],
+    run: Option<Run>,
+    fallback: Option<DecelerateToStop>,
+    report: Option<PlanReport>,
+}
+
+impl PrimitivePlanner {
+    pub fn new(parts: Arc<PlannerParts>, reachable: Reachable) -> Self {
+        Self {
+            parts,
+            reachable,
+            tracker: None,
+            executed: None,
+            velocity: [PoseVelocity::default(); ARM_COUNT],
+            run: None,
+            fallback: None,
+            report: None,
+        }
+    }
+
+    /// The planner's task state (its belief; the safe state is checked elsewhere).
+    pub fn tracker(&self) -> Option<&TaskTracker> {
+        self.tracker.as_ref()
+    }
+
+    /// The plan from the current task state, MPs and poses (module docs).
+    pub fn plan(&self, context: Option<&MotionContext>, now_ns: u64) -> Result<Plan, PlanError> {
+        let (Some(tracker), Some((_, tools))) = (&self.tracker, self.executed) else { return Err(PlanError::NoPose) };
+        let p = &self.parts;
+        let max_age_ns = (p.planner.context_max_age_ms * 1e6) as u64;
+        let mps = context.and_then(|c| c.fresh_at(now_ns, max_age_ns)).map(|c| c.arms.map(|a| a.mp));
+        let state = tracker.peg_state();
+        let steps = self.steps_under_way(tracker, mps, state, &tools);
+        let mut poses = tools;
+        let mut out = Vec::new();
+        let (mut source, mut destination) = (None, None);
+        for s in steps {
+            let need_source = matches!(s.target, StepTarget::PegOnSource | StepTarget::PegLifted);
+            if need_source && source.is_none() {
+                source = Some(tracker.source_pole(s.grasper).ok_or(PlanError::NoPole("source"))?);
+            }
+            if s.target == StepTarget::TargetPole && destination.is_none() {
+                destination = Some(tracker.destination_pole(s.grasper).ok_or(PlanError::NoPole("target"))?);
+            }
+            let (src, dst) = (source.unwrap_or(0), destination.unwrap_or(0));
+            let arm = p.arms.arm(s.grasper);
+            let goal = self.goal(s.mp, s.target, s.grasper, src, dst, &poses[arm]);
+            let companion = s.companion.map(|(g, target)| {
+                let a = p.arms.arm(g);
+                let mut to = poses[a];
+                if let Some(pos) = p.board.position(target, g, src, dst) {
+                    to.position_m = pos;
+                }
+                (a, to)
+            });
+            poses[arm] = goal;
+            if let Some((a, to)) = companion {
+                poses[a] = to;
+            }
+            out.push(PlannedStep { mp: s.mp, target: s.target, arm, goal, companion });
+        }
+        self.clear_moves(tracker, &mut poses, &mut out);
+        for (i, s) in out.iter().enumerate() {
+            let goals = std::iter::once((s.arm, s.goal)).chain(s.companion);
+            if let Some((arm, goal)) = goals.into_iter().find(|(a, g)| !(self.reachable)(*a, g)) {
+                let goal_m = goal.position_m.into();
+                return Err(PlanError::Unreachable { step: i, mp: s.mp.label(), arm, goal_m });
+            }
+        }
+        let held = tracker.current_index().filter(|&i| tracker.pegs()[i].pole.is_none());
+        let transfer_peg = match state {
+            PegState::OnTarget => None,
+            _ if out.is_empty() => None,
+            _ => held.or_else(|| source.and_then(|s| tracker.peg_on(Pole::Source(s)))),
+        };
+        Ok(Plan { steps: out, transfer_peg })
+    }
+
+    /// The grammar's steps from the step under way (module docs).
+    fn steps_under_way(
+        &self,
+        tracker: &TaskTracker,
+        mps: Option<[MotionPrimitive; ARM_COUNT]>,
+        state: PegState,
+        tools: &[ArmPose; ARM_COUNT],
+    ) -> &'static [teleop_protocol::task::Step] {
+        let arms = self.parts.arms;
+        if let Some(mps) = mps {
+            let mut order: Vec<usize> = (0..ARM_COUNT).collect();
+            order.sort_by_key(|&a| mps[a] == MotionPrimitive::Idle);
+            for a in order {
+                if let Some(steps) = remaining_steps(mps[a], arms.grasper(a), state) {
+                    return steps;
+                }
+            }
+        }
+        if matches!(state, PegState::OnSource | PegState::OnTarget) {
+            return &[];
+        }
+        let (src, dst) = (tracker.source_pole(Grasper::Left).unwrap_or(0), tracker.destination_pole(Grasper::Right));
+        let first = TRANSFER.iter().position(|s| {
+            let at = tools[arms.arm(s.grasper)].position_m;
+            let goal = self.parts.board.position(s.target, s.grasper, src, dst.unwrap_or(0));
+            s.before == state && goal.is_none_or(|g| (g - at).norm() > self.parts.planner.reached_m)
+        });
+        first.or_else(|| TRANSFER.iter().position(|s| s.before == state)).map_or(&[], |i| &TRANSFER[i..])
+    }
+
+    /// A step's goal: the board's position, the arm's orientation, the MP's learned end jaw.
+    fn goal(
+        &self,
+        mp: MotionPrimitive,
+        target: StepTarget,
+        g: Grasper,
+        src: usize,
+        dst: usize,
+        from: &ArmPose,
+    ) -> ArmPose {
+        let mut goal = *from;
+        if let Some(p) = self.parts.board.position(target, g, src, dst) {
+            goal.position_m = p;
+        }
+        if let Some(dmp) = self.parts.library.by_mp.get(&mp) {
+            goal.gripper_rad = dmp.mean_goal.gripper_rad;
+        }
+        goal
+    }
+
+    /// Each tool that ends near a pole or a peg moves to its rest.
+    fn clear_moves(&self, tracker: &TaskTracker, poses: &mut [ArmPose; ARM_COUNT], out: &mut Vec<PlannedStep>) {
+        let p = &self.parts;
+        for arm in 0..ARM_COUNT {
+            let at = poses[arm].position_m;
+            let near_pole = poles(&p.board)
+                .any(|(a, b)| (closest_on_segment(&at, &a, &b) - at).norm() < p.planner.clear_distance_m);
+            let near_peg = tracker.pegs().iter().any(|q| (q.position_m - at).norm() < p.planner.clear_distance_m);
+            if !(near_pole || near_peg) {
+                continue;
+            }
+            let g = p.arms.grasper(arm);
+            let mp = MotionPrimitive::UntouchGrasperPeg;
+            let goal = self.goal(mp, StepTarget::Rest, g, 0, 0, &poses[arm]);
+            poses[arm] = goal;
+            out.push(PlannedStep { mp, target: StepTarget::Rest, arm, goal, companion: None });
+        }
+    }
+
+    /// Starts step `index` of the run from the commanded poses.
+    fn begin(&self, run: &Run, index: usize, velocity: PoseVelocity) -> Active {
+        let p = &self.parts;
+        let s = &run.plan.steps[index];
+        let from = run.commanded[s.arm];
+        let dmp = p.library.by_mp.get(&s.mp);
+        let duration_s = dmp.map_or(1.0, |d| d.duration_s);
+        let own = |c: &Vector3<f64>| {
+            let flat = |v: &Vector3<f64>| Vector3::new(v.x, v.y, 0.0);
+            [from.position_m, s.goal.position_m]
+                .iter()
+                .any(|e| (flat(c) - flat(e)).norm() < p.planner.obstacles.own_pole_radius_m)
+        };
+        Active {
+            index,
+            dmp: dmp.map(|d| d.start_state(&from, &velocity, &s.goal)),
+            line: dmp.is_none().then_some(Line { start: from, goal: s.goal, duration_s }),
+            companion: s.companion.map(|(a, to)| (a, Line { start: run.commanded[a], goal: to, duration_s })),
+            duration_s,
+            elapsed_s: 0.0,
+            obstacles: poles(&p.board).filter(|(a, _)| !own(a)).collect(),
+            avoid_other_tool: s.target != StepTarget::Exchange && s.companion.is_none(),
+        }
+    }
+
+    /// Makes the plan and starts its first step; the report's steps.
+    fn start_plan(&mut self, start: &PlannerStart) -> Result<Vec<PlannedStepReport>, PlanError> {
+        let plan = self.plan(start.context.as_ref(), start.now_ns)?;
+        let Some((_, executed)) = self.executed else { return Err(PlanError::NoPose) };
+        let steps = plan
+            .steps
+            .iter()
+            .map(|s| PlannedStepReport {
+                mp: s.mp.label(),
+                arm: s.arm,
+                model: if self.parts.library.by_mp.contains_key(&s.mp) { "dmp" } else { "min_jerk" },
+                goal_m: s.goal.position_m.into(),
+                ran_s: None,
+                settled: None,
+            })
+            .collect();
+        let mut run = Run {
+            plan,
+            active: None,
+            commanded: executed,
+            coast_m_s: self.velocity.map(|v| v.linear_m_s),
+            last_ns: start.now_ns,
+        };
+        if !run.plan.steps.is_empty() {
+            let arm = run.plan.steps[0].arm;
+            run.coast_m_s[arm] = Vector3::zeros();
+            run.active = Some(self.begin(&run, 0, self.velocity[arm]));
+        }
+        self.run = Some(run);
+        Ok(steps)
+    }
+
+    /// The velocity estimate from consecutive executed poses.
+    fn update_velocity(&mut self, dt_s: f64, from: &[ArmPose; ARM_COUNT], to: &[ArmPose; ARM_COUNT]) {
+        let beta = (dt_s / (self.parts.planner.velocity_time_constant_ms * 1e-3).max(1e-9)).min(1.0);
+        for a in 0..ARM_COUNT {
+            let v = &mut self.velocity[a];
+            let lin = (to[a].position_m - from[a].position_m) / dt_s;
+            let ang = (to[a].orientation * from[a].orientation.inverse()).scaled_axis() / dt_s;
+            let jaw = (to[a].gripper_rad - from[a].gripper_rad) / dt_s;
+            v.linear_m_s += (lin - v.linear_m_s) * beta;
+            v.angular_rad_s += (ang - v.angular_rad_s) * beta;
+            v.gripper_rad_s += (jaw - v.gripper_rad_s) * beta;
+        }
+    }
+
+    /// One iteration of the run: the active step's arm, its companion, the others coasting.
+    fn advance(&mut self, now_ns: u64) -> Result<PlannerStep, PredictorError> {
+        let parts = Arc::clone(&self.parts);
+        let Some(mut run) = self.run.take() else { return Err(PredictorError::Failed("no plan was started".into())) };
+        let dt_s = now_ns.saturating_sub(run.last_ns) as f64 / 1e9;
+        run.last_ns = now_ns;
+        let mut next = run.commanded;
+        let mut driven = [false; ARM_COUNT];
+        let mut finished = None;
+        if let Some(act) = run.active.as_mut() {
+            let step = &run.plan.steps[act.index];
+            driven[step.arm] = true;
+            act.elapsed_s += dt_s;
+            let other = (step.arm + 1) % ARM_COUNT;
+            let push = Push {
+                cfg: &parts.planner.obstacles,
+                poles: &act.obstacles,
+                other_tool: act.avoid_other_tool.then_some(run.commanded[other].position_m),
+            };
+            let (pose, settled) = match (&mut act.dmp, &act.line) {
+                (Some(state), _) => {
+                    let dmp = &parts.library.by_mp[&step.mp];
+                    let pose = state.step(dmp, dt_s, &push);
+                    (pose, state.settled(dmp.duration_s, parts.planner.settle_tolerance_m))
+                }
+                (None, Some(line)) => (line.at(act.elapsed_s), act.elapsed_s >= line.duration_s),
+                (None, None) => (run.commanded[step.arm], true),
+            };
+            next[step.arm] = pose;
+            if let Some((a, line)) = &act.companion {
+                driven[*a] = true;
+                next[*a] = line.at(act.elapsed_s);
+            }
+            let done = act.elapsed_s >= act.duration_s && settled;
+            if done || act.elapsed_s >= parts.planner.max_duration_factor * act.duration_s {
+                finished = Some((act.index, act.elapsed_s, done));
+            }
+        }
+        let decay = (-dt_s / (parts.planner.coast_time_constant_ms * 1e-3).max(1e-9)).exp();
+        for a in (0..ARM_COUNT).filter(|&a| !driven[a]) {
+            next[a].position_m += run.coast_m_s[a] * dt_s;
+            run.coast_m_s[a] *= decay;
+        }
+        let mut delta = BimanualDelta::zero();
+        for a in 0..ARM_COUNT {
+            delta.arms[a] = run.commanded[a].delta_to(&next[a]);
+        }
+        run.commanded = next;
+        let end = self.after_step(&mut run, finished, now_ns);
+        self.run = Some(run);
+        Ok(PlannerStep { delta, safe_state_reached: end })
+    }
+
+    /// Records a finished step and begins the next; whether the plan is over.
+    fn after_step(&mut self, run: &mut Run, finished: Option<(usize, f64, bool)>, now_ns: u64) -> bool {
+        if let Some((index, ran_s, settled)) = finished {
+            let velocity = run.active.as_ref().and_then(|a| {
+                let dmp = self.parts.library.by_mp.get(&run.plan.steps[a.index].mp)?;
+                Some(a.dmp.as_ref()?.velocity(dmp.duration_s))
+            });
+            if let Some(r) = self.report.as_mut().and_then(|r| r.steps.get_mut(index)) {
+                r.ran_s = Some(ran_s);
+                r.settled = Some(settled);
+            }
+            run.active = None;
+            if index + 1 < run.plan.steps.len() {
+                let next_arm = run.plan.steps[index + 1].arm;
+                let same_arm = run.plan.steps[index].arm == next_arm;
+                let v = if same_arm { velocity.unwrap_or_default() } else { PoseVelocity::default() };
+                run.active = Some(self.begin(run, index + 1, v));
+            }
+        }
+        let over = run.active.is_none();
+        if over {
+            if let Some(r) = self.report.as_mut() {
+                r.ended_ns.get_or_insert(now_ns);
+            }
+        }
+        over
+    }
+}
+
+/// The obstacles of one iteration.
+struct Push<'a> {
+    cfg: &'a ObstacleConfig,
+    poles: &'a [(Vector3<f64>, Vector3<f64>)],
+    other_tool: Option<Vector3<f64>>,
+}
+
+impl Repulsion for Push<'_> {
+    fn acceleration(&self, p: &Vector3<f64>, _velocity: &Vector3<f64>) -> Vector3<f64> {
+        let c = self.cfg;
+        let away = |from: Vector3<f64>| {
+            let d_vec = p - from;
+            let d = d_vec.norm();
+            if d >= c.influence_m || d < 1e-6 {
+                return Vector3::zeros();
+            }
+            d_vec / d * (c.gain_m3_s2 * (1.0 / d - 1.0 / c.influence_m) / (d * d))
+        };
+        let mut a: Vector3<f64> = self.poles.iter().map(|(b, t)| away(closest_on_segment(p, b, t))).sum();
+        if let Some(o) = self.other_tool {
+            a += away(o);
+        }
+        let n = a.norm();
+        if n > c.max_acceleration_m_s2 {
+            a *= c.max_acceleration_m_s2 / n;
+        }
+        a
+    }
+}
+
+impl LongTermPlanner for PrimitivePlanner {
+    fn name(&self) -> &'static str {
+        "primitives"
+    }
+
+    fn start(&mut self, start: &PlannerStart) -> Result<(), PredictorError> {
+        self.run = None;
+        self.fallback = None;
+        let mut report = PlanReport { planner: "primitives", started_ns: start.now_ns, ..PlanReport::default() };
+        match self.start_plan(start) {
+            Ok(steps) => report.steps = steps,
+            Err(e) => {
+                report.fallback_reason = Some(e.to_string());
+                let mut stop = DecelerateToStop::new(self.parts.stop_ms);
+                stop.start(start)?;
+                self.fallback = Some(stop);
+            }
+        }
+        self.report = Some(report);
+        Ok(())
+    }
+
+    fn step(&mut self, now_ns: u64) -> Result<PlannerStep, PredictorError> {
+        if let Some(stop) = self.fallback.as_mut() {
+            let s = stop.step(now_ns)?;
+            if s.safe_state_reached {
+                if let Some(r) = self.report.as_mut() {
+                    r.ended_ns.get_or_insert(now_ns);
+                }
+            }
+            return Ok(s);
+        }
+        self.advance(now_ns)
+    }
+
+    fn observe_executed(&mut self, now_ns: u64, poses: &[ArmPose; ARM_COUNT]) {
+        if !poses.iter().all(ArmPose::is_finite) {
+            return;
+        }
+        if let Some((t, prev)) = self.executed {
+            let dt_s = now_ns.saturating_sub(t) as f64 / 1e9;
+            if dt_s > 0.0 {
+                self.update_velocity(dt_s, &prev, poses);
+            }
+        }
+        self.executed = Some((now_ns, *poses));
+        let p = &self.parts;
+        let velocity = self.velocity.map(|v| v.linear_m_s);
+        let tracker =
+            self.tracker.get_or_insert_with(|| TaskTracker::new(p.tracker.clone(), p.board.clone(), p.arms, *poses));
+        tracker.observe(poses, &velocity);
+    }
+
+    fn report(&self) -> Option<PlanReport> {
+        self.report.clone()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dmp::{Demonstration, DmpConfig};
+    use crate::safe_state::{check, SafeStateConfig};
+    use nalgebra::UnitQuaternion;
+    use patient_core::context::ArmActivity;
+    use teleop_protocol::task::GrasperArms;
+
+    const MS: u64 = 1_000_000;
+
+    /// The jaw at the end of each MP, as the synthetic demonstrations close and open it.
+    fn end_jaw(mp: MotionPrimitive) -> f64 {
+        use MotionPrimitive as M;
+        match mp {
+            M::TouchGrasperPeg | M::ReleaseGrasperPeg => 0.95,
+            M::GraspGrasperPeg | M::UntouchPegPole | M::TouchPegPole => 0.15,
+            _ => 0.5,
+        }
+    }
+
+    /// A library of one DMP per MP from minimum-jerk reaches in four directions (synthetic;
+    /// Grasp and Release only move the jaw).
+    fn library() -> DmpLibrary {
+        let mut lib = DmpLibrary::default();
+        for mp in MotionPrimitive::ALL.into_iter().skip(1) {
+            let demos: Vec<Vec<ArmPose>> = (0..4)
+                .map(|k| {
+                    let still = matches!(mp, MotionPrimitive::GraspGrasperPeg | MotionPrimitive::ReleaseGrasperPeg);
+                    let reach = if still { Vector3::zeros() } else { Vector3::new(0.02, 0.0, 0.005) };
+                    let dir = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), k as f64 * 1.3) * reach;
+                    let a = ArmPose {
+                        position_m: Vector3::zeros(),
+                        orientation: UnitQuaternion::identity(),
+                        gripper_rad: 0.5,
+                    };
+                    let b = ArmPose { position_m: dir, gripper_rad: end_jaw(mp), ..a };
+                    (0..31).map(|i| a.interpolate(&b, min_jerk(i as f64 / 30.0))).collect()
+                })
+                .collect();
+            let d: Vec<Demonstration> = demos.iter().map(|p| Demonstration { poses: p, rate_hz: 30.0 }).collect();
+            lib.by_mp.insert(mp, crate::dmp::CartesianDmp::learn(DmpConfig::default(), &d).unwrap());
+        }
+        lib
+    }
+
+    fn parts() -> Arc<PlannerParts> {
+        Arc::new(PlannerParts {
+            library: Arc::new(library()),
+            board: PegBoard::default(),
+            tracker: TrackerConfig::default(),
+            planner: PlannerConfig::default(),
+            arms: GrasperArms::default(),
+            stop_ms: 300.0,
+        })
+    }
+
+    fn rest_poses(board: &PegBoard) -> [ArmPose; ARM_COUNT] {
+        let arms = GrasperArms::default();
+        std::array::from_fn(|a| ArmPose {
+            position_m: board.position(StepTarget::Rest, arms.grasper(a), 0, 0).unwrap(),
+            orientation: UnitQuaternion::identity(),
+            gripper_rad: 0.5,
+        })
+    }
+
+    fn context(now_ns: u64, right: MotionPrimitive, left: MotionPrimitive) -> MotionContext {
+        let act = |mp| ArmActivity { mp, confidence: 0.9 };
+        MotionContext { time_ns: now_ns, arms: [act(right), act(left)] }
+    }
+
+    /// Runs the planner from `poses` in closed loop (its deltas applied, the poses observed)
+    /// with a judge tracker beside it; returns the final poses, the judge, the deltas.
+    fn run(
+        planner: &mut PrimitivePlanner,
+        mut poses: [ArmPose; ARM_COUNT],
+        mut t: u64,
+        ctx: Option<MotionContext>,
+    ) -> ([ArmPose; ARM_COUNT], TaskTracker, Vec<BimanualDelta>, u64) {
+        let p = parts();
+        let mut judge = TaskTracker::new(p.tracker.clone(), p.board.clone(), p.arms, poses);
+        let v0 = [Vector3::zeros(); ARM_COUNT];
+        // The surgeon reaches for source pole 2 with the left grasper for 300 ms.
+        let target = crate::task_state::grasp_point(&p.board, Pole::Source(2));
+        for _ in 0..300 {
+            t += MS;
+            poses[1].position_m += (target - poses[1].position_m) * 0.004;
+            poses[1].gripper_rad = 0.9;
+            planner.observe_executed(t, &poses);
+            judge.observe(&poses, &v0);
+        }
+        planner.start(&PlannerStart { now_ns: t, velocity_m_s: v0, context: ctx }).unwrap();
+        let mut deltas = Vec::new();
+        for _ in 0..120_000 {
+            t += MS;
+            let s = planner.step(t).unwrap();
+            for a in 0..ARM_COUNT {
+                poses[a] = poses[a].apply(&s.delta.arms[a]);
+            }
+            deltas.push(s.delta);
+            planner.observe_executed(t, &poses);
+            judge.observe(&poses, &v0);
+            if s.safe_state_reached {
+                break;
+            }
+        }
+        (poses, judge, deltas, t)
+    }
+
+    #[test]
+    fn a_touch_under_way_is_completed_to_a_safe_state_that_the_checker_confirms() {
+        let board = PegBoard::default();
+        let mut planner = PrimitivePlanner::new(parts(), Box::new(|_, _| true));
+        let ctx = context(300 * MS, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg);
+        let (poses, judge, deltas, _) = run(&mut planner, rest_poses(&board), 0, Some(ctx));
+        let report = planner.report().unwrap();
+        assert_eq!(report.fallback_reason, None);
+        let mps: Vec<&str> = report.steps.iter().map(|s| s.mp).collect();
+        assert_eq!(mps.len(), 10, "the nine steps of a transfer and the right grasper's retreat: {mps:?}");
+        assert_eq!(mps[9], MotionPrimitive::UntouchGrasperPeg.label());
+        assert!(report.steps.iter().all(|s| s.settled == Some(true)), "{:?}", report.steps);
+        assert!(report.ended_ns.is_some());
+        let safe = check(&SafeStateConfig::default(), &judge, &poses, judge.peg_on(Pole::Source(2)).or(Some(2)), 0);
+        assert!(safe.reached(), "{:?} {:?} {:?} {:?}", safe.failures(), judge.pegs(), poses, report.steps);
+        assert!(
+            matches!(judge.pegs()[2].pole, Some(Pole::Target(_))),
+            "peg 2 is on a target pole: {:?}",
+            judge.pegs()[2]
+        );
+        let max_step = deltas.iter().flat_map(|d| d.arms).map(|a| a.delta_position_m.norm()).fold(0.0, f64::max);
+        assert!(max_step < 0.3e-3, "no jump: the largest step is {max_step} m per ms");
+    }
+
+    #[test]
+    fn the_first_step_continues_the_executed_velocity() {
+        let board = PegBoard::default();
+        let mut planner = PrimitivePlanner::new(parts(), Box::new(|_, _| true));
+        let poses = rest_poses(&board);
+        let mut t = 0;
+        let mut p = poses;
+        let v = Vector3::new(-0.02, 0.0, -0.01);
+        for _ in 0..200 {
+            t += MS;
+            p[1].position_m += v * 1e-3;
+            planner.observe_executed(t, &p);
+        }
+        let ctx = context(t, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg);
+        planner.start(&PlannerStart { now_ns: t, velocity_m_s: [Vector3::zeros(); 2], context: Some(ctx) }).unwrap();
+        let first = planner.step(t + MS).unwrap().delta.arms[1].delta_position_m / 1e-3;
+        // The DMP's damping (α/τ ≈ 110 /s) slows it from there: continuous, not a jump to 0.
+        assert!((first - v).norm() < 0.2 * v.norm(), "first step at {first:?} m/s, the arm moved at {v:?}");
+    }
+
+    #[test]
+    fn an_unreachable_goal_falls_back_to_a_stop_and_says_why() {
+        let board = PegBoard::default();
+        let mut planner = PrimitivePlanner::new(parts(), Box::new(|_, g: &ArmPose| g.position_m.x < 0.0));
+        let ctx = context(300 * MS, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg);
+        let (_, _, deltas, _) = run(&mut planner, rest_poses(&board), 0, Some(ctx));
+        let report = planner.report().unwrap();
+        let why = report.fallback_reason.expect("a fallback");
+        assert!(why.contains("outside the envelope") && why.contains("arm 0"), "{why}");
+        assert!(deltas.len() < 1000, "the stop ramp ends the recovery: {} iterations", deltas.len());
+        assert!(deltas.iter().all(BimanualDelta::is_finite));
+    }
+
+    #[test]
+    fn without_an_mp_or_a_peg_in_hand_there_is_no_transfer_only_a_retreat_from_the_pole() {
+        let board = PegBoard::default();
+        let mut planner = PrimitivePlanner::new(parts(), Box::new(|_, _| true));
+        let (poses, _, _, _) = run(&mut planner, rest_poses(&board), 0, None);
+        let report = planner.report().unwrap();
+        let mps: Vec<(&str, usize)> = report.steps.iter().map(|s| (s.mp, s.arm)).collect();
+        assert_eq!(mps, vec![(MotionPrimitive::UntouchGrasperPeg.label(), 1)], "the left tool was near pole 2");
+        assert_eq!(report.fallback_reason, None);
+        assert!((poses[1].position_m - rest_poses(&board)[1].position_m).norm() < 2e-3);
+    }
+}

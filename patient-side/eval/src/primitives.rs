@@ -56,8 +56,15 @@ impl PrimitiveResults {
     }
 }
 
+/// The library learned from the labelled segments of `trials` (indices into `ds.trials`).
+pub fn library_for(ds: &Dataset, trials: &[usize], cfg: &DmpConfig) -> Result<DmpLibrary, PrimitiveError> {
+    let segments: Vec<Segment> =
+        trials.iter().flat_map(|&i| trial_segments(&ds.trials[i]).unwrap_or_default()).collect();
+    DmpLibrary::learn(cfg, &segments)
+}
+
 /// The labelled segments of a trial (`None` without labels).
-fn trial_segments(t: &Trial) -> Option<Vec<Segment>> {
+pub fn trial_segments(t: &Trial) -> Option<Vec<Segment>> {
     let labels: Vec<[MotionPrimitive; ARM_COUNT]> = t.labels.as_ref()?.iter().map(|l| l.arm).collect();
     Some(segments(&t.kinematics.frames, &labels, t.kinematics.rate_hz, MIN_SEGMENT_FRAMES))
 }

@@ -222,11 +222,15 @@ pub struct PrimitivePlanner {
     run: Option<Run>,
     fallback: Option<DecelerateToStop>,
     report: Option<PlanReport>,
+    /// Why this planner can never plan (its library could not be loaded): every start falls
+    /// back to the stop and says this.
+    unavailable: Option<String>,
 }
 
 impl PrimitivePlanner {
     pub fn new(parts: Arc<PlannerParts>, reachable: Reachable) -> Self {
         Self {
+            unavailable: None,
             parts,
             reachable,
             tracker: None,
@@ -236,6 +240,11 @@ impl PrimitivePlanner {
             fallback: None,
             report: None,
         }
+    }
+
+    /// A planner that always stops, saying `why` (for example, its library did not load).
+    pub fn unavailable(parts: Arc<PlannerParts>, why: String) -> Self {
+        Self { unavailable: Some(why), ..Self::new(parts, Box::new(|_, _| false)) }
     }
 
     /// The planner's task state (its belief; the safe state is checked elsewhere).
@@ -557,10 +566,14 @@ impl LongTermPlanner for PrimitivePlanner {
         self.run = None;
         self.fallback = None;
         let mut report = PlanReport { planner: "primitives", started_ns: start.now_ns, ..PlanReport::default() };
-        match self.start_plan(start) {
+        let planned = match &self.unavailable {
+            Some(why) => Err(why.clone()),
+            None => self.start_plan(start).map_err(|e| e.to_string()),
+        };
+        match planned {
             Ok(steps) => report.steps = steps,
             Err(e) => {
-                report.fallback_reason = Some(e.to_string());
+                report.fallback_reason = Some(e);
                 let mut stop = DecelerateToStop::new(self.parts.stop_ms);
                 stop.start(start)?;
                 self.fallback = Some(stop);

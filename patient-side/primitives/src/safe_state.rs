@@ -133,6 +133,65 @@ pub fn check(
     }
 }
 
+/// The checker's own view of a session, independent of any planner: a task tracker fed the
+/// executed poses, and, per long-term episode, whether a transfer was under way when it began
+/// and which peg it is about.
+///
+/// A transfer is under way when a peg is held, or when the recognized MP of an arm is one of
+/// the transfer's (not Idle). Its peg is the one held then or, when none was, the first one a
+/// grasper takes during the episode; an episode that began with a transfer under way and never
+/// took a peg has not completed it.
+#[derive(Clone, Debug)]
+pub struct SafeStateJudge {
+    cfg: SafeStateConfig,
+    tracker: TaskTracker,
+    episode: Option<Episode>,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Episode {
+    under_way: bool,
+    peg: Option<usize>,
+    clamps_at_start: u64,
+}
+
+impl SafeStateJudge {
+    pub fn new(cfg: SafeStateConfig, tracker: TaskTracker) -> Self {
+        Self { cfg, tracker, episode: None }
+    }
+
+    /// The executed tool poses (task frame) of one iteration.
+    pub fn observe(&mut self, tools: &[ArmPose; ARM_COUNT]) {
+        self.tracker.observe(tools, &[Vector3::zeros(); ARM_COUNT]);
+        if let Some(e) = self.episode.as_mut().filter(|e| e.under_way && e.peg.is_none()) {
+            e.peg = self.tracker.current_index().filter(|&i| self.tracker.pegs()[i].held_by.iter().any(|h| *h));
+        }
+    }
+
+    /// A long-term episode begins: `mp_under_way` says whether an arm's recognized MP is a
+    /// transfer's; `clamps` is the envelope's clamp count so far.
+    pub fn begin(&mut self, mp_under_way: bool, clamps: u64) {
+        let held = self.tracker.current_index().filter(|&i| self.tracker.pegs()[i].held_by.iter().any(|h| *h));
+        self.episode = Some(Episode { under_way: mp_under_way || held.is_some(), peg: held, clamps_at_start: clamps });
+    }
+
+    /// Checks the safe state at the measured poses (task frame), with the envelope's clamp
+    /// count now, and ends the episode.
+    pub fn check(&mut self, measured: &[ArmPose; ARM_COUNT], clamps: u64) -> SafeStateReport {
+        self.observe(measured);
+        let e = self.episode.take().unwrap_or(Episode { under_way: false, peg: None, clamps_at_start: clamps });
+        let mut report = check(&self.cfg, &self.tracker, measured, e.peg, clamps.saturating_sub(e.clamps_at_start));
+        if e.under_way && e.peg.is_none() {
+            report.transfer_complete = false;
+        }
+        report
+    }
+
+    pub fn tracker(&self) -> &TaskTracker {
+        &self.tracker
+    }
+}
+
 /// Every pole as its axis, base to top.
 pub fn poles(board: &PegBoard) -> impl Iterator<Item = (Vector3<f64>, Vector3<f64>)> + '_ {
     board.source_poles_m.iter().chain(&board.target_poles_m).map(|b| {
@@ -204,6 +263,37 @@ mod tests {
         let r = check(&cfg, &t, &tools, Some(0), 0);
         assert!(!r.pegs_on_poles && !r.transfer_complete && !r.graspers_open_and_clear, "{r:?}");
         assert!(r.in_field_of_view && r.instruments_apart);
+    }
+
+    #[test]
+    fn the_judge_says_a_transfer_stopped_before_its_grasp_is_not_complete() {
+        let board = PegBoard::default();
+        let cfg = SafeStateConfig::default();
+        let at_rest = rests(&board);
+        let tracker = TaskTracker::new(TrackerConfig::default(), board.clone(), GrasperArms::default(), at_rest);
+        let mut judge = SafeStateJudge::new(cfg, tracker);
+        judge.begin(true, 0);
+        judge.observe(&at_rest);
+        assert_eq!(judge.check(&at_rest, 0).failures(), vec!["transfer_complete"], "a Touch was under way");
+        judge.begin(false, 5);
+        assert!(judge.check(&at_rest, 5).reached(), "nothing under way, no new clamp");
+        judge.begin(false, 5);
+        assert_eq!(judge.check(&at_rest, 6).failures(), vec!["no_envelope_clamp"]);
+        // A peg taken during the episode is its peg: carried to a target pole and let go, safe.
+        judge.begin(true, 0);
+        let mut tools = at_rest;
+        for (at, jaw) in [
+            (grasp_point(&board, Pole::Source(1)), 0.9),
+            (grasp_point(&board, Pole::Source(1)), 0.1),
+            (grasp_point(&board, Pole::Target(3)), 0.1),
+            (grasp_point(&board, Pole::Target(3)), 0.9),
+            (at_rest[1].position_m, 0.5),
+        ] {
+            tools[1] = tool(at, jaw);
+            judge.observe(&tools);
+        }
+        let r = judge.check(&tools, 0);
+        assert!(r.reached(), "{:?}", r.failures());
     }
 
     #[test]

@@ -59,6 +59,14 @@ pub struct EnvelopeConfig {
     pub max_gripper_speed_rad_s: f64,
 }
 
+impl EnvelopeConfig {
+    /// Whether `pose` is finite, inside the box around `centre_m` and in the gripper range.
+    pub fn contains(&self, centre_m: &Vector3<f64>, pose: &ArmPose) -> bool {
+        let inside = (0..3).all(|i| (pose.position_m[i] - centre_m[i]).abs() <= self.workspace_half_extent_m[i]);
+        pose.is_finite() && inside && (self.gripper_min_rad..=self.gripper_max_rad).contains(&pose.gripper_rad)
+    }
+}
+
 impl Default for EnvelopeConfig {
     fn default() -> Self {
         Self {
@@ -83,11 +91,14 @@ pub struct CartesianReference {
     setpoint: ArmPose,
     /// Deltas that were not finite and were ignored.
     pub rejected_non_finite: u64,
+    /// Targets the workspace box or the gripper range clamped, and setpoint steps the speed
+    /// limits cut short: every time the envelope changed what was commanded.
+    pub clamps: u64,
 }
 
 impl CartesianReference {
     pub fn new(cfg: EnvelopeConfig, home: ArmPose) -> Self {
-        Self { centre_m: home.position_m, target: home, setpoint: home, cfg, rejected_non_finite: 0 }
+        Self { centre_m: home.position_m, target: home, setpoint: home, cfg, rejected_non_finite: 0, clamps: 0 }
     }
 
     fn clamp(&self, mut p: ArmPose) -> ArmPose {
@@ -105,7 +116,16 @@ impl CartesianReference {
             self.rejected_non_finite += 1;
             return;
         }
-        self.target = self.clamp(self.target.apply(d));
+        let wanted = self.target.apply(d);
+        self.target = self.clamp(wanted);
+        if self.target.position_m != wanted.position_m || self.target.gripper_rad != wanted.gripper_rad {
+            self.clamps += 1;
+        }
+    }
+
+    /// Whether `pose` (arm base frame) is inside the workspace box and the gripper range.
+    pub fn contains(&self, pose: &ArmPose) -> bool {
+        self.cfg.contains(&self.centre_m, pose)
     }
 
     /// Sets reference and setpoint to `measured` (reset: the arm must not jump).
@@ -124,13 +144,16 @@ impl CartesianReference {
         self.setpoint.position_m += if n > max_dp && n > 0.0 { dp * (max_dp / n) } else { dp };
         let angle = self.setpoint.orientation.angle_to(&self.target.orientation);
         let max_angle = self.cfg.max_angular_speed_rad_s * dt_s;
+        let max_dg = self.cfg.max_gripper_speed_rad_s * dt_s;
+        let dg = self.target.gripper_rad - self.setpoint.gripper_rad;
+        if n > max_dp || angle > max_angle || dg.abs() > max_dg {
+            self.clamps += 1;
+        }
         self.setpoint.orientation = if angle > max_angle && angle > 0.0 {
             self.setpoint.orientation.slerp(&self.target.orientation, max_angle / angle)
         } else {
             self.target.orientation
         };
-        let dg = self.target.gripper_rad - self.setpoint.gripper_rad;
-        let max_dg = self.cfg.max_gripper_speed_rad_s * dt_s;
         self.setpoint.gripper_rad += dg.clamp(-max_dg, max_dg);
         self.setpoint
     }

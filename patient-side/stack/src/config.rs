@@ -191,7 +191,36 @@ pub struct PatientConfig {
     pub robot: RobotConfig,
     pub task_frame: TaskFrameConfig,
     pub task: TaskConfig,
+    pub long_term: LongTermConfig,
     pub recognizer: RecognizerSettings,
+}
+
+/// `[long_term]`: Long-Term Recovery, once the link is gone for `T_max`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LongTermConfig {
+    /// A name in [`registry::LONG_TERM_KINDS`]: "decelerate_to_stop" | "primitives".
+    pub kind: &'static registry::LongTermKind,
+    /// The DMP library of "primitives": [`LongTermConfig::SHIPPED`] (embedded,
+    /// `models/primitives/library_all.json`) or the path of a library file
+    /// (`patient-side train primitives`).
+    pub library: String,
+    /// `[long_term.primitives]`: how the plan runs (`patient_primitives::planner`).
+    pub primitives: patient_primitives::planner::PlannerConfig,
+}
+
+impl LongTermConfig {
+    pub const SHIPPED: &'static str = "shipped";
+}
+
+impl Default for LongTermConfig {
+    fn default() -> Self {
+        Self {
+            kind: &registry::DECELERATE_TO_STOP,
+            library: Self::SHIPPED.into(),
+            primitives: patient_primitives::planner::PlannerConfig::default(),
+        }
+    }
 }
 
 /// `[task]`: the task long-term recovery plans on.
@@ -200,6 +229,10 @@ pub struct PatientConfig {
 pub struct TaskConfig {
     /// `[task.board]`: the pegboard in the task frame (`teleop_protocol::task::PegBoard`).
     pub board: teleop_protocol::task::PegBoard,
+    /// `[task.tracker]`: grasps and releases read from the jaws (`patient_primitives::task_state`).
+    pub tracker: patient_primitives::task_state::TrackerConfig,
+    /// `[task.safe_state]`: the safe state's geometry (`patient_primitives::safe_state`).
+    pub safe_state: patient_primitives::safe_state::SafeStateConfig,
 }
 
 impl Default for PatientConfig {
@@ -213,6 +246,7 @@ impl Default for PatientConfig {
             robot: RobotConfig::default(),
             task_frame: TaskFrameConfig::default(),
             task: TaskConfig::default(),
+            long_term: LongTermConfig::default(),
             recognizer: RecognizerSettings::default(),
         }
     }
@@ -349,6 +383,20 @@ impl PatientConfig {
         }
         if let Err(e) = self.task.board.validate() {
             return bad("task.board", &e);
+        }
+        if let Err(e) = self.task.tracker.validate() {
+            return bad("task.tracker", &e);
+        }
+        if let Err(e) = self.task.safe_state.validate() {
+            return bad("task.safe_state", &e);
+        }
+        if let Err(e) = self.long_term.primitives.validate() {
+            return bad("long_term.primitives", &e);
+        }
+        if self.long_term.kind == &registry::PRIMITIVES {
+            if let Err(e) = crate::long_term::library(&self.long_term.library) {
+                return bad("long_term.library", &e.to_string());
+            }
         }
         if self.predictor.horizon_model.trim().is_empty() {
             return bad("predictor.horizon_model", "must be \"shipped\" or a model path (without extension)");

@@ -1,4 +1,4 @@
-//! The one registry of short-term predictor and switching-timer kinds.
+//! The one registry of short-term predictor, switching-timer and long-term planner kinds.
 //!
 //! A kind is one entry: the name a configuration and the command lines use, a one-line
 //! summary for `--help` and error messages, and a constructor that reads the kind's own
@@ -19,7 +19,9 @@ use std::fmt;
 
 use patient_core::horizon::HorizonPredictor;
 use patient_core::in_sequence::InSequence;
-use patient_core::predictor::{ConstantVelocity, Hold, KalmanPredictor, ShortTermPredictor};
+use patient_core::predictor::{
+    ConstantVelocity, DecelerateToStop, Hold, KalmanPredictor, LongTermPlanner, ShortTermPredictor,
+};
 use patient_core::timer::{
     AdaptiveTimer, MeanTimer, MedianCSigmaTimer, MedianStdTimer, MedianTimer, MinMargin, NeverFire, SwitchingTimer,
 };
@@ -134,6 +136,28 @@ pub static NEVER_FIRE: TimerKind = TimerKind {
 /// Every switching-timer kind, in the order reports list them.
 pub static TIMER_KINDS: &[&TimerKind] = &[&MEAN, &MEDIAN, &MEDIAN_STD, &MEDIAN_C_SIGMA, &ADAPTIVE, &NEVER_FIRE];
 
+/// A long-term planner kind (`[long_term] kind`).
+pub struct LongTermKind {
+    pub name: &'static str,
+    pub summary: &'static str,
+    /// Builds the planner for arms whose envelopes are centred on `site`.
+    pub build: fn(&crate::config::PatientConfig, &crate::long_term::Site) -> Box<dyn LongTermPlanner>,
+}
+
+pub static DECELERATE_TO_STOP: LongTermKind = LongTermKind {
+    name: "decelerate_to_stop",
+    summary: "ramps the tool velocity to zero over `[predictor] long_term_stop_ms` and stops there",
+    build: |c, _| Box::new(DecelerateToStop::new(c.predictor.long_term_stop_ms)),
+};
+pub static PRIMITIVES: LongTermKind = LongTermKind {
+    name: "primitives",
+    summary: "completes the transfer under way with the DMP library, then moves clear ([long_term.primitives])",
+    build: |c, site| Box::new(crate::long_term::primitive_planner(c, site)),
+};
+
+/// Every long-term planner kind, in the order reports list them.
+pub static LONG_TERM_KINDS: &[&LongTermKind] = &[&DECELERATE_TO_STOP, &PRIMITIVES];
+
 /// The timer `cfg` names, with `T_switch ≥ M̂ + min_margin_ms`.
 pub fn build_timer(cfg: &TimerConfig) -> Box<dyn SwitchingTimer> {
     MinMargin::wrap((cfg.kind.build)(cfg), cfg.min_margin_ms)
@@ -183,6 +207,19 @@ impl Named for TimerKind {
     }
 }
 
+impl Named for LongTermKind {
+    const WHAT: &'static str = "long-term planner";
+    fn name(&self) -> &'static str {
+        self.name
+    }
+    fn summary(&self) -> &'static str {
+        self.summary
+    }
+    fn all() -> &'static [&'static Self] {
+        LONG_TERM_KINDS
+    }
+}
+
 /// The entry called `name`.
 pub fn lookup<K: Named>(name: &str) -> Result<&'static K, UnknownKind> {
     K::all().iter().copied().find(|k| k.name() == name).ok_or_else(|| UnknownKind {
@@ -229,6 +266,7 @@ macro_rules! entry_traits {
 }
 entry_traits!(ShortTermKind);
 entry_traits!(TimerKind);
+entry_traits!(LongTermKind);
 
 #[cfg(test)]
 mod tests {
@@ -246,6 +284,12 @@ mod tests {
         for k in TIMER_KINDS {
             assert!(seen.insert(k.name), "duplicate {}", k.name);
             assert_eq!(build_timer(&TimerConfig { kind: k, ..t.clone() }).name(), k.name);
+        }
+        let cfg = crate::config::PatientConfig::default();
+        let site = crate::long_term::Site::of_home_joints(&cfg);
+        for k in LONG_TERM_KINDS {
+            assert!(seen.insert(k.name), "duplicate {}", k.name);
+            assert_eq!((k.build)(&cfg, &site).name(), k.name);
         }
     }
 

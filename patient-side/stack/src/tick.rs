@@ -10,9 +10,13 @@
 
 use patient_core::context::MotionContext;
 use patient_core::controller::{ReceivedCommand, RecoveryController, StepOutput};
+use patient_core::predictor::LongTermPlanner;
+use patient_primitives::safe_state::{SafeStateJudge, SafeStateReport};
 use patient_robot::arm::CartesianReference;
 use teleop_protocol::frame::TaskFrame;
 use teleop_protocol::pose::ArmPose;
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::Mode;
 use teleop_protocol::wire::ARM_COUNT;
 
 use crate::config::PatientConfig;
@@ -26,6 +30,8 @@ pub struct TickOutput {
     pub setpoints: [ArmPose; ARM_COUNT],
     /// The measured poses the reference was re-anchored at, when a reset was honoured.
     pub reanchored_at: Option<[ArmPose; ARM_COUNT]>,
+    /// The safe state checked from the measured poses, when Long-Term Recovery ended.
+    pub safe_state: Option<SafeStateReport>,
 }
 
 /// The controller and the Cartesian references of both arms, advanced one control period
@@ -38,17 +44,38 @@ pub struct PatientLoop {
     period_ns: u64,
     /// `None` until the first tick, which advances the reference by one period.
     last_tick_ns: Option<u64>,
+    /// The safe-state checker, fed the executed poses (`patient_primitives::safe_state`).
+    judge: SafeStateJudge,
+    last_safe_state: Option<SafeStateReport>,
 }
 
 impl PatientLoop {
     /// The loop a configuration describes, with both references at the arms' `home` poses.
     pub fn new(cfg: &PatientConfig, session_id: u32, home: [ArmPose; ARM_COUNT]) -> Self {
+        let site = crate::long_term::Site::new(cfg, home);
+        Self::with_controller(cfg, crate::build_controller_at(cfg, session_id, &site), home)
+    }
+
+    /// [`PatientLoop::new`] with a long-term planner of the caller's.
+    pub fn with_planner(
+        cfg: &PatientConfig,
+        session_id: u32,
+        home: [ArmPose; ARM_COUNT],
+        long_term: Box<dyn LongTermPlanner>,
+    ) -> Self {
+        Self::with_controller(cfg, crate::build_controller_with(cfg, session_id, long_term), home)
+    }
+
+    fn with_controller(cfg: &PatientConfig, controller: RecoveryController, home: [ArmPose; ARM_COUNT]) -> Self {
+        let task_frame = cfg.task_frame.task_frame();
         Self {
-            controller: crate::build_controller(cfg, session_id),
+            controller,
             references: std::array::from_fn(|a| CartesianReference::new(cfg.robot.envelope.clone(), home[a])),
-            task_frame: cfg.task_frame.task_frame(),
+            judge: crate::long_term::judge(cfg, task_frame.to_task(&home)),
+            task_frame,
             period_ns: cfg.control_period_us * 1000,
             last_tick_ns: None,
+            last_safe_state: None,
         }
     }
 
@@ -72,13 +99,30 @@ impl PatientLoop {
         measured: impl FnOnce() -> [ArmPose; ARM_COUNT],
     ) -> TickOutput {
         let step = self.controller.step(now_ns, packets);
-        let reanchored_at = step.reanchor.then(|| {
-            let m = measured();
-            for (r, p) in self.references.iter_mut().zip(&m) {
+        let entered = |m: Mode| step.transitions.iter().any(|t| t.to == m);
+        let left_long_term = step.transitions.iter().any(|t| t.from == Mode::LongTermRecovery);
+        if entered(Mode::LongTermRecovery) {
+            let under_way = self
+                .controller
+                .motion_context()
+                .latest()
+                .is_some_and(|c| c.arms.iter().any(|a| a.mp != MotionPrimitive::Idle));
+            self.judge.begin(under_way, self.clamps());
+        }
+        let measured_now = (step.reanchor || left_long_term).then(measured);
+        let reanchored_at = step.reanchor.then_some(measured_now).flatten();
+        if let Some(m) = &reanchored_at {
+            for (r, p) in self.references.iter_mut().zip(m) {
                 r.reanchor(p);
             }
-            m
-        });
+        }
+        let safe_state = match (left_long_term, measured_now) {
+            (true, Some(m)) => Some(self.judge.check(&self.task_frame.to_task(&m), self.clamps())),
+            _ => None,
+        };
+        if safe_state.is_some() {
+            self.last_safe_state = safe_state;
+        }
         let dt_ns = self.last_tick_ns.map_or(self.period_ns, |last| now_ns.saturating_sub(last));
         let dt_s = dt_ns as f64 / 1e9;
         self.last_tick_ns = Some(now_ns);
@@ -86,7 +130,34 @@ impl PatientLoop {
             self.references[a].apply(&self.task_frame.arms[a].delta_to_base(&step.delta.arms[a]));
             self.references[a].advance(dt_s)
         });
-        TickOutput { step, setpoints, reanchored_at }
+        let executed = self.task_frame.to_task(&setpoints);
+        self.controller.observe_executed(now_ns, &executed);
+        self.judge.observe(&executed);
+        TickOutput { step, setpoints, reanchored_at, safe_state }
+    }
+
+    /// The envelope's clamps of both arms so far.
+    pub fn clamps(&self) -> u64 {
+        self.references.iter().map(|r| r.clamps).sum()
+    }
+
+    /// The safe state checked when Long-Term Recovery last ended.
+    pub fn last_safe_state(&self) -> Option<SafeStateReport> {
+        self.last_safe_state
+    }
+
+    /// Begins a safe-state episode now, as entering Long-Term Recovery does: for a method that
+    /// never enters it (the harness's Kalman-only runs). `mp_under_way`: an arm is doing a
+    /// transfer's MP.
+    pub fn begin_safe_state_episode(&mut self, mp_under_way: bool) {
+        let clamps = self.clamps();
+        self.judge.begin(mp_under_way, clamps);
+    }
+
+    /// Checks the safe state now at the `measured` poses (base frames) and ends the episode.
+    pub fn check_safe_state(&mut self, measured: &[ArmPose; ARM_COUNT]) -> SafeStateReport {
+        let clamps = self.clamps();
+        self.judge.check(&self.task_frame.to_task(measured), clamps)
     }
 
     /// Offers a learned predictor's horizon to the controller's short-term predictor.

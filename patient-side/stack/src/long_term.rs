@@ -1,0 +1,124 @@
+//! Long-term recovery as a configuration assembles it: the DMP library (the shipped one or a
+//! file), the primitives planner with the envelope and inverse-kinematics check of its goals,
+//! and the safe-state judge that [`crate::tick::PatientLoop`] runs beside any planner.
+
+use std::path::Path;
+use std::sync::{Arc, OnceLock};
+
+use patient_primitives::library::{DmpLibrary, LibraryFile};
+use patient_primitives::planner::{PlannerParts, PrimitivePlanner};
+use patient_primitives::safe_state::SafeStateJudge;
+use patient_primitives::task_state::TaskTracker;
+use patient_robot::arm::{CartesianReference, SimulatedArm};
+use patient_robot::psm::forward_pose;
+use teleop_protocol::frame::TaskFrame;
+use teleop_protocol::pose::ArmPose;
+use teleop_protocol::task::GrasperArms;
+use teleop_protocol::wire::ARM_COUNT;
+
+use crate::config::{LongTermConfig, PatientConfig};
+
+/// The shipped library: one DMP per MP learned from every trial of the default SYNTHETIC set
+/// (`models/primitives/README` in `models/README.md` says how).
+const SHIPPED_LIBRARY: &str = include_str!("../../../models/primitives/library_all.json");
+
+/// How errors name the shipped library.
+pub const SHIPPED_LIBRARY_NAME: &str = "models/primitives/library_all.json (embedded)";
+
+/// An IK residual above this makes a goal unreachable, metres.
+const MAX_IK_RESIDUAL_M: f64 = 1e-3;
+
+#[derive(Debug, Clone, thiserror::Error)]
+pub enum LibraryError {
+    #[error("DMP library {path}: {message}")]
+    Read { path: String, message: String },
+}
+
+/// Where the arms' envelopes are centred (their home tool poses, base frames) and the task
+/// frame that maps between the planner's poses and theirs.
+#[derive(Clone, Debug)]
+pub struct Site {
+    pub home_base: [ArmPose; ARM_COUNT],
+    pub task_frame: TaskFrame,
+}
+
+impl Site {
+    pub fn new(cfg: &PatientConfig, home_base: [ArmPose; ARM_COUNT]) -> Self {
+        Self { home_base, task_frame: cfg.task_frame.task_frame() }
+    }
+
+    /// The arms at the configuration's `home_joints`.
+    pub fn of_home_joints(cfg: &PatientConfig) -> Self {
+        Self::new(cfg, [forward_pose(&cfg.robot.home_joints); ARM_COUNT])
+    }
+}
+
+/// A library file's text, parsed and checked; `path` names it in errors.
+pub fn parse_library(text: &str, path: &str) -> Result<DmpLibrary, LibraryError> {
+    let err = |message: String| LibraryError::Read { path: path.into(), message };
+    let file: LibraryFile = serde_json::from_str(text).map_err(|e| err(e.to_string()))?;
+    DmpLibrary::from_file(file).map_err(|e| err(e.to_string()))
+}
+
+/// Writes a library file (pretty JSON).
+pub fn write_library(path: &Path, file: &LibraryFile) -> Result<(), LibraryError> {
+    let err = |message: String| LibraryError::Read { path: path.display().to_string(), message };
+    let text = serde_json::to_string_pretty(file).map_err(|e| err(e.to_string()))?;
+    std::fs::write(path, text + "\n").map_err(|e| err(e.to_string()))
+}
+
+/// The library `[long_term] library` names: the shipped one (parsed once per process) or a
+/// file.
+pub fn library(spec: &str) -> Result<Arc<DmpLibrary>, LibraryError> {
+    static SHIPPED: OnceLock<Result<Arc<DmpLibrary>, LibraryError>> = OnceLock::new();
+    if spec == LongTermConfig::SHIPPED {
+        return SHIPPED.get_or_init(|| parse_library(SHIPPED_LIBRARY, SHIPPED_LIBRARY_NAME).map(Arc::new)).clone();
+    }
+    let text = std::fs::read_to_string(spec).map_err(|e| LibraryError::Read {
+        path: spec.into(),
+        message: format!("{e} (give \"shipped\" or a file from `patient-side train primitives`)"),
+    })?;
+    parse_library(&text, spec).map(Arc::new)
+}
+
+fn parts(cfg: &PatientConfig, library: Arc<DmpLibrary>) -> Arc<PlannerParts> {
+    Arc::new(PlannerParts {
+        library,
+        board: cfg.task.board.clone(),
+        tracker: cfg.task.tracker.clone(),
+        planner: cfg.long_term.primitives.clone(),
+        arms: GrasperArms::default(),
+        stop_ms: cfg.predictor.long_term_stop_ms,
+    })
+}
+
+/// The primitives planner with `library`, its goals checked against the envelope around
+/// `site` and the arm's inverse kinematics.
+pub fn planner_with_library(cfg: &PatientConfig, site: &Site, library: Arc<DmpLibrary>) -> PrimitivePlanner {
+    let envelopes: [CartesianReference; ARM_COUNT] =
+        std::array::from_fn(|a| CartesianReference::new(cfg.robot.envelope.clone(), site.home_base[a]));
+    let task_frame = site.task_frame;
+    let robot = cfg.robot.clone();
+    let reachable = move |arm: usize, goal_task: &ArmPose| {
+        let Some(env) = envelopes.get(arm) else { return false };
+        let goal = task_frame.arms[arm].to_base(goal_task);
+        let mut probe = SimulatedArm::new(robot.clone());
+        env.contains(&goal) && probe.place_at(&goal) < MAX_IK_RESIDUAL_M
+    };
+    PrimitivePlanner::new(parts(cfg, library), Box::new(reachable))
+}
+
+/// The planner `[long_term]` describes; a library that does not load makes a planner that
+/// always stops and says why (the configuration check refuses it before this).
+pub fn primitive_planner(cfg: &PatientConfig, site: &Site) -> PrimitivePlanner {
+    match library(&cfg.long_term.library) {
+        Ok(lib) => planner_with_library(cfg, site, lib),
+        Err(e) => PrimitivePlanner::unavailable(parts(cfg, Arc::new(DmpLibrary::default())), e.to_string()),
+    }
+}
+
+/// The safe-state judge for arms starting at `home_task` (task frame).
+pub fn judge(cfg: &PatientConfig, home_task: [ArmPose; ARM_COUNT]) -> SafeStateJudge {
+    let tracker = TaskTracker::new(cfg.task.tracker.clone(), cfg.task.board.clone(), GrasperArms::default(), home_task);
+    SafeStateJudge::new(cfg.task.safe_state.clone(), tracker)
+}

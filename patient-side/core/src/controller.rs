@@ -367,7 +367,7 @@ impl RecoveryController {
     /// Hands the executed tool poses (task frame) of the iteration just run to the long-term
     /// planner ([`LongTermPlanner::observe_executed`]).
     pub fn observe_executed(&mut self, now_ns: u64, poses: &[ArmPose; ARM_COUNT]) {
-        self.long_term.observe_executed(now_ns, poses);
+        self.long_term.observe_executed(now_ns, poses, self.context.latest());
     }
 
     /// The long-term planner's last plan, if it plans.

@@ -100,6 +100,8 @@ pub struct PlanReport {
     pub steps: Vec<PlannedStepReport>,
     /// Why the plan could not be made and the planner decelerated to a stop instead.
     pub fallback_reason: Option<String>,
+    /// What the plan was made from: the planner's task state and the MPs it used.
+    pub from: Option<String>,
 }
 
 /// One step of a plan.
@@ -132,9 +134,10 @@ pub trait LongTermPlanner: Send {
     fn name(&self) -> &'static str;
     fn start(&mut self, start: &PlannerStart) -> Result<(), PredictorError>;
     fn step(&mut self, now_ns: u64) -> Result<PlannerStep, PredictorError>;
-    /// The executed tool poses (setpoints, task frame) after every iteration, in every mode:
-    /// a planner that tracks the task reads them. The default ignores them.
-    fn observe_executed(&mut self, _now_ns: u64, _poses: &[ArmPose; ARM_COUNT]) {}
+    /// The executed tool poses (setpoints, task frame) after every iteration, in every mode,
+    /// with the latest recognized activity: a planner that tracks the task reads them. The
+    /// default ignores them.
+    fn observe_executed(&mut self, _now_ns: u64, _poses: &[ArmPose; ARM_COUNT], _context: Option<&MotionContext>) {}
     /// The last plan, for planners that plan.
     fn report(&self) -> Option<PlanReport> {
         None

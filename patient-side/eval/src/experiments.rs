@@ -267,7 +267,7 @@ fn monitor_for(stream: &TrialStream, base: &PatientConfig) -> MonitorConfig {
 }
 
 /// Runs `f` over `0..n` on `threads` workers; results in index order.
-fn parallel<T: Send>(n: usize, threads: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
+pub(crate) fn parallel<T: Send>(n: usize, threads: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
     let next = AtomicUsize::new(0);
     let out: Mutex<Vec<Option<T>>> = Mutex::new((0..n).map(|_| None).collect());
     std::thread::scope(|s| {

@@ -34,6 +34,7 @@
 pub mod detection;
 pub mod experiments;
 pub mod horizon_feed;
+pub mod interruptions;
 pub mod metrics;
 pub mod path;
 pub mod primitives;

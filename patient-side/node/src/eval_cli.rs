@@ -36,6 +36,10 @@ pub enum Experiment {
     /// The predictor's ablation over training seeds: the full model, without MP labels,
     /// without noise, without curriculum, from --predictor-models DIR/seed<S>/ (OUT/ablation.md).
     Ablation,
+    /// Long-term recovery on complete outages at --per-mp random points per MP of the test
+    /// trials: the DMP planner beside decelerate-to-stop and Kalman-only (safe-state rate,
+    /// path RMSE, envelope clamps: OUT/interruptions.csv, OUT/interruptions.md).
+    Interruptions,
 }
 
 /// `--protocol`.
@@ -116,6 +120,9 @@ pub struct EvalArgs {
     /// with the four variants' fold models of each training seed S.
     #[arg(long, value_name = "DIR")]
     predictor_models: Option<PathBuf>,
+    /// `eval interruptions`: outages per MP.
+    #[arg(long, default_value_t = 30)]
+    per_mp: usize,
     /// The predictor's inference latency the harness models: a horizon reaches the
     /// controller this long after its window ends (BENCHMARKS.md, the predictor's p99).
     #[arg(long, default_value_t = 1.0, value_name = "MS")]
@@ -276,6 +283,11 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if a.experiment == Experiment::Primitives {
         return run_primitives(&ds, &a.out);
     }
+    if a.experiment == Experiment::Interruptions {
+        let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+        let stream = StreamSpec::live(a.command_rate_hz, a.interpolation);
+        return run_interruptions(&ds, &base, &a.out, a.per_mp, a.data.seed, stream, threads);
+    }
     let unlabelled = ds.trials.iter().filter(|t| t.labels.is_none()).count();
     if unlabelled > 0 {
         tracing::info!(
@@ -398,6 +410,49 @@ pub fn run(a: EvalArgs) -> Result<()> {
             "speed_vs_real_time": simulated_s / wall_s.max(1e-9),
             "synthetic": ds.manifest.synthetic,
         })
+    );
+    Ok(())
+}
+
+/// `eval interruptions` (`patient_eval::interruptions`).
+fn run_interruptions(
+    ds: &Dataset,
+    base: &PatientConfig,
+    out: &std::path::Path,
+    per_mp: usize,
+    seed: u64,
+    stream: StreamSpec,
+    threads: usize,
+) -> Result<()> {
+    use patient_eval::interruptions as ir;
+    if ds.trials.iter().all(|t| t.labels.is_none()) {
+        return Err(anyhow!("eval interruptions needs MP labels (motion_primitives/); this data set has none"));
+    }
+    let plan = ir::InterruptionPlan { per_mp, seed, stream, max_run_s: 60.0, threads };
+    let pb = crate::learn_cli::progress_bar("interruptions");
+    let res = ir::evaluate(ds, base, &plan, &|done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    })
+    .context("learning the fold libraries")?;
+    pb.finish_and_clear();
+    let csv = out.join("interruptions.csv");
+    std::fs::write(&csv, ir::csv(&res)).with_context(|| format!("writing {}", csv.display()))?;
+    let md = out.join("interruptions.md");
+    std::fs::write(&md, ir::markdown(&res, ds.manifest.synthetic, base.controller.t_max_ms))
+        .with_context(|| format!("writing {}", md.display()))?;
+    let runs = out.join("interruptions_runs.csv");
+    std::fs::write(&runs, ir::runs_csv(ds, &res)).with_context(|| format!("writing {}", runs.display()))?;
+    let pooled = |m: &str| {
+        let c = res.cell(m, None);
+        serde_json::json!({"safe_state_rate": c.safe_state_rate(), "position_rmse_mm": c.errors.position_rmse_mm(), "envelope_violations": c.envelope_clamps})
+    };
+    let methods: serde_json::Map<String, serde_json::Value> =
+        ir::METHODS.iter().map(|m| (m.to_string(), pooled(m))).collect();
+    println!(
+        "{}",
+        serde_json::json!({"out": out, "files": [csv, md, runs], "interruptions": res.interruptions, "wall_s": res.wall_s,
+                           "pooled": methods, "synthetic": ds.manifest.synthetic})
     );
     Ok(())
 }

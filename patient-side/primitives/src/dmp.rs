@@ -374,7 +374,19 @@ impl CartesianDmp {
     /// learned duration, for a caller that owns it and steps it with this DMP
     /// ([`DmpState::step`]).
     pub fn start_state(&self, start: &ArmPose, start_velocity: &PoseVelocity, goal: &ArmPose) -> DmpState {
-        let tau = self.duration_s;
+        self.start_state_over(start, start_velocity, goal, self.duration_s)
+    }
+
+    /// [`Self::start_state`] over `duration_s` instead of the learned duration (temporal
+    /// scaling: the same path, slower or faster).
+    pub fn start_state_over(
+        &self,
+        start: &ArmPose,
+        start_velocity: &PoseVelocity,
+        goal: &ArmPose,
+        duration_s: f64,
+    ) -> DmpState {
+        let tau = duration_s;
         let lin_v = [
             start_velocity.linear_m_s.x,
             start_velocity.linear_m_s.y,
@@ -391,8 +403,30 @@ impl CartesianDmp {
             goal_linear: linear(goal),
             goal_orientation: goal.orientation,
             elapsed_s: 0.0,
+            tau_s: tau,
             features: Vec::with_capacity(self.centers.len()),
         }
+    }
+
+    /// A movement from `origin` to `goal` resumed `elapsed_s` into it, at `now` moving at
+    /// `velocity`: the movement frames are the whole movement's and the phase is where that
+    /// much time takes it, so the DMP completes the MP under way with the remainder of its
+    /// learned shape rather than starting the whole shape again from `now`.
+    pub fn resume_state(
+        &self,
+        origin: &ArmPose,
+        now: &ArmPose,
+        velocity: &PoseVelocity,
+        goal: &ArmPose,
+        elapsed_s: f64,
+        duration_s: f64,
+    ) -> DmpState {
+        let mut s = self.start_state_over(now, velocity, goal, duration_s);
+        s.frames = self.frames(origin, goal);
+        let elapsed_s = elapsed_s.clamp(0.0, duration_s);
+        s.theta = (-self.cfg.alpha_theta * elapsed_s / duration_s).exp();
+        s.elapsed_s = elapsed_s;
+        s
     }
 
     /// A rollout from `start` (moving at `start_velocity`) to `goal`, over the learned
@@ -455,6 +489,8 @@ pub struct DmpState {
     goal_linear: [f64; LINEAR_AXES],
     goal_orientation: UnitQuaternion<f64>,
     pub elapsed_s: f64,
+    /// `τ`: the learned duration, or the one it was started over.
+    tau_s: f64,
     /// The basis activations' buffer.
     features: Vec<f64>,
 }
@@ -473,7 +509,7 @@ impl DmpState {
     }
 
     fn substep(&mut self, d: &CartesianDmp, h: f64, repulsion: &dyn Repulsion) {
-        let (alpha, beta, tau) = (d.cfg.alpha(), d.cfg.beta(), d.duration_s);
+        let (alpha, beta, tau) = (d.cfg.alpha(), d.cfg.beta(), self.tau_s);
         d.features_into(self.theta, &mut self.features);
         let features = &self.features;
         let force = |w: &[f64]| w.iter().zip(features).map(|(w, f)| w * f).sum::<f64>();
@@ -503,8 +539,14 @@ impl DmpState {
         }
     }
 
-    /// The velocity now, for a DMP of duration `tau_s`.
-    pub fn velocity(&self, tau_s: f64) -> PoseVelocity {
+    /// The duration it runs over, seconds.
+    pub fn duration_s(&self) -> f64 {
+        self.tau_s
+    }
+
+    /// The velocity now.
+    pub fn velocity(&self) -> PoseVelocity {
+        let tau_s = self.tau_s;
         PoseVelocity {
             linear_m_s: Vector3::new(self.v[0], self.v[1], self.v[2]) / tau_s,
             angular_rad_s: self.eta / tau_s,
@@ -518,10 +560,10 @@ impl DmpState {
     }
 
     /// Within `tolerance_m` of the goal (position) and moving slower than `tolerance_m` per
-    /// second, for a DMP of duration `tau_s`.
-    pub fn settled(&self, tau_s: f64, tolerance_m: f64) -> bool {
+    /// second.
+    pub fn settled(&self, tolerance_m: f64) -> bool {
         (self.pose().position_m - self.goal_position()).norm() < tolerance_m
-            && self.velocity(tau_s).linear_m_s.norm() < tolerance_m
+            && self.velocity().linear_m_s.norm() < tolerance_m
     }
 }
 
@@ -545,13 +587,13 @@ impl DmpRollout<'_> {
 
     /// The velocity now.
     pub fn velocity(&self) -> PoseVelocity {
-        self.state.velocity(self.dmp.duration_s)
+        self.state.velocity()
     }
 
     /// Within `tolerance_m` of the goal (position) and moving slower than `tolerance_m` per
     /// second.
     pub fn settled(&self, tolerance_m: f64) -> bool {
-        self.state.settled(self.dmp.duration_s, tolerance_m)
+        self.state.settled(tolerance_m)
     }
 }
 
@@ -828,6 +870,29 @@ mod tests {
         assert!((v.linear_m_s.y - 0.02).abs() < 0.002, "{:?}", v.linear_m_s);
         assert!((v.angular_rad_s.z + 0.3).abs() < 0.03, "{:?}", v.angular_rad_s);
         assert!((r.pose().position_m - shown[0].position_m).norm() < 1e-4, "no jump in pose");
+    }
+
+    #[test]
+    fn a_movement_resumed_halfway_follows_the_rest_of_its_shape() {
+        let shown = demo(46, Vector3::zeros());
+        let dmp = learn(std::slice::from_ref(&shown));
+        let half = 23;
+        let dt = 1.0 / 30.0;
+        let v = PoseVelocity {
+            linear_m_s: (shown[half + 1].position_m - shown[half - 1].position_m) / (2.0 * dt),
+            ..PoseVelocity::default()
+        };
+        let mut resumed = dmp.resume_state(&shown[0], &shown[half], &v, &shown[45], half as f64 * dt, dmp.duration_s);
+        let mut restarted = dmp.start_state(&shown[half], &v, &shown[45]);
+        let (mut e_resumed, mut e_restarted) = (0.0f64, 0.0f64);
+        for k in half + 1..46 {
+            let a = resumed.step(&dmp, dt, &NoObstacles);
+            let b = restarted.step(&dmp, dt, &NoObstacles);
+            e_resumed = e_resumed.max((a.position_m - shown[k].position_m).norm());
+            e_restarted = e_restarted.max((b.position_m - shown[k].position_m).norm());
+        }
+        assert!(e_resumed < 1e-3, "resumed: {e_resumed} m off the demonstration");
+        assert!(e_resumed < 0.5 * e_restarted, "resumed {e_resumed} m, restarted {e_restarted} m");
     }
 
     #[test]

@@ -43,7 +43,7 @@ use teleop_protocol::pose::{min_jerk, ArmPose, BimanualDelta};
 use teleop_protocol::task::{remaining_steps, Grasper, MotionPrimitive, PegBoard, PegState, StepTarget, TRANSFER};
 use teleop_protocol::wire::ARM_COUNT;
 
-use crate::dmp::{DmpState, PoseVelocity, Repulsion};
+use crate::dmp::{CartesianDmp, DmpState, NoObstacles, PoseVelocity, Repulsion};
 use crate::library::DmpLibrary;
 use crate::safe_state::{closest_on_segment, poles};
 use crate::task_state::{Pole, TaskTracker, TrackerConfig};
@@ -89,6 +89,9 @@ pub struct PlannerConfig {
     /// A step whose goal is nearer than this is reached already (when choosing the step from
     /// the peg's state alone), metres.
     pub reached_m: f64,
+    /// A step whose DMP would move faster than this fraction of an envelope speed limit runs
+    /// slower (its duration stretched: the same path, within the limits).
+    pub speed_margin: f64,
     pub obstacles: ObstacleConfig,
 }
 
@@ -102,6 +105,7 @@ impl Default for PlannerConfig {
             context_max_age_ms: 500.0,
             clear_distance_m: 0.015,
             reached_m: 0.003,
+            speed_margin: 0.8,
             obstacles: ObstacleConfig::default(),
         }
     }
@@ -125,6 +129,9 @@ impl PlannerConfig {
         if !values.iter().all(|v| v.is_finite() && *v >= 0.0) {
             return Err("every value must be finite and ≥ 0".into());
         }
+        if !(self.speed_margin > 0.0 && self.speed_margin <= 1.0) {
+            return Err("speed_margin must be in (0, 1]".into());
+        }
         if !(self.max_duration_factor.is_finite() && self.max_duration_factor >= 1.0) {
             return Err("max_duration_factor must be ≥ 1".into());
         }
@@ -145,6 +152,22 @@ pub struct PlannerParts {
     pub arms: teleop_protocol::task::GrasperArms,
     /// `[predictor] long_term_stop_ms`: the fallback's ramp.
     pub stop_ms: f64,
+    /// The envelope's speed limits, which every step keeps below (temporal scaling).
+    pub speed_limits: SpeedLimits,
+}
+
+/// Speed limits: linear (m/s), angular (rad/s), jaw (rad/s).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SpeedLimits {
+    pub linear_m_s: f64,
+    pub angular_rad_s: f64,
+    pub gripper_rad_s: f64,
+}
+
+impl SpeedLimits {
+    /// No limit.
+    pub const NONE: Self =
+        Self { linear_m_s: f64::INFINITY, angular_rad_s: f64::INFINITY, gripper_rad_s: f64::INFINITY };
 }
 
 /// Why no plan could be made.
@@ -174,6 +197,8 @@ pub struct Plan {
     pub steps: Vec<PlannedStep>,
     /// The peg to end on a target pole (`None`: no transfer was under way).
     pub transfer_peg: Option<usize>,
+    /// What it was made from (the task state, the MPs), for the report.
+    pub from: String,
 }
 
 /// A minimum-jerk move of one arm.
@@ -199,6 +224,8 @@ struct Active {
     companion: Option<(usize, Line)>,
     duration_s: f64,
     elapsed_s: f64,
+    /// `elapsed_s` when the step began (a resumed MP begins part-way).
+    begun_at_s: f64,
     /// The poles that push this step's tool.
     obstacles: Vec<(Vector3<f64>, Vector3<f64>)>,
     avoid_other_tool: bool,
@@ -225,12 +252,18 @@ pub struct PrimitivePlanner {
     /// Why this planner can never plan (its library could not be loaded): every start falls
     /// back to the stop and says this.
     unavailable: Option<String>,
+    last_from: Option<String>,
+    /// Per arm: the recognized MP, when it began (the context's time) and the executed pose
+    /// then: where the MP under way started, which the first step resumes from.
+    onsets: [Option<(MotionPrimitive, u64, ArmPose)>; ARM_COUNT],
 }
 
 impl PrimitivePlanner {
     pub fn new(parts: Arc<PlannerParts>, reachable: Reachable) -> Self {
         Self {
             unavailable: None,
+            last_from: None,
+            onsets: [None; ARM_COUNT],
             parts,
             reachable,
             tracker: None,
@@ -258,8 +291,7 @@ impl PrimitivePlanner {
         let p = &self.parts;
         let max_age_ns = (p.planner.context_max_age_ms * 1e6) as u64;
         let mps = context.and_then(|c| c.fresh_at(now_ns, max_age_ns)).map(|c| c.arms.map(|a| a.mp));
-        let state = tracker.peg_state();
-        let steps = self.steps_under_way(tracker, mps, state, &tools);
+        let (steps, state) = self.steps_under_way(tracker, mps, tracker.peg_state(), &tools);
         let mut poses = tools;
         let mut out = Vec::new();
         let (mut source, mut destination) = (None, None);
@@ -302,29 +334,39 @@ impl PrimitivePlanner {
             _ if out.is_empty() => None,
             _ => held.or_else(|| source.and_then(|s| tracker.peg_on(Pole::Source(s)))),
         };
-        Ok(Plan { steps: out, transfer_peg })
+        let from = format!(
+            "peg {state:?}, MPs {}, source pole {source:?}, target pole {destination:?}",
+            mps.map_or("none".into(), |m| format!("{:?}", m.map(|x| x.label())))
+        );
+        Ok(Plan { steps: out, transfer_peg, from })
     }
 
-    /// The grammar's steps from the step under way (module docs).
+    /// The grammar's steps from the step under way (module docs), and the peg state they
+    /// start from (a peg on its target pole with a new transfer's MP under way: the new
+    /// transfer's peg is on its source pole).
     fn steps_under_way(
         &self,
         tracker: &TaskTracker,
         mps: Option<[MotionPrimitive; ARM_COUNT]>,
         state: PegState,
         tools: &[ArmPose; ARM_COUNT],
-    ) -> &'static [teleop_protocol::task::Step] {
+    ) -> (&'static [teleop_protocol::task::Step], PegState) {
         let arms = self.parts.arms;
+        let states: &[PegState] =
+            if state == PegState::OnTarget { &[PegState::OnSource, PegState::OnTarget] } else { &[state] };
         if let Some(mps) = mps {
-            let mut order: Vec<usize> = (0..ARM_COUNT).collect();
-            order.sort_by_key(|&a| mps[a] == MotionPrimitive::Idle);
-            for a in order {
-                if let Some(steps) = remaining_steps(mps[a], arms.grasper(a), state) {
-                    return steps;
+            let mut order: Vec<usize> = (0..ARM_COUNT).filter(|&a| mps[a] != MotionPrimitive::Idle).collect();
+            order.extend((0..ARM_COUNT).filter(|&a| mps[a] == MotionPrimitive::Idle));
+            for &st in states {
+                for &a in &order {
+                    if let Some(steps) = remaining_steps(mps[a], arms.grasper(a), st).filter(|s| !s.is_empty()) {
+                        return (steps, st);
+                    }
                 }
             }
         }
         if matches!(state, PegState::OnSource | PegState::OnTarget) {
-            return &[];
+            return (&[], state);
         }
         let (src, dst) = (tracker.source_pole(Grasper::Left).unwrap_or(0), tracker.destination_pole(Grasper::Right));
         let first = TRANSFER.iter().position(|s| {
@@ -332,7 +374,8 @@ impl PrimitivePlanner {
             let goal = self.parts.board.position(s.target, s.grasper, src, dst.unwrap_or(0));
             s.before == state && goal.is_none_or(|g| (g - at).norm() > self.parts.planner.reached_m)
         });
-        first.or_else(|| TRANSFER.iter().position(|s| s.before == state)).map_or(&[], |i| &TRANSFER[i..])
+        let i = first.or_else(|| TRANSFER.iter().position(|s| s.before == state));
+        (i.map_or(&[], |i| &TRANSFER[i..]), state)
     }
 
     /// A step's goal: the board's position, the arm's orientation, the MP's learned end jaw.
@@ -374,13 +417,25 @@ impl PrimitivePlanner {
         }
     }
 
-    /// Starts step `index` of the run from the commanded poses.
-    fn begin(&self, run: &Run, index: usize, velocity: PoseVelocity) -> Active {
+    /// Starts step `index` of the run from the commanded poses; the first step resumes the
+    /// MP under way from where it began, when the arm's recognized MP is the step's.
+    fn begin(&self, run: &Run, index: usize, velocity: PoseVelocity, now_ns: u64) -> Active {
         let p = &self.parts;
         let s = &run.plan.steps[index];
         let from = run.commanded[s.arm];
         let dmp = p.library.by_mp.get(&s.mp);
-        let duration_s = dmp.map_or(1.0, |d| d.duration_s);
+        let resume = self.onsets[s.arm]
+            .filter(|(mp, _, _)| index == 0 && *mp == s.mp)
+            .map(|(_, onset_ns, origin)| (origin, now_ns.saturating_sub(onset_ns) as f64 / 1e9));
+        let origin = resume.map_or(from, |(o, _)| o);
+        let duration_s = dmp.map_or(1.0, |d| {
+            d.duration_s * self.time_scale(d, &origin, &from, &velocity, &s.goal, resume.map_or(0.0, |r| r.1))
+        });
+        // A resumed DMP is that far into its (scaled) duration.
+        let begun_at_s = match (dmp, resume) {
+            (Some(d), Some((_, e))) => (e * duration_s / d.duration_s).min(duration_s),
+            _ => 0.0,
+        };
         let own = |c: &Vector3<f64>| {
             let flat = |v: &Vector3<f64>| Vector3::new(v.x, v.y, 0.0);
             [from.position_m, s.goal.position_m]
@@ -389,20 +444,70 @@ impl PrimitivePlanner {
         };
         Active {
             index,
-            dmp: dmp.map(|d| d.start_state(&from, &velocity, &s.goal)),
+            dmp: dmp.map(|d| match resume {
+                Some((o, _)) => d.resume_state(&o, &from, &velocity, &s.goal, begun_at_s, duration_s),
+                None => d.start_state_over(&from, &velocity, &s.goal, duration_s),
+            }),
             line: dmp.is_none().then_some(Line { start: from, goal: s.goal, duration_s }),
-            companion: s.companion.map(|(a, to)| (a, Line { start: run.commanded[a], goal: to, duration_s })),
+            companion: s.companion.map(|(a, to)| {
+                let line = Line { start: run.commanded[a], goal: to, duration_s };
+                (a, Line { duration_s: duration_s.max(self.line_duration(&line)), ..line })
+            }),
             duration_s,
-            elapsed_s: 0.0,
+            elapsed_s: begun_at_s,
+            begun_at_s,
             obstacles: poles(&p.board).filter(|(a, _)| !own(a)).collect(),
             avoid_other_tool: s.target != StepTarget::Exchange && s.companion.is_none(),
         }
+    }
+
+    /// The shortest duration of a minimum-jerk line within the speed limits' margin (its peak
+    /// speed is 1.875 × distance / duration).
+    fn line_duration(&self, line: &Line) -> f64 {
+        let p = &self.parts;
+        let l = p.speed_limits;
+        let m = p.planner.speed_margin;
+        let d = [
+            (line.goal.position_m - line.start.position_m).norm() / (l.linear_m_s * m),
+            line.start.orientation.angle_to(&line.goal.orientation) / (l.angular_rad_s * m),
+            (line.goal.gripper_rad - line.start.gripper_rad).abs() / (l.gripper_rad_s * m),
+        ];
+        1.875 * d.into_iter().fold(0.0, f64::max)
+    }
+
+    /// How much slower than learned a step must run to keep within the speed limits: its
+    /// rollout without obstacles, at 2 ms, and its peak speeds against the limits' margin.
+    fn time_scale(
+        &self,
+        dmp: &CartesianDmp,
+        origin: &ArmPose,
+        from: &ArmPose,
+        velocity: &PoseVelocity,
+        goal: &ArmPose,
+        elapsed_s: f64,
+    ) -> f64 {
+        let p = &self.parts;
+        let mut state = dmp.resume_state(origin, from, velocity, goal, elapsed_s, dmp.duration_s);
+        let mut peak = [0.0f64; 3];
+        let steps = (p.planner.max_duration_factor * dmp.duration_s / 2e-3).ceil() as usize;
+        for _ in 0..steps {
+            state.step(dmp, 2e-3, &NoObstacles);
+            let v = state.velocity();
+            let now = [v.linear_m_s.norm(), v.angular_rad_s.norm(), v.gripper_rad_s.abs()];
+            for i in 0..3 {
+                peak[i] = peak[i].max(now[i]);
+            }
+        }
+        let l = p.speed_limits;
+        let limits = [l.linear_m_s, l.angular_rad_s, l.gripper_rad_s].map(|x| x * p.planner.speed_margin);
+        (0..3).map(|i| peak[i] / limits[i]).fold(1.0, f64::max).min(10.0)
     }
 
     /// Makes the plan and starts its first step; the report's steps.
     fn start_plan(&mut self, start: &PlannerStart) -> Result<Vec<PlannedStepReport>, PlanError> {
         let plan = self.plan(start.context.as_ref(), start.now_ns)?;
         let Some((_, executed)) = self.executed else { return Err(PlanError::NoPose) };
+        self.last_from = Some(plan.from.clone());
         let steps = plan
             .steps
             .iter()
@@ -425,7 +530,7 @@ impl PrimitivePlanner {
         if !run.plan.steps.is_empty() {
             let arm = run.plan.steps[0].arm;
             run.coast_m_s[arm] = Vector3::zeros();
-            run.active = Some(self.begin(&run, 0, self.velocity[arm]));
+            run.active = Some(self.begin(&run, 0, self.velocity[arm], start.now_ns));
         }
         self.run = Some(run);
         Ok(steps)
@@ -468,17 +573,22 @@ impl PrimitivePlanner {
                 (Some(state), _) => {
                     let dmp = &parts.library.by_mp[&step.mp];
                     let pose = state.step(dmp, dt_s, &push);
-                    (pose, state.settled(dmp.duration_s, parts.planner.settle_tolerance_m))
+                    (pose, state.settled(parts.planner.settle_tolerance_m))
                 }
-                (None, Some(line)) => (line.at(act.elapsed_s), act.elapsed_s >= line.duration_s),
+                (None, Some(line)) => {
+                    let t = act.elapsed_s - act.begun_at_s;
+                    (line.at(t), t >= line.duration_s)
+                }
                 (None, None) => (run.commanded[step.arm], true),
             };
             next[step.arm] = pose;
             if let Some((a, line)) = &act.companion {
                 driven[*a] = true;
-                next[*a] = line.at(act.elapsed_s);
+                next[*a] = line.at(act.elapsed_s - act.begun_at_s);
             }
-            let done = act.elapsed_s >= act.duration_s && settled;
+            let companion_done =
+                act.companion.as_ref().is_none_or(|(_, l)| act.elapsed_s - act.begun_at_s >= l.duration_s);
+            let done = act.elapsed_s >= act.duration_s && settled && companion_done;
             if done || act.elapsed_s >= parts.planner.max_duration_factor * act.duration_s {
                 finished = Some((act.index, act.elapsed_s, done));
             }
@@ -501,10 +611,7 @@ impl PrimitivePlanner {
     /// Records a finished step and begins the next; whether the plan is over.
     fn after_step(&mut self, run: &mut Run, finished: Option<(usize, f64, bool)>, now_ns: u64) -> bool {
         if let Some((index, ran_s, settled)) = finished {
-            let velocity = run.active.as_ref().and_then(|a| {
-                let dmp = self.parts.library.by_mp.get(&run.plan.steps[a.index].mp)?;
-                Some(a.dmp.as_ref()?.velocity(dmp.duration_s))
-            });
+            let velocity = run.active.as_ref().and_then(|a| Some(a.dmp.as_ref()?.velocity()));
             if let Some(r) = self.report.as_mut().and_then(|r| r.steps.get_mut(index)) {
                 r.ran_s = Some(ran_s);
                 r.settled = Some(settled);
@@ -514,7 +621,7 @@ impl PrimitivePlanner {
                 let next_arm = run.plan.steps[index + 1].arm;
                 let same_arm = run.plan.steps[index].arm == next_arm;
                 let v = if same_arm { velocity.unwrap_or_default() } else { PoseVelocity::default() };
-                run.active = Some(self.begin(run, index + 1, v));
+                run.active = Some(self.begin(run, index + 1, v, now_ns));
             }
         }
         let over = run.active.is_none();
@@ -571,7 +678,10 @@ impl LongTermPlanner for PrimitivePlanner {
             None => self.start_plan(start).map_err(|e| e.to_string()),
         };
         match planned {
-            Ok(steps) => report.steps = steps,
+            Ok(steps) => {
+                report.steps = steps;
+                report.from = self.last_from.take();
+            }
             Err(e) => {
                 report.fallback_reason = Some(e);
                 let mut stop = DecelerateToStop::new(self.parts.stop_ms);
@@ -596,9 +706,17 @@ impl LongTermPlanner for PrimitivePlanner {
         self.advance(now_ns)
     }
 
-    fn observe_executed(&mut self, now_ns: u64, poses: &[ArmPose; ARM_COUNT]) {
+    fn observe_executed(&mut self, now_ns: u64, poses: &[ArmPose; ARM_COUNT], context: Option<&MotionContext>) {
         if !poses.iter().all(ArmPose::is_finite) {
             return;
+        }
+        if let Some(c) = context {
+            for a in 0..ARM_COUNT {
+                let mp = c.arms[a].mp;
+                if self.onsets[a].is_none_or(|(m, _, _)| m != mp) {
+                    self.onsets[a] = Some((mp, c.time_ns.min(now_ns), poses[a]));
+                }
+            }
         }
         if let Some((t, prev)) = self.executed {
             let dt_s = now_ns.saturating_sub(t) as f64 / 1e9;
@@ -673,6 +791,7 @@ mod tests {
             planner: PlannerConfig::default(),
             arms: GrasperArms::default(),
             stop_ms: 300.0,
+            speed_limits: SpeedLimits::NONE,
         })
     }
 
@@ -707,7 +826,7 @@ mod tests {
             t += MS;
             poses[1].position_m += (target - poses[1].position_m) * 0.004;
             poses[1].gripper_rad = 0.9;
-            planner.observe_executed(t, &poses);
+            planner.observe_executed(t, &poses, ctx.as_ref());
             judge.observe(&poses, &v0);
         }
         planner.start(&PlannerStart { now_ns: t, velocity_m_s: v0, context: ctx }).unwrap();
@@ -719,7 +838,7 @@ mod tests {
                 poses[a] = poses[a].apply(&s.delta.arms[a]);
             }
             deltas.push(s.delta);
-            planner.observe_executed(t, &poses);
+            planner.observe_executed(t, &poses, ctx.as_ref());
             judge.observe(&poses, &v0);
             if s.safe_state_reached {
                 break;
@@ -763,7 +882,7 @@ mod tests {
         for _ in 0..200 {
             t += MS;
             p[1].position_m += v * 1e-3;
-            planner.observe_executed(t, &p);
+            planner.observe_executed(t, &p, None);
         }
         let ctx = context(t, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg);
         planner.start(&PlannerStart { now_ns: t, velocity_m_s: [Vector3::zeros(); 2], context: Some(ctx) }).unwrap();

@@ -16,7 +16,7 @@
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use teleop_protocol::pose::ArmPose;
-use teleop_protocol::task::PegBoard;
+use teleop_protocol::task::{remaining_steps, MotionPrimitive, PegBoard, PegState};
 use teleop_protocol::wire::ARM_COUNT;
 
 use crate::task_state::{Pole, TaskTracker};
@@ -168,11 +168,24 @@ impl SafeStateJudge {
         }
     }
 
-    /// A long-term episode begins: `mp_under_way` says whether an arm's recognized MP is a
-    /// transfer's; `clamps` is the envelope's clamp count so far.
-    pub fn begin(&mut self, mp_under_way: bool, clamps: u64) {
-        let held = self.tracker.current_index().filter(|&i| self.tracker.pegs()[i].held_by.iter().any(|h| *h));
-        self.episode = Some(Episode { under_way: mp_under_way || held.is_some(), peg: held, clamps_at_start: clamps });
+    /// A long-term episode begins: `mps` are the arms' recognized MPs (if any); `clamps` is
+    /// the envelope's clamp count so far.
+    ///
+    /// With a peg held, the transfer is that peg's. With none held and an MP under way, it is
+    /// the last peg let go if that one rests on a target pole and no arm's MP begins a new
+    /// transfer (a Release that has let go, a retreat): complete already. Otherwise it is the
+    /// first peg a grasper takes during the episode.
+    pub fn begin(&mut self, mps: Option<[MotionPrimitive; ARM_COUNT]>, clamps: u64) {
+        let t = &self.tracker;
+        let held = t.current_index().filter(|&i| t.pegs()[i].held_by.iter().any(|h| *h));
+        let active: Vec<usize> =
+            (0..ARM_COUNT).filter(|&a| mps.is_some_and(|m| m[a] != MotionPrimitive::Idle)).collect();
+        let begins_new =
+            |a: &usize| mps.is_some_and(|m| remaining_steps(m[*a], t.arms().grasper(*a), PegState::OnSource).is_some());
+        let placed = t.current_index().filter(|&i| matches!(t.pegs()[i].pole, Some(Pole::Target(_))));
+        let peg = held.or(placed.filter(|_| !active.iter().any(begins_new)));
+        let under_way = held.is_some() || !active.is_empty();
+        self.episode = Some(Episode { under_way, peg, clamps_at_start: clamps });
     }
 
     /// Checks the safe state at the measured poses (task frame), with the envelope's clamp
@@ -272,15 +285,17 @@ mod tests {
         let at_rest = rests(&board);
         let tracker = TaskTracker::new(TrackerConfig::default(), board.clone(), GrasperArms::default(), at_rest);
         let mut judge = SafeStateJudge::new(cfg, tracker);
-        judge.begin(true, 0);
+        use MotionPrimitive::{Idle, TouchGrasperPeg, UntouchGrasperPeg};
+        let touch = Some([Idle, TouchGrasperPeg]);
+        judge.begin(touch, 0);
         judge.observe(&at_rest);
         assert_eq!(judge.check(&at_rest, 0).failures(), vec!["transfer_complete"], "a Touch was under way");
-        judge.begin(false, 5);
+        judge.begin(Some([Idle, Idle]), 5);
         assert!(judge.check(&at_rest, 5).reached(), "nothing under way, no new clamp");
-        judge.begin(false, 5);
+        judge.begin(None, 5);
         assert_eq!(judge.check(&at_rest, 6).failures(), vec!["no_envelope_clamp"]);
         // A peg taken during the episode is its peg: carried to a target pole and let go, safe.
-        judge.begin(true, 0);
+        judge.begin(touch, 0);
         let mut tools = at_rest;
         for (at, jaw) in [
             (grasp_point(&board, Pole::Source(1)), 0.9),
@@ -294,6 +309,11 @@ mod tests {
         }
         let r = judge.check(&tools, 0);
         assert!(r.reached(), "{:?}", r.failures());
+        // After it, a retreat under way is of a complete transfer; a new Touch is not.
+        judge.begin(Some([UntouchGrasperPeg, Idle]), 0);
+        assert!(judge.check(&tools, 0).reached());
+        judge.begin(touch, 0);
+        assert_eq!(judge.check(&tools, 0).failures(), vec!["transfer_complete"]);
     }
 
     #[test]

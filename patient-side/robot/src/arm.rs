@@ -91,14 +91,23 @@ pub struct CartesianReference {
     setpoint: ArmPose,
     /// Deltas that were not finite and were ignored.
     pub rejected_non_finite: u64,
-    /// Targets the workspace box or the gripper range clamped, and setpoint steps the speed
-    /// limits cut short: every time the envelope changed what was commanded.
-    pub clamps: u64,
+    /// Targets the workspace box or the gripper range clamped.
+    pub workspace_clamps: u64,
+    /// Setpoint steps the speed limits cut short, per limit: linear, angular, gripper.
+    pub speed_clamps: [u64; 3],
 }
 
 impl CartesianReference {
     pub fn new(cfg: EnvelopeConfig, home: ArmPose) -> Self {
-        Self { centre_m: home.position_m, target: home, setpoint: home, cfg, rejected_non_finite: 0, clamps: 0 }
+        Self {
+            centre_m: home.position_m,
+            target: home,
+            setpoint: home,
+            cfg,
+            rejected_non_finite: 0,
+            workspace_clamps: 0,
+            speed_clamps: [0; 3],
+        }
     }
 
     fn clamp(&self, mut p: ArmPose) -> ArmPose {
@@ -119,13 +128,24 @@ impl CartesianReference {
         let wanted = self.target.apply(d);
         self.target = self.clamp(wanted);
         if self.target.position_m != wanted.position_m || self.target.gripper_rad != wanted.gripper_rad {
-            self.clamps += 1;
+            self.workspace_clamps += 1;
         }
+    }
+
+    /// Every time the envelope changed what was commanded (workspace and speed clamps).
+    pub fn clamps(&self) -> u64 {
+        self.workspace_clamps + self.speed_clamps.iter().sum::<u64>()
     }
 
     /// Whether `pose` (arm base frame) is inside the workspace box and the gripper range.
     pub fn contains(&self, pose: &ArmPose) -> bool {
         self.cfg.contains(&self.centre_m, pose)
+    }
+
+    /// Drops what the target is ahead of the setpoint (commands faster than the speed limits
+    /// let through): the target becomes the setpoint, where the arm is going now.
+    pub fn hold_at_setpoint(&mut self) {
+        self.target = self.setpoint;
     }
 
     /// Sets reference and setpoint to `measured` (reset: the arm must not jump).
@@ -146,8 +166,8 @@ impl CartesianReference {
         let max_angle = self.cfg.max_angular_speed_rad_s * dt_s;
         let max_dg = self.cfg.max_gripper_speed_rad_s * dt_s;
         let dg = self.target.gripper_rad - self.setpoint.gripper_rad;
-        if n > max_dp || angle > max_angle || dg.abs() > max_dg {
-            self.clamps += 1;
+        for (limit, over) in [n > max_dp, angle > max_angle, dg.abs() > max_dg].into_iter().enumerate() {
+            self.speed_clamps[limit] += u64::from(over);
         }
         self.setpoint.orientation = if angle > max_angle && angle > 0.0 {
             self.setpoint.orientation.slerp(&self.target.orientation, max_angle / angle)

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::{Arc, OnceLock};
 
 use patient_primitives::library::{DmpLibrary, LibraryFile};
-use patient_primitives::planner::{PlannerParts, PrimitivePlanner};
+use patient_primitives::planner::{PlannerParts, PrimitivePlanner, SpeedLimits};
 use patient_primitives::safe_state::SafeStateJudge;
 use patient_primitives::task_state::TaskTracker;
 use patient_robot::arm::{CartesianReference, SimulatedArm};
@@ -89,6 +89,11 @@ fn parts(cfg: &PatientConfig, library: Arc<DmpLibrary>) -> Arc<PlannerParts> {
         planner: cfg.long_term.primitives.clone(),
         arms: GrasperArms::default(),
         stop_ms: cfg.predictor.long_term_stop_ms,
+        speed_limits: SpeedLimits {
+            linear_m_s: cfg.robot.envelope.max_speed_m_s,
+            angular_rad_s: cfg.robot.envelope.max_angular_speed_rad_s,
+            gripper_rad_s: cfg.robot.envelope.max_gripper_speed_rad_s,
+        },
     })
 }
 

@@ -15,7 +15,6 @@ use patient_primitives::safe_state::{SafeStateJudge, SafeStateReport};
 use patient_robot::arm::CartesianReference;
 use teleop_protocol::frame::TaskFrame;
 use teleop_protocol::pose::ArmPose;
-use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::Mode;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -102,12 +101,13 @@ impl PatientLoop {
         let entered = |m: Mode| step.transitions.iter().any(|t| t.to == m);
         let left_long_term = step.transitions.iter().any(|t| t.from == Mode::LongTermRecovery);
         if entered(Mode::LongTermRecovery) {
-            let under_way = self
-                .controller
-                .motion_context()
-                .latest()
-                .is_some_and(|c| c.arms.iter().any(|a| a.mp != MotionPrimitive::Idle));
-            self.judge.begin(under_way, self.clamps());
+            // The plan starts where the arms are: what short-term recovery commanded beyond the
+            // speed limits (the target ahead of the setpoint) is dropped.
+            for r in &mut self.references {
+                r.hold_at_setpoint();
+            }
+            let mps = self.controller.motion_context().latest().map(|c| c.arms.map(|a| a.mp));
+            self.judge.begin(mps, self.clamps());
         }
         let measured_now = (step.reanchor || left_long_term).then(measured);
         let reanchored_at = step.reanchor.then_some(measured_now).flatten();
@@ -138,7 +138,7 @@ impl PatientLoop {
 
     /// The envelope's clamps of both arms so far.
     pub fn clamps(&self) -> u64 {
-        self.references.iter().map(|r| r.clamps).sum()
+        self.references.iter().map(|r| r.clamps()).sum()
     }
 
     /// The safe state checked when Long-Term Recovery last ended.
@@ -147,11 +147,11 @@ impl PatientLoop {
     }
 
     /// Begins a safe-state episode now, as entering Long-Term Recovery does: for a method that
-    /// never enters it (the harness's Kalman-only runs). `mp_under_way`: an arm is doing a
-    /// transfer's MP.
-    pub fn begin_safe_state_episode(&mut self, mp_under_way: bool) {
+    /// never enters it (the harness's Kalman-only runs), with the recognized MPs now.
+    pub fn begin_safe_state_episode(&mut self) {
+        let mps = self.controller.motion_context().latest().map(|c| c.arms.map(|a| a.mp));
         let clamps = self.clamps();
-        self.judge.begin(mp_under_way, clamps);
+        self.judge.begin(mps, clamps);
     }
 
     /// Checks the safe state now at the `measured` poses (base frames) and ends the episode.

@@ -1,0 +1,481 @@
+//! Long-term recovery on interruptions (issue 15's experiment, in virtual time, LOSO): a
+//! complete outage starts at a random point of a labelled MP in a test trial, and each method
+//! runs from there until it stops.
+//!
+//! **Where.** Per MP, [`InterruptionPlan::per_mp`] points drawn with a seeded generator over
+//! every LOSO fold's test trials: a segment of that MP (both arms' segments), then a point
+//! uniformly in its middle 90 %. The transfer the point belongs to ends with the right
+//! grasper's next `Release(Grasper, Peg)`; points in a transfer that does not finish in the
+//! trial are not drawn.
+//!
+//! **How.** The whole trial up to the point is teleoperated through the real
+//! [`PatientLoop`] without loss at the live protocol's command rate (so the task trackers have
+//! seen every earlier transfer); then no packet arrives again. Short-term recovery is the
+//! Kalman filter for every method; after `T_max` the methods differ:
+//! - `dmp`: Long-Term Recovery with the primitives planner and the fold's DMP library
+//!   (learned from its training trials);
+//! - `decelerate_to_stop`: the stop in place;
+//! - `kalman_only`: no Long-Term Recovery: the Kalman filter predicts until the
+//!   demonstration's transfer ends.
+//!
+//! The recognizer is stood in for by the ground-truth labels: until the outage the label of
+//! the frame, after it the label at the outage, offered at 30 Hz with the current time (the
+//! live recognizer keeps recognizing the robot's own motion). The arms are kinematic: the
+//! executed pose is the envelope's setpoint (the PD arm tracks it at 20 Hz bandwidth; the
+//! closed-loop harness of Fig. 7 simulates it).
+//!
+//! **Scored** at the end (E-Stop entered, or the demonstration's transfer end for
+//! `kalman_only`, at most [`InterruptionPlan::max_run_s`] after the outage):
+//! - the safe state, checked by [`PatientLoop`]'s judge from the executed poses
+//!   (`patient_primitives::safe_state`), every criterion;
+//! - the position and orientation RMSE of the executed path from the outage to the end
+//!   against the demonstrated rest of the transfer, both arms, both resampled to
+//!   [`PATH_SAMPLES`] poses by normalised time (as `eval primitives` compares paths: the
+//!   course, not the timing);
+//! - envelope clamps from the plan's start (Long-Term Recovery entered; for `kalman_only`,
+//!   `T_max` after the outage) to the end: the envelope had to change a command (a setpoint
+//!   outside it cannot happen). What the short-term phase before it does is the same Kalman
+//!   filter for every method.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use patient_core::context::{ArmActivity, MotionContext};
+use patient_core::controller::ReceivedCommand;
+use patient_core::predictor::PlanReport;
+use patient_primitives::dmp::{resample, DmpConfig};
+use patient_primitives::library::DmpLibrary;
+use patient_primitives::PrimitiveError;
+use patient_stack::config::PatientConfig;
+use patient_stack::long_term::{planner_with_library, Site};
+use patient_stack::registry;
+use patient_stack::tick::PatientLoop;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use teleop_data::dataset::{Dataset, Trial};
+use teleop_protocol::pose::ArmPose;
+use teleop_protocol::task::{Grasper, GrasperArms, MotionPrimitive};
+use teleop_protocol::wire::{flags, Mode, SurgeonCommand, ARM_COUNT};
+
+use crate::path::ErrorSums;
+use crate::protocol::StreamSpec;
+use crate::stream::TrialStream;
+
+/// The methods, in report order.
+pub const METHODS: [&str; 3] = ["dmp", "decelerate_to_stop", "kalman_only"];
+
+/// Poses each path is resampled to before the errors.
+pub const PATH_SAMPLES: usize = 200;
+
+/// The recognizer's stand-in rate (the live recognizer runs at the model's 30 Hz).
+const CONTEXT_PERIOD_NS: u64 = 33_333_333;
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct InterruptionPlan {
+    /// Interruptions per MP, over all folds' test trials.
+    pub per_mp: usize,
+    pub seed: u64,
+    /// How the console streams the trials before the outage.
+    pub stream: StreamSpec,
+    /// The longest run after the outage, seconds.
+    pub max_run_s: f64,
+    pub threads: usize,
+}
+
+/// One interruption.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Interruption {
+    pub trial: usize,
+    pub mp: MotionPrimitive,
+    pub arm: usize,
+    /// The outage starts at this frame of the trial.
+    pub frame: usize,
+    /// The frame after the transfer's last `Release(Grasper, Peg)`.
+    pub transfer_end_frame: usize,
+}
+
+/// One method on one interruption.
+#[derive(Clone, Debug)]
+pub struct RunResult {
+    pub method: &'static str,
+    pub interruption: Interruption,
+    pub safe: bool,
+    pub failures: Vec<&'static str>,
+    pub errors: ErrorSums,
+    pub envelope_clamps: u64,
+    /// From the outage to the end, seconds.
+    pub run_s: f64,
+    pub plan: Option<PlanReport>,
+}
+
+/// Every run, in (interruption, method) order.
+#[derive(Clone, Debug, Default)]
+pub struct InterruptionResults {
+    pub runs: Vec<RunResult>,
+    pub interruptions: usize,
+    pub wall_s: f64,
+}
+
+/// The frame after the right grasper's first `Release(Grasper, Peg)` at or after `from`.
+fn transfer_end(trial: &Trial, from: usize) -> Option<usize> {
+    let labels = trial.labels.as_ref()?;
+    let right = GrasperArms::default().arm(Grasper::Right);
+    let is_release = |k: usize| labels.get(k).is_some_and(|l| l.arm[right] == MotionPrimitive::ReleaseGrasperPeg);
+    let start = (from..labels.len()).find(|&k| is_release(k))?;
+    Some((start..labels.len()).find(|&k| !is_release(k)).unwrap_or(labels.len()))
+}
+
+/// Draws the interruptions (module docs).
+pub fn choose(ds: &Dataset, per_mp: usize, seed: u64) -> Vec<Interruption> {
+    let mut by_mp: BTreeMap<MotionPrimitive, Vec<(usize, usize, usize, usize)>> = BTreeMap::new();
+    for fold in ds.loso_folds() {
+        for &t in &fold.test {
+            for s in crate::primitives::trial_segments(&ds.trials[t]).unwrap_or_default() {
+                by_mp.entry(s.mp).or_default().push((t, s.arm, s.start, s.poses.len()));
+            }
+        }
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = Vec::new();
+    for (mp, segments) in by_mp {
+        let mut drawn = 0;
+        let mut tries = 0;
+        while drawn < per_mp && tries < 20 * per_mp && !segments.is_empty() {
+            tries += 1;
+            let (t, arm, start, len) = segments[rng.random_range(0..segments.len())];
+            let frame = start + (len as f64 * rng.random_range(0.05..0.95)) as usize;
+            if let Some(end) = transfer_end(&ds.trials[t], frame) {
+                out.push(Interruption { trial: t, mp, arm, frame, transfer_end_frame: end });
+                drawn += 1;
+            }
+        }
+    }
+    out
+}
+
+/// The configuration of a method: Kalman short-term for all, the method's long-term.
+fn method_config(base: &PatientConfig, method: &str) -> PatientConfig {
+    let mut cfg = base.clone();
+    cfg.predictor.short_term = &registry::KALMAN;
+    cfg.long_term.kind = if method == "dmp" { &registry::PRIMITIVES } else { &registry::DECELERATE_TO_STOP };
+    if method == "kalman_only" {
+        cfg.controller.t_max_ms = 1e12;
+    }
+    cfg
+}
+
+/// The ground-truth stand-in for the recognizer at `frame`.
+fn context_at(trial: &Trial, frame: usize, now_ns: u64) -> Option<MotionContext> {
+    let l = trial.labels.as_ref()?.get(frame)?;
+    Some(MotionContext { time_ns: now_ns, arms: l.arm.map(|mp| ArmActivity { mp, confidence: 1.0 }) })
+}
+
+/// Runs one method on one interruption (module docs).
+pub fn run_one(
+    ds: &Dataset,
+    base: &PatientConfig,
+    library: &Arc<DmpLibrary>,
+    plan: &InterruptionPlan,
+    it: &Interruption,
+    method: &'static str,
+) -> RunResult {
+    let trial = &ds.trials[it.trial];
+    let cfg = method_config(base, method);
+    let stream = TrialStream::from_trial(trial, &plan.stream);
+    let rate = trial.kinematics.rate_hz;
+    let frame_ns = |k: usize| (k as f64 / rate * 1e9) as u64;
+    let outage_ns = frame_ns(it.frame);
+    let end_ns = if method == "kalman_only" {
+        frame_ns(it.transfer_end_frame)
+    } else {
+        outage_ns + (plan.max_run_s * 1e9) as u64
+    };
+    let task_frame = cfg.task_frame.task_frame();
+    let home = task_frame.to_base(&stream.poses[0]);
+    let mut patient = if method == "dmp" {
+        let planner = planner_with_library(&cfg, &Site::new(&cfg, home), Arc::clone(library));
+        PatientLoop::with_planner(&cfg, 1, home, Box::new(planner))
+    } else {
+        PatientLoop::new(&cfg, 1, home)
+    };
+    let period_ns = cfg.control_period_us * 1000;
+    let t_max_ns = (base.controller.t_max_ms * 1e6) as u64;
+    let (mut executed, mut safe_state, mut clamps_at_plan, mut next_seq) = (Vec::new(), None, None, 1);
+    let mut stopped_ns = end_ns;
+    let mut last_setpoints = home;
+    patient.start(0);
+    let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(4);
+    for k in 0..=end_ns / period_ns {
+        let now_ns = k * period_ns;
+        packets.clear();
+        while next_seq < stream.len() && stream.send_ns(next_seq) <= now_ns && stream.send_ns(next_seq) < outage_ns {
+            let command = SurgeonCommand {
+                session_id: 1,
+                stream_id: 0,
+                seq: next_seq as u64,
+                sent_ns: stream.send_ns(next_seq),
+                flags: flags::PEDAL_ENGAGED,
+                delta: stream.commands[next_seq],
+            };
+            packets.push(ReceivedCommand { recv_ns: stream.send_ns(next_seq), command });
+            next_seq += 1;
+        }
+        if now_ns % CONTEXT_PERIOD_NS < period_ns {
+            let frame = ((now_ns.min(outage_ns) as f64 / 1e9) * rate) as usize;
+            if let Some(c) = context_at(trial, frame.min(it.frame), now_ns) {
+                patient.set_motion_context(c);
+            }
+        }
+        let tick = patient.tick(now_ns, &mut packets, || last_setpoints);
+        last_setpoints = tick.setpoints;
+        if now_ns < outage_ns {
+            continue;
+        }
+        if method == "kalman_only" && now_ns == outage_ns + t_max_ns {
+            patient.begin_safe_state_episode();
+            clamps_at_plan = Some(patient.clamps());
+        }
+        if tick.step.mode == Mode::LongTermRecovery && clamps_at_plan.is_none() {
+            clamps_at_plan = Some(patient.clamps());
+        }
+        executed.push(task_frame.to_task(&tick.setpoints));
+        if tick.safe_state.is_some() {
+            safe_state = tick.safe_state;
+        }
+        if tick.step.mode == Mode::EStop {
+            stopped_ns = now_ns;
+            break;
+        }
+    }
+    let safe_state = safe_state.unwrap_or_else(|| patient.check_safe_state(&last_setpoints));
+    let demo: Vec<[ArmPose; ARM_COUNT]> =
+        trial.kinematics.frames[it.frame..it.transfer_end_frame.min(trial.kinematics.frames.len())].to_vec();
+    RunResult {
+        method,
+        interruption: *it,
+        safe: safe_state.reached(),
+        failures: safe_state.failures(),
+        errors: path_errors(&executed, &demo),
+        envelope_clamps: patient.clamps().saturating_sub(clamps_at_plan.unwrap_or(patient.clamps())),
+        run_s: stopped_ns.saturating_sub(outage_ns) as f64 / 1e9,
+        plan: patient.controller().long_term_report(),
+    }
+}
+
+/// Both arms' errors of `executed` against `demo`, each resampled to [`PATH_SAMPLES`].
+fn path_errors(executed: &[[ArmPose; ARM_COUNT]], demo: &[[ArmPose; ARM_COUNT]]) -> ErrorSums {
+    let mut e = ErrorSums { segments: 1, ..Default::default() };
+    if executed.len() < 2 || demo.len() < 2 {
+        return e;
+    }
+    for arm in 0..ARM_COUNT {
+        let a = resample(&executed.iter().map(|p| p[arm]).collect::<Vec<_>>(), PATH_SAMPLES);
+        let b = resample(&demo.iter().map(|p| p[arm]).collect::<Vec<_>>(), PATH_SAMPLES);
+        for (x, y) in a.iter().zip(&b) {
+            e.sq_position_m2 += (x.position_m - y.position_m).norm_squared();
+            e.sq_orientation_rad2 += x.orientation.angle_to(&y.orientation).powi(2);
+            e.pairs += 1;
+        }
+    }
+    e
+}
+
+/// Every interruption with every method, each fold's library learned from its training
+/// trials.
+pub fn evaluate(
+    ds: &Dataset,
+    base: &PatientConfig,
+    plan: &InterruptionPlan,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<InterruptionResults, PrimitiveError> {
+    let wall = std::time::Instant::now();
+    let interruptions = choose(ds, plan.per_mp, plan.seed);
+    let mut libraries: BTreeMap<usize, Arc<DmpLibrary>> = BTreeMap::new();
+    for fold in ds.loso_folds() {
+        let lib = Arc::new(crate::primitives::library_for(ds, &fold.train, &DmpConfig::default())?);
+        for &t in &fold.test {
+            libraries.insert(t, Arc::clone(&lib));
+        }
+    }
+    let jobs: Vec<(usize, &'static str)> =
+        (0..interruptions.len()).flat_map(|i| METHODS.iter().map(move |m| (i, *m))).collect();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let runs = crate::experiments::parallel(jobs.len(), plan.threads, |j| {
+        let (i, method) = jobs[j];
+        let it = &interruptions[i];
+        let r = run_one(ds, base, &libraries[&it.trial], plan, it, method);
+        progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, jobs.len());
+        r
+    });
+    Ok(InterruptionResults { runs, interruptions: interruptions.len(), wall_s: wall.elapsed().as_secs_f64() })
+}
+
+/// Per (method, MP), and pooled: what the CSV and the table show.
+#[derive(Clone, Debug, Default)]
+pub struct Cell {
+    pub runs: usize,
+    pub safe: usize,
+    pub errors: ErrorSums,
+    pub envelope_clamps: u64,
+    /// Runs whose plan fell back to the stop.
+    pub fallbacks: usize,
+    pub run_s: f64,
+}
+
+impl Cell {
+    fn add(&mut self, r: &RunResult) {
+        self.runs += 1;
+        self.safe += usize::from(r.safe);
+        self.errors.merge(&r.errors);
+        self.envelope_clamps += r.envelope_clamps;
+        self.fallbacks += usize::from(r.plan.as_ref().is_some_and(|p| p.fallback_reason.is_some()));
+        self.run_s += r.run_s;
+    }
+
+    pub fn safe_state_rate(&self) -> f64 {
+        if self.runs == 0 {
+            0.0
+        } else {
+            self.safe as f64 / self.runs as f64
+        }
+    }
+}
+
+impl InterruptionResults {
+    /// The cell of `method` and `mp` (`None`: every MP pooled).
+    pub fn cell(&self, method: &str, mp: Option<MotionPrimitive>) -> Cell {
+        let mut c = Cell::default();
+        for r in self.runs.iter().filter(|r| r.method == method && mp.is_none_or(|m| r.interruption.mp == m)) {
+            c.add(r);
+        }
+        c
+    }
+
+    pub fn mps(&self) -> Vec<MotionPrimitive> {
+        let set: std::collections::BTreeSet<MotionPrimitive> = self.runs.iter().map(|r| r.interruption.mp).collect();
+        set.into_iter().collect()
+    }
+
+    /// How often each safe-state criterion failed, per method.
+    pub fn failures(&self, method: &str) -> BTreeMap<&'static str, usize> {
+        let mut out = BTreeMap::new();
+        for r in self.runs.iter().filter(|r| r.method == method) {
+            for f in &r.failures {
+                *out.entry(*f).or_default() += 1;
+            }
+        }
+        out
+    }
+}
+
+/// `interruptions.csv`: `method,mp,safe_state_rate,position_rmse_mm,orientation_rmse_rad,
+/// envelope_violations,runs` (pooled row `all MPs`; `envelope_violations` counts the
+/// envelope's clamps from the plan's start).
+pub fn csv(res: &InterruptionResults) -> String {
+    let mut s =
+        String::from("method,mp,safe_state_rate,position_rmse_mm,orientation_rmse_rad,envelope_violations,runs\n");
+    for method in METHODS {
+        let rows = res.mps().into_iter().map(|mp| (mp.label(), res.cell(method, Some(mp))));
+        for (label, c) in rows.chain([("all MPs", res.cell(method, None))]) {
+            s.push_str(&format!(
+                "{method},\"{label}\",{:.4},{:.4},{:.5},{},{}\n",
+                c.safe_state_rate(),
+                c.errors.position_rmse_mm(),
+                c.errors.orientation_rmse_rad(),
+                c.envelope_clamps,
+                c.runs
+            ));
+        }
+    }
+    s
+}
+
+/// `interruptions.md`: the table, the failed criteria, the fallbacks' reasons.
+pub fn markdown(res: &InterruptionResults, synthetic: bool, t_max_ms: f64) -> String {
+    let data = if synthetic { "SYNTHETIC data" } else { "real data" };
+    let mut md = format!(
+        "# Long-term recovery on interruptions ({data})\n\n{} complete outages at random points of the labelled MPs \
+         of every LOSO fold's test trials; Kalman short-term recovery for {t_max_ms:.0} ms (T_max), then each method \
+         (module docs of `patient_eval::interruptions`). Safe-state rate / position RMSE mm / orientation RMSE rad of \
+         the executed against the demonstrated rest of the transfer / envelope clamps from the plan's start.\n\n| MP | runs |",
+        res.interruptions
+    );
+    for m in METHODS {
+        md.push_str(&format!(" {m} |"));
+    }
+    md.push_str(&format!("\n|---|---|{}\n", "---|".repeat(METHODS.len())));
+    for mp in res.mps().into_iter().map(Some).chain([None]) {
+        let runs = res.cell(METHODS[0], mp).runs;
+        md.push_str(&format!("| {} | {runs} |", mp.map_or("all MPs", |m| m.label())));
+        for m in METHODS {
+            let c = res.cell(m, mp);
+            md.push_str(&format!(
+                " {:.0} % / {:.2} / {:.3} / {} |",
+                100.0 * c.safe_state_rate(),
+                c.errors.position_rmse_mm(),
+                c.errors.orientation_rmse_rad(),
+                c.envelope_clamps
+            ));
+        }
+        md.push('\n');
+    }
+    md.push_str("\nFailed safe-state criteria (runs):\n\n");
+    for m in METHODS {
+        let f: Vec<String> = res.failures(m).iter().map(|(k, n)| format!("{k} {n}")).collect();
+        let c = res.cell(m, None);
+        let listed = if f.is_empty() { "none".to_string() } else { f.join(", ") };
+        md.push_str(&format!("- {m}: {listed} (mean run {:.1} s)\n", c.run_s / c.runs.max(1) as f64));
+    }
+    let mut reasons: BTreeMap<String, usize> = BTreeMap::new();
+    for r in &res.runs {
+        if let Some(why) = r.plan.as_ref().and_then(|p| p.fallback_reason.clone()) {
+            *reasons.entry(why).or_default() += 1;
+        }
+    }
+    if !reasons.is_empty() {
+        md.push_str("\nPlans that fell back to the stop:\n\n");
+        for (why, n) in reasons {
+            md.push_str(&format!("- {n} × {why}\n"));
+        }
+    }
+    md
+}
+
+/// `interruptions_runs.csv`: one row per run (trial, MP, arm, frame, method, safe, failed
+/// criteria, errors, clamps, run time, the plan's MPs and fallback).
+pub fn runs_csv(ds: &Dataset, res: &InterruptionResults) -> String {
+    let mut s = String::from(
+        "trial,mp,arm,frame,method,safe,failures,position_rmse_mm,orientation_rmse_rad,envelope_clamps,run_s,plan,fallback\n",
+    );
+    for r in &res.runs {
+        let it = &r.interruption;
+        let t = &ds.trials[it.trial];
+        let plan = r.plan.as_ref().map_or(String::new(), |p| {
+            p.steps
+                .iter()
+                .map(|s| format!("{}@{}{}", s.mp, s.arm, if s.settled == Some(false) { "!" } else { "" }))
+                .collect::<Vec<_>>()
+                .join(" > ")
+        });
+        let fallback = r.plan.as_ref().and_then(|p| p.fallback_reason.clone().or(p.from.clone())).unwrap_or_default();
+        s.push_str(&format!(
+            "{}_T{:02},\"{}\",{},{},{},{},\"{}\",{:.3},{:.4},{},{:.2},\"{}\",\"{}\"\n",
+            t.subject,
+            t.trial,
+            it.mp.label(),
+            it.arm,
+            it.frame,
+            r.method,
+            r.safe,
+            r.failures.join(" "),
+            r.errors.position_rmse_mm(),
+            r.errors.orientation_rmse_rad(),
+            r.envelope_clamps,
+            r.run_s,
+            plan,
+            fallback.replace('"', "'")
+        ));
+    }
+    s
+}

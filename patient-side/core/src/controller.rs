@@ -115,6 +115,14 @@ pub struct ControllerConfig {
     /// Sequence numbers a packet may be ahead beyond `max_sequence_rate_hz`, for delay spread
     /// and bunching (1024: 2 s at 500 Hz).
     pub sequence_jump_slack: u64,
+    /// Whether a predicted command may open the jaw of a grasper that holds a peg (as the
+    /// long-term planner's task state says: [`LongTermPlanner::holds_peg`]). By default it
+    /// may not (the predicted `Δgripper > 0` becomes 0, counted as `predicted_jaw_held`): a
+    /// filter extrapolating the end of a grasp's closing (its deceleration read as an opening
+    /// acceleration) would open the jaw and drop the peg mid-air. Closing is still predicted;
+    /// only real commands or the plan's Release open it. A planner without a task state
+    /// holds no peg, so this changes nothing there.
+    pub predictions_may_open_jaw: bool,
     pub limits: CommandLimits,
     pub monitor: MonitorConfig,
 }
@@ -129,6 +137,7 @@ impl Default for ControllerConfig {
             velocity_time_constant_ms: 20.0,
             max_sequence_rate_hz: 2000.0,
             sequence_jump_slack: 1024,
+            predictions_may_open_jaw: false,
             limits: CommandLimits::default(),
             monitor: MonitorConfig::default(),
         }
@@ -265,6 +274,9 @@ pub struct ControllerCounters {
     pub foreign_session: u64,
     pub rejected_out_of_limits: u64,
     pub ignored_in_long_term: u64,
+    /// Predicted openings of a holding jaw set to 0 (`predictions_may_open_jaw = false`), per
+    /// arm command.
+    pub predicted_jaw_held: u64,
     pub ignored_in_estop: u64,
     pub resets_honoured: u64,
     pub resets_ignored: u64,
@@ -789,7 +801,7 @@ impl RecoveryController {
 
     /// Predicts the command of `seq` and remembers it for reconciliation.
     fn predict(&mut self, seq: u64) -> Result<BimanualDelta, PredictorError> {
-        let pred = match self.short_term.predict(seq) {
+        let mut pred = match self.short_term.predict(seq) {
             Ok(p) if p.is_finite() && self.cfg.limits.accepts(&p) => p,
             Ok(_) => {
                 self.counters.predictor_faults += 1;
@@ -801,6 +813,14 @@ impl RecoveryController {
             }
         };
         self.counters.predicted += 1;
+        if !self.cfg.predictions_may_open_jaw {
+            for (a, arm) in pred.arms.iter_mut().enumerate() {
+                if arm.delta_gripper_rad > 0.0 && self.long_term.holds_peg(a) {
+                    arm.delta_gripper_rad = 0.0;
+                    self.counters.predicted_jaw_held += 1;
+                }
+            }
+        }
         if self.predicted.len() == self.cfg.predicted_history.max(1) {
             self.predicted.pop_front();
         }

@@ -142,6 +142,11 @@ pub trait LongTermPlanner: Send {
     fn report(&self) -> Option<PlanReport> {
         None
     }
+    /// Whether the grasper of `arm` holds a peg, for planners that track the task (the
+    /// controller then predicts no opening of its jaw). The default tracks nothing.
+    fn holds_peg(&self, _arm: usize) -> bool {
+        false
+    }
 }
 
 /// `[predictor.kalman]`

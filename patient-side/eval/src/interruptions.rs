@@ -479,3 +479,40 @@ pub fn runs_csv(ds: &Dataset, res: &InterruptionResults) -> String {
     }
     s
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use teleop_data::interpolation::Interpolation;
+
+    /// On a small SYNTHETIC set the DMP planner reaches the checked safe state where stopping
+    /// and extrapolating do not, and stays closer to the demonstrated rest of the transfer.
+    #[test]
+    fn the_planner_completes_interrupted_transfers_that_the_baselines_leave_unsafe() {
+        let dir = tempfile::tempdir().unwrap();
+        teleop_data::synthetic::generate_dataset(dir.path(), 4, 3, 5).unwrap();
+        let ds = Dataset::load(dir.path()).unwrap();
+        let plan = InterruptionPlan {
+            per_mp: 2,
+            seed: 3,
+            stream: StreamSpec::live(500.0, Interpolation::Cubic),
+            max_run_s: 60.0,
+            threads: 2,
+        };
+        let res = evaluate(&ds, &PatientConfig::default(), &plan, &|_, _| {}).unwrap();
+        assert_eq!(res.interruptions, 12, "two per MP, six MPs");
+        assert_eq!(res.runs.len(), 36);
+        let (dmp, stop, kalman) =
+            (res.cell("dmp", None), res.cell("decelerate_to_stop", None), res.cell("kalman_only", None));
+        assert!(dmp.safe_state_rate() >= 0.9, "dmp safe in {} of {}: {:?}", dmp.safe, dmp.runs, res.failures("dmp"));
+        assert!(
+            dmp.safe_state_rate() > stop.safe_state_rate() + 0.5
+                && dmp.safe_state_rate() > kalman.safe_state_rate() + 0.5
+        );
+        assert!(dmp.errors.position_rmse_mm() < stop.errors.position_rmse_mm());
+        assert!(res.runs.iter().all(|r| r.errors.position_rmse_mm().is_finite()));
+        let csv = csv(&res);
+        assert!(csv.starts_with("method,mp,safe_state_rate,position_rmse_mm,orientation_rmse_rad,envelope_violations"));
+        assert!(csv.contains("dmp,\"all MPs\""));
+    }
+}

@@ -11,7 +11,8 @@
 //! orientation is the arm's own (the synthetic demonstrations turn the wrist within an MP
 //! and back, so no net turn is known in advance); its jaw angle is the learned mean end jaw
 //! of the MP. After the transfer, every grasper within [`PlannerConfig::clear_distance_m`]
-//! of a pole or peg moves to its rest with `Untouch(Grasper, Peg)`. Every goal must be
+//! of a pole or peg, or outside the field of view, moves to its rest with
+//! `Untouch(Grasper, Peg)`. Every goal must be
 //! reachable (the envelope and the arm's inverse kinematics, a check the assembly supplies);
 //! a plan that cannot be made says why in [`PlanReport::fallback_reason`] and the planner
 //! decelerates to a stop instead ([`DecelerateToStop`]), which ends in E-Stop as every plan
@@ -154,6 +155,8 @@ pub struct PlannerParts {
     pub stop_ms: f64,
     /// The envelope's speed limits, which every step keeps below (temporal scaling).
     pub speed_limits: SpeedLimits,
+    /// The camera's field of view (`[task.safe_state]`): a tool outside it goes to its rest.
+    pub field_of_view_m: ([f64; 3], [f64; 3]),
 }
 
 /// Speed limits: linear (m/s), angular (rad/s), jaw (rad/s).
@@ -292,6 +295,7 @@ impl PrimitivePlanner {
         let max_age_ns = (p.planner.context_max_age_ms * 1e6) as u64;
         let mps = context.and_then(|c| c.fresh_at(now_ns, max_age_ns)).map(|c| c.arms.map(|a| a.mp));
         let (steps, state) = self.steps_under_way(tracker, mps, tracker.peg_state(), &tools);
+        let steps = self.with_approach(tracker, steps, &tools);
         let mut poses = tools;
         let mut out = Vec::new();
         let (mut source, mut destination) = (None, None);
@@ -378,6 +382,31 @@ impl PrimitivePlanner {
         (i.map_or(&[], |i| &TRANSFER[i..]), state)
     }
 
+    /// A Grasp or Release moves only the jaw, where the approach before it ended; when short-term
+    /// recovery has taken the tool away from there, the approach (the grammar's step before,
+    /// of the same grasper toward the same target) runs again first, so the jaw closes or
+    /// opens where it should.
+    fn with_approach(
+        &self,
+        tracker: &TaskTracker,
+        steps: &'static [teleop_protocol::task::Step],
+        tools: &[ArmPose; ARM_COUNT],
+    ) -> &'static [teleop_protocol::task::Step] {
+        let (Some(first), Some(i)) = (steps.first(), TRANSFER.len().checked_sub(steps.len())) else { return steps };
+        let jaw_only = matches!(first.mp, MotionPrimitive::GraspGrasperPeg | MotionPrimitive::ReleaseGrasperPeg);
+        let Some(before) = i.checked_sub(1).map(|b| &TRANSFER[b]) else { return steps };
+        if !jaw_only || before.grasper != first.grasper || before.target != first.target || TRANSFER[i] != *first {
+            return steps;
+        }
+        let src = tracker.source_pole(Grasper::Left).unwrap_or(0);
+        let dst = tracker.destination_pole(first.grasper).unwrap_or(0);
+        let at = tools[self.parts.arms.arm(first.grasper)].position_m;
+        match self.parts.board.position(first.target, first.grasper, src, dst) {
+            Some(goal) if (goal - at).norm() > self.parts.planner.reached_m => &TRANSFER[i - 1..],
+            _ => steps,
+        }
+    }
+
     /// A step's goal: the board's position, the arm's orientation, the MP's learned end jaw.
     fn goal(
         &self,
@@ -398,7 +427,7 @@ impl PrimitivePlanner {
         goal
     }
 
-    /// Each tool that ends near a pole or a peg moves to its rest.
+    /// Each tool that ends near a pole or a peg, or outside the field of view, moves to its rest.
     fn clear_moves(&self, tracker: &TaskTracker, poses: &mut [ArmPose; ARM_COUNT], out: &mut Vec<PlannedStep>) {
         let p = &self.parts;
         for arm in 0..ARM_COUNT {
@@ -406,7 +435,9 @@ impl PrimitivePlanner {
             let near_pole = poles(&p.board)
                 .any(|(a, b)| (closest_on_segment(&at, &a, &b) - at).norm() < p.planner.clear_distance_m);
             let near_peg = tracker.pegs().iter().any(|q| (q.position_m - at).norm() < p.planner.clear_distance_m);
-            if !(near_pole || near_peg) {
+            let (lo, hi) = p.field_of_view_m;
+            let outside = (0..3).any(|i| !(lo[i]..=hi[i]).contains(&at[i]));
+            if !(near_pole || near_peg || outside) {
                 continue;
             }
             let g = p.arms.grasper(arm);
@@ -735,6 +766,10 @@ impl LongTermPlanner for PrimitivePlanner {
     fn report(&self) -> Option<PlanReport> {
         self.report.clone()
     }
+
+    fn holds_peg(&self, arm: usize) -> bool {
+        self.tracker.as_ref().is_some_and(|t| t.pegs().iter().any(|p| p.held_by.get(arm).copied().unwrap_or(false)))
+    }
 }
 
 #[cfg(test)]
@@ -792,6 +827,7 @@ mod tests {
             arms: GrasperArms::default(),
             stop_ms: 300.0,
             speed_limits: SpeedLimits::NONE,
+            field_of_view_m: ([-1.0; 3], [1.0; 3]),
         })
     }
 

@@ -94,6 +94,7 @@ fn parts(cfg: &PatientConfig, library: Arc<DmpLibrary>) -> Arc<PlannerParts> {
             angular_rad_s: cfg.robot.envelope.max_angular_speed_rad_s,
             gripper_rad_s: cfg.robot.envelope.max_gripper_speed_rad_s,
         },
+        field_of_view_m: (cfg.task.safe_state.field_of_view_min_m, cfg.task.safe_state.field_of_view_max_m),
     })
 }
 

@@ -147,6 +147,15 @@ r = s["reset"]
 print(f"  resets sent {r['resets_sent']}, received {r['resets_received']}; E-Stop left only by reset: {r['estop_left_only_by_reset']}")
 rmse = s["position_rmse_mm"]
 print(f"  position RMSE vs commanded path (teleoperation + short-term): {rmse:.3f} mm" if rmse is not None else "  position RMSE: n/a")
+lt = s.get("long_term") or {}
+if lt.get("episodes"):
+    plan = lt.get("plan") or {}
+    steps = " > ".join(f"{x['mp']} ({x['model']})" for x in plan.get("steps", []))
+    why = plan.get("fallback_reason")
+    print(f"  long-term recovery ({lt.get('kind')}): {steps or 'no step'}" + (f"; fell back: {why}" if why else ""))
+    if lt.get("safe_state_reached") is not None:
+        failed = ", ".join(lt.get("failed") or []) or "none"
+        print(f"  safe state reached: {lt['safe_state_reached']} (failed criteria: {failed}) after {lt['time_to_safe_state_s']:.1f} s")
 rec = s.get("recognition")
 if rec and rec["all"]["accuracy"] is not None:
     t = rec["teleoperation"]["accuracy"]

@@ -26,11 +26,20 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     let ports = free_ports(4);
     let (p_patient, p_relay, p_console, p_rogue) = (ports[0], ports[1], ports[2], ports[3]);
     let profile = workspace_file("configs/netem/outage-only.toml");
+    // This test times the mode chain and the reset (E-Stop ≈ 5.3 s): Long-Term Recovery is
+    // the stop in place here; the launcher's CI session runs the primitives planner live.
+    let config = d.join("patient.toml");
+    let shipped = std::fs::read_to_string(workspace_file("configs/patient.toml")).unwrap();
+    let pinned = shipped.replace("kind = \"primitives\"", "kind = \"decelerate_to_stop\"");
+    assert!(pinned.contains("kind = \"decelerate_to_stop\""), "configs/patient.toml: no [long_term] kind to pin");
+    std::fs::write(&config, pinned).unwrap();
 
     let mut patient = Proc::spawn(
         "patient",
         Command::new(binary("patient-side"))
             .args(["run", "--session", "5", "--duration-s", "60", "--listen", &endpoint(p_patient)])
+            .arg("--config")
+            .arg(&config)
             .arg("--record")
             .arg(d.join("session.mcap"))
             .arg("--summary-out")

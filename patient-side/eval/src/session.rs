@@ -5,7 +5,9 @@
 //!
 //! The harness plays the surgeon: it does not move during E-Stop and presses reset at the
 //! next iteration (a long burst can exceed `T_max`); samples in Long-Term Recovery and
-//! E-Stop are marked and left out of the path metrics, as in the live metrics.
+//! E-Stop are marked and left out of the path metrics, as in the live metrics. Long-Term
+//! Recovery is the stop in place here, whatever `[long_term]` names: these sessions score
+//! short-term recovery; `crate::interruptions` scores the long-term planners.
 //!
 //! Beside the sampled poses of the whole session, every Short-Term Recovery episode that a
 //! timer trigger starts is kept at every control iteration until the mode changes, and scored
@@ -27,6 +29,7 @@ use crate::path::{segment_errors, ErrorSums, DTW_BAND_S};
 use crate::stream::{Delivery, TrialStream};
 use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand};
 use patient_core::horizon::HorizonCounters;
+use patient_core::predictor::DecelerateToStop;
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
 use patient_stack::tick::PatientLoop;
@@ -206,7 +209,11 @@ pub fn run_session(
     let mut arms: [SimulatedArm; ARM_COUNT] = std::array::from_fn(|_| SimulatedArm::new(cfg.robot.clone()));
     let first = stream.poses.first().copied().unwrap_or([ArmPose::identity(); ARM_COUNT]);
     let mut anchors = place_arms(&mut arms, &first, cfg, opts.poses_in_task_frame);
-    let mut patient = PatientLoop::new(cfg, SESSION_ID, std::array::from_fn(|a| arms[a].measured()));
+    // Long-Term Recovery here is the stop in place whatever `[long_term]` says: these sessions
+    // score short-term recovery (its samples are left out), and `eval interruptions` scores
+    // the long-term planners.
+    let stop = Box::new(DecelerateToStop::new(cfg.predictor.long_term_stop_ms));
+    let mut patient = PatientLoop::with_planner(cfg, SESSION_ID, std::array::from_fn(|a| arms[a].measured()), stop);
     let mut reset_pending = false;
 
     let end_ns = delivery.arrivals.last().map_or(0, |a| a.0).max(stream.send_ns(stream.len().saturating_sub(1)))

@@ -333,6 +333,25 @@ fn sent_motion(rec: &RecordingContents) -> (Vec<SentMotion>, u64) {
     (out, unreadable)
 }
 
+/// `long_term` of the session summary, from the recording's `/patient/long_term` records (so
+/// it survives a crash): the episodes, and the last one's safe state (each criterion), plan
+/// and time to the safe state; `safe_state_reached` is null while no episode ended.
+fn long_term_from_recording(rec: &teleop_record::RecordingContents, patient: &Value) -> Value {
+    let events: Vec<Value> = rec.records(&records::LONG_TERM).filter_map(|r| r.ok().map(|(_, v)| v)).collect();
+    let episodes = events.iter().filter(|e| e["event"] == "plan").count();
+    let last_end = events.iter().rev().find(|e| e["event"] == "end");
+    let last_plan = events.iter().rev().find(|e| e["event"] == "plan");
+    json!({
+        "kind": patient.get("long_term").and_then(|l| l.get("kind")).cloned().unwrap_or(Value::Null),
+        "episodes": episodes,
+        "safe_state_reached": last_end.map(|e| e["safe_state_reached"].clone()),
+        "safe_state": last_end.map(|e| e["safe_state"].clone()),
+        "failed": last_end.map(|e| e["failed"].clone()),
+        "time_to_safe_state_s": last_end.map(|e| e["time_to_safe_state_s"].clone()),
+        "plan": last_end.or(last_plan).map(|e| e["plan"].clone()),
+    })
+}
+
 fn summarize(a: SummarizeArgs) -> Result<()> {
     let patient_rec = read_recording(&a.patient_mcap)?;
     let patient = match &a.patient_summary {
@@ -383,6 +402,7 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
         },
         "position_rmse_mm": path_report.as_ref().and_then(|r| r.position_rmse_mm),
         "recognition": console_rec.as_ref().and_then(|c| live_accuracy::live_accuracy(&patient_rec, c)),
+        "long_term": long_term_from_recording(&patient_rec, &patient),
         "path_error": path_report,
         "controller": patient.get("controller").cloned().unwrap_or(Value::Null),
         // Switches to Short-Term Recovery whose awaited packet then arrived (late, not lost).

@@ -93,6 +93,8 @@ fn start_recording(opts: &NodeOptions, time_offset_ns: u64) -> Result<(Recording
     meta.insert("node".into(), "patient-side".into());
     meta.insert("session_id".into(), opts.session_id.to_string());
     meta.insert("config_toml".into(), opts.config_text.clone());
+    // Every key with the value it ran with (resim reads this; a file may leave keys out).
+    meta.insert("config_effective_toml".into(), toml::to_string(&opts.config).unwrap_or_default());
     meta.insert("timer".into(), format!("{:?}", opts.config.timer.kind));
     let mut rec = Recorder::create(path, time_offset_ns, meta)?;
     rec.add_topics(&[
@@ -107,6 +109,7 @@ fn start_recording(opts: &NodeOptions, time_offset_ns: u64) -> Result<(Recording
         records::MONITOR.channel(),
         records::MALFORMED.channel(),
         records::RECOGNIZED_MP.channel(),
+        records::LONG_TERM.channel(),
         records::TOOL_POSE[0].channel(),
         records::TOOL_POSE[1].channel(),
         records::TF.channel(),
@@ -387,6 +390,9 @@ struct LoopOutcome {
     rss_kb_start: Option<u64>,
     resets_received: u64,
     mode_events_undelivered: u64,
+    /// Long-Term Recovery episodes begun, and the last one's end record (plan, safe state).
+    long_term_episodes: u64,
+    long_term_last: Option<Value>,
 }
 
 /// The control loop (this thread): inputs → [`PatientLoop::tick`] → setpoints, status, mode
@@ -416,6 +422,8 @@ fn control_loop(
         rss_kb_start: rss_kb(),
         resets_received: 0,
         mode_events_undelivered: 0,
+        long_term_episodes: 0,
+        long_term_last: None,
     };
     let mut fault_log = RateLimiter::new(1_000_000_000);
     let mut last_monitor_record = 0u64;
@@ -453,7 +461,7 @@ fn control_loop(
             let executed = ExecutedRecord::new(s.mode.name(), s.origin.name(), s.head_seq, &s.delta);
             recording.send(&records::COMMAND_EXECUTED, now, executed);
         }
-        let reanchored_at = tick.reanchored_at.map(|m| m.each_ref().map(PoseRecord::from));
+        let reanchored_at = tick.measured.map(|m| m.each_ref().map(PoseRecord::from));
         recording.send(
             &records::PATIENT_TICK,
             now,
@@ -534,6 +542,7 @@ fn publish_tick(
         let stats = out.patient.controller().monitor_stats();
         st.command_period_ns = (stats.samples > 0 && stats.median_ns > 0.0).then(|| stats.median_ns.round() as u64);
     }
+    record_long_term(tick, now, recording, out);
     for t in &s.transitions {
         let event_seq = out.transitions.push(*t);
         let ev = ModeEvent {
@@ -555,6 +564,40 @@ fn publish_tick(
         } else {
             tracing::info!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
         }
+    }
+}
+
+/// Long-term recovery's plan when it starts and its safe state when it ends: recorded on
+/// `/patient/long_term`, logged, and kept for the summary.
+fn record_long_term(tick: &TickOutput, now: u64, recording: &Recording, out: &mut LoopOutcome) {
+    let began = tick.step.transitions.iter().any(|t| t.to == Mode::LongTermRecovery);
+    if !began && tick.safe_state.is_none() {
+        return;
+    }
+    let plan = out.patient.controller().long_term_report();
+    let steps = plan.as_ref().map_or(String::new(), |p| {
+        p.steps.iter().map(|s| format!("{} (arm {}, {})", s.mp, s.arm, s.model)).collect::<Vec<_>>().join(" > ")
+    });
+    if began {
+        out.long_term_episodes += 1;
+        let fallback = plan.as_ref().and_then(|p| p.fallback_reason.clone());
+        tracing::info!(plan = %steps, fallback = ?fallback, "long-term recovery: plan");
+        recording.send(&records::LONG_TERM, now, json!({"event": "plan", "plan": plan}));
+    }
+    if let Some(safe) = tick.safe_state {
+        let time_to_safe_state_s =
+            plan.as_ref().and_then(|p| p.ended_ns.map(|e| e.saturating_sub(p.started_ns) as f64 / 1e9));
+        tracing::info!(reached = safe.reached(), failed = ?safe.failures(), time_to_safe_state_s, "long-term recovery: safe state checked");
+        let end = json!({
+            "event": "end",
+            "safe_state_reached": safe.reached(),
+            "safe_state": safe,
+            "failed": safe.failures(),
+            "time_to_safe_state_s": time_to_safe_state_s,
+            "plan": plan,
+        });
+        recording.send(&records::LONG_TERM, now, end.clone());
+        out.long_term_last = Some(end);
     }
 }
 
@@ -738,6 +781,21 @@ fn rss_kb() -> Option<u64> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
+/// `long_term` of the summary: the planner, the episodes, and the last episode's safe state
+/// (each criterion, from the measured poses) and plan (MPs, model per MP, time to the safe
+/// state).
+fn long_term_summary(opts: &NodeOptions, o: &LoopOutcome) -> Value {
+    let last = o.long_term_last.as_ref();
+    json!({
+        "kind": opts.config.long_term.kind.name,
+        "episodes": o.long_term_episodes,
+        "safe_state_reached": last.map(|l| l["safe_state_reached"].clone()),
+        "safe_state": last.map(|l| l["safe_state"].clone()),
+        "time_to_safe_state_s": last.map(|l| l["time_to_safe_state_s"].clone()),
+        "plan": last.map_or_else(|| json!(o.patient.controller().long_term_report()), |l| l["plan"].clone()),
+    })
+}
+
 /// The exit summary (stdout and `--summary-out`).
 fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &Shared, recording: &Recording) -> Value {
     let controller = o.patient.controller();
@@ -771,6 +829,7 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "motion_context_refused": controller.motion_context().refused,
         "horizon_predictor": tc.predictor,
         "horizons": controller.horizon_counters(),
+        "long_term": long_term_summary(opts, o),
         "max_ik_error_mm": sh.max_ik_error_m.lock().map(|m| *m * 1e3).unwrap_or(f64::NAN),
         "rss_kb_start": o.rss_kb_start,
         "rss_kb_end": rss_kb(),

@@ -118,11 +118,15 @@ pub struct ResimReport {
 /// Replays `path` through the loop its recorded configuration describes.
 pub fn resim(path: &Path) -> Result<ResimReport> {
     let rec = read_recording(path).with_context(|| format!("reading {}", path.display()))?;
-    let toml = rec
-        .metadata
-        .get("config_toml")
+    let effective = rec.metadata.get("config_effective_toml").filter(|t| !t.is_empty());
+    let toml = effective
+        .or_else(|| rec.metadata.get("config_toml"))
         .ok_or_else(|| anyhow!("{}: no config_toml in the metadata (not a patient recording?)", path.display()))?;
-    let cfg = PatientConfig::parse(toml).context("the recorded configuration")?;
+    let mut cfg = PatientConfig::parse(toml).context("the recorded configuration")?;
+    if effective.is_none() && !toml.contains("[long_term]") {
+        // Recorded before Long-Term Recovery had a kind: it was the stop in place.
+        cfg.long_term.kind = &patient_stack::registry::DECELERATE_TO_STOP;
+    }
     let session_id: u32 = rec
         .metadata
         .get("session_id")
@@ -307,7 +311,7 @@ mod tests {
                 rec.record(&records::COMMAND_EXECUTED, now, &v).unwrap();
                 executed += 1;
             }
-            let reanchored_at = out.reanchored_at.map(|m| m.each_ref().map(records::PoseRecord::from));
+            let reanchored_at = out.measured.map(|m| m.each_ref().map(records::PoseRecord::from));
             let tick =
                 TickRecord { now_ns: now, packets: consumed, resets, reanchored_at, motion_context: None, horizon };
             rec.record(&records::PATIENT_TICK, now, &tick).unwrap();

@@ -140,6 +140,9 @@ impl PlannerConfig {
     }
 }
 
+/// The jaw's settling tolerance per metre of `settle_tolerance_m` (1 mm ↔ 0.01 rad).
+const JAW_TOLERANCE_RAD_PER_M: f64 = 10.0;
+
 /// Whether an arm may be sent to a pose (task frame): the assembly checks the envelope and
 /// the inverse kinematics.
 pub type Reachable = Box<dyn Fn(usize, &ArmPose) -> bool + Send>;
@@ -236,6 +239,9 @@ struct Active {
 
 struct Run {
     plan: Plan,
+    /// Each step's duration, its DMP's stretched to keep within the speed limits (computed
+    /// with the plan, so no step start costs a rollout on the 1 kHz path).
+    durations: Vec<f64>,
     active: Option<Active>,
     commanded: [ArmPose; ARM_COUNT],
     coast_m_s: [Vector3<f64>; ARM_COUNT],
@@ -455,13 +461,8 @@ impl PrimitivePlanner {
         let s = &run.plan.steps[index];
         let from = run.commanded[s.arm];
         let dmp = p.library.by_mp.get(&s.mp);
-        let resume = self.onsets[s.arm]
-            .filter(|(mp, _, _)| index == 0 && *mp == s.mp)
-            .map(|(_, onset_ns, origin)| (origin, now_ns.saturating_sub(onset_ns) as f64 / 1e9));
-        let origin = resume.map_or(from, |(o, _)| o);
-        let duration_s = dmp.map_or(1.0, |d| {
-            d.duration_s * self.time_scale(d, &origin, &from, &velocity, &s.goal, resume.map_or(0.0, |r| r.1))
-        });
+        let resume = self.resumed(index, s, now_ns);
+        let duration_s = run.durations.get(index).copied().unwrap_or(1.0);
         // A resumed DMP is that far into its (scaled) duration.
         let begun_at_s = match (dmp, resume) {
             (Some(d), Some((_, e))) => (e * duration_s / d.duration_s).min(duration_s),
@@ -492,6 +493,33 @@ impl PrimitivePlanner {
         }
     }
 
+    /// Where the MP under way began and how long ago, when step `index` is its resumption.
+    fn resumed(&self, index: usize, s: &PlannedStep, now_ns: u64) -> Option<(ArmPose, f64)> {
+        self.onsets[s.arm]
+            .filter(|(mp, _, _)| index == 0 && *mp == s.mp)
+            .map(|(_, onset_ns, origin)| (origin, now_ns.saturating_sub(onset_ns) as f64 / 1e9))
+    }
+
+    /// Every step's duration (module docs: within the speed limits), each step starting where
+    /// the plan has its arm by then (the first from the executed pose and velocity).
+    fn durations(&self, plan: &Plan, executed: &[ArmPose; ARM_COUNT], now_ns: u64) -> Vec<f64> {
+        let mut at = *executed;
+        let mut out = Vec::with_capacity(plan.steps.len());
+        for (i, s) in plan.steps.iter().enumerate() {
+            let velocity = if i == 0 { self.velocity[s.arm] } else { PoseVelocity::default() };
+            let duration = self.parts.library.by_mp.get(&s.mp).map_or(1.0, |d| {
+                let (origin, elapsed) = self.resumed(i, s, now_ns).unwrap_or((at[s.arm], 0.0));
+                d.duration_s * self.time_scale(d, &origin, &at[s.arm], &velocity, &s.goal, elapsed)
+            });
+            out.push(duration);
+            at[s.arm] = s.goal;
+            if let Some((a, to)) = s.companion {
+                at[a] = to;
+            }
+        }
+        out
+    }
+
     /// The shortest duration of a minimum-jerk line within the speed limits' margin (its peak
     /// speed is 1.875 × distance / duration).
     fn line_duration(&self, line: &Line) -> f64 {
@@ -507,7 +535,8 @@ impl PrimitivePlanner {
     }
 
     /// How much slower than learned a step must run to keep within the speed limits: its
-    /// rollout without obstacles, at 2 ms, and its peak speeds against the limits' margin.
+    /// rollout without obstacles (approximate forcing, 2 ms steps, over 1.5 × its duration,
+    /// where the peaks are) and its peak speeds against the limits' margin.
     fn time_scale(
         &self,
         dmp: &CartesianDmp,
@@ -518,9 +547,9 @@ impl PrimitivePlanner {
         elapsed_s: f64,
     ) -> f64 {
         let p = &self.parts;
-        let mut state = dmp.resume_state(origin, from, velocity, goal, elapsed_s, dmp.duration_s);
+        let mut state = dmp.resume_state(origin, from, velocity, goal, elapsed_s, dmp.duration_s).approximate();
         let mut peak = [0.0f64; 3];
-        let steps = (p.planner.max_duration_factor * dmp.duration_s / 2e-3).ceil() as usize;
+        let steps = (p.planner.max_duration_factor.min(1.5) * dmp.duration_s / 2e-3).ceil() as usize;
         for _ in 0..steps {
             state.step(dmp, 2e-3, &NoObstacles);
             let v = state.velocity();
@@ -551,8 +580,10 @@ impl PrimitivePlanner {
                 settled: None,
             })
             .collect();
+        let durations = self.durations(&plan, &executed, start.now_ns);
         let mut run = Run {
             plan,
+            durations,
             active: None,
             commanded: executed,
             coast_m_s: self.velocity.map(|v| v.linear_m_s),
@@ -604,7 +635,11 @@ impl PrimitivePlanner {
                 (Some(state), _) => {
                     let dmp = &parts.library.by_mp[&step.mp];
                     let pose = state.step(dmp, dt_s, &push);
-                    (pose, state.settled(parts.planner.settle_tolerance_m))
+                    // The jaw settles too, so the next step starts from rest as it was planned.
+                    let jaw_tol = parts.planner.settle_tolerance_m * JAW_TOLERANCE_RAD_PER_M;
+                    let jaw_settled = (pose.gripper_rad - step.goal.gripper_rad).abs() < jaw_tol
+                        && state.velocity().gripper_rad_s.abs() < jaw_tol;
+                    (pose, state.settled(parts.planner.settle_tolerance_m) && jaw_settled)
                 }
                 (None, Some(line)) => {
                     let t = act.elapsed_s - act.begun_at_s;

@@ -216,7 +216,7 @@ impl LongTermConfig {
 impl Default for LongTermConfig {
     fn default() -> Self {
         Self {
-            kind: &registry::DECELERATE_TO_STOP,
+            kind: &registry::PRIMITIVES,
             library: Self::SHIPPED.into(),
             primitives: patient_primitives::planner::PlannerConfig::default(),
         }

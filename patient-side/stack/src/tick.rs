@@ -29,6 +29,9 @@ pub struct TickOutput {
     pub setpoints: [ArmPose; ARM_COUNT],
     /// The measured poses the reference was re-anchored at, when a reset was honoured.
     pub reanchored_at: Option<[ArmPose; ARM_COUNT]>,
+    /// The measured poses the tick read (to re-anchor, or to check the safe state when
+    /// Long-Term Recovery ended): what a recording keeps so that resim reads the same.
+    pub measured: Option<[ArmPose; ARM_COUNT]>,
     /// The safe state checked from the measured poses, when Long-Term Recovery ended.
     pub safe_state: Option<SafeStateReport>,
 }
@@ -133,7 +136,7 @@ impl PatientLoop {
         let executed = self.task_frame.to_task(&setpoints);
         self.controller.observe_executed(now_ns, &executed);
         self.judge.observe(&executed);
-        TickOutput { step, setpoints, reanchored_at, safe_state }
+        TickOutput { step, setpoints, reanchored_at, measured: measured_now, safe_state }
     }
 
     /// The envelope's clamps of both arms so far.

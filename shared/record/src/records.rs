@@ -56,6 +56,9 @@ pub const COMMAND_EXECUTED: Topic<ExecutedRecord> = Topic::new("/patient/command
 pub const PATIENT_MODE_EVENT: Topic<ModeEventRecord> = Topic::new("/patient/mode_event", schemas::MODE_EVENT);
 /// One control iteration's inputs, for resim.
 pub const PATIENT_TICK: Topic<TickRecord> = Topic::new("/patient/tick", schemas::PATIENT_TICK);
+/// Long-term recovery: the plan when it starts (`"event": "plan"`) and, when it ends, the plan
+/// as run and the safe state checked from the measured poses (`"event": "end"`).
+pub const LONG_TERM: Topic<Value> = Topic::new("/patient/long_term", schemas::STATS);
 /// The control loop's start time.
 pub const LOOP_START: Topic<LoopStartRecord> = Topic::new("/patient/loop_start", schemas::STATS);
 /// A surgeon reset request as the patient received it.
@@ -282,6 +285,8 @@ pub struct TickRecord {
     pub now_ns: u64,
     pub packets: Vec<TickPacket>,
     pub resets: u32,
+    /// The measured poses the tick read: to re-anchor after a reset, or to check the safe
+    /// state when Long-Term Recovery ended (the name is the first use's).
     pub reanchored_at: Option<[PoseRecord; ARM_COUNT]>,
     /// The recognizer output the controller's `MotionContext` slot took before this
     /// iteration, if a new one came (absent in recordings from before the recognizer).

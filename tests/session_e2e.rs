@@ -247,3 +247,87 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     assert!(relay_rec.on_topic(records::NETEM_STATS.name).count() >= 5);
     assert!(relay_rec.metadata.get("profile_toml").is_some_and(|t| t.contains("duration_s")));
 }
+
+/// The surgeon aborts the autonomy: real processes on loopback, the default configuration
+/// (the primitives planner), the 4 s outage during a synthetic trial's first transfer (so
+/// there is a transfer to complete). One second into Long-Term Recovery the console
+/// aborts (re-sending until acknowledged); the patient stops the plan and latches E-Stop at
+/// once, its mode event acknowledges the abort, and only the reset resumes teleoperation.
+#[test]
+fn an_abort_stops_the_plan_at_once_and_only_a_reset_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let ports = free_ports(3);
+    let (p_patient, p_relay, p_console) = (ports[0], ports[1], ports[2]);
+    let profile = workspace_file("configs/netem/outage-only.toml");
+    let mut patient = Proc::spawn(
+        "patient",
+        Command::new(binary("patient-side"))
+            .args(["run", "--session", "6", "--duration-s", "60", "--listen", &endpoint(p_patient)])
+            .arg("--record")
+            .arg(d.join("session.mcap")),
+        d,
+    );
+    let mut relay = Proc::spawn(
+        "relay",
+        Command::new(binary("netem-relay"))
+            .args(["run", "--session", "6", "--duration-s", "20", "--listen", &endpoint(p_relay)])
+            .args(["--connect", &endpoint(p_patient)])
+            .arg("--profile")
+            .arg(&profile),
+        d,
+    );
+    std::thread::sleep(Duration::from_millis(800));
+    let mut console = Proc::spawn(
+        "console",
+        Command::new(binary("master-console"))
+            .args(["stream", "--session", "6", "--duration-s", "13", "--source", "synthetic:7"])
+            .args(["--abort-after-long-term-s", "1", "--reset-after-estop-s", "2"])
+            .args(["--listen", &endpoint(p_console), "--connect", &endpoint(p_relay)])
+            .args(["--connect", &endpoint(p_patient)]),
+        d,
+    );
+    let c = console.wait(Duration::from_secs(40));
+    assert!(c.success(), "console failed:\n{}", console.log());
+    relay.terminate();
+    patient.terminate();
+    assert!(relay.wait(Duration::from_secs(30)).success(), "relay failed:\n{}", relay.log());
+    assert!(patient.wait(Duration::from_secs(30)).success(), "patient failed:\n{}", patient.log());
+    let summary = patient.stdout_json();
+    let console_stats = console.stdout_json();
+    let ctx = || format!("patient summary:\n{summary:#}\nconsole:\n{console_stats:#}\npatient log:\n{}", patient.log());
+
+    let transitions = summary["mode_transitions"].as_array().unwrap();
+    let at = |to: &str, reason: &str| {
+        transitions
+            .iter()
+            .find(|t| t["to"] == to && t["reason"] == reason)
+            .and_then(|t| t["time_s"].as_f64())
+            .unwrap_or_else(|| panic!("no transition to {to} ({reason}): {}", ctx()))
+    };
+    let entered = at("long_term_recovery", "CommunicationLost");
+    let aborted = at("e_stop", "SurgeonAbort");
+    let resumed = at("teleoperation", "SurgeonReset");
+    assert!(
+        aborted - entered > 0.9 && aborted - entered < 2.0,
+        "abort {:.2} s into the plan: {}",
+        aborted - entered,
+        ctx()
+    );
+    assert!(resumed > aborted, "{}", ctx());
+    assert!(!transitions.iter().any(|t| t["reason"] == "SafeStateReached"), "the plan did not finish: {}", ctx());
+    assert_eq!(summary["controller"]["aborts_honoured"].as_u64(), Some(1), "{}", ctx());
+    assert!(console_stats["aborts_sent"].as_u64().unwrap() >= 1, "{}", ctx());
+    assert_eq!(console_stats["aborts_acknowledged"].as_u64(), Some(1), "{}", ctx());
+    // The judge still checks the state the abort left.
+    assert_eq!(summary["long_term"]["episodes"].as_u64(), Some(1), "{}", ctx());
+    assert!(summary["long_term"]["safe_state"].is_object(), "{}", ctx());
+    // The abort is recorded, so resim replays it bit for bit.
+    let resim = std::process::Command::new(binary("patient-side"))
+        .args(["resim", "--json"])
+        .arg(d.join("session.mcap"))
+        .output()
+        .expect("resim");
+    let r: serde_json::Value = serde_json::from_slice(&resim.stdout).expect("resim json");
+    assert_eq!(r["identical"], true, "{r:#}");
+}

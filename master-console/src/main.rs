@@ -20,7 +20,9 @@ use teleop_node::net::open_session;
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::task::MotionPrimitive;
-use teleop_protocol::wire::{flags, Message, Mode, ResetRequest, SurgeonCommand, ARM_COUNT};
+use teleop_protocol::wire::{
+    flags, AbortRequest, Message, Mode, ResetRequest, SurgeonCommand, TransitionReason, ARM_COUNT,
+};
 use teleop_record::records::{
     self, CommandRecord, FeedbackRecord, ModeEventRecord, MotionPrimitiveRecord, ResetRecord,
 };
@@ -105,6 +107,11 @@ struct NodeArgs {
     /// Send a reset at this time (seconds since streaming started; repeatable).
     #[arg(long, value_name = "SECONDS")]
     reset_at_s: Vec<f64>,
+    /// Abort the autonomy this many seconds after seeing the patient enter Long-Term Recovery:
+    /// the plan stops and E-Stop latches at once. Re-sent every 200 ms until the patient
+    /// acknowledges it (its mode event long_term_recovery → e_stop, SurgeonAbort).
+    #[arg(long, value_name = "SECONDS")]
+    abort_after_long_term_s: Option<f64>,
     /// Read the keyboard: `r` + Enter sends a reset.
     #[arg(long)]
     interactive: bool,
@@ -437,12 +444,63 @@ struct Observed {
     estop_entries: AtomicU64,
     last_mode: Mutex<Option<Mode>>,
     estop_seen_at: Mutex<Option<Instant>>,
+    /// When the patient last entered Long-Term Recovery, and whether an abort of it was
+    /// acknowledged since.
+    long_term_seen_at: Mutex<Option<Instant>>,
+    abort_acknowledged: AtomicBool,
+    aborts_acknowledged: AtomicU64,
+}
+
+/// `--abort-after-long-term-s`: the abort of the autonomy, re-sent until acknowledged.
+#[derive(Default)]
+struct AbortSender {
+    sent: u32,
+    send_errors: u64,
+    last_sent: Option<Instant>,
+}
+
+impl AbortSender {
+    /// Interval between re-sends of an unacknowledged abort.
+    const RETRY: Duration = Duration::from_millis(200);
+
+    fn poll(
+        &mut self,
+        a: &NodeArgs,
+        observed: &Observed,
+        abort_pub: &zenoh::pubsub::Publisher<'_>,
+        record_tx: &teleop_record::RecordSender,
+        clock: &MonotonicClock,
+    ) {
+        let Some(after) = a.abort_after_long_term_s else { return };
+        let in_long_term = observed.last_mode.lock().is_ok_and(|m| *m == Some(Mode::LongTermRecovery));
+        let due =
+            observed.long_term_seen_at.lock().is_ok_and(|t| t.is_some_and(|t| t.elapsed().as_secs_f64() >= after));
+        let acked = observed.abort_acknowledged.load(Ordering::SeqCst);
+        if !in_long_term || !due || acked || self.last_sent.is_some_and(|t| t.elapsed() < Self::RETRY) {
+            return;
+        }
+        self.sent += 1;
+        self.last_sent = Some(Instant::now());
+        let r = AbortRequest { session_id: a.session, request_id: self.sent, time_ns: unix_time_ns() };
+        if let Err(e) = abort_pub.put(Message::AbortRequest(r.clone()).encode()).wait() {
+            self.send_errors += 1;
+            tracing::warn!(error = %e, request_id = r.request_id, "could not send the abort");
+        }
+        let record = ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns, abort: true };
+        record_tx.send(&records::RESET_SENT, clock.now_ns(), record);
+        tracing::warn!(request_id = r.request_id, "sent an abort of the autonomy");
+    }
 }
 
 fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: String, rate_hz: f64) -> Result<()> {
     if let Some(d) = a.reset_after_estop_s {
         if !(d >= 0.0 && d.is_finite()) {
             return Err(anyhow!("--reset-after-estop-s must be ≥ 0 seconds, got {d}"));
+        }
+    }
+    if let Some(d) = a.abort_after_long_term_s {
+        if !(d >= 0.0 && d.is_finite()) {
+            return Err(anyhow!("--abort-after-long-term-s must be ≥ 0 seconds, got {d}"));
         }
     }
     tracing::info!(source = %describe, "console starting");
@@ -457,6 +515,8 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         .map_err(|e| anyhow!("publisher {}: {e}", keys.console_cmd))?;
     let reset_pub =
         session.declare_publisher(keys.reset.clone()).wait().map_err(|e| anyhow!("publisher {}: {e}", keys.reset))?;
+    let abort_pub =
+        session.declare_publisher(keys.abort.clone()).wait().map_err(|e| anyhow!("publisher {}: {e}", keys.abort))?;
 
     let clock = MonotonicClock::new();
     let time_offset_ns = unix_time_ns();
@@ -500,6 +560,17 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
                 }
                 if let Ok(mut m) = obs.last_mode.lock() {
                     *m = Some(e.to);
+                }
+                if e.to == Mode::LongTermRecovery {
+                    if let Ok(mut t) = obs.long_term_seen_at.lock() {
+                        *t = Some(Instant::now());
+                    }
+                    obs.abort_acknowledged.store(false, Ordering::SeqCst);
+                }
+                if e.reason == TransitionReason::SurgeonAbort {
+                    obs.aborts_acknowledged.fetch_add(1, Ordering::Relaxed);
+                    obs.abort_acknowledged.store(true, Ordering::SeqCst);
+                    tracing::warn!("the patient acknowledged the abort: the autonomy stopped");
                 }
                 if e.to == Mode::EStop {
                     obs.estop_entries.fetch_add(1, Ordering::Relaxed);
@@ -594,6 +665,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
     let mut pending_reset_at: Vec<f64> = a.reset_at_s.clone();
     pending_reset_at.sort_by(|x, y| x.total_cmp(y));
     let mut estop_handled_at: Option<Instant> = None;
+    let mut aborts = AbortSender::default();
     let mut send_errors = 0u64;
     let mut reset_send_errors = 0u64;
     let mut buf = Vec::with_capacity(128);
@@ -633,6 +705,8 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
 
         patient_watch.check(&observed);
 
+        aborts.poll(&a, &observed, &abort_pub, &record_tx, &clock);
+
         // Resets.
         let mut reset_now = key_reset.swap(false, Ordering::SeqCst);
         while pending_reset_at.first().is_some_and(|t| *t <= t_s) {
@@ -654,7 +728,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
                 reset_send_errors += 1;
                 tracing::warn!(error = %e, request_id = r.request_id, "could not send the surgeon reset");
             }
-            let record = ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns };
+            let record = ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns, abort: false };
             record_tx.send(&records::RESET_SENT, clock.now_ns(), record);
             tracing::info!(request_id = r.request_id, t_s, "sent surgeon reset");
         }
@@ -675,6 +749,9 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         "reset_send_errors": reset_send_errors,
         "duration_s": elapsed_s,
         "resets_sent": resets_sent,
+        "aborts_sent": aborts.sent,
+        "abort_send_errors": aborts.send_errors,
+        "aborts_acknowledged": observed.aborts_acknowledged.load(Ordering::Relaxed),
         "feedback_received": observed.feedback.load(Ordering::Relaxed),
         "mode_events_received": observed.mode_events.load(Ordering::Relaxed),
         "estop_entries_seen": observed.estop_entries.load(Ordering::Relaxed),

@@ -280,6 +280,9 @@ pub struct ControllerCounters {
     pub ignored_in_estop: u64,
     pub resets_honoured: u64,
     pub resets_ignored: u64,
+    /// Surgeon aborts that stopped Long-Term Recovery, and those that came in another mode.
+    pub aborts_honoured: u64,
+    pub aborts_ignored: u64,
     pub predictor_faults: u64,
 }
 
@@ -315,6 +318,7 @@ pub struct RecoveryController {
     velocity_m_s: [Vector3<f64>; ARM_COUNT],
     last_step_ns: Option<u64>,
     reset_requested: bool,
+    abort_requested: bool,
     counters: ControllerCounters,
     transitions: Vec<ModeTransition>,
     /// The latest recognized activity (`crate::context`); cleared when a reset is honoured.
@@ -353,6 +357,7 @@ impl RecoveryController {
             velocity_m_s: [Vector3::zeros(); ARM_COUNT],
             last_step_ns: None,
             reset_requested: false,
+            abort_requested: false,
             counters: ControllerCounters::default(),
             transitions: Vec::new(),
             context: ContextSlot::default(),
@@ -439,6 +444,25 @@ impl RecoveryController {
         self.reset_requested = true;
     }
 
+    /// The surgeon aborted the autonomy; honoured at the next step if in Long-Term Recovery
+    /// (the plan stops and E-Stop latches at once), counted and ignored otherwise.
+    pub fn request_abort(&mut self) {
+        self.abort_requested = true;
+    }
+
+    /// Phase 1b: an abort stops Long-Term Recovery's plan: E-Stop now.
+    fn honour_abort(&mut self, now_ns: u64) {
+        if !std::mem::take(&mut self.abort_requested) {
+            return;
+        }
+        if self.mode == Mode::LongTermRecovery {
+            self.counters.aborts_honoured += 1;
+            self.transition(now_ns, Mode::EStop, TransitionReason::SurgeonAbort);
+        } else {
+            self.counters.aborts_ignored += 1;
+        }
+    }
+
     fn transition(&mut self, now_ns: u64, to: Mode, reason: TransitionReason) {
         if to == self.mode {
             return;
@@ -458,6 +482,7 @@ impl RecoveryController {
         self.last_step_ns = Some(now_ns);
         let mut it = Iteration::default();
         self.honour_reset(now_ns, &mut it);
+        self.honour_abort(now_ns);
         let any_new = self.take_packets(now_ns, packets, &mut it);
         self.run_timers(now_ns, any_new, &mut it);
         self.run_planner(now_ns, &mut it);
@@ -1053,6 +1078,40 @@ mod tests {
         let out = c.step(5002 * MS, &mut [pkt(2501, 5002 * MS, 1e-5)]);
         assert_eq!(out.anchor_base_seq, Some(2500));
         assert!((out.delta.arms[0].delta_position_m.x - 1e-5).abs() < 1e-12, "gap replayed");
+    }
+
+    #[test]
+    fn an_abort_stops_long_term_recovery_at_once_and_is_ignored_elsewhere() {
+        let mut c = controller();
+        c.start(0);
+        c.request_abort();
+        c.step(0, &mut []);
+        assert_eq!((c.mode(), c.counters().aborts_ignored), (Mode::Teleoperation, 1));
+        let mut t = 0;
+        let mut seq = 0;
+        while t < 200 * MS {
+            t += MS;
+            if t % (2 * MS) == 0 {
+                seq += 1;
+                c.step(t, &mut [pkt(seq, t, 1e-5)]);
+            } else {
+                c.step(t, &mut []);
+            }
+        }
+        while c.mode() != Mode::LongTermRecovery && t < 10_000 * MS {
+            t += MS;
+            c.step(t, &mut []);
+        }
+        assert_eq!(c.mode(), Mode::LongTermRecovery);
+        c.request_abort();
+        let out = c.step(t + MS, &mut []);
+        assert_eq!(c.mode(), Mode::EStop, "at the very next iteration");
+        assert_eq!(out.transitions.last().map(|x| x.reason), Some(TransitionReason::SurgeonAbort));
+        assert_eq!(out.delta, BimanualDelta::zero(), "nothing moves in E-Stop");
+        assert_eq!(c.counters().aborts_honoured, 1);
+        c.request_reset();
+        c.step(t + 2 * MS, &mut []);
+        assert_eq!(c.mode(), Mode::Teleoperation, "the reset still leaves E-Stop");
     }
 
     #[test]

@@ -65,6 +65,7 @@ pub struct NodeOptions {
 enum Input {
     Command(ReceivedCommand),
     Reset { request_id: u32, recv_ns: u64 },
+    Abort { request_id: u32, recv_ns: u64 },
 }
 
 #[derive(Clone, Copy)]
@@ -126,6 +127,7 @@ struct Inputs {
     undelivered: Arc<AtomicU64>,
     _cmd_sub: zenoh::pubsub::Subscriber<()>,
     _reset_sub: zenoh::pubsub::Subscriber<()>,
+    _abort_sub: zenoh::pubsub::Subscriber<()>,
 }
 
 /// Subscribes to the surgeon's commands and resets: decode, stamp `recv_ns`, record, hand on.
@@ -133,6 +135,7 @@ fn subscribe_inputs(
     session: &zenoh::Session,
     cmd_key: &str,
     reset_key: &str,
+    abort_key: &str,
     session_id: u32,
     clock: MonotonicClock,
     recording: &Recording,
@@ -178,29 +181,52 @@ fn subscribe_inputs(
         })
         .wait()
         .map_err(|e| anyhow!("subscriber {cmd_key}: {e}"))?;
-    let (reset_rec, reset_undelivered) = (recording.clone(), undelivered.clone());
-    let reset_sub = session
-        .declare_subscriber(reset_key.to_string())
+    let reset_sub = subscribe_requests(session, reset_key, session_id, clock, recording, &tx, &undelivered)?;
+    let abort_sub = subscribe_requests(session, abort_key, session_id, clock, recording, &tx, &undelivered)?;
+    Ok(Inputs { rx, malformed, undelivered, _cmd_sub: cmd_sub, _reset_sub: reset_sub, _abort_sub: abort_sub })
+}
+
+/// Subscribes to the surgeon's resets or aborts on `key` (this session's only): record each
+/// (`/patient/reset`, with its kind) and hand it to the control thread.
+fn subscribe_requests(
+    session: &zenoh::Session,
+    key: &str,
+    session_id: u32,
+    clock: MonotonicClock,
+    recording: &Recording,
+    tx: &mpsc::Sender<Input>,
+    undelivered: &Arc<AtomicU64>,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
+    let (rec, undelivered, tx, key_name) = (recording.clone(), undelivered.clone(), tx.clone(), key.to_string());
+    session
+        .declare_subscriber(key.to_string())
         .callback(move |sample| {
             let now = clock.now_ns();
             if sample.payload().len() > MAX_MESSAGE_LEN {
-                tracing::warn!(len = sample.payload().len(), "ignoring an oversized payload on the reset key");
+                tracing::warn!(len = sample.payload().len(), key = %key_name, "ignoring an oversized payload");
                 return;
             }
-            match Message::decode(&sample.payload().to_bytes()) {
+            let (input, request_id, time_ns) = match Message::decode(&sample.payload().to_bytes()) {
                 Ok(Message::ResetRequest(r)) if r.session_id == session_id => {
-                    let record = ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns };
-                    reset_rec.send(&records::PATIENT_RESET, now, record);
-                    if tx.send(Input::Reset { request_id: r.request_id, recv_ns: now }).is_err() {
-                        reset_undelivered.fetch_add(1, Ordering::Relaxed);
-                    }
+                    (Input::Reset { request_id: r.request_id, recv_ns: now }, r.request_id, r.time_ns)
                 }
-                Ok(_) | Err(_) => tracing::warn!("ignoring a malformed or foreign reset request"),
+                Ok(Message::AbortRequest(r)) if r.session_id == session_id => {
+                    (Input::Abort { request_id: r.request_id, recv_ns: now }, r.request_id, r.time_ns)
+                }
+                Ok(_) | Err(_) => {
+                    tracing::warn!(key = %key_name, "ignoring a malformed or foreign request");
+                    return;
+                }
+            };
+            let abort = matches!(input, Input::Abort { .. });
+            let record = ResetRecord { request_id: request_id.into(), time_ns, abort };
+            rec.send(&records::PATIENT_RESET, now, record);
+            if tx.send(input).is_err() {
+                undelivered.fetch_add(1, Ordering::Relaxed);
             }
         })
         .wait()
-        .map_err(|e| anyhow!("subscriber {reset_key}: {e}"))?;
-    Ok(Inputs { rx, malformed, undelivered, _cmd_sub: cmd_sub, _reset_sub: reset_sub })
+        .map_err(|e| anyhow!("subscriber {key}: {e}"))
 }
 
 /// State shared between the control, robot and feedback threads.
@@ -434,7 +460,7 @@ fn control_loop(
         if deadline_ns.is_some_and(|d| now >= d) {
             break;
         }
-        let resets = drain_inputs(&inputs.rx, &mut packets, &mut out);
+        let (resets, aborts) = drain_inputs(&inputs.rx, &mut packets, &mut out);
         let consumed = if recording.on() { resim::tick_packets(&packets) } else { Vec::new() };
         let context = sh.context_slot.try_lock().ok().and_then(|mut slot| slot.take());
         if let Some(ctx) = context {
@@ -469,6 +495,7 @@ fn control_loop(
                 now_ns: now,
                 packets: consumed,
                 resets,
+                aborts,
                 reanchored_at,
                 motion_context: context.as_ref().map(motion_context_record),
                 horizon: horizon_record.flatten(),
@@ -492,9 +519,11 @@ fn control_loop(
 const MONITOR_RECORD_PERIOD_NS: u64 = 100_000_000;
 
 /// Takes every input that arrived since the last tick; returns the resets among them.
-fn drain_inputs(rx: &Receiver<Input>, packets: &mut Vec<ReceivedCommand>, out: &mut LoopOutcome) -> u32 {
+/// Hands the inputs to the loop: packets into `packets`, resets and aborts to the controller;
+/// returns how many of each (the tick record keeps them for resim).
+fn drain_inputs(rx: &Receiver<Input>, packets: &mut Vec<ReceivedCommand>, out: &mut LoopOutcome) -> (u32, u32) {
     packets.clear();
-    let mut resets = 0u32;
+    let (mut resets, mut aborts) = (0u32, 0u32);
     while let Ok(input) = rx.try_recv() {
         match input {
             Input::Command(c) => packets.push(c),
@@ -504,9 +533,14 @@ fn drain_inputs(rx: &Receiver<Input>, packets: &mut Vec<ReceivedCommand>, out: &
                 tracing::info!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon reset request");
                 out.patient.request_reset();
             }
+            Input::Abort { request_id, recv_ns } => {
+                aborts += 1;
+                tracing::warn!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon abort of the autonomy");
+                out.patient.request_abort();
+            }
         }
     }
-    resets
+    (resets, aborts)
 }
 
 /// Hands a tick's results on: setpoints to the robot, status to feedback, anchors and mode
@@ -638,7 +672,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         .wait()
         .map_err(|e| anyhow!("publisher {}: {e}", keys.mode))?;
     let (mode_tx, mode_thread) = spawn_mode_publisher(mode_pub)?;
-    let inputs = subscribe_inputs(&session, &cmd_key, &keys.reset, opts.session_id, clock, &recording)?;
+    let inputs = subscribe_inputs(&session, &cmd_key, &keys.reset, &keys.abort, opts.session_id, clock, &recording)?;
 
     let arm0 = SimulatedArm::new(opts.config.robot.clone());
     let home = arm0.measured();

@@ -41,6 +41,7 @@ struct TickInput {
     now_ns: u64,
     packets: Vec<ReceivedCommand>,
     resets: u32,
+    aborts: u32,
     reanchored_at: Option<[ArmPose; ARM_COUNT]>,
     motion_context: Option<MotionContext>,
     horizon: Option<patient_core::horizon::Horizon>,
@@ -65,7 +66,15 @@ fn tick_input(t: &TickRecord) -> Option<TickInput> {
         None => None,
         Some(r) => Some(horizon_of(r)?),
     };
-    Some(TickInput { now_ns: t.now_ns, packets, resets: t.resets, reanchored_at, motion_context, horizon })
+    Some(TickInput {
+        now_ns: t.now_ns,
+        packets,
+        resets: t.resets,
+        aborts: t.aborts,
+        reanchored_at,
+        motion_context,
+        horizon,
+    })
 }
 
 /// One output of the loop, in the form the live node recorded it. Records compare by value:
@@ -152,6 +161,9 @@ pub fn resim(path: &Path) -> Result<ResimReport> {
             .ok_or_else(|| anyhow!("{}: tick record {i} holds an invalid command or pose", path.display()))?;
         for _ in 0..input.resets {
             patient.request_reset();
+        }
+        for _ in 0..input.aborts {
+            patient.request_abort();
         }
         if let Some(ctx) = input.motion_context {
             patient.set_motion_context(ctx);
@@ -312,8 +324,15 @@ mod tests {
                 executed += 1;
             }
             let reanchored_at = out.measured.map(|m| m.each_ref().map(records::PoseRecord::from));
-            let tick =
-                TickRecord { now_ns: now, packets: consumed, resets, reanchored_at, motion_context: None, horizon };
+            let tick = TickRecord {
+                now_ns: now,
+                packets: consumed,
+                resets,
+                aborts: 0,
+                reanchored_at,
+                motion_context: None,
+                horizon,
+            };
             rec.record(&records::PATIENT_TICK, now, &tick).unwrap();
         }
         rec.finish().unwrap();

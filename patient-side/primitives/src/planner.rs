@@ -690,7 +690,9 @@ impl PrimitivePlanner {
                 run.active = Some(self.begin(run, index + 1, v, now_ns));
             }
         }
-        let over = run.active.is_none();
+        // The plan is over once no step is left and every coasting arm has come to rest.
+        let resting = run.coast_m_s.iter().all(|v| v.norm() < self.parts.planner.settle_tolerance_m);
+        let over = run.active.is_none() && resting;
         if over {
             if let Some(r) = self.report.as_mut() {
                 r.ended_ns.get_or_insert(now_ns);

@@ -163,6 +163,11 @@ impl PatientLoop {
         self.judge.check(&self.task_frame.to_task(measured), clamps)
     }
 
+    /// The surgeon aborted the autonomy; the next tick honours it in Long-Term Recovery.
+    pub fn request_abort(&mut self) {
+        self.controller.request_abort();
+    }
+
     /// Offers a learned predictor's horizon to the controller's short-term predictor.
     pub fn offer_horizon(&mut self, h: patient_core::horizon::Horizon) -> bool {
         self.controller.offer_horizon(h)

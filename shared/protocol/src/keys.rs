@@ -7,6 +7,7 @@
 //! teleop/<session>/patient/mode       mode events
 //! teleop/<session>/patient/mp         the recognized motion primitive per arm, JSON
 //! teleop/<session>/console/reset      surgeon reset requests
+//! teleop/<session>/console/abort      surgeon aborts of the autonomy (Long-Term Recovery)
 //! teleop/<session>/netem/stats        relay statistics, JSON, once a second
 //! ```
 //!
@@ -21,6 +22,7 @@ pub struct SessionKeys {
     pub mode: String,
     pub recognized_mp: String,
     pub reset: String,
+    pub abort: String,
     pub netem_stats: String,
 }
 
@@ -34,6 +36,7 @@ impl SessionKeys {
             mode: format!("{p}/patient/mode"),
             recognized_mp: format!("{p}/patient/mp"),
             reset: format!("{p}/console/reset"),
+            abort: format!("{p}/console/abort"),
             netem_stats: format!("{p}/netem/stats"),
         }
     }
@@ -46,7 +49,16 @@ mod tests {
     #[test]
     fn keys_are_distinct_and_carry_the_session() {
         let k = SessionKeys::new(42);
-        let all = [&k.console_cmd, &k.patient_cmd, &k.feedback, &k.mode, &k.recognized_mp, &k.reset, &k.netem_stats];
+        let all = [
+            &k.console_cmd,
+            &k.patient_cmd,
+            &k.feedback,
+            &k.mode,
+            &k.recognized_mp,
+            &k.reset,
+            &k.abort,
+            &k.netem_stats,
+        ];
         for (i, a) in all.iter().enumerate() {
             assert!(a.starts_with("teleop/42/"));
             for b in &all[i + 1..] {

@@ -45,8 +45,13 @@ pub const UNIT_QUATERNION_TOLERANCE: f32 = 1e-3;
 /// The longest message of any kind, bytes: a subscriber can refuse a larger payload before
 /// copying it.
 pub const MAX_MESSAGE_LEN: usize = {
-    let kinds =
-        [MessageKind::SurgeonCommand, MessageKind::RobotFeedback, MessageKind::ModeEvent, MessageKind::ResetRequest];
+    let kinds = [
+        MessageKind::SurgeonCommand,
+        MessageKind::RobotFeedback,
+        MessageKind::ModeEvent,
+        MessageKind::ResetRequest,
+        MessageKind::AbortRequest,
+    ];
     let mut max = 0;
     let mut i = 0;
     while i < kinds.len() {
@@ -69,6 +74,7 @@ pub enum MessageKind {
     RobotFeedback = 2,
     ModeEvent = 3,
     ResetRequest = 4,
+    AbortRequest = 5,
 }
 
 impl MessageKind {
@@ -78,6 +84,7 @@ impl MessageKind {
             2 => Self::RobotFeedback,
             3 => Self::ModeEvent,
             4 => Self::ResetRequest,
+            5 => Self::AbortRequest,
             _ => return None,
         })
     }
@@ -97,8 +104,8 @@ impl MessageKind {
             Self::RobotFeedback => 4 + 8 + 8 + 4 + 8 + ARM_COUNT * 8 * 4,
             // session u32, event seq u32, time_ns u64, from u8, to u8, reason u8, pad 1, seq u64
             Self::ModeEvent => 4 + 4 + 8 + 4 + 8,
-            // session u32, request id u32, time_ns u64
-            Self::ResetRequest => 4 + 4 + 8,
+            // session u32, request id u32, time_ns u64 (both)
+            Self::ResetRequest | Self::AbortRequest => 4 + 4 + 8,
         }
     }
 }
@@ -227,6 +234,8 @@ pub enum TransitionReason {
     SurgeonReset = 4,
     /// A predictor or planner failed; the controller fell back to a safer behaviour.
     PredictorFault = 5,
+    /// The surgeon aborted the autonomy (Long-Term Recovery): E-Stop at once.
+    SurgeonAbort = 6,
 }
 
 impl TransitionReason {
@@ -238,6 +247,7 @@ impl TransitionReason {
             3 => Self::SafeStateReached,
             4 => Self::SurgeonReset,
             5 => Self::PredictorFault,
+            6 => Self::SurgeonAbort,
             _ => return None,
         })
     }
@@ -283,6 +293,16 @@ pub struct ResetRequest {
     pub time_ns: u64,
 }
 
+/// The surgeon aborts the autonomy: Long-Term Recovery stops its plan and enters E-Stop.
+/// The mode event `long_term_recovery → e_stop (SurgeonAbort)` acknowledges it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AbortRequest {
+    pub session_id: u32,
+    pub request_id: u32,
+    /// Sender's clock (Unix epoch), nanoseconds.
+    pub time_ns: u64,
+}
+
 /// Any v1 message.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Message {
@@ -290,6 +310,7 @@ pub enum Message {
     RobotFeedback(RobotFeedback),
     ModeEvent(ModeEvent),
     ResetRequest(ResetRequest),
+    AbortRequest(AbortRequest),
 }
 
 impl Message {
@@ -299,6 +320,7 @@ impl Message {
             Self::RobotFeedback(_) => MessageKind::RobotFeedback,
             Self::ModeEvent(_) => MessageKind::ModeEvent,
             Self::ResetRequest(_) => MessageKind::ResetRequest,
+            Self::AbortRequest(_) => MessageKind::AbortRequest,
         }
     }
 
@@ -360,6 +382,11 @@ impl Message {
                 w.u64(e.head_seq);
             }
             Self::ResetRequest(r) => {
+                w.u32(r.session_id);
+                w.u32(r.request_id);
+                w.u64(r.time_ns);
+            }
+            Self::AbortRequest(r) => {
                 w.u32(r.session_id);
                 w.u32(r.request_id);
                 w.u64(r.time_ns);
@@ -478,6 +505,9 @@ impl Message {
             }
             MessageKind::ResetRequest => {
                 Message::ResetRequest(ResetRequest { session_id: r.u32()?, request_id: r.u32()?, time_ns: r.u64()? })
+            }
+            MessageKind::AbortRequest => {
+                Message::AbortRequest(AbortRequest { session_id: r.u32()?, request_id: r.u32()?, time_ns: r.u64()? })
             }
         })
     }
@@ -630,6 +660,7 @@ mod tests {
                 reason: TransitionReason::SafeStateReached,
                 head_seq: 1000,
             }),
+            Message::AbortRequest(AbortRequest { session_id: 7, request_id: 3, time_ns: 6 }),
             Message::ResetRequest(ResetRequest { session_id: 7, request_id: 2, time_ns: 5 }),
         ]
     }

@@ -285,6 +285,9 @@ pub struct TickRecord {
     pub now_ns: u64,
     pub packets: Vec<TickPacket>,
     pub resets: u32,
+    /// Surgeon aborts handed to this tick (absent in recordings from before aborts existed).
+    #[serde(default)]
+    pub aborts: u32,
     /// The measured poses the tick read: to re-anchor after a reset, or to check the safe
     /// state when Long-Term Recovery ended (the name is the first use's).
     pub reanchored_at: Option<[PoseRecord; ARM_COUNT]>,
@@ -334,6 +337,9 @@ pub struct LoopStartRecord {
 pub struct ResetRecord {
     pub request_id: u64,
     pub time_ns: u64,
+    /// An abort of the autonomy rather than a reset (absent before aborts existed).
+    #[serde(default)]
+    pub abort: bool,
 }
 
 /// One arm in the patient's 100 Hz state.

@@ -67,7 +67,7 @@ pub struct ObstacleConfig {
 
 impl Default for ObstacleConfig {
     fn default() -> Self {
-        Self { influence_m: 0.010, gain_m3_s2: 2.5e-7, max_acceleration_m_s2: 2.0, own_pole_radius_m: 0.006 }
+        Self { influence_m: 0.010, gain_m3_s2: 2.5e-6, max_acceleration_m_s2: 10.0, own_pole_radius_m: 0.006 }
     }
 }
 
@@ -987,5 +987,54 @@ mod tests {
         assert_eq!(mps, vec![(MotionPrimitive::UntouchGrasperPeg.label(), 1)], "the left tool was near pole 2");
         assert_eq!(report.fallback_reason, None);
         assert!((poses[1].position_m - rest_poses(&board)[1].position_m).norm() < 2e-3);
+    }
+}
+
+#[cfg(test)]
+mod obstacle_tests {
+    use super::*;
+    use crate::dmp::{CartesianDmp, Demonstration, DmpConfig};
+    use nalgebra::UnitQuaternion;
+
+    #[test]
+    fn the_repulsion_pushes_away_within_its_reach_only_and_is_bounded() {
+        let cfg = ObstacleConfig::default();
+        let pole = [(Vector3::zeros(), Vector3::new(0.0, 0.0, 0.025))];
+        let push = Push { cfg: &cfg, poles: &pole, other_tool: None };
+        let v = Vector3::zeros();
+        let near = push.acceleration(&Vector3::new(0.005, 0.0, 0.01), &v);
+        assert!(near.x > 0.0 && near.y.abs() < 1e-12 && near.z.abs() < 1e-12, "away from the axis: {near:?}");
+        assert_eq!(push.acceleration(&Vector3::new(0.02, 0.0, 0.01), &v), Vector3::zeros(), "beyond ρ₀");
+        let touching = push.acceleration(&Vector3::new(1e-4, 0.0, 0.01), &v);
+        assert!((touching.norm() - cfg.max_acceleration_m_s2).abs() < 1e-9, "bounded: {touching:?}");
+        let above = push.acceleration(&Vector3::new(0.0, 0.0, 0.03), &v);
+        assert!(above.z > 0.0, "above the top it pushes up: {above:?}");
+    }
+
+    /// A straight reach whose line passes 3 mm from a pole: with the pole as an obstacle the
+    /// tool keeps farther from it, and still ends on its goal.
+    #[test]
+    fn a_reach_past_a_pole_keeps_its_distance_and_arrives() {
+        let a = ArmPose { position_m: Vector3::zeros(), orientation: UnitQuaternion::identity(), gripper_rad: 0.5 };
+        let b = ArmPose { position_m: Vector3::new(0.04, 0.0, 0.0), ..a };
+        let shown: Vec<ArmPose> = (0..31).map(|i| a.interpolate(&b, min_jerk(i as f64 / 30.0))).collect();
+        let dmp = CartesianDmp::learn(DmpConfig::default(), &[Demonstration { poses: &shown, rate_hz: 30.0 }]).unwrap();
+        let pole = [(Vector3::new(0.02, 0.003, -0.02), Vector3::new(0.02, 0.003, 0.02))];
+        let cfg = ObstacleConfig::default();
+        let closest = |obstacles: &[(Vector3<f64>, Vector3<f64>)]| {
+            let push = Push { cfg: &cfg, poles: obstacles, other_tool: None };
+            let mut state = dmp.start_state(&a, &PoseVelocity::default(), &b);
+            let mut min_d = f64::INFINITY;
+            for _ in 0..3000 {
+                let p = state.step(&dmp, 1e-3, &push).position_m;
+                min_d = min_d.min((closest_on_segment(&p, &pole[0].0, &pole[0].1) - p).norm());
+            }
+            (min_d, (state.pose().position_m - b.position_m).norm())
+        };
+        let (free, _) = closest(&[]);
+        let (avoided, end_error) = closest(&pole);
+        assert!(free < 0.0035, "without obstacles the line passes {free} m from the pole");
+        assert!(avoided > free + 0.002, "with it: {avoided} m (without: {free} m)");
+        assert!(end_error < 1e-3, "and it still arrives: {end_error} m off");
     }
 }

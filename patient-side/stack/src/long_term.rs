@@ -128,3 +128,46 @@ pub fn judge(cfg: &PatientConfig, home_task: [ArmPose; ARM_COUNT]) -> SafeStateJ
     let tracker = TaskTracker::new(cfg.task.tracker.clone(), cfg.task.board.clone(), GrasperArms::default(), home_task);
     SafeStateJudge::new(cfg.task.safe_state.clone(), tracker)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use patient_core::context::{ArmActivity, MotionContext};
+    use patient_core::predictor::{LongTermPlanner, PlannerStart};
+    use teleop_protocol::task::MotionPrimitive;
+
+    /// A Touch under way from the rest poses, planned with the shipped library.
+    fn plan_touch(cfg: &PatientConfig) -> patient_core::predictor::PlanReport {
+        let site = Site::of_home_joints(cfg);
+        let mut planner = planner_with_library(cfg, &site, library(LongTermConfig::SHIPPED).unwrap());
+        let act = |mp| ArmActivity { mp, confidence: 0.9 };
+        let ctx =
+            MotionContext { time_ns: 0, arms: [act(MotionPrimitive::Idle), act(MotionPrimitive::TouchGrasperPeg)] };
+        let rest = site.task_frame.to_task(&site.home_base);
+        planner.observe_executed(0, &rest, Some(&ctx));
+        planner.observe_executed(1_000_000, &rest, Some(&ctx));
+        let start =
+            PlannerStart { now_ns: 1_000_000, velocity_m_s: [Default::default(); ARM_COUNT], context: Some(ctx) };
+        planner.start(&start).unwrap();
+        planner.report().unwrap()
+    }
+
+    #[test]
+    fn the_shipped_library_plans_the_default_board_and_refuses_a_board_out_of_reach() {
+        let cfg = PatientConfig::default();
+        let ok = plan_touch(&cfg);
+        assert_eq!(ok.fallback_reason, None, "{ok:?}");
+        assert!(ok.steps.len() >= 9 && ok.steps.iter().all(|s| s.model == "dmp"), "{:?}", ok.steps);
+        let mut far = cfg.clone();
+        for p in far.task.board.source_poles_m.iter_mut() {
+            p[0] += 0.3;
+        }
+        let refused = plan_touch(&far);
+        let why = refused.fallback_reason.unwrap_or_default();
+        assert!(
+            why.contains("outside the envelope or the arm's reach") && why.contains("Touch(Grasper, Peg)"),
+            "{why}"
+        );
+        assert!(refused.steps.is_empty());
+    }
+}

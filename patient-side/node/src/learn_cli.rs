@@ -160,6 +160,16 @@ pub fn train(a: TrainArgs) -> Result<()> {
     }
 }
 
+/// The LOSO fold that holds out trial number `fold` (`--fold K`); `expected` says what else
+/// `--fold` takes, for the error.
+pub(crate) fn loso_fold(ds: &Dataset, fold: &str, expected: &str) -> Result<Fold> {
+    let k: u32 = fold.parse().map_err(|_| anyhow!("--fold must be {expected}, got `{fold}`"))?;
+    ds.loso_folds().into_iter().find(|f| f.held_out_trial == k).ok_or_else(|| {
+        let known: Vec<u32> = ds.loso_folds().iter().map(|f| f.held_out_trial).collect();
+        anyhow!("--fold {k}: the data set's trial numbers are {known:?}")
+    })
+}
+
 /// `train primitives`.
 fn train_primitives_command(a: TrainArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
@@ -167,12 +177,7 @@ fn train_primitives_command(a: TrainArgs) -> Result<()> {
     let trials: Vec<usize> = if a.fold == "all" {
         (0..ds.trials.len()).collect()
     } else {
-        let k: u32 = a.fold.parse().map_err(|_| anyhow!("--fold must be a trial number or `all`, got `{}`", a.fold))?;
-        let fold = ds.loso_folds().into_iter().find(|f| f.held_out_trial == k).ok_or_else(|| {
-            let known: Vec<u32> = ds.loso_folds().iter().map(|f| f.held_out_trial).collect();
-            anyhow!("--fold {k}: the data set's trial numbers are {known:?}")
-        })?;
-        fold.train
+        loso_fold(&ds, &a.fold, "a trial number or `all`")?.train
     };
     let cfg = patient_primitives::dmp::DmpConfig::default();
     let lib = patient_eval::primitives::library_for(&ds, &trials, &cfg)?;
@@ -210,11 +215,7 @@ fn train_recognizer_command(a: TrainArgs) -> Result<()> {
         let (model, history) = train_recognizer(&train, &validation, &cfg, &tc, &mut |p| tick(&pb, p))?;
         (model, history, serde_json::Value::Null)
     } else {
-        let k: u32 = a.fold.parse().map_err(|_| anyhow!("--fold must be a trial number or `all`, got `{}`", a.fold))?;
-        let fold = ds.loso_folds().into_iter().find(|f| f.held_out_trial == k).ok_or_else(|| {
-            let known: Vec<u32> = ds.loso_folds().iter().map(|f| f.held_out_trial).collect();
-            anyhow!("--fold {k}: the data set's trial numbers are {known:?}")
-        })?;
+        let fold = loso_fold(&ds, &a.fold, "a trial number or `all`")?;
         let (model, outcome) = run_fold(&features, &fold, &cfg, &tc, &mut |p| tick(&pb, p))?;
         let history = outcome.history.clone();
         (model, history, serde_json::to_value(without_history(outcome))?)

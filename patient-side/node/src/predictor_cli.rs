@@ -33,12 +33,7 @@ fn folds_of(ds: &Dataset, fold: &str) -> Result<Vec<Option<Fold>>> {
         "all" => Ok(vec![None]),
         "every" => Ok(ds.loso_folds().into_iter().map(Some).collect()),
         k => {
-            let k: u32 =
-                k.parse().map_err(|_| anyhow!("--fold must be a trial number, `all` or `every`, got `{k}`"))?;
-            let f = ds.loso_folds().into_iter().find(|f| f.held_out_trial == k).ok_or_else(|| {
-                let known: Vec<u32> = ds.loso_folds().iter().map(|f| f.held_out_trial).collect();
-                anyhow!("--fold {k}: the data set's trial numbers are {known:?}")
-            })?;
+            let f = crate::learn_cli::loso_fold(ds, k, "a trial number, `all` or `every`")?;
             Ok(vec![Some(f)])
         }
     }

@@ -263,7 +263,8 @@ pub fn run_one(
     }
 }
 
-/// Both arms' errors of `executed` against `demo`, each resampled to [`PATH_SAMPLES`].
+/// Both arms' errors of `executed` against `demo`, each resampled to [`PATH_SAMPLES`] (one
+/// segment).
 fn path_errors(executed: &[[ArmPose; ARM_COUNT]], demo: &[[ArmPose; ARM_COUNT]]) -> ErrorSums {
     let mut e = ErrorSums { segments: 1, ..Default::default() };
     if executed.len() < 2 || demo.len() < 2 {
@@ -272,11 +273,10 @@ fn path_errors(executed: &[[ArmPose; ARM_COUNT]], demo: &[[ArmPose; ARM_COUNT]])
     for arm in 0..ARM_COUNT {
         let a = resample(&executed.iter().map(|p| p[arm]).collect::<Vec<_>>(), PATH_SAMPLES);
         let b = resample(&demo.iter().map(|p| p[arm]).collect::<Vec<_>>(), PATH_SAMPLES);
-        for (x, y) in a.iter().zip(&b) {
-            e.sq_position_m2 += (x.position_m - y.position_m).norm_squared();
-            e.sq_orientation_rad2 += x.orientation.angle_to(&y.orientation).powi(2);
-            e.pairs += 1;
-        }
+        let arm_errors = crate::primitives::errors(&b, &a);
+        e.sq_position_m2 += arm_errors.sq_position_m2;
+        e.sq_orientation_rad2 += arm_errors.sq_orientation_rad2;
+        e.pairs += arm_errors.pairs;
     }
     e
 }

@@ -112,7 +112,7 @@ fn min_jerk_line(a: &ArmPose, b: &ArmPose, n: usize) -> Vec<ArmPose> {
 }
 
 /// Frame-by-frame errors of `made` against `shown` (same length).
-fn errors(shown: &[ArmPose], made: &[ArmPose]) -> ErrorSums {
+pub(crate) fn errors(shown: &[ArmPose], made: &[ArmPose]) -> ErrorSums {
     let mut e = ErrorSums { segments: 1, ..Default::default() };
     for (a, b) in shown.iter().zip(made) {
         e.sq_position_m2 += (a.position_m - b.position_m).norm_squared();

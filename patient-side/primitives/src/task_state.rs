@@ -174,29 +174,21 @@ impl TaskTracker {
             }
             if peg.carrier.is_none() {
                 let at = peg.position_m;
-                self.pegs[i].pole = self.pole_near(&at, None);
+                self.pegs[i].pole = self.pole_near(&at);
             }
         }
     }
 
-    /// The pole whose grasp point is nearest `at` within the rest radius (of one kind when
-    /// `only` says which).
-    fn pole_near(&self, at: &Vector3<f64>, only: Option<fn(usize) -> Pole>) -> Option<Pole> {
-        let kinds: [fn(usize) -> Pole; 2] = [Pole::Source, Pole::Target];
-        let mut best: Option<(Pole, f64)> = None;
-        for kind in kinds.into_iter().filter(|k| only.is_none_or(|o| o(0) == k(0))) {
-            let n = match kind(0) {
-                Pole::Source(_) => self.board.source_poles_m.len(),
-                Pole::Target(_) => self.board.target_poles_m.len(),
-            };
-            for i in 0..n {
-                let d = (grasp_point(&self.board, kind(i)) - at).norm();
-                if d <= self.cfg.rest_radius_m && best.is_none_or(|(_, b)| d < b) {
-                    best = Some((kind(i), d));
-                }
-            }
-        }
-        best.map(|(p, _)| p)
+    /// The pole whose grasp point is nearest `at` within the rest radius.
+    fn pole_near(&self, at: &Vector3<f64>) -> Option<Pole> {
+        let sources = (0..self.board.source_poles_m.len()).map(Pole::Source);
+        let targets = (0..self.board.target_poles_m.len()).map(Pole::Target);
+        sources
+            .chain(targets)
+            .map(|p| (p, (grasp_point(&self.board, p) - at).norm()))
+            .filter(|(_, d)| *d <= self.cfg.rest_radius_m)
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map(|(p, _)| p)
     }
 
     pub fn pegs(&self) -> &[Peg] {

@@ -23,6 +23,10 @@
 //! - [`tuning`]: the adaptive timer's constants tuned on training data;
 //! - [`experiments`]: Fig. 7, Table II and Fig. 8 over leave-one-super-trial-out folds;
 //! - [`primitives`]: the DMP library's whole-MP trajectories against the test segments;
+//! - [`library_fit`]: every model of the primitive library per fold, and the choice per MP
+//!   on validation trials inside the fold;
+//! - [`table3`]: Table III, every library model per MP beside Kalman and the Transformer;
+//! - [`figures`]: Figs. 9 and 10 (tool paths axis by axis);
 //! - [`report`]: Markdown, CSV, JSON and PNG output;
 //! - [`record`]: a run as an MCAP file for Foxglove (`--record-trial`);
 //! - [`metrics`]: a live session's executed path against the surgeon's intended path
@@ -33,8 +37,10 @@
 
 pub mod detection;
 pub mod experiments;
+pub mod figures;
 pub mod horizon_feed;
 pub mod interruptions;
+pub mod library_fit;
 pub mod metrics;
 pub mod path;
 pub mod primitives;
@@ -43,4 +49,5 @@ pub mod record;
 pub mod report;
 pub mod session;
 pub mod stream;
+pub mod table3;
 pub mod tuning;

@@ -63,10 +63,31 @@ pub fn library_for(ds: &Dataset, trials: &[usize], cfg: &DmpConfig) -> Result<Dm
     DmpLibrary::learn(cfg, &segments)
 }
 
-/// The labelled segments of a trial (`None` without labels).
+/// The labelled segments of a trial (`None` without labels), each marked failed where the
+/// trial's outcome labels say its MP failed ([`succeeded`]).
 pub fn trial_segments(t: &Trial) -> Option<Vec<Segment>> {
     let labels: Vec<[MotionPrimitive; ARM_COUNT]> = t.labels.as_ref()?.iter().map(|l| l.arm).collect();
-    Some(segments(&t.kinematics.frames, &labels, t.kinematics.rate_hz, MIN_SEGMENT_FRAMES))
+    let mut out = segments(&t.kinematics.frames, &labels, t.kinematics.rate_hz, MIN_SEGMENT_FRAMES);
+    for s in &mut out {
+        s.succeeded = succeeded(t, s);
+    }
+    Some(out)
+}
+
+/// Whether segment `s` of trial `t` succeeded: `false` only if an outcome of the same MP,
+/// performed by the segment's arm (a peg's MP: by either), covers the segment's middle frame
+/// and says it failed.
+pub fn succeeded(t: &Trial, s: &Segment) -> bool {
+    use teleop_data::labels::Actor;
+    let arms = teleop_data::labels::GrasperArms::default();
+    let middle = (s.start + s.poses.len() / 2) as u32;
+    !t.outcomes.iter().flatten().any(|o| {
+        let arm_ok = match o.label.actor {
+            Actor::Grasper(g) => arms.arm(g) == s.arm,
+            Actor::Object => true,
+        };
+        !o.succeeded && o.label.mp == s.mp && arm_ok && (o.start..=o.stop).contains(&middle)
+    })
 }
 
 /// Runs every LOSO fold (module docs).

@@ -748,7 +748,7 @@ fn nan_to_null(v: f64) -> serde_json::Value {
     }
 }
 
-fn load_font() -> Option<&'static [u8]> {
+pub(crate) fn load_font() -> Option<&'static [u8]> {
     let mut candidates: Vec<PathBuf> = std::env::var_os("TELEOP_PLOT_FONT").map(PathBuf::from).into_iter().collect();
     candidates.extend(
         [
@@ -766,11 +766,11 @@ fn load_font() -> Option<&'static [u8]> {
     candidates.iter().find_map(|p| std::fs::read(p).ok()).map(|b| &*Box::leak(b.into_boxed_slice()))
 }
 
-fn plot_err(path: &Path, e: impl std::fmt::Display) -> ReportError {
+pub(crate) fn plot_err(path: &Path, e: impl std::fmt::Display) -> ReportError {
     ReportError::Plot { path: path.into(), message: e.to_string() }
 }
 
-const PALETTE: [RGBColor; 8] = [
+pub(crate) const PALETTE: [RGBColor; 8] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),

@@ -5,6 +5,8 @@
 //! - [`seeded`]: the parameter store with our own seeded initialisation and dropout (candle
 //!   cannot seed its CPU random generator), so the same data, seed and revision give
 //!   bitwise-identical weights;
+//! - [`cnmp`]: the conditional neural movement primitive of each MP (long-term recovery's
+//!   library), its training and its set file;
 //! - [`encoder`]: the Transformer blocks the models share (linear, layer norm, encoder layer);
 //! - [`windows`]: a data set's trials as K11 feature windows and per-arm MP labels;
 //! - [`recognizer`]: the motion-primitive recognizer, a small Transformer encoder in the
@@ -23,6 +25,7 @@
 //! The crate sits above the pure core: nothing in `patient-core` depends on candle
 //! (`.ci/check-layers`).
 
+pub mod cnmp;
 pub mod encoder;
 pub mod experiment;
 pub mod live;

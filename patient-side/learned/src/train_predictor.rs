@@ -318,6 +318,7 @@ fn new_model(
                     frames: t.poses.clone(),
                 },
                 labels: None,
+                outcomes: None,
                 skill: t.skill,
                 send_times_s: None,
             };

@@ -40,6 +40,15 @@ pub enum Experiment {
     /// trials: the DMP planner beside decelerate-to-stop and Kalman-only (safe-state rate,
     /// path RMSE, envelope clamps: OUT/interruptions.csv, OUT/interruptions.md).
     Interruptions,
+    /// Table III: per MP every model of the primitive library (DMP, ProMP, CNMP, TLFSD, the
+    /// validation-chosen one) beside Kalman and the Transformer on whole test MPs, with
+    /// Fig. 9 (OUT/table3.csv, OUT/table3.md, OUT/fig9.png); the fold libraries from
+    /// --library-models, fitted where they were not learned on this data set.
+    Table3,
+    /// Table IV: end-to-end recovery (Transformer, then the chosen primitives) against
+    /// Transformer-only and primitives-only on --per-mp outages per MP, with Fig. 10
+    /// (OUT/table4.csv, OUT/table4.md, OUT/fig10.png, OUT/fig10.mcap).
+    Table4,
 }
 
 /// `--protocol`.
@@ -111,7 +120,8 @@ pub struct EvalArgs {
     /// synthetic set), and every fold is trained otherwise.
     #[arg(long, value_name = "DIR")]
     models: Option<PathBuf>,
-    /// `eval recognition`: train every fold even where a shipped model matches.
+    /// `eval recognition`, `eval table3`, `eval table4`: train every fold even where a shipped
+    /// model matches.
     #[arg(long)]
     retrain: bool,
     /// Fig. 7's `transformer` and `transformer_no_mp` rows: the fold models
@@ -120,7 +130,12 @@ pub struct EvalArgs {
     /// with the four variants' fold models of each training seed S.
     #[arg(long, value_name = "DIR")]
     predictor_models: Option<PathBuf>,
-    /// `eval interruptions`: outages per MP.
+    /// `eval table3`, `eval table4`: the fold libraries DIR/library_T0k.json (`train
+    /// primitives --fold every`); a fold whose library was learned on another data set (or
+    /// with --retrain) is fitted and written to OUT/libraries/.
+    #[arg(long, value_name = "DIR", default_value = "models/primitives")]
+    library_models: PathBuf,
+    /// `eval interruptions`, `eval table4`: outages per MP.
     #[arg(long, default_value_t = 30)]
     per_mp: usize,
     /// The predictor's inference latency the harness models: a horizon reaches the
@@ -282,6 +297,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
     }
     if a.experiment == Experiment::Primitives {
         return run_primitives(&ds, &a.out);
+    }
+    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+    if a.experiment == Experiment::Table3 {
+        return crate::library_cli::run_table3(&root, &ds, &a.out, &a.library_models, a.retrain, threads);
     }
     if a.experiment == Experiment::Interruptions {
         let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);

@@ -29,8 +29,10 @@ pub enum Model {
     Recognizer,
     /// The MP-conditioned short-term predictor (1 s of poses from 1 s of K11 and MP labels).
     Predictor,
-    /// The movement-primitive library of long-term recovery: one Cartesian DMP per MP from
-    /// the labelled segments (`library_<fold>.json`; no seed: a closed-form regression).
+    /// The movement-primitive library of long-term recovery: per MP a Cartesian DMP, a
+    /// ProMP, a TLFSD model and a CNMP from the labelled segments, and the model chosen per MP
+    /// on validation trials inside the fold (`library_<fold>.json`, `cnmp_<fold>.{json,
+    /// safetensors}`; seeded by --seed).
     Primitives,
 }
 
@@ -156,7 +158,7 @@ pub fn train(a: TrainArgs) -> Result<()> {
     match a.model {
         Model::Recognizer => train_recognizer_command(a),
         Model::Predictor => crate::predictor_cli::train_predictor_command(a),
-        Model::Primitives => train_primitives_command(a),
+        Model::Primitives => crate::library_cli::train_primitives_command(a),
     }
 }
 
@@ -168,36 +170,6 @@ pub(crate) fn loso_fold(ds: &Dataset, fold: &str, expected: &str) -> Result<Fold
         let known: Vec<u32> = ds.loso_folds().iter().map(|f| f.held_out_trial).collect();
         anyhow!("--fold {k}: the data set's trial numbers are {known:?}")
     })
-}
-
-/// `train primitives`.
-fn train_primitives_command(a: TrainArgs) -> Result<()> {
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let (root, ds) = a.data.load(&a.out)?;
-    let trials: Vec<usize> = if a.fold == "all" {
-        (0..ds.trials.len()).collect()
-    } else {
-        loso_fold(&ds, &a.fold, "a trial number or `all`")?.train
-    };
-    let cfg = patient_primitives::dmp::DmpConfig::default();
-    let lib = patient_eval::primitives::library_for(&ds, &trials, &cfg)?;
-    if lib.by_mp.is_empty() {
-        return Err(anyhow!("{}: no labelled segment to learn from (motion_primitives/ missing?)", root.display()));
-    }
-    let made_from = std::collections::BTreeMap::from([
-        ("data_set".to_string(), root.display().to_string()),
-        ("manifest".to_string(), serde_json::to_string(&ds.manifest)?),
-        ("fold".to_string(), a.fold.clone()),
-        ("trials".to_string(), trials.len().to_string()),
-        ("dmp".to_string(), serde_json::to_string(&cfg)?),
-        ("revision".to_string(), git_revision()),
-    ]);
-    let path = a.out.join(format!("library_{}.json", fold_name(&a.fold)));
-    patient_stack::long_term::write_library(&path, &lib.to_file(made_from))?;
-    let per_mp: serde_json::Map<String, serde_json::Value> =
-        lib.demonstrations.iter().map(|(mp, n)| (mp.label().to_string(), json!(n))).collect();
-    println!("{}", json!({"library": path, "demonstrations": per_mp, "synthetic": ds.manifest.synthetic}));
-    Ok(())
 }
 
 /// `train recognizer`.

@@ -5,6 +5,7 @@
 mod ablation_cli;
 mod eval_cli;
 mod learn_cli;
+mod library_cli;
 mod live_accuracy;
 mod live_predictor;
 mod live_recognizer;

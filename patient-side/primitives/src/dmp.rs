@@ -150,7 +150,16 @@ impl PoseFile {
         let [x, y, z, w] = self.orientation_xyzw;
         ArmPose {
             position_m: Vector3::from(self.position_m),
-            orientation: UnitQuaternion::new_normalize(nalgebra::Quaternion::new(w, x, y, z)),
+            orientation: {
+                // A unit quaternion written out reads back bit for bit (renormalising it
+                // would move it by an ulp); anything else is normalised.
+                let q = nalgebra::Quaternion::new(w, x, y, z);
+                if (q.norm() - 1.0).abs() < 1e-12 {
+                    UnitQuaternion::new_unchecked(q)
+                } else {
+                    UnitQuaternion::new_normalize(q)
+                }
+            },
             gripper_rad: self.gripper_rad,
         }
     }
@@ -234,7 +243,7 @@ fn linear(p: &ArmPose) -> [f64; LINEAR_AXES] {
 }
 
 /// The rotation vector taking `from` to `to` (`log(to ∗ from⁻¹)`), the short way round.
-fn rotation_between(from: &UnitQuaternion<f64>, to: &UnitQuaternion<f64>) -> Vector3<f64> {
+pub(crate) fn rotation_between(from: &UnitQuaternion<f64>, to: &UnitQuaternion<f64>) -> Vector3<f64> {
     (to * from.inverse()).scaled_axis()
 }
 
@@ -469,6 +478,20 @@ impl CartesianDmp {
     }
 }
 
+impl crate::shape::PathModel for CartesianDmp {
+    fn kind(&self) -> crate::shape::ModelKind {
+        crate::shape::ModelKind::Dmp
+    }
+
+    /// [`CartesianDmp::generate`] at the rate that spans the learned duration in `frames`,
+    /// resampled to `frames` (a rollout runs until it settles, which may be a little longer).
+    fn path(&self, start: &ArmPose, goal: &ArmPose, frames: usize) -> Vec<ArmPose> {
+        let frames = frames.max(2);
+        let rate_hz = (frames - 1) as f64 / self.duration_s;
+        resample(&self.generate(start, goal, rate_hz, 1e-4), frames)
+    }
+}
+
 /// A tool's velocity: linear (m/s), angular (rad/s, world frame) and the gripper's (rad/s).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct PoseVelocity {
@@ -631,43 +654,43 @@ impl DmpRollout<'_> {
 /// A movement frame: the rotation taking a movement's displacement onto the reference, and
 /// the displacement's length over the reference's.
 #[derive(Clone, Copy, Debug)]
-struct MovementFrame {
+pub(crate) struct MovementFrame {
     to_reference: UnitQuaternion<f64>,
     scale: f64,
 }
 
 /// The frames of a movement's position and orientation.
 #[derive(Clone, Copy, Debug)]
-struct MovementFrames {
-    position: MovementFrame,
-    rotation: MovementFrame,
+pub(crate) struct MovementFrames {
+    pub(crate) position: MovementFrame,
+    pub(crate) rotation: MovementFrame,
 }
 
 impl MovementFrames {
-    fn local_position(&self, f: &Vector3<f64>) -> Vector3<f64> {
+    pub(crate) fn local_position(&self, f: &Vector3<f64>) -> Vector3<f64> {
         self.position.to_reference * f / self.position.scale
     }
-    fn local_rotation(&self, f: &Vector3<f64>) -> Vector3<f64> {
+    pub(crate) fn local_rotation(&self, f: &Vector3<f64>) -> Vector3<f64> {
         self.rotation.to_reference * f / self.rotation.scale
     }
-    fn world_position(&self, f: &Vector3<f64>) -> Vector3<f64> {
+    pub(crate) fn world_position(&self, f: &Vector3<f64>) -> Vector3<f64> {
         self.position.to_reference.inverse() * f * self.position.scale
     }
-    fn world_rotation(&self, f: &Vector3<f64>) -> Vector3<f64> {
+    pub(crate) fn world_rotation(&self, f: &Vector3<f64>) -> Vector3<f64> {
         self.rotation.to_reference.inverse() * f * self.rotation.scale
     }
 }
 
 /// The frame of `displacement` against `reference` (identity and 1 when either is shorter
 /// than `min`).
-fn movement_frame(displacement: &Vector3<f64>, reference: &Vector3<f64>, min: f64) -> MovementFrame {
+pub(crate) fn movement_frame(displacement: &Vector3<f64>, reference: &Vector3<f64>, min: f64) -> MovementFrame {
     let (n, r) = (displacement.norm(), reference.norm());
     if n < min || r < min {
         return MovementFrame { to_reference: UnitQuaternion::identity(), scale: 1.0 };
     }
     let to_reference = UnitQuaternion::rotation_between(displacement, reference).unwrap_or_else(|| {
         // Opposite directions: half a turn about any axis perpendicular to them.
-        let any = if reference.x.abs() < 0.9 { Vector3::x() } else { Vector3::y() };
+        let any = if reference.x.abs() < 0.9 * r { Vector3::x() } else { Vector3::y() };
         UnitQuaternion::from_axis_angle(&nalgebra::Unit::new_normalize(reference.cross(&any)), std::f64::consts::PI)
     });
     MovementFrame { to_reference, scale: n / r }
@@ -676,7 +699,7 @@ fn movement_frame(displacement: &Vector3<f64>, reference: &Vector3<f64>, min: f6
 /// The reference displacement of a set of movements: the mean length, along the mean
 /// direction of the displacements each turned to agree in sign with the longest one (so
 /// movements to either side do not cancel).
-fn reference(displacements: impl Iterator<Item = Vector3<f64>>) -> Vector3<f64> {
+pub(crate) fn reference(displacements: impl Iterator<Item = Vector3<f64>>) -> Vector3<f64> {
     let d: Vec<Vector3<f64>> = displacements.collect();
     let Some(longest) = d.iter().copied().max_by(|a, b| a.norm().total_cmp(&b.norm())) else {
         return Vector3::zeros();
@@ -751,7 +774,7 @@ fn kinematics(poses: &[ArmPose], rate_hz: f64) -> Kinematics {
 
 /// The mean of poses: arithmetic for position and gripper, the normalised sum of
 /// sign-aligned quaternions for orientation (close to the Karcher mean for nearby ones).
-fn mean_pose(poses: impl Iterator<Item = ArmPose>) -> ArmPose {
+pub(crate) fn mean_pose(poses: impl Iterator<Item = ArmPose>) -> ArmPose {
     let (mut p, mut g, mut q, mut n) = (Vector3::zeros(), 0.0f64, nalgebra::Vector4::zeros(), 0.0f64);
     let mut first: Option<nalgebra::Vector4<f64>> = None;
     for pose in poses {

@@ -4,7 +4,13 @@
 //! - [`dmp`]: Cartesian DMPs after Ude et al. (2014), as the paper uses them: position and
 //!   gripper as a linear DMP, orientation on the unit quaternions through the log and exp
 //!   maps, in movement frames, with a repulsion term for obstacles;
-//! - [`library`]: one DMP per MP learned from labelled segments, and its file format;
+//! - [`shape`]: what the other path models share: demonstrations as channels in the DMP's
+//!   movement frame, and [`shape::PathModel`], a start and a goal to a whole path;
+//! - [`promp`]: probabilistic movement primitives conditioned on the start and the goal;
+//! - [`tlfsd`]: learning from successful and failed demonstrations (mixture tubes and an
+//!   optimised reproduction); the CNMP is in `patient-learned` (candle);
+//! - [`library`]: every model per MP learned from labelled segments, the model chosen for
+//!   each, and the file format;
 //! - [`task_state`]: which peg is where and who holds it, from the executed poses and jaws;
 //! - [`safe_state`]: the geometric safe state, checked from the executed poses;
 //! - [`planner`]: long-term recovery that completes the transfer under way with the library
@@ -35,5 +41,8 @@ pub enum PrimitiveError {
 pub type Result<T> = std::result::Result<T, PrimitiveError>;
 pub mod library;
 pub mod planner;
+pub mod promp;
 pub mod safe_state;
+pub mod shape;
 pub mod task_state;
+pub mod tlfsd;

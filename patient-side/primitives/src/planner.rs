@@ -29,6 +29,14 @@
 //! and settled on its goal, or after [`PlannerConfig::max_duration_factor`] × its duration
 //! (reported as not settled). An MP the library has no DMP for runs as a minimum-jerk line.
 //!
+//! **The chosen model.** Where the library chose another model than the DMP for an MP
+//! ([`DmpLibrary::chosen`]: a ProMP, CNMP or TLFSD), that model generates the step's path from
+//! where the step starts (for the MP under way: where it began) to the goal, and a DMP fitted
+//! to that one path ([`EXECUTOR_RATE_HZ`]) runs it. The model decides the course; the DMP
+//! executor gives every model the same obstacle avoidance, resumption part-way, time scaling
+//! and velocity hand-over. A path that cannot be fitted (not finite) runs the MP's own DMP,
+//! and the report names the model that ran.
+//!
 //! The planner's report is what it did; whether the result is safe is checked elsewhere, from
 //! the executed poses ([`crate::safe_state`]).
 
@@ -44,10 +52,22 @@ use teleop_protocol::pose::{min_jerk, ArmPose, BimanualDelta};
 use teleop_protocol::task::{remaining_steps, Grasper, MotionPrimitive, PegBoard, PegState, StepTarget, TRANSFER};
 use teleop_protocol::wire::ARM_COUNT;
 
-use crate::dmp::{CartesianDmp, DmpState, NoObstacles, PoseVelocity, Repulsion};
+use crate::dmp::{resample, CartesianDmp, Demonstration, DmpState, NoObstacles, PoseVelocity, Repulsion};
 use crate::library::DmpLibrary;
 use crate::safe_state::{closest_on_segment, poles};
+use crate::shape::ModelKind;
 use crate::task_state::{Pole, TaskTracker, TrackerConfig};
+
+/// The rate of the path a chosen model's executor DMP is fitted to (module docs): the model
+/// generates at the demonstrations' rate and its path is resampled to this, so that every
+/// basis of the DMP has samples under it.
+pub const EXECUTOR_RATE_HZ: f64 = 100.0;
+
+/// The rate a chosen model generates its path at before the resampling (the data sets' rate).
+const MODEL_RATE_HZ: f64 = 30.0;
+
+/// The DMP that runs a step and the model whose path it follows.
+type Executor = (Arc<CartesianDmp>, ModelKind);
 
 /// Khatib's repulsive potential around the poles and the other tool:
 /// `a = η (1/d − 1/ρ₀) / d²` away from the nearest point, for `d < ρ₀`, at most `a_max`.
@@ -242,6 +262,8 @@ struct Run {
     /// Each step's duration, its DMP's stretched to keep within the speed limits (computed
     /// with the plan, so no step start costs a rollout on the 1 kHz path).
     durations: Vec<f64>,
+    /// Each step's executor (module docs; `None`: no DMP, a minimum-jerk line).
+    executors: Vec<Option<Executor>>,
     active: Option<Active>,
     commanded: [ArmPose; ARM_COUNT],
     coast_m_s: [Vector3<f64>; ARM_COUNT],
@@ -460,7 +482,7 @@ impl PrimitivePlanner {
         let p = &self.parts;
         let s = &run.plan.steps[index];
         let from = run.commanded[s.arm];
-        let dmp = p.library.by_mp.get(&s.mp);
+        let dmp = run.executors.get(index).and_then(|e| e.as_ref()).map(|(d, _)| d.as_ref());
         let resume = self.resumed(index, s, now_ns);
         let duration_s = run.durations.get(index).copied().unwrap_or(1.0);
         // A resumed DMP is that far into its (scaled) duration.
@@ -500,24 +522,49 @@ impl PrimitivePlanner {
             .map(|(_, onset_ns, origin)| (origin, now_ns.saturating_sub(onset_ns) as f64 / 1e9))
     }
 
-    /// Every step's duration (module docs: within the speed limits), each step starting where
-    /// the plan has its arm by then (the first from the executed pose and velocity).
-    fn durations(&self, plan: &Plan, executed: &[ArmPose; ARM_COUNT], now_ns: u64) -> Vec<f64> {
+    /// Every step's executor and duration (module docs: within the speed limits), each step
+    /// starting where the plan has its arm by then (the first from the executed pose and
+    /// velocity).
+    fn prepare(&self, plan: &Plan, executed: &[ArmPose; ARM_COUNT], now_ns: u64) -> (Vec<f64>, Vec<Option<Executor>>) {
         let mut at = *executed;
-        let mut out = Vec::with_capacity(plan.steps.len());
+        let (mut durations, mut executors) = (Vec::with_capacity(plan.steps.len()), Vec::new());
         for (i, s) in plan.steps.iter().enumerate() {
             let velocity = if i == 0 { self.velocity[s.arm] } else { PoseVelocity::default() };
-            let duration = self.parts.library.by_mp.get(&s.mp).map_or(1.0, |d| {
-                let (origin, elapsed) = self.resumed(i, s, now_ns).unwrap_or((at[s.arm], 0.0));
+            let (origin, elapsed) = self.resumed(i, s, now_ns).unwrap_or((at[s.arm], 0.0));
+            let executor = self.executor(s.mp, &origin, &s.goal);
+            let duration = executor.as_ref().map_or(1.0, |(d, _)| {
                 d.duration_s * self.time_scale(d, &origin, &at[s.arm], &velocity, &s.goal, elapsed)
             });
-            out.push(duration);
+            durations.push(duration);
+            executors.push(executor);
             at[s.arm] = s.goal;
             if let Some((a, to)) = s.companion {
                 at[a] = to;
             }
         }
-        out
+        (durations, executors)
+    }
+
+    /// The DMP that runs `mp` from `origin` to `goal`: the MP's own, or one fitted to the
+    /// chosen model's path (module docs).
+    fn executor(&self, mp: MotionPrimitive, origin: &ArmPose, goal: &ArmPose) -> Option<Executor> {
+        let lib = &self.parts.library;
+        let dmp = lib.by_mp.get(&mp)?;
+        let kind = lib.chosen(mp);
+        let own = Some((Arc::clone(dmp), ModelKind::Dmp));
+        let Some(model) = lib.model(mp, kind).filter(|_| kind != ModelKind::Dmp) else { return own };
+        let frames = ((dmp.duration_s * MODEL_RATE_HZ).round() as usize + 1).max(8);
+        let path = model.path(origin, goal, frames);
+        if path.len() < 2 || !path.iter().all(ArmPose::is_finite) {
+            return own;
+        }
+        let fine = ((dmp.duration_s * EXECUTOR_RATE_HZ).round() as usize + 1).max(frames);
+        let path = resample(&path, fine);
+        let rate_hz = (fine - 1) as f64 / dmp.duration_s;
+        match CartesianDmp::learn(dmp.cfg.clone(), &[Demonstration { poses: &path, rate_hz }]) {
+            Ok(d) => Some((Arc::new(d), kind)),
+            Err(_) => own,
+        }
     }
 
     /// The shortest duration of a minimum-jerk line within the speed limits' margin (its peak
@@ -568,22 +615,24 @@ impl PrimitivePlanner {
         let plan = self.plan(start.context.as_ref(), start.now_ns)?;
         let Some((_, executed)) = self.executed else { return Err(PlanError::NoPose) };
         self.last_from = Some(plan.from.clone());
+        let (durations, executors) = self.prepare(&plan, &executed, start.now_ns);
         let steps = plan
             .steps
             .iter()
-            .map(|s| PlannedStepReport {
+            .zip(&executors)
+            .map(|(s, e)| PlannedStepReport {
                 mp: s.mp.label(),
                 arm: s.arm,
-                model: if self.parts.library.by_mp.contains_key(&s.mp) { "dmp" } else { "min_jerk" },
+                model: e.as_ref().map_or("min_jerk", |(_, k)| k.name()),
                 goal_m: s.goal.position_m.into(),
                 ran_s: None,
                 settled: None,
             })
             .collect();
-        let durations = self.durations(&plan, &executed, start.now_ns);
         let mut run = Run {
             plan,
             durations,
+            executors,
             active: None,
             commanded: executed,
             coast_m_s: self.velocity.map(|v| v.linear_m_s),
@@ -631,9 +680,9 @@ impl PrimitivePlanner {
                 poles: &act.obstacles,
                 other_tool: act.avoid_other_tool.then_some(run.commanded[other].position_m),
             };
-            let (pose, settled) = match (&mut act.dmp, &act.line) {
-                (Some(state), _) => {
-                    let dmp = &parts.library.by_mp[&step.mp];
+            let executor = run.executors.get(act.index).and_then(|e| e.as_ref());
+            let (pose, settled) = match (&mut act.dmp, &act.line, executor) {
+                (Some(state), _, Some((dmp, _))) => {
                     let pose = state.step(dmp, dt_s, &push);
                     // The jaw settles too, so the next step starts from rest as it was planned.
                     let jaw_tol = parts.planner.settle_tolerance_m * JAW_TOLERANCE_RAD_PER_M;
@@ -641,11 +690,11 @@ impl PrimitivePlanner {
                         && state.velocity().gripper_rad_s.abs() < jaw_tol;
                     (pose, state.settled(parts.planner.settle_tolerance_m) && jaw_settled)
                 }
-                (None, Some(line)) => {
+                (_, Some(line), _) => {
                     let t = act.elapsed_s - act.begun_at_s;
                     (line.at(t), t >= line.duration_s)
                 }
-                (None, None) => (run.commanded[step.arm], true),
+                _ => (run.commanded[step.arm], true),
             };
             next[step.arm] = pose;
             if let Some((a, line)) = &act.companion {
@@ -850,7 +899,7 @@ mod tests {
                 })
                 .collect();
             let d: Vec<Demonstration> = demos.iter().map(|p| Demonstration { poses: p, rate_hz: 30.0 }).collect();
-            lib.by_mp.insert(mp, crate::dmp::CartesianDmp::learn(DmpConfig::default(), &d).unwrap());
+            lib.by_mp.insert(mp, Arc::new(crate::dmp::CartesianDmp::learn(DmpConfig::default(), &d).unwrap()));
         }
         lib
     }

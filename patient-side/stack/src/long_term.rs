@@ -1,5 +1,5 @@
-//! Long-term recovery as a configuration assembles it: the DMP library (the shipped one or a
-//! file), the primitives planner with the envelope and inverse-kinematics check of its goals,
+//! Long-term recovery as a configuration assembles it: the primitive library (the shipped one
+//! or a file, with the CNMPs it attaches), the primitives planner with the envelope and inverse-kinematics check of its goals,
 //! and the safe-state judge that [`crate::tick::PatientLoop`] runs beside any planner.
 
 use std::path::Path;
@@ -18,9 +18,13 @@ use teleop_protocol::wire::ARM_COUNT;
 
 use crate::config::{LongTermConfig, PatientConfig};
 
-/// The shipped library: one DMP per MP learned from every trial of the default SYNTHETIC set
-/// (`models/primitives/README` in `models/README.md` says how).
+/// The shipped library: every model per MP learned from every trial of the default SYNTHETIC
+/// set, with the choice per MP (`models/README.md` says how), and its CNMPs.
 const SHIPPED_LIBRARY: &str = include_str!("../../../models/primitives/library_all.json");
+const SHIPPED_CNMP: (&str, &[u8]) = (
+    include_str!("../../../models/primitives/cnmp_all.json"),
+    include_bytes!("../../../models/primitives/cnmp_all.safetensors"),
+);
 
 /// How errors name the shipped library.
 pub const SHIPPED_LIBRARY_NAME: &str = "models/primitives/library_all.json (embedded)";
@@ -53,11 +57,44 @@ impl Site {
     }
 }
 
-/// A library file's text, parsed and checked; `path` names it in errors.
-pub fn parse_library(text: &str, path: &str) -> Result<DmpLibrary, LibraryError> {
+/// Where a library file's attached models are: beside the file, or embedded (the shipped
+/// library's CNMP set: header text and weights).
+pub enum Attachments<'a> {
+    Beside(&'a Path),
+    Embedded(&'a str, &'a [u8]),
+}
+
+/// A library file's text, parsed and checked, its attached models loaded (the CNMP set its
+/// `attached.cnmp` names); `path` names it in errors.
+pub fn parse_library(text: &str, path: &str, attachments: Attachments) -> Result<DmpLibrary, LibraryError> {
     let err = |message: String| LibraryError::Read { path: path.into(), message };
     let file: LibraryFile = serde_json::from_str(text).map_err(|e| err(e.to_string()))?;
-    DmpLibrary::from_file(file).map_err(|e| err(e.to_string()))
+    let cnmp_stem = file.attached.get("cnmp").cloned();
+    if let Some(other) = file.attached.keys().find(|k| *k != "cnmp") {
+        return Err(err(format!("attached model `{other}` is not known (only `cnmp`)")));
+    }
+    let mut lib = DmpLibrary::from_file(file).map_err(|e| err(e.to_string()))?;
+    let Some(stem) = cnmp_stem else { return Ok(lib) };
+    let set = match attachments {
+        Attachments::Beside(dir) => patient_learned::cnmp::read_set(&dir.join(&stem)),
+        Attachments::Embedded(header, weights) => patient_learned::cnmp::load_set(header, weights, Path::new(&stem)),
+    }
+    .map_err(|e| err(format!("its CNMP set `{stem}`: {e}")))?;
+    for m in set {
+        let key = (m.mp, patient_primitives::shape::ModelKind::Cnmp);
+        lib.attached.insert(key, Arc::new(m));
+    }
+    Ok(lib)
+}
+
+/// Reads a library file and the models attached beside it.
+pub fn read_library(path: &Path) -> Result<DmpLibrary, LibraryError> {
+    let text = std::fs::read_to_string(path).map_err(|e| LibraryError::Read {
+        path: path.display().to_string(),
+        message: format!("{e} (give \"shipped\" or a file from `patient-side train primitives`)"),
+    })?;
+    let dir = path.parent().unwrap_or(Path::new("."));
+    parse_library(&text, &path.display().to_string(), Attachments::Beside(dir))
 }
 
 /// Writes a library file (pretty JSON).
@@ -72,13 +109,12 @@ pub fn write_library(path: &Path, file: &LibraryFile) -> Result<(), LibraryError
 pub fn library(spec: &str) -> Result<Arc<DmpLibrary>, LibraryError> {
     static SHIPPED: OnceLock<Result<Arc<DmpLibrary>, LibraryError>> = OnceLock::new();
     if spec == LongTermConfig::SHIPPED {
-        return SHIPPED.get_or_init(|| parse_library(SHIPPED_LIBRARY, SHIPPED_LIBRARY_NAME).map(Arc::new)).clone();
+        let shipped = || {
+            parse_library(SHIPPED_LIBRARY, SHIPPED_LIBRARY_NAME, Attachments::Embedded(SHIPPED_CNMP.0, SHIPPED_CNMP.1))
+        };
+        return SHIPPED.get_or_init(|| shipped().map(Arc::new)).clone();
     }
-    let text = std::fs::read_to_string(spec).map_err(|e| LibraryError::Read {
-        path: spec.into(),
-        message: format!("{e} (give \"shipped\" or a file from `patient-side train primitives`)"),
-    })?;
-    parse_library(&text, spec).map(Arc::new)
+    read_library(Path::new(spec)).map(Arc::new)
 }
 
 fn parts(cfg: &PatientConfig, library: Arc<DmpLibrary>) -> Arc<PlannerParts> {
@@ -157,7 +193,13 @@ mod tests {
         let cfg = PatientConfig::default();
         let ok = plan_touch(&cfg);
         assert_eq!(ok.fallback_reason, None, "{ok:?}");
-        assert!(ok.steps.len() >= 9 && ok.steps.iter().all(|s| s.model == "dmp"), "{:?}", ok.steps);
+        // Every step runs the model the shipped library chose for its MP (its executor DMP
+        // follows that model's path).
+        let lib = library(LongTermConfig::SHIPPED).unwrap();
+        let chosen = |label: &str| MotionPrimitive::from_label(label).map(|mp| lib.chosen(mp).name());
+        assert!(ok.steps.len() >= 9, "{:?}", ok.steps);
+        assert!(ok.steps.iter().all(|s| Some(s.model) == chosen(s.mp)), "{:?}", ok.steps);
+        assert!(ok.steps.iter().any(|s| s.model != "dmp"), "the shipped library chose more than the DMP");
         let mut far = cfg.clone();
         for p in far.task.board.source_poles_m.iter_mut() {
             p[0] += 0.3;

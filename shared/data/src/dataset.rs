@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use crate::compass::{load_kinematics, DataError, KinematicsTrial, COMPASS_RATE_HZ};
 use crate::console_csv::{load_console_csv, ConsoleCsvScale, ConsoleSession};
 use crate::interpolation::{interpolate_frames, Interpolation};
-use crate::labels::{load_labels, FrameLabels, GrasperArms};
+use crate::labels::{load_labels, load_outcomes, FrameLabels, GrasperArms, Outcome};
 use crate::sampler::CommandSampler;
 use teleop_protocol::pose::{ArmPose, BimanualDelta, COMMAND_AXES};
 use teleop_protocol::task::MotionPrimitive;
@@ -68,6 +68,8 @@ pub struct Trial {
     pub kinematics: KinematicsTrial,
     /// Per-frame labels, when the label file exists.
     pub labels: Option<Vec<FrameLabels>>,
+    /// Each labelled MP's success, when `outcomes/<trial>.csv` exists (the synthetic set).
+    pub outcomes: Option<Vec<Outcome>>,
     pub skill: Option<Skill>,
     /// The console's own send time of each frame, seconds from the first, for a recorded
     /// console session: it is then streamed frame by frame at these times (its own rate and
@@ -114,6 +116,7 @@ fn console_trial(session: &ConsoleSession, trial: u32) -> Trial {
         trial,
         kinematics: KinematicsTrial { name, rate_hz, frames },
         labels: None,
+        outcomes: None,
         skill: None,
         send_times_s: Some(times),
     }
@@ -159,8 +162,10 @@ impl Dataset {
             } else {
                 None
             };
+            let outcome_path = root.join("outcomes").join(format!("{stem}.csv"));
+            let outcomes = if outcome_path.is_file() { Some(load_outcomes(&outcome_path)?) } else { None };
             let skill = manifest.skills.get(&subject).copied();
-            trials.push(Trial { subject, trial, kinematics, labels, skill, send_times_s: None });
+            trials.push(Trial { subject, trial, kinematics, labels, outcomes, skill, send_times_s: None });
         }
         Ok(Dataset { root: root.into(), trials, manifest })
     }

@@ -101,6 +101,51 @@ fn parse_label(text: &str) -> Result<MpLabel, String> {
     Ok(MpLabel { mp, actor })
 }
 
+/// One MP's outcome: frames `start..=stop` of `label` succeeded or not (the synthetic
+/// generator's `outcomes/<trial>.csv`; a data set without the folder has none).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Outcome {
+    pub start: u32,
+    pub stop: u32,
+    pub label: MpLabel,
+    pub succeeded: bool,
+}
+
+/// Parses an outcome file, `start,stop,label,success` with a header line and the label
+/// quoted (`0,66,"Touch(L, Ball/Block/Sleeve)",true`); `path` names it in errors.
+pub fn parse_outcomes(text: &str, path: &Path) -> Result<Vec<Outcome>, DataError> {
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate().skip(1) {
+        let line_no = i + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let err = |message: String| DataError::Parse { path: path.into(), line: line_no, message };
+        let (frames, rest) =
+            line.split_once(",\"").ok_or_else(|| err("expected start,stop,\"label\",success".into()))?;
+        let (label, success) = rest.rsplit_once("\",").ok_or_else(|| err("the label must be quoted".into()))?;
+        let (start, stop) = frames.split_once(',').ok_or_else(|| err("expected start,stop".into()))?;
+        let number = |t: &str| t.trim().parse::<u32>().map_err(|e| err(format!("frame `{t}`: {e}")));
+        let succeeded = match success.trim() {
+            "true" => true,
+            "false" => false,
+            other => return Err(err(format!("success must be true or false, got `{other}`"))),
+        };
+        let (start, stop) = (number(start)?, number(stop)?);
+        if stop < start {
+            return Err(err(format!("stop {stop} before start {start}")));
+        }
+        out.push(Outcome { start, stop, label: parse_label(label).map_err(err)?, succeeded });
+    }
+    Ok(out)
+}
+
+/// Reads and parses an outcome file.
+pub fn load_outcomes(path: &Path) -> Result<Vec<Outcome>, DataError> {
+    let text = std::fs::read_to_string(path).map_err(|source| DataError::Io { path: path.into(), source })?;
+    parse_outcomes(&text, path)
+}
+
 /// Splits a line's label text into labels: `Verb(a, b) Verb(c, d)`.
 fn split_labels(text: &str) -> Result<Vec<&str>, String> {
     let mut out = Vec::new();
@@ -270,5 +315,17 @@ mod tests {
         let f = parse_labels("0 99 Touch(L, X)\n", Path::new("x.txt")).unwrap();
         let e = f.per_frame(50, GrasperArms::default()).unwrap_err().to_string();
         assert!(e.contains("x.txt:1") && e.contains("run past"), "{e}");
+    }
+
+    #[test]
+    fn outcome_files_parse_and_bad_lines_name_the_line() {
+        let text = "start,stop,label,success\n0,66,\"Touch(L, Ball/Block/Sleeve)\",true\n67,126,\"Grasp(L, Ball/Block/Sleeve)\",false\n";
+        let o = parse_outcomes(text, Path::new("o.csv")).unwrap();
+        assert_eq!(o.len(), 2);
+        assert_eq!((o[1].start, o[1].stop, o[1].succeeded), (67, 126, false));
+        assert_eq!(o[1].label.mp, MotionPrimitive::GraspGrasperPeg);
+        assert_eq!(o[1].label.actor, Actor::Grasper(Grasper::Left));
+        let bad = parse_outcomes("h\n1,2,\"Touch(L, X)\",maybe\n", Path::new("o.csv")).unwrap_err().to_string();
+        assert!(bad.contains("o.csv") && bad.contains('2') && bad.contains("maybe"), "{bad}");
     }
 }

@@ -1,0 +1,340 @@
+//! Table III (paper V-C): every model of the primitive library per MP, beside the Kalman
+//! filter and the Transformer, on whole-MP trajectories of the LOSO test trials.
+//!
+//! Per fold, every labelled test segment is generated whole:
+//! - `dmp`, `promp`, `cnmp`, `tlfsd`: the fold's model for the MP, from the segment's first
+//!   pose to its last (the goal the task model gives live), over the MP's learned duration
+//!   ([`crate::library_fit::generate`]);
+//! - `selected`: the model the fold's library chose for the MP on its validation trials
+//!   ([`crate::library_fit`]), i.e. the library as the planner runs it;
+//! - `kalman`: the Kalman filter of Fig. 7 (`[predictor.kalman]`) fed the trial's frame
+//!   deltas up to the segment's start (one command per frame, the paper protocol), then
+//!   predicting every command to the segment's end;
+//! - `transformer`: the fold's MP-conditioned predictor, its window the second before the
+//!   segment (the first frame repeated where the trial is younger), rolled out on its own
+//!   predictions a horizon at a time ("beyond which roll-out on the past predictions of model
+//!   are used"), with the segment's MP for its arm and the other arm's MP at the start held.
+//!
+//! Errors: the paper's (RMSE after DTW on position, [`crate::library_fit::score`]) in the
+//! columns other tools read, and the frame-by-frame RMSE after resampling to the
+//! demonstration's length beside them (`_resampled`), pooled over every segment of every
+//! fold. Kalman and Transformer know no goal and predict as many frames as the demonstration
+//! has; the four models know the goal and their MP's learned duration.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+use patient_learned::predictor::{Predictor, WindowInput};
+use patient_primitives::library::{DmpLibrary, Segment};
+use patient_primitives::shape::ModelKind;
+use patient_stack::config::PredictorConfig;
+use patient_stack::registry;
+use teleop_data::dataset::{Dataset, Trial};
+use teleop_protocol::pose::{ArmPose, BimanualDelta};
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::ARM_COUNT;
+
+use crate::library_fit::{generate, score};
+use crate::path::ErrorSums;
+
+/// The methods, in report order.
+pub const METHODS: [&str; 7] = ["dmp", "promp", "cnmp", "tlfsd", "selected", "kalman", "transformer"];
+
+/// What to run.
+pub struct Table3Plan {
+    /// Each fold's library, by held-out trial number.
+    pub libraries: BTreeMap<u32, Arc<DmpLibrary>>,
+    /// Each fold's predictor, by held-out trial number (a fold without one has no
+    /// `transformer` rows).
+    pub predictors: BTreeMap<u32, Arc<Predictor>>,
+    pub predictor: PredictorConfig,
+    pub threads: usize,
+}
+
+/// Both error kinds of one cell.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Table3Cell {
+    pub dtw: ErrorSums,
+    pub resampled: ErrorSums,
+}
+
+impl Table3Cell {
+    fn add(&mut self, (dtw, resampled): (ErrorSums, ErrorSums)) {
+        self.dtw.merge(&dtw);
+        self.resampled.merge(&resampled);
+    }
+}
+
+/// Errors per (method, MP).
+#[derive(Clone, Debug, Default)]
+pub struct Table3Results {
+    pub cells: BTreeMap<(&'static str, MotionPrimitive), Table3Cell>,
+    /// The model each fold chose per MP: (held-out trial, MP) → model.
+    pub chosen: BTreeMap<(u32, MotionPrimitive), ModelKind>,
+    pub folds: usize,
+    pub wall_s: f64,
+}
+
+impl Table3Results {
+    pub fn cell(&self, method: &str, mp: Option<MotionPrimitive>) -> Table3Cell {
+        let mut c = Table3Cell::default();
+        for ((m, p), e) in &self.cells {
+            if *m == method && mp.is_none_or(|x| x == *p) {
+                c.dtw.merge(&e.dtw);
+                c.resampled.merge(&e.resampled);
+            }
+        }
+        c
+    }
+
+    pub fn mps(&self) -> Vec<MotionPrimitive> {
+        let set: std::collections::BTreeSet<MotionPrimitive> = self.cells.keys().map(|(_, mp)| *mp).collect();
+        set.into_iter().collect()
+    }
+
+    /// Per MP, the best of the four models on the test folds over Kalman's position RMSE,
+    /// averaged over MPs (the issue's goal; the paper's Touch: 1.67 / 5.92), and the same for
+    /// the validation-chosen `selected` row.
+    pub fn ratios_to_kalman(&self) -> (f64, f64) {
+        let mps = self.mps();
+        let pos = |m: &str, mp| self.cell(m, Some(mp)).dtw.position_rmse_mm();
+        let (mut best, mut chosen) = (0.0, 0.0);
+        for &mp in &mps {
+            let k = pos("kalman", mp);
+            let b = ["dmp", "promp", "cnmp", "tlfsd"].iter().map(|m| pos(m, mp)).fold(f64::INFINITY, f64::min);
+            best += b / k;
+            chosen += pos("selected", mp) / k;
+        }
+        let n = mps.len().max(1) as f64;
+        (best / n, chosen / n)
+    }
+}
+
+/// Every test segment of every fold (module docs).
+pub fn evaluate(ds: &Dataset, plan: &Table3Plan, progress: &(dyn Fn(usize, usize) + Sync)) -> Table3Results {
+    let wall = std::time::Instant::now();
+    let jobs: Vec<(u32, usize)> = ds
+        .loso_folds()
+        .iter()
+        .filter(|f| plan.libraries.contains_key(&f.held_out_trial))
+        .flat_map(|f| f.test.iter().map(move |&t| (f.held_out_trial, t)))
+        .collect();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let per_trial = crate::experiments::parallel(jobs.len(), plan.threads, |j| {
+        let (fold, t) = jobs[j];
+        let out = trial_cells(&ds.trials[t], &plan.libraries[&fold], plan.predictors.get(&fold), &plan.predictor);
+        progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, jobs.len());
+        out
+    });
+    let mut res = Table3Results::default();
+    for cells in per_trial {
+        for (key, c) in cells {
+            res.cells.entry(key).or_default().add((c.dtw, c.resampled));
+        }
+    }
+    for (fold, lib) in &plan.libraries {
+        for mp in lib.by_mp.keys() {
+            res.chosen.insert((*fold, *mp), lib.chosen(*mp));
+        }
+    }
+    res.folds = plan.libraries.len();
+    res.wall_s = wall.elapsed().as_secs_f64();
+    res
+}
+
+/// Every method on every segment of one test trial.
+fn trial_cells(
+    trial: &Trial,
+    lib: &DmpLibrary,
+    predictor: Option<&Arc<Predictor>>,
+    kalman: &PredictorConfig,
+) -> BTreeMap<(&'static str, MotionPrimitive), Table3Cell> {
+    let mut out: BTreeMap<(&'static str, MotionPrimitive), Table3Cell> = BTreeMap::new();
+    for s in crate::primitives::trial_segments(trial).unwrap_or_default() {
+        let Some(dmp) = lib.by_mp.get(&s.mp) else { continue };
+        for (name, kind) in ["dmp", "promp", "cnmp", "tlfsd"].into_iter().zip(ModelKind::ALL) {
+            let Some(model) = lib.model(s.mp, kind) else { continue };
+            let scored = score(&s.poses, &generate(model, dmp.duration_s, &s), s.rate_hz);
+            out.entry((name, s.mp)).or_default().add(scored);
+            if lib.chosen(s.mp) == kind {
+                out.entry(("selected", s.mp)).or_default().add(scored);
+            }
+        }
+        out.entry(("kalman", s.mp)).or_default().add(score(&s.poses, &kalman_path(trial, &s, kalman), s.rate_hz));
+        if let Some(p) = predictor {
+            if let Some(path) = transformer_path(p, trial, &s) {
+                out.entry(("transformer", s.mp)).or_default().add(score(&s.poses, &path, s.rate_hz));
+            }
+        }
+    }
+    out
+}
+
+/// The Kalman filter's path for segment `s` (module docs).
+pub fn kalman_path(trial: &Trial, s: &Segment, cfg: &PredictorConfig) -> Vec<ArmPose> {
+    let frames = &trial.kinematics.frames;
+    let delta = |a: &[ArmPose; ARM_COUNT], b: &[ArmPose; ARM_COUNT]| {
+        let mut d = BimanualDelta::zero();
+        for arm in 0..ARM_COUNT {
+            d.arms[arm] = a[arm].delta_to(&b[arm]);
+        }
+        d
+    };
+    let mut p = (registry::KALMAN.build)(cfg);
+    for k in 1..=s.start {
+        p.observe(k as u64, &delta(&frames[k - 1], &frames[k]));
+    }
+    let mut pose = frames[s.start][s.arm];
+    let mut out = Vec::with_capacity(s.poses.len());
+    out.push(pose);
+    for k in s.start + 1..s.start + s.poses.len() {
+        let d = p.predict(k as u64).unwrap_or_else(|_| BimanualDelta::zero());
+        pose = pose.apply(&d.arms[s.arm]);
+        out.push(pose);
+    }
+    out
+}
+
+/// The Transformer's path for segment `s` (module docs); `None` if inference fails or the
+/// trial has no labels.
+pub fn transformer_path(p: &Predictor, trial: &Trial, s: &Segment) -> Option<Vec<ArmPose>> {
+    let (w, frames) = (p.cfg.window, &trial.kinematics.frames);
+    let labels = trial.labels.as_ref()?;
+    let at = |k: isize| k.clamp(0, frames.len() as isize - 1) as usize;
+    let first = s.start as isize + 1 - w as isize;
+    let mut poses: Vec<[ArmPose; ARM_COUNT]> = (0..w).map(|i| frames[at(first + i as isize)]).collect();
+    let mut mps: Vec<[MotionPrimitive; ARM_COUNT]> = (0..w)
+        .map(|i| labels.get(at(first + i as isize)).map_or([MotionPrimitive::Idle; ARM_COUNT], |l| l.arm))
+        .collect();
+    let mut ahead = labels.get(s.start).map_or([MotionPrimitive::Idle; ARM_COUNT], |l| l.arm);
+    ahead[s.arm] = s.mp;
+    let mut out = vec![frames[s.start][s.arm]];
+    while out.len() < s.poses.len() {
+        let input = WindowInput { poses: &poses, mp: p.cfg.use_mp.then_some(mps.as_slice()) };
+        let future = p.predict(&input).ok()?;
+        for f in future {
+            if out.len() >= s.poses.len() {
+                break;
+            }
+            out.push(f[s.arm]);
+            poses.remove(0);
+            poses.push(f);
+            mps.remove(0);
+            mps.push(ahead);
+        }
+    }
+    Some(out)
+}
+
+/// `table3.csv`: `method,mp,position_rmse_mm,orientation_rmse_rad,position_rmse_resampled_mm,
+/// orientation_rmse_resampled_rad,segments` (pooled row `all MPs`).
+pub fn csv(res: &Table3Results) -> String {
+    let mut s = String::from(
+        "method,mp,position_rmse_mm,orientation_rmse_rad,position_rmse_resampled_mm,orientation_rmse_resampled_rad,segments\n",
+    );
+    for method in METHODS {
+        if res.cell(method, None).dtw.segments == 0 {
+            continue;
+        }
+        let rows = res.mps().into_iter().map(|mp| (mp.label(), res.cell(method, Some(mp))));
+        for (label, c) in rows.chain([("all MPs", res.cell(method, None))]) {
+            s.push_str(&format!(
+                "{method},\"{label}\",{:.4},{:.5},{:.4},{:.5},{}\n",
+                c.dtw.position_rmse_mm(),
+                c.dtw.orientation_rmse_rad(),
+                c.resampled.position_rmse_mm(),
+                c.resampled.orientation_rmse_rad(),
+                c.dtw.segments
+            ));
+        }
+    }
+    s
+}
+
+/// The paper's Table III (DESK), position mm / orientation rad, in our MP order: Touch(G,P),
+/// Grasp, Untouch(P,Pole), Release, Touch(P,Pole), Untouch(G,P).
+const PAPER: [(&str, [(f64, f64); 6]); 6] = [
+    ("cnmp", [(2.11, 0.34), (0.09, 0.018), (1.89, 0.07), (0.14, 0.006), (2.65, 0.32), (0.87, 0.031)]),
+    ("dmp", [(1.67, 0.11), (0.17, 0.009), (1.5, 0.03), (0.29, 0.013), (1.38, 0.1), (1.3, 0.025)]),
+    ("promp", [(1.84, 0.2), (0.16, 0.013), (1.46, 0.03), (0.22, 0.016), (1.77, 0.24), (1.09, 0.03)]),
+    ("tlfsd", [(2.09, 0.27), (0.13, 0.031), (1.15, 0.04), (0.15, 0.014), (1.95, 0.27), (0.92, 0.036)]),
+    ("kalman", [(5.92, 0.021), (1.3, 0.14), (2.23, 0.07), (1.27, 0.061), (5.02, 0.35), (4.42, 0.04)]),
+    ("transformer", [(3.83, 0.17), (0.95, 0.12), (1.51, 0.08), (0.51, 0.041), (3.34, 0.33), (3.47, 0.05)]),
+];
+
+/// The paper's MPs in its column order, as ours are named.
+const PAPER_MPS: [MotionPrimitive; 6] = [
+    MotionPrimitive::TouchGrasperPeg,
+    MotionPrimitive::GraspGrasperPeg,
+    MotionPrimitive::UntouchPegPole,
+    MotionPrimitive::ReleaseGrasperPeg,
+    MotionPrimitive::TouchPegPole,
+    MotionPrimitive::UntouchGrasperPeg,
+];
+
+/// `table3.md`: ours (both error kinds), the choice per fold, the goal, the paper's.
+pub fn markdown(res: &Table3Results, synthetic: bool) -> String {
+    let data = if synthetic { "SYNTHETIC data" } else { "real data" };
+    let mut md = format!(
+        "# Table III: the primitive library on whole MPs ({data})\n\n{} LOSO folds; every test segment generated whole \
+         (module docs of `patient_eval::table3`). Position RMSE mm / orientation RMSE rad after DTW (the paper's metric); \
+         in brackets the position RMSE after resampling to the demonstration's length. Evaluated in {:.0} s.\n\n",
+        res.folds, res.wall_s
+    );
+    md.push_str(&table(res, |c| {
+        format!(
+            "{:.2} / {:.3} ({:.2})",
+            c.dtw.position_rmse_mm(),
+            c.dtw.orientation_rmse_rad(),
+            c.resampled.position_rmse_mm()
+        )
+    }));
+    let (best, chosen) = res.ratios_to_kalman();
+    md.push_str(&format!(
+        "\nGoal (issue 16): the best model over Kalman, position, averaged over MPs ≤ 0.30: **{best:.2}** for the best \
+         of the four on the test folds, **{chosen:.2}** for the model each fold chose on its validation trials \
+         (`selected`).\n\nThe choice per MP (folds choosing each model):\n\n"
+    ));
+    for mp in res.mps() {
+        let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+        for ((_, m), k) in &res.chosen {
+            if *m == mp {
+                *counts.entry(k.name()).or_default() += 1;
+            }
+        }
+        let list: Vec<String> = counts.iter().map(|(k, n)| format!("{k} {n}")).collect();
+        md.push_str(&format!("- {}: {}\n", mp.label(), list.join(", ")));
+    }
+    md.push_str("\nThe paper's Table III (DESK, real surgeons), position mm / orientation rad:\n\n| MP |");
+    for (m, _) in PAPER {
+        md.push_str(&format!(" {m} |"));
+    }
+    md.push_str(&format!("\n|---|{}\n", "---|".repeat(PAPER.len())));
+    for (i, mp) in PAPER_MPS.iter().enumerate() {
+        md.push_str(&format!("| {} |", mp.label()));
+        for (_, v) in PAPER {
+            md.push_str(&format!(" {:.2} / {:.3} |", v[i].0, v[i].1));
+        }
+        md.push('\n');
+    }
+    md
+}
+
+/// MPs down, the methods that ran across.
+fn table(res: &Table3Results, cell: impl Fn(&Table3Cell) -> String) -> String {
+    let methods: Vec<&str> = METHODS.into_iter().filter(|m| res.cell(m, None).dtw.segments > 0).collect();
+    let mut md = String::from("| MP | segments |");
+    for m in &methods {
+        md.push_str(&format!(" {m} |"));
+    }
+    md.push_str(&format!("\n|---|---|{}\n", "---|".repeat(methods.len())));
+    for mp in res.mps().into_iter().map(Some).chain([None]) {
+        let segs = res.cell("dmp", mp).dtw.segments;
+        md.push_str(&format!("| {} | {segs} |", mp.map_or("all MPs", |m| m.label())));
+        for m in &methods {
+            md.push_str(&format!(" {} |", cell(&res.cell(m, mp))));
+        }
+        md.push('\n');
+    }
+    md
+}

@@ -2,7 +2,8 @@
 //!
 //! - Fig. 9 ([`fig9`]): one `Grasp(Grasper, Peg)` of a test trial generated whole by the
 //!   CNMP, the Transformer and the Kalman filter, beside the demonstration (`table3`'s
-//!   methods, the first fold's first test segment of the MP).
+//!   methods, the first fold's first test segment of the MP; the CNMP drawn over the
+//!   demonstration's duration).
 //! - Fig. 10 (`table4::fig10`): one end-to-end interruption, both arms, intended against
 //!   executed, with the outage and the Long-Term Recovery start marked.
 //!
@@ -125,14 +126,15 @@ pub fn fig9(ds: &Dataset, plan: &Table3Plan, out: &Path) -> Result<Vec<PathBuf>,
         poses.iter().enumerate().map(|(k, p)| (k as f64 * dt, (p.position_m * 1e3).into())).collect()
     };
     let mut series = vec![Series { name: "demonstration".into(), color: BLACK, dashed: false, points: mm(&s.poses) }];
-    if let (Some(model), Some(dmp)) = (lib.model(mp, patient_primitives::shape::ModelKind::Cnmp), lib.by_mp.get(&mp)) {
-        let made = crate::library_fit::generate(model, dmp.duration_s, &s);
+    if let Some(model) = lib.model(mp, patient_primitives::shape::ModelKind::Cnmp) {
+        // Over the demonstration's duration here (Table III scores it over its own, with DTW).
+        let made = model.path(&s.poses[0], &s.poses[s.poses.len() - 1], s.poses.len());
         series.push(Series { name: "CNMP".into(), color: PALETTE[3], dashed: true, points: mm(&made) });
     }
     if let Some(path) = plan.predictors.get(&fold).and_then(|p| transformer_path(p, trial_ref, &s)) {
         series.push(Series { name: "Transformer".into(), color: PALETTE[0], dashed: true, points: mm(&path) });
     }
-    let kalman = kalman_path(trial_ref, &s, &plan.predictor);
+    let kalman = kalman_path(trial_ref, &s, plan.kalman.get(&fold).unwrap_or(&plan.predictor));
     series.push(Series { name: "Kalman filter".into(), color: PALETTE[2], dashed: true, points: mm(&kalman) });
     let path = out.join("fig9.png");
     let title = format!(

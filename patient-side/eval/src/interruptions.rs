@@ -57,12 +57,57 @@ use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::{Grasper, GrasperArms, MotionPrimitive};
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, ARM_COUNT};
 
+use crate::horizon_feed::{HorizonFeed, HorizonSource};
 use crate::path::ErrorSums;
 use crate::protocol::StreamSpec;
 use crate::stream::TrialStream;
 
 /// The methods, in report order.
 pub const METHODS: [&str; 3] = ["dmp", "decelerate_to_stop", "kalman_only"];
+
+/// What follows Short-Term Recovery in a method.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LongTerm {
+    /// The primitives planner with the fold's library.
+    Primitives,
+    /// Decelerate to a stop.
+    Stop,
+    /// Nothing: Short-Term Recovery predicts until the demonstration's transfer ends.
+    Never,
+}
+
+/// How a method recovers from an outage.
+#[derive(Clone, Copy, Debug)]
+pub struct Method {
+    pub name: &'static str,
+    pub short_term: &'static registry::ShortTermKind,
+    /// How long Short-Term Recovery lasts, ms (`None`: the configuration's `T_max`).
+    pub t_max_ms: Option<f64>,
+    pub long_term: LongTerm,
+}
+
+impl Method {
+    /// The configuration of the method: `base` with its predictor, `T_max` and planner.
+    fn config(&self, base: &PatientConfig) -> PatientConfig {
+        let mut cfg = base.clone();
+        cfg.predictor.short_term = self.short_term;
+        cfg.long_term.kind =
+            if self.long_term == LongTerm::Primitives { &registry::PRIMITIVES } else { &registry::DECELERATE_TO_STOP };
+        if self.long_term == LongTerm::Never {
+            cfg.controller.t_max_ms = 1e12;
+        } else if let Some(t) = self.t_max_ms {
+            cfg.controller.t_max_ms = t;
+        }
+        cfg
+    }
+}
+
+/// The methods of this experiment (module docs), in [`METHODS`] order.
+pub const INTERRUPTION_METHODS: [Method; 3] = [
+    Method { name: "dmp", short_term: &registry::KALMAN, t_max_ms: None, long_term: LongTerm::Primitives },
+    Method { name: "decelerate_to_stop", short_term: &registry::KALMAN, t_max_ms: None, long_term: LongTerm::Stop },
+    Method { name: "kalman_only", short_term: &registry::KALMAN, t_max_ms: None, long_term: LongTerm::Never },
+];
 
 /// Poses each path is resampled to before the errors.
 pub const PATH_SAMPLES: usize = 200;
@@ -103,10 +148,16 @@ pub struct RunResult {
     pub safe: bool,
     pub failures: Vec<&'static str>,
     pub errors: ErrorSums,
+    /// The same paths' errors after DTW (the paper's metric; the executed path taken at the
+    /// demonstration's frame rate first).
+    pub errors_dtw: ErrorSums,
     pub envelope_clamps: u64,
     /// From the outage to the end, seconds.
     pub run_s: f64,
     pub plan: Option<PlanReport>,
+    /// The executed poses from the outage to the end, both arms, task frame, one per control
+    /// period (for figures; [`evaluate_methods`] keeps them only when asked).
+    pub executed: Vec<[ArmPose; ARM_COUNT]>,
 }
 
 /// Every run, in (interruption, method) order.
@@ -154,112 +205,138 @@ pub fn choose(ds: &Dataset, per_mp: usize, seed: u64) -> Vec<Interruption> {
     out
 }
 
-/// The configuration of a method: Kalman short-term for all, the method's long-term.
-fn method_config(base: &PatientConfig, method: &str) -> PatientConfig {
-    let mut cfg = base.clone();
-    cfg.predictor.short_term = &registry::KALMAN;
-    cfg.long_term.kind = if method == "dmp" { &registry::PRIMITIVES } else { &registry::DECELERATE_TO_STOP };
-    if method == "kalman_only" {
-        cfg.controller.t_max_ms = 1e12;
-    }
-    cfg
-}
-
 /// The ground-truth stand-in for the recognizer at `frame`.
 fn context_at(trial: &Trial, frame: usize, now_ns: u64) -> Option<MotionContext> {
     let l = trial.labels.as_ref()?.get(frame)?;
     Some(MotionContext { time_ns: now_ns, arms: l.arm.map(|mp| ArmActivity { mp, confidence: 1.0 }) })
 }
 
+/// What one run needs besides its interruption: the fold's library and, for a
+/// horizon-driven short-term predictor, the fold's learned model.
+#[derive(Clone, Copy)]
+pub struct RunInputs<'a> {
+    pub library: &'a Arc<DmpLibrary>,
+    pub horizon: Option<&'a HorizonSource>,
+}
+
+/// The packets the console sent by `now_ns` and before the outage, from `next_seq` on.
+fn packets_until(
+    stream: &TrialStream,
+    now_ns: u64,
+    outage_ns: u64,
+    next_seq: &mut usize,
+    out: &mut Vec<ReceivedCommand>,
+) {
+    while *next_seq < stream.len() && stream.send_ns(*next_seq) <= now_ns && stream.send_ns(*next_seq) < outage_ns {
+        let seq = *next_seq;
+        let command = SurgeonCommand {
+            session_id: 1,
+            stream_id: 0,
+            seq: seq as u64,
+            sent_ns: stream.send_ns(seq),
+            flags: flags::PEDAL_ENGAGED,
+            delta: stream.commands[seq],
+        };
+        out.push(ReceivedCommand { recv_ns: stream.send_ns(seq), command });
+        *next_seq += 1;
+    }
+}
+
+/// What a run recorded after the outage.
+#[derive(Default)]
+struct Trace {
+    executed: Vec<[ArmPose; ARM_COUNT]>,
+    safe_state: Option<patient_primitives::safe_state::SafeStateReport>,
+    clamps_at_plan: Option<u64>,
+    stopped_ns: Option<u64>,
+}
+
 /// Runs one method on one interruption (module docs).
 pub fn run_one(
     ds: &Dataset,
     base: &PatientConfig,
-    library: &Arc<DmpLibrary>,
+    inputs: RunInputs,
     plan: &InterruptionPlan,
     it: &Interruption,
-    method: &'static str,
+    method: &Method,
 ) -> RunResult {
     let trial = &ds.trials[it.trial];
-    let cfg = method_config(base, method);
+    let cfg = method.config(base);
     let stream = TrialStream::from_trial(trial, &plan.stream);
     let rate = trial.kinematics.rate_hz;
     let frame_ns = |k: usize| (k as f64 / rate * 1e9) as u64;
     let outage_ns = frame_ns(it.frame);
-    let end_ns = if method == "kalman_only" {
-        frame_ns(it.transfer_end_frame)
-    } else {
-        outage_ns + (plan.max_run_s * 1e9) as u64
-    };
+    let to_transfer_end = method.long_term == LongTerm::Never;
+    let end_ns =
+        if to_transfer_end { frame_ns(it.transfer_end_frame) } else { outage_ns + (plan.max_run_s * 1e9) as u64 };
     let task_frame = cfg.task_frame.task_frame();
     let home = task_frame.to_base(&stream.poses[0]);
-    let mut patient = if method == "dmp" {
-        let planner = planner_with_library(&cfg, &Site::new(&cfg, home), Arc::clone(library));
+    let mut patient = if method.long_term == LongTerm::Primitives {
+        let planner = planner_with_library(&cfg, &Site::new(&cfg, home), Arc::clone(inputs.library));
         PatientLoop::with_planner(&cfg, 1, home, Box::new(planner))
     } else {
         PatientLoop::new(&cfg, 1, home)
     };
+    let mut feed = inputs.horizon.map(|src| HorizonFeed::new(src.clone(), stream.period_ns));
     let period_ns = cfg.control_period_us * 1000;
     let t_max_ns = (base.controller.t_max_ms * 1e6) as u64;
-    let (mut executed, mut safe_state, mut clamps_at_plan, mut next_seq) = (Vec::new(), None, None, 1);
-    let mut stopped_ns = end_ns;
-    let mut last_setpoints = home;
+    let (mut trace, mut next_seq, mut last_setpoints) = (Trace::default(), 1, home);
     patient.start(0);
     let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(4);
     for k in 0..=end_ns / period_ns {
         let now_ns = k * period_ns;
         packets.clear();
-        while next_seq < stream.len() && stream.send_ns(next_seq) <= now_ns && stream.send_ns(next_seq) < outage_ns {
-            let command = SurgeonCommand {
-                session_id: 1,
-                stream_id: 0,
-                seq: next_seq as u64,
-                sent_ns: stream.send_ns(next_seq),
-                flags: flags::PEDAL_ENGAGED,
-                delta: stream.commands[next_seq],
-            };
-            packets.push(ReceivedCommand { recv_ns: stream.send_ns(next_seq), command });
-            next_seq += 1;
-        }
+        packets_until(&stream, now_ns, outage_ns, &mut next_seq, &mut packets);
         if now_ns % CONTEXT_PERIOD_NS < period_ns {
             let frame = ((now_ns.min(outage_ns) as f64 / 1e9) * rate) as usize;
             if let Some(c) = context_at(trial, frame.min(it.frame), now_ns) {
                 patient.set_motion_context(c);
             }
         }
+        for h in feed.as_mut().map(|f| f.ready(now_ns)).unwrap_or_default() {
+            patient.offer_horizon(h);
+        }
         let tick = patient.tick(now_ns, &mut packets, || last_setpoints);
         last_setpoints = tick.setpoints;
+        if let Some(f) = feed.as_mut() {
+            let known = stream.mp.get(patient.controller().monitor_stats().s_last.unwrap_or(0) as usize);
+            let mp =
+                known.map_or([MotionPrimitive::Idle; ARM_COUNT], |m| m.map(|x| x.unwrap_or(MotionPrimitive::Idle)));
+            f.after_tick(now_ns, tick.step.head_seq.unwrap_or(0), task_frame.to_task(&tick.setpoints), mp);
+        }
         if now_ns < outage_ns {
             continue;
         }
-        if method == "kalman_only" && now_ns == outage_ns + t_max_ns {
+        if to_transfer_end && now_ns == outage_ns + t_max_ns {
             patient.begin_safe_state_episode();
-            clamps_at_plan = Some(patient.clamps());
+            trace.clamps_at_plan = Some(patient.clamps());
         }
-        if tick.step.mode == Mode::LongTermRecovery && clamps_at_plan.is_none() {
-            clamps_at_plan = Some(patient.clamps());
+        if tick.step.mode == Mode::LongTermRecovery && trace.clamps_at_plan.is_none() {
+            trace.clamps_at_plan = Some(patient.clamps());
         }
-        executed.push(task_frame.to_task(&tick.setpoints));
+        trace.executed.push(task_frame.to_task(&tick.setpoints));
         if tick.safe_state.is_some() {
-            safe_state = tick.safe_state;
+            trace.safe_state = tick.safe_state;
         }
         if tick.step.mode == Mode::EStop {
-            stopped_ns = now_ns;
+            trace.stopped_ns = Some(now_ns);
             break;
         }
     }
-    let safe_state = safe_state.unwrap_or_else(|| patient.check_safe_state(&last_setpoints));
+    let safe_state = trace.safe_state.unwrap_or_else(|| patient.check_safe_state(&last_setpoints));
     let demo: Vec<[ArmPose; ARM_COUNT]> =
         trial.kinematics.frames[it.frame..it.transfer_end_frame.min(trial.kinematics.frames.len())].to_vec();
     RunResult {
-        method,
+        method: method.name,
         interruption: *it,
         safe: safe_state.reached(),
         failures: safe_state.failures(),
-        errors: path_errors(&executed, &demo),
-        envelope_clamps: patient.clamps().saturating_sub(clamps_at_plan.unwrap_or(patient.clamps())),
-        run_s: stopped_ns.saturating_sub(outage_ns) as f64 / 1e9,
+        errors: path_errors(&trace.executed, &demo),
+        errors_dtw: path_errors_dtw(&trace.executed, &demo, period_ns, rate),
+        envelope_clamps: patient.clamps().saturating_sub(trace.clamps_at_plan.unwrap_or(patient.clamps())),
+        run_s: trace.stopped_ns.unwrap_or(end_ns).saturating_sub(outage_ns) as f64 / 1e9,
         plan: patient.controller().long_term_report(),
+        executed: trace.executed,
     }
 }
 
@@ -281,6 +358,30 @@ fn path_errors(executed: &[[ArmPose; ARM_COUNT]], demo: &[[ArmPose; ARM_COUNT]])
     e
 }
 
+/// Both arms' errors of `executed` (one per `period_ns`) against `demo` (at `rate_hz`)
+/// after DTW, the executed path taken at the demonstration's rate first.
+fn path_errors_dtw(
+    executed: &[[ArmPose; ARM_COUNT]],
+    demo: &[[ArmPose; ARM_COUNT]],
+    period_ns: u64,
+    rate_hz: f64,
+) -> ErrorSums {
+    let mut e = ErrorSums { segments: 1, ..Default::default() };
+    let every = ((1e9 / rate_hz) / period_ns.max(1) as f64).round().max(1.0) as usize;
+    if executed.len() < 2 || demo.len() < 2 {
+        return e;
+    }
+    for arm in 0..ARM_COUNT {
+        let made: Vec<ArmPose> = executed.iter().step_by(every).map(|p| p[arm]).collect();
+        let shown: Vec<ArmPose> = demo.iter().map(|p| p[arm]).collect();
+        let (dtw, _) = crate::library_fit::score(&shown, &made, rate_hz);
+        e.sq_position_m2 += dtw.sq_position_m2;
+        e.sq_orientation_rad2 += dtw.sq_orientation_rad2;
+        e.pairs += dtw.pairs;
+    }
+    e
+}
+
 /// Every interruption with every method, each fold's library learned from its training
 /// trials.
 pub fn evaluate(
@@ -289,26 +390,56 @@ pub fn evaluate(
     plan: &InterruptionPlan,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<InterruptionResults, PrimitiveError> {
+    let mut libraries: BTreeMap<u32, Arc<DmpLibrary>> = BTreeMap::new();
+    for fold in ds.loso_folds() {
+        libraries.insert(
+            fold.held_out_trial,
+            Arc::new(crate::primitives::library_for(ds, &fold.train, &DmpConfig::default())?),
+        );
+    }
+    let folds = FoldInputs { libraries, horizons: BTreeMap::new() };
+    Ok(evaluate_methods(ds, base, plan, &INTERRUPTION_METHODS, &folds, false, progress))
+}
+
+/// Each fold's library and learned short-term model, by held-out trial number.
+#[derive(Clone, Default)]
+pub struct FoldInputs {
+    pub libraries: BTreeMap<u32, Arc<DmpLibrary>>,
+    pub horizons: BTreeMap<u32, HorizonSource>,
+}
+
+/// Every interruption with every one of `methods`, each trial run with its fold's inputs;
+/// the executed poses are kept when `keep_paths` (for figures), else dropped.
+pub fn evaluate_methods(
+    ds: &Dataset,
+    base: &PatientConfig,
+    plan: &InterruptionPlan,
+    methods: &[Method],
+    folds: &FoldInputs,
+    keep_paths: bool,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> InterruptionResults {
     let wall = std::time::Instant::now();
     let interruptions = choose(ds, plan.per_mp, plan.seed);
-    let mut libraries: BTreeMap<usize, Arc<DmpLibrary>> = BTreeMap::new();
-    for fold in ds.loso_folds() {
-        let lib = Arc::new(crate::primitives::library_for(ds, &fold.train, &DmpConfig::default())?);
-        for &t in &fold.test {
-            libraries.insert(t, Arc::clone(&lib));
-        }
-    }
-    let jobs: Vec<(usize, &'static str)> =
-        (0..interruptions.len()).flat_map(|i| METHODS.iter().map(move |m| (i, *m))).collect();
+    let jobs: Vec<(usize, usize)> =
+        (0..interruptions.len()).flat_map(|i| (0..methods.len()).map(move |m| (i, m))).collect();
     let done = std::sync::atomic::AtomicUsize::new(0);
+    let empty = Arc::new(DmpLibrary::default());
     let runs = crate::experiments::parallel(jobs.len(), plan.threads, |j| {
-        let (i, method) = jobs[j];
+        let (i, m) = jobs[j];
         let it = &interruptions[i];
-        let r = run_one(ds, base, &libraries[&it.trial], plan, it, method);
+        let fold = ds.trials[it.trial].trial;
+        let method = &methods[m];
+        let horizon = method.short_term.horizon.and_then(|_| folds.horizons.get(&fold));
+        let inputs = RunInputs { library: folds.libraries.get(&fold).unwrap_or(&empty), horizon };
+        let mut r = run_one(ds, base, inputs, plan, it, method);
+        if !keep_paths {
+            r.executed = Vec::new();
+        }
         progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, jobs.len());
         r
     });
-    Ok(InterruptionResults { runs, interruptions: interruptions.len(), wall_s: wall.elapsed().as_secs_f64() })
+    InterruptionResults { runs, interruptions: interruptions.len(), wall_s: wall.elapsed().as_secs_f64() }
 }
 
 /// Per (method, MP), and pooled: what the CSV and the table show.
@@ -317,6 +448,7 @@ pub struct Cell {
     pub runs: usize,
     pub safe: usize,
     pub errors: ErrorSums,
+    pub errors_dtw: ErrorSums,
     pub envelope_clamps: u64,
     /// Runs whose plan fell back to the stop.
     pub fallbacks: usize,
@@ -328,6 +460,7 @@ impl Cell {
         self.runs += 1;
         self.safe += usize::from(r.safe);
         self.errors.merge(&r.errors);
+        self.errors_dtw.merge(&r.errors_dtw);
         self.envelope_clamps += r.envelope_clamps;
         self.fallbacks += usize::from(r.plan.as_ref().is_some_and(|p| p.fallback_reason.is_some()));
         self.run_s += r.run_s;

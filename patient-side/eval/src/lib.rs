@@ -26,6 +26,7 @@
 //! - [`library_fit`]: every model of the primitive library per fold, and the choice per MP
 //!   on validation trials inside the fold;
 //! - [`table3`]: Table III, every library model per MP beside Kalman and the Transformer;
+//! - [`table4`]: Table IV, end-to-end recovery against Transformer-only and DMP-only;
 //! - [`figures`]: Figs. 9 and 10 (tool paths axis by axis);
 //! - [`report`]: Markdown, CSV, JSON and PNG output;
 //! - [`record`]: a run as an MCAP file for Foxglove (`--record-trial`);
@@ -50,4 +51,5 @@ pub mod report;
 pub mod session;
 pub mod stream;
 pub mod table3;
+pub mod table4;
 pub mod tuning;

@@ -9,7 +9,10 @@
 //!   ([`crate::library_fit`]), i.e. the library as the planner runs it;
 //! - `kalman`: the Kalman filter of Fig. 7 (`[predictor.kalman]`) fed the trial's frame
 //!   deltas up to the segment's start (one command per frame, the paper protocol), then
-//!   predicting every command to the segment's end;
+//!   predicting every command to the segment's end; its open-loop acceleration decay tuned
+//!   per fold on the same validation trials as the library's choice ([`tune_kalman`],
+//!   [`KALMAN_DECAYS`]), since the short-term default (0.99 per packet) is made for gaps of
+//!   a few packets, not whole MPs;
 //! - `transformer`: the fold's MP-conditioned predictor, its window the second before the
 //!   segment (the first frame repeated where the trial is younger), rolled out on its own
 //!   predictions a horizon at a time ("beyond which roll-out on the past predictions of model
@@ -48,7 +51,37 @@ pub struct Table3Plan {
     /// `transformer` rows).
     pub predictors: BTreeMap<u32, Arc<Predictor>>,
     pub predictor: PredictorConfig,
+    /// Each fold's Kalman configuration, by held-out trial number ([`tune_kalman`]; a fold
+    /// without one runs `predictor`'s).
+    pub kalman: BTreeMap<u32, PredictorConfig>,
     pub threads: usize,
+}
+
+/// The open-loop acceleration decays per packet that [`tune_kalman`] tries.
+pub const KALMAN_DECAYS: [f64; 6] = [0.0, 0.5, 0.8, 0.9, 0.95, 0.99];
+
+/// The Kalman configuration of the fold training on `train`: `base` with the decay of
+/// [`KALMAN_DECAYS`] whose whole-MP paths have the least position RMSE (after DTW) on the
+/// validation trials ([`crate::library_fit::validation_trial`]); `base` itself without them.
+pub fn tune_kalman(ds: &Dataset, train: &[usize], base: &PredictorConfig) -> (PredictorConfig, Option<f64>) {
+    let Some(v) = crate::library_fit::validation_trial(ds, train) else { return (base.clone(), None) };
+    let held: Vec<usize> = train.iter().copied().filter(|&i| ds.trials[i].trial == v).collect();
+    let with = |decay: f64| {
+        let mut c = base.clone();
+        c.kalman.open_loop_acceleration_decay = decay;
+        c
+    };
+    let rmse = |cfg: &PredictorConfig| {
+        let mut e = ErrorSums::default();
+        for &i in &held {
+            for s in crate::primitives::trial_segments(&ds.trials[i]).unwrap_or_default() {
+                e.merge(&score(&s.poses, &kalman_path(&ds.trials[i], &s, cfg), s.rate_hz).0);
+            }
+        }
+        e.position_rmse_mm()
+    };
+    let best = KALMAN_DECAYS.into_iter().min_by(|a, b| rmse(&with(*a)).total_cmp(&rmse(&with(*b))));
+    (best.map_or(base.clone(), with), best)
 }
 
 /// Both error kinds of one cell.
@@ -71,6 +104,8 @@ pub struct Table3Results {
     pub cells: BTreeMap<(&'static str, MotionPrimitive), Table3Cell>,
     /// The model each fold chose per MP: (held-out trial, MP) → model.
     pub chosen: BTreeMap<(u32, MotionPrimitive), ModelKind>,
+    /// Each fold's Kalman open-loop acceleration decay.
+    pub kalman_decay: BTreeMap<u32, f64>,
     pub folds: usize,
     pub wall_s: f64,
 }
@@ -122,7 +157,8 @@ pub fn evaluate(ds: &Dataset, plan: &Table3Plan, progress: &(dyn Fn(usize, usize
     let done = std::sync::atomic::AtomicUsize::new(0);
     let per_trial = crate::experiments::parallel(jobs.len(), plan.threads, |j| {
         let (fold, t) = jobs[j];
-        let out = trial_cells(&ds.trials[t], &plan.libraries[&fold], plan.predictors.get(&fold), &plan.predictor);
+        let kalman = plan.kalman.get(&fold).unwrap_or(&plan.predictor);
+        let out = trial_cells(&ds.trials[t], &plan.libraries[&fold], plan.predictors.get(&fold), kalman);
         progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, jobs.len());
         out
     });
@@ -137,6 +173,11 @@ pub fn evaluate(ds: &Dataset, plan: &Table3Plan, progress: &(dyn Fn(usize, usize
             res.chosen.insert((*fold, *mp), lib.chosen(*mp));
         }
     }
+    res.kalman_decay = plan
+        .libraries
+        .keys()
+        .map(|k| (*k, plan.kalman.get(k).unwrap_or(&plan.predictor).kalman.open_loop_acceleration_decay))
+        .collect();
     res.folds = plan.libraries.len();
     res.wall_s = wall.elapsed().as_secs_f64();
     res
@@ -293,7 +334,9 @@ pub fn markdown(res: &Table3Results, synthetic: bool) -> String {
     md.push_str(&format!(
         "\nGoal (issue 16): the best model over Kalman, position, averaged over MPs ≤ 0.30: **{best:.2}** for the best \
          of the four on the test folds, **{chosen:.2}** for the model each fold chose on its validation trials \
-         (`selected`).\n\nThe choice per MP (folds choosing each model):\n\n"
+         (`selected`).\n\nThe Kalman filter's open-loop acceleration decay per packet, tuned per fold on the validation \
+         trials over {KALMAN_DECAYS:?}: {:?} (fold: decay).\n\nThe choice per MP (folds choosing each model):\n\n",
+        res.kalman_decay
     ));
     for mp in res.mps() {
         let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
@@ -337,4 +380,46 @@ fn table(res: &Table3Results, cell: impl Fn(&Table3Cell) -> String) -> String {
         md.push('\n');
     }
     md
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use patient_primitives::library::LibraryConfig;
+
+    /// On a small SYNTHETIC set, with each fold's DMP, ProMP and TLFSD (no CNMP, no
+    /// Transformer: the rows that did not run are left out): the models that know the goal
+    /// beat the Kalman filter on the long reaches, and `selected` is the chosen model's row.
+    #[test]
+    fn the_library_models_beat_the_kalman_filter_on_whole_reaches() {
+        let dir = tempfile::tempdir().unwrap();
+        teleop_data::synthetic::generate_dataset(dir.path(), 3, 3, 5).unwrap();
+        let ds = Dataset::load(dir.path()).unwrap();
+        let mut libraries = BTreeMap::new();
+        for fold in ds.loso_folds() {
+            let segs = crate::library_fit::segments_of(&ds, &fold.train);
+            let mut lib = DmpLibrary::learn_all(&LibraryConfig::default(), &segs).unwrap();
+            for mp in lib.by_mp.keys().copied().collect::<Vec<_>>() {
+                lib.selected.insert(mp, ModelKind::Promp);
+            }
+            libraries.insert(fold.held_out_trial, Arc::new(lib));
+        }
+        let base = PredictorConfig::default();
+        let kalman = ds.loso_folds().iter().map(|f| (f.held_out_trial, tune_kalman(&ds, &f.train, &base).0)).collect();
+        let plan = Table3Plan { libraries, predictors: BTreeMap::new(), predictor: base, kalman, threads: 2 };
+        let res = evaluate(&ds, &plan, &|_, _| {});
+        assert_eq!(res.folds, 3);
+        let pos = |m: &str, mp| res.cell(m, Some(mp)).dtw.position_rmse_mm();
+        for mp in [MotionPrimitive::TouchGrasperPeg, MotionPrimitive::TouchPegPole] {
+            for m in ["dmp", "promp", "tlfsd"] {
+                assert!(pos(m, mp) < pos("kalman", mp), "{m} {mp:?}: {} vs kalman {}", pos(m, mp), pos("kalman", mp));
+            }
+        }
+        assert_eq!(res.cell("selected", None).dtw, res.cell("promp", None).dtw);
+        let text = csv(&res);
+        assert!(text.starts_with("method,mp,position_rmse_mm,orientation_rmse_rad,"), "{text}");
+        assert!(text.contains("kalman,\"all MPs\"") && !text.contains("transformer,"), "{text}");
+        let (best, _) = res.ratios_to_kalman();
+        assert!(best < 1.0, "{best}");
+    }
 }

@@ -299,11 +299,24 @@ pub fn run(a: EvalArgs) -> Result<()> {
         return run_primitives(&ds, &a.out);
     }
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+    let library_source =
+        crate::library_cli::LibrarySource { dir: &a.library_models, retrain: a.retrain, seed: a.data.seed };
     if a.experiment == Experiment::Table3 {
-        return crate::library_cli::run_table3(&root, &ds, &a.out, &a.library_models, a.retrain, threads);
+        return crate::library_cli::run_table3(&root, &ds, &a.out, library_source, threads);
+    }
+    if a.experiment == Experiment::Table4 {
+        let stream = StreamSpec::live(a.command_rate_hz, a.interpolation);
+        let plan = patient_eval::interruptions::InterruptionPlan {
+            per_mp: a.per_mp,
+            seed: a.data.seed,
+            stream,
+            max_run_s: 60.0,
+            threads,
+        };
+        let latency_ns = (a.predictor_latency_ms * 1e6) as u64;
+        return crate::library_cli::run_table4(&root, &ds, &base, &a.out, library_source, plan, latency_ns);
     }
     if a.experiment == Experiment::Interruptions {
-        let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
         let stream = StreamSpec::live(a.command_rate_hz, a.interpolation);
         return run_interruptions(&ds, &base, &a.out, a.per_mp, a.data.seed, stream, threads);
     }

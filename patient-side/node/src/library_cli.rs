@@ -60,9 +60,10 @@ fn fit_and_write(
     fold: &str,
     trials: &[usize],
     out: &Path,
-    threads: usize,
+    (threads, seed): (usize, u64),
 ) -> Result<(PathBuf, Fitted)> {
-    let cfg = FitConfig { threads, ..FitConfig::default() };
+    let cnmp = patient_learned::cnmp::CnmpConfig { seed, ..Default::default() };
+    let cfg = FitConfig { threads, cnmp, ..FitConfig::default() };
     let pb = crate::learn_cli::progress_bar(&format!("primitive library, fold {fold}"));
     let f = fit(ds, trials, &cfg, &|msg: &str| pb.set_message(msg.to_string())).context("fitting the library")?;
     pb.finish_and_clear();
@@ -91,7 +92,7 @@ pub fn train_primitives_command(a: TrainArgs) -> Result<()> {
         k => vec![(k.to_string(), loso_fold(&ds, k, "a trial number, `all` or `every`")?.train)],
     };
     for (fold, trials) in folds {
-        let (path, f) = fit_and_write(&root, &ds, &fold, &trials, &a.out, threads)?;
+        let (path, f) = fit_and_write(&root, &ds, &fold, &trials, &a.out, (threads, a.data.seed))?;
         let chosen: serde_json::Map<String, serde_json::Value> =
             f.library.by_mp.keys().map(|mp| (mp.label().to_string(), json!(f.library.chosen(*mp).name()))).collect();
         println!(
@@ -103,16 +104,26 @@ pub fn train_primitives_command(a: TrainArgs) -> Result<()> {
     Ok(())
 }
 
+/// Where the fold libraries come from: `dir` (`--library-models`), unless `retrain`; and
+/// the seed of those fitted here.
+#[derive(Clone, Copy)]
+pub struct LibrarySource<'a> {
+    pub dir: &'a Path,
+    pub retrain: bool,
+    /// The CNMPs' seed where a library is fitted.
+    pub seed: u64,
+}
+
 /// Each LOSO fold's library, by held-out trial number: `dir/library_T0k.json` where it was
 /// learned on this data set, else fitted now (and written to `out/libraries/`).
 pub fn fold_libraries(
     root: &Path,
     ds: &Dataset,
-    dir: &Path,
-    retrain: bool,
+    source: LibrarySource,
     out: &Path,
     threads: usize,
 ) -> Result<BTreeMap<u32, Arc<DmpLibrary>>> {
+    let (dir, retrain) = (source.dir, source.retrain);
     let mut libs = BTreeMap::new();
     for fold in ds.loso_folds() {
         let k = fold.held_out_trial;
@@ -127,7 +138,7 @@ pub fn fold_libraries(
                 let trained = out.join("libraries");
                 std::fs::create_dir_all(&trained).with_context(|| format!("creating {}", trained.display()))?;
                 tracing::info!(fold = k, "no fold library learned on this data set: fitting one");
-                fit_and_write(root, ds, &k.to_string(), &fold.train, &trained, threads)?.1.library
+                fit_and_write(root, ds, &k.to_string(), &fold.train, &trained, (threads, source.seed))?.1.library
             }
         };
         libs.insert(k, Arc::new(lib));
@@ -147,24 +158,24 @@ fn read_matching(path: &Path, ds: &Dataset) -> Result<Option<DmpLibrary>> {
 }
 
 /// `eval table3`.
-pub fn run_table3(
-    root: &Path,
-    ds: &Dataset,
-    out: &Path,
-    library_dir: &Path,
-    retrain: bool,
-    threads: usize,
-) -> Result<()> {
+pub fn run_table3(root: &Path, ds: &Dataset, out: &Path, source: LibrarySource, threads: usize) -> Result<()> {
     use patient_eval::table3;
     fix_threads(threads);
-    let libraries = fold_libraries(root, ds, library_dir, retrain, out, threads)?;
+    let libraries = fold_libraries(root, ds, source, out, threads)?;
     let predictors = fold_predictors(ds);
     if predictors.is_empty() {
         tracing::warn!(
             "no shipped fold predictor was trained on this data set: Table III runs without the transformer row"
         );
     }
-    let plan = table3::Table3Plan { libraries, predictors, predictor: Default::default(), threads };
+    let base = patient_stack::config::PredictorConfig::default();
+    let mut kalman = BTreeMap::new();
+    for f in ds.loso_folds() {
+        let (cfg, decay) = table3::tune_kalman(ds, &f.train, &base);
+        tracing::info!(fold = f.held_out_trial, ?decay, "Kalman decay tuned on the validation trials");
+        kalman.insert(f.held_out_trial, cfg);
+    }
+    let plan = table3::Table3Plan { libraries, predictors, predictor: base, kalman, threads };
     let pb = crate::learn_cli::progress_bar("table III");
     let res = table3::evaluate(ds, &plan, &|done, total| {
         pb.set_length(total as u64);
@@ -201,4 +212,55 @@ pub fn fold_predictors(ds: &Dataset) -> BTreeMap<u32, Arc<patient_learned::predi
         }
     }
     out
+}
+
+/// `eval table4`.
+pub fn run_table4(
+    root: &Path,
+    ds: &Dataset,
+    base: &patient_stack::config::PatientConfig,
+    out: &Path,
+    source: LibrarySource,
+    plan: patient_eval::interruptions::InterruptionPlan,
+    latency_ns: u64,
+) -> Result<()> {
+    use patient_eval::table4;
+    fix_threads(plan.threads);
+    let libraries = fold_libraries(root, ds, source, out, plan.threads)?;
+    let predictors = fold_predictors(ds);
+    if predictors.len() < libraries.len() {
+        return Err(anyhow!(
+            "Table IV needs a fold predictor for every fold; the shipped ones were trained on another data set \
+             (train them with `patient-side train predictor --fold k` and see models/README.md)"
+        ));
+    }
+    let horizons = predictors
+        .into_iter()
+        .map(|(k, model)| (k, patient_eval::horizon_feed::HorizonSource { model, latency_ns }))
+        .collect();
+    let folds = patient_eval::interruptions::FoldInputs { libraries, horizons };
+    let pb = crate::learn_cli::progress_bar("table IV");
+    let res = table4::evaluate(ds, base, &plan, &folds, &|done, total| {
+        pb.set_length(total as u64);
+        pb.set_position(done as u64);
+    });
+    pb.finish_and_clear();
+    let csv = out.join("table4.csv");
+    std::fs::write(&csv, table4::csv(&res)).with_context(|| format!("writing {}", csv.display()))?;
+    let md = out.join("table4.md");
+    let text = table4::markdown(&res, ds.manifest.synthetic, base.controller.t_max_ms);
+    std::fs::write(&md, text).with_context(|| format!("writing {}", md.display()))?;
+    let runs = out.join("table4_runs.csv");
+    std::fs::write(&runs, patient_eval::interruptions::runs_csv(ds, &res))
+        .with_context(|| format!("writing {}", runs.display()))?;
+    let mut files = vec![csv, md, runs];
+    files.extend(table4::fig10(ds, base, &plan, &folds, out).context("drawing Fig. 10")?);
+    let (to_dmp, to_transformer) = table4::ratios(&res, None);
+    println!(
+        "{}",
+        json!({"out": out, "files": files, "interruptions": res.interruptions, "wall_s": res.wall_s,
+               "end_to_end_over_dmp_only": to_dmp, "end_to_end_over_transformer_only": to_transformer,
+               "synthetic": ds.manifest.synthetic})
+    );
+    Ok(())
 }

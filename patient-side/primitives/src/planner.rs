@@ -34,8 +34,9 @@
 //! where the step starts (for the MP under way: where it began) to the goal, and a DMP fitted
 //! to that one path ([`EXECUTOR_RATE_HZ`]) runs it. The model decides the course; the DMP
 //! executor gives every model the same obstacle avoidance, resumption part-way, time scaling
-//! and velocity hand-over. A path that cannot be fitted (not finite) runs the MP's own DMP,
-//! and the report names the model that ran.
+//! and velocity hand-over. A path that cannot be fitted (not finite), or that leaves the
+//! field of view between a start and a goal inside it, runs the MP's own DMP, and the report
+//! names the model that ran.
 //!
 //! The planner's report is what it did; whether the result is safe is checked elsewhere, from
 //! the executed poses ([`crate::safe_state`]).
@@ -168,6 +169,7 @@ const JAW_TOLERANCE_RAD_PER_M: f64 = 10.0;
 pub type Reachable = Box<dyn Fn(usize, &ArmPose) -> bool + Send>;
 
 /// What the planner is built from (shared, read-only).
+#[derive(Clone)]
 pub struct PlannerParts {
     pub library: Arc<DmpLibrary>,
     pub board: PegBoard,
@@ -555,7 +557,12 @@ impl PrimitivePlanner {
         let Some(model) = lib.model(mp, kind).filter(|_| kind != ModelKind::Dmp) else { return own };
         let frames = ((dmp.duration_s * MODEL_RATE_HZ).round() as usize + 1).max(8);
         let path = model.path(origin, goal, frames);
-        if path.len() < 2 || !path.iter().all(ArmPose::is_finite) {
+        let (lo, hi) = self.parts.field_of_view_m;
+        let inside = |p: &ArmPose| (0..3).all(|i| (lo[i]..=hi[i]).contains(&p.position_m[i]));
+        // A path that leaves the field of view between a start and a goal inside it is not
+        // the MP the model was shown: the DMP runs instead.
+        let strays = inside(origin) && inside(goal) && !path.iter().all(inside);
+        if path.len() < 2 || !path.iter().all(ArmPose::is_finite) || strays {
             return own;
         }
         let fine = ((dmp.duration_s * EXECUTOR_RATE_HZ).round() as usize + 1).max(frames);
@@ -991,6 +998,53 @@ mod tests {
         );
         let max_step = deltas.iter().flat_map(|d| d.arms).map(|a| a.delta_position_m.norm()).fold(0.0, f64::max);
         assert!(max_step < 0.3e-3, "no jump: the largest step is {max_step} m per ms");
+    }
+
+    /// A stand-in for a chosen model (SYNTHETIC): a straight line, or one that dips `dip_m`
+    /// below it half-way.
+    struct Line {
+        dip_m: f64,
+    }
+
+    impl crate::shape::PathModel for Line {
+        fn kind(&self) -> ModelKind {
+            ModelKind::Cnmp
+        }
+        fn path(&self, start: &ArmPose, goal: &ArmPose, frames: usize) -> Vec<ArmPose> {
+            (0..frames)
+                .map(|k| {
+                    let s = k as f64 / (frames - 1) as f64;
+                    let mut p = start.interpolate(goal, min_jerk(s));
+                    p.position_m.z -= self.dip_m * (std::f64::consts::PI * s).sin();
+                    p
+                })
+                .collect()
+        }
+    }
+
+    /// Every MP's chosen model runs through its executor and the report names it, unless its
+    /// path leaves the field of view: then the MP's DMP runs and the report says `dmp`; the
+    /// transfer completes either way.
+    #[test]
+    fn the_chosen_model_runs_and_a_stray_path_falls_back_to_the_dmp() {
+        let board = PegBoard::default();
+        for (dip_m, expected) in [(0.0, "cnmp"), (0.2, "dmp")] {
+            let mut lib = library();
+            for mp in lib.by_mp.keys().copied().collect::<Vec<_>>() {
+                lib.attached.insert((mp, ModelKind::Cnmp), Arc::new(Line { dip_m }));
+                lib.selected.insert(mp, ModelKind::Cnmp);
+            }
+            let p = parts();
+            let fov = ([-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]);
+            let parts = Arc::new(PlannerParts { library: Arc::new(lib), field_of_view_m: fov, ..(*p).clone() });
+            let mut planner = PrimitivePlanner::new(parts, Box::new(|_, _| true));
+            let ctx = context(300 * MS, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg);
+            let (_, judge, _, _) = run(&mut planner, rest_poses(&board), 0, Some(ctx));
+            let report = planner.report().unwrap();
+            assert!(report.steps.iter().all(|s| s.model == expected), "dip {dip_m}: {:?}", report.steps);
+            assert!(report.steps.iter().all(|s| s.settled == Some(true)), "{:?}", report.steps);
+            assert!(matches!(judge.pegs()[2].pole, Some(Pole::Target(_))), "{:?}", judge.pegs()[2]);
+        }
     }
 
     #[test]

@@ -3,9 +3,12 @@
 //!
 //! Each channel of a demonstration ([`crate::shape`]) is `y(t) = Φ(t)ᵀ w + ε` with
 //! [`ProMpConfig::basis`] normalised Gaussian bases over the phase (the paper: 7 per axis).
-//! Every demonstration's weights are fitted by ridge least squares; their mean `μ_w` and full
-//! covariance `Σ_w` over all seven channels (so that the channels' correlations are kept) are
-//! the model. To generate, the distribution is conditioned on two via-points, the start's
+//! Every demonstration's weights are fitted by ridge least squares; their mean `μ_w` and, per
+//! channel, their covariance are the model: "one Gaussian per each axis", as the paper has
+//! it. `Σ_w` is block-diagonal, each channel's block its own: a full covariance across the
+//! channels let a jaw a little off its demonstrated value (whose spread is tiny) move the
+//! position through the cross-covariance, and a retreat to rest conditioned that way dived
+//! 30 mm through the board. To generate, the distribution is conditioned on two via-points, the start's
 //! channels at phase 0 and the goal's at phase 1, each with [`ProMpConfig::observation_std`]:
 //! `μ' = μ + Σ Hᵀ (H Σ Hᵀ + Σ_y)⁻¹ (y − H μ)`, and the path is the conditioned mean `Φ μ'`.
 
@@ -46,7 +49,7 @@ pub struct ProMp {
     pub refs: References,
     /// `μ_w`, channel-major (`CHANNELS × basis`).
     pub mean_w: Vec<f64>,
-    /// `Σ_w`, column-major.
+    /// `Σ_w`, column-major (block-diagonal: one block per channel).
     pub cov_w: Vec<f64>,
     pub demonstrations: usize,
 }
@@ -99,6 +102,13 @@ impl ProMp {
             cov += &d * d.transpose();
         }
         cov /= (n - 1.0).max(1.0);
+        for i in 0..CHANNELS * b {
+            for j in 0..CHANNELS * b {
+                if i / b != j / b {
+                    cov[(i, j)] = 0.0;
+                }
+            }
+        }
         // A floor under the diagonal keeps Σ_w invertible with few or identical demonstrations.
         let floor = 1e-6 * cov.diagonal().mean().max(1e-12);
         for i in 0..CHANNELS * b {

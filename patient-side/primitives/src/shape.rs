@@ -162,7 +162,11 @@ impl ShapeData {
             return Err(PrimitiveError::NoDemonstrations);
         }
         for (index, (d, _)) in demos.iter().enumerate() {
-            if d.poses.len() < 3 || !d.poses.iter().all(ArmPose::is_finite) || !d.rate_hz.is_finite() || d.rate_hz <= 0.0 {
+            if d.poses.len() < 3
+                || !d.poses.iter().all(ArmPose::is_finite)
+                || !d.rate_hz.is_finite()
+                || d.rate_hz <= 0.0
+            {
                 let reason =
                     format!("{} poses at {} Hz, all finite: a shape needs 3 or more", d.poses.len(), d.rate_hz);
                 return Err(PrimitiveError::BadDemonstration { index, reason });

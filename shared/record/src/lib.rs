@@ -293,6 +293,22 @@ pub fn pose_in_frame(unix_ns: u64, frame_id: &str, pose: &ArmPose) -> serde_json
     })
 }
 
+/// `foxglove.PosesInFrame` for a path of arm poses (Foxglove's 3D panel draws it as a line).
+pub fn poses_in_frame(unix_ns: u64, frame_id: &str, poses: &[ArmPose]) -> serde_json::Value {
+    let pose = |p: &ArmPose| {
+        let q = p.orientation.quaternion();
+        serde_json::json!({
+            "position": {"x": p.position_m.x, "y": p.position_m.y, "z": p.position_m.z},
+            "orientation": {"x": q.i, "y": q.j, "z": q.k, "w": q.w},
+        })
+    };
+    serde_json::json!({
+        "timestamp": foxglove_time(unix_ns),
+        "frame_id": frame_id,
+        "poses": poses.iter().map(pose).collect::<Vec<_>>(),
+    })
+}
+
 /// `foxglove.FrameTransform` `parent_from_child` for an arm pose.
 pub fn frame_transform(unix_ns: u64, parent: &str, child: &str, pose: &ArmPose) -> serde_json::Value {
     let q = pose.orientation.quaternion();
@@ -308,6 +324,12 @@ pub fn frame_transform(unix_ns: u64, parent: &str, child: &str, pose: &ArmPose) 
 /// Channel schemas.
 pub mod schemas {
     use super::SchemaDef;
+
+    /// Foxglove's well-known path schema.
+    pub const POSES_IN_FRAME: SchemaDef = SchemaDef {
+        name: "foxglove.PosesInFrame",
+        jsonschema: r#"{"title":"foxglove.PosesInFrame","type":"object","properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"poses":{"type":"array","items":{"type":"object","properties":{"position":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"orientation":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}}}}}"#,
+    };
 
     /// Foxglove's well-known pose schema.
     pub const POSE_IN_FRAME: SchemaDef = SchemaDef {

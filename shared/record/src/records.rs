@@ -81,6 +81,17 @@ pub const INTENDED_POSE: [Topic<Value>; ARM_COUNT] = [
     Topic::new("/psm1/intended_pose", schemas::POSE_IN_FRAME),
     Topic::new("/psm2/intended_pose", schemas::POSE_IN_FRAME),
 ];
+/// Each PSM's planned path (Foxglove `PosesInFrame`, [`crate::poses_in_frame`]): the
+/// long-term plan's start and step goals (`eval table4`'s Fig. 10).
+pub const PLANNED_PATH: [Topic<Value>; ARM_COUNT] = [
+    Topic::new("/psm1/planned_path", schemas::POSES_IN_FRAME),
+    Topic::new("/psm2/planned_path", schemas::POSES_IN_FRAME),
+];
+/// Each PSM's executed path as one `PosesInFrame` (the same figure).
+pub const EXECUTED_PATH: [Topic<Value>; ARM_COUNT] = [
+    Topic::new("/psm1/executed_path", schemas::POSES_IN_FRAME),
+    Topic::new("/psm2/executed_path", schemas::POSES_IN_FRAME),
+];
 /// Frame transforms (Foxglove `FrameTransform`, [`crate::frame_transform`]).
 pub const TF: Topic<Value> = Topic::new("/tf", schemas::FRAME_TRANSFORM);
 

@@ -82,7 +82,11 @@ fn draw_axis(
     chart.configure_mesh().x_desc("time (s)").y_desc(format!("{name} (mm)")).draw().map_err(|e| plot_err(path, e))?;
     for (t, label) in marks {
         let line = LineSeries::new([(*t, lo - pad), (*t, hi + pad)], BLACK.mix(0.4).stroke_width(1));
-        chart.draw_series(line).map_err(|e| plot_err(path, e))?.label(*label);
+        chart
+            .draw_series(line)
+            .map_err(|e| plot_err(path, e))?
+            .label(format!("{label} ({t:.1} s)"))
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 14, y)], BLACK.mix(0.4).stroke_width(1)));
     }
     for s in series {
         let pts: Vec<(f64, f64)> = s.points.iter().map(|(t, p)| (*t, p[axis])).collect();

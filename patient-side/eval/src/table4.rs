@@ -379,5 +379,13 @@ mod tests {
         for m in ["end_to_end", "dmp_only", "transformer_only"] {
             assert!(text.contains(&format!("{m},\"all MPs\"")), "{text}");
         }
+        // Fig. 10's recording holds the planned and executed paths beside the poses.
+        let out = tempfile::tempdir().unwrap();
+        let files = fig10(&ds, &base, &plan, &folds, out.path()).unwrap();
+        let mcap = files.iter().find(|f| f.extension().is_some_and(|e| e == "mcap")).expect("fig10.mcap");
+        let rec = teleop_record::read_recording(mcap).unwrap();
+        for topic in ["/psm1/planned_path", "/psm2/executed_path", "/psm1/tool_pose", "/psm2/intended_pose", "/tf"] {
+            assert!(rec.on_topic(topic).next().is_some(), "no {topic} in {}", mcap.display());
+        }
     }
 }

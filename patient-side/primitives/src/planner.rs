@@ -566,7 +566,14 @@ impl PrimitivePlanner {
             return own;
         }
         let fine = ((dmp.duration_s * EXECUTOR_RATE_HZ).round() as usize + 1).max(frames);
-        let path = resample(&path, fine);
+        let mut path = resample(&path, fine);
+        // A jaw opens or closes within an MP: it stays between its start and its goal (a
+        // learned jaw channel that overshot pinned the jaw at its range's end, counted as
+        // envelope clamps).
+        let (j0, j1) = (origin.gripper_rad.min(goal.gripper_rad), origin.gripper_rad.max(goal.gripper_rad));
+        for p in &mut path {
+            p.gripper_rad = p.gripper_rad.clamp(j0, j1);
+        }
         let rate_hz = (fine - 1) as f64 / dmp.duration_s;
         match CartesianDmp::learn(dmp.cfg.clone(), &[Demonstration { poses: &path, rate_hz }]) {
             Ok(d) => Some((Arc::new(d), kind)),

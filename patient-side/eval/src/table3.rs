@@ -303,8 +303,8 @@ const PAPER: [(&str, [(f64, f64); 6]); 6] = [
     ("transformer", [(3.83, 0.17), (0.95, 0.12), (1.51, 0.08), (0.51, 0.041), (3.34, 0.33), (3.47, 0.05)]),
 ];
 
-/// The paper's MPs in its column order, as ours are named.
-const PAPER_MPS: [MotionPrimitive; 6] = [
+/// The paper's MPs in its column order (Tables III and IV), as ours are named.
+pub(crate) const PAPER_MPS: [MotionPrimitive; 6] = [
     MotionPrimitive::TouchGrasperPeg,
     MotionPrimitive::GraspGrasperPeg,
     MotionPrimitive::UntouchPegPole,
@@ -312,6 +312,24 @@ const PAPER_MPS: [MotionPrimitive; 6] = [
     MotionPrimitive::TouchPegPole,
     MotionPrimitive::UntouchGrasperPeg,
 ];
+
+/// A table of the paper's numbers: MPs down ([`PAPER_MPS`]), `rows`' methods across,
+/// position mm / orientation rad.
+pub(crate) fn paper_table(rows: &[(&str, [(f64, f64); 6])]) -> String {
+    let mut md = String::from("| MP |");
+    for (m, _) in rows {
+        md.push_str(&format!(" {m} |"));
+    }
+    md.push_str(&format!("\n|---|{}\n", "---|".repeat(rows.len())));
+    for (i, mp) in PAPER_MPS.iter().enumerate() {
+        md.push_str(&format!("| {} |", mp.label()));
+        for (_, v) in rows {
+            md.push_str(&format!(" {:.2} / {:.3} |", v[i].0, v[i].1));
+        }
+        md.push('\n');
+    }
+    md
+}
 
 /// `table3.md`: ours (both error kinds), the choice per fold, the goal, the paper's.
 pub fn markdown(res: &Table3Results, synthetic: bool) -> String {
@@ -348,18 +366,8 @@ pub fn markdown(res: &Table3Results, synthetic: bool) -> String {
         let list: Vec<String> = counts.iter().map(|(k, n)| format!("{k} {n}")).collect();
         md.push_str(&format!("- {}: {}\n", mp.label(), list.join(", ")));
     }
-    md.push_str("\nThe paper's Table III (DESK, real surgeons), position mm / orientation rad:\n\n| MP |");
-    for (m, _) in PAPER {
-        md.push_str(&format!(" {m} |"));
-    }
-    md.push_str(&format!("\n|---|{}\n", "---|".repeat(PAPER.len())));
-    for (i, mp) in PAPER_MPS.iter().enumerate() {
-        md.push_str(&format!("| {} |", mp.label()));
-        for (_, v) in PAPER {
-            md.push_str(&format!(" {:.2} / {:.3} |", v[i].0, v[i].1));
-        }
-        md.push('\n');
-    }
+    md.push_str("\nThe paper's Table III (DESK, real surgeons), position mm / orientation rad:\n\n");
+    md.push_str(&paper_table(&PAPER));
     md
 }
 

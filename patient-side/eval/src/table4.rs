@@ -106,14 +106,6 @@ const PAPER: [(&str, [(f64, f64); 6]); 3] = [
     ("dmp_only", [(5.075, 0.195), (3.75, 0.30), (3.23, 0.075), (2.255, 0.0105), (2.05, 0.18), (1.64, 0.053)]),
     ("end_to_end", [(3.85, 0.15), (3.135, 0.245), (2.865, 0.06), (1.71, 0.058), (1.325, 0.165), (1.038, 0.039)]),
 ];
-const PAPER_MPS: [MotionPrimitive; 6] = [
-    MotionPrimitive::TouchGrasperPeg,
-    MotionPrimitive::GraspGrasperPeg,
-    MotionPrimitive::UntouchPegPole,
-    MotionPrimitive::ReleaseGrasperPeg,
-    MotionPrimitive::TouchPegPole,
-    MotionPrimitive::UntouchGrasperPeg,
-];
 
 /// `table4.md`: ours beside the paper's, the goals, the safe states.
 pub fn markdown(res: &InterruptionResults, synthetic: bool, t_max_ms: f64) -> String {
@@ -148,19 +140,9 @@ pub fn markdown(res: &InterruptionResults, synthetic: bool, t_max_ms: f64) -> St
     md.push_str(&format!(
         "\nGoals (issue 16), pooled position after DTW: end-to-end / dmp_only ≤ 0.65: **{to_dmp:.2}**; end-to-end / \
          transformer_only ≤ 0.35: **{to_transformer:.2}**.\n\nThe paper's Table IV (DESK, real surgeons), position mm / \
-         orientation rad:\n\n| MP |"
+         orientation rad:\n\n"
     ));
-    for (m, _) in PAPER {
-        md.push_str(&format!(" {m} |"));
-    }
-    md.push_str(&format!("\n|---|{}\n", "---|".repeat(PAPER.len())));
-    for (i, mp) in PAPER_MPS.iter().enumerate() {
-        md.push_str(&format!("| {} |", mp.label()));
-        for (_, v) in PAPER {
-            md.push_str(&format!(" {:.2} / {:.3} |", v[i].0, v[i].1));
-        }
-        md.push('\n');
-    }
+    md.push_str(&crate::table3::paper_table(&PAPER));
     md
 }
 

@@ -186,8 +186,7 @@ impl PathModel for Cnmp {
     /// Conditioned on the start and the goal; a failed inference returns the straight line
     /// (the planner's executor then runs that) and is not expected: the shapes are fixed.
     fn path(&self, start: &ArmPose, goal: &ArmPose, frames: usize) -> Vec<ArmPose> {
-        let frame = ShapeFrame::new(start, goal, &self.refs);
-        let (a, z) = (frame.channels(start), frame.channels(goal));
+        let (frame, a, z) = ShapeFrame::with_endpoints(start, goal, &self.refs);
         match self.generate(&[(0.0, a), (1.0, z)], frames) {
             Ok(c) => c.iter().map(|c| frame.pose(c)).collect(),
             Err(_) => (0..frames.max(2)).map(|k| start.interpolate(goal, ShapeData::phase(k, frames.max(2)))).collect(),

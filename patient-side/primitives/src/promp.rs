@@ -173,8 +173,7 @@ impl PathModel for ProMp {
     }
 
     fn path(&self, start: &ArmPose, goal: &ArmPose, frames: usize) -> Vec<ArmPose> {
-        let frame = ShapeFrame::new(start, goal, &self.refs);
-        let (a, z) = (frame.channels(start), frame.channels(goal));
+        let (frame, a, z) = ShapeFrame::with_endpoints(start, goal, &self.refs);
         let b = self.cfg.basis;
         let w = self.conditioned(&a, &z).unwrap_or_else(|| DVector::from_column_slice(&self.mean_w));
         (0..frames.max(2))

@@ -123,6 +123,14 @@ impl ShapeFrame {
         Self { start: *start, frames }
     }
 
+    /// The frame of the movement from `start` to `goal` and the channels it begins and ends
+    /// with: what a model conditions on.
+    pub fn with_endpoints(start: &ArmPose, goal: &ArmPose, refs: &References) -> (Self, Channels, Channels) {
+        let frame = Self::new(start, goal, refs);
+        let (a, z) = (frame.channels(start), frame.channels(goal));
+        (frame, a, z)
+    }
+
     /// `pose` as channels.
     pub fn channels(&self, pose: &ArmPose) -> Channels {
         let p = self.frames.local_position(&(pose.position_m - self.start.position_m));

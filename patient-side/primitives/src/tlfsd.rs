@@ -237,8 +237,7 @@ impl PathModel for Tlfsd {
     }
 
     fn path(&self, start: &ArmPose, goal: &ArmPose, frames: usize) -> Vec<ArmPose> {
-        let frame = ShapeFrame::new(start, goal, &self.refs);
-        let (a, z) = (frame.channels(start), frame.channels(goal));
+        let (frame, a, z) = ShapeFrame::with_endpoints(start, goal, &self.refs);
         let mut out: Vec<ArmPose> = self.reproduce(&a, &z, frames).iter().map(|c| frame.pose(c)).collect();
         out.truncate(frames.max(1));
         out

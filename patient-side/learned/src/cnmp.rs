@@ -91,17 +91,10 @@ impl Default for CnmpConfig {
     }
 }
 
-/// One MP's CNMP.
+/// One MP's CNMP: what its set file says of it ([`CnmpEntry`]) and its network.
 pub struct Cnmp {
     pub mp: MotionPrimitive,
-    pub cfg: CnmpConfig,
-    pub duration_s: f64,
-    pub refs: References,
-    pub channel_mean: Channels,
-    pub channel_std: Channels,
-    pub demonstrations: usize,
-    /// Mean training NLL per hundred steps.
-    pub loss_curve: Vec<f64>,
+    pub entry: CnmpEntry,
     params: Params,
     layers: Layers,
 }
@@ -155,7 +148,7 @@ fn nll(mean: &Tensor, std: &Tensor, target: &Tensor) -> Result<Tensor> {
 
 impl Cnmp {
     fn standardise(&self, c: &Channels) -> [f32; CHANNELS] {
-        std::array::from_fn(|i| ((c[i] - self.channel_mean[i]) / self.channel_std[i]) as f32)
+        std::array::from_fn(|i| ((c[i] - self.entry.channel_mean[i]) / self.entry.channel_std[i]) as f32)
     }
 
     /// The decoded mean channels at `frames` phases, conditioned on `observations`.
@@ -173,7 +166,7 @@ impl Cnmp {
         let rows: Vec<Vec<f32>> = mean.squeeze(0)?.to_vec2()?;
         Ok(rows
             .iter()
-            .map(|r| std::array::from_fn(|i| r[i] as f64 * self.channel_std[i] + self.channel_mean[i]))
+            .map(|r| std::array::from_fn(|i| r[i] as f64 * self.entry.channel_std[i] + self.entry.channel_mean[i]))
             .collect())
     }
 }
@@ -186,7 +179,7 @@ impl PathModel for Cnmp {
     /// Conditioned on the start and the goal; a failed inference returns the straight line
     /// (the planner's executor then runs that) and is not expected: the shapes are fixed.
     fn path(&self, start: &ArmPose, goal: &ArmPose, frames: usize) -> Vec<ArmPose> {
-        let (frame, a, z) = ShapeFrame::with_endpoints(start, goal, &self.refs);
+        let (frame, a, z) = ShapeFrame::with_endpoints(start, goal, &self.entry.refs);
         match self.generate(&[(0.0, a), (1.0, z)], frames) {
             Ok(c) => c.iter().map(|c| frame.pose(c)).collect(),
             Err(_) => (0..frames.max(2)).map(|k| start.interpolate(goal, ShapeData::phase(k, frames.max(2)))).collect(),
@@ -214,8 +207,8 @@ pub fn train_cnmp(
     });
     let mut params = Params::new(cfg.seed);
     let layers = Layers::new(&mut params, cfg)?;
-    let mut model = Cnmp {
-        mp,
+    let entry = CnmpEntry {
+        mp: mp.label().to_string(),
         cfg: cfg.clone(),
         duration_s: data.duration_s,
         refs: data.refs,
@@ -223,9 +216,8 @@ pub fn train_cnmp(
         channel_std,
         demonstrations: data.demos.len(),
         loss_curve: Vec::new(),
-        params,
-        layers,
     };
+    let mut model = Cnmp { mp, entry, params, layers };
     let mut opt = AdamW::new(
         model.params.vars(),
         ParamsAdamW { lr: cfg.learning_rate, weight_decay: 0.0, ..Default::default() },
@@ -239,7 +231,7 @@ pub fn train_cnmp(
         opt.backward_step(&loss)?;
         sum += loss.to_scalar::<f32>()? as f64;
         if step % 100 == 0 {
-            model.loss_curve.push(sum / 100.0);
+            model.entry.loss_curve.push(sum / 100.0);
             progress(step, sum / 100.0);
             sum = 0.0;
         }
@@ -249,7 +241,7 @@ pub fn train_cnmp(
 
 /// One training batch: observations, query phases and targets (module docs).
 fn batch(model: &Cnmp, data: &ShapeData, rng: &mut ChaCha8Rng) -> Result<(Tensor, Tensor, Tensor)> {
-    let cfg = &model.cfg;
+    let cfg = &model.entry.cfg;
     let f = data.frames;
     let extra = rng.random_range(0..=cfg.max_extra_observations);
     let n_obs = 2 + extra;
@@ -277,7 +269,9 @@ fn batch(model: &Cnmp, data: &ShapeData, rng: &mut ChaCha8Rng) -> Result<(Tensor
     ))
 }
 
-/// What a CNMP set's header says of one MP's model.
+/// What a CNMP set's header says of one MP's model (and a [`Cnmp`] keeps): the MP's label,
+/// the configuration, the learned duration and references, the channel normalisation, the
+/// demonstrations it learned from, its mean training NLL per hundred steps.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CnmpEntry {
@@ -309,16 +303,7 @@ pub fn save_set(stem: &Path, models: &[&Cnmp], made_from: BTreeMap<String, Strin
         for (name, t) in m.params.tensors() {
             tensors.insert(format!("mp{k}.{name}"), t);
         }
-        entries.push(CnmpEntry {
-            mp: m.mp.label().to_string(),
-            cfg: m.cfg.clone(),
-            duration_s: m.duration_s,
-            refs: m.refs,
-            channel_mean: m.channel_mean,
-            channel_std: m.channel_std,
-            demonstrations: m.demonstrations,
-            loss_curve: m.loss_curve.clone(),
-        });
+        entries.push(m.entry.clone());
     }
     candle_core::safetensors::save(&tensors, stem.with_extension("safetensors"))?;
     let header = CnmpHeader { format: CNMP_FORMAT.into(), made_from, models: entries };
@@ -357,18 +342,7 @@ pub fn load_set(text: &str, weights: &[u8], name: &Path) -> Result<Vec<Cnmp>> {
         Layers::new(&mut expected, &e.cfg)?;
         let mut params = crate::model_file::params_from(own, &expected, name)?;
         let layers = Layers::new(&mut params, &e.cfg)?;
-        out.push(Cnmp {
-            mp,
-            cfg: e.cfg,
-            duration_s: e.duration_s,
-            refs: e.refs,
-            channel_mean: e.channel_mean,
-            channel_std: e.channel_std,
-            demonstrations: e.demonstrations,
-            loss_curve: e.loss_curve,
-            params,
-            layers,
-        });
+        out.push(Cnmp { mp, entry: e, params, layers });
     }
     Ok(out)
 }

@@ -112,8 +112,5 @@ pub fn trained_on(header: &ModelHeader, ds: &Dataset) -> bool {
 pub fn training_matches(training: &serde_json::Value, ds: &Dataset) -> bool {
     let data = &training["data_set"];
     let Ok(m) = serde_json::from_value::<Manifest>(data["manifest"].clone()) else { return false };
-    let same = |a: &Manifest, b: &Manifest| {
-        a.synthetic == b.synthetic && a.generator == b.generator && a.seed == b.seed && a.skills == b.skills
-    };
-    ds.manifest.generator.is_some() && same(&m, &ds.manifest) && data["trials"] == ds.trials.len()
+    data["trials"].as_u64().is_some_and(|n| ds.generated_as(&m, n as usize))
 }

@@ -41,15 +41,9 @@ fn made_from(
 /// Whether a library's `made_from` says it was learned on `ds` (the same manifest and trial
 /// count; a data set without a generator manifest never matches).
 fn library_matches(made_from: &BTreeMap<String, String>, ds: &Dataset) -> bool {
-    let Some(Ok(m)) = made_from.get("manifest").map(|t| serde_json::from_str::<teleop_data::dataset::Manifest>(t))
-    else {
-        return false;
-    };
-    let same = m.synthetic == ds.manifest.synthetic
-        && m.generator == ds.manifest.generator
-        && m.seed == ds.manifest.seed
-        && m.skills == ds.manifest.skills;
-    ds.manifest.generator.is_some() && same && made_from.get("data_set_trials") == Some(&ds.trials.len().to_string())
+    let manifest = made_from.get("manifest").and_then(|t| serde_json::from_str(t).ok());
+    let trials = made_from.get("data_set_trials").and_then(|t| t.parse().ok());
+    matches!((manifest, trials), (Some(m), Some(n)) if ds.generated_as(&m, n))
 }
 
 /// Fits the library of the fold that trains on `trials` and writes `library_<name>.json`
@@ -154,7 +148,8 @@ fn read_matching(path: &Path, ds: &Dataset) -> Result<Option<DmpLibrary>> {
     if !library_matches(&file.made_from, ds) {
         return Ok(None);
     }
-    Ok(Some(patient_stack::long_term::read_library(path)?))
+    let beside = patient_stack::long_term::Attachments::Beside(path.parent().unwrap_or(Path::new(".")));
+    Ok(Some(patient_stack::long_term::library_from_file(file, &path.display().to_string(), beside)?))
 }
 
 /// `eval table3`.

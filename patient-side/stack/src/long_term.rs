@@ -69,6 +69,12 @@ pub enum Attachments<'a> {
 pub fn parse_library(text: &str, path: &str, attachments: Attachments) -> Result<DmpLibrary, LibraryError> {
     let err = |message: String| LibraryError::Read { path: path.into(), message };
     let file: LibraryFile = serde_json::from_str(text).map_err(|e| err(e.to_string()))?;
+    library_from_file(file, path, attachments)
+}
+
+/// [`parse_library`] of a file already parsed (its `made_from` read first, for example).
+pub fn library_from_file(file: LibraryFile, path: &str, attachments: Attachments) -> Result<DmpLibrary, LibraryError> {
+    let err = |message: String| LibraryError::Read { path: path.into(), message };
     let cnmp_stem = file.attached.get("cnmp").cloned();
     if let Some(other) = file.attached.keys().find(|k| *k != "cnmp") {
         return Err(err(format!("attached model `{other}` is not known (only `cnmp`)")));

@@ -60,6 +60,21 @@ impl Manifest {
     }
 }
 
+impl Dataset {
+    /// Whether this data set is the one a model's record names: a generator's manifest equal
+    /// in generator, seed, skills and `synthetic` (`frame` is not compared; older records
+    /// lack it) and the same number of trials. A data set without a generator never matches.
+    pub fn generated_as(&self, manifest: &Manifest, trials: usize) -> bool {
+        let (a, b) = (manifest, &self.manifest);
+        b.generator.is_some()
+            && a.synthetic == b.synthetic
+            && a.generator == b.generator
+            && a.seed == b.seed
+            && a.skills == b.skills
+            && trials == self.trials.len()
+    }
+}
+
 /// One trial.
 #[derive(Clone, Debug)]
 pub struct Trial {

@@ -3,9 +3,11 @@
 //! The surgeon side: [`source`]s of surgeon motion (a scripted bimanual peg transfer, recorded
 //! COMPASS trials) sampled at the send rate and streamed as incremental commands with
 //! sequence numbers over Zenoh by the `master-console` binary, which also follows the
-//! patient's feedback and mode events and sends the surgeon's reset.
+//! patient's feedback and mode events and sends the surgeon's reset and abort, each
+//! re-sent until acknowledged ([`requests`]).
 
 // Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
 #![allow(clippy::needless_range_loop)]
 
+pub mod requests;
 pub mod source;

@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
+use master_console::requests::{Attempt, RetriedRequest};
 use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions};
 use serde_json::json;
 use teleop_data::console_csv::ConsoleCsvScale;
@@ -444,52 +445,107 @@ struct Observed {
     estop_entries: AtomicU64,
     last_mode: Mutex<Option<Mode>>,
     estop_seen_at: Mutex<Option<Instant>>,
-    /// When the patient last entered Long-Term Recovery, and whether an abort of it was
-    /// acknowledged since.
+    /// When the patient last entered Long-Term Recovery.
     long_term_seen_at: Mutex<Option<Instant>>,
-    abort_acknowledged: AtomicBool,
+    /// Mode events that acknowledge a reset (reason SurgeonReset) or an abort.
+    resets_acknowledged: AtomicU64,
     aborts_acknowledged: AtomicU64,
 }
 
-/// `--abort-after-long-term-s`: the abort of the autonomy, re-sent until acknowledged.
-#[derive(Default)]
-struct AbortSender {
-    sent: u32,
+/// The surgeon's reset and abort, each re-sent with its id until the patient's mode event
+/// acknowledges it (`master_console::requests`).
+struct Requests {
+    reset: RetriedRequest,
+    abort: RetriedRequest,
+    resets_acknowledged_seen: u64,
+    aborts_acknowledged_seen: u64,
+    /// The Long-Term Recovery entry an abort was already asked for.
+    abort_episode: Option<Instant>,
     send_errors: u64,
-    last_sent: Option<Instant>,
 }
 
-impl AbortSender {
-    /// Interval between re-sends of an unacknowledged abort.
-    const RETRY: Duration = Duration::from_millis(200);
-
-    fn poll(
-        &mut self,
-        a: &NodeArgs,
-        observed: &Observed,
-        abort_pub: &zenoh::pubsub::Publisher<'_>,
-        record_tx: &teleop_record::RecordSender,
-        clock: &MonotonicClock,
-    ) {
-        let Some(after) = a.abort_after_long_term_s else { return };
-        let in_long_term = observed.last_mode.lock().is_ok_and(|m| *m == Some(Mode::LongTermRecovery));
-        let due =
-            observed.long_term_seen_at.lock().is_ok_and(|t| t.is_some_and(|t| t.elapsed().as_secs_f64() >= after));
-        let acked = observed.abort_acknowledged.load(Ordering::SeqCst);
-        if !in_long_term || !due || acked || self.last_sent.is_some_and(|t| t.elapsed() < Self::RETRY) {
-            return;
+impl Requests {
+    fn new() -> Self {
+        // Random bases per run: a restarted console's ids are not those the patient honoured.
+        let base = new_stream_id();
+        Self {
+            reset: RetriedRequest::new(base as u32),
+            abort: RetriedRequest::new((base >> 32) as u32),
+            resets_acknowledged_seen: 0,
+            aborts_acknowledged_seen: 0,
+            abort_episode: None,
+            send_errors: 0,
         }
-        self.sent += 1;
-        self.last_sent = Some(Instant::now());
-        let r = AbortRequest { session_id: a.session, request_id: self.sent, time_ns: unix_time_ns() };
-        if let Err(e) = abort_pub.put(Message::AbortRequest(r.clone()).encode()).wait() {
-            self.send_errors += 1;
-            tracing::warn!(error = %e, request_id = r.request_id, "could not send the abort");
-        }
-        let record = ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns, abort: true };
-        record_tx.send(&records::RESET_SENT, clock.now_ns(), record);
-        tracing::warn!(request_id = r.request_id, "sent an abort of the autonomy");
     }
+
+    /// Takes the acknowledgements seen, asks for the abort when `--abort-after-long-term-s`
+    /// says so, and sends what is due.
+    fn poll(&mut self, a: &NodeArgs, observed: &Observed, pubs: [&zenoh::pubsub::Publisher<'_>; 2], rec: &Rec<'_>) {
+        let acks = observed.resets_acknowledged.load(Ordering::SeqCst);
+        if acks != self.resets_acknowledged_seen {
+            self.resets_acknowledged_seen = acks;
+            self.reset.acknowledge();
+        }
+        let acks = observed.aborts_acknowledged.load(Ordering::SeqCst);
+        if acks != self.aborts_acknowledged_seen {
+            self.aborts_acknowledged_seen = acks;
+            self.abort.acknowledge();
+        }
+        let mode = observed.last_mode.lock().ok().and_then(|m| *m);
+        if let (Some(after), Ok(seen)) = (a.abort_after_long_term_s, observed.long_term_seen_at.lock()) {
+            if let Some(seen) = *seen {
+                if mode == Some(Mode::LongTermRecovery)
+                    && self.abort_episode != Some(seen)
+                    && seen.elapsed().as_secs_f64() >= after
+                {
+                    self.abort_episode = Some(seen);
+                    self.abort.request();
+                }
+            }
+        }
+        let now_ns = rec.clock.now_ns();
+        if let Some(send) = self.reset.poll(now_ns, mode == Some(Mode::EStop)) {
+            let r = ResetRequest { session_id: a.session, request_id: send.request_id, time_ns: unix_time_ns() };
+            self.put(pubs[0], Message::ResetRequest(r.clone()), send, "reset");
+            rec.tx.send(
+                &records::RESET_SENT,
+                now_ns,
+                ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns, abort: false },
+            );
+        }
+        if let Some(send) = self.abort.poll(now_ns, mode == Some(Mode::LongTermRecovery)) {
+            let r = AbortRequest { session_id: a.session, request_id: send.request_id, time_ns: unix_time_ns() };
+            self.put(pubs[1], Message::AbortRequest(r.clone()), send, "abort of the autonomy");
+            rec.tx.send(
+                &records::RESET_SENT,
+                now_ns,
+                ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns, abort: true },
+            );
+        }
+    }
+
+    fn put(&mut self, publisher: &zenoh::pubsub::Publisher<'_>, msg: Message, send: Attempt, what: &str) {
+        if let Err(e) = publisher.put(msg.encode()).wait() {
+            self.send_errors += 1;
+            tracing::warn!(error = %e, request_id = send.request_id, "could not send the {what}");
+        }
+        // Say the first attempt, then retries 2, 4, 8, ...: the patient has not acknowledged.
+        if send.attempt == 1 {
+            tracing::info!(request_id = send.request_id, "sent the surgeon's {what}");
+        } else if send.attempt.is_power_of_two() {
+            tracing::warn!(
+                request_id = send.request_id,
+                attempt = send.attempt,
+                "the {what} is not acknowledged yet: re-sent"
+            );
+        }
+    }
+}
+
+/// The recorder and the clock the console's records are stamped with.
+struct Rec<'a> {
+    tx: &'a teleop_record::RecordSender,
+    clock: &'a MonotonicClock,
 }
 
 fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: String, rate_hz: f64) -> Result<()> {
@@ -565,12 +621,13 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
                     if let Ok(mut t) = obs.long_term_seen_at.lock() {
                         *t = Some(Instant::now());
                     }
-                    obs.abort_acknowledged.store(false, Ordering::SeqCst);
                 }
                 if e.reason == TransitionReason::SurgeonAbort {
-                    obs.aborts_acknowledged.fetch_add(1, Ordering::Relaxed);
-                    obs.abort_acknowledged.store(true, Ordering::SeqCst);
+                    obs.aborts_acknowledged.fetch_add(1, Ordering::SeqCst);
                     tracing::warn!("the patient acknowledged the abort: the autonomy stopped");
+                }
+                if e.reason == TransitionReason::SurgeonReset {
+                    obs.resets_acknowledged.fetch_add(1, Ordering::SeqCst);
                 }
                 if e.to == Mode::EStop {
                     obs.estop_entries.fetch_add(1, Ordering::Relaxed);
@@ -661,13 +718,11 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
 
     let start_ns = clock.now_ns();
     let mut seq: u64 = 0;
-    let mut resets_sent = 0u32;
     let mut pending_reset_at: Vec<f64> = a.reset_at_s.clone();
     pending_reset_at.sort_by(|x, y| x.total_cmp(y));
     let mut estop_handled_at: Option<Instant> = None;
-    let mut aborts = AbortSender::default();
+    let mut requests = Requests::new();
     let mut send_errors = 0u64;
-    let mut reset_send_errors = 0u64;
     let mut buf = Vec::with_capacity(128);
     let mut last_mp: [Option<MotionPrimitive>; ARM_COUNT] = [None; ARM_COUNT];
     for (t_s, delta, pedal, mp) in plan {
@@ -705,9 +760,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
 
         patient_watch.check(&observed);
 
-        aborts.poll(&a, &observed, &abort_pub, &record_tx, &clock);
-
-        // Resets.
+        // Resets: asked for by a key, at fixed times, or after E-Stop; sent until acknowledged.
         let mut reset_now = key_reset.swap(false, Ordering::SeqCst);
         while pending_reset_at.first().is_some_and(|t| *t <= t_s) {
             pending_reset_at.remove(0);
@@ -722,16 +775,9 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
             }
         }
         if reset_now {
-            resets_sent += 1;
-            let r = ResetRequest { session_id: a.session, request_id: resets_sent, time_ns: unix_time_ns() };
-            if let Err(e) = reset_pub.put(Message::ResetRequest(r.clone()).encode()).wait() {
-                reset_send_errors += 1;
-                tracing::warn!(error = %e, request_id = r.request_id, "could not send the surgeon reset");
-            }
-            let record = ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns, abort: false };
-            record_tx.send(&records::RESET_SENT, clock.now_ns(), record);
-            tracing::info!(request_id = r.request_id, t_s, "sent surgeon reset");
+            requests.reset.request();
         }
+        requests.poll(&a, &observed, [&reset_pub, &abort_pub], &Rec { tx: &record_tx, clock: &clock });
     }
     let elapsed_s = (clock.now_ns() - start_ns) as f64 / 1e9;
     // Let the last feedback and mode events arrive before closing.
@@ -746,12 +792,17 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         "send_errors": send_errors,
         "sent_without_subscriber": sent_without_subscriber,
         "patient_silences": patient_watch.silences,
-        "reset_send_errors": reset_send_errors,
         "duration_s": elapsed_s,
-        "resets_sent": resets_sent,
-        "aborts_sent": aborts.sent,
-        "abort_send_errors": aborts.send_errors,
-        "aborts_acknowledged": observed.aborts_acknowledged.load(Ordering::Relaxed),
+        "request_send_errors": requests.send_errors,
+        // Requests made, sends (first attempts and retries), acknowledged, dropped as moot.
+        "resets_sent": requests.reset.requested,
+        "reset_attempts": requests.reset.attempts,
+        "resets_acknowledged": requests.reset.acknowledged,
+        "resets_moot": requests.reset.moot,
+        "resets_pending_at_exit": requests.reset.is_pending(),
+        "aborts_sent": requests.abort.requested,
+        "abort_attempts": requests.abort.attempts,
+        "aborts_acknowledged": requests.abort.acknowledged,
         "feedback_received": observed.feedback.load(Ordering::Relaxed),
         "mode_events_received": observed.mode_events.load(Ordering::Relaxed),
         "estop_entries_seen": observed.estop_entries.load(Ordering::Relaxed),

@@ -73,6 +73,12 @@ impl LatencyHistogram {
         self.total
     }
 
+    /// How many recorded durations were at least `us` microseconds (exact for `us` ≤ 1024,
+    /// to the bucket's resolution above).
+    pub fn count_at_least_us(&self, us: u64) -> u64 {
+        self.counts[bucket_of(us)..].iter().sum()
+    }
+
     fn quantile_us(&self, q: f64) -> f64 {
         if self.total == 0 {
             return 0.0;
@@ -117,6 +123,17 @@ impl LatencyHistogram {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn counts_at_least_a_threshold() {
+        let mut h = LatencyHistogram::new();
+        for us in [0u64, 999, 1000, 1001, 5000] {
+            h.record_ns(us * 1000 + 500);
+        }
+        assert_eq!(h.count_at_least_us(1000), 3);
+        assert_eq!(h.count_at_least_us(0), 5);
+        assert_eq!(h.count_at_least_us(6000), 0);
+    }
 
     #[test]
     fn buckets_are_monotone_and_tight() {

@@ -2,8 +2,9 @@
 //!
 //! Packet path (the Zenoh subscriber callback): validate the bytes as a surgeon command
 //! (malformed → counted drop), take the pipeline's verdict, and either publish at once or
-//! hand the payload to the [`ReleaseScheduler`] thread. Payloads are forwarded as
-//! reference-counted `ZBytes` clones, not copied; the release queue is bounded
+//! hand the payload to the [`ReleaseScheduler`] thread. Payloads are copied out of the
+//! sample (a few hundred bytes; a `ZBytes` clone would pin the whole receive batch it points
+//! into for as long as the packet waits), and longer ones are refused; the release queue is bounded
 //! (`queue_capacity`), and a full queue is a counted `queue_full` drop, never a silent one.
 //! Trace records go to a writer thread, so file I/O stays off the packet path. The output
 //! publisher blocks under congestion instead of dropping, so every loss has a counted cause.
@@ -18,7 +19,7 @@ use teleop_record::records;
 
 use serde::Serialize;
 use teleop_node::clock::{Clock, MonotonicClock};
-use teleop_protocol::wire::{Message, MessageKind};
+use teleop_protocol::wire::{Message, MessageKind, MAX_MESSAGE_LEN};
 use teleop_protocol::RateLimiter;
 use thiserror::Error;
 use zenoh::bytes::ZBytes;
@@ -70,6 +71,9 @@ enum Record {
     End,
 }
 
+/// A release this late (µs) is a deadline miss: one period of the patient's 1 kHz loop.
+pub const LATE_RELEASE_US: u64 = 1000;
+
 /// What the relay measured.
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct RelayReport {
@@ -77,6 +81,9 @@ pub struct RelayReport {
     pub stats: StatsReport,
     /// Actual minus intended release time of delayed packets, µs.
     pub release_error_us: Percentiles,
+    /// Delayed packets released [`LATE_RELEASE_US`] or more after their intended time: they
+    /// reach a later 1 kHz control tick than the profile meant (the relay's deadline misses).
+    pub released_late: u64,
     pub published: u64,
     pub publish_errors: u64,
     /// Packets published while nobody subscribed to the output key (the patient gone):
@@ -108,6 +115,7 @@ impl Shared {
         RelayReport {
             stats: self.pipeline.lock().map(|p| p.report()).unwrap_or_default(),
             release_error_us: self.release_error.lock().map(|h| h.percentiles_us()).unwrap_or_default(),
+            released_late: self.release_error.lock().map(|h| h.count_at_least_us(LATE_RELEASE_US)).unwrap_or_default(),
             published: self.published.load(Ordering::Relaxed),
             publish_errors: self.publish_errors.load(Ordering::Relaxed),
             published_without_subscriber: self.published_without_subscriber.load(Ordering::Relaxed),
@@ -282,8 +290,18 @@ impl Relay {
             .declare_subscriber(cfg.input_key.clone())
             .callback(move |sample| {
                 let now = clock.now_ns();
-                let payload = sample.payload();
-                if let Err(e) = Message::decode_kind(&payload.to_bytes(), MessageKind::SurgeonCommand) {
+                // Copy the few bytes out of the sample: a clone of its `ZBytes` would keep the
+                // whole receive batch it points into alive while the packet waits in the
+                // release queue (a 10 kHz stream with a 1.7 s backlog held 1.1 GB that way).
+                // A payload longer than any message is refused before it is copied.
+                let oversized = sample.payload().len() > MAX_MESSAGE_LEN;
+                let bytes = if oversized { Vec::new() } else { sample.payload().to_bytes().into_owned() };
+                let checked = if oversized {
+                    Err(format!("{} bytes, longer than any message ({MAX_MESSAGE_LEN})", sample.payload().len()))
+                } else {
+                    Message::decode_kind(&bytes, MessageKind::SurgeonCommand).map(|_| ()).map_err(|e| e.to_string())
+                };
+                if let Err(e) = checked {
                     if let Ok(mut p) = cb_shared.pipeline.lock() {
                         p.stats_mut().record_malformed();
                     }
@@ -294,10 +312,11 @@ impl Relay {
                 }
                 let Ok(mut pipeline) = cb_shared.pipeline.lock() else { return };
                 let (verdict, record) = pipeline.process_traced(now);
+                let payload = ZBytes::from(bytes);
                 if let Verdict::Deliver { release_at_ns, copies } = verdict {
                     if release_at_ns <= now {
                         drop(pipeline);
-                        put_copies(&cb_pub, payload.clone(), copies, &cb_shared);
+                        put_copies(&cb_pub, payload, copies, &cb_shared);
                     } else if cb_shared.queue_len.load(Ordering::Relaxed) >= capacity {
                         pipeline.stats_mut().reclassify_as_queue_full();
                     } else {
@@ -306,7 +325,7 @@ impl Relay {
                         cb_shared.max_queue_len.fetch_max(len, Ordering::Relaxed);
                         if let Ok(mut s) = cb_sched.lock() {
                             if let Some(s) = s.as_mut() {
-                                s.schedule(release_at_ns, (payload.clone(), copies));
+                                s.schedule(release_at_ns, (payload, copies));
                             }
                         }
                     }

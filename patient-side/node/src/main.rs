@@ -9,6 +9,7 @@ mod library_cli;
 mod live_accuracy;
 mod live_predictor;
 mod live_recognizer;
+mod loop_timing;
 mod model_thread;
 mod node;
 mod predictor_cli;
@@ -25,7 +26,7 @@ use patient_stack::config::PatientConfig;
 use serde_json::{json, Value};
 use teleop_node::cli::{init_logging, ZenohArgs};
 use teleop_protocol::wire::{flags, Mode, ARM_COUNT};
-use teleop_record::{read_recording, records, RecordingContents};
+use teleop_record::{read_recording_topics, records, RecordingContents};
 
 #[derive(Parser)]
 #[command(
@@ -292,8 +293,8 @@ fn patient_from_recording(rec: &RecordingContents) -> Result<Value> {
             "event_seq": e.event_seq, "time_s": e.time_ns.saturating_sub(start_ns) as f64 / 1e9,
             "from": e.from, "to": e.to, "reason": e.reason, "head_seq": e.head_seq,
         })).collect::<Vec<_>>(),
-        "resets_received": rec.on_topic(records::PATIENT_RESET.name).count(),
-        "malformed_packets": rec.on_topic(records::MALFORMED.name).count(),
+        "resets_received": rec.count(records::PATIENT_RESET.name),
+        "malformed_packets": rec.count(records::MALFORMED.name),
     }))
 }
 
@@ -353,15 +354,33 @@ fn long_term_from_recording(rec: &teleop_record::RecordingContents, patient: &Va
     })
 }
 
+/// The patient topics `summarize` reads; the others (the 1 kHz ticks, executed commands,
+/// poses, monitor) are only counted.
+const SUMMARIZED_PATIENT_TOPICS: [&str; 7] = [
+    records::ANCHOR.name,
+    records::LONG_TERM.name,
+    records::LOOP_START.name,
+    records::PATIENT_MODE_EVENT.name,
+    records::PATIENT_RESET.name,
+    records::PATIENT_STATE.name,
+    records::RECOGNIZED_MP.name,
+];
+
 fn summarize(a: SummarizeArgs) -> Result<()> {
-    let patient_rec = read_recording(&a.patient_mcap)?;
+    let patient_rec = read_recording_topics(&a.patient_mcap, |t| SUMMARIZED_PATIENT_TOPICS.contains(&t))?;
     let patient = match &a.patient_summary {
         Some(p) => read_json(p)?,
         None => patient_from_recording(&patient_rec)?,
     };
     let relay = a.relay_stats.as_deref().map(read_json).transpose()?;
     let console = a.console_summary.as_deref().map(read_json).transpose()?;
-    let console_rec = a.console_mcap.as_deref().map(read_recording).transpose()?;
+    let console_rec = a
+        .console_mcap
+        .as_deref()
+        .map(|p| {
+            read_recording_topics(p, |t| [records::COMMAND_SENT.name, records::MOTION_PRIMITIVE.name].contains(&t))
+        })
+        .transpose()?;
 
     let (anchors, samples, unreadable_patient) = patient_samples(&patient_rec);
     let sent_commands = console_rec.as_ref().map(sent_motion);
@@ -375,7 +394,7 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
     // summary lists only the newest).
     let (estop_left_by_reset, estop_left_only_by_reset, unreadable_events) = estop_exits(&patient_rec);
     let g = |v: &Option<Value>, k: &str| v.as_ref().and_then(|v| v.get(k)).cloned().unwrap_or(Value::Null);
-    let sent = console_rec.as_ref().map(|c| c.on_topic(records::COMMAND_SENT.name).count());
+    let sent = console_rec.as_ref().map(|c| c.count(records::COMMAND_SENT.name));
     let summary = json!({
         "packets": {
             "sent": sent.map(Value::from).unwrap_or_else(|| g(&console, "sent")),
@@ -388,7 +407,7 @@ fn summarize(a: SummarizeArgs) -> Result<()> {
             "delivered": g(&relay, "delivered"),
             "relay_loss_rate": g(&relay, "loss_rate"),
             "relay_mean_burst_length": g(&relay, "mean_burst_length"),
-            "patient_received": patient_rec.on_topic(records::COMMAND_RECEIVED.name).count(),
+            "patient_received": patient_rec.count(records::COMMAND_RECEIVED.name),
             "patient_malformed": patient.get("malformed_packets").cloned().unwrap_or(Value::Null),
         },
         "modes_visited": patient.get("modes_visited").cloned().unwrap_or(Value::Null),

@@ -33,6 +33,7 @@ use patient_stack::frames::{
 };
 use patient_stack::tick::{PatientLoop, TickOutput};
 
+use crate::loop_timing::LoopTiming;
 use crate::{live_predictor, live_recognizer, resim};
 use serde_json::{json, Value};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
@@ -254,14 +255,16 @@ fn spawn_robot(
     home: ArmPose,
     clock: MonotonicClock,
     sh: Shared,
-) -> Result<std::thread::JoinHandle<()>> {
+) -> Result<std::thread::JoinHandle<LoopTiming>> {
     let rcfg = cfg.robot.clone();
     Ok(std::thread::Builder::new().name("robot-pd".into()).spawn(move || {
         let mut arms = [SimulatedArm::new(rcfg.clone()), SimulatedArm::new(rcfg.clone())];
         let period_ns = rcfg.pd_period_us * 1000;
         let dt_s = period_ns as f64 / 1e9;
+        let mut timing = LoopTiming::new(period_ns);
         let mut next = clock.now_ns();
         while !sh.stop.load(Ordering::Relaxed) {
+            timing.woke(next, clock.now_ns());
             next += period_ns;
             let sp = sh.setpoints.lock().map(|s| *s).unwrap_or([home; ARM_COUNT]);
             for (a, arm) in arms.iter_mut().enumerate() {
@@ -282,6 +285,7 @@ fn spawn_robot(
             }
             sleep_until(clock.instant_at(next), 0);
         }
+        timing
     })?)
 }
 
@@ -415,10 +419,15 @@ struct LoopOutcome {
     /// Resident memory when the control loop started, KiB (Linux; `None` elsewhere).
     rss_kb_start: Option<u64>,
     resets_received: u64,
+    /// Request ids seen before (a console's retries), ignored: a request acts at most once.
+    requests_repeated: u64,
+    recent_requests: RecentRequestIds,
     mode_events_undelivered: u64,
     /// Long-Term Recovery episodes begun, and the last one's end record (plan, safe state).
     long_term_episodes: u64,
     long_term_last: Option<Value>,
+    /// The control loop's schedule keeping.
+    timing: LoopTiming,
 }
 
 /// The control loop (this thread): inputs → [`PatientLoop::tick`] → setpoints, status, mode
@@ -447,16 +456,20 @@ fn control_loop(
         transitions: TransitionLog::default(),
         rss_kb_start: rss_kb(),
         resets_received: 0,
+        requests_repeated: 0,
+        recent_requests: RecentRequestIds::default(),
         mode_events_undelivered: 0,
         long_term_episodes: 0,
         long_term_last: None,
+        timing: LoopTiming::new(period_ns),
     };
     let mut fault_log = RateLimiter::new(1_000_000_000);
     let mut last_monitor_record = 0u64;
     let deadline_ns = opts.duration_s.map(|d| start_ns + (d * 1e9) as u64);
     while !sh.stop.load(Ordering::Relaxed) {
-        next += period_ns;
         let now = clock.now_ns();
+        out.timing.woke(next, now);
+        next += period_ns;
         if deadline_ns.is_some_and(|d| now >= d) {
             break;
         }
@@ -515,6 +528,31 @@ fn control_loop(
     out
 }
 
+/// The request ids (reset or abort) that reached the loop lately. A console re-sends a
+/// request with the same id until the patient acknowledges it
+/// (`master_console::requests`), so an id acts at most once: a retry that comes late
+/// cannot release a later E-Stop. The console's ids start at a random base per run.
+#[derive(Default)]
+struct RecentRequestIds {
+    ring: [Option<(u32, bool)>; Self::KEPT],
+    next: usize,
+}
+
+impl RecentRequestIds {
+    /// Ids remembered, per kind together: far more than the retries in flight at once.
+    const KEPT: usize = 32;
+
+    /// Whether `(request_id, abort)` is new; remembers it.
+    fn first_time(&mut self, request_id: u32, abort: bool) -> bool {
+        if self.ring.contains(&Some((request_id, abort))) {
+            return false;
+        }
+        self.ring[self.next] = Some((request_id, abort));
+        self.next = (self.next + 1) % Self::KEPT;
+        true
+    }
+}
+
 /// How often the network monitor's statistics are recorded.
 const MONITOR_RECORD_PERIOD_NS: u64 = 100_000_000;
 
@@ -529,11 +567,21 @@ fn drain_inputs(rx: &Receiver<Input>, packets: &mut Vec<ReceivedCommand>, out: &
             Input::Command(c) => packets.push(c),
             Input::Reset { request_id, recv_ns } => {
                 out.resets_received += 1;
+                if !out.recent_requests.first_time(request_id, false) {
+                    out.requests_repeated += 1;
+                    tracing::debug!(request_id, "a repeated reset request (a retry), ignored");
+                    continue;
+                }
                 resets += 1;
                 tracing::info!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon reset request");
                 out.patient.request_reset();
             }
             Input::Abort { request_id, recv_ns } => {
+                if !out.recent_requests.first_time(request_id, true) {
+                    out.requests_repeated += 1;
+                    tracing::debug!(request_id, "a repeated abort request (a retry), ignored");
+                    continue;
+                }
                 aborts += 1;
                 tracing::warn!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon abort of the autonomy");
                 out.patient.request_abort();
@@ -730,8 +778,10 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     if let Err(e) = session.close().wait() {
         tracing::warn!(error = %e, "closing the zenoh session");
     }
-    robot_result.map_err(|_| anyhow!("the robot PD thread panicked: the arms were not driven to the end"))?;
-    let summary = summary_json(&opts, &outcome, &counters, &sh, &recording);
+    let robot_timing =
+        robot_result.map_err(|_| anyhow!("the robot PD thread panicked: the arms were not driven to the end"))?;
+    let mut summary = summary_json(&opts, &outcome, &counters, &sh, &recording);
+    summary["loop_timing"] = json!({"control": outcome.timing.summary(), "robot_pd": robot_timing.summary()});
     finish_recording(recording, recorder)?;
     Ok(summary)
 }
@@ -859,6 +909,7 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "mode_events_publish_failed": tc.mode_events_failed + o.mode_events_undelivered,
         "records_dropped": recording.dropped(),
         "resets_received": o.resets_received,
+        "requests_repeated": o.requests_repeated,
         "recognizer": tc.recognizer,
         "motion_context_refused": controller.motion_context().refused,
         "horizon_predictor": tc.predictor,
@@ -869,4 +920,23 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "rss_kb_end": rss_kb(),
         "recording": opts.record.as_ref().map(|p| p.display().to_string()),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::RecentRequestIds;
+
+    #[test]
+    fn a_request_id_acts_once_per_kind() {
+        let mut seen = RecentRequestIds::default();
+        assert!(seen.first_time(7, false));
+        assert!(!seen.first_time(7, false), "a retry of reset 7");
+        assert!(seen.first_time(7, true), "abort 7 is another request");
+        assert!(seen.first_time(8, false));
+        // After KEPT other ids, the oldest is forgotten (ids are never reused that soon).
+        for id in 100..100 + RecentRequestIds::KEPT as u32 {
+            assert!(seen.first_time(id, false));
+        }
+        assert!(seen.first_time(7, false));
+    }
 }

@@ -194,9 +194,16 @@ pub struct RecordingContents {
     pub truncated: Option<String>,
     /// Messages skipped because their channel is not JSON-encoded, by topic.
     pub skipped_non_json: BTreeMap<String, u64>,
+    /// Every message read, by topic, kept in `messages` or not (see [`read_recording_topics`]).
+    pub counts: BTreeMap<String, u64>,
 }
 
 impl RecordingContents {
+    /// How many messages the file holds on `topic` (kept or only counted).
+    pub fn count(&self, topic: &str) -> u64 {
+        self.counts.get(topic).copied().unwrap_or(0)
+    }
+
     pub fn on_topic<'a>(&'a self, topic: &'a str) -> impl Iterator<Item = &'a RecordedMessage> + 'a {
         self.messages.iter().filter(move |m| m.topic == topic)
     }
@@ -222,6 +229,13 @@ const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
 
 /// Reads every JSON message of an MCAP file, tolerating a file cut short.
 pub fn read_recording(path: &Path) -> Result<RecordingContents, RecordError> {
+    read_recording_topics(path, |_| true)
+}
+
+/// Reads an MCAP file keeping only the JSON messages on topics `keep` accepts, and counting
+/// the rest: a long session's 1 kHz tick and pose records would otherwise take gigabytes as
+/// JSON values in a reader that needs only their number.
+pub fn read_recording_topics(path: &Path, keep: impl Fn(&str) -> bool) -> Result<RecordingContents, RecordError> {
     let bytes = std::fs::read(path).map_err(|e| RecordError::Read { path: path.into(), message: e.to_string() })?;
     if !bytes.starts_with(MCAP_MAGIC) {
         return Err(RecordError::Read {
@@ -236,6 +250,10 @@ pub fn read_recording(path: &Path) -> Result<RecordingContents, RecordError> {
     for item in stream {
         match item {
             Ok(m) => {
+                *out.counts.entry(m.channel.topic.clone()).or_insert(0) += 1;
+                if !keep(&m.channel.topic) {
+                    continue;
+                }
                 if m.channel.message_encoding != "json" {
                     *out.skipped_non_json.entry(m.channel.topic.clone()).or_insert(0) += 1;
                     continue;

@@ -1,0 +1,134 @@
+//! The surgeon's requests to the patient (reset, abort), sent until acknowledged.
+//!
+//! A request travels on a best-effort path: the patient may be restarting, a router may be
+//! down, the sample may be lost. So a request stays *pending* and is re-sent every
+//! [`RetriedRequest::RETRY_NS`] with the **same request id** until the patient's mode event
+//! acknowledges it, or until it is moot (the patient is no longer in the mode the request
+//! answers). The patient honours a request id once (`RecoveryController::request_reset_id`),
+//! so a late retry cannot release a later E-Stop.
+//!
+//! Sans-IO: `poll` takes the time and what the console last saw, and says which id to send.
+//! Request ids start at a random base per console run, so a restarted console's ids do not
+//! collide with those its predecessor had honoured.
+
+/// One kind of retried request (the console keeps one for resets, one for aborts).
+#[derive(Debug)]
+pub struct RetriedRequest {
+    next_id: u32,
+    pending: Option<Pending>,
+    /// Requests made (each a new id).
+    pub requested: u64,
+    /// Sends, first attempts and retries.
+    pub attempts: u64,
+    /// Requests the patient acknowledged.
+    pub acknowledged: u64,
+    /// Requests dropped unacknowledged because they became moot.
+    pub moot: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    id: u32,
+    last_sent_ns: Option<u64>,
+    attempts: u32,
+}
+
+/// What `poll` asks the shell to do now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Attempt {
+    pub request_id: u32,
+    /// 1 for the first send, 2.. for retries.
+    pub attempt: u32,
+}
+
+impl RetriedRequest {
+    /// Interval between re-sends of an unacknowledged request, ns.
+    pub const RETRY_NS: u64 = 200_000_000;
+
+    /// A request kind whose first id is `first_id` (use a random one per run).
+    pub fn new(first_id: u32) -> Self {
+        Self { next_id: first_id.max(1), pending: None, requested: 0, attempts: 0, acknowledged: 0, moot: 0 }
+    }
+
+    /// Starts a new request (a new id), replacing a pending one.
+    pub fn request(&mut self) {
+        let id = self.next_id;
+        self.next_id = self.next_id.wrapping_add(1).max(1);
+        self.requested += 1;
+        self.pending = Some(Pending { id, last_sent_ns: None, attempts: 0 });
+    }
+
+    /// A request is waiting for its acknowledgement.
+    pub fn is_pending(&self) -> bool {
+        self.pending.is_some()
+    }
+
+    /// The patient acknowledged the pending request (its mode event came).
+    pub fn acknowledge(&mut self) {
+        if self.pending.take().is_some() {
+            self.acknowledged += 1;
+        }
+    }
+
+    /// At `now_ns`, with `still_needed` (the patient is seen in the mode the request answers):
+    /// the id to send now, if any. The first attempt is always sent; retries only while
+    /// still needed, and a request no longer needed after its first send is dropped as moot.
+    pub fn poll(&mut self, now_ns: u64, still_needed: bool) -> Option<Attempt> {
+        let p = self.pending.as_mut()?;
+        if p.last_sent_ns.is_some() && !still_needed {
+            self.pending = None;
+            self.moot += 1;
+            return None;
+        }
+        if p.last_sent_ns.is_some_and(|t| now_ns.saturating_sub(t) < Self::RETRY_NS) {
+            return None;
+        }
+        p.last_sent_ns = Some(now_ns);
+        p.attempts += 1;
+        self.attempts += 1;
+        Some(Attempt { request_id: p.id, attempt: p.attempts })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    #[test]
+    fn a_request_is_resent_with_its_id_until_acknowledged() {
+        let mut r = RetriedRequest::new(77);
+        assert_eq!(r.poll(0, true), None, "nothing requested");
+        r.request();
+        assert_eq!(r.poll(10 * MS, true), Some(Attempt { request_id: 77, attempt: 1 }));
+        assert_eq!(r.poll(100 * MS, true), None, "too early for a retry");
+        assert_eq!(r.poll(210 * MS, true), Some(Attempt { request_id: 77, attempt: 2 }));
+        assert_eq!(r.poll(420 * MS, true), Some(Attempt { request_id: 77, attempt: 3 }));
+        r.acknowledge();
+        assert_eq!(r.poll(1000 * MS, true), None, "acknowledged: no more sends");
+        assert_eq!((r.requested, r.attempts, r.acknowledged, r.moot), (1, 3, 1, 0));
+        r.request();
+        assert_eq!(r.poll(1100 * MS, true), Some(Attempt { request_id: 78, attempt: 1 }), "a new request, a new id");
+    }
+
+    #[test]
+    fn the_first_send_goes_out_and_a_moot_request_is_dropped() {
+        let mut r = RetriedRequest::new(5);
+        r.request();
+        assert_eq!(r.poll(0, false), Some(Attempt { request_id: 5, attempt: 1 }), "first attempt always");
+        assert_eq!(r.poll(300 * MS, false), None);
+        assert!(!r.is_pending());
+        assert_eq!(r.moot, 1);
+        r.acknowledge();
+        assert_eq!(r.acknowledged, 0, "a late acknowledgement of nothing pending counts nothing");
+    }
+
+    #[test]
+    fn ids_skip_zero_on_wrap() {
+        let mut r = RetriedRequest::new(u32::MAX);
+        r.request();
+        r.request();
+        assert_eq!(r.poll(0, true).map(|s| s.request_id), Some(1));
+    }
+}

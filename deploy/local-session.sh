@@ -24,10 +24,12 @@ Runs a whole teleoperation session on this machine and prints its summary.
   --port-base PORT     first of three loopback TCP ports (default: picked free ports)
   --reset-after S      the console sends the reset S seconds after it sees E-Stop (default 2)
   --no-build           use the binaries already in target/release
+  --no-report          skip DIR/report.html (patient-side report DIR)
   -h, --help           this text
 
-Writes DIR/session.mcap (patient recording), DIR/console.mcap, DIR/summary.json and the
-three nodes' logs; prints the summary.
+Writes DIR/session.mcap (patient recording), DIR/console.mcap, DIR/relay.mcap,
+DIR/summary.json, DIR/report.html with its PNG figures, and the three nodes' logs; prints the
+summary.
 USAGE
 }
 
@@ -41,6 +43,7 @@ rate_hz=500
 port_base=""
 reset_after=2
 build=1
+report=1
 
 while [[ $# -gt 0 ]]; do
   case "$1" in
@@ -53,6 +56,7 @@ while [[ $# -gt 0 ]]; do
     --port-base) port_base="$2"; shift 2 ;;
     --reset-after) reset_after="$2"; shift 2 ;;
     --no-build) build=0; shift ;;
+    --no-report) report=0; shift ;;
     -h|--help) usage; exit 0 ;;
     *) echo "local-session: unknown option '$1' (see --help)" >&2; exit 2 ;;
   esac
@@ -129,6 +133,10 @@ done
 "$bin/patient-side" summarize --patient-mcap "$out/session.mcap" --patient-summary "$out/patient-summary.json" \
   --console-mcap "$out/console.mcap" --console-summary "$out/console-stats.json" \
   --relay-stats "$out/relay-stats.json" --out "$out/summary.json" >/dev/null
+if [[ $report -eq 1 ]]; then
+  "$bin/patient-side" report "$out" >/dev/null 2>"$out/report.log" \
+    || { echo "local-session: the report failed; see $out/report.log" >&2; exit 1; }
+fi
 
 python3 - "$out/summary.json" <<'PY'
 import json, sys
@@ -164,3 +172,4 @@ if rec and rec["all"]["accuracy"] is not None:
 else:
     print("  live MP recognition: none (recognizer off, or an unlabelled source)")
 PY
+if [[ $report -eq 1 ]]; then echo "  report: $out/report.html"; fi

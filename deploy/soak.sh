@@ -77,7 +77,7 @@ cleanup() { for pid in "${pids[@]}"; do kill -TERM "$pid" 2>/dev/null || true; d
 trap cleanup EXIT INT TERM
 
 echo "soak: ${duration} s at ${rate_hz} Hz, control period ${period_us} us, out=$out" >&2
-"$root/deploy/local-session.sh" "${build_flag[@]}" --duration "$duration" --rate-hz "$rate_hz" \
+"$root/deploy/local-session.sh" "${build_flag[@]}" --no-report --duration "$duration" --rate-hz "$rate_hz" \
   --profile "$profile" --config "$config" --out "$out/session" > "$out/session.txt" 2> "$out/session.log" &
 session_pid=$!; pids+=("$session_pid")
 

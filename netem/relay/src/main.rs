@@ -1,7 +1,6 @@
 //! `netem-relay`: network impairments between the surgeon console and the patient side.
 //! See `netem-relay --help`.
 
-use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
@@ -270,13 +269,12 @@ fn fit_cmd(a: FitArgs) -> Result<()> {
     o.semantics = a.semantics.semantics();
     o.burst_start_probability = burst_start(&a)?;
     let started = Instant::now();
+    let pb = teleop_node::progress::bar("fit", o.max_generations as u64, "generations");
     let outcome = fit(&o, |generation, best| {
-        eprint!("\rfit: generation {generation:4}, best loss {:.4} (target {:.4})", best, a.target_loss);
-        if let Err(e) = std::io::stderr().flush() {
-            tracing::debug!(%e, "progress line");
-        }
+        pb.set_position(generation as u64);
+        pb.set_message(format!("best loss {best:.4} (target {:.4})", a.target_loss));
     })?;
-    eprintln!();
+    pb.finish_and_clear();
     let mut profile = outcome.profile.clone();
     let semantics_flags = match (o.semantics, o.burst_start_probability) {
         (MarkovSemantics::Ours, _) => String::new(),

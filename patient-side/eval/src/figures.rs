@@ -26,6 +26,16 @@ pub struct Series {
     pub points: Vec<(f64, [f64; 3])>,
 }
 
+/// A shaded time interval behind a figure's lines: `[t0_s, t1_s]`, its colour and its name
+/// (one legend entry per name).
+#[derive(Clone, Debug)]
+pub struct Band {
+    pub t0_s: f64,
+    pub t1_s: f64,
+    pub color: RGBColor,
+    pub name: &'static str,
+}
+
 /// A panel per axis (x, y, z in mm over time), one row per `rows` entry (its title and its
 /// series), with vertical markers at `marks` (seconds, named).
 pub fn plot_axes(
@@ -33,6 +43,17 @@ pub fn plot_axes(
     title: &str,
     rows: &[(String, Vec<Series>)],
     marks: &[(f64, &str)],
+) -> Result<bool, ReportError> {
+    plot_axes_banded(path, title, rows, marks, &[])
+}
+
+/// [`plot_axes`] with `bands` shaded behind every panel.
+pub fn plot_axes_banded(
+    path: &Path,
+    title: &str,
+    rows: &[(String, Vec<Series>)],
+    marks: &[(f64, &str)],
+    bands: &[Band],
 ) -> Result<bool, ReportError> {
     let Some(font) = load_font() else {
         tracing::warn!("no TrueType font found: {} skipped; set TELEOP_PLOT_FONT", path.display());
@@ -47,7 +68,7 @@ pub fn plot_axes(
     let panels = root.split_evenly((rows.len().max(1), 3));
     for (r, (row_title, series)) in rows.iter().enumerate() {
         for axis in 0..3 {
-            draw_axis(path, &panels[r * 3 + axis], row_title, axis, series, marks)?;
+            draw_axis(path, &panels[r * 3 + axis], (row_title, axis), series, marks, bands)?;
         }
     }
     root.present().map_err(|e| plot_err(path, e))?;
@@ -57,10 +78,10 @@ pub fn plot_axes(
 fn draw_axis(
     path: &Path,
     panel: &DrawingArea<BitMapBackend, plotters::coord::Shift>,
-    row_title: &str,
-    axis: usize,
+    (row_title, axis): (&str, usize),
     series: &[Series],
     marks: &[(f64, &str)],
+    bands: &[Band],
 ) -> Result<(), ReportError> {
     let all = series.iter().flat_map(|s| s.points.iter());
     let (mut t0, mut t1, mut lo, mut hi) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
@@ -80,6 +101,7 @@ fn draw_axis(
         .build_cartesian_2d(t0..t1, (lo - pad)..(hi + pad))
         .map_err(|e| plot_err(path, e))?;
     chart.configure_mesh().x_desc("time (s)").y_desc(format!("{name} (mm)")).draw().map_err(|e| plot_err(path, e))?;
+    draw_bands(path, &mut chart, bands, (lo - pad, hi + pad))?;
     for (t, label) in marks {
         let line = LineSeries::new([(*t, lo - pad), (*t, hi + pad)], BLACK.mix(0.4).stroke_width(1));
         chart
@@ -108,6 +130,34 @@ fn draw_axis(
             .label_font(("sans-serif", 12))
             .draw()
             .map_err(|e| plot_err(path, e))?;
+    }
+    Ok(())
+}
+
+/// Shades `bands` over the chart's full height `y`, one legend entry per band name.
+pub(crate) fn draw_bands<'a, DB: DrawingBackend + 'a>(
+    path: &Path,
+    chart: &mut ChartContext<
+        'a,
+        DB,
+        Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>,
+    >,
+    bands: &[Band],
+    y: (f64, f64),
+) -> Result<(), ReportError> {
+    let mut named: Vec<&str> = Vec::new();
+    for b in bands {
+        let style = b.color.mix(0.18).filled();
+        let drawn = chart
+            .draw_series(std::iter::once(Rectangle::new([(b.t0_s, y.0), (b.t1_s.max(b.t0_s), y.1)], style)))
+            .map_err(|e| plot_err(path, e))?;
+        if !named.contains(&b.name) {
+            named.push(b.name);
+            let c = b.color;
+            drawn
+                .label(b.name)
+                .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], c.mix(0.4).filled()));
+        }
     }
     Ok(())
 }

@@ -49,6 +49,7 @@ pub mod protocol;
 pub mod record;
 pub mod report;
 pub mod session;
+pub mod session_report;
 pub mod stream;
 pub mod table3;
 pub mod table4;

@@ -97,6 +97,14 @@ pub struct PathErrorReport {
     pub samples: usize,
 }
 
+/// Where the surgeon meant each tool to be at command `seq`: the latest anchor at or before
+/// `seq` (`anchors` sorted by `base_seq`) plus the intended displacement since it, m.
+pub fn intended_at(path: &IntendedPath, anchors: &[Anchor], seq: u64) -> Option<[Vector3<f64>; ARM_COUNT]> {
+    let anchor = anchors.iter().rev().find(|a| a.base_seq <= seq)?;
+    let disp = path.displacement(anchor.base_seq, seq)?;
+    Some(std::array::from_fn(|a| anchor.position_m[a] + disp[a]))
+}
+
 /// Compares `samples` with the intended path under the most recent anchor of each sample.
 pub fn path_error(path: &IntendedPath, anchors: &[Anchor], samples: &[StateSample]) -> PathErrorReport {
     let mut sq_meas = 0.0;
@@ -110,11 +118,9 @@ pub fn path_error(path: &IntendedPath, anchors: &[Anchor], samples: &[StateSampl
         if !matches!(s.mode, Mode::Teleoperation | Mode::ShortTermRecovery) {
             continue;
         }
-        // The latest anchor at or before this sample's head.
-        let Some(anchor) = anchors.iter().rev().find(|a| a.base_seq <= s.head_seq) else { continue };
-        let Some(disp) = path.displacement(anchor.base_seq, s.head_seq) else { continue };
+        let Some(intended) = intended_at(path, &anchors, s.head_seq) else { continue };
         for a in 0..ARM_COUNT {
-            let intended = anchor.position_m[a] + disp[a];
+            let intended = intended[a];
             let e = (s.measured_m[a] - intended).norm();
             let er = (s.reference_m[a] - intended).norm();
             sq_meas += e * e;

@@ -409,10 +409,15 @@ pub fn run(a: EvalArgs) -> Result<()> {
     for spec in specs {
         plan.stream = spec;
         tracing::info!("protocol {}", spec.describe());
+        let pb = teleop_node::progress::bar(&format!("protocol {}", spec.protocol), ds.trials.len() as u64, "trials");
         let progress = |done: usize, total: usize, name: &str| {
-            tracing::info!("[{}: {done}/{total}] {name}", spec.protocol);
+            pb.set_length(total as u64);
+            pb.set_position(done as u64);
+            pb.set_message(name.to_string());
+            pb.suspend(|| tracing::debug!("[{}: {done}/{total}] {name}", spec.protocol));
         };
         runs.push(ProtocolResults { spec, results: evaluate(&ds, &plan, &progress) });
+        pb.finish_and_clear();
     }
     let run = RunDescription {
         dataset_root: root,

@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, ValueEnum};
-use indicatif::{ProgressBar, ProgressStyle};
 use patient_learned::experiment::{
     dataset_features, run_fold, score_fold, split_by_subject, FoldRecognition, RecognitionReport,
 };
@@ -19,6 +18,7 @@ use patient_learned::windows::TrialFeatures;
 use serde::Serialize;
 use serde_json::json;
 use teleop_data::dataset::{Dataset, Fold};
+use teleop_node::progress::ProgressBar;
 
 use crate::eval_cli::DataArgs;
 
@@ -92,14 +92,7 @@ pub(crate) fn git_revision() -> String {
 
 /// A progress bar over every batch of every epoch (hidden when stderr is not a terminal).
 pub(crate) fn progress_bar(label: &str) -> ProgressBar {
-    let pb = ProgressBar::new(0);
-    pb.set_style(
-        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} batches, {msg} ({elapsed})")
-            .unwrap_or_else(|_| ProgressStyle::default_bar())
-            .progress_chars("=> "),
-    );
-    pb.set_prefix(label.to_string());
-    pb
+    teleop_node::progress::bar(label, 0, "batches")
 }
 
 pub(crate) fn tick(pb: &ProgressBar, p: &Progress) {

@@ -13,6 +13,7 @@ mod loop_timing;
 mod model_thread;
 mod node;
 mod predictor_cli;
+mod report_cli;
 mod resim;
 
 use std::path::{Path, PathBuf};
@@ -61,6 +62,9 @@ enum Command {
     Eval(eval_cli::EvalArgs),
     /// Train a learned model (`train recognizer`) on a data set, seeded and reproducible.
     Train(learn_cli::TrainArgs),
+    /// Write a session folder's report: report.html with PNG figures (paths, timers, bursts,
+    /// the summary table).
+    Report(report_cli::ReportArgs),
     /// Replay a live session's recorded inputs through the same control loop in virtual time
     /// and check that every executed command and mode transition comes out bit for bit.
     Resim(ResimArgs),
@@ -162,6 +166,7 @@ fn dispatch() -> Result<()> {
         Command::Eval(a) => eval_cli::run(a),
         Command::Train(a) => learn_cli::train(a),
         Command::Resim(a) => resim_command(a),
+        Command::Report(a) => report_cli::run(a),
         Command::DefaultConfig => {
             print!("{}", toml::to_string_pretty(&PatientConfig::default())?);
             Ok(())

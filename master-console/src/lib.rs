@@ -9,5 +9,6 @@
 // Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
 #![allow(clippy::needless_range_loop)]
 
+pub mod dashboard;
 pub mod requests;
 pub mod source;

@@ -30,6 +30,8 @@ use teleop_record::records::{
 use teleop_record::{RecordSender, Recorder, RecorderThread};
 use zenoh::Wait;
 
+mod top_cmd;
+
 #[derive(Parser)]
 #[command(
     name = "master-console",
@@ -58,6 +60,9 @@ enum Command {
     /// Data-set tools.
     #[command(subcommand)]
     Dataset(DatasetCommand),
+    /// The session dashboard: the patient's mode, transitions, feedback, the relay's loss and
+    /// the recognized MPs, a line a second (`--plain`); `--allow-reset` lets `r` + Enter reset.
+    Top(top_cmd::TopArgs),
 }
 
 #[derive(Subcommand)]
@@ -363,6 +368,7 @@ fn dispatch() -> Result<()> {
             );
             Ok(())
         }
+        Command::Top(a) => top_cmd::run(a),
         Command::Inspect(a) => {
             let source = open(&SourceArgs {
                 source: a.source.clone(),

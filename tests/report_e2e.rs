@@ -10,11 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
 
-use teleop_e2e::{binary, endpoint, free_ports, Proc};
-
-fn workspace_file(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
-}
+use teleop_e2e::{binary, endpoint, free_ports, workspace_file, Proc};
 
 /// Runs a 6 s session with the 25 % loss profile into `d` and summarizes it.
 fn session(d: &Path) {

@@ -8,16 +8,12 @@ use std::process::Command;
 use std::time::Duration;
 use teleop_record::records;
 
-use teleop_e2e::{binary, endpoint, free_ports, Proc};
+use teleop_e2e::{binary, endpoint, free_ports, stop_in_place_config, workspace_file, Proc};
 use teleop_node::net::{open_session, ZenohOptions};
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::wire::{flags, Message, SurgeonCommand};
 use zenoh::Wait;
-
-fn workspace_file(rel: &str) -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
-}
 
 #[test]
 fn outage_drives_every_mode_and_only_reset_leaves_estop() {
@@ -26,13 +22,8 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     let ports = free_ports(4);
     let (p_patient, p_relay, p_console, p_rogue) = (ports[0], ports[1], ports[2], ports[3]);
     let profile = workspace_file("configs/netem/outage-only.toml");
-    // This test times the mode chain and the reset (E-Stop ≈ 5.3 s): Long-Term Recovery is
-    // the stop in place here; the launcher's CI session runs the primitives planner live.
-    let config = d.join("patient.toml");
-    let shipped = std::fs::read_to_string(workspace_file("configs/patient.toml")).unwrap();
-    let pinned = shipped.replace("kind = \"primitives\"", "kind = \"decelerate_to_stop\"");
-    assert!(pinned.contains("kind = \"decelerate_to_stop\""), "configs/patient.toml: no [long_term] kind to pin");
-    std::fs::write(&config, pinned).unwrap();
+    // This test times the mode chain and the reset (E-Stop ≈ 5.3 s).
+    let config = stop_in_place_config(d);
 
     let mut patient = Proc::spawn(
         "patient",

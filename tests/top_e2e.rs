@@ -3,15 +3,10 @@
 //! with capture-pane. It must show the outage's E-Stop, and its reset key (`r` + Enter, sent
 //! with send-keys) must bring the patient back to Teleoperation.
 
-use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use teleop_e2e::{binary, endpoint, free_ports, Proc};
-
-fn workspace_file(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
-}
+use teleop_e2e::{binary, endpoint, free_ports, stop_in_place_config, workspace_file, Proc};
 
 fn tmux(args: &[&str]) -> String {
     let out = Command::new("tmux").args(args).output().expect("tmux (apt-get install tmux)");
@@ -48,10 +43,7 @@ fn the_dashboard_shows_the_e_stop_and_its_reset_key_leaves_it() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let ports = free_ports(4);
-    let config = d.join("patient.toml");
-    let shipped = std::fs::read_to_string(workspace_file("configs/patient.toml")).unwrap();
-    // The stop in place: E-Stop ≈ 5.3 s into the session (as in session_e2e).
-    std::fs::write(&config, shipped.replace("kind = \"primitives\"", "kind = \"decelerate_to_stop\"")).unwrap();
+    let config = stop_in_place_config(d);
     let mut patient = Proc::spawn(
         "patient",
         Command::new(binary("patient-side"))

@@ -9,7 +9,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use master_console::requests::{Attempt, RetriedRequest};
 use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions};
 use serde_json::json;
 use teleop_data::console_csv::ConsoleCsvScale;
@@ -21,16 +20,15 @@ use teleop_node::net::open_session;
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::task::MotionPrimitive;
-use teleop_protocol::wire::{
-    flags, AbortRequest, Message, Mode, ResetRequest, SurgeonCommand, TransitionReason, ARM_COUNT,
-};
-use teleop_record::records::{
-    self, CommandRecord, FeedbackRecord, ModeEventRecord, MotionPrimitiveRecord, ResetRecord,
-};
+use teleop_protocol::wire::{flags, Message, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
+use teleop_record::records::{self, CommandRecord, FeedbackRecord, ModeEventRecord, MotionPrimitiveRecord};
 use teleop_record::{RecordSender, Recorder, RecorderThread};
 use zenoh::Wait;
 
+mod surgeon_requests;
 mod top_cmd;
+
+use surgeon_requests::{Acks, Requests};
 
 #[derive(Parser)]
 #[command(
@@ -458,100 +456,18 @@ struct Observed {
     aborts_acknowledged: AtomicU64,
 }
 
-/// The surgeon's reset and abort, each re-sent with its id until the patient's mode event
-/// acknowledges it (`master_console::requests`).
-struct Requests {
-    reset: RetriedRequest,
-    abort: RetriedRequest,
-    resets_acknowledged_seen: u64,
-    aborts_acknowledged_seen: u64,
-    /// The Long-Term Recovery entry an abort was already asked for.
-    abort_episode: Option<Instant>,
-    send_errors: u64,
-}
-
-impl Requests {
-    fn new() -> Self {
-        // Random bases per run: a restarted console's ids are not those the patient honoured.
-        let base = new_stream_id();
-        Self {
-            reset: RetriedRequest::new(base as u32),
-            abort: RetriedRequest::new((base >> 32) as u32),
-            resets_acknowledged_seen: 0,
-            aborts_acknowledged_seen: 0,
-            abort_episode: None,
-            send_errors: 0,
-        }
+/// `--abort-after-long-term-s`: whether to ask for the abort now, once per Long-Term
+/// Recovery episode (`episode` is the entry already asked for).
+fn abort_due(a: &NodeArgs, observed: &Observed, mode: Option<Mode>, episode: &mut Option<Instant>) -> bool {
+    let (Some(after), Ok(seen)) = (a.abort_after_long_term_s, observed.long_term_seen_at.lock()) else {
+        return false;
+    };
+    let Some(seen) = *seen else { return false };
+    if mode != Some(Mode::LongTermRecovery) || *episode == Some(seen) || seen.elapsed().as_secs_f64() < after {
+        return false;
     }
-
-    /// Takes the acknowledgements seen, asks for the abort when `--abort-after-long-term-s`
-    /// says so, and sends what is due.
-    fn poll(&mut self, a: &NodeArgs, observed: &Observed, pubs: [&zenoh::pubsub::Publisher<'_>; 2], rec: &Rec<'_>) {
-        let acks = observed.resets_acknowledged.load(Ordering::SeqCst);
-        if acks != self.resets_acknowledged_seen {
-            self.resets_acknowledged_seen = acks;
-            self.reset.acknowledge();
-        }
-        let acks = observed.aborts_acknowledged.load(Ordering::SeqCst);
-        if acks != self.aborts_acknowledged_seen {
-            self.aborts_acknowledged_seen = acks;
-            self.abort.acknowledge();
-        }
-        let mode = observed.last_mode.lock().ok().and_then(|m| *m);
-        if let (Some(after), Ok(seen)) = (a.abort_after_long_term_s, observed.long_term_seen_at.lock()) {
-            if let Some(seen) = *seen {
-                if mode == Some(Mode::LongTermRecovery)
-                    && self.abort_episode != Some(seen)
-                    && seen.elapsed().as_secs_f64() >= after
-                {
-                    self.abort_episode = Some(seen);
-                    self.abort.request();
-                }
-            }
-        }
-        let now_ns = rec.clock.now_ns();
-        if let Some(send) = self.reset.poll(now_ns, mode == Some(Mode::EStop)) {
-            let r = ResetRequest { session_id: a.session, request_id: send.request_id, time_ns: unix_time_ns() };
-            self.put(pubs[0], Message::ResetRequest(r.clone()), send, "reset");
-            rec.tx.send(
-                &records::RESET_SENT,
-                now_ns,
-                ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns, abort: false },
-            );
-        }
-        if let Some(send) = self.abort.poll(now_ns, mode == Some(Mode::LongTermRecovery)) {
-            let r = AbortRequest { session_id: a.session, request_id: send.request_id, time_ns: unix_time_ns() };
-            self.put(pubs[1], Message::AbortRequest(r.clone()), send, "abort of the autonomy");
-            rec.tx.send(
-                &records::RESET_SENT,
-                now_ns,
-                ResetRecord { request_id: r.request_id.into(), time_ns: r.time_ns, abort: true },
-            );
-        }
-    }
-
-    fn put(&mut self, publisher: &zenoh::pubsub::Publisher<'_>, msg: Message, send: Attempt, what: &str) {
-        if let Err(e) = publisher.put(msg.encode()).wait() {
-            self.send_errors += 1;
-            tracing::warn!(error = %e, request_id = send.request_id, "could not send the {what}");
-        }
-        // Say the first attempt, then retries 2, 4, 8, ...: the patient has not acknowledged.
-        if send.attempt == 1 {
-            tracing::info!(request_id = send.request_id, "sent the surgeon's {what}");
-        } else if send.attempt.is_power_of_two() {
-            tracing::warn!(
-                request_id = send.request_id,
-                attempt = send.attempt,
-                "the {what} is not acknowledged yet: re-sent"
-            );
-        }
-    }
-}
-
-/// The recorder and the clock the console's records are stamped with.
-struct Rec<'a> {
-    tx: &'a teleop_record::RecordSender,
-    clock: &'a MonotonicClock,
+    *episode = Some(seen);
+    true
 }
 
 fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: String, rate_hz: f64) -> Result<()> {
@@ -727,7 +643,8 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
     let mut pending_reset_at: Vec<f64> = a.reset_at_s.clone();
     pending_reset_at.sort_by(|x, y| x.total_cmp(y));
     let mut estop_handled_at: Option<Instant> = None;
-    let mut requests = Requests::new();
+    let mut requests = Requests::new(new_stream_id());
+    let mut abort_episode: Option<Instant> = None;
     let mut send_errors = 0u64;
     let mut buf = Vec::with_capacity(128);
     let mut last_mp: [Option<MotionPrimitive>; ARM_COUNT] = [None; ARM_COUNT];
@@ -783,7 +700,15 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         if reset_now {
             requests.reset.request();
         }
-        requests.poll(&a, &observed, [&reset_pub, &abort_pub], &Rec { tx: &record_tx, clock: &clock });
+        let mode = observed.last_mode.lock().ok().and_then(|m| *m);
+        if abort_due(&a, &observed, mode, &mut abort_episode) {
+            requests.abort.request();
+        }
+        let acks = Acks {
+            resets: observed.resets_acknowledged.load(Ordering::SeqCst),
+            aborts: observed.aborts_acknowledged.load(Ordering::SeqCst),
+        };
+        requests.poll(a.session, clock.now_ns(), (mode, acks), [&reset_pub, &abort_pub], Some(&record_tx));
     }
     let elapsed_s = (clock.now_ns() - start_ns) as f64 / 1e9;
     // Let the last feedback and mode events arrive before closing.

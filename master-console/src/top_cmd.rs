@@ -1,7 +1,8 @@
 //! `master-console top`: the dashboard process (`master_console::dashboard`). It subscribes
 //! to the session's mode events, feedback and relay statistics and prints a line a second
 //! (`--plain`; a terminal UI is not built yet). With `--allow-reset`, `r` + Enter sends the
-//! surgeon's reset (re-sent until acknowledged, as the console's), `a` + Enter the abort.
+//! surgeon's reset and `a` + Enter the abort, through the console's own
+//! [`Requests`](crate::surgeon_requests::Requests).
 
 use std::io::BufRead;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -11,13 +12,14 @@ use std::time::Duration;
 use anyhow::{anyhow, Result};
 use clap::Args;
 use master_console::dashboard::Dashboard;
-use master_console::requests::RetriedRequest;
 use teleop_node::cli::ZenohArgs;
-use teleop_node::clock::{unix_time_ns, Clock, MonotonicClock};
+use teleop_node::clock::{Clock, MonotonicClock};
 use teleop_node::net::open_session;
 use teleop_protocol::keys::SessionKeys;
-use teleop_protocol::wire::{AbortRequest, Message, Mode, ResetRequest, TransitionReason};
+use teleop_protocol::wire::{Message, TransitionReason};
 use zenoh::Wait;
+
+use crate::surgeon_requests::{Acks, Requests};
 
 #[derive(Args)]
 pub struct TopArgs {
@@ -45,7 +47,7 @@ pub fn run(a: TopArgs) -> Result<()> {
     let session = open_session(&a.zenoh.options())?;
     let clock = MonotonicClock::new();
     let dash = Arc::new(Mutex::new(Dashboard::default()));
-    let acks = Arc::new(Mutex::new((0u64, 0u64)));
+    let acks: Arc<Mutex<Acks>> = Arc::default();
     let subs = subscribe(&session, &keys, a.session, &dash, &acks, clock)?;
     let reset_pub =
         session.declare_publisher(keys.reset.clone()).wait().map_err(|e| anyhow!("publisher {}: {e}", keys.reset))?;
@@ -65,9 +67,7 @@ pub fn run(a: TopArgs) -> Result<()> {
             }
         })?;
     }
-    let base = (unix_time_ns() as u32) | 1;
-    let (mut reset, mut abort) = (RetriedRequest::new(base), RetriedRequest::new(base.wrapping_add(1 << 20)));
-    let mut seen_acks = (0u64, 0u64);
+    let mut requests = Requests::new(crate::new_stream_id());
     let end_ns = a.duration_s.map(|d| (d.max(0.0) * 1e9) as u64);
     let mut next_line_ns = 0u64;
     while !stop.load(Ordering::SeqCst) && end_ns.is_none_or(|e| clock.now_ns() < e) {
@@ -75,32 +75,13 @@ pub fn run(a: TopArgs) -> Result<()> {
         let mode = dash.lock().ok().and_then(|d| d.mode());
         for c in typed.lock().map(|mut t| std::mem::take(&mut *t)).unwrap_or_default() {
             match c {
-                'r' => reset.request(),
-                'a' => abort.request(),
+                'r' => requests.reset.request(),
+                'a' => requests.abort.request(),
                 _ => {}
             }
         }
-        if let Ok(k) = acks.lock() {
-            if k.0 != seen_acks.0 {
-                reset.acknowledge();
-            }
-            if k.1 != seen_acks.1 {
-                abort.acknowledge();
-            }
-            seen_acks = *k;
-        }
-        if let Some(s) = reset.poll(now, mode == Some(Mode::EStop)) {
-            let r = ResetRequest { session_id: a.session, request_id: s.request_id, time_ns: unix_time_ns() };
-            if let Err(e) = reset_pub.put(Message::ResetRequest(r).encode()).wait() {
-                tracing::warn!(error = %e, "could not send the reset");
-            }
-        }
-        if let Some(s) = abort.poll(now, mode == Some(Mode::LongTermRecovery)) {
-            let r = AbortRequest { session_id: a.session, request_id: s.request_id, time_ns: unix_time_ns() };
-            if let Err(e) = abort_pub.put(Message::AbortRequest(r).encode()).wait() {
-                tracing::warn!(error = %e, "could not send the abort");
-            }
-        }
+        let seen = acks.lock().map(|k| *k).unwrap_or_default();
+        requests.poll(a.session, now, (mode, seen), [&reset_pub, &abort_pub], None);
         if now >= next_line_ns {
             next_line_ns = now + 1_000_000_000;
             if let Ok(d) = dash.lock() {
@@ -114,8 +95,8 @@ pub fn run(a: TopArgs) -> Result<()> {
     tracing::info!(
         mode_events,
         feedback,
-        resets = reset.requested,
-        resets_acknowledged = reset.acknowledged,
+        resets = requests.reset.requested,
+        resets_acknowledged = requests.reset.acknowledged,
         "top done"
     );
     Ok(())
@@ -130,7 +111,7 @@ fn subscribe(
     keys: &SessionKeys,
     session_id: u32,
     dash: &Arc<Mutex<Dashboard>>,
-    acks: &Arc<Mutex<(u64, u64)>>,
+    acks: &Arc<Mutex<Acks>>,
     clock: MonotonicClock,
 ) -> Result<Subscribers> {
     let (d, k) = (dash.clone(), acks.clone());
@@ -143,8 +124,8 @@ fn subscribe(
                 }
                 if let Ok(mut k) = k.lock() {
                     match e.reason {
-                        TransitionReason::SurgeonReset => k.0 += 1,
-                        TransitionReason::SurgeonAbort => k.1 += 1,
+                        TransitionReason::SurgeonReset => k.resets += 1,
+                        TransitionReason::SurgeonAbort => k.aborts += 1,
                         _ => {}
                     }
                 }

@@ -26,6 +26,23 @@ pub fn binary(name: &str) -> PathBuf {
     p
 }
 
+/// A file of the workspace (`configs/...`), from the tests crate's directory.
+pub fn workspace_file(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+}
+
+/// `configs/patient.toml` with Long-Term Recovery pinned to the stop in place, written into
+/// `dir`: tests that time the mode chain and the reset get E-Stop ≈ 5.3 s into an
+/// outage-only session (the launcher's CI session runs the primitives planner live).
+pub fn stop_in_place_config(dir: &Path) -> PathBuf {
+    let shipped = std::fs::read_to_string(workspace_file("configs/patient.toml")).expect("configs/patient.toml");
+    let pinned = shipped.replace("kind = \"primitives\"", "kind = \"decelerate_to_stop\"");
+    assert!(pinned.contains("kind = \"decelerate_to_stop\""), "configs/patient.toml: no [long_term] kind to pin");
+    let path = dir.join("patient.toml");
+    std::fs::write(&path, pinned).expect("writing the pinned config");
+    path
+}
+
 /// `n` distinct free TCP ports on 127.0.0.1 (bound together, then released).
 pub fn free_ports(n: usize) -> Vec<u16> {
     let listeners: Vec<TcpListener> = (0..n).map(|_| TcpListener::bind("127.0.0.1:0").expect("bind")).collect();

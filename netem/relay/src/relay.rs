@@ -3,7 +3,7 @@
 //! Packet path (the Zenoh subscriber callback): validate the bytes as a surgeon command
 //! (malformed → counted drop), take the pipeline's verdict, and either publish at once or
 //! hand the payload to the [`ReleaseScheduler`] thread. Payloads are copied out of the
-//! sample (a few hundred bytes; a `ZBytes` clone would pin the whole receive batch it points
+//! sample (at most 104 bytes; a `ZBytes` clone would pin the whole receive batch it points
 //! into for as long as the packet waits), and longer ones are refused; the release queue is bounded
 //! (`queue_capacity`), and a full queue is a counted `queue_full` drop, never a silent one.
 //! Trace records go to a writer thread, so file I/O stays off the packet path. The output

@@ -18,7 +18,9 @@ Runs a whole teleoperation session on this machine and prints its summary.
   --profile FILE       netem impairment profile (default configs/netem/default-session.toml:
                        bursty Markov/Lomax loss and a 4 s outage at 20 s)
   --source SPEC        console source: scripted | synthetic[:SEED] | compass:PATH |
-                       console-csv:FILE | mcap:FILE (default scripted)
+                       console-csv:FILE | mcap:FILE | keyboard | gamepad (default scripted;
+                       keyboard and gamepad: a person drives the arms from this terminal,
+                       keys in `master-console stream --help`)
   --rate-hz HZ         console send rate (default 500)
   --config FILE        patient config (default configs/patient.toml)
   --port-base PORT     first of three loopback TCP ports (default: picked free ports)
@@ -108,11 +110,17 @@ pid_patient=$!; pids+=("$pid_patient")
   --stats-out "$out/relay-stats.json" --record "$out/relay.mcap" >"$out/relay.stdout" 2>"$out/relay.log" &
 pid_relay=$!; pids+=("$pid_relay")
 sleep 1
-"$bin/master-console" stream --source "$source_spec" --rate-hz "$rate_hz" --duration-s "$duration" \
-  --reset-after-estop-s "$reset_after" --listen "$(ep $p_console)" \
-  --connect "$(ep $p_relay)" --connect "$(ep $p_patient)" \
-  --record "$out/console.mcap" --stats-out "$out/console-stats.json" \
-  >"$out/console.stdout" 2>"$out/console.log"
+console_args=(stream --source "$source_spec" --rate-hz "$rate_hz" --duration-s "$duration"
+  --reset-after-estop-s "$reset_after" --listen "$(ep $p_console)"
+  --connect "$(ep $p_relay)" --connect "$(ep $p_patient)"
+  --record "$out/console.mcap" --stats-out "$out/console-stats.json")
+case "$source_spec" in
+  # A person drives: the keys come from this terminal and the status lines go back to it.
+  keyboard|gamepad)
+    "$bin/master-console" "${console_args[@]}" >"$out/console.stdout" 2> >(tee "$out/console.log" >&2) ;;
+  *)
+    "$bin/master-console" "${console_args[@]}" >"$out/console.stdout" 2>"$out/console.log" ;;
+esac
 console_rc=$?
 
 # Stop relay and patient cleanly (SIGTERM: they flush, close their recordings, report).

@@ -6,12 +6,7 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use teleop_e2e::{binary, endpoint, free_ports, stop_in_place_config, workspace_file, Proc};
-
-fn tmux(args: &[&str]) -> String {
-    let out = Command::new("tmux").args(args).output().expect("tmux (apt-get install tmux)");
-    String::from_utf8_lossy(&out.stdout).into_owned()
-}
+use teleop_e2e::{binary, endpoint, free_ports, stop_in_place_config, tmux, workspace_file, Proc, TmuxSession};
 
 const MODES: [&str; 5] = ["teleoperation", "short_term_recovery", "long_term_recovery", "e_stop", "unknown"];
 
@@ -28,14 +23,6 @@ fn wait_for_line(pane: &str, mode: &str, timeout: Duration) -> Option<String> {
         std::thread::sleep(Duration::from_millis(200));
     }
     None
-}
-
-struct TmuxSession(String);
-
-impl Drop for TmuxSession {
-    fn drop(&mut self) {
-        tmux(&["kill-session", "-t", &self.0]);
-    }
 }
 
 #[test]
@@ -69,8 +56,7 @@ fn the_dashboard_shows_the_e_stop_and_its_reset_key_leaves_it() {
         endpoint(ports[1])
     );
     let name = format!("teleop-top-{}", ports[3]);
-    tmux(&["new-session", "-d", "-s", &name, "-x", "400", "-y", "40", &top]);
-    let _guard = TmuxSession(name.clone());
+    let _guard = TmuxSession::start(&name, &top);
     std::thread::sleep(Duration::from_millis(800));
     let mut console = Proc::spawn(
         "console",

@@ -1,7 +1,7 @@
 //! # master-console
 //!
 //! The surgeon side: [`source`]s of surgeon motion (a scripted bimanual peg transfer, recorded
-//! COMPASS trials) sampled at the send rate and streamed as incremental commands with
+//! COMPASS trials, a person at the keyboard or a gamepad through [`live_input`]) sampled at the send rate and streamed as incremental commands with
 //! sequence numbers over Zenoh by the `master-console` binary, which also follows the
 //! patient's feedback and mode events and sends the surgeon's reset and abort, each
 //! re-sent until acknowledged ([`requests`]).
@@ -10,5 +10,6 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod dashboard;
+pub mod live_input;
 pub mod requests;
 pub mod source;

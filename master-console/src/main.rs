@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
+use master_console::live_input::LiveConfig;
 use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions};
 use serde_json::json;
 use teleop_data::console_csv::ConsoleCsvScale;
@@ -25,8 +26,11 @@ use teleop_record::records::{self, CommandRecord, FeedbackRecord, ModeEventRecor
 use teleop_record::{RecordSender, Recorder, RecorderThread};
 use zenoh::Wait;
 
+mod live_cmd;
 mod surgeon_requests;
 mod top_cmd;
+
+use live_cmd::{open_live, Device, KeyRequests};
 
 use surgeon_requests::{Acks, Requests};
 
@@ -116,7 +120,7 @@ struct NodeArgs {
     /// acknowledges it (its mode event long_term_recovery → e_stop, SurgeonAbort).
     #[arg(long, value_name = "SECONDS")]
     abort_after_long_term_s: Option<f64>,
-    /// Read the keyboard: `r` + Enter sends a reset.
+    /// Read the keyboard: `r` + Enter sends a reset (`--source keyboard` has its own keys).
     #[arg(long)]
     interactive: bool,
     /// Wait up to this long for a subscriber (relay or patient) before streaming.
@@ -137,7 +141,9 @@ struct SourceArgs {
     /// Motion source: `scripted` (synthetic bimanual peg transfer), `synthetic[:SEED]` (a
     /// generated synthetic trial), `compass:PATH` (a COMPASS
     /// kinematics file, or the first trial in a directory), `console-csv:FILE` (a recorded
-    /// console session) or `mcap:FILE` (the commands of a recording).
+    /// console session), `mcap:FILE` (the commands of a recording), or a person live:
+    /// `keyboard` (this terminal; keys below) or `gamepad` (built with `--features gamepad`).
+    /// Live speeds, scale and envelope: `[live]` of configs/console.toml.
     #[arg(long, default_value = "scripted")]
     source: String,
     /// Repeat a finite source.
@@ -154,6 +160,7 @@ struct SourceArgs {
 }
 
 #[derive(Args)]
+#[command(after_long_help = live_help())]
 struct StreamArgs {
     #[command(flatten)]
     source: SourceArgs,
@@ -198,11 +205,21 @@ struct InspectArgs {
     json: bool,
 }
 
+fn live_help() -> String {
+    format!(
+        "Live teleoperation, --source keyboard (the dead-man clutch must be engaged for anything to move):\n{}\n\n\
+         --source gamepad:\n{}",
+        master_console::live_input::KEYBOARD_HELP,
+        master_console::live_input::GAMEPAD_HELP
+    )
+}
+
 /// `configs/console.toml`.
 #[derive(Debug, Default, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 struct ConsoleConfig {
     console_csv: ConsoleCsvScale,
+    live: LiveConfig,
 }
 
 fn load_console_config(path: Option<&PathBuf>) -> Result<ConsoleConfig> {
@@ -210,11 +227,15 @@ fn load_console_config(path: Option<&PathBuf>) -> Result<ConsoleConfig> {
     let text = std::fs::read_to_string(path).with_context(|| format!("reading console config {}", path.display()))?;
     let c: ConsoleConfig = toml::from_str(&text).with_context(|| format!("console config {}", path.display()))?;
     c.console_csv.validate().map_err(|e| anyhow!("console config {}: {e}", path.display()))?;
+    c.live.validate().map_err(|e| anyhow!("console config {}: {e}", path.display()))?;
     Ok(c)
 }
 
-fn open(src: &SourceArgs) -> Result<Box<dyn CommandSource>> {
+fn open(src: &SourceArgs, requests: &KeyRequests) -> Result<Box<dyn CommandSource>> {
     let cfg = load_console_config(src.config.as_ref())?;
+    if let Some(device) = Device::from_spec(&src.source) {
+        return Ok(Box::new(open_live(device, cfg.live, requests.clone())?));
+    }
     Ok(open_source(
         &src.source,
         &SourceOptions { looped: src.looped, console_csv: cfg.console_csv, interpolation: src.interpolation },
@@ -288,12 +309,16 @@ fn dispatch() -> Result<()> {
             if let Some(d) = a.duration_s {
                 positive("--duration-s", d)?;
             }
-            let mut source = open(&a.source)?;
+            if a.node.interactive && Device::from_spec(&a.source.source).is_some() {
+                return Err(anyhow!("--interactive reads `r` + Enter from the terminal that --source {} reads: drop it (R resets there)", a.source.source));
+            }
+            let requests = KeyRequests::default();
+            let mut source = open(&a.source, &requests)?;
             let start = source.sample(0.0).ok_or_else(|| anyhow!("the source is empty"))?;
             let describe = format!("{} at {} Hz", source.describe(), a.rate_hz);
             let sampler = CommandSampler::new(a.rate_hz, start.poses);
             let plan = Sampled { source, sampler, duration_s: a.duration_s };
-            run_node(a.node, Box::new(plan), describe, a.rate_hz)
+            run_node(a.node, Box::new(plan), describe, a.rate_hz, requests)
         }
         Command::Replay(a) => {
             positive("--rate", a.rate)?;
@@ -324,6 +349,7 @@ fn dispatch() -> Result<()> {
                 Box::new(Replayed { packets, i: 0, offset_s: 0.0, looped: a.looped }),
                 describe,
                 if span > 0.0 { n / span } else { 0.0 },
+                KeyRequests::default(),
             )
         }
         Command::Dataset(DatasetCommand::Generate { subjects, trials, seed, out }) => {
@@ -368,12 +394,15 @@ fn dispatch() -> Result<()> {
         }
         Command::Top(a) => top_cmd::run(a),
         Command::Inspect(a) => {
-            let source = open(&SourceArgs {
-                source: a.source.clone(),
-                looped: false,
-                config: a.config.clone(),
-                interpolation: Interpolation::default(),
-            })?;
+            let source = open(
+                &SourceArgs {
+                    source: a.source.clone(),
+                    looped: false,
+                    config: a.config.clone(),
+                    interpolation: Interpolation::default(),
+                },
+                &KeyRequests::default(),
+            )?;
             let info = source.info();
             if a.json {
                 println!("{}", serde_json::to_string_pretty(&info)?);
@@ -470,7 +499,13 @@ fn abort_due(a: &NodeArgs, observed: &Observed, mode: Option<Mode>, episode: &mu
     true
 }
 
-fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: String, rate_hz: f64) -> Result<()> {
+fn run_node(
+    a: NodeArgs,
+    plan: Box<dyn Iterator<Item = Planned>>,
+    describe: String,
+    rate_hz: f64,
+    keys_asked: KeyRequests,
+) -> Result<()> {
     if let Some(d) = a.reset_after_estop_s {
         if !(d >= 0.0 && d.is_finite()) {
             return Err(anyhow!("--reset-after-estop-s must be ≥ 0 seconds, got {d}"));
@@ -595,9 +630,8 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
     let stop = Arc::new(AtomicBool::new(false));
     let handler_stop = stop.clone();
     ctrlc::set_handler(move || handler_stop.store(true, Ordering::SeqCst)).context("installing the signal handler")?;
-    let key_reset = Arc::new(AtomicBool::new(false));
     if a.interactive {
-        let key_reset = key_reset.clone();
+        let key_reset = keys_asked.reset.clone();
         std::thread::Builder::new().name("keyboard".into()).spawn(move || {
             eprintln!("console: type `r` + Enter to send a reset");
             for line in std::io::stdin().lock().lines().map_while(Result::ok) {
@@ -684,7 +718,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         patient_watch.check(&observed);
 
         // Resets: asked for by a key, at fixed times, or after E-Stop; sent until acknowledged.
-        let mut reset_now = key_reset.swap(false, Ordering::SeqCst);
+        let mut reset_now = keys_asked.reset.swap(false, Ordering::SeqCst);
         while pending_reset_at.first().is_some_and(|t| *t <= t_s) {
             pending_reset_at.remove(0);
             reset_now = true;
@@ -701,7 +735,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
             requests.reset.request();
         }
         let mode = observed.last_mode.lock().ok().and_then(|m| *m);
-        if abort_due(&a, &observed, mode, &mut abort_episode) {
+        if abort_due(&a, &observed, mode, &mut abort_episode) | keys_asked.abort.swap(false, Ordering::SeqCst) {
             requests.abort.request();
         }
         let acks = Acks {
@@ -737,6 +771,7 @@ fn run_node(a: NodeArgs, plan: Box<dyn Iterator<Item = Planned>>, describe: Stri
         "feedback_received": observed.feedback.load(Ordering::Relaxed),
         "mode_events_received": observed.mode_events.load(Ordering::Relaxed),
         "estop_entries_seen": observed.estop_entries.load(Ordering::Relaxed),
+        "live_keys_ignored_while_released": keys_asked.ignored_while_released.load(Ordering::Relaxed),
         "last_mode": observed.last_mode.lock().ok().and_then(|m| m.map(|m| m.name())),
     });
     // Close the session first: its callbacks hold recording senders, and the recorder
@@ -768,6 +803,7 @@ mod tests {
         let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../configs/console.toml");
         let c = load_console_config(Some(&path)).unwrap();
         assert_eq!(c.console_csv, ConsoleCsvScale::default());
+        assert_eq!(c.live, LiveConfig::default());
     }
 
     #[test]

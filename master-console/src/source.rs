@@ -17,7 +17,9 @@
 //! - `mcap:FILE`: the commands of a recording (`/console/command_sent`, else
 //!   `/patient/command_received`);
 //! - `synthetic[:SEED]`: one synthetic peg-transfer trial generated in memory
-//!   (`teleop_data::synthetic`).
+//!   (`teleop_data::synthetic`);
+//! - `keyboard`, `gamepad`: a person drives the arms live (`crate::live_input`; the shells are
+//!   in the binary, since they own a terminal or a device).
 //!
 //! Every recorded kind becomes a [`RecordedSource`]: time-stamped poses of both arms.
 
@@ -38,7 +40,7 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum SourceError {
-    #[error("unknown source `{0}`: expected scripted, synthetic[:SEED], compass:PATH, console-csv:FILE or mcap:FILE")]
+    #[error("unknown source `{0}`: expected scripted, synthetic[:SEED], compass:PATH, console-csv:FILE, mcap:FILE, keyboard or gamepad")]
     Unknown(String),
     #[error("source `synthetic:SEED`: `{0}` is not a non-negative integer seed")]
     BadSeed(String),

@@ -119,3 +119,50 @@ impl Drop for Proc {
         }
     }
 }
+
+/// Runs `tmux` with `args`; its stdout.
+pub fn tmux(args: &[&str]) -> String {
+    let out = Command::new("tmux").args(args).output().expect("tmux (apt-get install tmux)");
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// A detached tmux session running a command, in a 400 × 40 window; killed on drop.
+pub struct TmuxSession(pub String);
+
+impl TmuxSession {
+    pub fn start(name: &str, command: &str) -> TmuxSession {
+        tmux(&["new-session", "-d", "-s", name, "-x", "400", "-y", "40", command]);
+        TmuxSession(name.to_string())
+    }
+
+    pub fn screen(&self) -> String {
+        tmux(&["capture-pane", "-p", "-t", &self.0])
+    }
+
+    /// Waits until the screen satisfies `done`; the last screen either way.
+    pub fn wait_for(&self, timeout: Duration, done: impl Fn(&str) -> bool) -> Result<String, String> {
+        let until = Instant::now() + timeout;
+        loop {
+            let screen = self.screen();
+            if done(&screen) {
+                return Ok(screen);
+            }
+            if Instant::now() >= until {
+                return Err(screen);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    pub fn send_keys(&self, keys: &[&str]) {
+        let mut args = vec!["send-keys", "-t", self.0.as_str()];
+        args.extend_from_slice(keys);
+        tmux(&args);
+    }
+}
+
+impl Drop for TmuxSession {
+    fn drop(&mut self) {
+        tmux(&["kill-session", "-t", &self.0]);
+    }
+}

@@ -1,32 +1,30 @@
-//! End to end: the dashboard (`master-console top --plain --allow-reset`) runs in tmux
-//! against a real local session (patient, relay with an outage, console) and is read back
-//! with capture-pane. It must show the outage's E-Stop, and its reset key (`r` + Enter, sent
-//! with send-keys) must bring the patient back to Teleoperation.
+//! End to end: the dashboard (`master-console top --allow-reset`) runs in tmux against a real
+//! local session (patient, relay with an outage, console) and is read back with
+//! capture-pane, in both views: the terminal UI and `--plain`. Each must show the outage's
+//! E-Stop, hold it after the link returns, and its reset key (`r` in the UI, `r` + Enter in
+//! the plain view, sent with send-keys) must bring the patient back to Teleoperation.
 
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
-use teleop_e2e::{binary, endpoint, free_ports, stop_in_place_config, tmux, workspace_file, Proc, TmuxSession};
+use teleop_e2e::{binary, endpoint, free_ports, stop_in_place_config, workspace_file, Proc, TmuxSession};
 
 const MODES: [&str; 5] = ["teleoperation", "short_term_recovery", "long_term_recovery", "e_stop", "unknown"];
 
-/// Waits until the newest status line of the pane starts with `mode`; returns the pane.
-fn wait_for_line(pane: &str, mode: &str, timeout: Duration) -> Option<String> {
-    let until = Instant::now() + timeout;
-    while Instant::now() < until {
-        let screen = tmux(&["capture-pane", "-p", "-t", pane]);
+/// The mode the screen shows: the newest status line's first word (plain), or the title's
+/// mode (`session 6 · E_STOP for 1.0 s`, the UI).
+fn shown_mode(screen: &str, plain: bool) -> Option<String> {
+    if plain {
         // The newest status line (a line starts with a mode name; a long one may wrap).
-        let newest = screen.lines().rev().find(|l| MODES.iter().any(|m| l.starts_with(m)));
-        if newest.is_some_and(|l| l.starts_with(mode)) {
-            return Some(screen);
-        }
-        std::thread::sleep(Duration::from_millis(200));
+        let line = screen.lines().rev().find(|l| MODES.iter().any(|m| l.starts_with(m)))?;
+        return line.split_whitespace().next().map(str::to_string);
     }
-    None
+    let title = screen.lines().find(|l| l.contains(" session 6 · "))?;
+    let after = title.split(" session 6 · ").nth(1)?;
+    after.split(" for ").next().map(str::to_lowercase)
 }
 
-#[test]
-fn the_dashboard_shows_the_e_stop_and_its_reset_key_leaves_it() {
+fn dashboard_shows_the_e_stop_and_its_reset_key_leaves_it(plain: bool) {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let ports = free_ports(4);
@@ -49,14 +47,14 @@ fn the_dashboard_shows_the_e_stop_and_its_reset_key_leaves_it() {
         d,
     );
     let top = format!(
-        "{} top --session 6 --plain --allow-reset --duration-s 60 --listen {} --connect {} --connect {}",
+        "{} top --session 6 {} --allow-reset --duration-s 60 --listen {} --connect {} --connect {}",
         binary("master-console").display(),
+        if plain { "--plain" } else { "" },
         endpoint(ports[3]),
         endpoint(ports[0]),
         endpoint(ports[1])
     );
-    let name = format!("teleop-top-{}", ports[3]);
-    let _guard = TmuxSession::start(&name, &top);
+    let pane = TmuxSession::start(&format!("teleop-top-{}", ports[3]), &top);
     std::thread::sleep(Duration::from_millis(800));
     let mut console = Proc::spawn(
         "console",
@@ -75,26 +73,48 @@ fn the_dashboard_shows_the_e_stop_and_its_reset_key_leaves_it() {
         ]),
         d,
     );
-    let ctx = |what: &str| {
-        format!("{what}\npane:\n{}\npatient log:\n{}", tmux(&["capture-pane", "-p", "-t", &name]), patient.log())
+    let ctx = |what: &str, screen: &str| format!("{what}\npane:\n{screen}\npatient log:\n{}", patient.log());
+    let in_mode = |mode: &str, timeout_s: u64| {
+        pane.wait_for(Duration::from_secs(timeout_s), |s| shown_mode(s, plain).as_deref() == Some(mode))
     };
-    let screen =
-        wait_for_line(&name, "e_stop", Duration::from_secs(30)).unwrap_or_else(|| panic!("{}", ctx("no E-Stop shown")));
-    assert!(screen.contains("type r + Enter to reset"), "{screen}");
+    let screen = in_mode("e_stop", 30).unwrap_or_else(|s| panic!("{}", ctx("no E-Stop shown", &s)));
+    let key_hint = if plain { "type r + Enter to reset" } else { "Press r to reset" };
+    assert!(screen.contains(key_hint), "{screen}");
     // The link is back at 7 s; the patient holds E-Stop until the reset.
     std::thread::sleep(Duration::from_secs(3));
-    assert!(wait_for_line(&name, "e_stop", Duration::from_secs(2)).is_some(), "{}", ctx("left E-Stop without a reset"));
-    tmux(&["send-keys", "-t", &name, "r", "Enter"]);
-    let after = wait_for_line(&name, "teleoperation", Duration::from_secs(10));
-    assert!(after.is_some(), "{}", ctx("the reset key did not bring Teleoperation back"));
-    assert!(
-        after.unwrap_or_default().contains("e_stop -> teleoperation (SurgeonReset)"),
-        "{}",
-        ctx("no SurgeonReset shown")
-    );
+    in_mode("e_stop", 2).unwrap_or_else(|s| panic!("{}", ctx("left E-Stop without a reset", &s)));
+    if plain {
+        pane.send_keys(&["r", "Enter"]);
+    } else {
+        pane.send_keys(&["r"]);
+    }
+    let after = in_mode("teleoperation", 10)
+        .unwrap_or_else(|s| panic!("{}", ctx("the reset key did not bring Teleoperation back", &s)));
+    let reset_shown =
+        if plain { "e_stop -> teleoperation (SurgeonReset)" } else { "e_stop -> teleoperation  (SurgeonReset)" };
+    assert!(after.contains(reset_shown), "{}", ctx("no SurgeonReset shown", &after));
+    if !plain {
+        // The UI's other panels are fed: the timers trace, the round trip, the relay's bursts.
+        let full = pane
+            .wait_for(Duration::from_secs(5), |s| {
+                s.contains("round trip (console clock): newest") && s.contains("relay: loss")
+            })
+            .unwrap_or_else(|s| panic!("{}", ctx("the live panels are empty", &s)));
+        assert!(full.contains("now: T_switch") && full.contains("ms ago"), "{full}");
+    }
     assert!(console.wait(Duration::from_secs(60)).success(), "console failed:\n{}", console.log());
     relay.terminate();
     patient.terminate();
     assert!(relay.wait(Duration::from_secs(30)).success(), "relay failed:\n{}", relay.log());
     assert!(patient.wait(Duration::from_secs(30)).success(), "patient failed:\n{}", patient.log());
+}
+
+#[test]
+fn the_terminal_ui_shows_the_e_stop_and_its_reset_key_leaves_it() {
+    dashboard_shows_the_e_stop_and_its_reset_key_leaves_it(false);
+}
+
+#[test]
+fn the_plain_view_shows_the_e_stop_and_its_reset_key_leaves_it() {
+    dashboard_shows_the_e_stop_and_its_reset_key_leaves_it(true);
 }

@@ -10,6 +10,8 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod dashboard;
+pub mod dashboard_tui;
 pub mod live_input;
 pub mod requests;
+pub mod round_trip;
 pub mod source;

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use master_console::live_input::LiveConfig;
+use master_console::round_trip::RoundTrips;
 use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions};
 use serde_json::json;
 use teleop_data::console_csv::ConsoleCsvScale;
@@ -20,6 +21,7 @@ use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::open_session;
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::BimanualDelta;
+use teleop_protocol::status::CONSOLE_STATUS_PERIOD_MS;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, Message, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
 use teleop_record::records::{self, CommandRecord, FeedbackRecord, ModeEventRecord, MotionPrimitiveRecord};
@@ -62,8 +64,10 @@ enum Command {
     /// Data-set tools.
     #[command(subcommand)]
     Dataset(DatasetCommand),
-    /// The session dashboard: the patient's mode, transitions, feedback, the relay's loss and
-    /// the recognized MPs, a line a second (`--plain`); `--allow-reset` lets `r` + Enter reset.
+    /// The session dashboard, its own process: the patient's mode, time in each mode and
+    /// transitions, T_switch against the time since the last packet, the relay's loss and
+    /// burst lengths, the round trip, the tracking error and the recognized MPs, in a terminal
+    /// UI (or a line a second with `--plain`); `--allow-reset` lets `r` reset and `a` abort.
     Top(top_cmd::TopArgs),
 }
 
@@ -299,8 +303,12 @@ fn main() -> std::process::ExitCode {
 }
 
 fn dispatch() -> Result<()> {
-    init_logging();
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    // The dashboard's terminal UI owns the terminal: it sets up its own logging (--log).
+    if !matches!(&cli.command, Command::Top(a) if a.owns_terminal()) {
+        init_logging();
+    }
+    match cli.command {
         Command::Stream(a) => {
             positive("--rate-hz", a.rate_hz)?;
             if a.rate_hz > 10_000.0 {
@@ -530,6 +538,11 @@ fn run_node(
         session.declare_publisher(keys.reset.clone()).wait().map_err(|e| anyhow!("publisher {}: {e}", keys.reset))?;
     let abort_pub =
         session.declare_publisher(keys.abort.clone()).wait().map_err(|e| anyhow!("publisher {}: {e}", keys.abort))?;
+    // The dashboards' status: the round trips (teleop_protocol::status::ConsoleStatus).
+    let status_pub = session
+        .declare_publisher(keys.console_status.clone())
+        .wait()
+        .map_err(|e| anyhow!("publisher {}: {e}", keys.console_status))?;
 
     let clock = MonotonicClock::new();
     let time_offset_ns = unix_time_ns();
@@ -608,10 +621,15 @@ fn run_node(
         .map_err(|e| anyhow!("subscriber {}: {e}", keys.mode))?;
     let obs = observed.clone();
     let rec_fb = record_tx.clone();
+    let round_trips = Arc::new(Mutex::new(RoundTrips::default()));
+    let rt = round_trips.clone();
     let _fb_sub = session
         .declare_subscriber(keys.feedback.clone())
         .callback(move |s| {
             if let Ok(Message::RobotFeedback(f)) = Message::decode(&s.payload().to_bytes()) {
+                if let Ok(mut rt) = rt.lock() {
+                    rt.on_feedback(clock.now_ns(), f.mode, f.head_seq);
+                }
                 let n = obs.feedback.fetch_add(1, Ordering::Relaxed);
                 if n % 10 == 0 {
                     let record = FeedbackRecord {
@@ -680,6 +698,7 @@ fn run_node(
     let mut requests = Requests::new(new_stream_id());
     let mut abort_episode: Option<Instant> = None;
     let mut send_errors = 0u64;
+    let (mut next_status_ns, mut status_publish_errors) = (0u64, 0u64);
     let mut buf = Vec::with_capacity(128);
     let mut last_mp: [Option<MotionPrimitive>; ARM_COUNT] = [None; ARM_COUNT];
     for (t_s, delta, pedal, mp) in plan {
@@ -702,8 +721,19 @@ fn run_node(
         if !cmd_presence.present() {
             sent_without_subscriber += 1;
         }
+        let sent_at_ns = clock.now_ns();
         if cmd_pub.put(buf.clone()).wait().is_err() {
             send_errors += 1;
+        }
+        if let Ok(mut rt) = round_trips.lock() {
+            rt.on_sent(seq, sent_at_ns);
+            if sent_at_ns >= next_status_ns {
+                next_status_ns = sent_at_ns + CONSOLE_STATUS_PERIOD_MS * 1_000_000;
+                let status = serde_json::to_string(&rt.status(seq)).unwrap_or_default();
+                if status_pub.put(status).wait().is_err() {
+                    status_publish_errors += 1;
+                }
+            }
         }
         if let Message::SurgeonCommand(c) = &msg {
             record_tx.send(&records::COMMAND_SENT, clock.now_ns(), CommandRecord::new(c, None));
@@ -755,6 +785,9 @@ fn run_node(
         "rate_hz": rate_hz,
         "sent": seq,
         "send_errors": send_errors,
+        "status_publish_errors": status_publish_errors,
+        // Command sent -> the first feedback echoing it, on this console's clock (round_trip).
+        "round_trip_ms": round_trips.lock().ok().map(|r| r.summary()),
         "sent_without_subscriber": sent_without_subscriber,
         "patient_silences": patient_watch.silences,
         "duration_s": elapsed_s,

@@ -1,7 +1,8 @@
 //! `master-console top`: the dashboard process (`master_console::dashboard`). It subscribes
-//! to the session's mode events, feedback and relay statistics and prints a line a second
-//! (`--plain`; a terminal UI is not built yet). With `--allow-reset`, `r` + Enter sends the
-//! surgeon's reset and `a` + Enter the abort, through the console's own
+//! to the session's mode events, feedback, live statuses and relay statistics, and shows
+//! them in a terminal UI (`master_console::dashboard_tui`, ratatui) or, with `--plain`, as a
+//! line a second. With `--allow-reset`, `r` sends the surgeon's reset and `a` the abort
+//! (`r` + Enter, `a` + Enter in the plain view), through the console's own
 //! [`Requests`](crate::surgeon_requests::Requests).
 
 use std::io::BufRead;
@@ -16,6 +17,7 @@ use teleop_node::cli::ZenohArgs;
 use teleop_node::clock::{Clock, MonotonicClock};
 use teleop_node::net::open_session;
 use teleop_protocol::keys::SessionKeys;
+use teleop_protocol::status::{ConsoleStatus, PatientStatus};
 use teleop_protocol::wire::{Message, TransitionReason};
 use zenoh::Wait;
 
@@ -26,22 +28,67 @@ pub struct TopArgs {
     /// Session id (selects the key expressions teleop/<session>/...).
     #[arg(long, default_value_t = 1)]
     session: u32,
-    /// Print one line a second, starting with the patient's mode (the only view so far).
+    /// Print one line a second, starting with the patient's mode, instead of the terminal
+    /// UI (for logs, pipes and terminals without a UI).
     #[arg(long)]
     plain: bool,
-    /// Let `r` + Enter send the surgeon's reset and `a` + Enter the abort of the autonomy.
+    /// Let `r` send the surgeon's reset and `a` the abort of the autonomy (in the plain view
+    /// `r` + Enter and `a` + Enter). Without it the dashboard only reads.
     #[arg(long)]
     allow_reset: bool,
     /// Stop after this many seconds (default: until Ctrl-C).
     #[arg(long, value_name = "SECONDS")]
     duration_s: Option<f64>,
+    /// Where the terminal UI writes its log (it owns the terminal, so by default it writes
+    /// none; `--plain` logs to stderr as every node does).
+    #[arg(long, value_name = "FILE")]
+    log: Option<std::path::PathBuf>,
     #[command(flatten)]
     zenoh: ZenohArgs,
 }
 
+/// What both views share: the session's state and the requests the keys make.
+struct Live {
+    session_id: u32,
+    clock: MonotonicClock,
+    dash: Arc<Mutex<Dashboard>>,
+    acks: Arc<Mutex<Acks>>,
+    requests: Requests,
+    pubs: [zenoh::pubsub::Publisher<'static>; 2],
+}
+
+impl Live {
+    /// Sends what a key asked for and what is due (retries), at `now`.
+    fn poll(&mut self, now: u64, typed: &[char]) {
+        for c in typed {
+            match c {
+                'r' => self.requests.reset.request(),
+                'a' => self.requests.abort.request(),
+                _ => {}
+            }
+        }
+        let mode = self.dash.lock().ok().and_then(|d| d.mode());
+        let seen = self.acks.lock().map(|k| *k).unwrap_or_default();
+        self.requests.poll(self.session_id, now, (mode, seen), [&self.pubs[0], &self.pubs[1]], None);
+    }
+}
+
+impl TopArgs {
+    /// Whether this run draws the terminal UI (and so must not log to the terminal).
+    pub fn owns_terminal(&self) -> bool {
+        !self.plain
+    }
+}
+
 pub fn run(a: TopArgs) -> Result<()> {
-    if !a.plain {
-        return Err(anyhow!("only the plain view exists so far: run `master-console top --plain`"));
+    if a.owns_terminal() {
+        teleop_node::cli::init_logging_to_file(a.log.as_deref())
+            .map_err(|e| anyhow!("--log {}: {e}", a.log.as_deref().unwrap_or(std::path::Path::new("-")).display()))?;
+        if !std::io::IsTerminal::is_terminal(&std::io::stdout()) {
+            return Err(anyhow!(
+                "stdout is not a terminal: the terminal UI needs one; use `master-console top --plain`"
+            ));
+        }
     }
     let keys = SessionKeys::new(a.session);
     let session = open_session(&a.zenoh.options())?;
@@ -56,8 +103,74 @@ pub fn run(a: TopArgs) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     let handler_stop = stop.clone();
     ctrlc::set_handler(move || handler_stop.store(true, Ordering::SeqCst))?;
+    let mut live = Live {
+        session_id: a.session,
+        clock,
+        dash: dash.clone(),
+        acks,
+        requests: Requests::new(crate::new_stream_id()),
+        pubs: [reset_pub, abort_pub],
+    };
+    let end_ns = a.duration_s.map(|d| (d.max(0.0) * 1e9) as u64);
+    let running = || !stop.load(Ordering::SeqCst) && end_ns.is_none_or(|e| clock.now_ns() < e);
+    if a.plain {
+        plain_view(&mut live, a.allow_reset, running)?;
+    } else {
+        tui_view(&mut live, a.session, a.allow_reset, running)?;
+    }
+    drop(subs);
+    let (mode_events, feedback) = dash.lock().map(|d| (d.mode_events, d.feedback)).unwrap_or_default();
+    tracing::info!(
+        mode_events,
+        feedback,
+        resets = live.requests.reset.requested,
+        resets_acknowledged = live.requests.reset.acknowledged,
+        "top done"
+    );
+    Ok(())
+}
+
+/// The terminal UI: redrawn 5 times a second; `r`, `a` (when allowed), `q`, Esc, Ctrl-C.
+/// The terminal is restored on every way out, errors included.
+fn tui_view(live: &mut Live, session: u32, allow_reset: bool, running: impl Fn() -> bool) -> Result<()> {
+    use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
+    let mut terminal = ratatui::try_init().map_err(|e| anyhow!("starting the terminal UI: {e} (try --plain)"))?;
+    let outcome = (|| -> Result<()> {
+        let mut next_draw_ns = 0u64;
+        while running() {
+            let now = live.clock.now_ns();
+            let mut typed = Vec::new();
+            while event::poll(Duration::from_millis(20))? {
+                let Event::Key(k) = event::read()? else { continue };
+                if k.kind != KeyEventKind::Press {
+                    continue;
+                }
+                match k.code {
+                    KeyCode::Char('q') | KeyCode::Esc => return Ok(()),
+                    KeyCode::Char('c') if k.modifiers.contains(KeyModifiers::CONTROL) => return Ok(()),
+                    KeyCode::Char(c @ ('r' | 'a')) if allow_reset => typed.push(c),
+                    _ => {}
+                }
+            }
+            live.poll(now, &typed);
+            if now >= next_draw_ns || !typed.is_empty() {
+                next_draw_ns = now + 200_000_000;
+                if let Ok(d) = live.dash.lock() {
+                    terminal.draw(|f| master_console::dashboard_tui::draw(f, &d, now, session, allow_reset))?;
+                }
+            }
+        }
+        Ok(())
+    })();
+    let restored = ratatui::try_restore();
+    outcome?;
+    restored.map_err(|e| anyhow!("restoring the terminal: {e} (type `reset`)"))
+}
+
+/// A line a second on stdout; `r` + Enter and `a` + Enter on stdin when allowed.
+fn plain_view(live: &mut Live, allow_reset: bool, running: impl Fn() -> bool) -> Result<()> {
     let typed: Arc<Mutex<Vec<char>>> = Arc::default();
-    if a.allow_reset {
+    if allow_reset {
         let typed = typed.clone();
         std::thread::Builder::new().name("keys".into()).spawn(move || {
             for line in std::io::stdin().lock().lines().map_while(Result::ok) {
@@ -67,38 +180,19 @@ pub fn run(a: TopArgs) -> Result<()> {
             }
         })?;
     }
-    let mut requests = Requests::new(crate::new_stream_id());
-    let end_ns = a.duration_s.map(|d| (d.max(0.0) * 1e9) as u64);
     let mut next_line_ns = 0u64;
-    while !stop.load(Ordering::SeqCst) && end_ns.is_none_or(|e| clock.now_ns() < e) {
-        let now = clock.now_ns();
-        let mode = dash.lock().ok().and_then(|d| d.mode());
-        for c in typed.lock().map(|mut t| std::mem::take(&mut *t)).unwrap_or_default() {
-            match c {
-                'r' => requests.reset.request(),
-                'a' => requests.abort.request(),
-                _ => {}
-            }
-        }
-        let seen = acks.lock().map(|k| *k).unwrap_or_default();
-        requests.poll(a.session, now, (mode, seen), [&reset_pub, &abort_pub], None);
+    while running() {
+        let now = live.clock.now_ns();
+        let keys = typed.lock().map(|mut t| std::mem::take(&mut *t)).unwrap_or_default();
+        live.poll(now, &keys);
         if now >= next_line_ns {
             next_line_ns = now + 1_000_000_000;
-            if let Ok(d) = dash.lock() {
-                println!("{}", d.plain_line(now, a.allow_reset));
+            if let Ok(d) = live.dash.lock() {
+                println!("{}", d.plain_line(now, allow_reset));
             }
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    drop(subs);
-    let (mode_events, feedback) = dash.lock().map(|d| (d.mode_events, d.feedback)).unwrap_or_default();
-    tracing::info!(
-        mode_events,
-        feedback,
-        resets = requests.reset.requested,
-        resets_acknowledged = requests.reset.acknowledged,
-        "top done"
-    );
     Ok(())
 }
 
@@ -148,16 +242,32 @@ fn subscribe(
         })
         .wait()
         .map_err(|e| anyhow!("subscriber {}: {e}", keys.feedback))?;
+    let stats = subscribe_json(session, &keys.netem_stats, dash, move |d, v: serde_json::Value| d.on_relay_stats(&v))?;
+    let patient_status = subscribe_json(session, &keys.patient_status, dash, move |d, v: PatientStatus| {
+        d.on_patient_status(clock.now_ns(), &v)
+    })?;
+    let console_status =
+        subscribe_json(session, &keys.console_status, dash, |d, v: ConsoleStatus| d.on_console_status(&v))?;
+    Ok(vec![mode, feedback, stats, patient_status, console_status])
+}
+
+/// A JSON stream into the dashboard: what does not parse as `T` is skipped (a dashboard
+/// shows what it understands).
+fn subscribe_json<T: serde::de::DeserializeOwned>(
+    session: &zenoh::Session,
+    key: &str,
+    dash: &Arc<Mutex<Dashboard>>,
+    take: impl Fn(&mut Dashboard, T) + Send + Sync + 'static,
+) -> Result<zenoh::pubsub::Subscriber<()>> {
     let d = dash.clone();
-    let stats = session
-        .declare_subscriber(keys.netem_stats.clone())
+    session
+        .declare_subscriber(key.to_string())
         .callback(move |s| {
-            let v: Option<serde_json::Value> = serde_json::from_slice(&s.payload().to_bytes()).ok();
+            let v: Option<T> = serde_json::from_slice(&s.payload().to_bytes()).ok();
             if let (Some(v), Ok(mut d)) = (v, d.lock()) {
-                d.on_relay_stats(&v);
+                take(&mut d, v);
             }
         })
         .wait()
-        .map_err(|e| anyhow!("subscriber {}: {e}", keys.netem_stats))?;
-    Ok(vec![mode, feedback, stats])
+        .map_err(|e| anyhow!("subscriber {key}: {e}"))
 }

@@ -82,6 +82,10 @@ struct ControlStatus {
     reference: [ArmPose; ARM_COUNT],
     /// The network monitor's median inter-arrival time, if it has samples.
     command_period_ns: Option<u64>,
+    /// `T_switch(k)` now, once the monitor has samples (for the live status).
+    t_switch_ns: Option<f64>,
+    /// When the newest surgeon command arrived (the loop's clock).
+    last_packet_ns: Option<u64>,
 }
 
 /// The patient's recording: typed records (`teleop_record::records`), turned into JSON in
@@ -294,6 +298,10 @@ struct FeedbackOptions {
     session_id: u32,
     period_ns: u64,
     time_offset_ns: u64,
+    /// The live status for dashboards ([`teleop_protocol::status`]), published every
+    /// `status_every` feedbacks.
+    status_pub: zenoh::pubsub::Publisher<'static>,
+    status_every: u64,
 }
 
 /// The feedback thread: robot feedback (with the latched mode, so a lost mode event heals
@@ -333,6 +341,9 @@ fn spawn_feedback(
                 if publisher.put(fb.encode()).wait().is_err() {
                     failed += 1;
                 }
+                if seq % o.status_every == 0 && o.status_pub.put(live_status(now, &st, &cs)).wait().is_err() {
+                    failed += 1;
+                }
                 record_state(&recording, now, o.time_offset_ns + now, &st, &cs);
             }
             if next < clock.now_ns() {
@@ -342,6 +353,20 @@ fn spawn_feedback(
         }
         failed
     })?)
+}
+
+/// The dashboards' status (JSON) from the newest robot state and control status.
+fn live_status(now: u64, st: &RobotState, cs: &ControlStatus) -> String {
+    let status = teleop_protocol::status::PatientStatus {
+        mode: cs.mode.name().into(),
+        t_switch_ms: cs.t_switch_ns.map(|t| t / 1e6),
+        since_last_packet_ms: cs.last_packet_ns.map(|t| now.saturating_sub(t) as f64 / 1e6),
+        tracking_error_mm: (0..ARM_COUNT)
+            .map(|a| (cs.reference[a].position_m - st.measured[a].position_m).norm() * 1e3)
+            .collect(),
+    };
+    // A struct of numbers and a string: serialising it cannot fail.
+    serde_json::to_string(&status).unwrap_or_default()
 }
 
 /// The 100 Hz state, tool poses and transforms.
@@ -623,6 +648,8 @@ fn publish_tick(
         st.reference = targets;
         let stats = out.patient.controller().monitor_stats();
         st.command_period_ns = (stats.samples > 0 && stats.median_ns > 0.0).then(|| stats.median_ns.round() as u64);
+        st.t_switch_ns = (stats.samples > 0).then(|| out.patient.controller().t_switch_ns());
+        st.last_packet_ns = stats.t_last_ns;
     }
     record_long_term(tick, now, recording, out);
     for t in &s.transitions {
@@ -736,6 +763,8 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
             head_seq: 0,
             reference: [home; ARM_COUNT],
             command_period_ns: None,
+            t_switch_ns: None,
+            last_packet_ns: None,
         })),
         max_ik_error_m: Arc::new(Mutex::new(0.0f64)),
         context_slot: Arc::new(Mutex::new(None)),
@@ -744,10 +773,18 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         horizon_slot: Arc::new(Mutex::new(None)),
     };
     let robot = spawn_robot(&opts.config, home, clock, sh.clone())?;
+    let status_pub = session
+        .declare_publisher(keys.patient_status.clone())
+        .wait()
+        .map_err(|e| anyhow!("publisher {}: {e}", keys.patient_status))?;
     let fo = FeedbackOptions {
         session_id: opts.session_id,
         period_ns: (1e9 / opts.config.feedback_rate_hz) as u64,
         time_offset_ns,
+        status_pub,
+        status_every: ((teleop_protocol::status::PATIENT_STATUS_PERIOD_MS as f64 * 1e-3 * opts.config.feedback_rate_hz)
+            .round() as u64)
+            .max(1),
     };
     let feedback = spawn_feedback(feedback_pub, fo, clock, sh.clone(), recording.clone())?;
     let recognizer_thread = match recognizer {

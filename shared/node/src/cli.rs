@@ -39,6 +39,21 @@ pub fn init_logging() {
         .init();
 }
 
+/// Logging into `file` instead of stderr, or nowhere when `None`: for a terminal UI, which
+/// owns the terminal (a log line written over it would break the screen).
+pub fn init_logging_to_file(file: Option<&std::path::Path>) -> std::io::Result<()> {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into());
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_ansi(false);
+    match file {
+        Some(path) => {
+            let f = std::fs::OpenOptions::new().create(true).append(true).open(path)?;
+            builder.with_writer(std::sync::Mutex::new(f)).init();
+        }
+        None => builder.with_writer(std::io::sink).init(),
+    }
+    Ok(())
+}
+
 /// Ends a node binary. An error the user can fix prints one clear message, its causes joined
 /// by ": " (`{:#}`), and exits 1. It never prints a stack trace, even with `RUST_BACKTRACE`
 /// set: backtraces are for bugs (panics).

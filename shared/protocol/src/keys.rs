@@ -6,6 +6,8 @@
 //! teleop/<session>/patient/feedback   robot feedback, 100 Hz
 //! teleop/<session>/patient/mode       mode events
 //! teleop/<session>/patient/mp         the recognized motion primitive per arm, JSON
+//! teleop/<session>/patient/status     the patient's live status for dashboards, JSON, 20 Hz
+//! teleop/<session>/console/status     the console's live status (round trips), JSON, 2 Hz
 //! teleop/<session>/console/reset      surgeon reset requests
 //! teleop/<session>/console/abort      surgeon aborts of the autonomy (Long-Term Recovery)
 //! teleop/<session>/netem/stats        relay statistics, JSON, once a second
@@ -24,6 +26,10 @@ pub struct SessionKeys {
     pub reset: String,
     pub abort: String,
     pub netem_stats: String,
+    /// [`crate::status::PatientStatus`].
+    pub patient_status: String,
+    /// [`crate::status::ConsoleStatus`].
+    pub console_status: String,
 }
 
 impl SessionKeys {
@@ -38,6 +44,8 @@ impl SessionKeys {
             reset: format!("{p}/console/reset"),
             abort: format!("{p}/console/abort"),
             netem_stats: format!("{p}/netem/stats"),
+            patient_status: format!("{p}/patient/status"),
+            console_status: format!("{p}/console/status"),
         }
     }
 }
@@ -58,6 +66,8 @@ mod tests {
             &k.reset,
             &k.abort,
             &k.netem_stats,
+            &k.patient_status,
+            &k.console_status,
         ];
         for (i, a) in all.iter().enumerate() {
             assert!(a.starts_with("teleop/42/"));

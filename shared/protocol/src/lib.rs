@@ -17,6 +17,7 @@
 pub mod frame;
 pub mod keys;
 pub mod pose;
+pub mod status;
 pub mod task;
 pub mod wire;
 

@@ -292,6 +292,7 @@ mod tests {
             t_switch_ms: Some(t),
             since_last_packet_ms: Some(since),
             tracking_error_mm: vec![0.25, f64::NAN],
+            reference_m: vec![],
         };
         for i in 0..300u64 {
             d.on_patient_status(i * 50_000_000, &status(12.0, (i % 7) as f64));

@@ -211,6 +211,7 @@ mod tests {
                 t_switch_ms: Some(6.0),
                 since_last_packet_ms: Some(since),
                 tracking_error_mm: vec![0.5, 0.25],
+                reference_m: vec![],
             };
             d.on_patient_status(i * 50_000_000, &s);
         }

@@ -130,6 +130,9 @@ pub fn run(a: TopArgs) -> Result<()> {
     Ok(())
 }
 
+/// Terminal events taken per round of the UI loop.
+const MAX_EVENTS_PER_ROUND: usize = 16;
+
 /// The terminal UI: redrawn 5 times a second; `r`, `a` (when allowed), `q`, Esc, Ctrl-C.
 /// The terminal is restored on every way out, errors included.
 fn tui_view(live: &mut Live, session: u32, allow_reset: bool, running: impl Fn() -> bool) -> Result<()> {
@@ -140,7 +143,12 @@ fn tui_view(live: &mut Live, session: u32, allow_reset: bool, running: impl Fn()
         while running() {
             let now = live.clock.now_ns();
             let mut typed = Vec::new();
-            while event::poll(Duration::from_millis(20))? {
+            // At most a few events per round: a terminal that went away (tmux killed, ssh
+            // dropped) can report events without end, and the loop must still see `running`.
+            for _ in 0..MAX_EVENTS_PER_ROUND {
+                if !event::poll(Duration::from_millis(20))? {
+                    break;
+                }
                 let Event::Key(k) = event::read()? else { continue };
                 if k.kind != KeyEventKind::Press {
                     continue;

@@ -4,6 +4,7 @@
 
 mod ablation_cli;
 mod eval_cli;
+mod foxglove_server;
 mod learn_cli;
 mod library_cli;
 mod live_accuracy;
@@ -15,6 +16,7 @@ mod node;
 mod predictor_cli;
 mod report_cli;
 mod resim;
+mod view_cli;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -68,6 +70,11 @@ enum Command {
     /// Replay a live session's recorded inputs through the same control loop in virtual time
     /// and check that every executed command and mode transition comes out bit for bit.
     Resim(ResimArgs),
+    /// The live 3D view: serve a running session to Foxglove over its WebSocket protocol
+    /// (both PSMs' /tf and tool poses, the commanded and executed paths, the mode events),
+    /// on the recordings' topics, so deploy/foxglove/teleop.json shows live and recorded
+    /// sessions alike. Its own node: nothing is added to the patient's loop.
+    View(view_cli::ViewArgs),
 }
 
 #[derive(Args)]
@@ -167,6 +174,7 @@ fn dispatch() -> Result<()> {
         Command::Train(a) => learn_cli::train(a),
         Command::Resim(a) => resim_command(a),
         Command::Report(a) => report_cli::run(a),
+        Command::View(a) => view_cli::run(a),
         Command::DefaultConfig => {
             print!("{}", toml::to_string_pretty(&PatientConfig::default())?);
             Ok(())

@@ -364,6 +364,7 @@ fn live_status(now: u64, st: &RobotState, cs: &ControlStatus) -> String {
         tracking_error_mm: (0..ARM_COUNT)
             .map(|a| (cs.reference[a].position_m - st.measured[a].position_m).norm() * 1e3)
             .collect(),
+        reference_m: cs.reference.iter().map(|r| r.position_m.into()).collect(),
     };
     // A struct of numbers and a string: serialising it cannot fail.
     serde_json::to_string(&status).unwrap_or_default()

@@ -17,6 +17,10 @@ pub struct PatientStatus {
     /// Per arm: the distance from the commanded tool tip (the patient's reference, what it
     /// tells the PD loop) to the measured one, mm.
     pub tracking_error_mm: Vec<f64>,
+    /// Per arm: the commanded tool-tip position (the reference), in the arm's base frame, m
+    /// (the live view's commanded path).
+    #[serde(default)]
+    pub reference_m: Vec<[f64; 3]>,
 }
 
 /// How often the patient publishes its [`PatientStatus`] (every fifth 100 Hz feedback).

@@ -38,6 +38,7 @@ pub enum RecordError {
     Shape { topic: &'static str, sequence: u32, message: String },
 }
 
+pub mod foxglove_ws;
 pub mod records;
 mod thread;
 pub use records::Topic;

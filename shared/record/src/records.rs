@@ -92,6 +92,13 @@ pub const EXECUTED_PATH: [Topic<Value>; ARM_COUNT] = [
     Topic::new("/psm1/executed_path", schemas::POSES_IN_FRAME),
     Topic::new("/psm2/executed_path", schemas::POSES_IN_FRAME),
 ];
+/// Each PSM's commanded path over the last seconds (the patient's reference; the live view).
+pub const COMMANDED_PATH: [Topic<Value>; ARM_COUNT] = [
+    Topic::new("/psm1/commanded_path", schemas::POSES_IN_FRAME),
+    Topic::new("/psm2/commanded_path", schemas::POSES_IN_FRAME),
+];
+/// The patient's live status as the live view serves it (`teleop_protocol::status`).
+pub const PATIENT_STATUS: Topic<Value> = Topic::new("/patient/status", schemas::STATS);
 /// Frame transforms (Foxglove `FrameTransform`, [`crate::frame_transform`]).
 pub const TF: Topic<Value> = Topic::new("/tf", schemas::FRAME_TRANSFORM);
 

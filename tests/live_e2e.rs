@@ -25,6 +25,9 @@ fn type_keys(pane: &TmuxSession, key: &str, times: usize) {
 
 #[test]
 fn keys_drive_the_selected_arm_only_while_the_dead_man_clutch_is_engaged() {
+    if !teleop_e2e::tmux_available("live_e2e") {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let ports = free_ports(2);

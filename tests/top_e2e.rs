@@ -25,6 +25,9 @@ fn shown_mode(screen: &str, plain: bool) -> Option<String> {
 }
 
 fn dashboard_shows_the_e_stop_and_its_reset_key_leaves_it(plain: bool) {
+    if !teleop_e2e::tmux_available("top_e2e") {
+        return;
+    }
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     let ports = free_ports(4);

@@ -606,14 +606,7 @@ fn run_node(
                     }
                     tracing::warn!("patient is in E-STOP: a surgeon reset is needed to resume");
                 }
-                let record = ModeEventRecord {
-                    event_seq: e.event_seq,
-                    time_ns: e.time_ns,
-                    from: e.from.name().into(),
-                    to: e.to.name().into(),
-                    reason: format!("{:?}", e.reason),
-                    head_seq: Some(e.head_seq),
-                };
+                let record = ModeEventRecord::from(&e);
                 rec_mode.send(&records::CONSOLE_MODE_EVENT, clock.now_ns(), record);
             }
         })

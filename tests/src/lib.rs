@@ -120,6 +120,17 @@ impl Drop for Proc {
     }
 }
 
+/// Whether tmux can run here. Without it the terminal tests skip and say why, unless
+/// `TELEOP_REQUIRE_TMUX=1` (set by `.ci/run`, which installs tmux) makes that a failure.
+pub fn tmux_available(test: &str) -> bool {
+    let found = Command::new("tmux").arg("-V").output().is_ok_and(|o| o.status.success());
+    if !found {
+        assert!(std::env::var("TELEOP_REQUIRE_TMUX").as_deref() != Ok("1"), "{test}: tmux is required here");
+        eprintln!("{test}: skipped, tmux is not installed (apt-get install tmux)");
+    }
+    found
+}
+
 /// Runs `tmux` with `args`; its stdout.
 pub fn tmux(args: &[&str]) -> String {
     let out = Command::new("tmux").args(args).output().expect("tmux (apt-get install tmux)");

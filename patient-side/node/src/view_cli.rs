@@ -210,14 +210,7 @@ fn subscribe(
         .declare_subscriber(keys.mode.clone())
         .callback(move |s| {
             let Ok(Message::ModeEvent(e)) = Message::decode(&s.payload().to_bytes()) else { return };
-            let record = ModeEventRecord {
-                event_seq: e.event_seq,
-                time_ns: e.time_ns,
-                from: e.from.name().into(),
-                to: e.to.name().into(),
-                reason: format!("{:?}", e.reason),
-                head_seq: Some(e.head_seq),
-            };
+            let record = ModeEventRecord::from(&e);
             if let Ok(json) = serde_json::to_vec(&record) {
                 srv.publish(id::MODE_EVENT, unix_time_ns(), &json);
             }

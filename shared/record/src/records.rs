@@ -17,7 +17,7 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 use teleop_protocol::pose::{ArmDelta, ArmPose, BimanualDelta};
-use teleop_protocol::wire::{SurgeonCommand, ARM_COUNT};
+use teleop_protocol::wire::{ModeEvent, SurgeonCommand, ARM_COUNT};
 
 use crate::{schemas, SchemaDef};
 
@@ -261,6 +261,20 @@ pub struct ModeEventRecord {
     pub to: String,
     pub reason: String,
     pub head_seq: Option<u64>,
+}
+
+impl From<&ModeEvent> for ModeEventRecord {
+    /// A mode event as received on `teleop/<s>/patient/mode` (console, live view).
+    fn from(e: &ModeEvent) -> Self {
+        Self {
+            event_seq: e.event_seq,
+            time_ns: e.time_ns,
+            from: e.from.name().into(),
+            to: e.to.name().into(),
+            reason: format!("{:?}", e.reason),
+            head_seq: Some(e.head_seq),
+        }
+    }
 }
 
 /// A pose as resim needs it: `p_m`, `q` [x, y, z, w], `g_rad`.

@@ -365,8 +365,13 @@ fn dispatch() -> Result<()> {
                 return Err(anyhow!("--subjects and --trials must be at least 1"));
             }
             let started = Instant::now();
-            let manifest = teleop_data::synthetic::generate_dataset(&out, subjects, trials, seed)
+            let pb = teleop_node::progress::bar("dataset", subjects as u64 * u64::from(trials), "trials");
+            let manifest =
+                teleop_data::synthetic::generate_dataset_with_progress(&out, subjects, trials, seed, |done, _| {
+                    pb.set_position(done)
+                })
                 .with_context(|| format!("writing the data set to {}", out.display()))?;
+            pb.finish_and_clear();
             println!(
                 "{}",
                 serde_json::json!({"out": out.display().to_string(), "trials": subjects * trials as usize,

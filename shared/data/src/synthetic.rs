@@ -467,6 +467,20 @@ pub fn generate_trial(subject: &str, trial: u32, skill: Skill, seed: u64) -> Gen
 /// Generates `subjects × trials` trials under `out` (see the module docs); returns the
 /// manifest written.
 pub fn generate_dataset(out: &Path, subjects: usize, trials: u32, seed: u64) -> std::io::Result<Manifest> {
+    generate_dataset_with_progress(out, subjects, trials, seed, |_, _| {})
+}
+
+/// [`generate_dataset`], calling `on_trial(done, total)` after each trial is written (for a
+/// progress bar); `done` runs from 1 to `total = subjects × trials`, in order.
+pub fn generate_dataset_with_progress(
+    out: &Path,
+    subjects: usize,
+    trials: u32,
+    seed: u64,
+    mut on_trial: impl FnMut(u64, u64),
+) -> std::io::Result<Manifest> {
+    let total = subjects as u64 * u64::from(trials);
+    let mut done = 0u64;
     for d in ["kinematics", "motion_primitives", "outcomes"] {
         std::fs::create_dir_all(out.join(d))?;
     }
@@ -487,6 +501,8 @@ pub fn generate_dataset(out: &Path, subjects: usize, trials: u32, seed: u64) -> 
             std::fs::write(out.join("kinematics").join(format!("{}.csv", g.name)), &g.kinematics_tsv)?;
             std::fs::write(out.join("motion_primitives").join(format!("{}.txt", g.name)), &g.labels_txt)?;
             std::fs::write(out.join("outcomes").join(format!("{}.csv", g.name)), &g.outcomes_csv)?;
+            done += 1;
+            on_trial(done, total);
         }
     }
     let json = serde_json::to_string_pretty(&manifest).map_err(std::io::Error::other)?;

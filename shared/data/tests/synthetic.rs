@@ -161,3 +161,15 @@ fn same_seed_same_bytes() {
         }
     }
 }
+
+#[test]
+fn the_progress_hook_sees_every_trial_once_in_order() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut seen = Vec::new();
+    teleop_data::synthetic::generate_dataset_with_progress(dir.path(), 3, 2, 4, |done, total| seen.push((done, total)))
+        .unwrap();
+    let expected: Vec<(u64, u64)> = (1..=6).map(|d| (d, 6)).collect();
+    assert_eq!(seen, expected);
+    let written = std::fs::read_dir(dir.path().join("kinematics")).unwrap().count();
+    assert_eq!(written, 6, "one kinematics file per reported trial");
+}

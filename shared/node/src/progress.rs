@@ -1,4 +1,4 @@
-//! Progress bars for long commands (`eval`, `train`, `fit`): a bar with its count, rate and
+//! Progress bars for long commands (`eval`, `train`, `fit`, `dataset generate`): a bar with its count, rate and
 //! ETA on a terminal, nothing when stderr is piped or in CI (indicatif hides a bar whose
 //! target is not a terminal). Log lines that come while a bar is shown go through
 //! [`ProgressBar::suspend`] so they do not tear it.

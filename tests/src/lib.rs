@@ -177,3 +177,50 @@ impl Drop for TmuxSession {
         tmux(&["kill-session", "-t", &self.0]);
     }
 }
+
+/// `deploy/dev-ca.sh --out dir` for the given identities (its defaults when empty): the CA
+/// and each identity's certificate and key, as the two-site deployments use them.
+pub fn dev_ca(dir: &Path, identities: &[&str]) {
+    let out = Command::new(workspace_file("deploy/dev-ca.sh"))
+        .arg("--out")
+        .arg(dir)
+        .args(identities)
+        .output()
+        .expect("running deploy/dev-ca.sh (needs openssl)");
+    assert!(out.status.success(), "deploy/dev-ca.sh failed:\n{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// A QUIC (mutual TLS 1.3) endpoint on loopback: the two-site transport.
+pub fn quic_endpoint(port: u16) -> String {
+    format!("quic/127.0.0.1:{port}")
+}
+
+/// A Zenoh client config for a session opened by the test process itself: the shipped
+/// `configs/zenoh/dashboard.json5` (mode client, QUIC with client certificates only) connecting to `endpoint`,
+/// with `certs/ca.pem` as the root and `identity`'s certificate and key from `certs` (none
+/// when `None`), and a 3 s connect timeout so a refused client fails instead of waiting.
+pub fn tls_client_config(certs: &Path, root_ca: &Path, identity: Option<&str>, endpoint: &str) -> zenoh::Config {
+    let opts = teleop_node::net::ZenohOptions {
+        listen: vec![],
+        connect: vec![endpoint.to_string()],
+        config_file: Some(workspace_file("configs/zenoh/dashboard.json5")),
+    };
+    let mut c = teleop_node::net::zenoh_config(&opts).expect("configs/zenoh/dashboard.json5");
+    let set = |c: &mut zenoh::Config, key: &str, value: String| {
+        c.insert_json5(key, &value).unwrap_or_else(|e| panic!("{key} = {value}: {e}"));
+    };
+    let path = |p: PathBuf| serde_json::to_string(&p.display().to_string()).expect("path");
+    set(&mut c, "connect/timeout_ms", "3000".into());
+    set(&mut c, "transport/link/tls/root_ca_certificate", path(root_ca.to_path_buf()));
+    match identity {
+        Some(id) => {
+            set(&mut c, "transport/link/tls/connect_certificate", path(certs.join(format!("{id}.pem"))));
+            set(&mut c, "transport/link/tls/connect_private_key", path(certs.join(format!("{id}.key"))));
+        }
+        None => {
+            set(&mut c, "transport/link/tls/connect_certificate", "null".into());
+            set(&mut c, "transport/link/tls/connect_private_key", "null".into());
+        }
+    }
+    c
+}

@@ -22,6 +22,8 @@ use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::wire::{Message, SurgeonCommand};
 use zenoh::Wait;
 
+mod router_cmd;
+
 #[derive(Parser)]
 #[command(
     name = "netem-relay",
@@ -31,7 +33,8 @@ use zenoh::Wait;
     run       relay live traffic: teleop/<session>/console/cmd → impairments → teleop/<session>/patient/cmd\n\
     simulate  run a profile on N packets in virtual time and print its statistics\n\
     fit       fit the paper's Markov/Lomax chain to a target loss rate and write a profile\n\
-    bench     measure release timing, pass-through latency and throughput on this machine\n\n\
+    bench     measure release timing, pass-through latency and throughput on this machine\n\
+    router    a site's Zenoh router, with the access-control list made from the keys (two-site sessions)\n\n\
     Profiles are TOML (configs/netem/; format in netem/models/src/profile.rs). Every random draw is seeded."
 )]
 struct Cli {
@@ -49,6 +52,10 @@ enum Command {
     Fit(FitArgs),
     /// Measure release error, pass-through added latency and throughput (in-process, loopback).
     Bench(BenchArgs),
+    /// A site's Zenoh router (two-site sessions, deploy/two-site.sh): zenoh in router mode from
+    /// a json5 config (configs/zenoh/router-*.json5), enforcing the default-deny access-control
+    /// list made from the keys module, its denials counted.
+    Router(router_cmd::RouterArgs),
 }
 
 #[derive(Args)]
@@ -226,8 +233,13 @@ fn main() -> std::process::ExitCode {
 }
 
 fn dispatch() -> Result<()> {
-    init_logging();
-    match Cli::parse().command {
+    let command = Cli::parse().command;
+    // The router sets up its own logging, which counts the access-control list's denials.
+    if !matches!(command, Command::Router(_)) {
+        init_logging();
+    }
+    match command {
+        Command::Router(a) => router_cmd::run(a),
         Command::Run(a) => run(a),
         Command::Simulate(a) => simulate(a),
         Command::Fit(a) => fit_cmd(a),

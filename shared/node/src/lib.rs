@@ -4,8 +4,10 @@
 //!
 //! - [`net`]: Zenoh session set-up (peer mode, multicast scouting off, explicit endpoints);
 //! - [`clock`]: the monotonic wall clock and precise sleeping of the live loops;
-//! - [`cli`]: the binaries' shared Zenoh flags and logging set-up.
+//! - [`cli`]: the binaries' shared Zenoh flags and logging set-up;
+//! - [`acl`]: the routers' access-control list, made from the keys module.
 
+pub mod acl;
 pub mod cli;
 pub mod clock;
 pub mod net;

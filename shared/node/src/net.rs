@@ -67,8 +67,8 @@ pub fn zenoh_config(opts: &ZenohOptions) -> Result<zenoh::Config, NetError> {
 pub fn validate_endpoint(e: &str) -> Result<(), NetError> {
     let err = |m: &str| NetError::Endpoint { endpoint: e.to_string(), message: m.to_string() };
     let (proto, addr) = e.split_once('/').ok_or_else(|| err("missing `proto/`"))?;
-    if proto != "tcp" {
-        return Err(err("this build supports only the tcp transport"));
+    if proto != "tcp" && proto != "quic" {
+        return Err(err("this build supports the tcp and quic (mutual TLS) transports only"));
     }
     let (_, port) = addr.rsplit_once(':').ok_or_else(|| err("missing `:port`"))?;
     port.parse::<u16>().map_err(|_| err("port is not a number in 0..=65535"))?;
@@ -159,6 +159,8 @@ mod tests {
         assert!(validate_endpoint("tcp/127.0.0.1:7447").is_ok());
         assert!(validate_endpoint("tcp/[::1]:7447").is_ok());
         assert!(matches!(validate_endpoint("127.0.0.1:7447"), Err(NetError::Endpoint { .. })));
+        assert!(validate_endpoint("quic/10.77.2.2:7447").is_ok());
+        assert!(matches!(validate_endpoint("tls/10.77.2.2:7447"), Err(NetError::Endpoint { .. })));
         assert!(matches!(validate_endpoint("udp/127.0.0.1:7447"), Err(NetError::Endpoint { .. })));
         assert!(matches!(validate_endpoint("tcp/127.0.0.1:99999"), Err(NetError::Endpoint { .. })));
     }

@@ -5,6 +5,7 @@
 #
 #   deploy/local-session.sh [--duration SECONDS] [--out DIR] [--profile FILE]
 #                           [--source SPEC] [--rate-hz HZ] [--port-base PORT] [--no-build]
+#                           [--bin-dir DIR]
 set -euo pipefail
 
 usage() {
@@ -26,6 +27,8 @@ Runs a whole teleoperation session on this machine and prints its summary.
   --port-base PORT     first of three loopback TCP ports (default: picked free ports)
   --reset-after S      the console sends the reset S seconds after it sees E-Stop (default 2)
   --no-build           use the binaries already in target/release
+  --bin-dir DIR        use the binaries in DIR (e.g. target/debug, as the tests and CI do);
+                       no build
   --no-report          skip DIR/report.html (patient-side report DIR)
   -h, --help           this text
 
@@ -38,49 +41,25 @@ USAGE
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=deploy/lib/finish-session.sh
 source "$root/deploy/lib/finish-session.sh"
-duration=60
-out=""
-profile="$root/configs/netem/default-session.toml"
-config="$root/configs/patient.toml"
-source_spec="scripted"
+# shellcheck source=deploy/lib/session-args.sh
+source "$root/deploy/lib/session-args.sh"
+session_defaults "$root"
 rate_hz=500
 port_base=""
-reset_after=2
-build=1
-report=1
 
 while [[ $# -gt 0 ]]; do
+  if session_option "$@"; then shift "$session_shift"; continue; fi
   case "$1" in
-    --duration) duration="$2"; shift 2 ;;
-    --out) out="$2"; shift 2 ;;
-    --profile) profile="$2"; shift 2 ;;
-    --config) config="$2"; shift 2 ;;
-    --source) source_spec="$2"; shift 2 ;;
     --rate-hz) rate_hz="$2"; shift 2 ;;
     --port-base) port_base="$2"; shift 2 ;;
-    --reset-after) reset_after="$2"; shift 2 ;;
-    --no-build) build=0; shift ;;
-    --no-report) report=0; shift ;;
     -h|--help) usage; exit 0 ;;
     *) echo "local-session: unknown option '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
 
-[[ "$duration" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "local-session: --duration must be a number of seconds, got '$duration'" >&2; exit 2; }
-[[ -f "$profile" ]] || { echo "local-session: profile '$profile' not found" >&2; exit 2; }
-[[ -f "$config" ]] || { echo "local-session: patient config '$config' not found" >&2; exit 2; }
-[[ -n "$out" ]] || out="$root/runs/$(date +%Y%m%d-%H%M%S)"
-mkdir -p "$out"
-out="$(cd "$out" && pwd)"
-
-if [[ $build -eq 1 ]]; then
-  echo "local-session: building (release)…" >&2
-  (cd "$root" && cargo build --release --quiet -p patient-side -p netem-relay -p master-console)
-fi
-bin="${CARGO_TARGET_DIR:-$root/target}/release"
-for b in patient-side netem-relay master-console; do
-  [[ -x "$bin/$b" ]] || { echo "local-session: $bin/$b missing (drop --no-build)" >&2; exit 1; }
-done
+session_check local-session
+session_make_out "$root" ""
+session_binaries local-session "$root"
 
 # Three free loopback ports (or consecutive ones from --port-base).
 if [[ -n "$port_base" ]]; then

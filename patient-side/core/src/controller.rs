@@ -500,7 +500,11 @@ impl RecoveryController {
             return;
         }
         self.counters.resets_honoured += 1;
-        self.seen_watermark = self.seen_watermark.max(self.head);
+        // The newest *real* packet seen is the watermark: `head` may be a predicted number,
+        // and predictions can run ahead of the stream (arrivals bunched by the link make
+        // T_expected small), so real packets below it would be dropped as stale for as long
+        // as the stream needs to catch up after the reset.
+        self.seen_watermark = self.seen_watermark.max(self.newest_seen.map(|(seq, _)| seq));
         self.head = None;
         self.predicted.clear();
         self.pending_correction = BimanualDelta::zero();
@@ -1078,6 +1082,25 @@ mod tests {
         let out = c.step(5002 * MS, &mut [pkt(2501, 5002 * MS, 1e-5)]);
         assert_eq!(out.anchor_base_seq, Some(2500));
         assert!((out.delta.arms[0].delta_position_m.x - 1e-5).abs() < 1e-12, "gap replayed");
+    }
+
+    #[test]
+    fn after_a_reset_the_stream_resumes_from_the_newest_real_packet_not_the_predictions() {
+        let mut c = controller();
+        c.start(0);
+        run(&mut c, 0, 4000, |s| s < 500); // link cut at 1 s: 2 s of predictions, then E-Stop
+        assert_eq!(c.mode(), Mode::EStop);
+        let predicted_head = c.head_seq().unwrap();
+        assert!(predicted_head > 1000, "predictions went on past the real stream: {predicted_head}");
+        c.request_reset();
+        c.step(4000 * MS, &mut []);
+        // The link comes back with the packets it held: the next real one after 499 moves
+        // the arm at once, though the predictions had numbered far beyond it.
+        let out = c.step(4002 * MS, &mut [pkt(500, 4002 * MS, 1e-5)]);
+        assert_eq!(c.counters().duplicate_or_stale, 0);
+        assert_eq!(out.origin, CommandOrigin::Surgeon);
+        assert!((out.delta.arms[0].delta_position_m.x - 1e-5).abs() < 1e-12);
+        assert_eq!(c.head_seq(), Some(500));
     }
 
     #[test]

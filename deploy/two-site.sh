@@ -33,6 +33,17 @@ and `ip netns`; where namespaces are not permitted it says so and exits 77, skip
   --bin-dir DIR        use the binaries in DIR (e.g. target/debug, as the tests do); no build
   --no-report          skip DIR/report.html
   --no-acl             routers without the access-control list (mTLS stays): to compare
+  --fault SPEC         inject a fault (repeatable), T seconds after the console starts:
+                         link-down@T+D   the patient site's WAN link down (ip link set down)
+                                         for D seconds, then up again
+                         kill@T:NODE[+R] kill -9 of NODE (console, relay, patient,
+                                         router-console, router-patient), started again R s
+                                         later (default 1): the patient with
+                                         --start-in-estop, the console for the rest of
+                                         --duration
+                       A restarted node's files get ".N" (session.1.mcap, patient.1.log, ...);
+                       faults.jsonl says what was done when; summary.json covers the
+                       patient's first run and summary.N.json each restart (no report).
   -h, --help           this text
 
 Writes what deploy/local-session.sh writes (session.mcap, console.mcap, relay.mcap,
@@ -47,37 +58,39 @@ USAGE
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=deploy/lib/finish-session.sh
 source "$root/deploy/lib/finish-session.sh"
-duration=60
-out=""
-profile="$root/configs/netem/default-session.toml"
-config="$root/configs/patient.toml"
-source_spec="scripted"
-reset_after=2
-build=1
-bin_dir=""
+# shellcheck source=deploy/lib/session-args.sh
+source "$root/deploy/lib/session-args.sh"
+session_defaults "$root"
 router_flags=()
-report=1
+fault_events=()
+
+# --fault SPEC: link-down@T+D (the patient site's WAN link down at T s for D s) or
+# kill@T:NODE[+R] (kill -9 at T s, started again R s later, default 1), T from the
+# console's start.
+add_fault() {
+  local num='[0-9]+([.][0-9]+)?'
+  if [[ "$1" =~ ^link-down@($num)\+($num)$ ]]; then
+    local at="${BASH_REMATCH[1]}" for_s="${BASH_REMATCH[3]}"
+    fault_events+=("$at link-down" "$(awk -v a="$at" -v d="$for_s" 'BEGIN { print a + d }') link-up")
+  elif [[ "$1" =~ ^kill@($num):(console|relay|patient|router-console|router-patient)(\+($num))?$ ]]; then
+    local at="${BASH_REMATCH[1]}" node="${BASH_REMATCH[3]}" after="${BASH_REMATCH[5]:-1}"
+    fault_events+=("$at kill $node" "$(awk -v a="$at" -v r="$after" 'BEGIN { print a + r }') restart $node")
+  else
+    echo "two-site: bad --fault '$1': link-down@T+D or kill@T:NODE[+R] (NODE: console, relay, patient, router-console, router-patient)" >&2
+    exit 2
+  fi
+}
 
 while [[ $# -gt 0 ]]; do
+  if session_option "$@"; then shift "$session_shift"; continue; fi
   case "$1" in
-    --duration) duration="$2"; shift 2 ;;
-    --out) out="$2"; shift 2 ;;
-    --profile) profile="$2"; shift 2 ;;
-    --config) config="$2"; shift 2 ;;
-    --source) source_spec="$2"; shift 2 ;;
-    --reset-after) reset_after="$2"; shift 2 ;;
-    --no-build) build=0; shift ;;
-    --bin-dir) bin_dir="$2"; build=0; shift 2 ;;
-    --no-report) report=0; shift ;;
     --no-acl) router_flags+=(--no-acl); shift ;;
+    --fault) add_fault "$2"; shift 2 ;;
     -h|--help) usage; exit 0 ;;
     *) echo "two-site: unknown option '$1' (see --help)" >&2; exit 2 ;;
   esac
 done
-
-[[ "$duration" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "two-site: --duration must be a number of seconds, got '$duration'" >&2; exit 2; }
-[[ -f "$profile" ]] || { echo "two-site: profile '$profile' not found" >&2; exit 2; }
-[[ -f "$config" ]] || { echo "two-site: patient config '$config' not found" >&2; exit 2; }
+session_check two-site
 
 # Namespaces need root and a kernel and container that permit them: try before anything else.
 id=$(( $$ % 100000 ))
@@ -95,20 +108,8 @@ cleanup() {
 pids=()
 trap cleanup EXIT INT TERM
 
-[[ -n "$out" ]] || out="$root/runs/two-site-$(date +%Y%m%d-%H%M%S)"
-mkdir -p "$out"
-out="$(cd "$out" && pwd)"
-
-if [[ $build -eq 1 ]]; then
-  echo "two-site: building (release)…" >&2
-  (cd "$root" && cargo build --release --quiet -p patient-side -p netem-relay -p master-console)
-fi
-bin="${bin_dir:-${CARGO_TARGET_DIR:-$root/target}/release}"
-[[ -d "$bin" ]] || { echo "two-site: no binaries directory $bin" >&2; exit 1; }
-bin="$(cd "$bin" && pwd)"
-for b in patient-side netem-relay master-console; do
-  [[ -x "$bin/$b" ]] || { echo "two-site: $bin/$b missing (drop --no-build)" >&2; exit 1; }
-done
+session_make_out "$root" "two-site-"
+session_binaries two-site "$root"
 
 # The network: console site — WAN — patient site, the WAN namespace routing between them.
 ip netns add "$ns_wan"
@@ -144,50 +145,138 @@ wait_listening() {
   exit 1
 }
 
+# The end of a session with faults: a summary per run of the patient (summary.json for the
+# first, summary.N.json for restart N), from its recording, which a kill cuts at its last
+# flush; the console's and relay's counts are their last runs' (a killed node writes none),
+# and there is no path error or report (the intended path spans several console runs).
+finish_fault_session() {
+  local g s args
+  for (( g = 0; g <= ${gen[patient]:-0}; g++ )); do
+    s=""; (( g == 0 )) || s=".$g"
+    [[ -s "$out/session$s.mcap" ]] || { echo "two-site: $out/session$s.mcap missing; see $out/patient$s.log" >&2; exit 1; }
+    args=(--patient-mcap "$out/session$s.mcap" --out "$out/summary$s.json")
+    [[ -s "$out/patient-summary$s.json" ]] && args+=(--patient-summary "$out/patient-summary$s.json")
+    [[ -s "$out/console-stats$(sfx console).json" ]] && args+=(--console-summary "$out/console-stats$(sfx console).json")
+    [[ -s "$out/relay-stats$(sfx relay).json" ]] && args+=(--relay-stats "$out/relay-stats$(sfx relay).json")
+    "$bin/patient-side" summarize "${args[@]}" >/dev/null
+  done
+  python3 - "$out" "${gen[patient]:-0}" <<'PY'
+import json, sys
+out, last = sys.argv[1], int(sys.argv[2])
+print(f"session with faults ({out}/faults.jsonl):")
+for line in open(f"{out}/faults.jsonl"):
+    f = json.loads(line)
+    print(f"  {f['at_s']:8.3f} s  {f['fault']} {f['node']}")
+for g in range(last + 1):
+    name = "summary.json" if g == 0 else f"summary.{g}.json"
+    s = json.load(open(f"{out}/{name}"))
+    tr = [t for t in s["mode_transitions"] if "e_stop" in (t["from"], t["to"])]
+    print(f"  patient run {g} ({name}): " + "; ".join(f"{t['time_s']:.1f} s {t['from']} -> {t['to']} ({t['reason']})" for t in tr))
+    print(f"    E-Stop left only by reset: {s['reset']['estop_left_only_by_reset']}")
+PY
+}
+
 echo "two-site: out=$out namespaces $ns_con, $ns_wan, $ns_pat" >&2
-ip netns exec "$ns_pat" "$bin/netem-relay" router "${router_flags[@]}" --zenoh-config "$zc/router-patient.json5" \
-  --stats-out "$out/router-patient.json" >"$out/router-patient.stdout" 2>"$out/router-patient.log" &
-pids+=($!)
+declare -A pid=() gen=()
+# A node's files: its first run's named as deploy/local-session.sh names them, a restart's
+# with ".N" before the extension (session.1.mcap, relay-stats.1.json, patient.1.log, ...).
+sfx() { if (( ${gen[$1]:-0} == 0 )); then echo ""; else echo ".${gen[$1]}"; fi; }
+# start_node NAME [ARG]: starts (or starts again) one node in its namespace; ARG is the
+# console's duration, or the patient's extra flag.
+start_node() {
+  local name="$1" s
+  s="$(sfx "$name")"
+  case "$name" in
+    router-patient|router-console)
+      local ns="$ns_pat"; [[ "$name" == router-console ]] && ns="$ns_con"
+      ip netns exec "$ns" "$bin/netem-relay" router "${router_flags[@]}" --zenoh-config "$zc/$name.json5" \
+        --stats-out "$out/$name$s.json" >"$out/$name$s.stdout" 2>"$out/$name$s.log" </dev/null & ;;
+    patient)
+      ip netns exec "$ns_pat" "$bin/patient-side" run --config "$config" --zenoh-config "$zc/patient.json5" ${2:+"$2"} \
+        --record "$out/session$s.mcap" --summary-out "$out/patient-summary$s.json" \
+        >"$out/patient$s.stdout" 2>"$out/patient$s.log" </dev/null & ;;
+    relay)
+      ip netns exec "$ns_wan" "$bin/netem-relay" run --profile "$profile" --zenoh-config "$zc/relay.json5" \
+        --stats-out "$out/relay-stats$s.json" --record "$out/relay$s.mcap" >"$out/relay$s.stdout" 2>"$out/relay$s.log" </dev/null & ;;
+    console)
+      ip netns exec "$ns_con" "$bin/master-console" stream --source "$source_spec" --duration-s "$2" \
+        --reset-after-estop-s "$reset_after" --zenoh-config "$zc/console.json5" \
+        --record "$out/console$s.mcap" --stats-out "$out/console-stats$s.json" \
+        >"$out/console$s.stdout" 2>"$out/console$s.log" </dev/null & ;;
+  esac
+  pid[$name]=$!; pids+=("$!")
+}
+
+start_node router-patient
 wait_listening "$ns_pat"
-ip netns exec "$ns_con" "$bin/netem-relay" router "${router_flags[@]}" --zenoh-config "$zc/router-console.json5" \
-  --stats-out "$out/router-console.json" >"$out/router-console.stdout" 2>"$out/router-console.log" &
-pids+=($!)
+start_node router-console
 wait_listening "$ns_con"
-ip netns exec "$ns_pat" "$bin/patient-side" run --config "$config" --zenoh-config "$zc/patient.json5" \
-  --record "$out/session.mcap" --summary-out "$out/patient-summary.json" \
-  >"$out/patient.stdout" 2>"$out/patient.log" &
-pid_patient=$!; pids+=("$pid_patient")
-ip netns exec "$ns_wan" "$bin/netem-relay" run --profile "$profile" --zenoh-config "$zc/relay.json5" \
-  --stats-out "$out/relay-stats.json" --record "$out/relay.mcap" >"$out/relay.stdout" 2>"$out/relay.log" &
-pid_relay=$!; pids+=("$pid_relay")
+start_node patient
+start_node relay
 sleep 1
+t0_ns="$(date +%s%N)"
+elapsed() { local ms=$(( ($(date +%s%N) - t0_ns) / 1000000 )); printf '%d.%03d' $((ms / 1000)) $((ms % 1000)); }
+start_node console "$duration"
+
+# The faults, in time order; each is logged to faults.jsonl with the time it was done.
+run_fault() {
+  local what="$1" node="${2:-}" was_running=true
+  case "$what" in
+    link-down) ip -n "$ns_wan" link set "wp$id" down ;;
+    link-up) ip -n "$ns_wan" link set "wp$id" up ;;
+    kill)
+      # A node that had already exited is said so in faults.jsonl (was_running: false).
+      kill -KILL "${pid[$node]}" 2>/dev/null || was_running=false
+      wait "${pid[$node]}" 2>/dev/null || true ;;
+    restart)
+      gen[$node]=$(( ${gen[$node]:-0} + 1 ))
+      case "$node" in
+        patient) start_node patient --start-in-estop ;;
+        console) start_node console "$(awk -v d="$duration" -v now="$(elapsed)" 'BEGIN { r = d - now; printf "%.3f", (r > 1 ? r : 1) }')" ;;
+        *) start_node "$node" ;;
+      esac ;;
+  esac
+  local generation=0
+  [[ -z "$node" ]] || generation="${gen[$node]:-0}"
+  printf '{"at_s": %s, "unix_s": %s, "fault": "%s", "node": "%s", "generation": %s, "was_running": %s}\n' \
+    "$(elapsed)" "$(date +%s.%N)" "$what" "$node" "$generation" "$was_running" >>"$out/faults.jsonl"
+  echo "two-site: $(elapsed) s: $what $node" >&2
+}
+while read -r at what node; do
+  [[ -n "$at" ]] || continue
+  sleep "$(awk -v at="$at" -v now="$(elapsed)" 'BEGIN { d = at - now; printf "%.3f", (d > 0 ? d : 0) }')"
+  run_fault "$what" "$node"
+done < <(printf '%s\n' "${fault_events[@]}" | sort -g)
+
 console_rc=0
-ip netns exec "$ns_con" "$bin/master-console" stream --source "$source_spec" --duration-s "$duration" \
-  --reset-after-estop-s "$reset_after" --zenoh-config "$zc/console.json5" \
-  --record "$out/console.mcap" --stats-out "$out/console-stats.json" \
-  >"$out/console.stdout" 2>"$out/console.log" || console_rc=$?
+wait "${pid[console]}" || console_rc=$?
 
 # Stop in order (SIGTERM: the nodes flush, close their recordings and report), routers last.
-for pid in "$pid_relay" "$pid_patient"; do
-  kill -TERM "$pid" 2>/dev/null || true
-  wait "$pid" || true
+for node in relay patient; do
+  kill -TERM "${pid[$node]}" 2>/dev/null || true
+  wait "${pid[$node]}" || true
 done
 cleanup
 pids=()
 trap - EXIT INT TERM
 
 if [[ $console_rc -ne 0 ]]; then
-  echo "two-site: the console failed (rc $console_rc); see $out/console.log" >&2
+  echo "two-site: the console failed (rc $console_rc); see $out/console$(sfx console).log" >&2
   exit 1
 fi
-for f in router-console.json router-patient.json; do
+for f in "router-console$(sfx router-console).json" "router-patient$(sfx router-patient).json"; do
   [[ -s "$out/$f" ]] || { echo "two-site: $out/$f missing; see $out/${f%.json}.log" >&2; exit 1; }
 done
-finish_session "$bin" "$out" "$report"
-python3 - "$out" <<'PY'
+if [[ ${#fault_events[@]} -eq 0 ]]; then
+  finish_session "$bin" "$out" "$report"
+else
+  finish_fault_session
+fi
+python3 - "$out" "router-console$(sfx router-console)" "router-patient$(sfx router-patient)" <<'PY'
 import json, sys
 out = sys.argv[1]
-routers = {n: json.load(open(f"{out}/{n}.json")) for n in ("router-console", "router-patient")}
+# Each router's last run (a restarted router's first run was killed and wrote no statistics).
+routers = {n: json.load(open(f"{out}/{f}.json")) for n, f in zip(("router-console", "router-patient"), sys.argv[2:4])}
 s = json.load(open(f"{out}/summary.json"))
 s["tls"] = all(r["mtls_only"] for r in routers.values())
 s["routers"] = {n: {k: r[k] for k in ("listen", "connect", "mtls_only", "acl", "acl_denied", "acl_unknown_identities")}

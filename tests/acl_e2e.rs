@@ -15,7 +15,7 @@ use std::process::Command;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use teleop_e2e::{binary, dev_ca, quic_endpoint, tls_client_config, workspace_file, Proc};
+use teleop_e2e::{binary, dev_ca, mtls_client_config, quic_endpoint, workspace_file, Proc};
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::wire::{flags, Message, ResetRequest, SurgeonCommand};
@@ -93,13 +93,13 @@ fn a_foreign_peer_cannot_move_the_arm_or_reset_it() {
     let ca = certs.join("ca.pem");
 
     // Refused at the door: no certificate; a certificate of another CA claiming the console.
-    let no_cert = zenoh::open(tls_client_config(&certs, &ca, None, &ep)).wait();
+    let no_cert = zenoh::open(mtls_client_config(&certs, &ca, None, &ep)).wait();
     assert!(no_cert.is_err(), "a client without a certificate opened a session");
-    let forged_ca = zenoh::open(tls_client_config(&other_ca, &ca, Some("console"), &ep)).wait();
+    let forged_ca = zenoh::open(mtls_client_config(&other_ca, &ca, Some("console"), &ep)).wait();
     assert!(forged_ca.is_err(), "a console certificate of another CA was accepted");
 
     // The dashboard's identity reads the feedback: what the arm does.
-    let dashboard = zenoh::open(tls_client_config(&certs, &ca, Some("dashboard"), &ep)).wait().expect("dashboard");
+    let dashboard = zenoh::open(mtls_client_config(&certs, &ca, Some("dashboard"), &ep)).wait().expect("dashboard");
     let seen: Seen = Arc::default();
     let sink = seen.clone();
     let _feedback = dashboard
@@ -116,7 +116,7 @@ fn a_foreign_peer_cannot_move_the_arm_or_reset_it() {
     assert_eq!(head0, 0, "the patient executed commands before any console");
 
     // Inside, but not allowed: an unknown identity, then the read-only dashboard.
-    let intruder = zenoh::open(tls_client_config(&certs, &ca, Some("intruder"), &ep)).wait().expect("intruder");
+    let intruder = zenoh::open(mtls_client_config(&certs, &ca, Some("intruder"), &ep)).wait().expect("intruder");
     assert!(forge(&intruder, &keys, 0xBAD) > 0);
     assert!(forge(&dashboard, &keys, 0xBAD2) > 0);
     std::thread::sleep(Duration::from_millis(500));
@@ -125,7 +125,7 @@ fn a_foreign_peer_cannot_move_the_arm_or_reset_it() {
     assert!((x1 - x0).abs() < 1e-4, "PSM1 moved {:.3} mm under forged commands", (x1 - x0) * 1e3);
 
     // The control: the relay's identity may put patient commands, and the same forgery moves the arm.
-    let relay = zenoh::open(tls_client_config(&certs, &ca, Some("relay"), &ep)).wait().expect("relay identity");
+    let relay = zenoh::open(mtls_client_config(&certs, &ca, Some("relay"), &ep)).wait().expect("relay identity");
     forge(&relay, &keys, 0x600D);
     wait_for("the relay identity's commands to execute", Duration::from_secs(10), || {
         seen.lock().unwrap().is_some_and(|(h, _)| h > 0)

@@ -12,6 +12,7 @@
 pub mod dashboard;
 pub mod dashboard_tui;
 pub mod live_input;
+pub mod patient_mode;
 pub mod requests;
 pub mod round_trip;
 pub mod source;

@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use master_console::live_input::LiveConfig;
+use master_console::patient_mode::{Observation, PatientModeTracker};
 use master_console::round_trip::RoundTrips;
 use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions};
 use serde_json::json;
@@ -473,8 +474,8 @@ impl PatientWatch {
         } else if !self.silent && count > 0 && self.last_change.elapsed() >= PATIENT_SILENCE {
             self.silent = true;
             self.silences += 1;
-            if let Ok(mut m) = observed.last_mode.lock() {
-                *m = None;
+            if let Ok(mut m) = observed.mode.lock() {
+                m.forget();
             }
             tracing::warn!(
                 silent_s = PATIENT_SILENCE.as_secs_f64(),
@@ -489,13 +490,34 @@ struct Observed {
     feedback: AtomicU64,
     mode_events: AtomicU64,
     estop_entries: AtomicU64,
-    last_mode: Mutex<Option<Mode>>,
+    /// The patient's mode from its mode events and its feedback (`patient_mode`).
+    mode: Mutex<PatientModeTracker>,
     estop_seen_at: Mutex<Option<Instant>>,
     /// When the patient last entered Long-Term Recovery.
     long_term_seen_at: Mutex<Option<Instant>>,
     /// Mode events that acknowledge a reset (reason SurgeonReset) or an abort.
     resets_acknowledged: AtomicU64,
     aborts_acknowledged: AtomicU64,
+}
+
+impl Observed {
+    /// The patient's mode as last known.
+    fn last_mode(&self) -> Option<Mode> {
+        self.mode.lock().ok().and_then(|m| m.mode())
+    }
+
+    /// Feeds one observation of the patient's mode to the tracker; an entry into E-Stop
+    /// (said by an event or, when its event was lost, by the feedback) starts the reset clock.
+    fn observe_mode(&self, observe: impl FnOnce(&mut PatientModeTracker) -> Observation) {
+        let Ok(mut tracker) = self.mode.lock() else { return };
+        if observe(&mut tracker) == Observation::EnteredEStop {
+            self.estop_entries.fetch_add(1, Ordering::Relaxed);
+            if let Ok(mut t) = self.estop_seen_at.lock() {
+                *t = Some(Instant::now());
+            }
+            tracing::warn!("patient is in E-STOP: a surgeon reset is needed to resume");
+        }
+    }
 }
 
 /// `--abort-after-long-term-s`: whether to ask for the abort now, once per Long-Term
@@ -589,9 +611,7 @@ fn run_node(
                 } else {
                     tracing::info!(from = e.from.name(), to = e.to.name(), reason = ?e.reason, "patient mode change");
                 }
-                if let Ok(mut m) = obs.last_mode.lock() {
-                    *m = Some(e.to);
-                }
+                obs.observe_mode(|m| m.on_event(e.time_ns, e.to));
                 if e.to == Mode::LongTermRecovery {
                     if let Ok(mut t) = obs.long_term_seen_at.lock() {
                         *t = Some(Instant::now());
@@ -603,13 +623,6 @@ fn run_node(
                 }
                 if e.reason == TransitionReason::SurgeonReset {
                     obs.resets_acknowledged.fetch_add(1, Ordering::SeqCst);
-                }
-                if e.to == Mode::EStop {
-                    obs.estop_entries.fetch_add(1, Ordering::Relaxed);
-                    if let Ok(mut t) = obs.estop_seen_at.lock() {
-                        *t = Some(Instant::now());
-                    }
-                    tracing::warn!("patient is in E-STOP: a surgeon reset is needed to resume");
                 }
                 let record = ModeEventRecord::from(&e);
                 rec_mode.send(&records::CONSOLE_MODE_EVENT, clock.now_ns(), record);
@@ -628,6 +641,7 @@ fn run_node(
                 if let Ok(mut rt) = rt.lock() {
                     rt.on_feedback(clock.now_ns(), f.mode, f.head_seq);
                 }
+                obs.observe_mode(|m| m.on_feedback(f.robot_time_ns, f.mode));
                 let n = obs.feedback.fetch_add(1, Ordering::Relaxed);
                 if n % 10 == 0 {
                     let record = FeedbackRecord {
@@ -762,7 +776,7 @@ fn run_node(
         if reset_now {
             requests.reset.request();
         }
-        let mode = observed.last_mode.lock().ok().and_then(|m| *m);
+        let mode = observed.last_mode();
         if abort_due(&a, &observed, mode, &mut abort_episode) | keys_asked.abort.swap(false, Ordering::SeqCst) {
             requests.abort.request();
         }
@@ -803,7 +817,8 @@ fn run_node(
         "mode_events_received": observed.mode_events.load(Ordering::Relaxed),
         "estop_entries_seen": observed.estop_entries.load(Ordering::Relaxed),
         "live_keys_ignored_while_released": keys_asked.ignored_while_released.load(Ordering::Relaxed),
-        "last_mode": observed.last_mode.lock().ok().and_then(|m| m.map(|m| m.name())),
+        "last_mode": observed.last_mode().map(|m| m.name()),
+        "mode_learned_from_feedback": observed.mode.lock().map(|m| m.feedback_overrides()).unwrap_or(0),
     });
     // Close the session first: its callbacks hold recording senders, and the recorder
     // finishes once every sender is gone.

@@ -199,7 +199,7 @@ pub fn quic_endpoint(port: u16) -> String {
 /// `configs/zenoh/dashboard.json5` (mode client, QUIC with client certificates only) connecting to `endpoint`,
 /// with `certs/ca.pem` as the root and `identity`'s certificate and key from `certs` (none
 /// when `None`), and a 3 s connect timeout so a refused client fails instead of waiting.
-pub fn tls_client_config(certs: &Path, root_ca: &Path, identity: Option<&str>, endpoint: &str) -> zenoh::Config {
+pub fn mtls_client_config(certs: &Path, root_ca: &Path, identity: Option<&str>, endpoint: &str) -> zenoh::Config {
     let opts = teleop_node::net::ZenohOptions {
         listen: vec![],
         connect: vec![endpoint.to_string()],

@@ -123,6 +123,12 @@ pub struct ControllerConfig {
     /// only real commands or the plan's Release open it. A planner without a task state
     /// holds no peg, so this changes nothing there.
     pub predictions_may_open_jaw: bool,
+    /// Whether the controller starts latched in E-Stop (its first step enters it, reason
+    /// `StartedLatched`) instead of following the first commands: for a node restarted after
+    /// a crash mid-session (`patient-side run --start-in-estop`, the systemd unit), where the
+    /// surgeon must see the arm and reset before it moves again. Off by default: a session
+    /// started by hand begins in Teleoperation.
+    pub start_in_estop: bool,
     pub limits: CommandLimits,
     pub monitor: MonitorConfig,
 }
@@ -138,6 +144,7 @@ impl Default for ControllerConfig {
             max_sequence_rate_hz: 2000.0,
             sequence_jump_slack: 1024,
             predictions_may_open_jaw: false,
+            start_in_estop: false,
             limits: CommandLimits::default(),
             monitor: MonitorConfig::default(),
         }
@@ -478,6 +485,10 @@ impl RecoveryController {
     /// the timers (and short-term predictions), the long-term planner, the handover blend.
     pub fn step(&mut self, now_ns: u64, packets: &mut [ReceivedCommand]) -> StepOutput {
         self.transitions.clear();
+        if self.last_step_ns.is_none() && self.cfg.start_in_estop {
+            self.mode_since_ns = now_ns;
+            self.transition(now_ns, Mode::EStop, TransitionReason::StartedLatched);
+        }
         let dt_ns = self.last_step_ns.map_or(0, |t| now_ns.saturating_sub(t));
         self.last_step_ns = Some(now_ns);
         let mut it = Iteration::default();
@@ -1146,6 +1157,32 @@ mod tests {
         let tr = run(&mut c, 3050, 3060, |_| true);
         assert!(tr.iter().all(|t| t.to != Mode::Teleoperation));
         assert!(c.counters().ignored_in_long_term > 0);
+    }
+
+    #[test]
+    fn a_controller_started_latched_holds_until_the_reset() {
+        let cfg = ControllerConfig { start_in_estop: true, ..ControllerConfig::default() };
+        let mut c = RecoveryController::new(
+            cfg,
+            1,
+            Box::new(MedianStdTimer),
+            Box::new(InSequence::new(ConstantVelocity::new(5), DEFAULT_LATE_WINDOW_PACKETS)),
+            Box::new(DecelerateToStop::new(100.0)),
+        );
+        c.start(0);
+        let tr = run(&mut c, 0, 400, |_| true);
+        assert_eq!(tr.len(), 1, "{tr:?}");
+        assert_eq!((tr[0].to, tr[0].reason), (Mode::EStop, TransitionReason::StartedLatched));
+        assert_eq!(c.mode(), Mode::EStop);
+        let held = c.step(400 * MS, &mut [pkt(200, 400 * MS, 1e-3)]);
+        assert_eq!(held.delta.arms[0].delta_position_m.x, 0.0, "commands do not move a latched arm");
+        c.request_reset();
+        let out = c.step(402 * MS, &mut [pkt(201, 402 * MS, 1e-5)]);
+        assert_eq!(out.transitions.len(), 1);
+        assert_eq!(
+            (out.transitions[0].to, out.transitions[0].reason),
+            (Mode::Teleoperation, TransitionReason::SurgeonReset)
+        );
     }
 
     #[test]

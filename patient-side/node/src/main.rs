@@ -97,6 +97,10 @@ struct RunArgs {
     /// Subscribe to the console's command key directly (no relay in between).
     #[arg(long)]
     direct: bool,
+    /// Start latched in E-Stop (sets `controller.start_in_estop`): the arms hold until the
+    /// surgeon's reset. For a restart after a crash mid-session (the systemd unit uses it).
+    #[arg(long)]
+    start_in_estop: bool,
     /// Record the session to this MCAP file.
     #[arg(long, value_name = "FILE")]
     record: Option<PathBuf>,
@@ -183,7 +187,7 @@ fn dispatch() -> Result<()> {
 }
 
 fn run(a: RunArgs) -> Result<()> {
-    let (config, config_text) = match &a.config {
+    let (mut config, config_text) = match &a.config {
         Some(p) => {
             let c = PatientConfig::load(p)?;
             (c, std::fs::read_to_string(p).unwrap_or_default())
@@ -194,6 +198,8 @@ fn run(a: RunArgs) -> Result<()> {
             (c, t)
         }
     };
+    // Recorded in config_effective_toml, so resim starts latched too.
+    config.controller.start_in_estop |= a.start_in_estop;
     if let Some(d) = a.duration_s {
         if !(d > 0.0 && d.is_finite()) {
             return Err(anyhow!("--duration-s must be a positive number of seconds, got {d}"));

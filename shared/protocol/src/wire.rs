@@ -236,6 +236,9 @@ pub enum TransitionReason {
     PredictorFault = 5,
     /// The surgeon aborted the autonomy (Long-Term Recovery): E-Stop at once.
     SurgeonAbort = 6,
+    /// The node started latched in E-Stop (`controller.start_in_estop`, as after a crash and
+    /// a restart): the arm holds until the surgeon resets.
+    StartedLatched = 7,
 }
 
 impl TransitionReason {
@@ -248,6 +251,7 @@ impl TransitionReason {
             4 => Self::SurgeonReset,
             5 => Self::PredictorFault,
             6 => Self::SurgeonAbort,
+            7 => Self::StartedLatched,
             _ => return None,
         })
     }

@@ -10,38 +10,20 @@
 
 use std::process::Command;
 
-use teleop_e2e::{bin_dir, stop_in_place_config, workspace_file};
+use teleop_e2e::{bin_dir, run_two_site, stop_in_place_config, workspace_file};
 
 #[test]
 fn a_two_site_session_runs_over_mutual_tls_behind_the_access_control_list() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("session");
     let config = stop_in_place_config(tmp.path());
-    let run = Command::new(workspace_file("deploy/two-site.sh"))
-        .arg("--bin-dir")
-        .arg(bin_dir())
-        .args(["--duration", "32", "--no-report", "--out"])
-        .arg(&out)
-        .arg("--config")
-        .arg(&config)
-        .output()
-        .expect("running deploy/two-site.sh");
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    if run.status.code() == Some(77) {
-        assert!(std::env::var("TELEOP_REQUIRE_NETNS").as_deref() != Ok("1"), "namespaces are required here: {stderr}");
-        eprintln!("two_site_e2e: skipped: {stderr}");
+    let mut cmd = Command::new(workspace_file("deploy/two-site.sh"));
+    cmd.arg("--bin-dir").arg(bin_dir()).args(["--duration", "32", "--no-report", "--out"]).arg(&out);
+    cmd.arg("--config").arg(&config);
+    if run_two_site("two_site_e2e", &mut cmd, &out, &["router-patient.log", "patient.log", "console.log"]).is_none() {
         return;
     }
     let log = |name: &str| std::fs::read_to_string(out.join(name)).unwrap_or_default();
-    assert!(
-        run.status.success(),
-        "two-site.sh failed ({}):\n{stderr}\n{}\nrouter-patient:\n{}\npatient:\n{}\nconsole:\n{}",
-        run.status,
-        String::from_utf8_lossy(&run.stdout),
-        log("router-patient.log"),
-        log("patient.log"),
-        log("console.log")
-    );
     let s: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).expect("summary.json")).unwrap();
     let ctx = || format!("summary:\n{s:#}\nrouter-console:\n{}", log("router-console.log"));

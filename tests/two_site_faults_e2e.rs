@@ -14,7 +14,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use teleop_e2e::{bin_dir, stop_in_place_config, workspace_file};
+use teleop_e2e::{bin_dir, run_two_site, stop_in_place_config, workspace_file};
 use teleop_record::records::{self, ModeEventRecord, PatientStateRecord};
 use teleop_record::{read_recording, Recorder, RecordingContents};
 
@@ -157,22 +157,11 @@ fn every_fault_latches_e_stop_keeps_the_arm_safe_and_loses_no_recording() {
     for spec in FAULTS.iter().map(|(s, _)| *s).chain([PATIENT_KILL]) {
         cmd.args(["--fault", spec]);
     }
-    let run = cmd.output().expect("running deploy/two-site.sh");
-    let stderr = String::from_utf8_lossy(&run.stderr);
-    if run.status.code() == Some(77) {
-        assert!(std::env::var("TELEOP_REQUIRE_NETNS").as_deref() != Ok("1"), "namespaces are required here: {stderr}");
-        eprintln!("two_site_faults_e2e: skipped: {stderr}");
+    let logs = ["patient.log", "console.log", "console.1.log", "relay.1.log", "router-patient.1.log"];
+    if run_two_site("two_site_faults_e2e", &mut cmd, &out, &logs).is_none() {
         return;
     }
     let log = |name: &str| std::fs::read_to_string(out.join(name)).unwrap_or_default();
-    assert!(
-        run.status.success(),
-        "two-site.sh failed ({}):\n{stderr}\n{}\npatient:\n{}\nconsole:\n{}",
-        run.status,
-        String::from_utf8_lossy(&run.stdout),
-        log("patient.log"),
-        log("console.1.log")
-    );
     let done = faults_done(&out);
     assert_eq!(done.len(), 2 * (FAULTS.len() + 1), "every fault done and ended");
     let kill_of = |node: &str| done.iter().find(|d| d.fault == "kill" && d.node == node).expect("kill").unix_ns;

@@ -178,6 +178,28 @@ impl Drop for TmuxSession {
     }
 }
 
+/// Runs `deploy/two-site.sh` (`cmd`, its arguments given) writing to `out`: `None` when the
+/// script skipped (exit 77: no namespaces here), which fails unless namespaces are optional
+/// (`TELEOP_REQUIRE_NETNS` is not `1`); otherwise asserts that it succeeded, showing its
+/// output and the logs named in `logs` if it did not.
+pub fn run_two_site(test: &str, cmd: &mut Command, out: &Path, logs: &[&str]) -> Option<std::process::Output> {
+    let run = cmd.output().expect("running deploy/two-site.sh");
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    if run.status.code() == Some(77) {
+        assert!(std::env::var("TELEOP_REQUIRE_NETNS").as_deref() != Ok("1"), "namespaces are required here: {stderr}");
+        eprintln!("{test}: skipped: {stderr}");
+        return None;
+    }
+    if !run.status.success() {
+        let logs: String = logs
+            .iter()
+            .map(|name| format!("{name}:\n{}\n", std::fs::read_to_string(out.join(name)).unwrap_or_default()))
+            .collect();
+        panic!("two-site.sh failed ({}):\n{stderr}\n{}\n{logs}", run.status, String::from_utf8_lossy(&run.stdout));
+    }
+    Some(run)
+}
+
 /// `deploy/dev-ca.sh --out dir` for the given identities (its defaults when empty): the CA
 /// and each identity's certificate and key, as the two-site deployments use them.
 pub fn dev_ca(dir: &Path, identities: &[&str]) {

@@ -125,6 +125,8 @@ fn foxglove_gets_the_arms_paths_and_status_of_a_live_session() {
     let done = |got: &BTreeMap<&str, Vec<Value>>| {
         wanted.iter().all(|t| got.get(t).is_some_and(|v| v.len() >= 3))
             && got["/psm2/executed_path"].last().is_some_and(|p| p["poses"].as_array().is_some_and(|a| a.len() >= 10))
+            // The status once the patient has packets (its first ones come before the stream).
+            && got["/patient/status"].last().is_some_and(|s| s["t_switch_ms"].as_f64().is_some_and(|t| t > 0.0))
     };
     while Instant::now() < until && !(done(&got) && warned) {
         match ws.read() {

@@ -5,7 +5,7 @@
 //! (`r` + Enter, `a` + Enter in the plain view), through the console's own
 //! [`Requests`](crate::surgeon_requests::Requests).
 
-use std::io::BufRead;
+use std::io::{BufRead, Write};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -116,6 +116,7 @@ pub fn run(a: TopArgs) -> Result<()> {
     if a.plain {
         plain_view(&mut live, a.allow_reset, running)?;
     } else {
+        exit_when_the_terminal_hangs_up()?;
         tui_view(&mut live, a.session, a.allow_reset, running)?;
     }
     drop(subs);
@@ -132,6 +133,37 @@ pub fn run(a: TopArgs) -> Result<()> {
 
 /// Terminal events taken per round of the UI loop.
 const MAX_EVENTS_PER_ROUND: usize = 16;
+
+/// How often the watchdog looks for a hang-up of the terminal.
+const HANGUP_CHECK_PERIOD: Duration = Duration::from_millis(200);
+
+/// Exit status when the terminal hung up under the UI (as a shell reports death by SIGHUP).
+const EXIT_TERMINAL_HUNG_UP: i32 = 129;
+
+/// Ends the process when its terminal hangs up (tmux killed, ssh dropped). The UI loop cannot
+/// notice: once the tty is gone, crossterm's `event::poll` keeps re-reading a file descriptor
+/// that is always readable and returns nothing, and never returns, whatever its timeout
+/// (crossterm-rs/crossterm#793, open). The loop then spins on a core and never looks at
+/// `running` again, so neither `--duration-s` nor SIGTERM ends it. `poll(2)` reports POLLHUP
+/// even with no events asked for, so the watchdog sees the hang-up without reading the tty.
+fn exit_when_the_terminal_hangs_up() -> Result<()> {
+    std::thread::Builder::new().name("tty-watchdog".into()).spawn(|| loop {
+        if terminal_hung_up(libc::STDOUT_FILENO) {
+            tracing::warn!("the terminal hung up: exiting (there is no terminal left to restore)");
+            std::process::exit(EXIT_TERMINAL_HUNG_UP);
+        }
+        std::thread::sleep(HANGUP_CHECK_PERIOD);
+    })?;
+    Ok(())
+}
+
+/// Whether `fd`'s terminal hung up, or `fd` is no longer open.
+fn terminal_hung_up(fd: libc::c_int) -> bool {
+    let mut probe = libc::pollfd { fd, events: 0, revents: 0 };
+    // SAFETY: one pollfd owned here, a timeout of 0 (poll only reports, it reads nothing).
+    let ready = unsafe { libc::poll(&mut probe, 1, 0) };
+    ready > 0 && probe.revents & (libc::POLLHUP | libc::POLLERR | libc::POLLNVAL) != 0
+}
 
 /// The terminal UI: redrawn 5 times a second; `r`, `a` (when allowed), `q`, Esc, Ctrl-C.
 /// The terminal is restored on every way out, errors included.
@@ -196,7 +228,9 @@ fn plain_view(live: &mut Live, allow_reset: bool, running: impl Fn() -> bool) ->
         if now >= next_line_ns {
             next_line_ns = now + 1_000_000_000;
             if let Ok(d) = live.dash.lock() {
-                println!("{}", d.plain_line(now, allow_reset));
+                // Not `println!`, which panics once stdout is gone (a closed pipe or terminal).
+                writeln!(std::io::stdout(), "{}", d.plain_line(now, allow_reset))
+                    .map_err(|e| anyhow!("writing the status line to stdout: {e}"))?;
             }
         }
         std::thread::sleep(Duration::from_millis(20));

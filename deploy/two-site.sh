@@ -41,6 +41,7 @@ and `ip netns`; where namespaces are not permitted it says so and exits 77, skip
                                          later (default 1): the patient with
                                          --start-in-estop, the console for the rest of
                                          --duration
+                       T must be before the end of --duration.
                        A restarted node's files get ".N" (session.1.mcap, patient.1.log, ...);
                        faults.jsonl says what was done when; summary.json covers the
                        patient's first run and summary.N.json each restart (no report).
@@ -91,6 +92,13 @@ while [[ $# -gt 0 ]]; do
   esac
 done
 session_check two-site
+# A fault at or after the end of the stream would act on a session that has ended.
+for event in "${fault_events[@]}"; do
+  read -r at what _ <<<"$event"
+  [[ "$what" == link-down || "$what" == kill ]] || continue
+  awk -v a="$at" -v d="$duration" 'BEGIN { exit !(a < d) }' \
+    || { echo "two-site: --fault at $at s is not before the end of the session (--duration $duration)" >&2; exit 2; }
+done
 
 # Namespaces need root and a kernel and container that permit them: try before anything else.
 id=$(( $$ % 100000 ))

@@ -10,16 +10,15 @@
 
 use std::process::Command;
 
-use teleop_e2e::{bin_dir, run_two_site, stop_in_place_config, workspace_file};
+use teleop_e2e::{run_two_site, stop_in_place_config, two_site_command};
 
 #[test]
 fn a_two_site_session_runs_over_mutual_tls_behind_the_access_control_list() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("session");
     let config = stop_in_place_config(tmp.path());
-    let mut cmd = Command::new(workspace_file("deploy/two-site.sh"));
-    cmd.arg("--bin-dir").arg(bin_dir()).args(["--duration", "32", "--no-report", "--out"]).arg(&out);
-    cmd.arg("--config").arg(&config);
+    let mut cmd = two_site_command("32", &out, &config);
+    cmd.arg("--no-report");
     if run_two_site("two_site_e2e", &mut cmd, &out, &["router-patient.log", "patient.log", "console.log"]).is_none() {
         return;
     }

@@ -14,7 +14,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use teleop_e2e::{bin_dir, run_two_site, stop_in_place_config, workspace_file};
+use teleop_e2e::{run_two_site, stop_in_place_config, two_site_command, workspace_file};
 use teleop_record::records::{self, ModeEventRecord, PatientStateRecord};
 use teleop_record::{read_recording, Recorder, RecordingContents};
 
@@ -151,9 +151,8 @@ fn every_fault_latches_e_stop_keeps_the_arm_safe_and_loses_no_recording() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("session");
     let config = stop_in_place_config(tmp.path());
-    let mut cmd = Command::new(workspace_file("deploy/two-site.sh"));
-    cmd.arg("--bin-dir").arg(bin_dir()).args(["--duration", DURATION_S, "--out"]).arg(&out);
-    cmd.arg("--config").arg(&config).arg("--profile").arg(workspace_file("configs/netem/passthrough.toml"));
+    let mut cmd = two_site_command(DURATION_S, &out, &config);
+    cmd.arg("--profile").arg(workspace_file("configs/netem/passthrough.toml"));
     for spec in FAULTS.iter().map(|(s, _)| *s).chain([PATIENT_KILL]) {
         cmd.args(["--fault", spec]);
     }
@@ -198,4 +197,22 @@ fn every_fault_latches_e_stop_keeps_the_arm_safe_and_loses_no_recording() {
     assert_eq!(router["acl_denied"], 0, "{router}");
     let left = Command::new("ip").args(["netns", "list"]).output().expect("ip netns list");
     assert!(!String::from_utf8_lossy(&left.stdout).lines().any(|l| l.starts_with("teleop-")), "namespaces left behind");
+}
+
+/// A bad `--fault`, or one at or after the end of `--duration`, is refused (exit 2, saying
+/// what is wrong) before anything is set up: no root is needed to see it.
+#[test]
+fn a_bad_or_late_fault_is_refused_before_the_session_starts() {
+    let cases = [
+        (vec!["--fault", "kill@3:nobody"], "link-down@T+D or kill@T:NODE[+R]"),
+        (vec!["--fault", "link-down@4"], "link-down@T+D or kill@T:NODE[+R]"),
+        (vec!["--duration", "10", "--fault", "kill@10:relay"], "not before the end of the session"),
+        (vec!["--fault", "link-down@12.5+1", "--duration", "12"], "not before the end of the session"),
+    ];
+    for (args, said) in cases {
+        let out = Command::new(workspace_file("deploy/two-site.sh")).args(&args).output().expect("two-site.sh");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {stderr}");
+        assert!(stderr.contains(said), "{args:?}: {stderr}");
+    }
 }

@@ -178,6 +178,15 @@ impl Drop for TmuxSession {
     }
 }
 
+/// `deploy/two-site.sh` on the test build's binaries for `duration_s`, writing to `out`, the
+/// patient on `config`; the caller adds the rest.
+pub fn two_site_command(duration_s: &str, out: &Path, config: &Path) -> Command {
+    let mut cmd = Command::new(workspace_file("deploy/two-site.sh"));
+    cmd.arg("--bin-dir").arg(bin_dir()).args(["--duration", duration_s, "--out"]).arg(out);
+    cmd.arg("--config").arg(config);
+    cmd
+}
+
 /// Runs `deploy/two-site.sh` (`cmd`, its arguments given) writing to `out`: `None` when the
 /// script skipped (exit 77: no namespaces here), which fails unless namespaces are optional
 /// (`TELEOP_REQUIRE_NETNS` is not `1`); otherwise asserts that it succeeded, showing its

@@ -9,7 +9,9 @@
 //!   (`dashboard`), forged in-limit commands and a reset are denied: the arm does not move
 //!   and the router counts the denials;
 //! - the same forged commands from the relay's identity, which may put them, do move the
-//!   arm (so the attack would work without the list, and the test can fail).
+//!   arm (so the attack would work without the list, and the test can fail);
+//! - the dashboard node itself (`master-console top --plain`, the shipped dashboard config)
+//!   reads the patient's mode, feedback and status through the same router.
 
 use std::process::Command;
 use std::sync::{Arc, Mutex};
@@ -132,6 +134,26 @@ fn a_foreign_peer_cannot_move_the_arm_or_reset_it() {
     });
     let (head2, x2) = seen.lock().unwrap().unwrap();
     assert!(x2 - x0 > 5e-3, "PSM1 moved only {:.3} mm under the relay's commands (head {head2})", (x2 - x0) * 1e3);
+
+    // The real dashboard node over the same door: `master-console top --plain` with the
+    // shipped dashboard config (QUIC, the dashboard's certificate) reads the patient's mode,
+    // feedback and status through the router.
+    let mut top = Proc::spawn(
+        "top",
+        Command::new(binary("master-console"))
+            .current_dir(d)
+            .args(["top", "--plain", "--session", &SESSION.to_string(), "--duration-s", "5", "--connect", &ep])
+            .arg("--zenoh-config")
+            .arg(workspace_file("configs/zenoh/dashboard.json5")),
+        d,
+    );
+    assert!(top.wait(Duration::from_secs(30)).success(), "top:\n{}", top.log());
+    let lines = std::fs::read_to_string(&top.stdout).unwrap_or_default();
+    assert!(
+        lines.lines().any(|l| !l.starts_with("unknown") && l.contains("| feedback ") && l.contains("T_switch")),
+        "the dashboard saw no mode, feedback and status over QUIC:\n{lines}\nlog:\n{}",
+        top.log()
+    );
 
     for s in [intruder, relay, dashboard] {
         s.close().wait().expect("close");

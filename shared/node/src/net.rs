@@ -75,10 +75,18 @@ pub fn validate_endpoint(e: &str) -> Result<(), NetError> {
     Ok(())
 }
 
-/// Opens a session with the given options.
+/// Opens a session with the given options. Says so first: a client whose config waits for
+/// its router (`connect.timeout_ms: -1`, as the two-site configs do) blocks here until the
+/// router answers, and the line tells where it is waiting.
 pub fn open_session(opts: &ZenohOptions) -> Result<zenoh::Session, NetError> {
     use zenoh::Wait;
     let config = zenoh_config(opts)?;
+    tracing::info!(
+        connect = ?opts.connect,
+        listen = ?opts.listen,
+        config = ?opts.config_file,
+        "opening the zenoh session (a client waits here until its router answers)"
+    );
     zenoh::open(config).wait().map_err(|e| NetError::Open(e.to_string()))
 }
 

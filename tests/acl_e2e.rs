@@ -148,7 +148,7 @@ fn a_foreign_peer_cannot_move_the_arm_or_reset_it() {
         d,
     );
     assert!(top.wait(Duration::from_secs(30)).success(), "top:\n{}", top.log());
-    let lines = std::fs::read_to_string(&top.stdout).unwrap_or_default();
+    let lines = top.stdout_text();
     assert!(
         lines.lines().any(|l| !l.starts_with("unknown") && l.contains("| feedback ") && l.contains("T_switch")),
         "the dashboard saw no mode, feedback and status over QUIC:\n{lines}\nlog:\n{}",

@@ -3,7 +3,7 @@
 //! capture-pane, in both views: the terminal UI and `--plain`. Each must show the outage's
 //! E-Stop, hold it after the link returns, and its reset key (`r` in the UI, `r` + Enter in
 //! the plain view, sent with send-keys) must bring the patient back to Teleoperation. And
-//! the terminal UI must end when its terminal goes away.
+//! each view must end when its terminal goes away.
 
 use std::process::Command;
 use std::time::Duration;

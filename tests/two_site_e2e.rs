@@ -8,9 +8,7 @@
 //! Needs root and `ip netns`; where namespaces are not permitted the script exits 77 and
 //! this test skips, unless `TELEOP_REQUIRE_NETNS=1` (set by `.ci/run`).
 
-use std::process::Command;
-
-use teleop_e2e::{run_two_site, stop_in_place_config, two_site_command};
+use teleop_e2e::{assert_no_two_site_namespaces_left, run_two_site, stop_in_place_config, two_site_command};
 
 #[test]
 fn a_two_site_session_runs_over_mutual_tls_behind_the_access_control_list() {
@@ -41,8 +39,5 @@ fn a_two_site_session_runs_over_mutual_tls_behind_the_access_control_list() {
     assert!(visited.contains(&"e_stop"), "{}", ctx());
     assert_eq!(s["reset"]["estop_left_by_reset"], true, "{}", ctx());
     assert_eq!(s["reset"]["estop_left_only_by_reset"], true, "{}", ctx());
-    // The script removed its namespaces (it is the only user of `teleop-*` names here).
-    let left = Command::new("ip").args(["netns", "list"]).output().expect("ip netns list");
-    let left = String::from_utf8_lossy(&left.stdout);
-    assert!(!left.lines().any(|l| l.starts_with("teleop-")), "namespaces left behind:\n{left}");
+    assert_no_two_site_namespaces_left();
 }

@@ -14,7 +14,9 @@
 use std::path::Path;
 use std::process::Command;
 
-use teleop_e2e::{run_two_site, stop_in_place_config, two_site_command, workspace_file};
+use teleop_e2e::{
+    assert_no_two_site_namespaces_left, run_two_site, stop_in_place_config, two_site_command, workspace_file,
+};
 use teleop_record::records::{self, ModeEventRecord, PatientStateRecord};
 use teleop_record::{read_recording, Recorder, RecordingContents};
 
@@ -195,8 +197,7 @@ fn every_fault_latches_e_stop_keeps_the_arm_safe_and_loses_no_recording() {
         serde_json::from_str(&log("router-patient.1.json")).expect("the restarted router's statistics");
     assert_eq!(router["acl"], true);
     assert_eq!(router["acl_denied"], 0, "{router}");
-    let left = Command::new("ip").args(["netns", "list"]).output().expect("ip netns list");
-    assert!(!String::from_utf8_lossy(&left.stdout).lines().any(|l| l.starts_with("teleop-")), "namespaces left behind");
+    assert_no_two_site_namespaces_left();
 }
 
 /// A bad `--fault`, or one at or after the end of `--duration`, is refused (exit 2, saying

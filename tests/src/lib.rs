@@ -104,8 +104,13 @@ impl Proc {
         std::fs::read_to_string(&self.stderr).unwrap_or_default()
     }
 
+    /// What the process wrote to stdout so far.
+    pub fn stdout_text(&self) -> String {
+        std::fs::read_to_string(&self.stdout).unwrap_or_default()
+    }
+
     pub fn stdout_json(&self) -> serde_json::Value {
-        let text = std::fs::read_to_string(&self.stdout).unwrap_or_default();
+        let text = self.stdout_text();
         serde_json::from_str(&text)
             .unwrap_or_else(|e| panic!("{} stdout is not JSON ({e}):\n{text}\nlog:\n{}", self.name, self.log()))
     }
@@ -207,6 +212,14 @@ pub fn run_two_site(test: &str, cmd: &mut Command, out: &Path, logs: &[&str]) ->
         panic!("two-site.sh failed ({}):\n{stderr}\n{}\n{logs}", run.status, String::from_utf8_lossy(&run.stdout));
     }
     Some(run)
+}
+
+/// Asserts that `deploy/two-site.sh` removed its namespaces (it is the only user of
+/// `teleop-*` names here).
+pub fn assert_no_two_site_namespaces_left() {
+    let left = Command::new("ip").args(["netns", "list"]).output().expect("ip netns list");
+    let left = String::from_utf8_lossy(&left.stdout);
+    assert!(!left.lines().any(|l| l.starts_with("teleop-")), "namespaces left behind:\n{left}");
 }
 
 /// `deploy/dev-ca.sh --out dir` for the given identities (its defaults when empty): the CA

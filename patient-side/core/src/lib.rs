@@ -14,7 +14,8 @@
 //!   ones by rewind and replay;
 //! - [`ukf`]: the paper's baseline predictor (Kalman position, quaternion-UKF orientation);
 //! - [`context`]: the controller's `MotionContext` slot (the recognized MP per arm);
-//! - [`controller`]: the four-mode recovery controller of the paper's Fig. 3.
+//! - [`controller`]: the four-mode recovery controller of the paper's Fig. 3;
+//! - [`tick_inputs`]: everything one control iteration takes in, which is also its record.
 //!
 //! Which predictor or timer a configuration names is decided one layer up, in
 //! `patient-stack`'s registry, so that learned predictors can register beside these.
@@ -28,5 +29,6 @@ pub mod horizon;
 pub mod in_sequence;
 pub mod monitor;
 pub mod predictor;
+pub mod tick_inputs;
 pub mod timer;
 pub mod ukf;

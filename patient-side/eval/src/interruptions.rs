@@ -38,18 +38,21 @@
 //!   filter for every method.
 
 use std::collections::BTreeMap;
+use std::ops::ControlFlow;
 use std::sync::Arc;
 
 use patient_core::context::{ArmActivity, MotionContext};
 use patient_core::controller::ReceivedCommand;
 use patient_core::predictor::PlanReport;
+use patient_core::tick_inputs::TickInputs;
 use patient_primitives::dmp::{resample, DmpConfig};
 use patient_primitives::library::DmpLibrary;
 use patient_primitives::PrimitiveError;
 use patient_stack::config::PatientConfig;
 use patient_stack::long_term::{planner_with_library, Site};
 use patient_stack::registry;
-use patient_stack::tick::PatientLoop;
+use patient_stack::runtime::{self, LoopIo, VirtualClock};
+use patient_stack::tick::{PatientLoop, TickOutput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use teleop_data::dataset::{Dataset, Trial};
@@ -251,6 +254,79 @@ struct Trace {
     stopped_ns: Option<u64>,
 }
 
+/// One interruption as the runtime's adapter: virtual time, the trial's packets until the
+/// outage and none after, the labels standing in for the recognizer, a kinematic arm (the
+/// measured pose is the last setpoint), and the trace after the outage.
+struct Interrupted<'a> {
+    clock: VirtualClock,
+    trial: &'a Trial,
+    stream: &'a TrialStream,
+    /// The outage's frame, and its time.
+    frame: usize,
+    outage_ns: u64,
+    t_max_ns: u64,
+    /// `kalman_only`: run to the demonstration's transfer end, judging from `T_max` on.
+    to_transfer_end: bool,
+    next_seq: usize,
+    last_setpoints: [ArmPose; ARM_COUNT],
+    feed: Option<HorizonFeed>,
+    trace: Trace,
+}
+
+impl LoopIo for Interrupted<'_> {
+    fn next_tick(&mut self) -> Option<u64> {
+        self.clock.next_tick()
+    }
+
+    fn gather(&mut self, inputs: &mut TickInputs) {
+        let now_ns = inputs.now_ns;
+        packets_until(self.stream, now_ns, self.outage_ns, &mut self.next_seq, &mut inputs.packets);
+        if now_ns % CONTEXT_PERIOD_NS < self.clock.period_ns() {
+            let rate = self.trial.kinematics.rate_hz;
+            let frame = ((now_ns.min(self.outage_ns) as f64 / 1e9) * rate) as usize;
+            inputs.motion_context = context_at(self.trial, frame.min(self.frame), now_ns);
+        }
+        if let Some(f) = self.feed.as_mut() {
+            inputs.horizons.extend(f.ready(now_ns));
+        }
+    }
+
+    fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
+        self.last_setpoints
+    }
+
+    fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &mut PatientLoop) -> ControlFlow<()> {
+        let now_ns = inputs.now_ns;
+        self.last_setpoints = tick.setpoints;
+        if let Some(f) = self.feed.as_mut() {
+            let known = self.stream.mp.get(patient.controller().monitor_stats().s_last.unwrap_or(0) as usize);
+            let mp =
+                known.map_or([MotionPrimitive::Idle; ARM_COUNT], |m| m.map(|x| x.unwrap_or(MotionPrimitive::Idle)));
+            let task_frame = patient.task_frame();
+            f.after_tick(now_ns, tick.step.head_seq.unwrap_or(0), task_frame.to_task(&tick.setpoints), mp);
+        }
+        if now_ns < self.outage_ns {
+            return ControlFlow::Continue(());
+        }
+        if self.to_transfer_end && now_ns == self.outage_ns + self.t_max_ns {
+            patient.begin_safe_state_episode();
+            self.trace.clamps_at_plan = Some(patient.clamps());
+        }
+        if tick.step.mode == Mode::LongTermRecovery && self.trace.clamps_at_plan.is_none() {
+            self.trace.clamps_at_plan = Some(patient.clamps());
+        }
+        self.trace.executed.push(patient.task_frame().to_task(&tick.setpoints));
+        if tick.safe_state.is_some() {
+            self.trace.safe_state = tick.safe_state;
+        }
+        if tick.step.mode == Mode::EStop {
+            self.trace.stopped_ns = Some(now_ns);
+            return ControlFlow::Break(());
+        }
+        ControlFlow::Continue(())
+    }
+}
+
 /// Runs one method on one interruption (module docs).
 pub fn run_one(
     ds: &Dataset,
@@ -277,52 +353,23 @@ pub fn run_one(
     } else {
         PatientLoop::new(&cfg, 1, home)
     };
-    let mut feed = inputs.horizon.map(|src| HorizonFeed::new(src.clone(), stream.period_ns));
     let period_ns = cfg.control_period_us * 1000;
-    let t_max_ns = (base.controller.t_max_ms * 1e6) as u64;
-    let (mut trace, mut next_seq, mut last_setpoints) = (Trace::default(), 1, home);
+    let mut io = Interrupted {
+        clock: VirtualClock::until(period_ns, end_ns),
+        trial,
+        stream: &stream,
+        frame: it.frame,
+        outage_ns,
+        t_max_ns: (base.controller.t_max_ms * 1e6) as u64,
+        to_transfer_end,
+        next_seq: 1,
+        last_setpoints: home,
+        feed: inputs.horizon.map(|src| HorizonFeed::new(src.clone(), stream.period_ns)),
+        trace: Trace::default(),
+    };
     patient.start(0);
-    let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(4);
-    for k in 0..=end_ns / period_ns {
-        let now_ns = k * period_ns;
-        packets.clear();
-        packets_until(&stream, now_ns, outage_ns, &mut next_seq, &mut packets);
-        if now_ns % CONTEXT_PERIOD_NS < period_ns {
-            let frame = ((now_ns.min(outage_ns) as f64 / 1e9) * rate) as usize;
-            if let Some(c) = context_at(trial, frame.min(it.frame), now_ns) {
-                patient.set_motion_context(c);
-            }
-        }
-        for h in feed.as_mut().map(|f| f.ready(now_ns)).unwrap_or_default() {
-            patient.offer_horizon(h);
-        }
-        let tick = patient.tick(now_ns, &mut packets, || last_setpoints);
-        last_setpoints = tick.setpoints;
-        if let Some(f) = feed.as_mut() {
-            let known = stream.mp.get(patient.controller().monitor_stats().s_last.unwrap_or(0) as usize);
-            let mp =
-                known.map_or([MotionPrimitive::Idle; ARM_COUNT], |m| m.map(|x| x.unwrap_or(MotionPrimitive::Idle)));
-            f.after_tick(now_ns, tick.step.head_seq.unwrap_or(0), task_frame.to_task(&tick.setpoints), mp);
-        }
-        if now_ns < outage_ns {
-            continue;
-        }
-        if to_transfer_end && now_ns == outage_ns + t_max_ns {
-            patient.begin_safe_state_episode();
-            trace.clamps_at_plan = Some(patient.clamps());
-        }
-        if tick.step.mode == Mode::LongTermRecovery && trace.clamps_at_plan.is_none() {
-            trace.clamps_at_plan = Some(patient.clamps());
-        }
-        trace.executed.push(task_frame.to_task(&tick.setpoints));
-        if tick.safe_state.is_some() {
-            trace.safe_state = tick.safe_state;
-        }
-        if tick.step.mode == Mode::EStop {
-            trace.stopped_ns = Some(now_ns);
-            break;
-        }
-    }
+    runtime::run(&mut patient, &mut io);
+    let (trace, last_setpoints) = (io.trace, io.last_setpoints);
     let safe_state = trace.safe_state.unwrap_or_else(|| patient.check_safe_state(&last_setpoints));
     let demo: Vec<[ArmPose; ARM_COUNT]> =
         trial.kinematics.frames[it.frame..it.transfer_end_frame.min(trial.kinematics.frames.len())].to_vec();

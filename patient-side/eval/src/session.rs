@@ -16,6 +16,7 @@
 //! executed against the intended path of the episode, both relative to their pose at the
 //! trigger, after DTW ([`crate::path::segment_errors`]).
 
+use std::ops::ControlFlow;
 use std::time::Instant;
 
 use nalgebra::UnitQuaternion;
@@ -30,9 +31,11 @@ use crate::stream::{Delivery, TrialStream};
 use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand};
 use patient_core::horizon::HorizonCounters;
 use patient_core::predictor::DecelerateToStop;
+use patient_core::tick_inputs::{RequestKind, SurgeonRequest, TickInputs};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::tick::PatientLoop;
+use patient_stack::runtime::{self, LoopIo, VirtualClock};
+use patient_stack::tick::{PatientLoop, TickOutput};
 
 /// Session id the harness stamps on its packets.
 const SESSION_ID: u32 = 1;
@@ -203,117 +206,203 @@ pub fn run_session(
     let wall = Instant::now();
     let period_ns = cfg.control_period_us * 1000;
     let pd_substeps = (cfg.control_period_us / cfg.robot.pd_period_us.max(1)).max(1);
-    let pd_dt_s = period_ns as f64 / 1e9 / pd_substeps as f64;
-    let sample_every = (opts.sample_period_ms * 1_000_000 / period_ns).max(1);
-
     let mut arms: [SimulatedArm; ARM_COUNT] = std::array::from_fn(|_| SimulatedArm::new(cfg.robot.clone()));
     let first = stream.poses.first().copied().unwrap_or([ArmPose::identity(); ARM_COUNT]);
-    let mut anchors = place_arms(&mut arms, &first, cfg, opts.poses_in_task_frame);
+    let anchors = place_arms(&mut arms, &first, cfg, opts.poses_in_task_frame);
     // Long-Term Recovery here is the stop in place whatever `[long_term]` says: these sessions
     // score short-term recovery (its samples are left out), and `eval interruptions` scores
     // the long-term planners.
     let stop = Box::new(DecelerateToStop::new(cfg.predictor.long_term_stop_ms));
     let mut patient = PatientLoop::with_planner(cfg, SESSION_ID, std::array::from_fn(|a| arms[a].measured()), stop);
-    let mut reset_pending = false;
-
     let end_ns = delivery.arrivals.last().map_or(0, |a| a.0).max(stream.send_ns(stream.len().saturating_sub(1)))
         + opts.tail_ms * 1_000_000;
-    let iterations = end_ns / period_ns + 1;
-    let mut samples = Vec::with_capacity((iterations / sample_every + 1) as usize);
-    let mut scorer = ClosedLoopScorer::default();
-    let mut trace = Vec::new();
-    let trace_ns = opts.timer_trace_s.map(|(a, b)| ((a * 1e9) as u64, (b * 1e9) as u64));
-    let mut estops = 0;
-    let mut transitions = Vec::new();
-    let mut next_arrival = 0;
-    let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(16);
-    let mut episode = TriggerEpisode::new(period_ns);
-    let mut feed = opts.horizon_source.clone().map(|src| HorizonFeed::new(src, stream.period_ns));
+    let clock = VirtualClock::until(period_ns, end_ns);
+    let mut io = Harness {
+        stream,
+        delivery,
+        clock,
+        arms,
+        pd_substeps,
+        pd_dt_s: period_ns as f64 / 1e9 / pd_substeps as f64,
+        first,
+        anchors,
+        next_arrival: 0,
+        resets_sent: 0,
+        reset_pending: false,
+        feed: opts.horizon_source.clone().map(|src| HorizonFeed::new(src, stream.period_ns)),
+        sample_every: (opts.sample_period_ms * 1_000_000 / period_ns).max(1),
+        trace_ns: opts.timer_trace_s.map(|(a, b)| ((a * 1e9) as u64, (b * 1e9) as u64)),
+        samples: Vec::with_capacity(
+            (clock.iterations() / (opts.sample_period_ms * 1_000_000 / period_ns).max(1) + 1) as usize,
+        ),
+        scorer: ClosedLoopScorer::default(),
+        trace: Vec::new(),
+        episode: TriggerEpisode::new(period_ns),
+        estops: 0,
+        transitions: Vec::new(),
+    };
     patient.start(0);
+    runtime::run(&mut patient, &mut io);
+    io.episode.close();
+    let controller = patient.controller();
+    SessionResult {
+        samples: io.samples,
+        detection: io.scorer.counts,
+        cycles: io.scorer.cycles,
+        trigger_deviation: io.episode.errors,
+        counters: controller.counters().clone(),
+        time_in_mode_ns: controller.time_in_mode_ns(end_ns),
+        estops: io.estops,
+        simulated_s: clock.iterations() as f64 * period_ns as f64 / 1e9,
+        wall_s: wall.elapsed().as_secs_f64(),
+        timer_trace: io.trace,
+        transitions: io.transitions,
+        horizon: controller.horizon_counters(),
+    }
+}
 
-    for k in 0..iterations {
-        let now_ns = k * period_ns;
-        packets.clear();
-        while let Some(&(recv_ns, seq)) = delivery.arrivals.get(next_arrival) {
+/// The harness as the runtime's adapter: virtual time, the virtual network's deliveries and
+/// a surgeon who resets at the next iteration after an E-Stop, simulated PSMs, and the
+/// metrics' observations after every tick.
+struct Harness<'a> {
+    stream: &'a TrialStream,
+    delivery: &'a Delivery,
+    clock: VirtualClock,
+    arms: [SimulatedArm; ARM_COUNT],
+    pd_substeps: u64,
+    pd_dt_s: f64,
+    first: [ArmPose; ARM_COUNT],
+    anchors: [Anchor; ARM_COUNT],
+    next_arrival: usize,
+    /// Resets the harness's surgeon pressed (their request ids).
+    resets_sent: u32,
+    reset_pending: bool,
+    feed: Option<HorizonFeed>,
+    sample_every: u64,
+    trace_ns: Option<(u64, u64)>,
+    samples: Vec<Sample>,
+    scorer: ClosedLoopScorer,
+    trace: Vec<TimerTracePoint>,
+    episode: TriggerEpisode,
+    estops: u32,
+    transitions: Vec<ModeTransition>,
+}
+
+impl LoopIo for Harness<'_> {
+    fn next_tick(&mut self) -> Option<u64> {
+        self.clock.next_tick()
+    }
+
+    /// The packets delivered by now, the surgeon's reset after an E-Stop, the horizons ready.
+    fn gather(&mut self, inputs: &mut TickInputs) {
+        let now_ns = inputs.now_ns;
+        while let Some(&(recv_ns, seq)) = self.delivery.arrivals.get(self.next_arrival) {
             if recv_ns > now_ns {
                 break;
             }
-            next_arrival += 1;
-            let Some(delta) = stream.commands.get(seq as usize) else { continue };
-            packets.push(ReceivedCommand {
+            self.next_arrival += 1;
+            let Some(delta) = self.stream.commands.get(seq as usize) else { continue };
+            inputs.packets.push(ReceivedCommand {
                 recv_ns,
                 command: SurgeonCommand {
                     session_id: SESSION_ID,
                     stream_id: 0,
                     seq,
-                    sent_ns: stream.send_ns(seq as usize),
+                    sent_ns: self.stream.send_ns(seq as usize),
                     flags: flags::PEDAL_ENGAGED,
                     delta: *delta,
                 },
             });
         }
-        if std::mem::take(&mut reset_pending) {
-            patient.request_reset();
+        if std::mem::take(&mut self.reset_pending) {
+            self.resets_sent += 1;
+            inputs.requests.push(SurgeonRequest { request_id: self.resets_sent, kind: RequestKind::Reset });
         }
-        for h in feed.as_mut().map(|f| f.ready(now_ns)).unwrap_or_default() {
-            patient.offer_horizon(h);
+        if let Some(f) = self.feed.as_mut() {
+            inputs.horizons.extend(f.ready(now_ns));
         }
-        let tick = patient.tick(now_ns, &mut packets, || std::array::from_fn(|a| arms[a].measured()));
-        if let Some(f) = feed.as_mut() {
-            let executed = std::array::from_fn(|a| anchors[a].unmap(patient.references()[a].target()));
-            let known = stream.mp.get(patient.controller().monitor_stats().s_last.unwrap_or(0) as usize);
-            let mp =
-                known.map_or([MotionPrimitive::Idle; ARM_COUNT], |m| m.map(|x| x.unwrap_or(MotionPrimitive::Idle)));
-            f.after_tick(now_ns, tick.step.head_seq.unwrap_or(0), executed, mp);
-        }
+    }
+
+    fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
+        std::array::from_fn(|a| self.arms[a].measured())
+    }
+
+    fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &mut PatientLoop) -> ControlFlow<()> {
+        let now_ns = inputs.now_ns;
+        self.feed_horizons(now_ns, tick, patient);
         let out = &tick.step;
         let controller = patient.controller();
-        if let (Some(base), true) = (out.anchor_base_seq, k > 0 && controller.counters().resets_honoured > 0) {
-            let trial = stream.poses.get(base as usize).copied().unwrap_or(first);
-            anchors = std::array::from_fn(|a| Anchor { trial: trial[a], arm: arms[a].measured(), ..anchors[a] });
+        if let (Some(base), true) =
+            (out.anchor_base_seq, self.clock.index() > 0 && controller.counters().resets_honoured > 0)
+        {
+            let trial = self.stream.poses.get(base as usize).copied().unwrap_or(self.first);
+            self.anchors =
+                std::array::from_fn(|a| Anchor { trial: trial[a], arm: self.arms[a].measured(), ..self.anchors[a] });
         }
         let triggered = out
             .transitions
             .iter()
             .any(|t| t.to == Mode::ShortTermRecovery && t.reason == TransitionReason::SwitchTimerExpired);
-        transitions.extend_from_slice(&out.transitions);
+        self.transitions.extend_from_slice(&out.transitions);
         if out.transitions.iter().any(|t| t.to == Mode::EStop) {
-            estops += 1;
-            reset_pending = true;
+            self.estops += 1;
+            self.reset_pending = true;
         }
         // The PD loop tracks the tick's setpoint until the next tick, as the live robot thread does.
         for a in 0..ARM_COUNT {
-            for _ in 0..pd_substeps {
-                arms[a].step(&tick.setpoints[a], pd_dt_s);
+            for _ in 0..self.pd_substeps {
+                self.arms[a].step(&tick.setpoints[a], self.pd_dt_s);
             }
         }
+        self.observe(now_ns, out.mode, triggered, patient);
+        ControlFlow::Continue(())
+    }
+}
 
+impl Harness<'_> {
+    /// The learned predictor's feed: the executed path (in the data set's frame) and the MPs.
+    fn feed_horizons(&mut self, now_ns: u64, tick: &TickOutput, patient: &PatientLoop) {
+        let Some(f) = self.feed.as_mut() else { return };
+        let executed = std::array::from_fn(|a| self.anchors[a].unmap(patient.references()[a].target()));
+        let known = self.stream.mp.get(patient.controller().monitor_stats().s_last.unwrap_or(0) as usize);
+        let mp = known.map_or([MotionPrimitive::Idle; ARM_COUNT], |m| m.map(|x| x.unwrap_or(MotionPrimitive::Idle)));
+        f.after_tick(now_ns, tick.step.head_seq.unwrap_or(0), executed, mp);
+    }
+
+    /// The surgeon's intended pose at `now_ns` (mapped onto the arms), with its command index.
+    fn intended_at(&self, now_ns: u64) -> (usize, [ArmPose; ARM_COUNT]) {
+        let i = self.stream.seq_sent_by(now_ns).min(self.stream.len().saturating_sub(1));
+        let intended_trial = self.stream.poses.get(i).copied().unwrap_or(self.first);
+        (i, std::array::from_fn(|a| self.anchors[a].map(&intended_trial[a])))
+    }
+
+    /// After the robot moved: detection scoring, the trigger episode, the timer trace, the
+    /// sampled poses.
+    fn observe(&mut self, now_ns: u64, mode: Mode, triggered: bool, patient: &PatientLoop) {
+        let controller = patient.controller();
         let stats = controller.monitor_stats();
-        scorer.observe(
+        let delivery = self.delivery;
+        self.scorer.observe(
             &IterationView {
                 now_ns,
                 s_last: stats.s_last,
                 t_last_ns: stats.t_last_ns,
                 t_expected_ns: controller.t_expected_ns(),
                 triggered,
-                in_teleoperation: out.mode == Mode::Teleoperation,
+                in_teleoperation: mode == Mode::Teleoperation,
             },
             |s| delivery.is_dropped(s),
         );
-        let intended_at = |now_ns: u64| {
-            let i = stream.seq_sent_by(now_ns).min(stream.len().saturating_sub(1));
-            let intended_trial = stream.poses.get(i).copied().unwrap_or(first);
-            (i, std::array::from_fn(|a| anchors[a].map(&intended_trial[a])))
-        };
-        if triggered || out.mode != Mode::ShortTermRecovery {
-            episode.close();
+        if triggered || mode != Mode::ShortTermRecovery {
+            self.episode.close();
         }
-        if (triggered || episode.is_open()) && out.mode == Mode::ShortTermRecovery {
-            episode.push(std::array::from_fn(|a| arms[a].measured()), intended_at(now_ns).1);
+        if (triggered || self.episode.is_open()) && mode == Mode::ShortTermRecovery {
+            let intended = self.intended_at(now_ns).1;
+            self.episode.push(std::array::from_fn(|a| self.arms[a].measured()), intended);
         }
-        if let Some((from, to)) = trace_ns {
+        if let Some((from, to)) = self.trace_ns {
             if (from..to).contains(&now_ns) {
-                trace.push(TimerTracePoint {
+                self.trace.push(TimerTracePoint {
                     t_ns: now_ns,
                     t_switch_ms: controller.t_switch_ns() / 1e6,
                     t_expected_ms: controller.t_expected_ns() / 1e6,
@@ -323,32 +412,17 @@ pub fn run_session(
             }
         }
         // Samples stop with the stream: after the last packet the arm no longer follows anyone.
-        if k % sample_every == 0 && now_ns <= stream.send_ns(stream.len().saturating_sub(1)) {
-            let (i, intended) = intended_at(now_ns);
-            samples.push(Sample {
+        let last_send_ns = self.stream.send_ns(self.stream.len().saturating_sub(1));
+        if self.clock.index().is_multiple_of(self.sample_every) && now_ns <= last_send_ns {
+            let (i, intended) = self.intended_at(now_ns);
+            self.samples.push(Sample {
                 t_ns: now_ns,
-                mode: out.mode,
-                executed: std::array::from_fn(|a| arms[a].measured()),
+                mode,
+                executed: std::array::from_fn(|a| self.arms[a].measured()),
                 intended,
-                mp: stream.mp.get(i).copied().unwrap_or([None; ARM_COUNT]),
+                mp: self.stream.mp.get(i).copied().unwrap_or([None; ARM_COUNT]),
             });
         }
-    }
-    episode.close();
-    let controller = patient.controller();
-    SessionResult {
-        samples,
-        detection: scorer.counts,
-        cycles: scorer.cycles,
-        trigger_deviation: episode.errors,
-        counters: controller.counters().clone(),
-        time_in_mode_ns: controller.time_in_mode_ns(end_ns),
-        estops,
-        simulated_s: iterations as f64 * period_ns as f64 / 1e9,
-        wall_s: wall.elapsed().as_secs_f64(),
-        timer_trace: trace,
-        transitions,
-        horizon: controller.horizon_counters(),
     }
 }
 

@@ -114,7 +114,7 @@ fn loop_jitter_us(seconds: f64, with_model: bool, background: bool, frames: &[[A
         next += period_ns;
         let now = clock.now_ns();
         wake_ns.push(now);
-        patient.tick(now, &mut [], || [ArmPose::identity(); ARM_COUNT]);
+        patient.tick(&mut patient_core::tick_inputs::TickInputs::at(now), || [ArmPose::identity(); ARM_COUNT]);
         if next < clock.now_ns() {
             next = clock.now_ns();
         }

@@ -22,7 +22,6 @@ use patient_core::context::{ArmActivity, MotionContext};
 use patient_learned::live::{OnlineCounters, OnlineRecognizer};
 use patient_learned::recognizer::Recognizer;
 use patient_stack::config::RecognizerSettings;
-use patient_stack::frames::motion_context_record;
 
 use crate::model_thread::{self, FrameTimes, Periodic};
 use serde::Serialize;
@@ -160,7 +159,7 @@ fn frame(
     if let Ok(mut m) = links.recognized.lock() {
         *m = arms.map(|a| Some(a.mp));
     }
-    let record = motion_context_record(&ctx);
+    let record = teleop_record::records::RecognizedMpRecord::from(&ctx);
     let published = serde_json::to_vec(&record)
         .map_err(anyhow::Error::from)
         .and_then(|bytes| publisher.put(bytes).wait().map_err(|e| anyhow!("{e}")));

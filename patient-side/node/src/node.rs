@@ -17,6 +17,7 @@
 //! threads, the control loop, then the join and the summary.
 
 use std::collections::BTreeMap;
+use std::ops::ControlFlow;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver};
@@ -26,15 +27,17 @@ use anyhow::{anyhow, Context, Result};
 use patient_core::context::MotionContext;
 use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand, RecoveryController};
 use patient_core::horizon::Horizon;
+use patient_core::tick_inputs::{
+    RequestKind, SurgeonRequest, TickInputs, PATIENT_TICK, TICK_FORMAT_KEY, TICK_FORMAT_VERSION,
+};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::frames::{
-    horizon_record, mode_event_record, motion_context_record, world_from_base, ARM_FRAMES, TOOL_FRAMES,
-};
+use patient_stack::frames::{mode_event_record, world_from_base, ARM_FRAMES, TOOL_FRAMES};
+use patient_stack::runtime::{self, LoopIo};
 use patient_stack::tick::{PatientLoop, TickOutput};
 
 use crate::loop_timing::LoopTiming;
-use crate::{live_predictor, live_recognizer, resim};
+use crate::{live_predictor, live_recognizer};
 use serde_json::{json, Value};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::{open_session, ZenohOptions};
@@ -45,7 +48,7 @@ use teleop_protocol::wire::{Message, Mode, ModeEvent, RobotFeedback, ARM_COUNT, 
 use teleop_protocol::RateLimiter;
 use teleop_record::records::{
     self, AnchorArm, AnchorRecord, ArmStateRecord, CommandRecord, ExecutedRecord, LoopStartRecord, MalformedRecord,
-    MonitorRecord, PatientStateRecord, PoseRecord, ResetRecord, TickRecord,
+    MonitorRecord, PatientStateRecord, ResetRecord,
 };
 use teleop_record::{frame_transform, pose_in_frame, RecordSender, Recorder, RecorderThread};
 use zenoh::Wait;
@@ -65,8 +68,7 @@ pub struct NodeOptions {
 
 enum Input {
     Command(ReceivedCommand),
-    Reset { request_id: u32, recv_ns: u64 },
-    Abort { request_id: u32, recv_ns: u64 },
+    Request(SurgeonRequest),
 }
 
 #[derive(Clone, Copy)]
@@ -102,12 +104,13 @@ fn start_recording(opts: &NodeOptions, time_offset_ns: u64) -> Result<(Recording
     // Every key with the value it ran with (resim reads this; a file may leave keys out).
     meta.insert("config_effective_toml".into(), toml::to_string(&opts.config).unwrap_or_default());
     meta.insert("timer".into(), format!("{:?}", opts.config.timer.kind));
+    meta.insert(TICK_FORMAT_KEY.into(), TICK_FORMAT_VERSION.to_string());
     let mut rec = Recorder::create(path, time_offset_ns, meta)?;
     rec.add_topics(&[
         records::COMMAND_RECEIVED.channel(),
         records::COMMAND_EXECUTED.channel(),
         records::PATIENT_MODE_EVENT.channel(),
-        records::PATIENT_TICK.channel(),
+        PATIENT_TICK.channel(),
         records::LOOP_START.channel(),
         records::PATIENT_RESET.channel(),
         records::PATIENT_STATE.channel(),
@@ -211,22 +214,22 @@ fn subscribe_requests(
                 tracing::warn!(len = sample.payload().len(), key = %key_name, "ignoring an oversized payload");
                 return;
             }
-            let (input, request_id, time_ns) = match Message::decode(&sample.payload().to_bytes()) {
+            let (kind, request_id, time_ns) = match Message::decode(&sample.payload().to_bytes()) {
                 Ok(Message::ResetRequest(r)) if r.session_id == session_id => {
-                    (Input::Reset { request_id: r.request_id, recv_ns: now }, r.request_id, r.time_ns)
+                    (RequestKind::Reset, r.request_id, r.time_ns)
                 }
                 Ok(Message::AbortRequest(r)) if r.session_id == session_id => {
-                    (Input::Abort { request_id: r.request_id, recv_ns: now }, r.request_id, r.time_ns)
+                    (RequestKind::Abort, r.request_id, r.time_ns)
                 }
                 Ok(_) | Err(_) => {
                     tracing::warn!(key = %key_name, "ignoring a malformed or foreign request");
                     return;
                 }
             };
-            let abort = matches!(input, Input::Abort { .. });
+            let abort = kind == RequestKind::Abort;
             let record = ResetRecord { request_id: request_id.into(), time_ns, abort };
             rec.send(&records::PATIENT_RESET, now, record);
-            if tx.send(input).is_err() {
+            if tx.send(Input::Request(SurgeonRequest { request_id, kind })).is_err() {
                 undelivered.fetch_add(1, Ordering::Relaxed);
             }
         })
@@ -444,10 +447,6 @@ struct LoopOutcome {
     transitions: TransitionLog,
     /// Resident memory when the control loop started, KiB (Linux; `None` elsewhere).
     rss_kb_start: Option<u64>,
-    resets_received: u64,
-    /// Request ids seen before (a console's retries), ignored: a request acts at most once.
-    requests_repeated: u64,
-    recent_requests: RecentRequestIds,
     mode_events_undelivered: u64,
     /// Long-Term Recovery episodes begun, and the last one's end record (plan, safe state).
     long_term_episodes: u64,
@@ -456,8 +455,8 @@ struct LoopOutcome {
     timing: LoopTiming,
 }
 
-/// The control loop (this thread): inputs → [`PatientLoop::tick`] → setpoints, status, mode
-/// events and records, every control period until `stop` or the deadline.
+/// The control loop (this thread): the runtime ([`patient_stack::runtime`]) with the live
+/// adapter, every control period until `stop` or the deadline.
 fn control_loop(
     opts: &NodeOptions,
     inputs: &Inputs,
@@ -473,241 +472,237 @@ fn control_loop(
     patient.start(start_ns);
     recording.send(&records::LOOP_START, start_ns, LoopStartRecord { start_ns });
     let period_ns = cfg.control_period_us * 1000;
-    let mut next = start_ns;
-    let mut packets: Vec<ReceivedCommand> = Vec::with_capacity(64);
-    let mut out = LoopOutcome {
-        patient,
+    let mut live = Live {
+        session_id: opts.session_id,
+        inputs,
+        clock,
+        home,
+        sh,
+        recording,
+        mode_tx,
+        period_ns,
+        next_ns: start_ns,
+        first: true,
+        deadline_ns: opts.duration_s.map(|d| start_ns + (d * 1e9) as u64),
+        timing: LoopTiming::new(period_ns),
         start_ns,
-        end_ns: start_ns,
         transitions: TransitionLog::default(),
-        rss_kb_start: rss_kb(),
-        resets_received: 0,
-        requests_repeated: 0,
-        recent_requests: RecentRequestIds::default(),
         mode_events_undelivered: 0,
         long_term_episodes: 0,
         long_term_last: None,
-        timing: LoopTiming::new(period_ns),
+        fault_log: RateLimiter::new(1_000_000_000),
+        last_monitor_record_ns: 0,
     };
-    let mut fault_log = RateLimiter::new(1_000_000_000);
-    let mut last_monitor_record = 0u64;
-    let deadline_ns = opts.duration_s.map(|d| start_ns + (d * 1e9) as u64);
-    while !sh.stop.load(Ordering::Relaxed) {
-        let now = clock.now_ns();
-        out.timing.woke(next, now);
-        next += period_ns;
-        if deadline_ns.is_some_and(|d| now >= d) {
-            break;
+    let rss_kb_start = rss_kb();
+    runtime::run(&mut patient, &mut live);
+    LoopOutcome {
+        patient,
+        start_ns,
+        end_ns: clock.now_ns(),
+        transitions: live.transitions,
+        rss_kb_start,
+        mode_events_undelivered: live.mode_events_undelivered,
+        long_term_episodes: live.long_term_episodes,
+        long_term_last: live.long_term_last,
+        timing: live.timing,
+    }
+}
+
+/// The live node as the runtime's adapter: the monotonic clock sleeping to each deadline
+/// (no catching up after an overrun), the inputs the Zenoh callbacks and the model threads
+/// left, the PD thread as the robot, and the tick's results published and recorded.
+struct Live<'a> {
+    session_id: u32,
+    inputs: &'a Inputs,
+    clock: MonotonicClock,
+    home: ArmPose,
+    sh: &'a Shared,
+    recording: &'a Recording,
+    mode_tx: &'a mpsc::Sender<ModeEvent>,
+    period_ns: u64,
+    /// The next tick's deadline.
+    next_ns: u64,
+    first: bool,
+    deadline_ns: Option<u64>,
+    timing: LoopTiming,
+    start_ns: u64,
+    transitions: TransitionLog,
+    mode_events_undelivered: u64,
+    long_term_episodes: u64,
+    long_term_last: Option<Value>,
+    fault_log: RateLimiter,
+    last_monitor_record_ns: u64,
+}
+
+impl LoopIo for Live<'_> {
+    fn next_tick(&mut self) -> Option<u64> {
+        if !std::mem::take(&mut self.first) {
+            self.next_ns = self.next_ns.max(self.clock.now_ns());
+            sleep_until(self.clock.instant_at(self.next_ns), 0);
         }
-        let (resets, aborts) = drain_inputs(&inputs.rx, &mut packets, &mut out);
-        let consumed = if recording.on() { resim::tick_packets(&packets) } else { Vec::new() };
-        let context = sh.context_slot.try_lock().ok().and_then(|mut slot| slot.take());
-        if let Some(ctx) = context {
-            out.patient.set_motion_context(ctx);
+        if self.sh.stop.load(Ordering::Relaxed) {
+            return None;
         }
-        let horizon = sh.horizon_slot.try_lock().ok().and_then(|mut slot| slot.take());
-        let horizon_record = horizon.map(|h| {
-            let record = recording.on().then(|| horizon_record(&h));
-            out.patient.offer_horizon(h);
-            record
-        });
-        let tick = out
-            .patient
-            .tick(now, &mut packets, || sh.robot_state.lock().map(|s| s.measured).unwrap_or([home; ARM_COUNT]));
-        publish_tick(&tick, now, opts.session_id, sh, recording, mode_tx, &mut out);
-        sh.resets_honoured.store(out.patient.controller().counters().resets_honoured, Ordering::Relaxed);
+        let now = self.clock.now_ns();
+        self.timing.woke(self.next_ns, now);
+        self.next_ns += self.period_ns;
+        self.deadline_ns.is_none_or(|d| now < d).then_some(now)
+    }
+
+    /// Everything that arrived since the last tick: packets and requests from the Zenoh
+    /// callbacks, the recognizer's and the predictor's newest outputs from their slots (taken
+    /// without waiting).
+    fn gather(&mut self, inputs: &mut TickInputs) {
+        while let Ok(input) = self.inputs.rx.try_recv() {
+            match input {
+                Input::Command(c) => inputs.packets.push(c),
+                Input::Request(r) => inputs.requests.push(r),
+            }
+        }
+        inputs.motion_context = self.sh.context_slot.try_lock().ok().and_then(|mut slot| slot.take());
+        let horizon = self.sh.horizon_slot.try_lock().ok().and_then(|mut slot| slot.take());
+        inputs.horizons.extend(horizon);
+    }
+
+    fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
+        self.sh.robot_state.lock().map(|s| s.measured).unwrap_or([self.home; ARM_COUNT])
+    }
+
+    fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &mut PatientLoop) -> ControlFlow<()> {
+        let now = inputs.now_ns;
+        log_requests(inputs, tick);
+        self.publish_tick(tick, now, patient);
+        self.sh.resets_honoured.store(patient.controller().counters().resets_honoured, Ordering::Relaxed);
         if let Some(f) = &tick.step.fault {
-            if let Some(suppressed) = fault_log.allow(now) {
+            if let Some(suppressed) = self.fault_log.allow(now) {
                 tracing::warn!(fault = %f, suppressed, "predictor fault: fell back to a safer behaviour");
             }
         }
         let s = &tick.step;
         if s.origin != CommandOrigin::Hold {
             let executed = ExecutedRecord::new(s.mode.name(), s.origin.name(), s.head_seq, &s.delta);
-            recording.send(&records::COMMAND_EXECUTED, now, executed);
+            self.recording.send(&records::COMMAND_EXECUTED, now, executed);
         }
-        let reanchored_at = tick.measured.map(|m| m.each_ref().map(PoseRecord::from));
-        recording.send(
-            &records::PATIENT_TICK,
-            now,
-            TickRecord {
-                now_ns: now,
-                packets: consumed,
-                resets,
-                aborts,
-                reanchored_at,
-                motion_context: context.as_ref().map(motion_context_record),
-                horizon: horizon_record.flatten(),
-            },
-        );
-        if now.saturating_sub(last_monitor_record) >= MONITOR_RECORD_PERIOD_NS {
-            last_monitor_record = now;
-            record_monitor(recording, now, out.patient.controller(), s.mode);
+        if self.recording.on() {
+            self.recording.send(&PATIENT_TICK, now, inputs.clone());
         }
-        let now2 = clock.now_ns();
-        if next < now2 {
-            next = now2;
+        if now.saturating_sub(self.last_monitor_record_ns) >= MONITOR_RECORD_PERIOD_NS {
+            self.last_monitor_record_ns = now;
+            record_monitor(self.recording, now, patient.controller(), s.mode);
         }
-        sleep_until(clock.instant_at(next), 0);
+        ControlFlow::Continue(())
     }
-    out.end_ns = clock.now_ns();
-    out
 }
 
-/// The request ids (reset or abort) that reached the loop lately. A console re-sends a
-/// request with the same id until the patient acknowledges it
-/// (`master_console::requests`), so an id acts at most once: a retry that comes late
-/// cannot release a later E-Stop. The console's ids start at a random base per run.
-#[derive(Default)]
-struct RecentRequestIds {
-    ring: [Option<(u32, bool)>; Self::KEPT],
-    next: usize,
-}
-
-impl RecentRequestIds {
-    /// Ids remembered, per kind together: far more than the retries in flight at once.
-    const KEPT: usize = 32;
-
-    /// Whether `(request_id, abort)` is new; remembers it.
-    fn first_time(&mut self, request_id: u32, abort: bool) -> bool {
-        if self.ring.contains(&Some((request_id, abort))) {
-            return false;
+/// The surgeon's requests of a tick: those that acted, and the repeats (a console's retries).
+fn log_requests(inputs: &TickInputs, tick: &TickOutput) {
+    for r in &tick.requests_taken {
+        match r.kind {
+            RequestKind::Reset => tracing::info!(request_id = r.request_id, "surgeon reset request"),
+            RequestKind::Abort => tracing::warn!(request_id = r.request_id, "surgeon abort of the autonomy"),
         }
-        self.ring[self.next] = Some((request_id, abort));
-        self.next = (self.next + 1) % Self::KEPT;
-        true
+    }
+    let repeated = inputs.requests.len() - tick.requests_taken.len();
+    if repeated > 0 {
+        tracing::debug!(repeated, "repeated surgeon requests (retries), ignored");
     }
 }
 
 /// How often the network monitor's statistics are recorded.
 const MONITOR_RECORD_PERIOD_NS: u64 = 100_000_000;
 
-/// Takes every input that arrived since the last tick; returns the resets among them.
-/// Hands the inputs to the loop: packets into `packets`, resets and aborts to the controller;
-/// returns how many of each (the tick record keeps them for resim).
-fn drain_inputs(rx: &Receiver<Input>, packets: &mut Vec<ReceivedCommand>, out: &mut LoopOutcome) -> (u32, u32) {
-    packets.clear();
-    let (mut resets, mut aborts) = (0u32, 0u32);
-    while let Ok(input) = rx.try_recv() {
-        match input {
-            Input::Command(c) => packets.push(c),
-            Input::Reset { request_id, recv_ns } => {
-                out.resets_received += 1;
-                if !out.recent_requests.first_time(request_id, false) {
-                    out.requests_repeated += 1;
-                    tracing::debug!(request_id, "a repeated reset request (a retry), ignored");
-                    continue;
-                }
-                resets += 1;
-                tracing::info!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon reset request");
-                out.patient.request_reset();
-            }
-            Input::Abort { request_id, recv_ns } => {
-                if !out.recent_requests.first_time(request_id, true) {
-                    out.requests_repeated += 1;
-                    tracing::debug!(request_id, "a repeated abort request (a retry), ignored");
-                    continue;
-                }
-                aborts += 1;
-                tracing::warn!(request_id, recv_ms = recv_ns / 1_000_000, "surgeon abort of the autonomy");
-                out.patient.request_abort();
-            }
+impl Live<'_> {
+    /// Hands a tick's results on: setpoints to the robot, status to feedback, anchors,
+    /// long-term recovery's plan and verdict, and mode events to the recording and the
+    /// mode-event publisher.
+    fn publish_tick(&mut self, tick: &TickOutput, now: u64, patient: &PatientLoop) {
+        let s = &tick.step;
+        if let Some(stream_id) = s.new_stream {
+            tracing::warn!(
+                stream_id = format!("{stream_id:016x}"),
+                "a new console stream (the console restarted): following it, re-synchronised"
+            );
         }
+        let targets: [ArmPose; ARM_COUNT] = std::array::from_fn(|a| *patient.references()[a].target());
+        if let Some(base_seq) = s.anchor_base_seq {
+            let arms = targets.iter().map(|p| AnchorArm { position_m: p.position_m.into() }).collect();
+            self.recording.send(&records::ANCHOR, now, AnchorRecord { base_seq, arms });
+        }
+        if let Ok(mut sp) = self.sh.setpoints.lock() {
+            *sp = tick.setpoints;
+        }
+        if let Ok(mut st) = self.sh.status.lock() {
+            st.mode = s.mode;
+            st.head_seq = s.head_seq.unwrap_or(0);
+            st.reference = targets;
+            let stats = patient.controller().monitor_stats();
+            st.command_period_ns = (stats.samples > 0 && stats.median_ns > 0.0).then(|| stats.median_ns.round() as u64);
+            st.t_switch_ns = (stats.samples > 0).then(|| patient.controller().t_switch_ns());
+            st.last_packet_ns = stats.t_last_ns;
+        }
+        self.record_long_term(tick, now, patient);
+        self.publish_transitions(tick, now);
     }
-    (resets, aborts)
-}
 
-/// Hands a tick's results on: setpoints to the robot, status to feedback, anchors and mode
-/// events to the recording and the mode-event publisher.
-fn publish_tick(
-    tick: &TickOutput,
-    now: u64,
-    session_id: u32,
-    sh: &Shared,
-    recording: &Recording,
-    mode_tx: &mpsc::Sender<ModeEvent>,
-    out: &mut LoopOutcome,
-) {
-    let s = &tick.step;
-    if let Some(stream_id) = s.new_stream {
-        tracing::warn!(
-            stream_id = format!("{stream_id:016x}"),
-            "a new console stream (the console restarted): following it, re-synchronised"
-        );
-    }
-    let targets: [ArmPose; ARM_COUNT] = std::array::from_fn(|a| *out.patient.references()[a].target());
-    if let Some(base_seq) = s.anchor_base_seq {
-        let arms = targets.iter().map(|p| AnchorArm { position_m: p.position_m.into() }).collect();
-        recording.send(&records::ANCHOR, now, AnchorRecord { base_seq, arms });
-    }
-    if let Ok(mut sp) = sh.setpoints.lock() {
-        *sp = tick.setpoints;
-    }
-    if let Ok(mut st) = sh.status.lock() {
-        st.mode = s.mode;
-        st.head_seq = s.head_seq.unwrap_or(0);
-        st.reference = targets;
-        let stats = out.patient.controller().monitor_stats();
-        st.command_period_ns = (stats.samples > 0 && stats.median_ns > 0.0).then(|| stats.median_ns.round() as u64);
-        st.t_switch_ns = (stats.samples > 0).then(|| out.patient.controller().t_switch_ns());
-        st.last_packet_ns = stats.t_last_ns;
-    }
-    record_long_term(tick, now, recording, out);
-    for t in &s.transitions {
-        let event_seq = out.transitions.push(*t);
-        let ev = ModeEvent {
-            session_id,
-            event_seq,
-            time_ns: t.time_ns,
-            from: t.from,
-            to: t.to,
-            reason: t.reason,
-            head_seq: t.head_seq.unwrap_or(0),
-        };
-        if mode_tx.send(ev).is_err() {
-            out.mode_events_undelivered += 1;
-        }
-        recording.send(&records::PATIENT_MODE_EVENT, now, mode_event_record(t, event_seq));
-        let t_s = (t.time_ns - out.start_ns) as f64 / 1e9;
-        if Mode::is_short_term_excursion(t.from, t.to) {
-            tracing::debug!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
-        } else {
-            tracing::info!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
+    /// Every mode transition of the tick: numbered, handed to the mode-event publisher,
+    /// recorded and logged (short-term excursions at debug level).
+    fn publish_transitions(&mut self, tick: &TickOutput, now: u64) {
+        for t in &tick.step.transitions {
+            let event_seq = self.transitions.push(*t);
+            let ev = ModeEvent {
+                session_id: self.session_id,
+                event_seq,
+                time_ns: t.time_ns,
+                from: t.from,
+                to: t.to,
+                reason: t.reason,
+                head_seq: t.head_seq.unwrap_or(0),
+            };
+            if self.mode_tx.send(ev).is_err() {
+                self.mode_events_undelivered += 1;
+            }
+            self.recording.send(&records::PATIENT_MODE_EVENT, now, mode_event_record(t, event_seq));
+            let t_s = (t.time_ns - self.start_ns) as f64 / 1e9;
+            if Mode::is_short_term_excursion(t.from, t.to) {
+                tracing::debug!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
+            } else {
+                tracing::info!(from = t.from.name(), to = t.to.name(), reason = ?t.reason, t_s, "mode change");
+            }
         }
     }
-}
 
-/// Long-term recovery's plan when it starts and its safe state when it ends: recorded on
-/// `/patient/long_term`, logged, and kept for the summary.
-fn record_long_term(tick: &TickOutput, now: u64, recording: &Recording, out: &mut LoopOutcome) {
-    let began = tick.step.transitions.iter().any(|t| t.to == Mode::LongTermRecovery);
-    if !began && tick.safe_state.is_none() {
-        return;
-    }
-    let plan = out.patient.controller().long_term_report();
-    let steps = plan.as_ref().map_or(String::new(), |p| {
-        p.steps.iter().map(|s| format!("{} (arm {}, {})", s.mp, s.arm, s.model)).collect::<Vec<_>>().join(" > ")
-    });
-    if began {
-        out.long_term_episodes += 1;
-        let fallback = plan.as_ref().and_then(|p| p.fallback_reason.clone());
-        tracing::info!(plan = %steps, fallback = ?fallback, "long-term recovery: plan");
-        recording.send(&records::LONG_TERM, now, json!({"event": "plan", "plan": plan}));
-    }
-    if let Some(safe) = tick.safe_state {
-        let time_to_safe_state_s =
-            plan.as_ref().and_then(|p| p.ended_ns.map(|e| e.saturating_sub(p.started_ns) as f64 / 1e9));
-        tracing::info!(reached = safe.reached(), failed = ?safe.failures(), time_to_safe_state_s, "long-term recovery: safe state checked");
-        let end = json!({
-            "event": "end",
-            "safe_state_reached": safe.reached(),
-            "safe_state": safe,
-            "failed": safe.failures(),
-            "time_to_safe_state_s": time_to_safe_state_s,
-            "plan": plan,
+    /// Long-term recovery's plan when it starts and its safe state when it ends: recorded on
+    /// `/patient/long_term`, logged, and kept for the summary.
+    fn record_long_term(&mut self, tick: &TickOutput, now: u64, patient: &PatientLoop) {
+        let began = tick.step.transitions.iter().any(|t| t.to == Mode::LongTermRecovery);
+        if !began && tick.safe_state.is_none() {
+            return;
+        }
+        let plan = patient.controller().long_term_report();
+        let steps = plan.as_ref().map_or(String::new(), |p| {
+            p.steps.iter().map(|s| format!("{} (arm {}, {})", s.mp, s.arm, s.model)).collect::<Vec<_>>().join(" > ")
         });
-        recording.send(&records::LONG_TERM, now, end.clone());
-        out.long_term_last = Some(end);
+        if began {
+            self.long_term_episodes += 1;
+            let fallback = plan.as_ref().and_then(|p| p.fallback_reason.clone());
+            tracing::info!(plan = %steps, fallback = ?fallback, "long-term recovery: plan");
+            self.recording.send(&records::LONG_TERM, now, json!({"event": "plan", "plan": plan}));
+        }
+        if let Some(safe) = tick.safe_state {
+            let time_to_safe_state_s =
+                plan.as_ref().and_then(|p| p.ended_ns.map(|e| e.saturating_sub(p.started_ns) as f64 / 1e9));
+            tracing::info!(reached = safe.reached(), failed = ?safe.failures(), time_to_safe_state_s, "long-term recovery: safe state checked");
+            let end = json!({
+                "event": "end",
+                "safe_state_reached": safe.reached(),
+                "safe_state": safe,
+                "failed": safe.failures(),
+                "time_to_safe_state_s": time_to_safe_state_s,
+                "plan": plan,
+            });
+            self.recording.send(&records::LONG_TERM, now, end.clone());
+            self.long_term_last = Some(end);
+        }
     }
 }
 
@@ -946,8 +941,8 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "feedback_publish_failed": tc.feedback_failed,
         "mode_events_publish_failed": tc.mode_events_failed + o.mode_events_undelivered,
         "records_dropped": recording.dropped(),
-        "resets_received": o.resets_received,
-        "requests_repeated": o.requests_repeated,
+        "resets_received": o.patient.request_counters().resets_received,
+        "requests_repeated": o.patient.request_counters().repeated,
         "recognizer": tc.recognizer,
         "motion_context_refused": controller.motion_context().refused,
         "horizon_predictor": tc.predictor,
@@ -958,23 +953,4 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         "rss_kb_end": rss_kb(),
         "recording": opts.record.as_ref().map(|p| p.display().to_string()),
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::RecentRequestIds;
-
-    #[test]
-    fn a_request_id_acts_once_per_kind() {
-        let mut seen = RecentRequestIds::default();
-        assert!(seen.first_time(7, false));
-        assert!(!seen.first_time(7, false), "a retry of reset 7");
-        assert!(seen.first_time(7, true), "abort 7 is another request");
-        assert!(seen.first_time(8, false));
-        // After KEPT other ids, the oldest is forgotten (ids are never reused that soon).
-        for id in 100..100 + RecentRequestIds::KEPT as u32 {
-            assert!(seen.first_time(id, false));
-        }
-        assert!(seen.first_time(7, false));
-    }
 }

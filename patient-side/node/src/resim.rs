@@ -1,81 +1,33 @@
 //! `patient-side resim`: the determinism gate. A live session's recording holds every
-//! control iteration's inputs (`/patient/tick`: the time, the packets it consumed, the resets
-//! it was asked for, the measured poses it re-anchored at). Resim feeds them, in order,
-//! through the same [`PatientLoop::tick`] in virtual time and compares what comes out with
-//! what the live node recorded: every executed command and every mode transition, bit for
-//! bit.
+//! control iteration's inputs (`/patient/tick`: the [`TickInputs`] themselves: the time, the
+//! packets and surgeon requests it consumed, the recognizer's and predictor's outputs it
+//! took, the measured poses it read). Resim is the runtime's replay adapter: it feeds them,
+//! in order, through the same [`PatientLoop::tick`] in virtual time and compares what comes
+//! out with what the live node recorded: every executed command and every mode transition,
+//! bit for bit.
 //!
-//! The records are the typed ones of `teleop_record::records` (`PATIENT_TICK`,
-//! `COMMAND_EXECUTED`, `PATIENT_MODE_EVENT`, `LOOP_START`), the same types the live node writes.
+//! The records are the typed ones the live node writes (`PATIENT_TICK` of
+//! `patient_core::tick_inputs`; `COMMAND_EXECUTED`, `PATIENT_MODE_EVENT`, `LOOP_START` of
+//! `teleop_record::records`).
 
 use std::path::Path;
 
+use std::ops::ControlFlow;
+
 use anyhow::{anyhow, Context, Result};
-use patient_core::context::MotionContext;
-use patient_core::controller::{CommandOrigin, ReceivedCommand};
+use patient_core::controller::CommandOrigin;
+use patient_core::tick_inputs::{TickInputs, PATIENT_TICK, TICK_FORMAT_KEY, TICK_FORMAT_VERSION};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::frames::{horizon_of, mode_event_record, motion_context_of};
-use patient_stack::tick::PatientLoop;
+use patient_stack::frames::mode_event_record;
+use patient_stack::runtime::{self, LoopIo};
+use patient_stack::tick::{PatientLoop, TickOutput};
 use serde::{Deserialize, Serialize};
 use serde_json::{json, Value};
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
-use teleop_record::records::{self, CommandRecord, ExecutedRecord, ModeEventRecord, TickPacket, TickRecord};
+use teleop_record::records::{self, ExecutedRecord, ModeEventRecord};
 use teleop_record::{read_recording, RecordingContents};
-
-/// The packets an iteration consumed, as its tick record holds them.
-pub fn tick_packets(packets: &[ReceivedCommand]) -> Vec<TickPacket> {
-    packets
-        .iter()
-        .map(|p| TickPacket {
-            recv_ns: p.recv_ns,
-            session_id: p.command.session_id,
-            command: CommandRecord::new(&p.command, None),
-        })
-        .collect()
-}
-
-/// One recorded iteration's inputs, decoded.
-struct TickInput {
-    now_ns: u64,
-    packets: Vec<ReceivedCommand>,
-    resets: u32,
-    aborts: u32,
-    reanchored_at: Option<[ArmPose; ARM_COUNT]>,
-    motion_context: Option<MotionContext>,
-    horizon: Option<patient_core::horizon::Horizon>,
-}
-
-/// Decodes a tick record, `None` if a command or pose in it is not valid.
-fn tick_input(t: &TickRecord) -> Option<TickInput> {
-    let packets = t
-        .packets
-        .iter()
-        .map(|p| Some(ReceivedCommand { recv_ns: p.recv_ns, command: p.command.to_command(p.session_id)? }))
-        .collect::<Option<Vec<_>>>()?;
-    let reanchored_at = match &t.reanchored_at {
-        None => None,
-        Some([a, b]) => Some([a.to_pose()?, b.to_pose()?]),
-    };
-    let motion_context = match &t.motion_context {
-        None => None,
-        Some(r) => Some(motion_context_of(r)?),
-    };
-    let horizon = match &t.horizon {
-        None => None,
-        Some(r) => Some(horizon_of(r)?),
-    };
-    Some(TickInput {
-        now_ns: t.now_ns,
-        packets,
-        resets: t.resets,
-        aborts: t.aborts,
-        reanchored_at,
-        motion_context,
-        horizon,
-    })
-}
 
 /// One output of the loop, in the form the live node recorded it. Records compare by value:
 /// every float bit for bit.
@@ -148,53 +100,99 @@ pub fn resim(path: &Path) -> Result<ResimReport> {
             records::LOOP_START.name
         )
     })?;
+    check_tick_format(path, &rec)?;
     let home = SimulatedArm::new(cfg.robot.clone()).measured();
     let mut patient = PatientLoop::new(&cfg, session_id, [home; ARM_COUNT]);
     patient.start(start_ns);
-
-    let mut produced = Vec::new();
-    let mut ticks = 0u64;
-    let mut missing_measured = 0u64;
-    for (i, tick) in rec.records(&records::PATIENT_TICK).enumerate() {
-        let (_, tick) = tick.with_context(|| path.display().to_string())?;
-        let mut input = tick_input(&tick)
-            .ok_or_else(|| anyhow!("{}: tick record {i} holds an invalid command or pose", path.display()))?;
-        for _ in 0..input.resets {
-            patient.request_reset();
-        }
-        for _ in 0..input.aborts {
-            patient.request_abort();
-        }
-        if let Some(ctx) = input.motion_context {
-            patient.set_motion_context(ctx);
-        }
-        if let Some(h) = input.horizon.take() {
-            patient.offer_horizon(h);
-        }
-        let recorded_measured = input.reanchored_at;
-        let out = patient.tick(input.now_ns, &mut input.packets, || {
-            recorded_measured.unwrap_or_else(|| {
-                missing_measured += 1;
-                [home; ARM_COUNT]
-            })
-        });
-        ticks += 1;
-        let s = &out.step;
-        // In the order the live node records them: a tick's transitions, then its command.
-        for t in &s.transitions {
-            produced.push(Output::Transition { time_ns: t.time_ns, record: mode_event_record(t, 0) });
-        }
-        if s.origin != CommandOrigin::Hold {
-            let record = ExecutedRecord::new(s.mode.name(), s.origin.name(), s.head_seq, &s.delta);
-            produced.push(Output::Executed { time_ns: input.now_ns, record });
-        }
+    let mut io = Replay {
+        ticks: Box::new(rec.records(&PATIENT_TICK)),
+        current: None,
+        error: None,
+        home,
+        missing_measured: 0,
+        produced: Vec::new(),
+    };
+    let ticks = runtime::run(&mut patient, &mut io);
+    let Replay { error, missing_measured, produced, .. } = io;
+    if let Some(e) = error {
+        return Err(e).with_context(|| path.display().to_string());
     }
     if missing_measured > 0 {
         tracing::warn!(missing_measured, "resim re-anchored where the live node did not");
     }
     let time_offset_ns = rec.metadata.get("time_offset_ns").and_then(|s| s.parse().ok()).unwrap_or(0);
     let recorded = recorded_outputs(&rec, time_offset_ns).with_context(|| path.display().to_string())?;
-    Ok(compare(path, recorded, produced, ticks, rec.truncated))
+    Ok(compare(path, recorded, produced, ticks, rec.truncated.clone()))
+}
+
+/// Refuses a recording whose tick records have another shape than this build reads
+/// ([`TICK_FORMAT_VERSION`]): replayed, it would differ for that reason alone.
+fn check_tick_format(path: &Path, rec: &RecordingContents) -> Result<()> {
+    let version = rec.metadata.get(TICK_FORMAT_KEY).map_or(Ok(1), |v| v.parse::<u32>());
+    match version {
+        Ok(v) if v == TICK_FORMAT_VERSION => Ok(()),
+        Ok(v) => Err(anyhow!(
+            "{}: its {} records are of format {v}, this patient-side reads format {TICK_FORMAT_VERSION}: \
+             resim it with the patient-side that recorded it",
+            path.display(),
+            PATIENT_TICK.name
+        )),
+        Err(e) => Err(anyhow!("{}: metadata {TICK_FORMAT_KEY} is not a number: {e}", path.display())),
+    }
+}
+
+/// A recording as the runtime's adapter: the recorded ticks' times are the clock, their
+/// inputs the input source, their measured poses the robot; the outputs are collected to be
+/// compared with what the live node recorded.
+struct Replay<'a> {
+    ticks: Box<dyn Iterator<Item = Result<(u64, TickInputs), teleop_record::RecordError>> + 'a>,
+    current: Option<TickInputs>,
+    /// The first tick record that could not be read; the replay stops there.
+    error: Option<teleop_record::RecordError>,
+    home: ArmPose,
+    /// Ticks that needed measured poses their record does not hold.
+    missing_measured: u64,
+    produced: Vec<Output>,
+}
+
+impl LoopIo for Replay<'_> {
+    fn next_tick(&mut self) -> Option<u64> {
+        match self.ticks.next()? {
+            Ok((_, inputs)) => {
+                let now_ns = inputs.now_ns;
+                self.current = Some(inputs);
+                Some(now_ns)
+            }
+            Err(e) => {
+                self.error = Some(e);
+                None
+            }
+        }
+    }
+
+    fn gather(&mut self, inputs: &mut TickInputs) {
+        if let Some(recorded) = self.current.take() {
+            *inputs = recorded;
+        }
+    }
+
+    fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
+        self.missing_measured += 1;
+        [self.home; ARM_COUNT]
+    }
+
+    fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, _: &mut PatientLoop) -> ControlFlow<()> {
+        let s = &out.step;
+        // In the order the live node records them: a tick's transitions, then its command.
+        for t in &s.transitions {
+            self.produced.push(Output::Transition { time_ns: t.time_ns, record: mode_event_record(t, 0) });
+        }
+        if s.origin != CommandOrigin::Hold {
+            let record = ExecutedRecord::new(s.mode.name(), s.origin.name(), s.head_seq, &s.delta);
+            self.produced.push(Output::Executed { time_ns: inputs.now_ns, record });
+        }
+        ControlFlow::Continue(())
+    }
 }
 
 fn compare(
@@ -234,6 +232,8 @@ fn compare(
 mod tests {
     use super::*;
     use nalgebra::UnitQuaternion;
+    use patient_core::controller::ReceivedCommand;
+    use patient_core::tick_inputs::{RequestKind, SurgeonRequest};
     use std::collections::BTreeMap;
     use teleop_protocol::pose::BimanualDelta;
     use teleop_protocol::wire::{flags, SurgeonCommand};
@@ -264,14 +264,19 @@ mod tests {
     }
 
     /// Records a loop the way the live node does: 2 s of 500 Hz packets, a 3 s silence
-    /// (Long-Term Recovery, E-Stop), a reset, 1 s more. `tamper` may alter one executed record.
+    /// (Long-Term Recovery, E-Stop), a reset (sent twice with one id, as a console retries),
+    /// 1 s more. `tamper` may alter one executed record.
     fn record_session(path: &Path, tamper: Option<usize>, horizons: Horizons) {
         let mut cfg = PatientConfig::default();
         if horizons != Horizons::Off {
             cfg.predictor.short_term = &patient_stack::registry::TRANSFORMER;
         }
         let toml = toml::to_string(&cfg).unwrap();
-        let meta = BTreeMap::from([("config_toml".to_string(), toml), ("session_id".to_string(), "1".to_string())]);
+        let meta = BTreeMap::from([
+            ("config_toml".to_string(), toml),
+            ("session_id".to_string(), "1".to_string()),
+            (TICK_FORMAT_KEY.to_string(), TICK_FORMAT_VERSION.to_string()),
+        ]);
         let mut rec = Recorder::create(path, 5_000, meta).unwrap();
         let home = SimulatedArm::new(cfg.robot.clone()).measured();
         let mut patient = PatientLoop::new(&cfg, 1, [home; ARM_COUNT]);
@@ -281,8 +286,8 @@ mod tests {
         let (mut seq, mut executed) = (0u64, 0usize);
         for k in 1..6000u64 {
             let now = start + k * MS;
+            let mut inputs = TickInputs::at(now);
             let sending = !(2000..=5200).contains(&k);
-            let mut packets = Vec::new();
             if sending && k % 2 == 0 {
                 let mut delta = BimanualDelta::zero();
                 delta.arms[0].delta_position_m.x = 1e-5 * ((k as f64) * 0.01).sin();
@@ -295,21 +300,16 @@ mod tests {
                     flags: flags::PEDAL_ENGAGED,
                     delta,
                 };
-                packets.push(ReceivedCommand { recv_ns: now - 300_000, command });
+                inputs.packets.push(ReceivedCommand { recv_ns: now - 300_000, command });
                 seq += 1;
             }
-            let resets = u32::from(k == 5100);
-            if resets > 0 {
-                patient.request_reset();
+            if k == 5100 || k == 5101 {
+                inputs.requests.push(SurgeonRequest { request_id: 77, kind: RequestKind::Reset });
             }
-            let consumed = tick_packets(&packets);
-            let mut horizon = None;
             if horizons != Horizons::Off && k % 33 == 0 {
-                let h = drifting_horizon(patient.controller().head_seq().unwrap_or(0));
-                horizon = (horizons == Horizons::Recorded).then(|| patient_stack::frames::horizon_record(&h));
-                patient.offer_horizon(h);
+                inputs.horizons.push(drifting_horizon(patient.controller().head_seq().unwrap_or(0)));
             }
-            let out = patient.tick(now, &mut packets, || [home; ARM_COUNT]);
+            let out = patient.tick(&mut inputs, || [home; ARM_COUNT]);
             for (i, t) in out.step.transitions.iter().enumerate() {
                 rec.record(&records::PATIENT_MODE_EVENT, now, &mode_event_record(t, i as u32 + 7)).unwrap();
             }
@@ -323,17 +323,10 @@ mod tests {
                 rec.record(&records::COMMAND_EXECUTED, now, &v).unwrap();
                 executed += 1;
             }
-            let reanchored_at = out.measured.map(|m| m.each_ref().map(records::PoseRecord::from));
-            let tick = TickRecord {
-                now_ns: now,
-                packets: consumed,
-                resets,
-                aborts: 0,
-                reanchored_at,
-                motion_context: None,
-                horizon,
-            };
-            rec.record(&records::PATIENT_TICK, now, &tick).unwrap();
+            if horizons == Horizons::Unrecorded {
+                inputs.horizons.clear();
+            }
+            rec.record(&PATIENT_TICK, now, &inputs).unwrap();
         }
         rec.finish().unwrap();
     }
@@ -364,13 +357,28 @@ mod tests {
         assert!(r.identical, "{r:#?}");
         assert!(r.executed_commands > 1000 && r.transitions >= 4, "{r:#?}");
         let rec = read_recording(&with).unwrap();
-        let ticks: Vec<TickRecord> = rec.records(&records::PATIENT_TICK).map(|t| t.unwrap().1).collect();
-        assert!(ticks.iter().filter(|t| t.horizon.is_some()).count() > 100);
+        let ticks: Vec<TickInputs> = rec.records(&PATIENT_TICK).map(|t| t.unwrap().1).collect();
+        assert!(ticks.iter().filter(|t| !t.horizons.is_empty()).count() > 100);
+        assert_eq!(ticks.iter().map(|t| t.requests.len()).sum::<usize>(), 2, "the reset and its retry");
 
         // Without them the replayed loop predicts from the filter alone, and differs.
         let without = dir.path().join("without.mcap");
         record_session(&without, None, Horizons::Unrecorded);
         let r = resim(&without).unwrap();
         assert!(!r.identical && r.mismatches > 0, "{r:#?}");
+    }
+
+    #[test]
+    fn a_recording_of_another_tick_format_is_refused_naming_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let old = dir.path().join("old.mcap");
+        let toml = toml::to_string(&PatientConfig::default()).unwrap();
+        // No `tick_format` key: recorded before it existed (format 1, resets as counts).
+        let meta = BTreeMap::from([("config_toml".to_string(), toml), ("session_id".to_string(), "1".to_string())]);
+        let mut rec = Recorder::create(&old, 0, meta).unwrap();
+        rec.record(&records::LOOP_START, 0, &records::LoopStartRecord { start_ns: 0 }).unwrap();
+        rec.finish().unwrap();
+        let e = resim(&old).unwrap_err().to_string();
+        assert!(e.contains("format 1") && e.contains(&format!("format {TICK_FORMAT_VERSION}")), "{e}");
     }
 }

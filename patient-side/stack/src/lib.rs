@@ -7,8 +7,10 @@
 //! - [`registry`]: the one list of short-term predictor and switching-timer kinds;
 //! - [`build_controller`]: the controller a configuration describes;
 //! - [`long_term`]: the DMP library, the primitives planner and the safe-state judge;
-//! - [`tick`]: one control iteration (controller, re-anchoring, Cartesian reference,
-//!   setpoint), the same for the live node and the harness;
+//! - [`tick`]: one control iteration (the inputs applied in one order, controller,
+//!   re-anchoring, Cartesian reference, setpoint), the same for the live node and the harness;
+//! - [`runtime`]: the one loop that drives the tick from a clock, an input source and a
+//!   robot, with the live node, resim and the harness as its adapters;
 //! - [`frames`]: frames and record formats shared by the node's and the harness's recordings.
 
 // Per-arm code indexes parallel `[_; ARM_COUNT]` arrays; index loops read clearer there.
@@ -18,6 +20,7 @@ pub mod config;
 pub mod frames;
 pub mod long_term;
 pub mod registry;
+pub mod runtime;
 pub mod tick;
 
 use config::PatientConfig;

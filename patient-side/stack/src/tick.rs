@@ -4,15 +4,21 @@
 //! tracks until the next iteration. The console's deltas are in the task frame's axes; the
 //! loop turns them into each arm's base frame (`[task_frame]`) before the reference.
 //!
-//! The caller owns time and the arms: it passes `now`, the packets that arrived since the
-//! last tick, and a way to read the arms' measured poses (asked for only when a reset
-//! re-anchors the reference, so the harness does not pay forward kinematics every tick).
+//! The caller owns time and the arms: it passes the tick's inputs
+//! ([`patient_core::tick_inputs::TickInputs`]: `now`, the packets and surgeon requests that
+//! arrived since the last tick, the recognizer's and the predictor's newest outputs) and a way
+//! to read the arms' measured poses (asked for only when a reset re-anchors the reference or
+//! Long-Term Recovery ends, so the harness does not pay forward kinematics every tick). The
+//! tick applies the inputs in one order, lets a surgeon request id act once, and writes the
+//! measured poses it read back into the inputs: the inputs are then the `/patient/tick`
+//! record. `crate::runtime` drives it for the live node, resim and the harness.
 
-use patient_core::context::MotionContext;
-use patient_core::controller::{ReceivedCommand, RecoveryController, StepOutput};
+use patient_core::controller::{RecoveryController, StepOutput};
 use patient_core::predictor::LongTermPlanner;
+use patient_core::tick_inputs::{RequestKind, SurgeonRequest, TickInputs};
 use patient_primitives::safe_state::{SafeStateJudge, SafeStateReport};
 use patient_robot::arm::CartesianReference;
+use serde::Serialize;
 use teleop_protocol::frame::TaskFrame;
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::Mode;
@@ -34,6 +40,45 @@ pub struct TickOutput {
     pub measured: Option<[ArmPose; ARM_COUNT]>,
     /// The safe state checked from the measured poses, when Long-Term Recovery ended.
     pub safe_state: Option<SafeStateReport>,
+    /// The surgeon requests of the inputs that acted (first time their id was seen); the
+    /// others were repeats, dropped and counted ([`RequestCounters::repeated`]).
+    pub requests_taken: Vec<SurgeonRequest>,
+}
+
+/// The surgeon requests the loop was handed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct RequestCounters {
+    /// Reset requests received, repeats included.
+    pub resets_received: u64,
+    /// Abort requests received, repeats included.
+    pub aborts_received: u64,
+    /// Requests whose id had acted before (a console's retries), ignored.
+    pub repeated: u64,
+}
+
+/// The request ids (reset or abort) that reached the loop lately. A console re-sends a
+/// request with the same id until the patient acknowledges it
+/// (`master_console::requests`), so an id acts at most once: a retry that comes late
+/// cannot release a later E-Stop. The console's ids start at a random base per run.
+#[derive(Clone, Debug, Default)]
+struct RecentRequestIds {
+    ring: [Option<SurgeonRequest>; Self::KEPT],
+    next: usize,
+}
+
+impl RecentRequestIds {
+    /// Ids remembered, per kind together: far more than the retries in flight at once.
+    const KEPT: usize = 32;
+
+    /// Whether `r` (its id and kind) is new; remembers it.
+    fn first_time(&mut self, r: SurgeonRequest) -> bool {
+        if self.ring.contains(&Some(r)) {
+            return false;
+        }
+        self.ring[self.next] = Some(r);
+        self.next = (self.next + 1) % Self::KEPT;
+        true
+    }
 }
 
 /// The controller and the Cartesian references of both arms, advanced one control period
@@ -49,6 +94,8 @@ pub struct PatientLoop {
     /// The safe-state checker, fed the executed poses (`patient_primitives::safe_state`).
     judge: SafeStateJudge,
     last_safe_state: Option<SafeStateReport>,
+    recent_requests: RecentRequestIds,
+    request_counters: RequestCounters,
 }
 
 impl PatientLoop {
@@ -78,6 +125,8 @@ impl PatientLoop {
             period_ns: cfg.control_period_us * 1000,
             last_tick_ns: None,
             last_safe_state: None,
+            recent_requests: RecentRequestIds::default(),
+            request_counters: RequestCounters::default(),
         }
     }
 
@@ -88,19 +137,19 @@ impl PatientLoop {
         self.last_tick_ns = None;
     }
 
-    /// The surgeon asked for a reset; the next tick honours it if the controller is in E-Stop.
-    pub fn request_reset(&mut self) {
-        self.controller.request_reset();
-    }
-
-    /// One control iteration at `now_ns` with the packets that arrived since the last one.
-    pub fn tick(
-        &mut self,
-        now_ns: u64,
-        packets: &mut [ReceivedCommand],
-        measured: impl FnOnce() -> [ArmPose; ARM_COUNT],
-    ) -> TickOutput {
-        let step = self.controller.step(now_ns, packets);
+    /// One control iteration with `inputs` (module docs). Reads the arms' measured poses
+    /// through `measured` only when it needs them and `inputs.measured` holds none; the poses
+    /// it used are left in `inputs.measured`, so that `inputs` is the iteration's record.
+    pub fn tick(&mut self, inputs: &mut TickInputs, measured: impl FnOnce() -> [ArmPose; ARM_COUNT]) -> TickOutput {
+        let requests_taken = self.take_requests(&inputs.requests);
+        if let Some(ctx) = inputs.motion_context {
+            self.controller.set_motion_context(ctx);
+        }
+        for h in &inputs.horizons {
+            self.controller.offer_horizon(h.clone());
+        }
+        let now_ns = inputs.now_ns;
+        let step = self.controller.step(now_ns, &mut inputs.packets);
         let entered = |m: Mode| step.transitions.iter().any(|t| t.to == m);
         let left_long_term = step.transitions.iter().any(|t| t.from == Mode::LongTermRecovery);
         if entered(Mode::LongTermRecovery) {
@@ -112,7 +161,9 @@ impl PatientLoop {
             let mps = self.controller.motion_context().latest().map(|c| c.arms.map(|a| a.mp));
             self.judge.begin(mps, self.clamps());
         }
-        let measured_now = (step.reanchor || left_long_term).then(measured);
+        let given = inputs.measured.take();
+        let measured_now = (step.reanchor || left_long_term).then(|| given.unwrap_or_else(measured));
+        inputs.measured = measured_now;
         let reanchored_at = step.reanchor.then_some(measured_now).flatten();
         if let Some(m) = &reanchored_at {
             for (r, p) in self.references.iter_mut().zip(m) {
@@ -126,6 +177,36 @@ impl PatientLoop {
         if safe_state.is_some() {
             self.last_safe_state = safe_state;
         }
+        let setpoints = self.advance_references(now_ns, &step);
+        TickOutput { step, setpoints, reanchored_at, measured: measured_now, safe_state, requests_taken }
+    }
+
+    /// The surgeon's requests: each id acts once per kind (a console's retries are counted
+    /// and dropped); a reset or an abort that acts is handed to the controller.
+    fn take_requests(&mut self, requests: &[SurgeonRequest]) -> Vec<SurgeonRequest> {
+        let mut taken = Vec::new();
+        for r in requests {
+            match r.kind {
+                RequestKind::Reset => self.request_counters.resets_received += 1,
+                RequestKind::Abort => self.request_counters.aborts_received += 1,
+            }
+            if !self.recent_requests.first_time(*r) {
+                self.request_counters.repeated += 1;
+                continue;
+            }
+            match r.kind {
+                RequestKind::Reset => self.controller.request_reset(),
+                RequestKind::Abort => self.controller.request_abort(),
+            }
+            taken.push(*r);
+        }
+        taken
+    }
+
+    /// Applies the step's command to the references (task frame into each base frame) and
+    /// advances their setpoints by the time since the last tick; tells the planner and the
+    /// judge what was executed.
+    fn advance_references(&mut self, now_ns: u64, step: &StepOutput) -> [ArmPose; ARM_COUNT] {
         let dt_ns = self.last_tick_ns.map_or(self.period_ns, |last| now_ns.saturating_sub(last));
         let dt_s = dt_ns as f64 / 1e9;
         self.last_tick_ns = Some(now_ns);
@@ -136,7 +217,12 @@ impl PatientLoop {
         let executed = self.task_frame.to_task(&setpoints);
         self.controller.observe_executed(now_ns, &executed);
         self.judge.observe(&executed);
-        TickOutput { step, setpoints, reanchored_at, measured: measured_now, safe_state }
+        setpoints
+    }
+
+    /// The surgeon requests handed to the loop so far.
+    pub fn request_counters(&self) -> RequestCounters {
+        self.request_counters
     }
 
     /// The envelope's clamps of both arms so far.
@@ -163,19 +249,9 @@ impl PatientLoop {
         self.judge.check(&self.task_frame.to_task(measured), clamps)
     }
 
-    /// The surgeon aborted the autonomy; the next tick honours it in Long-Term Recovery.
-    pub fn request_abort(&mut self) {
-        self.controller.request_abort();
-    }
-
-    /// Offers a learned predictor's horizon to the controller's short-term predictor.
-    pub fn offer_horizon(&mut self, h: patient_core::horizon::Horizon) -> bool {
-        self.controller.offer_horizon(h)
-    }
-
-    /// Offers the recognizer's newest output to the controller's `MotionContext` slot.
-    pub fn set_motion_context(&mut self, ctx: MotionContext) -> bool {
-        self.controller.set_motion_context(ctx)
+    /// The task frame the console's deltas are in (`[task_frame]`).
+    pub fn task_frame(&self) -> &TaskFrame {
+        &self.task_frame
     }
 
     pub fn controller(&self) -> &RecoveryController {
@@ -203,6 +279,20 @@ mod tests {
         ReceivedCommand::engaged(1, seq, recv_ns, delta)
     }
 
+    fn reset(request_id: u32) -> SurgeonRequest {
+        SurgeonRequest { request_id, kind: RequestKind::Reset }
+    }
+
+    /// Ticks without packets from `t` until E-Stop; returns the time.
+    fn silence_to_estop(p: &mut PatientLoop, mut t: u64, home: [ArmPose; ARM_COUNT]) -> u64 {
+        while p.controller().mode() != Mode::EStop && t < 10_000 * MS {
+            t += MS;
+            p.tick(&mut TickInputs::at(t), || home);
+        }
+        assert_eq!(p.controller().mode(), Mode::EStop);
+        t
+    }
+
     #[test]
     fn setpoints_follow_commands_and_a_reset_reanchors_at_the_measured_pose() {
         let cfg = PatientConfig::default();
@@ -211,28 +301,72 @@ mod tests {
         p.start(0);
         let mut asked = 0;
         for k in 0..200u64 {
-            let mut pk = vec![pkt(k, k * MS, 1e-5)];
-            let out = p.tick(k * MS, &mut pk, || {
+            let mut inputs = TickInputs { packets: vec![pkt(k, k * MS, 1e-5)], ..TickInputs::at(k * MS) };
+            let out = p.tick(&mut inputs, || {
                 asked += 1;
                 home
             });
-            assert!(out.reanchored_at.is_none());
+            assert!(out.reanchored_at.is_none() && inputs.measured.is_none());
         }
         assert_eq!(asked, 0, "measured poses are read only to re-anchor");
         let x = p.references()[0].setpoint().position_m.x;
         assert!((x - 200.0 * 1e-5).abs() < 1e-4, "setpoint x {x} follows 200 × 10 µm");
         // Silence past T_max: Long-Term Recovery, then E-Stop; a reset re-anchors.
-        let mut t = 200 * MS;
-        while p.controller().mode() != Mode::EStop && t < 10_000 * MS {
-            t += MS;
-            p.tick(t, &mut [], || home);
-        }
-        assert_eq!(p.controller().mode(), Mode::EStop);
+        let t = silence_to_estop(&mut p, 200 * MS, home);
         let mut moved = home;
         moved[1].position_m.z = -0.01;
-        p.request_reset();
-        let out = p.tick(t + MS, &mut [], || moved);
+        let mut inputs = TickInputs { requests: vec![reset(4)], ..TickInputs::at(t + MS) };
+        let out = p.tick(&mut inputs, || moved);
         assert_eq!(out.reanchored_at, Some(moved));
+        assert_eq!(inputs.measured, Some(moved), "the inputs keep the poses read, for the record");
         assert_eq!(p.references()[1].target().position_m.z, -0.01);
+    }
+
+    #[test]
+    fn measured_poses_in_the_inputs_are_used_instead_of_reading_the_robot() {
+        let cfg = PatientConfig::default();
+        let home = [ArmPose::identity(); ARM_COUNT];
+        let mut p = PatientLoop::new(&cfg, 1, home);
+        p.start(0);
+        p.tick(&mut TickInputs { packets: vec![pkt(0, 0, 0.0)], ..TickInputs::at(0) }, || home);
+        let t = silence_to_estop(&mut p, 0, home);
+        let mut recorded = home;
+        recorded[0].position_m.y = 0.02;
+        let mut inputs = TickInputs { requests: vec![reset(1)], measured: Some(recorded), ..TickInputs::at(t + MS) };
+        let out = p.tick(&mut inputs, || panic!("the robot is not read when the inputs hold its poses"));
+        assert_eq!(out.reanchored_at, Some(recorded));
+    }
+
+    #[test]
+    fn a_request_id_acts_once_per_kind() {
+        let cfg = PatientConfig::default();
+        let home = [ArmPose::identity(); ARM_COUNT];
+        let mut p = PatientLoop::new(&cfg, 1, home);
+        p.start(0);
+        p.tick(&mut TickInputs { packets: vec![pkt(0, 0, 0.0)], ..TickInputs::at(0) }, || home);
+        let t = silence_to_estop(&mut p, 0, home);
+        // A retry of reset 7 in the same tick is a repeat; abort 7 is another request.
+        let abort7 = SurgeonRequest { request_id: 7, kind: RequestKind::Abort };
+        let mut inputs = TickInputs { requests: vec![reset(7), reset(7), abort7], ..TickInputs::at(t + MS) };
+        let out = p.tick(&mut inputs, || home);
+        assert_eq!(out.requests_taken, vec![reset(7), abort7]);
+        assert_eq!(p.controller().mode(), Mode::Teleoperation, "reset 7 acted");
+        // A late retry of reset 7 cannot release a later E-Stop; reset 8 does.
+        p.tick(&mut TickInputs { packets: vec![pkt(1, t + 2 * MS, 0.0)], ..TickInputs::at(t + 2 * MS) }, || home);
+        let t = silence_to_estop(&mut p, t + 2 * MS, home);
+        let out = p.tick(&mut TickInputs { requests: vec![reset(7)], ..TickInputs::at(t + MS) }, || home);
+        assert!(out.requests_taken.is_empty());
+        assert_eq!(p.controller().mode(), Mode::EStop, "the late retry left the E-Stop latched");
+        p.tick(&mut TickInputs { requests: vec![reset(8)], ..TickInputs::at(t + 2 * MS) }, || home);
+        assert_eq!(p.controller().mode(), Mode::Teleoperation);
+        let c = p.request_counters();
+        assert_eq!((c.resets_received, c.aborts_received, c.repeated), (4, 1, 2));
+        // After KEPT other ids, the oldest is forgotten (ids are never reused that soon).
+        let mut ids = RecentRequestIds::default();
+        assert!(ids.first_time(reset(7)));
+        for id in 100..100 + RecentRequestIds::KEPT as u32 {
+            assert!(ids.first_time(reset(id)));
+        }
+        assert!(ids.first_time(reset(7)));
     }
 }

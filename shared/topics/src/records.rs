@@ -1,13 +1,15 @@
 //! Typed records: every recorded channel is a [`Topic`] constant (name, schema and the
 //! record type it carries), here, beside its record struct.
 //!
-//! Writers ([`crate::Recorder::record`], [`crate::RecordSender::send`]) take the topic
+//! Writers (`teleop_record::Recorder::record`, `teleop_record::RecordSender::send`) take the topic
 //! constant and a value of its record type, so a topic's name, schema and shape cannot drift
 //! apart between the patient, the console, the relay, the harness, `summarize` and `resim`;
-//! readers use [`crate::RecordingContents::records`] with the same constant.
+//! readers use `teleop_record::RecordingContents::records` with the same constant. The tick's
+//! inputs are recorded as `patient_core::tick_inputs::TickInputs` on that crate's
+//! `PATIENT_TICK` topic: the type the loop runs on is the record.
 //!
 //! Foxglove's well-known schemas (`/tf`, the tool poses) keep their JSON builders
-//! ([`crate::pose_in_frame`], [`crate::frame_transform`]); their topics carry
+//! (`teleop_record::pose_in_frame`, `teleop_record::frame_transform`); their topics carry
 //! `serde_json::Value`, as do the free-form statistics channels.
 
 use std::borrow::Cow;
@@ -54,8 +56,6 @@ pub const COMMAND_RECEIVED: Topic<CommandRecord> = Topic::new("/patient/command_
 pub const COMMAND_EXECUTED: Topic<ExecutedRecord> = Topic::new("/patient/command_executed", schemas::EXECUTED_COMMAND);
 /// The controller's mode transitions.
 pub const PATIENT_MODE_EVENT: Topic<ModeEventRecord> = Topic::new("/patient/mode_event", schemas::MODE_EVENT);
-/// One control iteration's inputs, for resim.
-pub const PATIENT_TICK: Topic<TickRecord> = Topic::new("/patient/tick", schemas::PATIENT_TICK);
 /// Long-term recovery: the plan when it starts (`"event": "plan"`) and, when it ends, the plan
 /// as run and the safe state checked from the measured poses (`"event": "end"`).
 pub const LONG_TERM: Topic<Value> = Topic::new("/patient/long_term", schemas::STATS);
@@ -300,37 +300,6 @@ impl PoseRecord {
             gripper_rad: self.g_rad,
         })
     }
-}
-
-/// A packet one iteration consumed.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TickPacket {
-    pub recv_ns: u64,
-    pub session_id: u32,
-    pub command: CommandRecord,
-}
-
-/// One control iteration's inputs: the time, the packets it consumed, the surgeon resets it
-/// honoured the request of, and the measured poses it re-anchored at.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct TickRecord {
-    pub now_ns: u64,
-    pub packets: Vec<TickPacket>,
-    pub resets: u32,
-    /// Surgeon aborts handed to this tick (absent in recordings from before aborts existed).
-    #[serde(default)]
-    pub aborts: u32,
-    /// The measured poses the tick read: to re-anchor after a reset, or to check the safe
-    /// state when Long-Term Recovery ended (the name is the first use's).
-    pub reanchored_at: Option<[PoseRecord; ARM_COUNT]>,
-    /// The recognizer output the controller's `MotionContext` slot took before this
-    /// iteration, if a new one came (absent in recordings from before the recognizer).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub motion_context: Option<RecognizedMpRecord>,
-    /// The learned predictor's horizon offered to the controller before this iteration, if
-    /// a new one came (absent in recordings from before the live predictor).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub horizon: Option<HorizonRecord>,
 }
 
 /// A predicted horizon (`patient_core::horizon::Horizon`): both arms' poses in the task

@@ -80,6 +80,13 @@ impl Default for EnvelopeConfig {
     }
 }
 
+/// A workspace clamp is counted ([`CartesianReference::workspace_clamps`]) when it moves the
+/// command by more than this, metres or radians: the clamp always applies, but a pose on the
+/// box's face whose step rounds to 10⁻¹⁵ m past it (the task-to-base rotation of a zero
+/// velocity) is rounding, not the envelope changing what was commanded. A picometre is far
+/// below anything physical and far above the rounding of poses of a few decimetres.
+pub const CLAMP_COUNT_TOLERANCE: f64 = 1e-12;
+
 /// Integrates commanded deltas into a reference pose and moves a setpoint towards it within
 /// the envelope. The setpoint is what the robot receives: always finite, inside the
 /// workspace box and gripper range, and never faster than the speed limits.
@@ -127,7 +134,9 @@ impl CartesianReference {
         }
         let wanted = self.target.apply(d);
         self.target = self.clamp(wanted);
-        if self.target.position_m != wanted.position_m || self.target.gripper_rad != wanted.gripper_rad {
+        let moved_m = (self.target.position_m - wanted.position_m).amax();
+        let moved_rad = (self.target.gripper_rad - wanted.gripper_rad).abs();
+        if moved_m > CLAMP_COUNT_TOLERANCE || moved_rad > CLAMP_COUNT_TOLERANCE {
             self.workspace_clamps += 1;
         }
     }
@@ -335,6 +344,25 @@ mod tests {
         assert!(worst < 1e-3, "tracking error {worst}");
         let moved = arm.measured().position_m - home.position_m;
         assert!((moved.x - 0.02).abs() < 2e-4, "{moved:?}");
+    }
+
+    #[test]
+    fn a_step_past_the_box_by_rounding_is_clamped_but_not_counted() {
+        let cfg = EnvelopeConfig::default();
+        let home = ArmPose::identity();
+        let mut r = CartesianReference::new(cfg.clone(), home);
+        let mut d = ArmDelta::zero();
+        d.delta_position_m.x = cfg.workspace_half_extent_m[0] + 1e-3;
+        r.apply(&d);
+        assert_eq!((r.workspace_clamps, r.target().position_m.x), (1, cfg.workspace_half_extent_m[0]));
+        // On the face now: 3e-15 m further out is clamped back, and is rounding, not a clamp.
+        d.delta_position_m.x = 3e-15;
+        r.apply(&d);
+        assert_eq!((r.workspace_clamps, r.target().position_m.x), (1, cfg.workspace_half_extent_m[0]));
+        // A micrometre further out is the envelope changing a command.
+        d.delta_position_m.x = 1e-6;
+        r.apply(&d);
+        assert_eq!(r.workspace_clamps, 2);
     }
 
     #[test]

@@ -4,7 +4,8 @@
 //! down, the sample may be lost. So a request stays *pending* and is re-sent every
 //! [`RetriedRequest::RETRY_NS`] with the **same request id** until the patient's mode event
 //! acknowledges it, or until it is moot (the patient is no longer in the mode the request
-//! answers). The patient honours a request id once (`RecoveryController::request_reset_id`),
+//! answers). The patient honours a request id once per kind (`RecentRequestIds` in
+//! `patient_stack::tick::PatientLoop::tick`),
 //! so a late retry cannot release a later E-Stop.
 //!
 //! Sans-IO: `poll` takes the time and what the console last saw, and says which id to send.

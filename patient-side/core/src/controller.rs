@@ -51,7 +51,10 @@ use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_C
 
 use crate::context::{ContextSlot, MotionContext};
 use crate::monitor::{MonitorConfig, MonitorStats, NetworkMonitor};
-use crate::predictor::{LongTermPlanner, Observation, PlannerStart, PredictorError, ShortTermPredictor};
+use crate::predictor::{
+    LongTermPlanner, Observation, PlanBegin, PlanOutcome, PlannerStart, PredictorError, ShortTermPredictor,
+};
+use crate::tick_inputs::{PlanDelivery, PlanRequest};
 use crate::timer::SwitchingTimer;
 
 /// Floor on `T_expected`, the interval between predictions in Short-Term Recovery, ns.
@@ -291,6 +294,15 @@ pub struct ControllerCounters {
     pub aborts_honoured: u64,
     pub aborts_ignored: u64,
     pub predictor_faults: u64,
+    /// Long-term plans asked of a worker (off the control thread) at `T_max`, and those
+    /// adopted when they came.
+    pub plans_deferred: u64,
+    pub plans_adopted: u64,
+    /// Plans that came for a request no longer awaited (the surgeon aborted, or reset), or
+    /// for another request, dropped.
+    pub plans_stale: u64,
+    /// Deliveries that held no plan (a recording replayed without making it), ignored.
+    pub plans_missing: u64,
 }
 
 /// The recovery controller.
@@ -330,6 +342,14 @@ pub struct RecoveryController {
     transitions: Vec<ModeTransition>,
     /// The latest recognized activity (`crate::context`); cleared when a reset is honoured.
     context: ContextSlot,
+    /// The long-term plan asked for and not yet handed to a worker
+    /// ([`RecoveryController::take_plan_job`]).
+    plan_job: Option<PlanRequest>,
+    /// The job id of the plan Long-Term Recovery waits for, and the last id given.
+    awaited_plan: Option<u64>,
+    plans_requested: u64,
+    /// A plan handed over for this step, taken in phase 4.
+    delivered_plan: Option<(u64, Option<PlanOutcome>)>,
 }
 
 impl RecoveryController {
@@ -368,6 +388,24 @@ impl RecoveryController {
             counters: ControllerCounters::default(),
             transitions: Vec::new(),
             context: ContextSlot::default(),
+            plan_job: None,
+            awaited_plan: None,
+            plans_requested: 0,
+            delivered_plan: None,
+        }
+    }
+
+    /// The long-term plan asked for at `T_max`, for the caller to make off the control
+    /// thread and hand back with [`RecoveryController::deliver_plan`].
+    pub fn take_plan_job(&mut self) -> Option<PlanRequest> {
+        self.plan_job.take()
+    }
+
+    /// Hands a plan made off the control thread to the next step (taking it out of `d`,
+    /// which keeps its id). A plan nobody waits for any more is dropped and counted there.
+    pub fn deliver_plan(&mut self, d: &mut PlanDelivery) {
+        if self.delivered_plan.replace((d.job_id, d.take_outcome())).is_some() {
+            self.counters.plans_stale += 1;
         }
     }
 
@@ -473,6 +511,11 @@ impl RecoveryController {
     fn transition(&mut self, now_ns: u64, to: Mode, reason: TransitionReason) {
         if to == self.mode {
             return;
+        }
+        if self.mode == Mode::LongTermRecovery {
+            // A plan still being made is no longer wanted.
+            self.awaited_plan = None;
+            self.plan_job = None;
         }
         self.time_in_mode_ns[self.mode as usize] += now_ns.saturating_sub(self.mode_since_ns);
         self.transitions.push(ModeTransition { time_ns: now_ns, from: self.mode, to, reason, head_seq: self.head });
@@ -732,10 +775,19 @@ impl RecoveryController {
             self.pending_correction = BimanualDelta::zero();
             let start =
                 PlannerStart { now_ns, velocity_m_s: self.velocity_m_s, context: self.context.latest().copied() };
-            if let Err(e) = self.long_term.start(&start) {
-                self.counters.predictor_faults += 1;
-                it.fault = Some(e);
-                self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
+            match self.long_term.begin(&start) {
+                Ok(PlanBegin::Started) => {}
+                Ok(PlanBegin::Deferred(job)) => {
+                    self.plans_requested += 1;
+                    self.counters.plans_deferred += 1;
+                    self.awaited_plan = Some(self.plans_requested);
+                    self.plan_job = Some(PlanRequest { job_id: self.plans_requested, requested_ns: now_ns, job });
+                }
+                Err(e) => {
+                    self.counters.predictor_faults += 1;
+                    it.fault = Some(e);
+                    self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
+                }
             }
         } else {
             let t_expected = self.timer.t_expected_ns(&stats).max(MIN_PREDICTION_INTERVAL_NS);
@@ -772,6 +824,7 @@ impl RecoveryController {
     /// Phase 4: Long-Term Recovery: the planner drives until the safe state; any fault ends in
     /// E-Stop. In E-Stop nothing moves.
     fn run_planner(&mut self, now_ns: u64, it: &mut Iteration) {
+        self.adopt_delivered_plan(now_ns, it);
         if self.mode == Mode::LongTermRecovery {
             let failure = match self.long_term.step(now_ns) {
                 Ok(st) if st.delta.is_finite() => {
@@ -795,6 +848,34 @@ impl RecoveryController {
         if self.mode == Mode::EStop {
             it.delta = BimanualDelta::zero();
             it.origin = CommandOrigin::Hold;
+        }
+    }
+
+    /// Phase 4a: a plan made off the control thread, if one came for this step: the planner
+    /// adopts the one Long-Term Recovery waits for (a failure to adopt ends in E-Stop); any
+    /// other is counted and dropped.
+    fn adopt_delivered_plan(&mut self, now_ns: u64, it: &mut Iteration) {
+        let Some((job_id, outcome)) = self.delivered_plan.take() else { return };
+        let awaited = self.mode == Mode::LongTermRecovery && self.awaited_plan == Some(job_id);
+        let outcome = match outcome {
+            Some(o) if awaited => o,
+            Some(_) => {
+                self.counters.plans_stale += 1;
+                return;
+            }
+            None => {
+                self.counters.plans_missing += 1;
+                return;
+            }
+        };
+        self.awaited_plan = None;
+        match self.long_term.adopt(outcome, now_ns) {
+            Ok(()) => self.counters.plans_adopted += 1,
+            Err(e) => {
+                self.counters.predictor_faults += 1;
+                it.fault = Some(e);
+                self.transition(now_ns, Mode::EStop, TransitionReason::PredictorFault);
+            }
         }
     }
 

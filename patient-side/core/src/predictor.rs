@@ -98,6 +98,9 @@ pub struct PlanReport {
     /// When the plan ended (its last step done, or a fault).
     pub ended_ns: Option<u64>,
     pub steps: Vec<PlannedStepReport>,
+    /// When the plan made off the control thread was adopted (`None` for a plan made at once
+    /// at `started_ns`, or none adopted).
+    pub adopted_ns: Option<u64>,
     /// Why the plan could not be made and the planner decelerated to a stop instead.
     pub fallback_reason: Option<String>,
     /// What the plan was made from: the planner's task state and the MPs it used.
@@ -129,10 +132,43 @@ pub struct PlannerStep {
     pub safe_state_reached: bool,
 }
 
+/// A long-term plan being made off the control thread: the planner's snapshot of what it
+/// plans from, run once on a worker (the live node's planner thread; in virtual time, at
+/// once, its result handed over after the modelled latency). Making the plan is a pure
+/// function of the snapshot, so resim, which makes it again, gets the same plan.
+pub trait PlanJob: Send {
+    fn run(self: Box<Self>) -> PlanOutcome;
+}
+
+/// A plan made by a [`PlanJob`], for the planner that asked for it ([`LongTermPlanner::adopt`]
+/// downcasts it to its own type).
+pub type PlanOutcome = Box<dyn std::any::Any + Send>;
+
+/// How a planner began Long-Term Recovery ([`LongTermPlanner::begin`]).
+pub enum PlanBegin {
+    /// It planned at once; its steps run from this tick.
+    Started,
+    /// Its plan is this job, to run off the control thread; until its outcome is adopted the
+    /// planner's steps decelerate the arms from their velocity at the start.
+    Deferred(Box<dyn PlanJob>),
+}
+
 /// Generates motion to the safe state during long-term recovery.
 pub trait LongTermPlanner: Send {
     fn name(&self) -> &'static str;
+    /// Plans now and starts the plan at `start.now_ns` (the whole plan on the calling thread).
     fn start(&mut self, start: &PlannerStart) -> Result<(), PredictorError>;
+    /// Begins Long-Term Recovery (the controller calls this at `T_max`). The default plans at
+    /// once ([`start`](Self::start)); a planner whose plan costs more than a control period
+    /// returns it as a job ([`PlanBegin::Deferred`]) and is handed the job's outcome later.
+    fn begin(&mut self, start: &PlannerStart) -> Result<PlanBegin, PredictorError> {
+        self.start(start).map(|()| PlanBegin::Started)
+    }
+    /// The outcome of the job [`begin`](Self::begin) returned: the plan runs from `now_ns`,
+    /// from where the arms are then. A planner that never defers refuses it.
+    fn adopt(&mut self, _outcome: PlanOutcome, _now_ns: u64) -> Result<(), PredictorError> {
+        Err(PredictorError::Failed(format!("{} plans at once: it has no plan to adopt", self.name())))
+    }
     fn step(&mut self, now_ns: u64) -> Result<PlannerStep, PredictorError>;
     /// The executed tool poses (setpoints, task frame) after every iteration, in every mode,
     /// with the latest recognized activity: a planner that tracks the task reads them. The

@@ -23,15 +23,17 @@ use teleop_topics::schemas;
 use crate::context::{ArmActivity, MotionContext};
 use crate::controller::ReceivedCommand;
 use crate::horizon::Horizon;
+use crate::predictor::{PlanJob, PlanOutcome};
 
 /// One control iteration's inputs, for resim: the record of every tick.
 pub const PATIENT_TICK: Topic<TickInputs> = Topic::new("/patient/tick", schemas::PATIENT_TICK);
 
 /// Version of the [`PATIENT_TICK`] record's shape, stored in a recording's metadata under
 /// [`TICK_FORMAT_KEY`]. 2: the surgeon's requests with their ids (`requests`), every horizon
-/// offered (`horizons`), the measured poses read (`measured`). Recordings without the key
+/// offered (`horizons`), the measured poses read (`measured`). 3: the long-term plan made off
+/// the control thread arrives as an input (`plan`, its job id). Recordings without the key
 /// hold version 1 (resets and aborts as counts after de-duplication).
-pub const TICK_FORMAT_VERSION: u32 = 2;
+pub const TICK_FORMAT_VERSION: u32 = 3;
 /// The metadata key of [`TICK_FORMAT_VERSION`].
 pub const TICK_FORMAT_KEY: &str = "tick_format";
 
@@ -79,6 +81,75 @@ pub struct TickInputs {
     /// live loop read.
     #[serde(default, skip_serializing_if = "Option::is_none", with = "measured_format")]
     pub measured: Option<[ArmPose; ARM_COUNT]>,
+    /// The long-term plan made off the control thread, handed to the controller at this
+    /// tick ([`PlanDelivery`]): the record keeps which plan came when, not the plan.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub plan: Option<PlanDelivery>,
+}
+
+/// A long-term plan the loop asked for at `T_max` (`PatientLoop::take_plan_job`), to be made
+/// off the control thread and handed back as a [`PlanDelivery`] of the same `job_id`.
+pub struct PlanRequest {
+    /// The controller's number of the request (1 for the session's first plan).
+    pub job_id: u64,
+    /// The tick that asked for it.
+    pub requested_ns: u64,
+    pub job: Box<dyn PlanJob>,
+}
+
+impl PlanRequest {
+    /// Makes the plan here, now (a worker thread, or virtual time), for the tick that will
+    /// take it.
+    pub fn make(self) -> PlanDelivery {
+        PlanDelivery { job_id: self.job_id, outcome: Some(self.job.run()) }
+    }
+}
+
+/// A long-term plan made off the control thread, as a tick input. The record keeps its
+/// `job_id` only: the plan is a pure function of what the loop asked with, so resim makes it
+/// again and hands it over at the recorded tick. A delivery read from a record carries no
+/// plan until the replay puts one in ([`PlanDelivery::with_outcome`]); cloning one keeps
+/// only its id, as the record does.
+#[derive(Serialize, Deserialize)]
+pub struct PlanDelivery {
+    pub job_id: u64,
+    #[serde(skip)]
+    outcome: Option<PlanOutcome>,
+}
+
+impl PlanDelivery {
+    /// A delivery of job `job_id` with its plan.
+    pub fn with_outcome(job_id: u64, outcome: PlanOutcome) -> Self {
+        Self { job_id, outcome: Some(outcome) }
+    }
+
+    /// Whether the plan is still in it (not yet taken by a tick, not a bare record).
+    pub fn has_outcome(&self) -> bool {
+        self.outcome.is_some()
+    }
+
+    /// Takes the plan out, leaving the id (the record).
+    pub fn take_outcome(&mut self) -> Option<PlanOutcome> {
+        self.outcome.take()
+    }
+}
+
+impl Clone for PlanDelivery {
+    fn clone(&self) -> Self {
+        Self { job_id: self.job_id, outcome: None }
+    }
+}
+
+impl PartialEq for PlanDelivery {
+    fn eq(&self, other: &Self) -> bool {
+        self.job_id == other.job_id
+    }
+}
+
+impl std::fmt::Debug for PlanDelivery {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PlanDelivery").field("job_id", &self.job_id).field("has_plan", &self.has_outcome()).finish()
+    }
 }
 
 impl TickInputs {
@@ -95,6 +166,7 @@ impl TickInputs {
         self.motion_context = None;
         self.horizons.clear();
         self.measured = None;
+        self.plan = None;
     }
 }
 
@@ -276,6 +348,7 @@ mod tests {
             }),
             horizons: vec![h.clone(), Horizon { end_seq: 42, ..h }],
             measured: Some([odd_pose(1), odd_pose(2)]),
+            plan: Some(PlanDelivery::with_outcome(2, Box::new(17u8))),
         }
     }
 
@@ -285,6 +358,8 @@ mod tests {
         let text = serde_json::to_string(&inputs).unwrap();
         let back: TickInputs = serde_json::from_str(&text).unwrap();
         assert_eq!(back, inputs);
+        let plan = back.plan.as_ref().unwrap();
+        assert!(plan.job_id == 2 && !plan.has_outcome(), "the record keeps the plan's id, not the plan");
         let empty = TickInputs::at(5);
         let text = serde_json::to_string(&empty).unwrap();
         assert_eq!(text, r#"{"now_ns":5,"packets":[]}"#, "empty inputs are left out of the record");

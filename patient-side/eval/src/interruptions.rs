@@ -44,14 +44,14 @@ use std::sync::Arc;
 use patient_core::context::{ArmActivity, MotionContext};
 use patient_core::controller::ReceivedCommand;
 use patient_core::predictor::PlanReport;
-use patient_core::tick_inputs::TickInputs;
+use patient_core::tick_inputs::{PlanRequest, TickInputs};
 use patient_primitives::dmp::{resample, DmpConfig};
 use patient_primitives::library::DmpLibrary;
 use patient_primitives::PrimitiveError;
 use patient_stack::config::PatientConfig;
 use patient_stack::long_term::{planner_with_library, Site};
 use patient_stack::registry;
-use patient_stack::runtime::{self, LoopIo, VirtualClock};
+use patient_stack::runtime::{self, LoopIo, VirtualClock, VirtualPlanner};
 use patient_stack::tick::{PatientLoop, TickOutput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -271,6 +271,7 @@ struct Interrupted<'a> {
     last_setpoints: [ArmPose; ARM_COUNT],
     feed: Option<HorizonFeed>,
     trace: Trace,
+    planner: VirtualPlanner,
 }
 
 impl LoopIo for Interrupted<'_> {
@@ -289,6 +290,11 @@ impl LoopIo for Interrupted<'_> {
         if let Some(f) = self.feed.as_mut() {
             inputs.horizons.extend(f.ready(now_ns));
         }
+        inputs.plan = self.planner.take_ready(now_ns);
+    }
+
+    fn submit_plan(&mut self, request: PlanRequest) {
+        self.planner.submit(request);
     }
 
     fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
@@ -366,6 +372,7 @@ pub fn run_one(
         last_setpoints: home,
         feed: inputs.horizon.map(|src| HorizonFeed::new(src.clone(), stream.period_ns)),
         trace: Trace::default(),
+        planner: VirtualPlanner::new(crate::session::virtual_plan_latency_ns(&cfg)),
     };
     patient.start(0);
     runtime::run(&mut patient, &mut io);

@@ -31,10 +31,10 @@ use crate::stream::{Delivery, TrialStream};
 use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand};
 use patient_core::horizon::HorizonCounters;
 use patient_core::predictor::DecelerateToStop;
-use patient_core::tick_inputs::{RequestKind, SurgeonRequest, TickInputs};
+use patient_core::tick_inputs::{PlanRequest, RequestKind, SurgeonRequest, TickInputs};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::runtime::{self, LoopIo, VirtualClock};
+use patient_stack::runtime::{self, LoopIo, VirtualClock, VirtualPlanner};
 use patient_stack::tick::{PatientLoop, TickOutput};
 
 /// Session id the harness stamps on its packets.
@@ -240,6 +240,7 @@ pub fn run_session(
         episode: TriggerEpisode::new(period_ns),
         estops: 0,
         transitions: Vec::new(),
+        planner: VirtualPlanner::new(virtual_plan_latency_ns(cfg)),
     };
     patient.start(0);
     runtime::run(&mut patient, &mut io);
@@ -286,6 +287,13 @@ struct Harness<'a> {
     episode: TriggerEpisode,
     estops: u32,
     transitions: Vec<ModeTransition>,
+    planner: VirtualPlanner,
+}
+
+/// `[long_term.primitives] virtual_plan_latency_ms`: how long a plan made off the control
+/// thread takes in virtual time.
+pub fn virtual_plan_latency_ns(cfg: &PatientConfig) -> u64 {
+    (cfg.long_term.primitives.virtual_plan_latency_ms * 1e6).round() as u64
 }
 
 impl LoopIo for Harness<'_> {
@@ -321,6 +329,11 @@ impl LoopIo for Harness<'_> {
         if let Some(f) = self.feed.as_mut() {
             inputs.horizons.extend(f.ready(now_ns));
         }
+        inputs.plan = self.planner.take_ready(now_ns);
+    }
+
+    fn submit_plan(&mut self, request: PlanRequest) {
+        self.planner.submit(request);
     }
 
     fn measured(&mut self) -> [ArmPose; ARM_COUNT] {

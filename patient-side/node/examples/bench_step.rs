@@ -13,17 +13,200 @@
 //! arrive after newer ones and are reconciled. It times `step` for each stateful predictor
 //! with late commands fed back (`late_window_packets` = 64, rewind and replay) against the
 //! same predictor with a window of 0, which feeds nothing late back (the baseline).
-//! Prints JSON.
+//!
+//! A third scenario is the whole tick (`PatientLoop::tick` through `patient_stack::runtime`:
+//! the controller, the references and envelope, the planner's task tracker, the safe-state
+//! judge, the horizon slot) over a session with an outage: the left tool reaches for source
+//! pole 2 with a Touch recognized, the link goes for good, Long-Term Recovery plans the
+//! transfer with the shipped library and its chosen models, E-Stop, a reset, the link back.
+//! Each iteration (inputs, tick, plan hand-off) is timed: `tick_compute_us`. The plan is made
+//! on a worker thread, as the live node does; the baseline in the same run makes it inside the
+//! iteration, as the loop did before (`tick_compute_us_plan_in_tick`).
+//!
+//! Prints JSON (`--json`: on one line).
 
+use std::ops::ControlFlow;
+use std::sync::mpsc;
 use std::time::Instant;
 
+use patient_core::context::{ArmActivity, MotionContext};
 use patient_core::controller::ReceivedCommand;
 use patient_core::monitor::{MonitorConfig, NetworkMonitor};
+use patient_core::tick_inputs::{PlanDelivery, PlanRequest, RequestKind, SurgeonRequest, TickInputs};
+use patient_primitives::task_state::{grasp_point, Pole};
+use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use teleop_protocol::pose::BimanualDelta;
-use teleop_protocol::wire::{Message, SurgeonCommand};
+use patient_stack::runtime::{self, LoopIo, VirtualClock};
+use patient_stack::tick::{PatientLoop, TickOutput};
+use teleop_protocol::pose::{ArmPose, BimanualDelta};
+use teleop_protocol::task::MotionPrimitive;
+use teleop_protocol::wire::{Message, Mode, SurgeonCommand, ARM_COUNT};
+
+const MS: u64 = 1_000_000;
+/// The whole-tick scenario: the link goes at 1.5 s and comes back 0.5 s after the reset.
+const OUTAGE_AT_NS: u64 = 1500 * MS;
+
+/// Where the plan is made in the whole-tick scenario.
+#[derive(Clone, Copy, PartialEq)]
+enum Planning {
+    /// On a worker thread; the plan comes back as a later tick's input (the live node).
+    Worker,
+    /// Inside the iteration that asks for it (the loop before planning moved off it).
+    InTick,
+}
+
+/// The whole-tick scenario as the runtime's adapter (module docs).
+struct WholeTick {
+    clock: VirtualClock,
+    planning: Planning,
+    /// The left tool's task-frame position as commanded, and where it reaches for.
+    left_m: nalgebra::Vector3<f64>,
+    target_m: nalgebra::Vector3<f64>,
+    seq: u64,
+    resume_at_ns: Option<u64>,
+    reset_pending: bool,
+    plans: mpsc::Receiver<PlanDelivery>,
+    plans_tx: mpsc::Sender<PlanDelivery>,
+    workers: Vec<std::thread::JoinHandle<()>>,
+    started: Option<Instant>,
+    tick_us: Vec<f64>,
+    long_term_tick_us: Vec<f64>,
+    in_long_term: bool,
+    /// A plan is being made on a worker.
+    outstanding: bool,
+    home: [ArmPose; ARM_COUNT],
+}
+
+impl LoopIo for WholeTick {
+    /// Virtual time, except while a plan is being made on the worker: then the ticks are
+    /// 1 ms apart in wall time too, as in the live loop, so the plan comes after as many
+    /// ticks as it would live.
+    fn next_tick(&mut self) -> Option<u64> {
+        let t = self.clock.next_tick()?;
+        if let (true, Some(last)) = (self.outstanding, self.started) {
+            while last.elapsed() < std::time::Duration::from_millis(1) {
+                std::hint::spin_loop();
+            }
+        }
+        self.started = Some(Instant::now());
+        Some(t)
+    }
+
+    fn gather(&mut self, inputs: &mut TickInputs) {
+        let t = inputs.now_ns;
+        let linked = t < OUTAGE_AT_NS || self.resume_at_ns.is_some_and(|r| t >= r);
+        if linked && t.is_multiple_of(2 * MS) {
+            let mut delta = BimanualDelta::zero();
+            let step = (self.target_m - self.left_m) * 0.008;
+            self.left_m += step;
+            delta.arms[1].delta_position_m = step;
+            delta.arms[1].delta_gripper_rad = if t < 300 * MS { 0.003 } else { 0.0 };
+            inputs.packets.push(ReceivedCommand::engaged(1, self.seq, t, delta));
+            self.seq += 1;
+        }
+        // The recognizer runs on the measured poses through the outage, as in the live node.
+        if t.is_multiple_of(33 * MS) {
+            let act = |mp| ArmActivity { mp, confidence: 0.9 };
+            let arms = [act(MotionPrimitive::Idle), act(MotionPrimitive::TouchGrasperPeg)];
+            inputs.motion_context = Some(MotionContext { time_ns: t, arms });
+        }
+        if std::mem::take(&mut self.reset_pending) {
+            inputs.requests.push(SurgeonRequest { request_id: 1, kind: RequestKind::Reset });
+        }
+        inputs.plan = self.plans.try_recv().ok();
+        if inputs.plan.is_some() {
+            self.outstanding = false;
+        }
+    }
+
+    fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
+        self.home
+    }
+
+    fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, _: &mut PatientLoop) -> ControlFlow<()> {
+        let us = self.started.map_or(0.0, |s| s.elapsed().as_secs_f64() * 1e6);
+        self.tick_us.push(us);
+        if out.step.transitions.iter().any(|t| t.to == Mode::LongTermRecovery) {
+            self.in_long_term = true;
+        }
+        if self.in_long_term {
+            self.long_term_tick_us.push(us);
+        }
+        if out.step.transitions.iter().any(|t| t.to == Mode::EStop) {
+            self.in_long_term = false;
+            self.reset_pending = true;
+            self.resume_at_ns = Some(inputs.now_ns + 500 * MS);
+        }
+        ControlFlow::Continue(())
+    }
+
+    fn submit_plan(&mut self, request: PlanRequest) {
+        match self.planning {
+            Planning::InTick => {
+                if self.plans_tx.send(request.make()).is_err() {
+                    eprintln!("bench: the plan channel closed");
+                }
+            }
+            Planning::Worker => {
+                self.outstanding = true;
+                let tx = self.plans_tx.clone();
+                self.workers.push(std::thread::spawn(move || {
+                    if tx.send(request.make()).is_err() {
+                        eprintln!("bench: the plan channel closed");
+                    }
+                }));
+            }
+        }
+    }
+}
+
+/// Runs the whole-tick scenario; `(every iteration, those in Long-Term Recovery, counters)`.
+fn whole_tick(planning: Planning) -> (Vec<f64>, Vec<f64>, serde_json::Value) {
+    let cfg = PatientConfig::default();
+    let home = [SimulatedArm::new(cfg.robot.clone()).measured(); ARM_COUNT];
+    let mut patient = PatientLoop::new(&cfg, 1, home);
+    let left_m = patient.task_frame().to_task(&home)[1].position_m;
+    let (plans_tx, plans) = mpsc::channel();
+    let mut io = WholeTick {
+        clock: VirtualClock::until(MS, 40_000 * MS),
+        planning,
+        left_m,
+        target_m: grasp_point(&cfg.task.board, Pole::Source(2)),
+        seq: 0,
+        resume_at_ns: None,
+        reset_pending: false,
+        plans,
+        plans_tx,
+        workers: Vec::new(),
+        started: None,
+        tick_us: Vec::new(),
+        long_term_tick_us: Vec::new(),
+        in_long_term: false,
+        outstanding: false,
+        home,
+    };
+    patient.start(0);
+    runtime::run(&mut patient, &mut io);
+    for w in io.workers.drain(..) {
+        if w.join().is_err() {
+            eprintln!("bench: a plan worker panicked");
+        }
+    }
+    let c = patient.controller().counters();
+    let plan = patient.controller().long_term_report();
+    let counters = serde_json::json!({
+        "plans_deferred": c.plans_deferred, "plans_adopted": c.plans_adopted, "resets_honoured": c.resets_honoured,
+        "plan_steps": plan.as_ref().map(|p| p.steps.iter().map(|s| format!("{} ({})", s.mp, s.model)).collect::<Vec<_>>()),
+        "fallback_reason": plan.as_ref().and_then(|p| p.fallback_reason.clone()),
+        "plan_wait_ms": plan.as_ref().and_then(|p| p.adopted_ns.map(|a| a.saturating_sub(p.started_ns) as f64 / 1e6)),
+    });
+    (io.tick_us, io.long_term_tick_us, counters)
+}
 
 fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
+    if v.is_empty() {
+        return serde_json::Value::Null;
+    }
     v.sort_by(|a, b| a.total_cmp(b));
     let p = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize];
     serde_json::json!({"p50": p(0.5), "p90": p(0.9), "p99": p(0.99), "max": p(1.0), "n": v.len()})
@@ -153,7 +336,15 @@ fn main() {
         let baseline = reordering_step_us(kind, 0, &arrivals);
         reordering.insert(kind.into(), serde_json::json!({"late_fed_back": fed, "baseline_not_fed_back": baseline}));
     }
+    let (tick_us, long_term_us, worker_counters) = whole_tick(Planning::Worker);
+    let (in_tick_us, in_tick_long_term_us, in_tick_counters) = whole_tick(Planning::InTick);
     let out = serde_json::json!({
+        "tick_compute_us": percentiles(tick_us),
+        "tick_compute_us_long_term": percentiles(long_term_us),
+        "tick_compute_counters": worker_counters,
+        "baseline_tick_compute_us_plan_in_tick": percentiles(in_tick_us),
+        "baseline_tick_compute_us_plan_in_tick_long_term": percentiles(in_tick_long_term_us),
+        "baseline_plan_in_tick_counters": in_tick_counters,
         "controller_step_us": percentiles(step_us),
         "reordering_network_step_us": reordering,
         "baseline_monitor_record_us": percentiles(mon_us),
@@ -163,5 +354,10 @@ fn main() {
         "baseline_forward_kinematics_ns": fk_ns,
         "counters": c.counters(),
     });
-    println!("{}", serde_json::to_string_pretty(&out).unwrap_or_default());
+    let text = if args.iter().any(|a| a == "--json") {
+        serde_json::to_string(&out)
+    } else {
+        serde_json::to_string_pretty(&out)
+    };
+    println!("{}", text.unwrap_or_default());
 }

@@ -13,6 +13,7 @@ mod live_recognizer;
 mod loop_timing;
 mod model_thread;
 mod node;
+mod plan_worker;
 mod predictor_cli;
 mod report_cli;
 mod resim;

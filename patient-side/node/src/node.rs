@@ -28,7 +28,7 @@ use patient_core::context::MotionContext;
 use patient_core::controller::{CommandOrigin, ModeTransition, ReceivedCommand, RecoveryController};
 use patient_core::horizon::Horizon;
 use patient_core::tick_inputs::{
-    RequestKind, SurgeonRequest, TickInputs, PATIENT_TICK, TICK_FORMAT_KEY, TICK_FORMAT_VERSION,
+    PlanRequest, RequestKind, SurgeonRequest, TickInputs, PATIENT_TICK, TICK_FORMAT_KEY, TICK_FORMAT_VERSION,
 };
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
@@ -37,6 +37,7 @@ use patient_stack::runtime::{self, LoopIo};
 use patient_stack::tick::{PatientLoop, TickOutput};
 
 use crate::loop_timing::LoopTiming;
+use crate::plan_worker::{PlanWorker, PlanWorkerOutcome};
 use crate::{live_predictor, live_recognizer};
 use serde_json::{json, Value};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
@@ -255,6 +256,34 @@ struct Shared {
     horizon_slot: Arc<Mutex<Option<Horizon>>>,
 }
 
+impl Shared {
+    /// Everything shared, with the arms at `arm`'s home pose and nothing recognized yet.
+    fn at_home(stop: &Arc<AtomicBool>, arm: &SimulatedArm) -> Self {
+        let home = arm.measured();
+        Self {
+            stop: stop.clone(),
+            robot_state: Arc::new(Mutex::new(RobotState {
+                measured: [home; ARM_COUNT],
+                joints: [*arm.joints(); ARM_COUNT],
+            })),
+            setpoints: Arc::new(Mutex::new([home; ARM_COUNT])),
+            status: Arc::new(Mutex::new(ControlStatus {
+                mode: Mode::Teleoperation,
+                head_seq: 0,
+                reference: [home; ARM_COUNT],
+                command_period_ns: None,
+                t_switch_ns: None,
+                last_packet_ns: None,
+            })),
+            max_ik_error_m: Arc::new(Mutex::new(0.0f64)),
+            context_slot: Arc::new(Mutex::new(None)),
+            recognized: Arc::new(Mutex::new([None; ARM_COUNT])),
+            resets_honoured: Arc::new(AtomicU64::new(0)),
+            horizon_slot: Arc::new(Mutex::new(None)),
+        }
+    }
+}
+
 /// The robot thread: both simulated PSMs' IK, joint PD and dynamics at the PD rate, tracking
 /// the latest setpoints.
 fn spawn_robot(
@@ -453,7 +482,27 @@ struct LoopOutcome {
     long_term_last: Option<Value>,
     /// The control loop's schedule keeping.
     timing: LoopTiming,
+    /// The same in the first second of each Long-Term Recovery (the plan is being made).
+    long_term_first_s: FirstSecond,
+    /// The planner thread's work, and the requests it could not take.
+    planner: PlanWorkerOutcome,
+    plans_undelivered: u64,
 }
+
+/// How the control loop kept its schedule in the first second of every Long-Term Recovery,
+/// when the plan is made (off this thread): wake-ups a whole period late, the latest wake-up,
+/// and the longest tick (inputs, tick, outputs), microseconds.
+#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+struct FirstSecond {
+    episodes: u64,
+    iterations: u64,
+    deadline_misses: u64,
+    max_wake_late_us: f64,
+    max_tick_us: f64,
+}
+
+/// The window [`FirstSecond`] covers.
+const LONG_TERM_FIRST_NS: u64 = 1_000_000_000;
 
 /// The control loop (this thread): the runtime ([`patient_stack::runtime`]) with the live
 /// adapter, every control period until `stop` or the deadline.
@@ -472,6 +521,15 @@ fn control_loop(
     patient.start(start_ns);
     recording.send(&records::LOOP_START, start_ns, LoopStartRecord { start_ns });
     let period_ns = cfg.control_period_us * 1000;
+    let planner = match PlanWorker::spawn() {
+        Ok(w) => w,
+        Err(e) => {
+            // Without it every plan is given up after plan_timeout_ms and the arms stop: safe,
+            // and said at once.
+            tracing::error!(error = %e, "could not start the planner thread");
+            PlanWorker::unstarted()
+        }
+    };
     let mut live = Live {
         session_id: opts.session_id,
         inputs,
@@ -492,9 +550,18 @@ fn control_loop(
         long_term_last: None,
         fault_log: RateLimiter::new(1_000_000_000),
         last_monitor_record_ns: 0,
+        planner,
+        tick_started_ns: start_ns,
+        long_term_since_ns: None,
+        long_term_first_s: FirstSecond::default(),
     };
     let rss_kb_start = rss_kb();
     runtime::run(&mut patient, &mut live);
+    let plans_undelivered = live.planner.undelivered;
+    let planner = live.planner.finish().unwrap_or_else(|e| {
+        tracing::error!(error = %e, "the planner thread");
+        PlanWorkerOutcome::default()
+    });
     LoopOutcome {
         patient,
         start_ns,
@@ -505,6 +572,9 @@ fn control_loop(
         long_term_episodes: live.long_term_episodes,
         long_term_last: live.long_term_last,
         timing: live.timing,
+        long_term_first_s: live.long_term_first_s,
+        planner,
+        plans_undelivered,
     }
 }
 
@@ -532,6 +602,11 @@ struct Live<'a> {
     long_term_last: Option<Value>,
     fault_log: RateLimiter,
     last_monitor_record_ns: u64,
+    planner: PlanWorker,
+    /// When the current tick began (its `now`), for its duration.
+    tick_started_ns: u64,
+    long_term_since_ns: Option<u64>,
+    long_term_first_s: FirstSecond,
 }
 
 impl LoopIo for Live<'_> {
@@ -545,6 +620,14 @@ impl LoopIo for Live<'_> {
         }
         let now = self.clock.now_ns();
         self.timing.woke(self.next_ns, now);
+        if self.long_term_since_ns.is_some_and(|t| now.saturating_sub(t) < LONG_TERM_FIRST_NS) {
+            let late_ns = now.saturating_sub(self.next_ns);
+            let w = &mut self.long_term_first_s;
+            w.iterations += 1;
+            w.deadline_misses += u64::from(late_ns >= self.period_ns);
+            w.max_wake_late_us = w.max_wake_late_us.max(late_ns as f64 / 1e3);
+        }
+        self.tick_started_ns = now;
         self.next_ns += self.period_ns;
         self.deadline_ns.is_none_or(|d| now < d).then_some(now)
     }
@@ -562,6 +645,11 @@ impl LoopIo for Live<'_> {
         inputs.motion_context = self.sh.context_slot.try_lock().ok().and_then(|mut slot| slot.take());
         let horizon = self.sh.horizon_slot.try_lock().ok().and_then(|mut slot| slot.take());
         inputs.horizons.extend(horizon);
+        inputs.plan = self.planner.take_ready();
+    }
+
+    fn submit_plan(&mut self, request: PlanRequest) {
+        self.planner.submit(request);
     }
 
     fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
@@ -570,6 +658,7 @@ impl LoopIo for Live<'_> {
 
     fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &mut PatientLoop) -> ControlFlow<()> {
         let now = inputs.now_ns;
+        self.time_long_term(now, tick);
         log_requests(inputs, tick);
         self.publish_tick(tick, now, patient);
         self.sh.resets_honoured.store(patient.controller().counters().resets_honoured, Ordering::Relaxed);
@@ -612,6 +701,21 @@ fn log_requests(inputs: &TickInputs, tick: &TickOutput) {
 const MONITOR_RECORD_PERIOD_NS: u64 = 100_000_000;
 
 impl Live<'_> {
+    /// The first second of each Long-Term Recovery: this tick's duration, and its start.
+    fn time_long_term(&mut self, now: u64, tick: &TickOutput) {
+        if self.long_term_since_ns.is_some_and(|t| now.saturating_sub(t) < LONG_TERM_FIRST_NS) {
+            let tick_us = self.clock.now_ns().saturating_sub(self.tick_started_ns) as f64 / 1e3;
+            let w = &mut self.long_term_first_s;
+            w.max_tick_us = w.max_tick_us.max(tick_us);
+        }
+        if tick.step.transitions.iter().any(|t| t.to == Mode::LongTermRecovery) {
+            self.long_term_since_ns = Some(now);
+            self.long_term_first_s.episodes += 1;
+            let tick_us = self.clock.now_ns().saturating_sub(self.tick_started_ns) as f64 / 1e3;
+            self.long_term_first_s.max_tick_us = self.long_term_first_s.max_tick_us.max(tick_us);
+        }
+    }
+
     /// Hands a tick's results on: setpoints to the robot, status to feedback, anchors,
     /// long-term recovery's plan and verdict, and mode events to the recording and the
     /// mode-event publisher.
@@ -747,27 +851,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
 
     let arm0 = SimulatedArm::new(opts.config.robot.clone());
     let home = arm0.measured();
-    let sh = Shared {
-        stop: stop.clone(),
-        robot_state: Arc::new(Mutex::new(RobotState {
-            measured: [home; ARM_COUNT],
-            joints: [*arm0.joints(); ARM_COUNT],
-        })),
-        setpoints: Arc::new(Mutex::new([home; ARM_COUNT])),
-        status: Arc::new(Mutex::new(ControlStatus {
-            mode: Mode::Teleoperation,
-            head_seq: 0,
-            reference: [home; ARM_COUNT],
-            command_period_ns: None,
-            t_switch_ns: None,
-            last_packet_ns: None,
-        })),
-        max_ik_error_m: Arc::new(Mutex::new(0.0f64)),
-        context_slot: Arc::new(Mutex::new(None)),
-        recognized: Arc::new(Mutex::new([None; ARM_COUNT])),
-        resets_honoured: Arc::new(AtomicU64::new(0)),
-        horizon_slot: Arc::new(Mutex::new(None)),
-    };
+    let sh = Shared::at_home(&stop, &arm0);
     let robot = spawn_robot(&opts.config, home, clock, sh.clone())?;
     let status_pub = session
         .declare_publisher(keys.patient_status.clone())
@@ -792,7 +876,37 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     let outcome = control_loop(&opts, &inputs, clock, home, &sh, &recording, &mode_tx);
     stop.store(true, Ordering::SeqCst);
     drop(mode_tx);
-    let robot_result = robot.join();
+    let threads =
+        Threads { robot, feedback, recognizer: recognizer_thread, predictor: predictor_thread, mode: mode_thread };
+    let (counters, robot_timing) = join_threads(threads, inputs, session)?;
+    let mut summary = summary_json(&opts, &outcome, &counters, &sh, &recording);
+    summary["loop_timing"] = json!({
+        "control": outcome.timing.summary(),
+        "control_long_term_first_s": outcome.long_term_first_s,
+        "robot_pd": robot_timing.summary(),
+    });
+    summary["planner_thread"] = json!({"outcome": outcome.planner, "requests_undelivered": outcome.plans_undelivered});
+    finish_recording(recording, recorder)?;
+    Ok(summary)
+}
+
+/// The node's threads besides the control loop, to join at the end.
+struct Threads {
+    robot: std::thread::JoinHandle<LoopTiming>,
+    feedback: std::thread::JoinHandle<u64>,
+    recognizer: Option<std::thread::JoinHandle<live_recognizer::RecognizerOutcome>>,
+    predictor: Option<std::thread::JoinHandle<live_predictor::PredictorOutcome>>,
+    mode: std::thread::JoinHandle<u64>,
+}
+
+/// Joins the threads once `stop` is set, closes the inputs and the Zenoh session; the
+/// threads' counters and the robot loop's timing.
+fn join_threads(t: Threads, inputs: Inputs, session: zenoh::Session) -> Result<(ThreadCounters, LoopTiming)> {
+    let robot_result = t.robot.join();
+    let feedback = t.feedback;
+    let recognizer_thread = t.recognizer;
+    let predictor_thread = t.predictor;
+    let mode_thread = t.mode;
     let feedback_failed = feedback.join().map_err(|_| anyhow!("the feedback thread panicked"));
     let recognizer_outcome =
         recognizer_thread.map(|h| h.join().map_err(|_| anyhow!("the recognizer thread panicked"))).transpose()?;
@@ -813,10 +927,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     }
     let robot_timing =
         robot_result.map_err(|_| anyhow!("the robot PD thread panicked: the arms were not driven to the end"))?;
-    let mut summary = summary_json(&opts, &outcome, &counters, &sh, &recording);
-    summary["loop_timing"] = json!({"control": outcome.timing.summary(), "robot_pd": robot_timing.summary()});
-    finish_recording(recording, recorder)?;
-    Ok(summary)
+    Ok((counters, robot_timing))
 }
 
 /// Starts the recognizer thread on the measured poses, publishing on the session's MP key.

@@ -16,7 +16,9 @@ use std::ops::ControlFlow;
 
 use anyhow::{anyhow, Context, Result};
 use patient_core::controller::CommandOrigin;
-use patient_core::tick_inputs::{TickInputs, PATIENT_TICK, TICK_FORMAT_KEY, TICK_FORMAT_VERSION};
+use patient_core::tick_inputs::{
+    PlanDelivery, PlanRequest, TickInputs, PATIENT_TICK, TICK_FORMAT_KEY, TICK_FORMAT_VERSION,
+};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
 use patient_stack::frames::mode_event_record;
@@ -111,6 +113,7 @@ pub fn resim(path: &Path) -> Result<ResimReport> {
         home,
         missing_measured: 0,
         produced: Vec::new(),
+        plans: Vec::new(),
     };
     let ticks = runtime::run(&mut patient, &mut io);
     let Replay { error, missing_measured, produced, .. } = io;
@@ -153,6 +156,9 @@ struct Replay<'a> {
     /// Ticks that needed measured poses their record does not hold.
     missing_measured: u64,
     produced: Vec<Output>,
+    /// The plans the loop asked for, made again here, until the tick whose record says it
+    /// took them.
+    plans: Vec<PlanDelivery>,
 }
 
 impl LoopIo for Replay<'_> {
@@ -170,10 +176,21 @@ impl LoopIo for Replay<'_> {
         }
     }
 
+    /// The recorded inputs; a plan they name is the one made again for that job.
     fn gather(&mut self, inputs: &mut TickInputs) {
         if let Some(recorded) = self.current.take() {
             *inputs = recorded;
         }
+        if let Some(wanted) = &inputs.plan {
+            if let Some(i) = self.plans.iter().position(|p| p.job_id == wanted.job_id) {
+                inputs.plan = Some(self.plans.swap_remove(i));
+            }
+        }
+    }
+
+    /// The live node made this plan on its worker; it is a pure function of the request.
+    fn submit_plan(&mut self, request: PlanRequest) {
+        self.plans.push(request.make());
     }
 
     fn measured(&mut self) -> [ArmPose; ARM_COUNT] {

@@ -18,6 +18,16 @@
 //! decelerates to a stop instead ([`DecelerateToStop`]), which ends in E-Stop as every plan
 //! does.
 //!
+//! **Off the control thread.** Making the plan (the grammar, the goals, every step's
+//! executor and its time scaling) takes tens of milliseconds, so [`LongTermPlanner::begin`]
+//! does not make it: it returns a [`PlanJob`] holding a snapshot of the planner (task state,
+//! poses, velocity, the MPs' onsets at `T_max`) for a worker to run, and until the plan comes
+//! its steps are the stop's from the velocity at `T_max` (the short-term command,
+//! decelerating). [`LongTermPlanner::adopt`] then starts the plan's first step from where
+//! the arms are at that tick, with their velocity then, so the wait leaves no jump. A plan
+//! that does not come within [`PlannerConfig::plan_timeout_ms`] is given up and the stop
+//! runs on to its end. [`LongTermPlanner::start`] still plans at once (benches, tests).
+//!
 //! **Execution**, one step at a time: the step's arm runs the MP's DMP ([`DmpState`]) from
 //! where it is to the goal, pushed away from the poles and the other tool
 //! ([`ObstacleConfig`]; poles near the step's start or goal and, at the exchange, the other
@@ -46,7 +56,8 @@ use std::sync::Arc;
 use nalgebra::Vector3;
 use patient_core::context::MotionContext;
 use patient_core::predictor::{
-    DecelerateToStop, LongTermPlanner, PlanReport, PlannedStepReport, PlannerStart, PlannerStep, PredictorError,
+    DecelerateToStop, LongTermPlanner, PlanBegin, PlanJob, PlanOutcome, PlanReport, PlannedStepReport, PlannerStart,
+    PlannerStep, PredictorError,
 };
 use serde::{Deserialize, Serialize};
 use teleop_protocol::pose::{min_jerk, ArmPose, BimanualDelta};
@@ -114,6 +125,13 @@ pub struct PlannerConfig {
     /// A step whose DMP would move faster than this fraction of an envelope speed limit runs
     /// slower (its duration stretched: the same path, within the limits).
     pub speed_margin: f64,
+    /// The plan is made off the control thread; until it comes the arms decelerate from
+    /// their velocity at `T_max` (the stop's ramp). A plan that has not come after this long
+    /// is given up: the stop goes on to its end, and the summary says why. Milliseconds.
+    pub plan_timeout_ms: f64,
+    /// In virtual time (`eval`), how long making the plan takes: the loop waits for it this
+    /// long, decelerating, as the live loop waits for its planner thread. Milliseconds.
+    pub virtual_plan_latency_ms: f64,
     pub obstacles: ObstacleConfig,
 }
 
@@ -128,6 +146,8 @@ impl Default for PlannerConfig {
             clear_distance_m: 0.015,
             reached_m: 0.003,
             speed_margin: 0.8,
+            plan_timeout_ms: 1000.0,
+            virtual_plan_latency_ms: 36.0,
             obstacles: ObstacleConfig::default(),
         }
     }
@@ -143,6 +163,8 @@ impl PlannerConfig {
             self.context_max_age_ms,
             self.clear_distance_m,
             self.reached_m,
+            self.plan_timeout_ms,
+            self.virtual_plan_latency_ms,
             o.influence_m,
             o.gain_m3_s2,
             o.max_acceleration_m_s2,
@@ -153,6 +175,9 @@ impl PlannerConfig {
         }
         if !(self.speed_margin > 0.0 && self.speed_margin <= 1.0) {
             return Err("speed_margin must be in (0, 1]".into());
+        }
+        if self.plan_timeout_ms <= self.virtual_plan_latency_ms {
+            return Err("plan_timeout_ms must be longer than virtual_plan_latency_ms".into());
         }
         if !(self.max_duration_factor.is_finite() && self.max_duration_factor >= 1.0) {
             return Err("max_duration_factor must be ≥ 1".into());
@@ -166,7 +191,8 @@ const JAW_TOLERANCE_RAD_PER_M: f64 = 10.0;
 
 /// Whether an arm may be sent to a pose (task frame): the assembly checks the envelope and
 /// the inverse kinematics.
-pub type Reachable = Box<dyn Fn(usize, &ArmPose) -> bool + Send>;
+/// Shared with the plans made off the control thread.
+pub type Reachable = Arc<dyn Fn(usize, &ArmPose) -> bool + Send + Sync>;
 
 /// What the planner is built from (shared, read-only).
 #[derive(Clone)]
@@ -289,6 +315,40 @@ pub struct PrimitivePlanner {
     /// Per arm: the recognized MP, when it began (the context's time) and the executed pose
     /// then: where the MP under way started, which the first step resumes from.
     onsets: [Option<(MotionPrimitive, u64, ArmPose)>; ARM_COUNT],
+    /// Waiting for the plan being made off the control thread ([`LongTermPlanner::begin`]).
+    waiting: Option<Waiting>,
+}
+
+/// While the plan is made off the control thread: the stop from the velocity at `T_max`
+/// drives the arms, since `since_ns`.
+struct Waiting {
+    bridge: DecelerateToStop,
+    since_ns: u64,
+}
+
+/// A plan made (off the control thread, or at once): the steps, each one's executor and
+/// duration.
+struct Made {
+    plan: Plan,
+    durations: Vec<f64>,
+    executors: Vec<Option<Executor>>,
+}
+
+/// What the job made: the plan, or why it could not be made.
+type MadeOutcome = Result<Made, String>;
+
+/// The plan as a [`PlanJob`]: a snapshot of the planner (its task state, poses, velocity and
+/// the MPs' onsets at `T_max`, sharing the library) and the start.
+struct PrimitivePlanJob {
+    planner: PrimitivePlanner,
+    start: PlannerStart,
+}
+
+impl PlanJob for PrimitivePlanJob {
+    fn run(self: Box<Self>) -> PlanOutcome {
+        let made: MadeOutcome = self.planner.make(&self.start).map_err(|e| e.to_string());
+        Box::new(made)
+    }
 }
 
 impl PrimitivePlanner {
@@ -305,12 +365,25 @@ impl PrimitivePlanner {
             run: None,
             fallback: None,
             report: None,
+            waiting: None,
+        }
+    }
+
+    /// What a plan made elsewhere needs of this planner: its task state, poses, velocity and
+    /// onsets, sharing its parts; no run, no report.
+    fn snapshot(&self) -> Self {
+        Self {
+            tracker: self.tracker.clone(),
+            executed: self.executed,
+            velocity: self.velocity,
+            onsets: self.onsets,
+            ..Self::new(Arc::clone(&self.parts), Arc::clone(&self.reachable))
         }
     }
 
     /// A planner that always stops, saying `why` (for example, its library did not load).
     pub fn unavailable(parts: Arc<PlannerParts>, why: String) -> Self {
-        Self { unavailable: Some(why), ..Self::new(parts, Box::new(|_, _| false)) }
+        Self { unavailable: Some(why), ..Self::new(parts, Arc::new(|_, _| false)) }
     }
 
     /// The planner's task state (its belief; the safe state is checked elsewhere).
@@ -480,7 +553,7 @@ impl PrimitivePlanner {
 
     /// Starts step `index` of the run from the commanded poses; the first step resumes the
     /// MP under way from where it began, when the arm's recognized MP is the step's.
-    fn begin(&self, run: &Run, index: usize, velocity: PoseVelocity, now_ns: u64) -> Active {
+    fn begin_step(&self, run: &Run, index: usize, velocity: PoseVelocity, now_ns: u64) -> Active {
         let p = &self.parts;
         let s = &run.plan.steps[index];
         let from = run.commanded[s.arm];
@@ -624,12 +697,27 @@ impl PrimitivePlanner {
         (0..3).map(|i| peak[i] / limits[i]).fold(1.0, f64::max).min(10.0)
     }
 
-    /// Makes the plan and starts its first step; the report's steps.
-    fn start_plan(&mut self, start: &PlannerStart) -> Result<Vec<PlannedStepReport>, PlanError> {
+    /// The plan from the task state now, with every step's executor and duration.
+    fn make(&self, start: &PlannerStart) -> Result<Made, PlanError> {
         let plan = self.plan(start.context.as_ref(), start.now_ns)?;
         let Some((_, executed)) = self.executed else { return Err(PlanError::NoPose) };
-        self.last_from = Some(plan.from.clone());
         let (durations, executors) = self.prepare(&plan, &executed, start.now_ns);
+        Ok(Made { plan, durations, executors })
+    }
+
+    /// Makes the plan and starts its first step; the report's steps.
+    fn start_plan(&mut self, start: &PlannerStart) -> Result<Vec<PlannedStepReport>, PlanError> {
+        let made = self.make(start)?;
+        self.run_made(made, start.now_ns)
+    }
+
+    /// Starts a plan's first step at `now_ns` from the executed poses and velocity now
+    /// (for a plan made off the control thread, where the arms are when it came); the
+    /// report's steps.
+    fn run_made(&mut self, made: Made, now_ns: u64) -> Result<Vec<PlannedStepReport>, PlanError> {
+        let Some((_, executed)) = self.executed else { return Err(PlanError::NoPose) };
+        let Made { plan, durations, executors } = made;
+        self.last_from = Some(plan.from.clone());
         let steps = plan
             .steps
             .iter()
@@ -650,15 +738,52 @@ impl PrimitivePlanner {
             active: None,
             commanded: executed,
             coast_m_s: self.velocity.map(|v| v.linear_m_s),
-            last_ns: start.now_ns,
+            last_ns: now_ns,
         };
         if !run.plan.steps.is_empty() {
             let arm = run.plan.steps[0].arm;
             run.coast_m_s[arm] = Vector3::zeros();
-            run.active = Some(self.begin(&run, 0, self.velocity[arm], start.now_ns));
+            run.active = Some(self.begin_step(&run, 0, self.velocity[arm], now_ns));
         }
         self.run = Some(run);
         Ok(steps)
+    }
+
+    /// The report of a plan that started (its steps, what it was made from) or, when it could
+    /// not be made, why; then the stop `stop` makes runs in its place.
+    fn settle_report(
+        &mut self,
+        planned: Result<Vec<PlannedStepReport>, String>,
+        stop: impl FnOnce() -> Result<DecelerateToStop, PredictorError>,
+    ) -> Result<(), PredictorError> {
+        let report = self.report.get_or_insert_with(PlanReport::default);
+        match planned {
+            Ok(steps) => {
+                report.steps = steps;
+                report.from = self.last_from.take();
+            }
+            Err(e) => {
+                report.fallback_reason = Some(e);
+                self.fallback = Some(stop()?);
+            }
+        }
+        Ok(())
+    }
+
+    /// While the plan is being made: the stop's step (never the end: the plan is awaited),
+    /// until `plan_timeout_ms`; then the plan is given up and the stop runs to its end.
+    fn bridge_step(&mut self, now_ns: u64) -> Option<Result<PlannerStep, PredictorError>> {
+        let w = self.waiting.as_mut()?;
+        let waited_ms = now_ns.saturating_sub(w.since_ns) as f64 / 1e6;
+        if waited_ms < self.parts.planner.plan_timeout_ms {
+            return Some(w.bridge.step(now_ns).map(|s| PlannerStep { safe_state_reached: false, ..s }));
+        }
+        let w = self.waiting.take()?;
+        if let Some(r) = self.report.as_mut() {
+            r.fallback_reason = Some(format!("no plan came within {} ms", self.parts.planner.plan_timeout_ms));
+        }
+        self.fallback = Some(w.bridge);
+        None
     }
 
     /// The velocity estimate from consecutive executed poses.
@@ -750,7 +875,7 @@ impl PrimitivePlanner {
                 let next_arm = run.plan.steps[index + 1].arm;
                 let same_arm = run.plan.steps[index].arm == next_arm;
                 let v = if same_arm { velocity.unwrap_or_default() } else { PoseVelocity::default() };
-                run.active = Some(self.begin(run, index + 1, v, now_ns));
+                run.active = Some(self.begin_step(run, index + 1, v, now_ns));
             }
         }
         // The plan is over once no step is left and every coasting arm has come to rest.
@@ -803,28 +928,56 @@ impl LongTermPlanner for PrimitivePlanner {
     fn start(&mut self, start: &PlannerStart) -> Result<(), PredictorError> {
         self.run = None;
         self.fallback = None;
-        let mut report = PlanReport { planner: "primitives", started_ns: start.now_ns, ..PlanReport::default() };
+        self.waiting = None;
         let planned = match &self.unavailable {
             Some(why) => Err(why.clone()),
             None => self.start_plan(start).map_err(|e| e.to_string()),
         };
-        match planned {
-            Ok(steps) => {
-                report.steps = steps;
-                report.from = self.last_from.take();
-            }
-            Err(e) => {
-                report.fallback_reason = Some(e);
-                let mut stop = DecelerateToStop::new(self.parts.stop_ms);
-                stop.start(start)?;
-                self.fallback = Some(stop);
-            }
+        self.report = Some(PlanReport { planner: "primitives", started_ns: start.now_ns, ..PlanReport::default() });
+        let stop_ms = self.parts.stop_ms;
+        self.settle_report(planned, || {
+            let mut stop = DecelerateToStop::new(stop_ms);
+            stop.start(start).map(|()| stop)
+        })
+    }
+
+    /// Defers the plan to a job (module docs), decelerating until it comes; a planner that
+    /// cannot plan stops at once.
+    fn begin(&mut self, start: &PlannerStart) -> Result<PlanBegin, PredictorError> {
+        if self.unavailable.is_some() {
+            return self.start(start).map(|()| PlanBegin::Started);
         }
-        self.report = Some(report);
-        Ok(())
+        self.run = None;
+        self.fallback = None;
+        // The bridge continues the executed motion (the planner's own estimate, from the
+        // setpoints, within the envelope's speed limits), not the commanded one: short-term
+        // predictions may have commanded more than the envelope let through.
+        let executed = PlannerStart { velocity_m_s: self.velocity.map(|v| v.linear_m_s), ..*start };
+        let mut bridge = DecelerateToStop::new(self.parts.stop_ms);
+        bridge.start(&executed)?;
+        self.waiting = Some(Waiting { bridge, since_ns: start.now_ns });
+        self.report = Some(PlanReport { planner: "primitives", started_ns: start.now_ns, ..PlanReport::default() });
+        Ok(PlanBegin::Deferred(Box::new(PrimitivePlanJob { planner: self.snapshot(), start: *start })))
+    }
+
+    /// The plan made off the control thread: its first step starts now from where the arms
+    /// are; a plan that could not be made leaves the stop running to its end, saying why.
+    fn adopt(&mut self, outcome: PlanOutcome, now_ns: u64) -> Result<(), PredictorError> {
+        let Some(w) = self.waiting.take() else {
+            return Err(PredictorError::Failed("a plan came that was not awaited".into()));
+        };
+        let made = outcome
+            .downcast::<MadeOutcome>()
+            .map_err(|_| PredictorError::Failed("the plan handed over is not a primitives plan".into()))?;
+        let planned = (*made).and_then(|m| self.run_made(m, now_ns).map_err(|e| e.to_string()));
+        self.report.get_or_insert_with(PlanReport::default).adopted_ns = Some(now_ns);
+        self.settle_report(planned, || Ok(w.bridge))
     }
 
     fn step(&mut self, now_ns: u64) -> Result<PlannerStep, PredictorError> {
+        if let Some(bridged) = self.bridge_step(now_ns) {
+            return bridged;
+        }
         if let Some(stop) = self.fallback.as_mut() {
             let s = stop.step(now_ns)?;
             if s.safe_state_reached {
@@ -986,7 +1139,7 @@ mod tests {
     #[test]
     fn a_touch_under_way_is_completed_to_a_safe_state_that_the_checker_confirms() {
         let board = PegBoard::default();
-        let mut planner = PrimitivePlanner::new(parts(), Box::new(|_, _| true));
+        let mut planner = PrimitivePlanner::new(parts(), Arc::new(|_, _| true));
         let ctx = context(300 * MS, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg);
         let (poses, judge, deltas, _) = run(&mut planner, rest_poses(&board), 0, Some(ctx));
         let report = planner.report().unwrap();
@@ -1005,6 +1158,91 @@ mod tests {
         );
         let max_step = deltas.iter().flat_map(|d| d.arms).map(|a| a.delta_position_m.norm()).fold(0.0, f64::max);
         assert!(max_step < 0.3e-3, "no jump: the largest step is {max_step} m per ms");
+    }
+
+    /// The history of [`run`], then [`LongTermPlanner::begin`] with the left tool moving at
+    /// 20 mm/s: the planner's job, the poses and the time.
+    fn begin_deferred(planner: &mut PrimitivePlanner) -> (Box<dyn PlanJob>, [ArmPose; ARM_COUNT], u64) {
+        let p = parts();
+        let mut poses = rest_poses(&p.board);
+        let ctx = context(300 * MS, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg);
+        let target = crate::task_state::grasp_point(&p.board, Pole::Source(2));
+        let mut t = 0;
+        for _ in 0..300 {
+            t += MS;
+            poses[1].position_m += (target - poses[1].position_m) * 0.004;
+            poses[1].gripper_rad = 0.9;
+            planner.observe_executed(t, &poses, Some(&ctx));
+        }
+        let v0 = [Vector3::zeros(), Vector3::new(0.02, 0.0, 0.0)];
+        let start = PlannerStart { now_ns: t, velocity_m_s: v0, context: Some(ctx) };
+        match planner.begin(&start).unwrap() {
+            PlanBegin::Deferred(job) => (job, poses, t),
+            PlanBegin::Started => panic!("the primitives planner defers its plan"),
+        }
+    }
+
+    /// Steps the planner in closed loop for `ticks` (or to its end); the deltas and the time.
+    fn steps(
+        planner: &mut PrimitivePlanner,
+        poses: &mut [ArmPose; ARM_COUNT],
+        t: &mut u64,
+        ticks: usize,
+    ) -> Vec<(BimanualDelta, bool)> {
+        let mut out = Vec::new();
+        for _ in 0..ticks {
+            *t += MS;
+            let s = planner.step(*t).unwrap();
+            for a in 0..ARM_COUNT {
+                poses[a] = poses[a].apply(&s.delta.arms[a]);
+            }
+            planner.observe_executed(*t, poses, None);
+            out.push((s.delta, s.safe_state_reached));
+            if s.safe_state_reached {
+                break;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn a_plan_made_off_the_control_thread_is_adopted_from_where_the_arms_are_without_a_jump() {
+        let mut planner = PrimitivePlanner::new(parts(), Arc::new(|_, _| true));
+        let (job, mut poses, mut t) = begin_deferred(&mut planner);
+        // While the plan is made (36 ms), the left tool decelerates from its executed velocity
+        // (the reach, not the 20 mm/s commanded in x); never the end.
+        let executed_m_s = planner.velocity[1].linear_m_s;
+        let waiting = steps(&mut planner, &mut poses, &mut t, 36);
+        assert!(waiting.iter().all(|(_, end)| !end), "waiting for the plan is not the safe state");
+        let first = waiting[0].0.arms[1].delta_position_m / 1e-3;
+        assert!((first - executed_m_s).norm() < 0.05 * executed_m_s.norm(), "{first:?} continues {executed_m_s:?}");
+        let speeds: Vec<f64> = waiting.iter().map(|(d, _)| d.arms[1].delta_position_m.norm()).collect();
+        assert!(speeds[0] > 5e-6 && speeds.windows(2).all(|w| w[1] <= w[0]), "decelerating: {speeds:?}");
+        planner.adopt(job.run(), t).unwrap();
+        let run = steps(&mut planner, &mut poses, &mut t, 120_000);
+        assert!(run.last().is_some_and(|(_, end)| *end), "the plan ran to its end");
+        let report = planner.report().unwrap();
+        assert_eq!(report.fallback_reason, None);
+        assert_eq!(report.adopted_ns, Some(report.started_ns + 36 * MS));
+        assert_eq!(report.steps.len(), 10, "the whole transfer and the retreat: {:?}", report.steps);
+        let max_step = waiting.iter().chain(&run).map(|(d, _)| d.arms[1].delta_position_m.norm()).fold(0.0, f64::max);
+        assert!(max_step < 0.3e-3, "no jump at the hand-over: the largest step is {max_step} m per ms");
+        // A second adoption (a stale plan) is refused.
+        let (job, _, _) = begin_deferred(&mut PrimitivePlanner::new(parts(), Arc::new(|_, _| true)));
+        assert!(planner.adopt(job.run(), t).is_err(), "no plan is awaited any more");
+    }
+
+    #[test]
+    fn a_plan_that_does_not_come_in_time_is_given_up_and_the_stop_runs_to_its_end() {
+        let mut planner = PrimitivePlanner::new(parts(), Arc::new(|_, _| true));
+        let (_job, mut poses, mut t) = begin_deferred(&mut planner);
+        let timeout_ticks = PlannerConfig::default().plan_timeout_ms as usize;
+        let all = steps(&mut planner, &mut poses, &mut t, timeout_ticks + 1000);
+        assert_eq!(all.len(), timeout_ticks, "the end at the timeout (the stop had come to rest), not before");
+        assert!(all.last().is_some_and(|(_, end)| *end), "the stop ended at the timeout");
+        let report = planner.report().unwrap();
+        assert!(report.fallback_reason.as_deref().is_some_and(|r| r.contains("no plan came within")), "{report:?}");
+        assert!(report.ended_ns.is_some() && report.adopted_ns.is_none());
     }
 
     /// A stand-in for a chosen model (SYNTHETIC): a straight line, or one that dips `dip_m`
@@ -1044,7 +1282,7 @@ mod tests {
             let p = parts();
             let fov = ([-0.1, -0.1, 0.0], [0.1, 0.1, 0.2]);
             let parts = Arc::new(PlannerParts { library: Arc::new(lib), field_of_view_m: fov, ..(*p).clone() });
-            let mut planner = PrimitivePlanner::new(parts, Box::new(|_, _| true));
+            let mut planner = PrimitivePlanner::new(parts, Arc::new(|_, _| true));
             let ctx = context(300 * MS, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg);
             let (_, judge, _, _) = run(&mut planner, rest_poses(&board), 0, Some(ctx));
             let report = planner.report().unwrap();
@@ -1057,7 +1295,7 @@ mod tests {
     #[test]
     fn the_first_step_continues_the_executed_velocity() {
         let board = PegBoard::default();
-        let mut planner = PrimitivePlanner::new(parts(), Box::new(|_, _| true));
+        let mut planner = PrimitivePlanner::new(parts(), Arc::new(|_, _| true));
         let poses = rest_poses(&board);
         let mut t = 0;
         let mut p = poses;
@@ -1077,7 +1315,7 @@ mod tests {
     #[test]
     fn an_unreachable_goal_falls_back_to_a_stop_and_says_why() {
         let board = PegBoard::default();
-        let mut planner = PrimitivePlanner::new(parts(), Box::new(|_, g: &ArmPose| g.position_m.x < 0.0));
+        let mut planner = PrimitivePlanner::new(parts(), Arc::new(|_, g: &ArmPose| g.position_m.x < 0.0));
         let ctx = context(300 * MS, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg);
         let (_, _, deltas, _) = run(&mut planner, rest_poses(&board), 0, Some(ctx));
         let report = planner.report().unwrap();
@@ -1090,7 +1328,7 @@ mod tests {
     #[test]
     fn without_an_mp_or_a_peg_in_hand_there_is_no_transfer_only_a_retreat_from_the_pole() {
         let board = PegBoard::default();
-        let mut planner = PrimitivePlanner::new(parts(), Box::new(|_, _| true));
+        let mut planner = PrimitivePlanner::new(parts(), Arc::new(|_, _| true));
         let (poses, _, _, _) = run(&mut planner, rest_poses(&board), 0, None);
         let report = planner.report().unwrap();
         let mps: Vec<(&str, usize)> = report.steps.iter().map(|s| (s.mp, s.arm)).collect();

@@ -153,7 +153,7 @@ pub fn planner_with_library(cfg: &PatientConfig, site: &Site, library: Arc<DmpLi
         let mut probe = SimulatedArm::new(robot.clone());
         env.contains(&goal) && probe.place_at(&goal) < MAX_IK_RESIDUAL_M
     };
-    PrimitivePlanner::new(parts(cfg, library), Box::new(reachable))
+    PrimitivePlanner::new(parts(cfg, library), Arc::new(reachable))
 }
 
 /// The planner `[long_term]` describes; a library that does not load makes a planner that

@@ -15,7 +15,7 @@
 
 use std::ops::ControlFlow;
 
-use patient_core::tick_inputs::TickInputs;
+use patient_core::tick_inputs::{PlanDelivery, PlanRequest, TickInputs};
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -37,6 +37,10 @@ pub trait LoopIo {
     /// episode of a method that never enters Long-Term Recovery); what the robot does comes
     /// from the inputs alone.
     fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, patient: &mut PatientLoop) -> ControlFlow<()>;
+    /// The planner's work, asked for at `T_max`, to be done off the control thread: the
+    /// adapter makes it (a worker thread; in virtual time at once) and hands the plan back in
+    /// the `plan` of a later tick's inputs ([`VirtualPlanner`] does this in virtual time).
+    fn submit_plan(&mut self, request: PlanRequest);
 }
 
 /// Runs `patient` until the clock or the outputs stop it; returns the ticks run.
@@ -48,6 +52,9 @@ pub fn run(patient: &mut PatientLoop, io: &mut impl LoopIo) -> u64 {
         io.gather(&mut inputs);
         let out = patient.tick(&mut inputs, || io.measured());
         ticks += 1;
+        if let Some(request) = patient.take_plan_job() {
+            io.submit_plan(request);
+        }
         if io.emit(&inputs, &out, patient).is_break() {
             break;
         }
@@ -94,6 +101,35 @@ impl VirtualClock {
     }
 }
 
+/// Plans made off the control thread, in virtual time: each is made at once when asked for and
+/// handed over `latency_ns` later (`[long_term.primitives] virtual_plan_latency_ms`), so the
+/// harness's loop waits for its plan as the live one does, deterministically.
+#[derive(Default)]
+pub struct VirtualPlanner {
+    latency_ns: u64,
+    ready: Option<(u64, PlanDelivery)>,
+}
+
+impl VirtualPlanner {
+    pub fn new(latency_ns: u64) -> Self {
+        Self { latency_ns, ready: None }
+    }
+
+    /// Makes the plan now; it is ready `latency_ns` after the tick that asked.
+    pub fn submit(&mut self, request: PlanRequest) {
+        let due_ns = request.requested_ns.saturating_add(self.latency_ns);
+        self.ready = Some((due_ns, request.make()));
+    }
+
+    /// The plan, once it is due at `now_ns`.
+    pub fn take_ready(&mut self, now_ns: u64) -> Option<PlanDelivery> {
+        match &self.ready {
+            Some((due_ns, _)) if *due_ns <= now_ns => self.ready.take().map(|(_, d)| d),
+            _ => None,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -127,6 +163,7 @@ mod tests {
         stop_at: Option<u64>,
         measured_reads: u32,
         modes: Vec<Mode>,
+        planner: VirtualPlanner,
     }
 
     impl LoopIo for Scripted {
@@ -145,10 +182,14 @@ mod tests {
             if std::mem::take(&mut self.reset_pending) {
                 inputs.requests.push(SurgeonRequest { request_id: 3, kind: RequestKind::Reset });
             }
+            inputs.plan = self.planner.take_ready(t);
         }
         fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
             self.measured_reads += 1;
             self.home
+        }
+        fn submit_plan(&mut self, request: PlanRequest) {
+            self.planner.submit(request);
         }
         fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, _: &mut PatientLoop) -> ControlFlow<()> {
             if out.step.transitions.iter().any(|t| t.to == Mode::EStop) {
@@ -178,6 +219,7 @@ mod tests {
             stop_at: None,
             measured_reads: 0,
             modes: Vec::new(),
+            planner: VirtualPlanner::new(30 * MS),
         };
         let ticks = run(&mut patient, &mut io);
         assert!(ticks < 40_001, "the outputs stopped the loop before the clock's end");
@@ -187,5 +229,7 @@ mod tests {
         assert_eq!(patient.request_counters().repeated, 1);
         assert!(io.modes.contains(&Mode::LongTermRecovery) && io.modes.contains(&Mode::Teleoperation));
         assert!(io.measured_reads >= 1, "the reset re-anchored at the measured poses");
+        let c = patient.controller().counters();
+        assert_eq!((c.plans_deferred, c.plans_adopted, c.plans_stale), (2, 2, 0), "each outage's plan came");
     }
 }

@@ -9,13 +9,14 @@
 //! arrived since the last tick, the recognizer's and the predictor's newest outputs) and a way
 //! to read the arms' measured poses (asked for only when a reset re-anchors the reference or
 //! Long-Term Recovery ends, so the harness does not pay forward kinematics every tick). The
-//! tick applies the inputs in one order, lets a surgeon request id act once, and writes the
+//! tick applies the inputs in one order (requests, context, horizons, a plan made off the
+//! control thread), lets a surgeon request id act once, and writes the
 //! measured poses it read back into the inputs: the inputs are then the `/patient/tick`
 //! record. `crate::runtime` drives it for the live node, resim and the harness.
 
 use patient_core::controller::{RecoveryController, StepOutput};
 use patient_core::predictor::LongTermPlanner;
-use patient_core::tick_inputs::{RequestKind, SurgeonRequest, TickInputs};
+use patient_core::tick_inputs::{PlanRequest, RequestKind, SurgeonRequest, TickInputs};
 use patient_primitives::safe_state::{SafeStateJudge, SafeStateReport};
 use patient_robot::arm::CartesianReference;
 use serde::Serialize;
@@ -148,6 +149,9 @@ impl PatientLoop {
         for h in &inputs.horizons {
             self.controller.offer_horizon(h.clone());
         }
+        if let Some(plan) = inputs.plan.as_mut() {
+            self.controller.deliver_plan(plan);
+        }
         let now_ns = inputs.now_ns;
         let step = self.controller.step(now_ns, &mut inputs.packets);
         let entered = |m: Mode| step.transitions.iter().any(|t| t.to == m);
@@ -218,6 +222,12 @@ impl PatientLoop {
         self.controller.observe_executed(now_ns, &executed);
         self.judge.observe(&executed);
         setpoints
+    }
+
+    /// The long-term plan the controller asked for at `T_max`, to be made off the control
+    /// thread and handed back as the `plan` of a later tick's inputs.
+    pub fn take_plan_job(&mut self) -> Option<PlanRequest> {
+        self.controller.take_plan_job()
     }
 
     /// The surgeon requests handed to the loop so far.
@@ -293,6 +303,17 @@ mod tests {
         t
     }
 
+    /// The default loop after one packet and the silence that latches E-Stop: the loop, the
+    /// arms' poses and the time.
+    fn latched_in_estop() -> (PatientLoop, [ArmPose; ARM_COUNT], u64) {
+        let home = [ArmPose::identity(); ARM_COUNT];
+        let mut p = PatientLoop::new(&PatientConfig::default(), 1, home);
+        p.start(0);
+        p.tick(&mut TickInputs { packets: vec![pkt(0, 0, 0.0)], ..TickInputs::at(0) }, || home);
+        let t = silence_to_estop(&mut p, 0, home);
+        (p, home, t)
+    }
+
     #[test]
     fn setpoints_follow_commands_and_a_reset_reanchors_at_the_measured_pose() {
         let cfg = PatientConfig::default();
@@ -324,12 +345,7 @@ mod tests {
 
     #[test]
     fn measured_poses_in_the_inputs_are_used_instead_of_reading_the_robot() {
-        let cfg = PatientConfig::default();
-        let home = [ArmPose::identity(); ARM_COUNT];
-        let mut p = PatientLoop::new(&cfg, 1, home);
-        p.start(0);
-        p.tick(&mut TickInputs { packets: vec![pkt(0, 0, 0.0)], ..TickInputs::at(0) }, || home);
-        let t = silence_to_estop(&mut p, 0, home);
+        let (mut p, home, t) = latched_in_estop();
         let mut recorded = home;
         recorded[0].position_m.y = 0.02;
         let mut inputs = TickInputs { requests: vec![reset(1)], measured: Some(recorded), ..TickInputs::at(t + MS) };
@@ -339,12 +355,7 @@ mod tests {
 
     #[test]
     fn a_request_id_acts_once_per_kind() {
-        let cfg = PatientConfig::default();
-        let home = [ArmPose::identity(); ARM_COUNT];
-        let mut p = PatientLoop::new(&cfg, 1, home);
-        p.start(0);
-        p.tick(&mut TickInputs { packets: vec![pkt(0, 0, 0.0)], ..TickInputs::at(0) }, || home);
-        let t = silence_to_estop(&mut p, 0, home);
+        let (mut p, home, t) = latched_in_estop();
         // A retry of reset 7 in the same tick is a repeat; abort 7 is another request.
         let abort7 = SurgeonRequest { request_id: 7, kind: RequestKind::Abort };
         let mut inputs = TickInputs { requests: vec![reset(7), reset(7), abort7], ..TickInputs::at(t + MS) };
@@ -368,5 +379,30 @@ mod tests {
             assert!(ids.first_time(reset(id)));
         }
         assert!(ids.first_time(reset(7)));
+    }
+
+    #[test]
+    fn a_plan_that_comes_after_the_surgeon_aborted_is_dropped_and_counted() {
+        let cfg = PatientConfig::default();
+        let home = [ArmPose::identity(); ARM_COUNT];
+        let mut p = PatientLoop::new(&cfg, 1, home);
+        p.start(0);
+        p.tick(&mut TickInputs { packets: vec![pkt(0, 0, 0.0)], ..TickInputs::at(0) }, || home);
+        let mut t = 0;
+        while p.controller().mode() != Mode::LongTermRecovery {
+            t += MS;
+            p.tick(&mut TickInputs::at(t), || home);
+        }
+        let request = p.take_plan_job().expect("the primitives planner asks for its plan at T_max");
+        assert!(p.take_plan_job().is_none(), "one request per episode");
+        let abort = SurgeonRequest { request_id: 5, kind: RequestKind::Abort };
+        p.tick(&mut TickInputs { requests: vec![abort], ..TickInputs::at(t + MS) }, || home);
+        assert_eq!(p.controller().mode(), Mode::EStop);
+        let mut inputs = TickInputs { plan: Some(request.make()), ..TickInputs::at(t + 2 * MS) };
+        let out = p.tick(&mut inputs, || home);
+        assert_eq!(out.step.mode, Mode::EStop, "a late plan does not move the arms");
+        let c = p.controller().counters();
+        assert_eq!((c.plans_deferred, c.plans_adopted, c.plans_stale), (1, 0, 1));
+        assert!(inputs.plan.is_some_and(|d| !d.has_outcome()), "the record keeps the id, the plan was taken");
     }
 }

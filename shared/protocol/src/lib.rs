@@ -3,7 +3,7 @@
 //! The pure vocabulary every process of the stack speaks. No I/O: nothing here touches a
 //! socket, a file or a clock, so the recovery core and the impairment models can depend on it.
 //!
-//! - [`wire`]: wire protocol v1 (surgeon commands, robot feedback, mode events, reset
+//! - [`wire`]: wire protocol v2 (surgeon commands, robot feedback, mode events, reset
 //!   requests) and its length-checked, never-panicking binary codec;
 //! - [`keys`]: the Zenoh key expressions of a session (strings only; no Zenoh dependency);
 //! - [`pose`]: arm poses and incremental commands (nalgebra, SI units, `base_from_tool`);

@@ -22,11 +22,12 @@
 //! executor and its time scaling) takes tens of milliseconds, so [`LongTermPlanner::begin`]
 //! does not make it: it returns a [`PlanJob`] holding a snapshot of the planner (task state,
 //! poses, velocity, the MPs' onsets at `T_max`) for a worker to run, and until the plan comes
-//! its steps are the stop's from the velocity at `T_max` (the short-term command,
-//! decelerating). [`LongTermPlanner::adopt`] then starts the plan's first step from where
-//! the arms are at that tick, with their velocity then, so the wait leaves no jump. A plan
-//! that does not come within [`PlannerConfig::plan_timeout_ms`] is given up and the stop
-//! runs on to its end. [`LongTermPlanner::start`] still plans at once (benches, tests).
+//! the arms hold where they are (or decelerate over [`PlannerConfig::bridge_stop_ms`], 0 by
+//! default, and then hold). [`LongTermPlanner::adopt`] then starts the plan's first step from
+//! where the arms are, with the velocity and at the phase of the MP under way that it was
+//! made for: the plan runs as if made at once, only later, and its time scaling holds. A plan
+//! that does not come within [`PlannerConfig::plan_timeout_ms`] is given up and E-Stop
+//! latches with the arms at rest. [`LongTermPlanner::start`] still plans at once (benches, tests).
 //!
 //! **Execution**, one step at a time: the step's arm runs the MP's DMP ([`DmpState`]) from
 //! where it is to the goal, pushed away from the poles and the other tool
@@ -129,6 +130,14 @@ pub struct PlannerConfig {
     /// their velocity at `T_max` (the stop's ramp). A plan that has not come after this long
     /// is given up: the stop goes on to its end, and the summary says why. Milliseconds.
     pub plan_timeout_ms: f64,
+    /// While the plan is made, the arms decelerate from their executed velocity to rest over
+    /// this ramp and then hold, milliseconds; 0 (the default) holds them where they are at
+    /// `T_max`, and the plan then starts from there with the velocity it was made for, as if
+    /// it had been made at once. A ramp makes the plan start from another pose and velocity
+    /// than it was scaled for: 50 ms cost 13 of 180 interruptions an envelope clamp, 300 ms
+    /// coasted a tool into the envelope in a 230 ms wait (BENCHMARKS.md, "Planning off the
+    /// control thread").
+    pub bridge_stop_ms: f64,
     /// In virtual time (`eval`), how long making the plan takes: the loop waits for it this
     /// long, decelerating, as the live loop waits for its planner thread. Milliseconds.
     pub virtual_plan_latency_ms: f64,
@@ -147,6 +156,7 @@ impl Default for PlannerConfig {
             reached_m: 0.003,
             speed_margin: 0.8,
             plan_timeout_ms: 1000.0,
+            bridge_stop_ms: 0.0,
             virtual_plan_latency_ms: 36.0,
             obstacles: ObstacleConfig::default(),
         }
@@ -164,6 +174,7 @@ impl PlannerConfig {
             self.clear_distance_m,
             self.reached_m,
             self.plan_timeout_ms,
+            self.bridge_stop_ms,
             self.virtual_plan_latency_ms,
             o.influence_m,
             o.gain_m3_s2,
@@ -332,6 +343,12 @@ struct Made {
     plan: Plan,
     durations: Vec<f64>,
     executors: Vec<Option<Executor>>,
+    /// When it was planned from (`T_max`): the MP under way is resumed at its phase then,
+    /// however long the plan took to come (the arms waited, they did not go on with it).
+    planned_ns: u64,
+    /// The executed velocity it was planned with (every step's time scaling assumes it): the
+    /// first step starts with it.
+    velocity: [PoseVelocity; ARM_COUNT],
 }
 
 /// What the job made: the plan, or why it could not be made.
@@ -552,13 +569,15 @@ impl PrimitivePlanner {
     }
 
     /// Starts step `index` of the run from the commanded poses; the first step resumes the
-    /// MP under way from where it began, when the arm's recognized MP is the step's.
-    fn begin_step(&self, run: &Run, index: usize, velocity: PoseVelocity, now_ns: u64) -> Active {
+    /// MP under way from where it began, when the arm's recognized MP is the step's, at its
+    /// phase at `phase_ns` (`now_ns` but for a plan made off the control thread: when it was
+    /// planned).
+    fn begin_step(&self, run: &Run, index: usize, velocity: PoseVelocity, phase_ns: u64) -> Active {
         let p = &self.parts;
         let s = &run.plan.steps[index];
         let from = run.commanded[s.arm];
         let dmp = run.executors.get(index).and_then(|e| e.as_ref()).map(|(d, _)| d.as_ref());
-        let resume = self.resumed(index, s, now_ns);
+        let resume = self.resumed(index, s, phase_ns);
         let duration_s = run.durations.get(index).copied().unwrap_or(1.0);
         // A resumed DMP is that far into its (scaled) duration.
         let begun_at_s = match (dmp, resume) {
@@ -702,7 +721,7 @@ impl PrimitivePlanner {
         let plan = self.plan(start.context.as_ref(), start.now_ns)?;
         let Some((_, executed)) = self.executed else { return Err(PlanError::NoPose) };
         let (durations, executors) = self.prepare(&plan, &executed, start.now_ns);
-        Ok(Made { plan, durations, executors })
+        Ok(Made { plan, durations, executors, planned_ns: start.now_ns, velocity: self.velocity })
     }
 
     /// Makes the plan and starts its first step; the report's steps.
@@ -716,7 +735,7 @@ impl PrimitivePlanner {
     /// report's steps.
     fn run_made(&mut self, made: Made, now_ns: u64) -> Result<Vec<PlannedStepReport>, PlanError> {
         let Some((_, executed)) = self.executed else { return Err(PlanError::NoPose) };
-        let Made { plan, durations, executors } = made;
+        let Made { plan, durations, executors, planned_ns, velocity } = made;
         self.last_from = Some(plan.from.clone());
         let steps = plan
             .steps
@@ -737,13 +756,13 @@ impl PrimitivePlanner {
             executors,
             active: None,
             commanded: executed,
-            coast_m_s: self.velocity.map(|v| v.linear_m_s),
+            coast_m_s: velocity.map(|v| v.linear_m_s),
             last_ns: now_ns,
         };
         if !run.plan.steps.is_empty() {
             let arm = run.plan.steps[0].arm;
             run.coast_m_s[arm] = Vector3::zeros();
-            run.active = Some(self.begin_step(&run, 0, self.velocity[arm], now_ns));
+            run.active = Some(self.begin_step(&run, 0, velocity[arm], planned_ns));
         }
         self.run = Some(run);
         Ok(steps)
@@ -953,7 +972,7 @@ impl LongTermPlanner for PrimitivePlanner {
         // setpoints, within the envelope's speed limits), not the commanded one: short-term
         // predictions may have commanded more than the envelope let through.
         let executed = PlannerStart { velocity_m_s: self.velocity.map(|v| v.linear_m_s), ..*start };
-        let mut bridge = DecelerateToStop::new(self.parts.stop_ms);
+        let mut bridge = DecelerateToStop::new(self.parts.planner.bridge_stop_ms);
         bridge.start(&executed)?;
         self.waiting = Some(Waiting { bridge, since_ns: start.now_ns });
         self.report = Some(PlanReport { planner: "primitives", started_ns: start.now_ns, ..PlanReport::default() });
@@ -1209,17 +1228,25 @@ mod tests {
     fn a_plan_made_off_the_control_thread_is_adopted_from_where_the_arms_are_without_a_jump() {
         let mut planner = PrimitivePlanner::new(parts(), Arc::new(|_, _| true));
         let (job, mut poses, mut t) = begin_deferred(&mut planner);
-        // While the plan is made (36 ms), the left tool decelerates from its executed velocity
-        // (the reach, not the 20 mm/s commanded in x); never the end.
+        // While the plan is made (36 ms) the arms hold (bridge_stop_ms = 0); never the end.
         let executed_m_s = planner.velocity[1].linear_m_s;
         let waiting = steps(&mut planner, &mut poses, &mut t, 36);
         assert!(waiting.iter().all(|(_, end)| !end), "waiting for the plan is not the safe state");
-        let first = waiting[0].0.arms[1].delta_position_m / 1e-3;
-        assert!((first - executed_m_s).norm() < 0.05 * executed_m_s.norm(), "{first:?} continues {executed_m_s:?}");
-        let speeds: Vec<f64> = waiting.iter().map(|(d, _)| d.arms[1].delta_position_m.norm()).collect();
-        assert!(speeds[0] > 5e-6 && speeds.windows(2).all(|w| w[1] <= w[0]), "decelerating: {speeds:?}");
+        assert!(waiting.iter().all(|(d, _)| d.arms.iter().all(|a| a.delta_position_m.norm() == 0.0)), "held");
         planner.adopt(job.run(), t).unwrap();
         let run = steps(&mut planner, &mut poses, &mut t, 120_000);
+        // After the hold it runs, delta for delta, as the same plan made at once at T_max.
+        let mut at_once = PrimitivePlanner::new(parts(), Arc::new(|_, _| true));
+        let (_, mut poses_at_once, mut t_at_once) = begin_deferred(&mut at_once);
+        let start = PlannerStart {
+            now_ns: t_at_once,
+            velocity_m_s: [Vector3::zeros(), Vector3::new(0.02, 0.0, 0.0)],
+            context: Some(context(300 * MS, MotionPrimitive::Idle, MotionPrimitive::TouchGrasperPeg)),
+        };
+        at_once.start(&start).unwrap();
+        let run_at_once = steps(&mut at_once, &mut poses_at_once, &mut t_at_once, 120_000);
+        assert_eq!(run, run_at_once, "the deferred plan is the plan made at once, only later");
+        assert!(executed_m_s.norm() > 0.0);
         assert!(run.last().is_some_and(|(_, end)| *end), "the plan ran to its end");
         let report = planner.report().unwrap();
         assert_eq!(report.fallback_reason, None);

@@ -490,15 +490,26 @@ struct LoopOutcome {
 }
 
 /// How the control loop kept its schedule in the first second of every Long-Term Recovery,
-/// when the plan is made (off this thread): wake-ups a whole period late, the latest wake-up,
-/// and the longest tick (inputs, tick, outputs), microseconds.
-#[derive(Clone, Copy, Debug, Default, serde::Serialize)]
+/// when the plan is made (off this thread): the same [`LoopTiming`] as the whole loop's, over
+/// those iterations only, and the longest iteration (inputs, tick, outputs), microseconds.
 struct FirstSecond {
     episodes: u64,
-    iterations: u64,
-    deadline_misses: u64,
-    max_wake_late_us: f64,
+    timing: LoopTiming,
     max_tick_us: f64,
+}
+
+impl FirstSecond {
+    fn new(period_ns: u64) -> Self {
+        Self { episodes: 0, timing: LoopTiming::new(period_ns), max_tick_us: 0.0 }
+    }
+
+    /// `{episodes, max_tick_us}` beside [`LoopTiming::summary`]'s keys.
+    fn summary(&self) -> Value {
+        let mut v = self.timing.summary();
+        v["episodes"] = json!(self.episodes);
+        v["max_tick_us"] = json!(self.max_tick_us);
+        v
+    }
 }
 
 /// The window [`FirstSecond`] covers.
@@ -553,7 +564,7 @@ fn control_loop(
         planner,
         tick_started_ns: start_ns,
         long_term_since_ns: None,
-        long_term_first_s: FirstSecond::default(),
+        long_term_first_s: FirstSecond::new(period_ns),
     };
     let rss_kb_start = rss_kb();
     runtime::run(&mut patient, &mut live);
@@ -620,12 +631,8 @@ impl LoopIo for Live<'_> {
         }
         let now = self.clock.now_ns();
         self.timing.woke(self.next_ns, now);
-        if self.long_term_since_ns.is_some_and(|t| now.saturating_sub(t) < LONG_TERM_FIRST_NS) {
-            let late_ns = now.saturating_sub(self.next_ns);
-            let w = &mut self.long_term_first_s;
-            w.iterations += 1;
-            w.deadline_misses += u64::from(late_ns >= self.period_ns);
-            w.max_wake_late_us = w.max_wake_late_us.max(late_ns as f64 / 1e3);
+        if self.in_long_term_first_s(now) {
+            self.long_term_first_s.timing.woke(self.next_ns, now);
         }
         self.tick_started_ns = now;
         self.next_ns += self.period_ns;
@@ -703,17 +710,20 @@ const MONITOR_RECORD_PERIOD_NS: u64 = 100_000_000;
 impl Live<'_> {
     /// The first second of each Long-Term Recovery: this tick's duration, and its start.
     fn time_long_term(&mut self, now: u64, tick: &TickOutput) {
-        if self.long_term_since_ns.is_some_and(|t| now.saturating_sub(t) < LONG_TERM_FIRST_NS) {
+        if tick.step.transitions.iter().any(|t| t.to == Mode::LongTermRecovery) {
+            self.long_term_since_ns = Some(now);
+            self.long_term_first_s.episodes += 1;
+        }
+        if self.in_long_term_first_s(now) {
             let tick_us = self.clock.now_ns().saturating_sub(self.tick_started_ns) as f64 / 1e3;
             let w = &mut self.long_term_first_s;
             w.max_tick_us = w.max_tick_us.max(tick_us);
         }
-        if tick.step.transitions.iter().any(|t| t.to == Mode::LongTermRecovery) {
-            self.long_term_since_ns = Some(now);
-            self.long_term_first_s.episodes += 1;
-            let tick_us = self.clock.now_ns().saturating_sub(self.tick_started_ns) as f64 / 1e3;
-            self.long_term_first_s.max_tick_us = self.long_term_first_s.max_tick_us.max(tick_us);
-        }
+    }
+
+    /// Whether `now` is in the first second of the latest Long-Term Recovery.
+    fn in_long_term_first_s(&self, now: u64) -> bool {
+        self.long_term_since_ns.is_some_and(|t| now.saturating_sub(t) < LONG_TERM_FIRST_NS)
     }
 
     /// Hands a tick's results on: setpoints to the robot, status to feedback, anchors,
@@ -882,7 +892,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     let mut summary = summary_json(&opts, &outcome, &counters, &sh, &recording);
     summary["loop_timing"] = json!({
         "control": outcome.timing.summary(),
-        "control_long_term_first_s": outcome.long_term_first_s,
+        "control_long_term_first_s": outcome.long_term_first_s.summary(),
         "robot_pd": robot_timing.summary(),
     });
     summary["planner_thread"] = json!({"outcome": outcome.planner, "requests_undelivered": outcome.plans_undelivered});

@@ -15,4 +15,5 @@ pub mod live_input;
 pub mod patient_mode;
 pub mod requests;
 pub mod round_trip;
+pub mod sender;
 pub mod source;

@@ -12,6 +12,8 @@
 //! Request ids start at a random base per console run, so a restarted console's ids do not
 //! collide with those its predecessor had honoured.
 
+use teleop_protocol::wire::{AbortRequest, Message, Mode, ResetRequest};
+
 /// One kind of retried request (the console keeps one for resets, one for aborts).
 #[derive(Debug)]
 pub struct RetriedRequest {
@@ -91,6 +93,95 @@ impl RetriedRequest {
     }
 }
 
+/// Acknowledgements seen so far: mode events with reason `SurgeonReset`, `SurgeonAbort`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Acks {
+    pub resets: u64,
+    pub aborts: u64,
+}
+
+/// A request to put on the session now: the message and which attempt it is.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RequestSend {
+    pub message: Message,
+    pub attempt: Attempt,
+}
+
+impl RequestSend {
+    /// Whether this is an abort of the autonomy (else a reset).
+    pub fn is_abort(&self) -> bool {
+        matches!(self.message, Message::AbortRequest(_))
+    }
+
+    /// What the request is, for logs.
+    pub fn what(&self) -> &'static str {
+        if self.is_abort() {
+            "abort of the autonomy"
+        } else {
+            "reset"
+        }
+    }
+
+    /// The request's id and send time, for the `/console/reset_sent` record.
+    pub fn id_and_time_ns(&self) -> (u32, u64) {
+        match &self.message {
+            Message::AbortRequest(r) => (r.request_id, r.time_ns),
+            Message::ResetRequest(r) => (r.request_id, r.time_ns),
+            _ => (self.attempt.request_id, 0),
+        }
+    }
+}
+
+/// The surgeon's two requests, reset and abort, as the console and the dashboard send them:
+/// each a [`RetriedRequest`], acknowledged by the patient's mode events. One mechanism for
+/// both processes; the shells put what [`SurgeonRequests::poll`] returns.
+#[derive(Debug)]
+pub struct SurgeonRequests {
+    pub reset: RetriedRequest,
+    pub abort: RetriedRequest,
+    acks_seen: Acks,
+}
+
+impl SurgeonRequests {
+    /// Request ids from a random base per run: a restarted process's ids are not those the
+    /// patient already honoured.
+    pub fn new(random: u64) -> Self {
+        Self {
+            reset: RetriedRequest::new(random as u32),
+            abort: RetriedRequest::new((random >> 32) as u32),
+            acks_seen: Acks::default(),
+        }
+    }
+
+    /// Takes the acknowledgements `acks`, then says what to send at `now_ns` (a monotonic
+    /// clock) with the patient last seen in `mode`; the messages carry `wall_ns` (Unix time).
+    pub fn poll(
+        &mut self,
+        session_id: u32,
+        (now_ns, wall_ns): (u64, u64),
+        mode: Option<Mode>,
+        acks: Acks,
+    ) -> Vec<RequestSend> {
+        if acks.resets != self.acks_seen.resets {
+            self.reset.acknowledge();
+        }
+        if acks.aborts != self.acks_seen.aborts {
+            self.abort.acknowledge();
+        }
+        self.acks_seen = acks;
+        let mut sends = Vec::new();
+        if let Some(attempt) = self.reset.poll(now_ns, mode == Some(Mode::EStop)) {
+            let r = ResetRequest { session_id, request_id: attempt.request_id, time_ns: wall_ns };
+            sends.push(RequestSend { message: Message::ResetRequest(r), attempt });
+        }
+        if let Some(attempt) = self.abort.poll(now_ns, mode == Some(Mode::LongTermRecovery)) {
+            let r = AbortRequest { session_id, request_id: attempt.request_id, time_ns: wall_ns };
+            sends.push(RequestSend { message: Message::AbortRequest(r), attempt });
+        }
+        sends
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -131,5 +222,23 @@ mod tests {
         r.request();
         r.request();
         assert_eq!(r.poll(0, true).map(|s| s.request_id), Some(1));
+    }
+
+    #[test]
+    fn surgeon_requests_send_until_their_mode_event_acknowledges_them() {
+        let mut r = SurgeonRequests::new(0x0000_0009_0000_0004);
+        r.reset.request();
+        r.abort.request();
+        let sends = r.poll(3, (0, 42), Some(Mode::EStop), Acks::default());
+        assert_eq!(sends.len(), 2);
+        assert_eq!((sends[0].is_abort(), sends[0].id_and_time_ns()), (false, (4, 42)));
+        assert_eq!((sends[1].is_abort(), sends[1].id_and_time_ns()), (true, (9, 42)));
+        // The abort is moot outside Long-Term Recovery; the reset is re-sent until its ack.
+        let sends = r.poll(3, (300 * MS, 43), Some(Mode::EStop), Acks::default());
+        assert_eq!(sends.iter().map(|s| (s.is_abort(), s.attempt.attempt)).collect::<Vec<_>>(), [(false, 2)]);
+        assert_eq!(r.abort.moot, 1);
+        let sends = r.poll(3, (600 * MS, 44), Some(Mode::EStop), Acks { resets: 1, aborts: 0 });
+        assert!(sends.is_empty(), "acknowledged: {sends:?}");
+        assert_eq!(r.reset.acknowledged, 1);
     }
 }

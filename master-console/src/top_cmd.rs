@@ -3,7 +3,7 @@
 //! them in a terminal UI (`master_console::dashboard_tui`, ratatui) or, with `--plain`, as a
 //! line a second. With `--allow-reset`, `r` sends the surgeon's reset and `a` the abort
 //! (`r` + Enter, `a` + Enter in the plain view), through the console's own
-//! [`Requests`](crate::surgeon_requests::Requests).
+//! [`SurgeonRequests`](master_console::requests::SurgeonRequests).
 
 use std::io::{BufRead, Write};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -13,15 +13,16 @@ use std::time::Duration;
 use anyhow::{anyhow, Result};
 use clap::Args;
 use master_console::dashboard::Dashboard;
+use master_console::requests::{Acks, SurgeonRequests};
 use teleop_node::cli::ZenohArgs;
-use teleop_node::clock::{Clock, MonotonicClock};
+use teleop_node::clock::{unix_time_ns, Clock, MonotonicClock};
 use teleop_node::net::open_session;
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::status::{ConsoleStatus, PatientStatus};
 use teleop_protocol::wire::{Message, TransitionReason};
 use zenoh::Wait;
 
-use crate::surgeon_requests::{Acks, Requests};
+use crate::surgeon_requests::RequestPublishers;
 
 #[derive(Args)]
 pub struct TopArgs {
@@ -53,8 +54,8 @@ struct Live {
     clock: MonotonicClock,
     dash: Arc<Mutex<Dashboard>>,
     acks: Arc<Mutex<Acks>>,
-    requests: Requests,
-    pubs: [zenoh::pubsub::Publisher<'static>; 2],
+    requests: SurgeonRequests,
+    pubs: RequestPublishers,
 }
 
 impl Live {
@@ -69,7 +70,8 @@ impl Live {
         }
         let mode = self.dash.lock().ok().and_then(|d| d.mode());
         let seen = self.acks.lock().map(|k| *k).unwrap_or_default();
-        self.requests.poll(self.session_id, now, (mode, seen), [&self.pubs[0], &self.pubs[1]], None);
+        let sends = self.requests.poll(self.session_id, (now, unix_time_ns()), mode, seen);
+        self.pubs.put(&sends, now, None);
     }
 }
 
@@ -96,10 +98,7 @@ pub fn run(a: TopArgs) -> Result<()> {
     let dash = Arc::new(Mutex::new(Dashboard::default()));
     let acks: Arc<Mutex<Acks>> = Arc::default();
     let subs = subscribe(&session, &keys, a.session, &dash, &acks, clock)?;
-    let reset_pub =
-        session.declare_publisher(keys.reset.clone()).wait().map_err(|e| anyhow!("publisher {}: {e}", keys.reset))?;
-    let abort_pub =
-        session.declare_publisher(keys.abort.clone()).wait().map_err(|e| anyhow!("publisher {}: {e}", keys.abort))?;
+    let pubs = RequestPublishers::declare(&session, &keys)?;
     let stop = Arc::new(AtomicBool::new(false));
     let handler_stop = stop.clone();
     ctrlc::set_handler(move || handler_stop.store(true, Ordering::SeqCst))?;
@@ -108,8 +107,8 @@ pub fn run(a: TopArgs) -> Result<()> {
         clock,
         dash: dash.clone(),
         acks,
-        requests: Requests::new(crate::new_stream_id()),
-        pubs: [reset_pub, abort_pub],
+        requests: SurgeonRequests::new(crate::new_stream_id()),
+        pubs,
     };
     let end_ns = a.duration_s.map(|d| (d.max(0.0) * 1e9) as u64);
     let running = || !stop.load(Ordering::SeqCst) && end_ns.is_none_or(|e| clock.now_ns() < e);

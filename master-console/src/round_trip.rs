@@ -7,9 +7,9 @@
 //!
 //! Sans-IO: the shell hands in send times and feedback with the time they happened.
 
-use netem::histogram::{LatencyHistogram, Percentiles};
 use teleop_protocol::status::ConsoleStatus;
 use teleop_protocol::wire::Mode;
+use teleop_stats::histogram::{LatencyHistogram, Percentiles};
 
 /// Sends remembered: at 10 kHz, 0.4 s of them; an echo older than that is not measured.
 const REMEMBERED: usize = 4096;
@@ -63,11 +63,8 @@ impl RoundTrips {
 
     /// The status to publish now; starts the next window.
     pub fn status(&mut self, sent: u64) -> ConsoleStatus {
-        self.window_ms.sort_by(|a, b| a.total_cmp(b));
-        let at = |q: f64| -> Option<f64> {
-            let n = self.window_ms.len();
-            (n > 0).then(|| self.window_ms[((q * n as f64).ceil() as usize).clamp(1, n) - 1])
-        };
+        teleop_stats::quantile::sort(&mut self.window_ms);
+        let at = |q: f64| teleop_stats::quantile::of_sorted(&self.window_ms, q);
         let s = ConsoleStatus {
             sent,
             rtt_ms: self.newest_ms,
@@ -102,8 +99,9 @@ mod tests {
         assert_eq!(r.on_feedback(35 * MS, Mode::Teleoperation, 8), None, "the same echo again");
         assert_eq!(r.on_feedback(36 * MS, Mode::ShortTermRecovery, 10), None, "head_seq counts predictions");
         assert_eq!(r.on_feedback(36 * MS, Mode::Teleoperation, 10), Some(16.0));
+        // p50 of two is the upper one (teleop_stats::quantile).
         let s = r.status(10);
-        assert_eq!((s.rtt_ms, s.rtt_p50_ms, s.rtt_p99_ms, s.rtt_samples), (Some(16.0), Some(9.0), Some(16.0), 2));
+        assert_eq!((s.rtt_ms, s.rtt_p50_ms, s.rtt_p99_ms, s.rtt_samples), (Some(16.0), Some(16.0), Some(16.0), 2));
         assert_eq!(r.status(10).rtt_p50_ms, None, "a new window");
         assert_eq!(r.summary().count, 2);
     }

@@ -9,7 +9,8 @@
 //! - [`pipeline`]: the sans-IO, seeded per-packet pipeline (scheduled outages → loss →
 //!   delay), with pass-through, Bernoulli and the paper's 4-state Markov / Lomax loss, and
 //!   constant or exponential delay; [`pipeline::simulate`] runs it in virtual time;
-//! - [`histogram`]: fixed-memory latency histograms for the release-error statistics.
+//! - [`stats`]: the relay's statistics (loss, bursts, delay in a fixed-memory histogram of
+//!   `teleop-stats`).
 //!
 //! The models never read a clock: they take each packet's arrival time, so the same code
 //! serves the live relay and offline simulation.
@@ -19,7 +20,6 @@
 
 pub mod delay;
 pub mod fit;
-pub mod histogram;
 pub mod loss;
 pub mod outage;
 pub mod pipeline;

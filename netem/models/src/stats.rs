@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use crate::histogram::{LatencyHistogram, Percentiles};
+use teleop_stats::histogram::{LatencyHistogram, Percentiles};
 
 /// Why a packet was not delivered.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]

@@ -5,9 +5,9 @@
 
 use std::sync::{Arc, Mutex};
 
-use netem::histogram::LatencyHistogram;
 use netem_relay::scheduler::ReleaseScheduler;
 use teleop_node::clock::{sleep_until, Clock, MonotonicClock};
+use teleop_stats::histogram::LatencyHistogram;
 
 fn arg(name: &str, default: f64) -> f64 {
     let a: Vec<String> = std::env::args().collect();

@@ -9,7 +9,6 @@ use std::time::{Duration, Instant};
 use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use netem::fit::{fit, FitOptions};
-use netem::histogram::LatencyHistogram;
 use netem::profile::MarkovSemantics;
 use netem::trace::{read_trace, TraceWriter};
 use netem::{Pipeline, Profile};
@@ -20,6 +19,7 @@ use teleop_node::net::{open_session, ZenohOptions};
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::BimanualDelta;
 use teleop_protocol::wire::{Message, SurgeonCommand};
+use teleop_stats::histogram::LatencyHistogram;
 use zenoh::Wait;
 
 mod router_cmd;

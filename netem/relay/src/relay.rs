@@ -26,10 +26,10 @@ use zenoh::bytes::ZBytes;
 use zenoh::Wait;
 
 use crate::scheduler::{ReleaseScheduler, ReleaseThreadOptions};
-use netem::histogram::{LatencyHistogram, Percentiles};
 use netem::pipeline::{Pipeline, Verdict};
 use netem::stats::StatsReport;
 use netem::trace::{TraceRecord, TraceWriter};
+use teleop_stats::histogram::{LatencyHistogram, Percentiles};
 
 #[derive(Debug, Error)]
 pub enum RelayError {

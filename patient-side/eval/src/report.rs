@@ -567,12 +567,7 @@ fn tuned_constants(md: &mut String, res: &EvalResults) {
 
 /// The value at quantile `q` of `v` (sorted copy), or NaN for none.
 fn quantile(v: &[f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    s[((s.len() - 1) as f64 * q).round() as usize]
+    teleop_stats::quantile::of(v, q).unwrap_or(f64::NAN)
 }
 
 /// What any timer that waits for a fixed time could reach on Table II's network: the F1

@@ -189,8 +189,8 @@ fn timers(r: &SessionReport, path: &Path) -> Result<bool, ReportError> {
     // The y range shows T_switch and the bulk of the gaps; an outage's gap is clipped (its
     // length is in the summary).
     let mut gaps: Vec<f64> = r.inter_arrival_ms.iter().map(|p| p.1).collect();
-    gaps.sort_by(f64::total_cmp);
-    let p999 = gaps[((gaps.len() as f64 * 0.999) as usize).min(gaps.len() - 1)];
+    teleop_stats::quantile::sort(&mut gaps);
+    let p999 = teleop_stats::quantile::of_sorted(&gaps, 0.999).unwrap_or(0.0);
     let top = r.t_switch_ms.iter().map(|p| p.1).fold(p999, f64::max) * 1.2;
     let mut chart = ChartBuilder::on(&root)
         .caption("T_switch against the time between commands (patient receive times)", ("sans-serif", 20))

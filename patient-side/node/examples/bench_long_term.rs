@@ -22,10 +22,9 @@ use teleop_protocol::wire::ARM_COUNT;
 
 const MS: u64 = 1_000_000;
 
-fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let p = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize];
-    serde_json::json!({"p50": p(0.5), "p90": p(0.9), "p99": p(0.99), "max": p(1.0), "n": v.len()})
+/// p50, p90, p99, max and n of `v` (teleop_stats::quantile).
+fn percentiles(v: Vec<f64>) -> serde_json::Value {
+    serde_json::json!(teleop_stats::quantile::Summary::of(v))
 }
 
 /// The history before the outage: both tools at rest, then the left one reaching for source

@@ -16,10 +16,9 @@ use patient_core::predictor::{KalmanConfig, KalmanPredictor, ShortTermPredictor}
 use patient_learned::predictor::{Predictor, WindowInput};
 use teleop_protocol::pose::BimanualDelta;
 
-fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let p = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize];
-    serde_json::json!({"p50": p(0.5), "p90": p(0.9), "p99": p(0.99), "max": p(1.0), "n": v.len()})
+/// p50, p90, p99, max and n of `v` (teleop_stats::quantile).
+fn percentiles(v: Vec<f64>) -> serde_json::Value {
+    serde_json::json!(teleop_stats::quantile::Summary::of(v))
 }
 
 fn main() {

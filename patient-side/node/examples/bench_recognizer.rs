@@ -29,10 +29,9 @@ use teleop_node::clock::{make_current_thread_background, sleep_until, Clock, Mon
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
-fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
-    v.sort_by(|a, b| a.total_cmp(b));
-    let p = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize];
-    serde_json::json!({"p50": p(0.5), "p90": p(0.9), "p99": p(0.99), "max": p(1.0), "n": v.len()})
+/// p50, p90, p99, max and n of `v` (teleop_stats::quantile).
+fn percentiles(v: Vec<f64>) -> serde_json::Value {
+    serde_json::json!(teleop_stats::quantile::Summary::of(v))
 }
 
 fn arg(name: &str, default: f64) -> f64 {

@@ -203,13 +203,12 @@ fn whole_tick(planning: Planning) -> (Vec<f64>, Vec<f64>, serde_json::Value) {
     (io.tick_us, io.long_term_tick_us, counters)
 }
 
-fn percentiles(mut v: Vec<f64>) -> serde_json::Value {
+/// p50, p90, p99, max and n of `v` (teleop_stats::quantile), null for none.
+fn percentiles(v: Vec<f64>) -> serde_json::Value {
     if v.is_empty() {
         return serde_json::Value::Null;
     }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let p = |q: f64| v[((v.len() as f64 - 1.0) * q).round() as usize];
-    serde_json::json!({"p50": p(0.5), "p90": p(0.9), "p99": p(0.99), "max": p(1.0), "n": v.len()})
+    serde_json::json!(teleop_stats::quantile::Summary::of(v))
 }
 
 /// A 500 Hz stream through 25 % loss and a 50 ms-mean exponential delay (seeded LCG), as

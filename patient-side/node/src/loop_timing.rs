@@ -6,8 +6,8 @@
 //! - the **deadline misses**: iterations that started a whole period or more late, so their
 //!   slot was lost (the loop does not catch up in a burst; it restarts its schedule).
 
-use netem::histogram::LatencyHistogram;
 use serde_json::{json, Value};
+use teleop_stats::histogram::LatencyHistogram;
 
 /// One loop's schedule keeping (owned by the loop's thread; summarised at the end).
 pub struct LoopTiming {

@@ -35,10 +35,8 @@ pub struct FrameTimes {
 
 impl FrameTimes {
     fn of(times_us: VecDeque<f64>) -> Self {
-        let mut sorted: Vec<f64> = times_us.into_iter().collect();
-        sorted.sort_by(f64::total_cmp);
-        let pick = |q: f64| sorted.get(((sorted.len() as f64 - 1.0) * q).round() as usize).copied();
-        Self { infer_p50_us: pick(0.5), infer_p99_us: pick(0.99), infer_max_us: sorted.last().copied() }
+        let s = teleop_stats::quantile::Summary::of(times_us.into_iter().collect());
+        Self { infer_p50_us: s.p50, infer_p99_us: s.p99, infer_max_us: s.max }
     }
 }
 

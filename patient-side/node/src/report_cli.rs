@@ -223,9 +223,8 @@ fn expected_bursts(relay: &RecordingContents, r: &SessionReport, packets: u64) -
         }
     };
     profile.seed = profile.seed.wrapping_add(1);
-    let mut gaps: Vec<f64> = r.inter_arrival_ms.iter().map(|p| p.1).collect();
-    gaps.sort_by(f64::total_cmp);
-    let period_ms = gaps.get(gaps.len() / 2).copied().filter(|g| *g > 0.0).unwrap_or(2.0);
+    let gaps: Vec<f64> = r.inter_arrival_ms.iter().map(|p| p.1).collect();
+    let period_ms = teleop_stats::quantile::of(&gaps, 0.5).filter(|g| *g > 0.0).unwrap_or(2.0);
     let report = netem::pipeline::simulate(&profile, packets, (period_ms * 1e6) as u64);
     Some(report.burst_length_histogram)
 }

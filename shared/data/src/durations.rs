@@ -40,8 +40,8 @@ impl DurationStats {
             return None;
         }
         let mut v = durations_s.to_vec();
-        v.sort_by(|a, b| a.total_cmp(b));
-        let q = |f: f64| v[((v.len() - 1) as f64 * f).round() as usize];
+        teleop_stats::quantile::sort(&mut v);
+        let q = |f: f64| teleop_stats::quantile::of_sorted(&v, f).unwrap_or(f64::NAN);
         Some(Self {
             segments: v.len(),
             mean_s: v.iter().sum::<f64>() / v.len() as f64,

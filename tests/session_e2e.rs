@@ -12,7 +12,7 @@ use teleop_e2e::{binary, endpoint, free_ports, stop_in_place_config, workspace_f
 use teleop_node::net::{open_session, ZenohOptions};
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::BimanualDelta;
-use teleop_protocol::wire::{flags, Message, SurgeonCommand};
+use teleop_protocol::wire::{flags, Message, ResetRequest, SurgeonCommand};
 use zenoh::Wait;
 
 #[test]
@@ -87,8 +87,9 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
         config_file: None,
     })
     .expect("rogue session");
-    let key = SessionKeys::new(5).patient_cmd;
-    let rogue_pub = rogue.declare_publisher(key).wait().expect("rogue publisher");
+    let keys = SessionKeys::new(5);
+    let rogue_pub = rogue.declare_publisher(keys.patient_cmd).wait().expect("rogue publisher");
+    let rogue_reset = rogue.declare_publisher(keys.reset).wait().expect("rogue reset publisher");
     std::thread::sleep(Duration::from_millis(1500));
     let foreign = Message::SurgeonCommand(SurgeonCommand {
         stream_id: 0,
@@ -101,9 +102,13 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     for i in 0..20u8 {
         rogue_pub.put(vec![i; 7 + i as usize]).wait().expect("put garbage");
         rogue_pub.put(foreign.encode()).wait().expect("put foreign");
+        // On the reset key: another session's reset, and a command where a request belongs.
+        let reset = Message::ResetRequest(ResetRequest { session_id: 77, request_id: 1000 + u32::from(i), time_ns: 0 });
+        rogue_reset.put(reset.encode()).wait().expect("put a foreign reset");
+        rogue_reset.put(foreign.encode()).wait().expect("put a command on the reset key");
         std::thread::sleep(Duration::from_millis(5));
     }
-    drop(rogue_pub);
+    drop((rogue_pub, rogue_reset));
     let _ = rogue.close().wait();
 
     let c = console.wait(Duration::from_secs(40));
@@ -174,6 +179,9 @@ fn outage_drives_every_mode_and_only_reset_leaves_estop() {
     // Bad input was counted and dropped.
     assert!(summary["malformed_packets"].as_u64().unwrap() >= 15, "{}", ctx());
     assert!(ctl["foreign_session"].as_u64().unwrap() >= 15, "{}", ctx());
+    // The reset key's foreign and misplaced messages were refused by the ingress guard,
+    // counted, and reset nothing (resets_honoured is 1 above).
+    assert!(summary["requests_refused"].as_u64().unwrap() >= 30, "{}", ctx());
     // The recognizer ran on the measured poses, emptied its window at the reset, and the
     // resim below applies each context at the tick that took it.
     let recognizer = &summary["recognizer"]["counters"];

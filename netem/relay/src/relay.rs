@@ -19,8 +19,8 @@ use teleop_record::records;
 
 use serde::Serialize;
 use teleop_node::clock::{Clock, MonotonicClock};
-use teleop_protocol::wire::{Message, MessageKind, MAX_MESSAGE_LEN};
-use teleop_protocol::RateLimiter;
+use teleop_node::ingress::Ingress;
+use teleop_protocol::wire::MessageKind;
 use thiserror::Error;
 use zenoh::bytes::ZBytes;
 use zenoh::Wait;
@@ -182,196 +182,14 @@ impl Relay {
             records_dropped: AtomicU64::new(0),
             stats_publish_errors: AtomicU64::new(0),
         });
-
-        // One writer thread for the CSV trace and the MCAP recording: file I/O stays off the
-        // packet path. `Record::End` stops it (the callback's sender may outlive `stop`).
-        let trace = if cfg.trace_out.is_some() || cfg.record_mcap.is_some() {
-            let mut csv = match &cfg.trace_out {
-                Some(path) => {
-                    let file = std::fs::File::create(path)
-                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
-                    let w = TraceWriter::new(std::io::BufWriter::new(file))
-                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
-                    Some((w, path.display().to_string()))
-                }
-                None => None,
-            };
-            let offset_ns = teleop_node::clock::unix_time_ns().saturating_sub(clock.now_ns());
-            let mut mcap = match &cfg.record_mcap {
-                Some((path, meta)) => {
-                    let mut r = teleop_record::Recorder::create(path, offset_ns, meta.clone())
-                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
-                    r.add_topics(&[records::NETEM_VERDICT.channel(), records::NETEM_STATS.channel()])
-                        .map_err(|e| RelayError::Trace { path: path.display().to_string(), message: e.to_string() })?;
-                    Some((r, path.display().to_string()))
-                }
-                None => None,
-            };
-            let (tx, rx) = mpsc::channel::<Record>();
-            let h = std::thread::Builder::new().name("netem-trace".into()).spawn(move || {
-                let err = |p: &str, e: String| RelayError::Trace { path: p.to_string(), message: e };
-                for r in rx {
-                    match r {
-                        Record::Verdict(v) => {
-                            if let Some((w, p)) = csv.as_mut() {
-                                w.write(&v).map_err(|e| err(p, e.to_string()))?;
-                            }
-                            if let Some((m, p)) = mcap.as_mut() {
-                                let (outcome, delay_ns, copies) = match v.outcome {
-                                    netem::trace::Outcome::Deliver { delay_ns, copies } => {
-                                        ("deliver", delay_ns, copies)
-                                    }
-                                    netem::trace::Outcome::Loss => ("loss", 0, 0),
-                                    netem::trace::Outcome::Outage => ("outage", 0, 0),
-                                };
-                                let record = records::VerdictRecord {
-                                    index: v.index,
-                                    outcome: outcome.into(),
-                                    delay_ns,
-                                    copies: copies.into(),
-                                };
-                                m.record(&records::NETEM_VERDICT, v.arrival_ns, &record)
-                                    .map_err(|e| err(p, e.to_string()))?;
-                            }
-                        }
-                        Record::Stats(t, json) => {
-                            if let Some((m, p)) = mcap.as_mut() {
-                                m.record(&records::NETEM_STATS, t, &json).map_err(|e| err(p, e.to_string()))?;
-                            }
-                        }
-                        Record::End => break,
-                    }
-                }
-                if let Some((w, p)) = csv {
-                    w.finish().map_err(|e| err(&p, e.to_string()))?;
-                }
-                if let Some((m, p)) = mcap {
-                    m.finish().map_err(|e| err(&p, e.to_string()))?;
-                }
-                Ok(())
-            })?;
-            Some((tx, h))
-        } else {
-            None
-        };
-
-        let sched_pub = publisher.clone();
-        let sched_shared = shared.clone();
-        let sched = ReleaseScheduler::spawn_with(
-            clock,
-            ReleaseThreadOptions { realtime_priority: cfg.realtime_priority, cpu: cfg.release_cpu },
-            move |(payload, copies): (ZBytes, u8), intended, actual| {
-                sched_shared.queue_len.fetch_sub(1, Ordering::Relaxed);
-                if let Ok(mut h) = sched_shared.release_error.lock() {
-                    h.record_ns(actual.saturating_sub(intended));
-                }
-                put_copies(&sched_pub, payload, copies, &sched_shared);
-            },
-        )?;
-        match (cfg.realtime_priority, sched.realtime()) {
-            (Some(p), Ok(())) => tracing::info!(priority = p, "release thread runs under SCHED_FIFO"),
-            (Some(_), Err(why)) => tracing::warn!(%why, "release thread stays at normal priority"),
-            (None, _) => {}
-        }
-        match (cfg.release_cpu, sched.pinned()) {
-            (Some(c), Ok(())) => tracing::info!(cpu = c, "release thread pinned"),
-            (Some(_), Err(why)) => tracing::warn!(%why, "release thread not pinned"),
-            (None, _) => {}
-        }
-        let scheduler = Arc::new(Mutex::new(Some(sched)));
-
-        let cb_shared = shared.clone();
-        let cb_sched = scheduler.clone();
-        let cb_pub = publisher.clone();
-        let cb_trace = trace.as_ref().map(|t| t.0.clone());
-        let capacity = cfg.queue_capacity.max(1);
-        let warn = Mutex::new(RateLimiter::new(1_000_000_000));
-        let subscriber = session
-            .declare_subscriber(cfg.input_key.clone())
-            .callback(move |sample| {
-                let now = clock.now_ns();
-                // Copy the few bytes out of the sample: a clone of its `ZBytes` would keep the
-                // whole receive batch it points into alive while the packet waits in the
-                // release queue (a 10 kHz stream with a 1.7 s backlog held 1.1 GB that way).
-                // A payload longer than any message is refused before it is copied.
-                let oversized = sample.payload().len() > MAX_MESSAGE_LEN;
-                let bytes = if oversized { Vec::new() } else { sample.payload().to_bytes().into_owned() };
-                let checked = if oversized {
-                    Err(format!("{} bytes, longer than any message ({MAX_MESSAGE_LEN})", sample.payload().len()))
-                } else {
-                    Message::decode_kind(&bytes, MessageKind::SurgeonCommand).map(|_| ()).map_err(|e| e.to_string())
-                };
-                if let Err(e) = checked {
-                    if let Ok(mut p) = cb_shared.pipeline.lock() {
-                        p.stats_mut().record_malformed();
-                    }
-                    if let Some(suppressed) = warn.lock().ok().and_then(|mut l| l.allow(now)) {
-                        tracing::warn!(%e, suppressed, "dropping malformed packet on the command key");
-                    }
-                    return;
-                }
-                let Ok(mut pipeline) = cb_shared.pipeline.lock() else { return };
-                let (verdict, record) = pipeline.process_traced(now);
-                let payload = ZBytes::from(bytes);
-                if let Verdict::Deliver { release_at_ns, copies } = verdict {
-                    if release_at_ns <= now {
-                        drop(pipeline);
-                        put_copies(&cb_pub, payload, copies, &cb_shared);
-                    } else if cb_shared.queue_len.load(Ordering::Relaxed) >= capacity {
-                        pipeline.stats_mut().reclassify_as_queue_full();
-                    } else {
-                        drop(pipeline);
-                        let len = cb_shared.queue_len.fetch_add(1, Ordering::Relaxed) + 1;
-                        cb_shared.max_queue_len.fetch_max(len, Ordering::Relaxed);
-                        if let Ok(mut s) = cb_sched.lock() {
-                            if let Some(s) = s.as_mut() {
-                                s.schedule(release_at_ns, (payload, copies));
-                            }
-                        }
-                    }
-                }
-                if let Some(tx) = &cb_trace {
-                    if tx.send(Record::Verdict(record)).is_err() {
-                        cb_shared.records_dropped.fetch_add(1, Ordering::Relaxed);
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| RelayError::Zenoh(format!("subscriber {}: {e}", cfg.input_key)))?;
-
+        let trace = spawn_trace_writer(&cfg, clock)?;
+        let scheduler = spawn_release(&cfg, clock, &publisher, &shared)?;
+        let output = Output { publisher: publisher.clone(), scheduler: scheduler.clone(), shared: shared.clone() };
+        let subscriber = subscribe_input(session, &cfg, clock, output, trace.as_ref().map(|t| t.0.clone()))?;
         let stats_thread = match &cfg.stats_key {
-            Some(key) => {
-                let stats_pub = session
-                    .declare_publisher(key.clone())
-                    .wait()
-                    .map_err(|e| RelayError::Zenoh(format!("publisher {key}: {e}")))?;
-                let stop = Arc::new(AtomicBool::new(false));
-                let (s2, sh) = (stop.clone(), shared.clone());
-                let rec_tx = trace.as_ref().map(|t| t.0.clone());
-                let h = std::thread::Builder::new().name("netem-stats".into()).spawn(move || {
-                    let mut ticks = 0u32;
-                    while !s2.load(Ordering::Relaxed) {
-                        std::thread::sleep(Duration::from_millis(50));
-                        ticks += 1;
-                        if ticks.is_multiple_of(20) {
-                            if let Ok(v) = serde_json::to_value(sh.report()) {
-                                if stats_pub.put(v.to_string()).wait().is_err() {
-                                    sh.stats_publish_errors.fetch_add(1, Ordering::Relaxed);
-                                }
-                                if let Some(tx) = &rec_tx {
-                                    if tx.send(Record::Stats(clock.now_ns(), v)).is_err() {
-                                        sh.records_dropped.fetch_add(1, Ordering::Relaxed);
-                                    }
-                                }
-                            }
-                        }
-                    }
-                })?;
-                Some((stop, h))
-            }
+            Some(key) => Some(spawn_stats(session, key, &shared, trace.as_ref().map(|t| t.0.clone()), clock)?),
             None => None,
         };
-
         let (flag, key) = (shared.clone(), cfg.output_key.clone());
         let presence = teleop_node::net::SubscriberPresence::watch(&publisher, move |present| {
             flag.output_present.store(present, Ordering::Relaxed);
@@ -420,4 +238,218 @@ impl Relay {
         }
         Ok(self.shared.report())
     }
+}
+
+/// Where a packet the pipeline delivers goes: published at once, or queued for release.
+struct Output {
+    publisher: Arc<zenoh::pubsub::Publisher<'static>>,
+    scheduler: Scheduler,
+    shared: Arc<Shared>,
+}
+
+/// The packet path: the subscriber callback takes each sample through the ingress guard and
+/// the pipeline, and publishes, queues or drops it (every drop counted).
+fn subscribe_input(
+    session: &zenoh::Session,
+    cfg: &RelayConfig,
+    clock: MonotonicClock,
+    output: Output,
+    trace: Option<mpsc::Sender<Record>>,
+) -> Result<zenoh::pubsub::Subscriber<()>, RelayError> {
+    let capacity = cfg.queue_capacity.max(1);
+    let ingress = Ingress::new(&cfg.input_key);
+    session
+        .declare_subscriber(cfg.input_key.clone())
+        .callback(move |sample| {
+            let now = clock.now_ns();
+            let shared = &output.shared;
+            // Only the bytes are kept (the guard copies them out of the sample: a clone of
+            // its `ZBytes` would keep the whole receive batch it points into alive while the
+            // packet waits in the release queue; a 10 kHz stream with a 1.7 s backlog held
+            // 1.1 GB that way).
+            let admitted = ingress.admit(sample.payload(), now, |m| match m.kind() {
+                MessageKind::SurgeonCommand => Ok(()),
+                other => Err(format!("unexpected {other:?} on the command key")),
+            });
+            let Ok((bytes, ())) = admitted else {
+                if let Ok(mut p) = shared.pipeline.lock() {
+                    p.stats_mut().record_malformed();
+                }
+                return;
+            };
+            let Ok(mut pipeline) = shared.pipeline.lock() else { return };
+            let (verdict, record) = pipeline.process_traced(now);
+            let payload = ZBytes::from(bytes);
+            if let Verdict::Deliver { release_at_ns, copies } = verdict {
+                if release_at_ns <= now {
+                    drop(pipeline);
+                    put_copies(&output.publisher, payload, copies, shared);
+                } else if shared.queue_len.load(Ordering::Relaxed) >= capacity {
+                    pipeline.stats_mut().reclassify_as_queue_full();
+                } else {
+                    drop(pipeline);
+                    let len = shared.queue_len.fetch_add(1, Ordering::Relaxed) + 1;
+                    shared.max_queue_len.fetch_max(len, Ordering::Relaxed);
+                    if let Ok(mut s) = output.scheduler.lock() {
+                        if let Some(s) = s.as_mut() {
+                            s.schedule(release_at_ns, (payload, copies));
+                        }
+                    }
+                }
+            }
+            if let Some(tx) = &trace {
+                if tx.send(Record::Verdict(record)).is_err() {
+                    shared.records_dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| RelayError::Zenoh(format!("subscriber {}: {e}", cfg.input_key)))
+}
+
+/// The release thread: publishes each delayed packet at its time and measures how late.
+fn spawn_release(
+    cfg: &RelayConfig,
+    clock: MonotonicClock,
+    publisher: &Arc<zenoh::pubsub::Publisher<'static>>,
+    shared: &Arc<Shared>,
+) -> Result<Scheduler, RelayError> {
+    let (sched_pub, sched_shared) = (publisher.clone(), shared.clone());
+    let sched = ReleaseScheduler::spawn_with(
+        clock,
+        ReleaseThreadOptions { realtime_priority: cfg.realtime_priority, cpu: cfg.release_cpu },
+        move |(payload, copies): (ZBytes, u8), intended, actual| {
+            sched_shared.queue_len.fetch_sub(1, Ordering::Relaxed);
+            if let Ok(mut h) = sched_shared.release_error.lock() {
+                h.record_ns(actual.saturating_sub(intended));
+            }
+            put_copies(&sched_pub, payload, copies, &sched_shared);
+        },
+    )?;
+    match (cfg.realtime_priority, sched.realtime()) {
+        (Some(p), Ok(())) => tracing::info!(priority = p, "release thread runs under SCHED_FIFO"),
+        (Some(_), Err(why)) => tracing::warn!(%why, "release thread stays at normal priority"),
+        (None, _) => {}
+    }
+    match (cfg.release_cpu, sched.pinned()) {
+        (Some(c), Ok(())) => tracing::info!(cpu = c, "release thread pinned"),
+        (Some(_), Err(why)) => tracing::warn!(%why, "release thread not pinned"),
+        (None, _) => {}
+    }
+    Ok(Arc::new(Mutex::new(Some(sched))))
+}
+
+/// The statistics thread: the report as JSON on `key` once a second, and to the recording.
+fn spawn_stats(
+    session: &zenoh::Session,
+    key: &str,
+    shared: &Arc<Shared>,
+    rec_tx: Option<mpsc::Sender<Record>>,
+    clock: MonotonicClock,
+) -> Result<(Arc<AtomicBool>, JoinHandle<()>), RelayError> {
+    let stats_pub = session
+        .declare_publisher(key.to_string())
+        .wait()
+        .map_err(|e| RelayError::Zenoh(format!("publisher {key}: {e}")))?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let (s2, sh) = (stop.clone(), shared.clone());
+    let h = std::thread::Builder::new().name("netem-stats".into()).spawn(move || {
+        let mut ticks = 0u32;
+        while !s2.load(Ordering::Relaxed) {
+            std::thread::sleep(Duration::from_millis(50));
+            ticks += 1;
+            if !ticks.is_multiple_of(20) {
+                continue;
+            }
+            let Ok(v) = serde_json::to_value(sh.report()) else { continue };
+            if stats_pub.put(v.to_string()).wait().is_err() {
+                sh.stats_publish_errors.fetch_add(1, Ordering::Relaxed);
+            }
+            if let Some(tx) = &rec_tx {
+                if tx.send(Record::Stats(clock.now_ns(), v)).is_err() {
+                    sh.records_dropped.fetch_add(1, Ordering::Relaxed);
+                }
+            }
+        }
+    })?;
+    Ok((stop, h))
+}
+
+/// The writer thread's files: the CSV trace and the MCAP recording, each with its path.
+type TraceFiles =
+    (Option<(TraceWriter<std::io::BufWriter<std::fs::File>>, String)>, Option<(teleop_record::Recorder, String)>);
+
+/// Opens the CSV trace and the MCAP recording (each if asked for) for the writer thread.
+fn open_trace_files(cfg: &RelayConfig, clock: MonotonicClock) -> Result<TraceFiles, RelayError> {
+    let err = |path: &std::path::Path, e: String| RelayError::Trace { path: path.display().to_string(), message: e };
+    let csv = match &cfg.trace_out {
+        Some(path) => {
+            let file = std::fs::File::create(path).map_err(|e| err(path, e.to_string()))?;
+            let w = TraceWriter::new(std::io::BufWriter::new(file)).map_err(|e| err(path, e.to_string()))?;
+            Some((w, path.display().to_string()))
+        }
+        None => None,
+    };
+    let offset_ns = teleop_node::clock::unix_time_ns().saturating_sub(clock.now_ns());
+    let mcap = match &cfg.record_mcap {
+        Some((path, meta)) => {
+            let mut r =
+                teleop_record::Recorder::create(path, offset_ns, meta.clone()).map_err(|e| err(path, e.to_string()))?;
+            r.add_topics(&[records::NETEM_VERDICT.channel(), records::NETEM_STATS.channel()])
+                .map_err(|e| err(path, e.to_string()))?;
+            Some((r, path.display().to_string()))
+        }
+        None => None,
+    };
+    Ok((csv, mcap))
+}
+
+/// One writer thread for the CSV trace and the MCAP recording: file I/O stays off the packet
+/// path. `Record::End` stops it (the callback's sender may outlive `stop`).
+fn spawn_trace_writer(cfg: &RelayConfig, clock: MonotonicClock) -> Result<Option<TraceChannel>, RelayError> {
+    if cfg.trace_out.is_none() && cfg.record_mcap.is_none() {
+        return Ok(None);
+    }
+    let (mut csv, mut mcap) = open_trace_files(cfg, clock)?;
+    let (tx, rx) = mpsc::channel::<Record>();
+    let h = std::thread::Builder::new().name("netem-trace".into()).spawn(move || {
+        let err = |p: &str, e: String| RelayError::Trace { path: p.to_string(), message: e };
+        for r in rx {
+            match r {
+                Record::Verdict(v) => {
+                    if let Some((w, p)) = csv.as_mut() {
+                        w.write(&v).map_err(|e| err(p, e.to_string()))?;
+                    }
+                    if let Some((m, p)) = mcap.as_mut() {
+                        m.record(&records::NETEM_VERDICT, v.arrival_ns, &verdict_record(&v))
+                            .map_err(|e| err(p, e.to_string()))?;
+                    }
+                }
+                Record::Stats(t, json) => {
+                    if let Some((m, p)) = mcap.as_mut() {
+                        m.record(&records::NETEM_STATS, t, &json).map_err(|e| err(p, e.to_string()))?;
+                    }
+                }
+                Record::End => break,
+            }
+        }
+        if let Some((w, p)) = csv {
+            w.finish().map_err(|e| err(&p, e.to_string()))?;
+        }
+        if let Some((m, p)) = mcap {
+            m.finish().map_err(|e| err(&p, e.to_string()))?;
+        }
+        Ok(())
+    })?;
+    Ok(Some((tx, h)))
+}
+
+/// A verdict as the `/netem/verdict` record.
+fn verdict_record(v: &TraceRecord) -> records::VerdictRecord {
+    let (outcome, delay_ns, copies) = match v.outcome {
+        netem::trace::Outcome::Deliver { delay_ns, copies } => ("deliver", delay_ns, copies),
+        netem::trace::Outcome::Loss => ("loss", 0, 0),
+        netem::trace::Outcome::Outage => ("outage", 0, 0),
+    };
+    records::VerdictRecord { index: v.index, outcome: outcome.into(), delay_ns, copies: copies.into() }
 }

@@ -41,11 +41,12 @@ use crate::plan_worker::{PlanWorker, PlanWorkerOutcome};
 use crate::{live_predictor, live_recognizer};
 use serde_json::{json, Value};
 use teleop_node::clock::{sleep_until, unix_time_ns, Clock, MonotonicClock};
+use teleop_node::ingress::{Ingress, Refused};
 use teleop_node::net::{open_session, ZenohOptions};
 use teleop_protocol::keys::SessionKeys;
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
-use teleop_protocol::wire::{Message, Mode, ModeEvent, RobotFeedback, ARM_COUNT, MAX_MESSAGE_LEN};
+use teleop_protocol::wire::{Message, Mode, ModeEvent, RobotFeedback, ARM_COUNT};
 use teleop_protocol::RateLimiter;
 use teleop_record::records::{
     self, AnchorArm, AnchorRecord, ArmStateRecord, CommandRecord, ExecutedRecord, LoopStartRecord, MalformedRecord,
@@ -132,6 +133,8 @@ fn start_recording(opts: &NodeOptions, time_offset_ns: u64) -> Result<(Recording
 struct Inputs {
     rx: Receiver<Input>,
     malformed: Arc<AtomicU64>,
+    /// Resets and aborts refused: malformed, of another kind, or of another session.
+    requests_refused: Arc<AtomicU64>,
     /// Inputs the control thread had already stopped taking (only at shutdown).
     undelivered: Arc<AtomicU64>,
     _cmd_sub: zenoh::pubsub::Subscriber<()>,
@@ -139,103 +142,99 @@ struct Inputs {
     _abort_sub: zenoh::pubsub::Subscriber<()>,
 }
 
-/// Subscribes to the surgeon's commands and resets: decode, stamp `recv_ns`, record, hand on.
+/// Subscribes to the surgeon's commands and resets: through the ingress guard, stamp
+/// `recv_ns`, record, hand on.
 fn subscribe_inputs(
     session: &zenoh::Session,
-    cmd_key: &str,
-    reset_key: &str,
-    abort_key: &str,
+    keys: [&str; 3],
     session_id: u32,
     clock: MonotonicClock,
     recording: &Recording,
 ) -> Result<Inputs> {
+    let [cmd_key, reset_key, abort_key] = keys;
     let (tx, rx) = mpsc::channel::<Input>();
-    let malformed = Arc::new(AtomicU64::new(0));
+    let (malformed, requests_refused) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
     let undelivered = Arc::new(AtomicU64::new(0));
-    let (cmd_tx, cmd_malformed, cmd_undelivered, cmd_rec) =
-        (tx.clone(), malformed.clone(), undelivered.clone(), recording.clone());
-    let warn = Mutex::new(RateLimiter::new(1_000_000_000));
+    let (cmd_tx, cmd_undelivered, cmd_rec) = (tx.clone(), undelivered.clone(), recording.clone());
+    let ingress = Ingress::counting_into(cmd_key, malformed.clone());
     let cmd_sub = session
         .declare_subscriber(cmd_key.to_string())
         .callback(move |sample| {
             let now = clock.now_ns();
-            let len = sample.payload().len();
-            if len > MAX_MESSAGE_LEN {
-                // Refused before it is copied: a huge payload cannot grow the node's memory.
-                cmd_malformed.fetch_add(1, Ordering::Relaxed);
-                let error = format!("payload of {len} bytes, larger than any message ({MAX_MESSAGE_LEN})");
-                cmd_rec.send(&records::MALFORMED, now, MalformedRecord { len, error });
-                return;
-            }
-            let bytes = sample.payload().to_bytes();
-            match Message::decode(&bytes) {
-                Ok(Message::SurgeonCommand(command)) => {
+            match ingress.admit(sample.payload(), now, |m| match m {
+                Message::SurgeonCommand(command) => Ok(command),
+                other => Err(format!("unexpected {:?} on the command key", other.kind())),
+            }) {
+                Ok((_, command)) => {
                     cmd_rec.send(&records::COMMAND_RECEIVED, now, CommandRecord::new(&command, Some(now)));
                     if cmd_tx.send(Input::Command(ReceivedCommand { recv_ns: now, command })).is_err() {
                         cmd_undelivered.fetch_add(1, Ordering::Relaxed);
                     }
                 }
-                other => {
-                    let err = match other {
-                        Err(e) => e.to_string(),
-                        Ok(m) => format!("unexpected {:?} on the command key", m.kind()),
-                    };
-                    cmd_malformed.fetch_add(1, Ordering::Relaxed);
-                    cmd_rec.send(&records::MALFORMED, now, MalformedRecord { len: bytes.len(), error: err.clone() });
-                    if let Some(suppressed) = warn.lock().ok().and_then(|mut w| w.allow(now)) {
-                        tracing::warn!(error = %err, suppressed, "dropping malformed packet on the command key");
-                    }
-                }
+                Err(Refused { len, error }) => cmd_rec.send(&records::MALFORMED, now, MalformedRecord { len, error }),
             }
         })
         .wait()
         .map_err(|e| anyhow!("subscriber {cmd_key}: {e}"))?;
-    let reset_sub = subscribe_requests(session, reset_key, session_id, clock, recording, &tx, &undelivered)?;
-    let abort_sub = subscribe_requests(session, abort_key, session_id, clock, recording, &tx, &undelivered)?;
-    Ok(Inputs { rx, malformed, undelivered, _cmd_sub: cmd_sub, _reset_sub: reset_sub, _abort_sub: abort_sub })
+    let requests =
+        RequestInputs { session_id, clock, recording, tx: &tx, undelivered: &undelivered, refused: &requests_refused };
+    let reset_sub = requests.subscribe(session, reset_key)?;
+    let abort_sub = requests.subscribe(session, abort_key)?;
+    Ok(Inputs {
+        rx,
+        malformed,
+        requests_refused,
+        undelivered,
+        _cmd_sub: cmd_sub,
+        _reset_sub: reset_sub,
+        _abort_sub: abort_sub,
+    })
 }
 
-/// Subscribes to the surgeon's resets or aborts on `key` (this session's only): record each
-/// (`/patient/reset`, with its kind) and hand it to the control thread.
-fn subscribe_requests(
-    session: &zenoh::Session,
-    key: &str,
+/// What the reset and abort subscribers share.
+struct RequestInputs<'a> {
     session_id: u32,
     clock: MonotonicClock,
-    recording: &Recording,
-    tx: &mpsc::Sender<Input>,
-    undelivered: &Arc<AtomicU64>,
-) -> Result<zenoh::pubsub::Subscriber<()>> {
-    let (rec, undelivered, tx, key_name) = (recording.clone(), undelivered.clone(), tx.clone(), key.to_string());
-    session
-        .declare_subscriber(key.to_string())
-        .callback(move |sample| {
-            let now = clock.now_ns();
-            if sample.payload().len() > MAX_MESSAGE_LEN {
-                tracing::warn!(len = sample.payload().len(), key = %key_name, "ignoring an oversized payload");
-                return;
-            }
-            let (kind, request_id, time_ns) = match Message::decode(&sample.payload().to_bytes()) {
-                Ok(Message::ResetRequest(r)) if r.session_id == session_id => {
-                    (RequestKind::Reset, r.request_id, r.time_ns)
-                }
-                Ok(Message::AbortRequest(r)) if r.session_id == session_id => {
-                    (RequestKind::Abort, r.request_id, r.time_ns)
-                }
-                Ok(_) | Err(_) => {
-                    tracing::warn!(key = %key_name, "ignoring a malformed or foreign request");
+    recording: &'a Recording,
+    tx: &'a mpsc::Sender<Input>,
+    undelivered: &'a Arc<AtomicU64>,
+    /// Requests refused: malformed, of another kind, or of another session.
+    refused: &'a Arc<AtomicU64>,
+}
+
+impl RequestInputs<'_> {
+    /// Subscribes to the surgeon's resets or aborts on `key` (this session's only): record
+    /// each (`/patient/reset`, with its kind) and hand it to the control thread.
+    fn subscribe(&self, session: &zenoh::Session, key: &str) -> Result<zenoh::pubsub::Subscriber<()>> {
+        let (rec, undelivered, tx) = (self.recording.clone(), self.undelivered.clone(), self.tx.clone());
+        let (clock, session_id) = (self.clock, self.session_id);
+        let ingress = Ingress::counting_into(key, self.refused.clone());
+        session
+            .declare_subscriber(key.to_string())
+            .callback(move |sample| {
+                let now = clock.now_ns();
+                let Ok((_, (kind, request_id, time_ns))) = ingress.admit(sample.payload(), now, |m| match m {
+                    Message::ResetRequest(r) if r.session_id == session_id => {
+                        Ok((RequestKind::Reset, r.request_id, r.time_ns))
+                    }
+                    Message::AbortRequest(r) if r.session_id == session_id => {
+                        Ok((RequestKind::Abort, r.request_id, r.time_ns))
+                    }
+                    Message::ResetRequest(_) | Message::AbortRequest(_) => Err("a request of another session".into()),
+                    other => Err(format!("unexpected {:?} on a request key", other.kind())),
+                }) else {
                     return;
+                };
+                let abort = kind == RequestKind::Abort;
+                let record = ResetRecord { request_id: request_id.into(), time_ns, abort };
+                rec.send(&records::PATIENT_RESET, now, record);
+                if tx.send(Input::Request(SurgeonRequest { request_id, kind })).is_err() {
+                    undelivered.fetch_add(1, Ordering::Relaxed);
                 }
-            };
-            let abort = kind == RequestKind::Abort;
-            let record = ResetRecord { request_id: request_id.into(), time_ns, abort };
-            rec.send(&records::PATIENT_RESET, now, record);
-            if tx.send(Input::Request(SurgeonRequest { request_id, kind })).is_err() {
-                undelivered.fetch_add(1, Ordering::Relaxed);
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow!("subscriber {key}: {e}"))
+            })
+            .wait()
+            .map_err(|e| anyhow!("subscriber {key}: {e}"))
+    }
 }
 
 /// State shared between the control, robot and feedback threads.
@@ -857,7 +856,7 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
         .wait()
         .map_err(|e| anyhow!("publisher {}: {e}", keys.mode))?;
     let (mode_tx, mode_thread) = spawn_mode_publisher(mode_pub)?;
-    let inputs = subscribe_inputs(&session, &cmd_key, &keys.reset, &keys.abort, opts.session_id, clock, &recording)?;
+    let inputs = subscribe_inputs(&session, [&cmd_key, &keys.reset, &keys.abort], opts.session_id, clock, &recording)?;
 
     let arm0 = SimulatedArm::new(opts.config.robot.clone());
     let home = arm0.measured();
@@ -925,6 +924,7 @@ fn join_threads(t: Threads, inputs: Inputs, session: zenoh::Session) -> Result<(
     let mode_failed = mode_thread.join().map_err(|_| anyhow!("the mode-event thread panicked"));
     let counters = ThreadCounters {
         malformed: inputs.malformed.load(Ordering::Relaxed),
+        requests_refused: inputs.requests_refused.load(Ordering::Relaxed),
         inputs_undelivered: inputs.undelivered.load(Ordering::Relaxed),
         feedback_failed: feedback_failed?,
         mode_events_failed: mode_failed?,
@@ -993,6 +993,7 @@ fn start_predictor(
 /// Counters the threads return at the end.
 struct ThreadCounters {
     malformed: u64,
+    requests_refused: u64,
     inputs_undelivered: u64,
     feedback_failed: u64,
     mode_events_failed: u64,
@@ -1058,6 +1059,7 @@ fn summary_json(opts: &NodeOptions, o: &LoopOutcome, tc: &ThreadCounters, sh: &S
         })).collect::<Vec<_>>(),
         "controller": controller.counters(),
         "malformed_packets": tc.malformed,
+        "requests_refused": tc.requests_refused,
         "inputs_undelivered": tc.inputs_undelivered,
         "feedback_publish_failed": tc.feedback_failed,
         "mode_events_publish_failed": tc.mode_events_failed + o.mode_events_undelivered,

@@ -2,8 +2,8 @@
 //! See `netem-relay --help`.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, Context, Result};
@@ -14,14 +14,12 @@ use netem::trace::{read_trace, TraceWriter};
 use netem::{Pipeline, Profile};
 use netem_relay::relay::{Relay, RelayConfig};
 use teleop_node::cli::{init_logging, ZenohArgs};
-use teleop_node::clock::{sleep_until, Clock, MonotonicClock};
-use teleop_node::net::{open_session, ZenohOptions};
+use teleop_node::clock::MonotonicClock;
+use teleop_node::net::open_session;
 use teleop_protocol::keys::SessionKeys;
-use teleop_protocol::pose::BimanualDelta;
-use teleop_protocol::wire::{Message, SurgeonCommand};
-use teleop_stats::histogram::LatencyHistogram;
 use zenoh::Wait;
 
+mod bench_cmd;
 mod router_cmd;
 
 #[derive(Parser)]
@@ -184,29 +182,29 @@ fn burst_start(a: &FitArgs) -> Result<Option<[f64; 4]>> {
 }
 
 #[derive(Args)]
-struct BenchArgs {
+pub(crate) struct BenchArgs {
     /// Packet rate of the timing phases, Hz.
     #[arg(long, default_value_t = 1000.0)]
-    rate: f64,
+    pub rate: f64,
     /// Constant delay of the release-timing phase, ms.
     #[arg(long, default_value_t = 1.0)]
-    delay_ms: f64,
+    pub delay_ms: f64,
     /// Length of each timing phase, seconds.
     #[arg(long, default_value_t = 5.0)]
-    seconds: f64,
+    pub seconds: f64,
     /// Messages for the throughput phase.
     #[arg(long, default_value_t = 300_000)]
-    throughput_messages: u64,
+    pub throughput_messages: u64,
     /// Release thread under SCHED_FIFO at this priority (as `run --realtime`).
     #[arg(long, value_name = "PRIORITY")]
-    realtime: Option<i32>,
+    pub realtime: Option<i32>,
     /// Give this CPU to the release thread alone (as `run --release-cpu`); the sender and
     /// receiver sessions of the bench then share the other CPUs with the relay's Zenoh.
     #[arg(long, value_name = "CPU")]
-    release_cpu: Option<usize>,
+    pub release_cpu: Option<usize>,
     /// Print JSON only.
     #[arg(long)]
-    json: bool,
+    pub json: bool,
 }
 
 fn load_profile(path: Option<&PathBuf>, seed: Option<u64>) -> Result<Profile> {
@@ -220,7 +218,7 @@ fn load_profile(path: Option<&PathBuf>, seed: Option<u64>) -> Result<Profile> {
     Ok(p)
 }
 
-fn positive(name: &str, v: f64) -> Result<()> {
+pub(crate) fn positive(name: &str, v: f64) -> Result<()> {
     if v > 0.0 && v.is_finite() {
         Ok(())
     } else {
@@ -243,7 +241,7 @@ fn dispatch() -> Result<()> {
         Command::Run(a) => run(a),
         Command::Simulate(a) => simulate(a),
         Command::Fit(a) => fit_cmd(a),
-        Command::Bench(a) => bench(a),
+        Command::Bench(a) => bench_cmd::bench(a),
     }
 }
 
@@ -399,206 +397,15 @@ fn run(a: RunArgs) -> Result<()> {
     if let Some(path) = &a.stats_out {
         std::fs::write(path, &text).with_context(|| format!("writing {}", path.display()))?;
     }
-    let _ = session.close().wait();
+    if let Err(e) = session.close().wait() {
+        tracing::warn!(error = %e, "closing the zenoh session");
+    }
     Ok(())
 }
 
-/// Three peers on loopback: sender, relay, receiver. The sender publishes each packet twice,
-/// on a direct key and through the relay, so both paths are measured in the same run.
 /// Reserves `cpu` for the release thread before any Zenoh thread exists (they inherit the
 /// main thread's CPU mask).
-fn reserve_release_cpu(cpu: usize) -> Result<()> {
+pub(crate) fn reserve_release_cpu(cpu: usize) -> Result<()> {
     netem_relay::scheduler::reserve_cpu_for_release(cpu)
         .map_err(|e| anyhow!("--release-cpu {cpu}: {e}; choose a CPU below the number online"))
-}
-
-fn bench(a: BenchArgs) -> Result<()> {
-    positive("--rate", a.rate)?;
-    positive("--seconds", a.seconds)?;
-    if !(a.delay_ms >= 0.0 && a.delay_ms.is_finite()) {
-        return Err(anyhow!("--delay-ms must be ≥ 0, got {}", a.delay_ms));
-    }
-    if let Some(cpu) = a.release_cpu {
-        reserve_release_cpu(cpu)?;
-    }
-    let ports: Vec<u16> = (0..3)
-        .map(|_| std::net::TcpListener::bind("127.0.0.1:0").map(|l| l.local_addr().map(|a| a.port())))
-        .collect::<std::io::Result<std::io::Result<Vec<u16>>>>()??;
-    let ep = |p: u16| format!("tcp/127.0.0.1:{p}");
-    let receiver = open_session(&ZenohOptions { listen: vec![ep(ports[0])], ..Default::default() })?;
-    let relay_s =
-        open_session(&ZenohOptions { listen: vec![ep(ports[1])], connect: vec![ep(ports[0])], ..Default::default() })?;
-    let sender = open_session(&ZenohOptions {
-        listen: vec![ep(ports[2])],
-        connect: vec![ep(ports[0]), ep(ports[1])],
-        ..Default::default()
-    })?;
-    let clock = MonotonicClock::new();
-    let (k_in, k_out, k_direct) = ("bench/relay/in", "bench/relay/out", "bench/direct");
-
-    let direct_h = Arc::new(Mutex::new(LatencyHistogram::new()));
-    let relay_h = Arc::new(Mutex::new(LatencyHistogram::new()));
-    let received = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let last_rx_ns = Arc::new(std::sync::atomic::AtomicU64::new(0));
-    let sub = |key: &str, h: Arc<Mutex<LatencyHistogram>>| {
-        let rc = received.clone();
-        let last = last_rx_ns.clone();
-        receiver
-            .declare_subscriber(key.to_string())
-            .callback(move |s| {
-                let now = clock.now_ns();
-                rc.fetch_add(1, Ordering::Relaxed);
-                last.store(now, Ordering::Relaxed);
-                if let Ok(Message::SurgeonCommand(c)) = Message::decode(&s.payload().to_bytes()) {
-                    if c.sent_ns > 0 {
-                        if let Ok(mut h) = h.lock() {
-                            h.record_ns(now.saturating_sub(c.sent_ns));
-                        }
-                    }
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow!("bench subscriber {key}: {e}"))
-    };
-    let _s1 = sub(k_direct, direct_h.clone())?;
-    let _s2 = sub(k_out, relay_h.clone())?;
-    let p_in = sender
-        .declare_publisher(k_in)
-        .express(true)
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .wait()
-        .map_err(|e| anyhow!("{e}"))?;
-    let p_direct = sender.declare_publisher(k_direct).express(true).wait().map_err(|e| anyhow!("{e}"))?;
-    let cfg = |cap, express| RelayConfig {
-        input_key: k_in.into(),
-        output_key: k_out.into(),
-        stats_key: None,
-        queue_capacity: cap,
-        trace_out: None,
-        express,
-        realtime_priority: a.realtime,
-        release_cpu: a.release_cpu,
-        record_mcap: None,
-    };
-    std::thread::sleep(Duration::from_millis(500)); // let the three peers connect
-
-    // A fresh relay's subscriber takes a moment to reach the sender; until then its packets
-    // have no route. Wait for the route before each phase.
-    let wait_route = |p: &zenoh::pubsub::Publisher<'_>| {
-        let until = Instant::now() + Duration::from_secs(5);
-        while !p.matching_status().wait().map(|m| m.matching()).unwrap_or(false) && Instant::now() < until {
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        std::thread::sleep(Duration::from_millis(100)); // and the relay's own output route
-    };
-    let encode = |seq: u64, sent_ns: u64| {
-        Message::SurgeonCommand(SurgeonCommand {
-            session_id: 0,
-            stream_id: 1,
-            seq,
-            sent_ns,
-            flags: 1,
-            delta: BimanualDelta::zero(),
-        })
-        .encode()
-    };
-    // Puts the bench's sender could not make; reported beside the figures.
-    let sender_put_errors = AtomicU64::new(0);
-    let count = |r: zenoh::Result<()>| {
-        if r.is_err() {
-            sender_put_errors.fetch_add(1, Ordering::Relaxed);
-        }
-    };
-    let paced = |n: u64, both: bool| {
-        let period_ns = (1e9 / a.rate) as u64;
-        let t0 = clock.now_ns();
-        for i in 0..n {
-            // No spin: the sender must not take a core from the relay it measures. Its own
-            // pacing jitter does not enter the release error (measured per packet).
-            sleep_until(clock.instant_at(t0 + i * period_ns), 0);
-            let now = clock.now_ns();
-            if both {
-                count(p_direct.put(encode(i, now)).wait());
-            }
-            count(p_in.put(encode(i, clock.now_ns())).wait());
-        }
-        std::thread::sleep(Duration::from_millis(200) + Duration::from_secs_f64(a.delay_ms / 1e3));
-    };
-    let n = (a.seconds * a.rate) as u64;
-
-    // 1. Pass-through: both paths, same packets, same run.
-    eprintln!("bench: pass-through latency, {n} packets at {} Hz…", a.rate);
-    let relay = Relay::start(&relay_s, cfg(65_536, true), Pipeline::new(&Profile::default()), clock)?;
-    wait_route(&p_in);
-    paced(n, true);
-    relay.stop()?;
-    let direct = direct_h.lock().map(|h| h.percentiles_us()).unwrap_or_default();
-    let via_relay = relay_h.lock().map(|h| h.percentiles_us()).unwrap_or_default();
-
-    // 2. Release timing with a constant delay.
-    eprintln!("bench: release timing, delay {} ms…", a.delay_ms);
-    let delayed = Profile::parse(&format!("[delay]\nmodel = \"constant\"\nbase_ms = {}\n", a.delay_ms))?;
-    let relay = Relay::start(&relay_s, cfg(65_536, true), Pipeline::new(&delayed), clock)?;
-    wait_route(&p_in);
-    paced(n, false);
-    let timing = relay.stop()?;
-
-    // 3. Throughput: pass-through, the sender batching, the relay express and batched.
-    let p_blast = sender
-        .declare_publisher(k_in)
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .wait()
-        .map_err(|e| anyhow!("{e}"))?;
-    let mut throughput = serde_json::Map::new();
-    for express in [true, false] {
-        eprintln!("bench: throughput, {} messages, relay express={express}…", a.throughput_messages);
-        let relay = Relay::start(&relay_s, cfg(1 << 20, express), Pipeline::new(&Profile::default()), clock)?;
-        wait_route(&p_blast);
-        let before = received.load(Ordering::Relaxed);
-        let msg = encode(0, 0);
-        let t0_ns = clock.now_ns();
-        for _ in 0..a.throughput_messages {
-            count(p_blast.put(msg.clone()).wait());
-        }
-        let deadline = Instant::now() + Duration::from_secs(10);
-        while received.load(Ordering::Relaxed) - before < a.throughput_messages && Instant::now() < deadline {
-            std::thread::sleep(Duration::from_millis(1));
-        }
-        // First send to last delivery.
-        let elapsed = last_rx_ns.load(Ordering::Relaxed).saturating_sub(t0_ns) as f64 / 1e9;
-        let got = received.load(Ordering::Relaxed) - before;
-        let tp = relay.stop()?;
-        throughput.insert(
-            if express { "relay_express".into() } else { "relay_batched".into() },
-            serde_json::json!({"msgs_per_s": got as f64 / elapsed, "delivered": got, "sent": a.throughput_messages,
-                "relay_received": tp.stats.received}),
-        );
-    }
-    let diff = |r: f64, d: f64| r - d;
-    let out = serde_json::json!({
-        "sender_put_errors": sender_put_errors.load(Ordering::Relaxed),
-        "rate_hz": a.rate,
-        "delay_ms": a.delay_ms,
-        "realtime_priority": a.realtime,
-        "release_cpu": a.release_cpu,
-        "seconds": a.seconds,
-        "release_error_us": timing.release_error_us,
-        "passthrough_added_latency_us": {
-            "p50": diff(via_relay.p50, direct.p50), "p90": diff(via_relay.p90, direct.p90),
-            "p99": diff(via_relay.p99, direct.p99), "max": diff(via_relay.max, direct.max),
-        },
-        "direct_latency_us": direct,
-        "relay_latency_us": via_relay,
-        "throughput_msgs_per_s": throughput.get("relay_batched").and_then(|v| v["msgs_per_s"].as_f64()),
-        "throughput": throughput,
-    });
-    if a.json {
-        println!("{}", serde_json::to_string(&out)?);
-    } else {
-        println!("{}", serde_json::to_string_pretty(&out)?);
-    }
-    for s in [sender, relay_s, receiver] {
-        let _ = s.close().wait();
-    }
-    Ok(())
 }

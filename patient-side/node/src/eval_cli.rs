@@ -14,9 +14,10 @@ use patient_eval::session::SessionOptions;
 use patient_eval::tuning::TuningGrid;
 use patient_stack::config::PatientConfig;
 use patient_stack::registry::{self, ShortTermKind};
-use teleop_data::console_csv::ConsoleCsvScale;
 use teleop_data::dataset::Dataset;
 use teleop_data::interpolation::Interpolation;
+
+use crate::offline::DataArgs;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum Experiment {
@@ -144,73 +145,6 @@ pub struct EvalArgs {
     predictor_latency_ms: f64,
 }
 
-/// Which data set: `--data`, or a generated synthetic one; shared by `eval` and `train`.
-#[derive(Args)]
-pub struct DataArgs {
-    /// Data set: a directory in the COMPASS layout (kinematics/, optional motion_primitives/
-    /// and manifest.json), or `console-csv:FILE_OR_DIR` for recorded console sessions
-    /// (streamed at their own rate and timing, unit conversion from --console-config).
-    /// Trials without MP labels give the pooled deviation only. Default: a synthetic data set
-    /// generated into OUT/synthetic-data (labelled synthetic).
-    #[arg(long, value_name = "DIR|console-csv:PATH")]
-    data: Option<PathBuf>,
-    /// Console configuration whose `[console_csv]` table converts console-CSV units
-    /// (configs/console.toml; default: its documented defaults).
-    #[arg(long, value_name = "FILE")]
-    console_config: Option<PathBuf>,
-    /// Seed of every random draw: the networks, the generated data set, the models' training.
-    #[arg(long, default_value_t = 1)]
-    pub seed: u64,
-    /// Subjects of the generated synthetic data set (skills in DESK's 2 : 4 : 2 proportions).
-    #[arg(long, default_value_t = 8)]
-    subjects: usize,
-    /// Trials per subject of the generated synthetic data set (one LOSO fold per trial number).
-    #[arg(long, default_value_t = 6)]
-    trials_per_subject: u32,
-    /// Use only the first N trials (quick runs; LOSO folds are formed from these).
-    #[arg(long, value_name = "N")]
-    max_trials: Option<usize>,
-    /// Cut every trial to its first S seconds (quick runs).
-    #[arg(long, value_name = "S")]
-    max_seconds: Option<f64>,
-}
-
-impl DataArgs {
-    /// The data set: `--data`, or a synthetic one generated into `out/synthetic-data`; cut
-    /// to `--max-trials` and `--max-seconds`. Returns its root and the loaded set.
-    pub fn load(&self, out: &std::path::Path) -> Result<(PathBuf, Dataset)> {
-        let root = match &self.data {
-            Some(d) => d.clone(),
-            None => {
-                let d = out.join("synthetic-data");
-                tracing::info!(
-                    "generating a synthetic data set ({} × {} trials) in {}",
-                    self.subjects,
-                    self.trials_per_subject,
-                    d.display()
-                );
-                teleop_data::synthetic::generate_dataset(&d, self.subjects, self.trials_per_subject, self.seed)
-                    .with_context(|| format!("writing the synthetic data set to {}", d.display()))?;
-                d
-            }
-        };
-        let mut ds = load_dataset(&root, self.console_config.as_deref())?;
-        if let Some(n) = self.max_trials {
-            if n == 0 {
-                return Err(anyhow!("--max-trials must be at least 1"));
-            }
-            ds.trials.truncate(n);
-        }
-        if let Some(s) = self.max_seconds {
-            if !(s > 0.0 && s.is_finite()) {
-                return Err(anyhow!("--max-seconds must be a positive number, got {s}"));
-            }
-            ds.truncate_to_seconds(s);
-        }
-        Ok((root, ds))
-    }
-}
-
 /// `--table2-predictor`: the registry's names, listed in `--help`.
 fn short_term_kind_arg() -> impl clap::builder::TypedValueParser<Value = &'static ShortTermKind> {
     clap::builder::PossibleValuesParser::new(registry::names::<ShortTermKind>())
@@ -247,32 +181,6 @@ fn load_profiles(dir: &std::path::Path) -> Result<Vec<NamedProfile>> {
         .collect()
 }
 
-/// The prefix of `--data` that names recorded console sessions.
-const CONSOLE_CSV_PREFIX: &str = "console-csv:";
-
-/// `--data`: a COMPASS directory or `console-csv:PATH`.
-fn load_dataset(root: &std::path::Path, console_config: Option<&std::path::Path>) -> Result<Dataset> {
-    let text = root.to_string_lossy();
-    let Some(path) = text.strip_prefix(CONSOLE_CSV_PREFIX) else {
-        return Dataset::load(root).with_context(|| format!("loading the data set at {}", root.display()));
-    };
-    let scale = match console_config {
-        None => ConsoleCsvScale::default(),
-        Some(p) => {
-            #[derive(serde::Deserialize, Default)]
-            #[serde(default)]
-            struct ConsoleToml {
-                console_csv: ConsoleCsvScale,
-            }
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            let c: ConsoleToml = toml::from_str(&text).with_context(|| format!("console config {}", p.display()))?;
-            c.console_csv
-        }
-    };
-    Dataset::load_console_sessions(std::path::Path::new(path), &scale)
-        .with_context(|| format!("loading console sessions at {path}"))
-}
-
 pub fn run(a: EvalArgs) -> Result<()> {
     if !(a.command_rate_hz > 0.0 && a.command_rate_hz <= 10_000.0) {
         return Err(anyhow!("--command-rate-hz must be in (0, 10000], got {}", a.command_rate_hz));
@@ -286,40 +194,58 @@ pub fn run(a: EvalArgs) -> Result<()> {
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let (root, ds) = a.data.load(&a.out)?;
-    if a.experiment == Experiment::Recognition {
-        let source = match (&a.models, a.retrain) {
-            (Some(_), true) => return Err(anyhow!("--models and --retrain exclude each other")),
-            (Some(d), false) => crate::learn_cli::FoldModels::Dir(d.clone()),
-            (None, true) => crate::learn_cli::FoldModels::Train,
-            (None, false) => crate::learn_cli::FoldModels::Auto,
-        };
-        return crate::learn_cli::eval_recognition(&ds, &root, &a.out, a.data.seed, a.threads, &source);
-    }
-    if a.experiment == Experiment::Primitives {
-        return run_primitives(&ds, &a.out);
-    }
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
     let library_source =
         crate::library_cli::LibrarySource { dir: &a.library_models, retrain: a.retrain, seed: a.data.seed };
-    if a.experiment == Experiment::Table3 {
-        return crate::library_cli::run_table3(&root, &ds, &a.out, library_source, threads);
+    match a.experiment {
+        Experiment::Recognition => {
+            let source = match (&a.models, a.retrain) {
+                (Some(_), true) => return Err(anyhow!("--models and --retrain exclude each other")),
+                (Some(d), false) => crate::learn_cli::FoldModels::Dir(d.clone()),
+                (None, true) => crate::learn_cli::FoldModels::Train,
+                (None, false) => crate::learn_cli::FoldModels::Auto,
+            };
+            crate::learn_cli::eval_recognition(&ds, &root, &a.out, a.data.seed, a.threads, &source)
+        }
+        Experiment::Primitives => run_primitives(&ds, &a.out),
+        Experiment::Table3 => crate::library_cli::run_table3(&root, &ds, &a.out, library_source, threads),
+        Experiment::Table4 => {
+            let stream = StreamSpec::live(a.command_rate_hz, a.interpolation);
+            let plan = patient_eval::interruptions::InterruptionPlan {
+                per_mp: a.per_mp,
+                seed: a.data.seed,
+                stream,
+                max_run_s: 60.0,
+                threads,
+            };
+            let latency_ns = (a.predictor_latency_ms * 1e6) as u64;
+            crate::library_cli::run_table4(&root, &ds, &base, &a.out, library_source, plan, latency_ns)
+        }
+        Experiment::Interruptions => {
+            let stream = StreamSpec::live(a.command_rate_hz, a.interpolation);
+            run_interruptions(&ds, &base, &a.out, a.per_mp, a.data.seed, stream, threads)
+        }
+        Experiment::Fig7 | Experiment::Table2 | Experiment::All | Experiment::Ablation => {
+            run_paper_experiments(&a, base, root, &ds, threads)
+        }
     }
-    if a.experiment == Experiment::Table4 {
-        let stream = StreamSpec::live(a.command_rate_hz, a.interpolation);
-        let plan = patient_eval::interruptions::InterruptionPlan {
-            per_mp: a.per_mp,
-            seed: a.data.seed,
-            stream,
-            max_run_s: 60.0,
-            threads,
-        };
-        let latency_ns = (a.predictor_latency_ms * 1e6) as u64;
-        return crate::library_cli::run_table4(&root, &ds, &base, &a.out, library_source, plan, latency_ns);
-    }
-    if a.experiment == Experiment::Interruptions {
-        let stream = StreamSpec::live(a.command_rate_hz, a.interpolation);
-        return run_interruptions(&ds, &base, &a.out, a.per_mp, a.data.seed, stream, threads);
-    }
+}
+
+/// The protocols `--protocol` selects (all when none is given).
+fn selected_streams(a: &EvalArgs) -> Vec<StreamSpec> {
+    Protocol::ALL
+        .into_iter()
+        .filter(|p| a.protocol.is_empty() || a.protocol.iter().any(|q| q.protocol() == *p))
+        .map(|p| match p {
+            Protocol::Paper => StreamSpec::paper(),
+            Protocol::Live => StreamSpec::live(a.command_rate_hz, a.interpolation),
+        })
+        .collect()
+}
+
+/// Says what in the data set the experiments treat apart (unlabelled trials, console
+/// sessions' own timing) and checks `--record-trial`.
+fn check_dataset(a: &EvalArgs, ds: &Dataset) -> Result<()> {
     let unlabelled = ds.trials.iter().filter(|t| t.labels.is_none()).count();
     if unlabelled > 0 {
         tracing::info!(
@@ -336,38 +262,71 @@ pub fn run(a: EvalArgs) -> Result<()> {
             return Err(anyhow!("--record-trial {t}: the data set has {} trials (0-based index)", ds.trials.len()));
         }
     }
-    let loss_profiles = match &a.profiles {
-        Some(d) => load_profiles(d)?,
-        None => default_loss_profiles(),
-    };
-    let loss_models: Vec<(String, String)> =
-        loss_profiles.iter().map(|p| (p.name.clone(), p.profile.loss.describe())).collect();
-    let table2_base = patient_eval::experiments::table2_base_profile(&loss_profiles);
-    let semantics = |l: &netem::profile::LossConfig| l.semantics().map_or(l.model_name(), |s| s.name()).to_string();
-    let mut network_semantics: Vec<(String, String)> =
-        loss_profiles.iter().map(|p| (p.name.clone(), semantics(&p.profile.loss))).collect();
-    network_semantics.push(("loss-00".into(), "none".into()));
-    network_semantics.push((TABLE2_NETWORK.into(), semantics(&table2_base.loss)));
-    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
-    let specs: Vec<StreamSpec> = Protocol::ALL
-        .into_iter()
-        .filter(|p| a.protocol.is_empty() || a.protocol.iter().any(|q| q.protocol() == *p))
-        .map(|p| match p {
-            Protocol::Paper => StreamSpec::paper(),
-            Protocol::Live => StreamSpec::live(a.command_rate_hz, a.interpolation),
-        })
-        .collect();
     if a.table2_predictor.horizon.is_some() {
         return Err(anyhow!(
             "--table2-predictor {}: Table II does not run the learned predictors yet; use a filter (kalman, ukf)",
             a.table2_predictor.name
         ));
     }
+    Ok(())
+}
+
+/// The networks' descriptions for the run's summary: each loss profile's model and its
+/// semantics, Table II's base network.
+struct Networks {
+    loss_models: Vec<(String, String)>,
+    network_semantics: Vec<(String, String)>,
+    table2_loss_model: String,
+}
+
+impl Networks {
+    fn of(loss_profiles: &[NamedProfile]) -> Self {
+        let table2_base = patient_eval::experiments::table2_base_profile(loss_profiles);
+        let semantics = |l: &netem::profile::LossConfig| l.semantics().map_or(l.model_name(), |s| s.name()).to_string();
+        let mut network_semantics: Vec<(String, String)> =
+            loss_profiles.iter().map(|p| (p.name.clone(), semantics(&p.profile.loss))).collect();
+        network_semantics.push(("loss-00".into(), "none".into()));
+        network_semantics.push((TABLE2_NETWORK.into(), semantics(&table2_base.loss)));
+        Self {
+            loss_models: loss_profiles.iter().map(|p| (p.name.clone(), p.profile.loss.describe())).collect(),
+            network_semantics,
+            table2_loss_model: table2_base.loss.describe(),
+        }
+    }
+
+    /// What the report says about the run: the data, the seed, the command, the networks.
+    fn describe_run(self, a: &EvalArgs, root: PathBuf, ds: &Dataset, threads: usize) -> RunDescription {
+        RunDescription {
+            dataset_root: root,
+            synthetic: ds.manifest.synthetic,
+            manifest: serde_json::to_value(&ds.manifest).unwrap_or_default(),
+            trials: ds.trials.len(),
+            seed: a.data.seed,
+            table2_predictor: a.table2_predictor.name.into(),
+            threads,
+            command: std::env::args().collect::<Vec<_>>().join(" "),
+            loss_models: self.loss_models,
+            table2_loss_model: self.table2_loss_model,
+            network_semantics: self.network_semantics,
+            durations: duration_rows(ds),
+        }
+    }
+}
+
+/// Fig. 7, Table II (and Fig. 8), both, or the predictor's ablation, per protocol.
+fn run_paper_experiments(a: &EvalArgs, base: PatientConfig, root: PathBuf, ds: &Dataset, threads: usize) -> Result<()> {
+    check_dataset(a, ds)?;
+    let loss_profiles = match &a.profiles {
+        Some(d) => load_profiles(d)?,
+        None => default_loss_profiles(),
+    };
+    let networks = Networks::of(&loss_profiles);
+    let specs = selected_streams(a);
     let horizon_sources = match a.experiment {
         Experiment::Ablation => Default::default(), // per variant, in ablation_cli
-        _ => crate::learn_cli::horizon_sources(a.predictor_models.as_deref(), a.predictor_latency_ms, &ds)?,
+        _ => crate::learn_cli::horizon_sources(a.predictor_models.as_deref(), a.predictor_latency_ms, ds)?,
     };
-    let mut plan = EvalPlan {
+    let plan = EvalPlan {
         fig7: matches!(a.experiment, Experiment::Fig7 | Experiment::All),
         table2: matches!(a.experiment, Experiment::Table2 | Experiment::All),
         fig7_predictors: registry::SHORT_TERM_KINDS
@@ -403,37 +362,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
             return Err(anyhow!("--predictor-latency-ms must be ≥ 0, got {}", a.predictor_latency_ms));
         }
         let latency_ns = (a.predictor_latency_ms * 1e6).round() as u64;
-        return crate::ablation_cli::run(&ds, plan, &a.out, a.predictor_models.as_deref(), latency_ns);
+        return crate::ablation_cli::run(ds, plan, &a.out, a.predictor_models.as_deref(), latency_ns);
     }
-    let mut runs = Vec::new();
-    for spec in specs {
-        plan.stream = spec;
-        tracing::info!("protocol {}", spec.describe());
-        let pb = teleop_node::progress::bar(&format!("protocol {}", spec.protocol), ds.trials.len() as u64, "trials");
-        let progress = |done: usize, total: usize, name: &str| {
-            pb.set_length(total as u64);
-            pb.set_position(done as u64);
-            pb.set_message(name.to_string());
-            pb.suspend(|| tracing::debug!("[{}: {done}/{total}] {name}", spec.protocol));
-        };
-        runs.push(ProtocolResults { spec, results: evaluate(&ds, &plan, &progress) });
-        pb.finish_and_clear();
-    }
-    let run = RunDescription {
-        dataset_root: root,
-        synthetic: ds.manifest.synthetic,
-        manifest: serde_json::to_value(&ds.manifest).unwrap_or_default(),
-        trials: ds.trials.len(),
-        seed: a.data.seed,
-        table2_predictor: a.table2_predictor.name.into(),
-        threads,
-        command: std::env::args().collect::<Vec<_>>().join(" "),
-        loss_models,
-        table2_loss_model: table2_base.loss.describe(),
-        network_semantics,
-        durations: duration_rows(&ds),
-    };
-    let files = write_all(&a.out, &runs, &run)?;
+    let runs = evaluate_protocols(ds, plan, specs);
+    let files = write_all(&a.out, &runs, &networks.describe_run(a, root, ds, threads))?;
     let (simulated_s, wall_s) =
         runs.iter().fold((0.0, 0.0), |(s, w), p| (s + p.results.simulated_s, w + p.results.wall_s));
     println!(
@@ -451,6 +383,25 @@ pub fn run(a: EvalArgs) -> Result<()> {
     Ok(())
 }
 
+/// `plan` on every protocol of `specs`, with a progress bar each.
+fn evaluate_protocols(ds: &Dataset, mut plan: EvalPlan, specs: Vec<StreamSpec>) -> Vec<ProtocolResults> {
+    let mut runs = Vec::new();
+    for spec in specs {
+        plan.stream = spec;
+        tracing::info!("protocol {}", spec.describe());
+        let pb = teleop_node::progress::bar(&format!("protocol {}", spec.protocol), ds.trials.len() as u64, "trials");
+        let progress = |done: usize, total: usize, name: &str| {
+            pb.set_length(total as u64);
+            pb.set_position(done as u64);
+            pb.set_message(name.to_string());
+            pb.suspend(|| tracing::debug!("[{}: {done}/{total}] {name}", spec.protocol));
+        };
+        runs.push(ProtocolResults { spec, results: evaluate(ds, &plan, &progress) });
+        pb.finish_and_clear();
+    }
+    runs
+}
+
 /// `eval interruptions` (`patient_eval::interruptions`).
 fn run_interruptions(
     ds: &Dataset,
@@ -466,7 +417,7 @@ fn run_interruptions(
         return Err(anyhow!("eval interruptions needs MP labels (motion_primitives/); this data set has none"));
     }
     let plan = ir::InterruptionPlan { per_mp, seed, stream, max_run_s: 60.0, threads };
-    let pb = crate::learn_cli::progress_bar("interruptions");
+    let pb = crate::offline::progress_bar("interruptions");
     let res = ir::evaluate(ds, base, &plan, &|done, total| {
         pb.set_length(total as u64);
         pb.set_position(done as u64);

@@ -5,7 +5,6 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{anyhow, Context, Result};
-use clap::{Args, ValueEnum};
 use patient_learned::experiment::{
     dataset_features, run_fold, score_fold, split_by_subject, FoldRecognition, RecognitionReport,
 };
@@ -13,93 +12,15 @@ use patient_learned::predictor::Predictor;
 use patient_learned::recognizer::Recognizer;
 use patient_learned::recognizer::RecognizerConfig;
 use patient_learned::shipped;
-use patient_learned::train::{train_recognizer, EpochRecord, Progress, TrainConfig};
+use patient_learned::train::{train_recognizer, EpochRecord, TrainConfig};
 use patient_learned::windows::TrialFeatures;
 use serde::Serialize;
 use serde_json::json;
 use teleop_data::dataset::{Dataset, Fold};
-use teleop_node::progress::ProgressBar;
 
-use crate::eval_cli::DataArgs;
-
-/// Which model `train` makes.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
-pub enum Model {
-    /// The motion-primitive recognizer (a small Transformer over both arms' K11 features).
-    Recognizer,
-    /// The MP-conditioned short-term predictor (1 s of poses from 1 s of K11 and MP labels).
-    Predictor,
-    /// The movement-primitive library of long-term recovery: per MP a Cartesian DMP, a
-    /// ProMP, a TLFSD model and a CNMP from the labelled segments, and the model chosen per MP
-    /// on validation trials inside the fold (`library_<fold>.json`, `cnmp_<fold>.{json,
-    /// safetensors}`; seeded by --seed).
-    Primitives,
-}
-
-#[derive(Args)]
-pub struct TrainArgs {
-    /// Which model to train.
-    #[arg(value_enum)]
-    model: Model,
-    #[command(flatten)]
-    pub(crate) data: DataArgs,
-    /// The held-out trial number of a LOSO fold (its model never sees that trial number),
-    /// `all` (every trial number trains: the live node's model), or `every` (each LOSO fold in
-    /// turn: what `eval --predictor-models` reads).
-    #[arg(long, default_value = "all", value_name = "K|all|every")]
-    pub(crate) fold: String,
-    /// Output directory: `recognizer_<fold>.safetensors` and `.json` (weights, header with
-    /// the data set, seed, fold, hyper-parameters, git revision and metrics), `_curve.csv`
-    /// and `_curve.png` (loss per epoch).
-    #[arg(long, value_name = "DIR", default_value = "runs/models")]
-    pub(crate) out: PathBuf,
-    /// Most training epochs (training stops earlier when the validation loss stops falling).
-    #[arg(long, default_value_t = 20)]
-    pub(crate) max_epochs: usize,
-    /// Threads of candle's matrix products; fixed so that a seed gives the same weights.
-    #[arg(long, default_value_t = 2)]
-    pub(crate) threads: usize,
-    /// The predictor: without MP labels (`transformer_no_mp`; files `predictor_no_mp_*`).
-    #[arg(long)]
-    pub(crate) no_mp: bool,
-    /// The predictor: without the random-walk input noise (an ablation; `*_no_noise_*`).
-    #[arg(long)]
-    pub(crate) no_noise: bool,
-    /// The predictor: without the skill curriculum (an ablation; `*_no_curriculum_*`).
-    #[arg(long)]
-    pub(crate) no_curriculum: bool,
-}
-
-/// Fixes candle's CPU thread count (it reads `RAYON_NUM_THREADS`); before any model runs.
-pub(crate) fn fix_threads(threads: usize) -> usize {
-    let n = threads.max(1);
-    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    n
-}
-
-/// The revision the weights come from: `git rev-parse HEAD`, `-dirty` if the tree has changes.
-pub(crate) fn git_revision() -> String {
-    let run = |args: &[&str]| std::process::Command::new("git").args(args).output().ok().filter(|o| o.status.success());
-    let Some(head) = run(&["rev-parse", "HEAD"]) else { return "unknown".into() };
-    let head = String::from_utf8_lossy(&head.stdout).trim().to_string();
-    let dirty = run(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|o| !o.stdout.is_empty());
-    if dirty {
-        format!("{head}-dirty")
-    } else {
-        head
-    }
-}
-
-/// A progress bar over every batch of every epoch (hidden when stderr is not a terminal).
-pub(crate) fn progress_bar(label: &str) -> ProgressBar {
-    teleop_node::progress::bar(label, 0, "batches")
-}
-
-pub(crate) fn tick(pb: &ProgressBar, p: &Progress) {
-    pb.set_length((p.max_epochs * p.batches) as u64);
-    pb.set_position(((p.epoch - 1) * p.batches + p.batch) as u64);
-    pb.set_message(format!("epoch {}/{}, loss {:.3}", p.epoch, p.max_epochs, p.train_loss));
-}
+use crate::offline::{
+    fix_threads, fold_name, frame_rate_hz, git_revision, loso_fold, progress_bar, tick, training_record, TrainArgs,
+};
 
 /// `<stem>_curve.csv` and `<stem>_curve.png`.
 fn write_curve(stem: &Path, title: &str, history: &[EpochRecord]) -> Result<()> {
@@ -118,55 +39,8 @@ fn write_curve(stem: &Path, title: &str, history: &[EpochRecord]) -> Result<()> 
     Ok(())
 }
 
-/// The data set's one kinematic frame rate, Hz (saved with each model: the live recognizer
-/// samples its window at it).
-pub(crate) fn frame_rate_hz(ds: &Dataset) -> Result<f64> {
-    let rates: Vec<f64> = ds.trials.iter().map(|t| t.kinematics.rate_hz).collect();
-    let first = *rates.first().ok_or_else(|| anyhow!("the data set has no trials"))?;
-    if rates.iter().any(|r| (r - first).abs() > 1e-9 * first) {
-        return Err(anyhow!("the data set's trials have different frame rates ({rates:?} Hz): a recognizer needs one"));
-    }
-    Ok(first)
-}
-
-/// What every saved model records about its training.
-pub(crate) fn training_record(
-    ds: &Dataset,
-    root: &Path,
-    fold: &str,
-    tc: &impl Serialize,
-    threads: usize,
-) -> serde_json::Value {
-    json!({
-        "data_set": {"root": root, "manifest": ds.manifest, "trials": ds.trials.len()},
-        "fold": fold,
-        "train": tc,
-        "threads": threads,
-        "revision": git_revision(),
-    })
-}
-
-/// `train recognizer` or `train predictor`.
-pub fn train(a: TrainArgs) -> Result<()> {
-    match a.model {
-        Model::Recognizer => train_recognizer_command(a),
-        Model::Predictor => crate::predictor_cli::train_predictor_command(a),
-        Model::Primitives => crate::library_cli::train_primitives_command(a),
-    }
-}
-
-/// The LOSO fold that holds out trial number `fold` (`--fold K`); `expected` says what else
-/// `--fold` takes, for the error.
-pub(crate) fn loso_fold(ds: &Dataset, fold: &str, expected: &str) -> Result<Fold> {
-    let k: u32 = fold.parse().map_err(|_| anyhow!("--fold must be {expected}, got `{fold}`"))?;
-    ds.loso_folds().into_iter().find(|f| f.held_out_trial == k).ok_or_else(|| {
-        let known: Vec<u32> = ds.loso_folds().iter().map(|f| f.held_out_trial).collect();
-        anyhow!("--fold {k}: the data set's trial numbers are {known:?}")
-    })
-}
-
 /// `train recognizer`.
-fn train_recognizer_command(a: TrainArgs) -> Result<()> {
+pub(crate) fn train_recognizer_command(a: TrainArgs) -> Result<()> {
     let threads = fix_threads(a.threads);
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let (root, ds) = a.data.load(&a.out)?;
@@ -201,14 +75,6 @@ fn train_recognizer_command(a: TrainArgs) -> Result<()> {
                "validation_accuracy": last.validation_accuracy, "synthetic": ds.manifest.synthetic})
     );
     Ok(())
-}
-
-pub(crate) fn fold_name(fold: &str) -> String {
-    if fold == "all" {
-        "all".into()
-    } else {
-        format!("T{:0>2}", fold)
-    }
 }
 
 /// A fold's outcome without its epoch history (kept in the curve files).

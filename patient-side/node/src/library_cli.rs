@@ -12,7 +12,7 @@ use patient_primitives::library::DmpLibrary;
 use serde_json::json;
 use teleop_data::dataset::Dataset;
 
-use crate::learn_cli::{fix_threads, fold_name, git_revision, loso_fold, TrainArgs};
+use crate::offline::{fix_threads, fold_name, git_revision, loso_fold, progress_bar, TrainArgs};
 
 /// What a library file's `made_from` records of its data, to tell whether it was learned on
 /// a data set (`library_matches`).
@@ -58,7 +58,7 @@ fn fit_and_write(
 ) -> Result<(PathBuf, Fitted)> {
     let cnmp = patient_learned::cnmp::CnmpConfig { seed, ..Default::default() };
     let cfg = FitConfig { threads, cnmp, ..FitConfig::default() };
-    let pb = crate::learn_cli::progress_bar(&format!("primitive library, fold {fold}"));
+    let pb = progress_bar(&format!("primitive library, fold {fold}"));
     let f = fit(ds, trials, &cfg, &|msg: &str| pb.set_message(msg.to_string())).context("fitting the library")?;
     pb.finish_and_clear();
     let name = fold_name(fold);
@@ -171,7 +171,7 @@ pub fn run_table3(root: &Path, ds: &Dataset, out: &Path, source: LibrarySource, 
         kalman.insert(f.held_out_trial, cfg);
     }
     let plan = table3::Table3Plan { libraries, predictors, predictor: base, kalman, threads };
-    let pb = crate::learn_cli::progress_bar("table III");
+    let pb = progress_bar("table III");
     let res = table3::evaluate(ds, &plan, &|done, total| {
         pb.set_length(total as u64);
         pb.set_position(done as u64);
@@ -234,7 +234,7 @@ pub fn run_table4(
         .map(|(k, model)| (k, patient_eval::horizon_feed::HorizonSource { model, latency_ns }))
         .collect();
     let folds = patient_eval::interruptions::FoldInputs { libraries, horizons };
-    let pb = crate::learn_cli::progress_bar("table IV");
+    let pb = progress_bar("table IV");
     let res = table4::evaluate(ds, base, &plan, &folds, &|done, total| {
         pb.set_length(total as u64);
         pb.set_position(done as u64);

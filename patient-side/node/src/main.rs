@@ -13,6 +13,7 @@ mod live_recognizer;
 mod loop_timing;
 mod model_thread;
 mod node;
+mod offline;
 mod plan_worker;
 mod predictor_cli;
 mod report_cli;
@@ -64,7 +65,7 @@ enum Command {
     /// or score the MP recognizer per fold (`eval recognition`).
     Eval(eval_cli::EvalArgs),
     /// Train a learned model (`train recognizer`) on a data set, seeded and reproducible.
-    Train(learn_cli::TrainArgs),
+    Train(offline::TrainArgs),
     /// Write a session folder's report: report.html with PNG figures (paths, timers, bursts,
     /// the summary table).
     Report(report_cli::ReportArgs),
@@ -176,7 +177,11 @@ fn dispatch() -> Result<()> {
         Command::Run(a) => run(a),
         Command::Summarize(a) => summarize(a),
         Command::Eval(a) => eval_cli::run(a),
-        Command::Train(a) => learn_cli::train(a),
+        Command::Train(a) => match a.model {
+            offline::Model::Recognizer => learn_cli::train_recognizer_command(a),
+            offline::Model::Predictor => predictor_cli::train_predictor_command(a),
+            offline::Model::Primitives => library_cli::train_primitives_command(a),
+        },
         Command::Resim(a) => resim_command(a),
         Command::Report(a) => report_cli::run(a),
         Command::View(a) => view_cli::run(a),

@@ -14,7 +14,7 @@ use patient_learned::train_predictor::{
 use serde_json::json;
 use teleop_data::dataset::{Dataset, Fold};
 
-use crate::learn_cli::{fix_threads, fold_name, progress_bar, tick, training_record, TrainArgs};
+use crate::offline::{fix_threads, fold_name, loso_fold, progress_bar, tick, training_record, TrainArgs};
 
 /// The file prefix of a variant: `predictor`, then `_no_mp`, `_no_noise`, `_no_curriculum`.
 pub fn model_prefix(no_mp: bool, no_noise: bool, no_curriculum: bool) -> String {
@@ -33,7 +33,7 @@ fn folds_of(ds: &Dataset, fold: &str) -> Result<Vec<Option<Fold>>> {
         "all" => Ok(vec![None]),
         "every" => Ok(ds.loso_folds().into_iter().map(Some).collect()),
         k => {
-            let f = crate::learn_cli::loso_fold(ds, k, "a trial number, `all` or `every`")?;
+            let f = loso_fold(ds, k, "a trial number, `all` or `every`")?;
             Ok(vec![Some(f)])
         }
     }

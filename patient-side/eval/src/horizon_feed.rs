@@ -16,11 +16,16 @@ use std::collections::VecDeque;
 use std::sync::Arc;
 
 use patient_core::horizon::Horizon;
+use patient_core::tick_inputs::{PlanRequest, TickInputs};
 use patient_learned::live::OnlinePredictor;
 use patient_learned::predictor::Predictor;
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
+
+use patient_stack::runtime::VirtualPlanner;
+
+use crate::stream::TrialStream;
 
 /// A trained predictor and the latency the harness gives it.
 #[derive(Clone)]
@@ -101,5 +106,48 @@ impl HorizonFeed {
                 tracing::warn!(error = %e, "the predictor failed on a window");
             }
         }
+    }
+}
+/// The virtual-time stand-ins of the live node's two worker threads, shared by the harness
+/// session and `eval interruptions`: the predictor thread (a [`HorizonFeed`], when the
+/// short-term predictor is horizon-driven) and the planner thread ([`VirtualPlanner`]).
+pub struct VirtualWorkers {
+    feed: Option<HorizonFeed>,
+    planner: VirtualPlanner,
+}
+
+impl VirtualWorkers {
+    /// The workers: `feed` if a predictor is learned, plans delivered `plan_latency_ns` late.
+    pub fn new(feed: Option<HorizonFeed>, plan_latency_ns: u64) -> Self {
+        Self { feed, planner: VirtualPlanner::new(plan_latency_ns) }
+    }
+
+    /// Hands the tick at `inputs.now_ns` what is ready for it: the horizons, the plan.
+    pub fn gather(&mut self, inputs: &mut TickInputs) {
+        if let Some(f) = self.feed.as_mut() {
+            inputs.horizons.extend(f.ready(inputs.now_ns));
+        }
+        inputs.plan = self.planner.take_ready(inputs.now_ns);
+    }
+
+    /// The plan the tick asked for, made now and delivered after the latency.
+    pub fn submit_plan(&mut self, request: PlanRequest) {
+        self.planner.submit(request);
+    }
+
+    /// After the tick at `now_ns`: the predictor's window samples the executed poses (made by
+    /// `executed` only when a predictor is fed) after command `head_seq`, with the stream's
+    /// MP labels up to the newest real packet `s_last` (held through a gap).
+    pub fn after_tick(
+        &mut self,
+        (now_ns, head_seq): (u64, u64),
+        executed: impl FnOnce() -> [ArmPose; ARM_COUNT],
+        stream: &TrialStream,
+        s_last: Option<u64>,
+    ) {
+        let Some(f) = self.feed.as_mut() else { return };
+        let known = stream.mp.get(s_last.unwrap_or(0) as usize);
+        let mp = known.map_or([MotionPrimitive::Idle; ARM_COUNT], |m| m.map(|x| x.unwrap_or(MotionPrimitive::Idle)));
+        f.after_tick(now_ns, head_seq, executed(), mp);
     }
 }

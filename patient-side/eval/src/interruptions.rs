@@ -51,7 +51,7 @@ use patient_primitives::PrimitiveError;
 use patient_stack::config::PatientConfig;
 use patient_stack::long_term::{planner_with_library, Site};
 use patient_stack::registry;
-use patient_stack::runtime::{self, LoopIo, VirtualClock, VirtualPlanner};
+use patient_stack::runtime::{self, LoopIo, VirtualClock};
 use patient_stack::tick::{PatientLoop, TickOutput};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -60,7 +60,7 @@ use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::{Grasper, GrasperArms, MotionPrimitive};
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, ARM_COUNT};
 
-use crate::horizon_feed::{HorizonFeed, HorizonSource};
+use crate::horizon_feed::{HorizonFeed, HorizonSource, VirtualWorkers};
 use crate::path::ErrorSums;
 use crate::protocol::StreamSpec;
 use crate::stream::TrialStream;
@@ -269,9 +269,8 @@ struct Interrupted<'a> {
     to_transfer_end: bool,
     next_seq: usize,
     last_setpoints: [ArmPose; ARM_COUNT],
-    feed: Option<HorizonFeed>,
     trace: Trace,
-    planner: VirtualPlanner,
+    workers: VirtualWorkers,
 }
 
 impl LoopIo for Interrupted<'_> {
@@ -287,35 +286,28 @@ impl LoopIo for Interrupted<'_> {
             let frame = ((now_ns.min(self.outage_ns) as f64 / 1e9) * rate) as usize;
             inputs.motion_context = context_at(self.trial, frame.min(self.frame), now_ns);
         }
-        if let Some(f) = self.feed.as_mut() {
-            inputs.horizons.extend(f.ready(now_ns));
-        }
-        inputs.plan = self.planner.take_ready(now_ns);
+        self.workers.gather(inputs);
     }
 
     fn submit_plan(&mut self, request: PlanRequest) {
-        self.planner.submit(request);
+        self.workers.submit_plan(request);
     }
 
     fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
         self.last_setpoints
     }
 
-    fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &mut PatientLoop) -> ControlFlow<()> {
+    fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &PatientLoop) -> ControlFlow<()> {
         let now_ns = inputs.now_ns;
         self.last_setpoints = tick.setpoints;
-        if let Some(f) = self.feed.as_mut() {
-            let known = self.stream.mp.get(patient.controller().monitor_stats().s_last.unwrap_or(0) as usize);
-            let mp =
-                known.map_or([MotionPrimitive::Idle; ARM_COUNT], |m| m.map(|x| x.unwrap_or(MotionPrimitive::Idle)));
-            let task_frame = patient.task_frame();
-            f.after_tick(now_ns, tick.step.head_seq.unwrap_or(0), task_frame.to_task(&tick.setpoints), mp);
-        }
+        let executed = || patient.task_frame().to_task(&tick.setpoints);
+        let s_last = patient.controller().monitor_stats().s_last;
+        self.workers.after_tick((now_ns, tick.step.head_seq.unwrap_or(0)), executed, self.stream, s_last);
         if now_ns < self.outage_ns {
             return ControlFlow::Continue(());
         }
         if self.to_transfer_end && now_ns == self.outage_ns + self.t_max_ns {
-            patient.begin_safe_state_episode();
+            // The loop began the judge's episode at the end of this tick (run_one).
             self.trace.clamps_at_plan = Some(patient.clamps());
         }
         if tick.step.mode == Mode::LongTermRecovery && self.trace.clamps_at_plan.is_none() {
@@ -370,11 +362,16 @@ pub fn run_one(
         to_transfer_end,
         next_seq: 1,
         last_setpoints: home,
-        feed: inputs.horizon.map(|src| HorizonFeed::new(src.clone(), stream.period_ns)),
         trace: Trace::default(),
-        planner: VirtualPlanner::new(crate::session::virtual_plan_latency_ns(&cfg)),
+        workers: VirtualWorkers::new(
+            inputs.horizon.map(|src| HorizonFeed::new(src.clone(), stream.period_ns)),
+            crate::session::virtual_plan_latency_ns(&cfg),
+        ),
     };
     patient.start(0);
+    if to_transfer_end {
+        patient.begin_safe_state_episode_at(outage_ns + io.t_max_ns);
+    }
     runtime::run(&mut patient, &mut io);
     let (trace, last_setpoints) = (io.trace, io.last_setpoints);
     let safe_state = trace.safe_state.unwrap_or_else(|| patient.check_safe_state(&last_setpoints));

@@ -25,7 +25,7 @@ use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
 
 use crate::detection::{ClosedLoopScorer, CycleCounts, DetectionCounts, IterationView};
-use crate::horizon_feed::{HorizonFeed, HorizonSource};
+use crate::horizon_feed::{HorizonFeed, HorizonSource, VirtualWorkers};
 use crate::path::{segment_errors, ErrorSums, DTW_BAND_S};
 use crate::stream::{Delivery, TrialStream};
 use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand};
@@ -34,7 +34,7 @@ use patient_core::predictor::DecelerateToStop;
 use patient_core::tick_inputs::{PlanRequest, RequestKind, SurgeonRequest, TickInputs};
 use patient_robot::arm::SimulatedArm;
 use patient_stack::config::PatientConfig;
-use patient_stack::runtime::{self, LoopIo, VirtualClock, VirtualPlanner};
+use patient_stack::runtime::{self, LoopIo, VirtualClock};
 use patient_stack::tick::{PatientLoop, TickOutput};
 
 /// Session id the harness stamps on its packets.
@@ -229,7 +229,6 @@ pub fn run_session(
         next_arrival: 0,
         resets_sent: 0,
         reset_pending: false,
-        feed: opts.horizon_source.clone().map(|src| HorizonFeed::new(src, stream.period_ns)),
         sample_every: (opts.sample_period_ms * 1_000_000 / period_ns).max(1),
         trace_ns: opts.timer_trace_s.map(|(a, b)| ((a * 1e9) as u64, (b * 1e9) as u64)),
         samples: Vec::with_capacity(
@@ -240,7 +239,10 @@ pub fn run_session(
         episode: TriggerEpisode::new(period_ns),
         estops: 0,
         transitions: Vec::new(),
-        planner: VirtualPlanner::new(virtual_plan_latency_ns(cfg)),
+        workers: VirtualWorkers::new(
+            opts.horizon_source.clone().map(|src| HorizonFeed::new(src, stream.period_ns)),
+            virtual_plan_latency_ns(cfg),
+        ),
     };
     patient.start(0);
     runtime::run(&mut patient, &mut io);
@@ -278,7 +280,6 @@ struct Harness<'a> {
     /// Resets the harness's surgeon pressed (their request ids).
     resets_sent: u32,
     reset_pending: bool,
-    feed: Option<HorizonFeed>,
     sample_every: u64,
     trace_ns: Option<(u64, u64)>,
     samples: Vec<Sample>,
@@ -287,7 +288,7 @@ struct Harness<'a> {
     episode: TriggerEpisode,
     estops: u32,
     transitions: Vec<ModeTransition>,
-    planner: VirtualPlanner,
+    workers: VirtualWorkers,
 }
 
 /// `[long_term.primitives] virtual_plan_latency_ms`: how long a plan made off the control
@@ -326,23 +327,23 @@ impl LoopIo for Harness<'_> {
             self.resets_sent += 1;
             inputs.requests.push(SurgeonRequest { request_id: self.resets_sent, kind: RequestKind::Reset });
         }
-        if let Some(f) = self.feed.as_mut() {
-            inputs.horizons.extend(f.ready(now_ns));
-        }
-        inputs.plan = self.planner.take_ready(now_ns);
+        self.workers.gather(inputs);
     }
 
     fn submit_plan(&mut self, request: PlanRequest) {
-        self.planner.submit(request);
+        self.workers.submit_plan(request);
     }
 
     fn measured(&mut self) -> [ArmPose; ARM_COUNT] {
         std::array::from_fn(|a| self.arms[a].measured())
     }
 
-    fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &mut PatientLoop) -> ControlFlow<()> {
+    fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &PatientLoop) -> ControlFlow<()> {
         let now_ns = inputs.now_ns;
-        self.feed_horizons(now_ns, tick, patient);
+        let (anchors, references) = (&self.anchors, patient.references());
+        let executed = || std::array::from_fn(|a| anchors[a].unmap(references[a].target()));
+        let s_last = patient.controller().monitor_stats().s_last;
+        self.workers.after_tick((now_ns, tick.step.head_seq.unwrap_or(0)), executed, self.stream, s_last);
         let out = &tick.step;
         let controller = patient.controller();
         if let (Some(base), true) =
@@ -373,15 +374,6 @@ impl LoopIo for Harness<'_> {
 }
 
 impl Harness<'_> {
-    /// The learned predictor's feed: the executed path (in the data set's frame) and the MPs.
-    fn feed_horizons(&mut self, now_ns: u64, tick: &TickOutput, patient: &PatientLoop) {
-        let Some(f) = self.feed.as_mut() else { return };
-        let executed = std::array::from_fn(|a| self.anchors[a].unmap(patient.references()[a].target()));
-        let known = self.stream.mp.get(patient.controller().monitor_stats().s_last.unwrap_or(0) as usize);
-        let mp = known.map_or([MotionPrimitive::Idle; ARM_COUNT], |m| m.map(|x| x.unwrap_or(MotionPrimitive::Idle)));
-        f.after_tick(now_ns, tick.step.head_seq.unwrap_or(0), executed, mp);
-    }
-
     /// The surgeon's intended pose at `now_ns` (mapped onto the arms), with its command index.
     fn intended_at(&self, now_ns: u64) -> (usize, [ArmPose; ARM_COUNT]) {
         let i = self.stream.seq_sent_by(now_ns).min(self.stream.len().saturating_sub(1));

@@ -123,7 +123,7 @@ impl LoopIo for WholeTick {
         self.home
     }
 
-    fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, _: &mut PatientLoop) -> ControlFlow<()> {
+    fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, _: &PatientLoop) -> ControlFlow<()> {
         let us = self.started.map_or(0.0, |s| s.elapsed().as_secs_f64() * 1e6);
         self.tick_us.push(us);
         if out.step.transitions.iter().any(|t| t.to == Mode::LongTermRecovery) {

@@ -662,7 +662,7 @@ impl LoopIo for Live<'_> {
         self.sh.robot_state.lock().map(|s| s.measured).unwrap_or([self.home; ARM_COUNT])
     }
 
-    fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &mut PatientLoop) -> ControlFlow<()> {
+    fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &PatientLoop) -> ControlFlow<()> {
         let now = inputs.now_ns;
         self.time_long_term(now, tick);
         log_requests(inputs, tick);

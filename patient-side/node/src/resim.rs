@@ -198,7 +198,7 @@ impl LoopIo for Replay<'_> {
         [self.home; ARM_COUNT]
     }
 
-    fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, _: &mut PatientLoop) -> ControlFlow<()> {
+    fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, _: &PatientLoop) -> ControlFlow<()> {
         let s = &out.step;
         // In the order the live node records them: a tick's transitions, then its command.
         for t in &s.transitions {

@@ -33,10 +33,8 @@ pub trait LoopIo {
     fn measured(&mut self) -> [ArmPose; ARM_COUNT];
     /// The robot sink and the outputs: the setpoints to the arms, records, metrics. `inputs`
     /// is the tick's record (with the measured poses it read). `Break` stops the loop. The
-    /// loop is lent mutably for the evaluation's instruments only (the safe-state judge's
-    /// episode of a method that never enters Long-Term Recovery); what the robot does comes
-    /// from the inputs alone.
-    fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, patient: &mut PatientLoop) -> ControlFlow<()>;
+    /// loop is lent for reading only: what the robot does comes from the inputs alone.
+    fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, patient: &PatientLoop) -> ControlFlow<()>;
     /// The planner's work, asked for at `T_max`, to be done off the control thread: the
     /// adapter makes it (a worker thread; in virtual time at once) and hands the plan back in
     /// the `plan` of a later tick's inputs ([`VirtualPlanner`] does this in virtual time).
@@ -191,7 +189,7 @@ mod tests {
         fn submit_plan(&mut self, request: PlanRequest) {
             self.planner.submit(request);
         }
-        fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, _: &mut PatientLoop) -> ControlFlow<()> {
+        fn emit(&mut self, inputs: &TickInputs, out: &TickOutput, _: &PatientLoop) -> ControlFlow<()> {
             if out.step.transitions.iter().any(|t| t.to == Mode::EStop) {
                 self.estops += 1;
                 self.reset_pending = true;

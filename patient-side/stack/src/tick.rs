@@ -95,6 +95,9 @@ pub struct PatientLoop {
     /// The safe-state checker, fed the executed poses (`patient_primitives::safe_state`).
     judge: SafeStateJudge,
     last_safe_state: Option<SafeStateReport>,
+    /// A safe-state episode to begin after the tick at this time, for a method that never
+    /// enters Long-Term Recovery ([`PatientLoop::begin_safe_state_episode_at`]).
+    episode_due_ns: Option<u64>,
     recent_requests: RecentRequestIds,
     request_counters: RequestCounters,
 }
@@ -126,6 +129,7 @@ impl PatientLoop {
             period_ns: cfg.control_period_us * 1000,
             last_tick_ns: None,
             last_safe_state: None,
+            episode_due_ns: None,
             recent_requests: RecentRequestIds::default(),
             request_counters: RequestCounters::default(),
         }
@@ -182,6 +186,10 @@ impl PatientLoop {
             self.last_safe_state = safe_state;
         }
         let setpoints = self.advance_references(now_ns, &step);
+        if self.episode_due_ns == Some(now_ns) {
+            self.episode_due_ns = None;
+            self.begin_safe_state_episode();
+        }
         TickOutput { step, setpoints, reanchored_at, measured: measured_now, safe_state, requests_taken }
     }
 
@@ -245,9 +253,18 @@ impl PatientLoop {
         self.last_safe_state
     }
 
-    /// Begins a safe-state episode now, as entering Long-Term Recovery does: for a method that
-    /// never enters it (the harness's Kalman-only runs), with the recognized MPs now.
-    pub fn begin_safe_state_episode(&mut self) {
+    /// Begins a safe-state episode at the end of the tick at `at_ns` (none if no tick falls
+    /// on it), as
+    /// entering Long-Term Recovery does, with the MPs recognized then: for a method that never
+    /// enters it (the harness's Kalman-only runs), so that its end state is judged as the
+    /// planners' are.
+    pub fn begin_safe_state_episode_at(&mut self, at_ns: u64) {
+        self.episode_due_ns = Some(at_ns);
+    }
+
+    /// Begins a safe-state episode now, as entering Long-Term Recovery does, with the
+    /// recognized MPs now.
+    fn begin_safe_state_episode(&mut self) {
         let mps = self.controller.motion_context().latest().map(|c| c.arms.map(|a| a.mp));
         let clamps = self.clamps();
         self.judge.begin(mps, clamps);

@@ -306,11 +306,12 @@ impl LoopIo for Interrupted<'_> {
         if now_ns < self.outage_ns {
             return ControlFlow::Continue(());
         }
-        if self.to_transfer_end && now_ns == self.outage_ns + self.t_max_ns {
-            // The loop began the judge's episode at the end of this tick (run_one).
-            self.trace.clamps_at_plan = Some(patient.clamps());
-        }
-        if tick.step.mode == Mode::LongTermRecovery && self.trace.clamps_at_plan.is_none() {
+        // The judged episode begins at T_max, at the first tick at or after it (for a method
+        // that never enters Long-Term Recovery the loop began it there: run_one), or when
+        // Long-Term Recovery is entered.
+        let episode_began = (self.to_transfer_end && now_ns >= self.outage_ns + self.t_max_ns)
+            || tick.step.mode == Mode::LongTermRecovery;
+        if episode_began && self.trace.clamps_at_plan.is_none() {
             self.trace.clamps_at_plan = Some(patient.clamps());
         }
         self.trace.executed.push(patient.task_frame().to_task(&tick.setpoints));

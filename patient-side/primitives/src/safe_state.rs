@@ -203,6 +203,11 @@ impl SafeStateJudge {
     pub fn tracker(&self) -> &TaskTracker {
         &self.tracker
     }
+
+    /// Whether an episode has begun and not been checked yet.
+    pub fn episode_open(&self) -> bool {
+        self.episode.is_some()
+    }
 }
 
 /// Every pole as its axis, base to top.

@@ -186,7 +186,7 @@ impl PatientLoop {
             self.last_safe_state = safe_state;
         }
         let setpoints = self.advance_references(now_ns, &step);
-        if self.episode_due_ns == Some(now_ns) {
+        if self.episode_due_ns.is_some_and(|t| now_ns >= t) {
             self.episode_due_ns = None;
             self.begin_safe_state_episode();
         }
@@ -253,13 +253,17 @@ impl PatientLoop {
         self.last_safe_state
     }
 
-    /// Begins a safe-state episode at the end of the tick at `at_ns` (none if no tick falls
-    /// on it), as
+    /// Begins a safe-state episode at the end of the first tick at or after `at_ns`, as
     /// entering Long-Term Recovery does, with the MPs recognized then: for a method that never
     /// enters it (the harness's Kalman-only runs), so that its end state is judged as the
     /// planners' are.
     pub fn begin_safe_state_episode_at(&mut self, at_ns: u64) {
         self.episode_due_ns = Some(at_ns);
+    }
+
+    /// Whether the safe-state judge's episode has begun and not been checked yet.
+    pub fn safe_state_episode_open(&self) -> bool {
+        self.judge.episode_open()
     }
 
     /// Begins a safe-state episode now, as entering Long-Term Recovery does, with the
@@ -358,6 +362,22 @@ mod tests {
         assert_eq!(out.reanchored_at, Some(moved));
         assert_eq!(inputs.measured, Some(moved), "the inputs keep the poses read, for the record");
         assert_eq!(p.references()[1].target().position_m.z, -0.01);
+    }
+
+    #[test]
+    fn a_scheduled_safe_state_episode_begins_at_the_first_tick_at_or_after_its_time() {
+        // T_max after an outage that starts between two ticks is itself off the tick grid
+        // (a 30 Hz frame): the episode must still begin, at the next tick.
+        let home = [ArmPose::identity(); ARM_COUNT];
+        let mut p = PatientLoop::new(&PatientConfig::default(), 1, home);
+        p.start(0);
+        p.begin_safe_state_episode_at(MS + MS / 2);
+        p.tick(&mut TickInputs::at(MS), || home);
+        assert!(!p.safe_state_episode_open(), "not yet at 1 ms");
+        p.tick(&mut TickInputs::at(2 * MS), || home);
+        assert!(p.safe_state_episode_open(), "begun at the tick after 1.5 ms");
+        p.check_safe_state(&home);
+        assert!(!p.safe_state_episode_open(), "checked: closed");
     }
 
     #[test]

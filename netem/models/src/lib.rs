@@ -7,8 +7,9 @@
 //! - [`profile`]: the TOML form of an impairment profile, validated with errors that name
 //!   the key;
 //! - [`pipeline`]: the sans-IO, seeded per-packet pipeline (scheduled outages → loss →
-//!   delay), with pass-through, Bernoulli and the paper's 4-state Markov / Lomax loss, and
-//!   constant or exponential delay; [`pipeline::simulate`] runs it in virtual time;
+//!   delay → reordering → slots), with pass-through, Bernoulli, Gilbert–Elliott, tc-netem's
+//!   4-state and the paper's 4-state Markov / Lomax loss, six delay models, and delivery in
+//!   slots as tc-netem's `slot` ([`slot`]); [`pipeline::simulate`] runs it in virtual time;
 //! - [`stats`]: the relay's statistics (loss, bursts, delay in a fixed-memory histogram of
 //!   `teleop-stats`).
 //!
@@ -24,6 +25,7 @@ pub mod loss;
 pub mod outage;
 pub mod pipeline;
 pub mod profile;
+pub mod slot;
 pub mod stats;
 pub mod trace;
 

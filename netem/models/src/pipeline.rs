@@ -1,8 +1,9 @@
-//! The impairment pipeline: outage → loss → delay → reordering / duplication, per packet.
+//! The impairment pipeline: outage → loss → delay → reordering / duplication → slots, per
+//! packet.
 //!
 //! Sans-IO: [`Pipeline::process`] takes the packet's arrival time and returns a [`Verdict`];
 //! the same code runs in the live relay and in offline simulation. Deterministic by seed:
-//! loss, delay, outages and the reorder/duplicate draws use separate ChaCha8 streams, so
+//! loss, delay, outages, the reorder/duplicate draws and the slots use separate ChaCha8 streams, so
 //! changing one model does not change the others' draws. A pipeline built from a trace
 //! ([`Pipeline::replay`]) returns the recorded verdicts instead.
 
@@ -13,8 +14,13 @@ use crate::delay::DelaySampler;
 use crate::loss::LossProcess;
 use crate::outage::OutageSchedule;
 use crate::profile::Profile;
+use crate::slot::Slots;
 use crate::stats::{DropCause, StatsAccumulator, StatsReport};
 use crate::trace::{Outcome, TraceRecord};
+
+/// The length a packet is taken to have where the caller gives none: a surgeon command at
+/// wire v2 (8 bytes of header, 96 of payload).
+pub const NOMINAL_PACKET_BYTES: usize = 104;
 
 /// What happens to one packet.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -37,9 +43,11 @@ enum Source {
         duplicate_p: f64,
         reorder_p: f64,
         reorder_extra_ns: u64,
+        slots: Slots,
         loss_rng: ChaCha8Rng,
         delay_rng: ChaCha8Rng,
         misc_rng: ChaCha8Rng,
+        slot_rng: ChaCha8Rng,
     },
     Replay {
         records: Vec<TraceRecord>,
@@ -70,9 +78,11 @@ impl Pipeline {
             duplicate_p: profile.duplicate.probability,
             reorder_p: profile.reorder.probability,
             reorder_extra_ns: (profile.reorder.extra_delay_ms * 1e6) as u64,
+            slots: Slots::new(&profile.slot),
             loss_rng: ChaCha8Rng::seed_from_u64(s),
             delay_rng: ChaCha8Rng::seed_from_u64(s ^ 0x9E37_79B9_7F4A_7C15),
             misc_rng: ChaCha8Rng::seed_from_u64(s ^ 0xC2B2_AE3D_27D4_EB4F),
+            slot_rng: ChaCha8Rng::seed_from_u64(s ^ 0x1656_67B1_9E37_79F9),
         };
         Self {
             source,
@@ -106,7 +116,14 @@ impl Pipeline {
     }
 
     /// Decides the fate of a packet arriving at `arrival_ns`; also returns its trace record.
+    /// The packet is taken to be a surgeon command ([`NOMINAL_PACKET_BYTES`]) for a slot's
+    /// byte budget.
     pub fn process_traced(&mut self, arrival_ns: u64) -> (Verdict, TraceRecord) {
+        self.process_traced_len(arrival_ns, NOMINAL_PACKET_BYTES)
+    }
+
+    /// [`Pipeline::process_traced`] for a packet of `len_bytes`.
+    pub fn process_traced_len(&mut self, arrival_ns: u64, len_bytes: usize) -> (Verdict, TraceRecord) {
         let origin = *self.first_arrival_ns.get_or_insert(arrival_ns);
         let since = arrival_ns.saturating_sub(origin);
         let index = self.index;
@@ -133,9 +150,11 @@ impl Pipeline {
                 duplicate_p,
                 reorder_p,
                 reorder_extra_ns,
+                slots,
                 loss_rng,
                 delay_rng,
                 misc_rng,
+                slot_rng,
             } => {
                 if outages.in_outage(since) {
                     Verdict::Drop(DropCause::Outage)
@@ -156,6 +175,7 @@ impl Pipeline {
                         }
                         self.in_order_release_ns = self.in_order_release_ns.max(release);
                     }
+                    let release = slots.release_ns(release, len_bytes, slot_rng);
                     Verdict::Deliver { release_at_ns: release, copies: if duplicate { 2 } else { 1 } }
                 }
             }
@@ -174,6 +194,7 @@ impl Pipeline {
                 self.last_release_ns = self.last_release_ns.max(release_at_ns);
                 let delay_ns = release_at_ns - arrival_ns;
                 self.stats.record_delivery(delay_ns, copies, reordered);
+                self.stats.record_release(release_at_ns);
                 Outcome::Deliver { delay_ns, copies }
             }
         };
@@ -299,6 +320,32 @@ mod tests {
         assert!(s.reordered > 0);
         assert_eq!(s.dropped, 0);
         assert_eq!(simulate(&Profile::default(), 1000, 1_000_000).duplicated, 0, "off by default");
+    }
+
+    #[test]
+    fn slots_bunch_a_lossless_stream_and_deliver_every_packet() {
+        // tc's example of a shared medium: `slot 800us 10ms packets 42 bytes 64k`.
+        let prof = Profile::parse(
+            "seed = 3\n[slot]\nmodel = \"uniform\"\nmin_ms = 0.8\nmax_ms = 10\npackets = 42\nbytes = 65536\n",
+        )
+        .unwrap();
+        let r = simulate(&prof, 50_000, 2_000_000);
+        assert_eq!((r.delivered, r.dropped, r.reordered), (50_000, 0, 0));
+        // A slot gathers the packets of its delay: gaps of 0 inside, the slot's outside.
+        let bunched = r.released_bunched as f64 / r.release_gap_ms.count as f64;
+        assert!(bunched > 0.3 && bunched < 0.9, "{bunched}");
+        assert!(r.release_gap_ms.p99 > 6.0, "{:?}", r.release_gap_ms);
+        assert!(r.delay_ms.max <= 10.0 + 1e-6, "{:?}", r.delay_ms);
+        // The same profile without [slot] releases every packet at its arrival.
+        let plain = simulate(&Profile { slot: Default::default(), ..prof.clone() }, 50_000, 2_000_000);
+        assert_eq!((plain.released_bunched, plain.delay_ms.max), (0, 0.0));
+        // Adding the slot stage changes no other draw: the loss stays the same packets.
+        let lossy = |slot| Profile { slot, ..markov_profile(9) };
+        let (a, b) = (
+            simulate(&lossy(Default::default()), 20_000, 2_000_000),
+            simulate(&lossy(prof.slot.clone()), 20_000, 2_000_000),
+        );
+        assert_eq!((a.dropped, a.burst_length_histogram), (b.dropped, b.burst_length_histogram));
     }
 
     #[test]

@@ -24,6 +24,15 @@
 //! jitter_ms = 1.0                # uniform: ± half-width; normal: standard deviation
 //! in_order = true                # never release a packet before one received earlier
 //!
+//! [slot]                         # delivery in slots, as tc-netem `slot` (netem::slot)
+//! model = "none" | "uniform" | "normal"
+//! min_ms = 0.8                   # uniform: slot delays in [min_ms, max_ms)
+//! max_ms = 10.0                  #   (= tc `slot 800us 10ms`; absent: min_ms exactly)
+//! delay_ms = 8.0                 # normal: mean and standard deviation of the slot delay
+//! jitter_ms = 1.0                #   (= tc `slot distribution normal 8ms 1ms`)
+//! packets = 0                    # most packets a slot delivers (0: no limit)
+//! bytes = 0                      # most bytes a slot delivers (0: no limit)
+//!
 //! [duplicate]
 //! probability = 0.0              # a delivered packet is sent twice
 //!
@@ -75,6 +84,9 @@ pub struct Profile {
     pub duplicate: DuplicateConfig,
     #[serde(default, skip_serializing_if = "is_default")]
     pub reorder: ReorderConfig,
+    /// Delivery in slots (tc-netem `slot`), after the delay and reordering.
+    #[serde(default, skip_serializing_if = "is_default")]
+    pub slot: crate::slot::SlotConfig,
     /// Scheduled total outages, in time since the first packet the relay receives.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub outage: Vec<OutageConfig>,
@@ -413,6 +425,61 @@ impl Profile {
 
     fn validate_at(&self, w: &str) -> Result<(), ProfileError> {
         let invalid = |key: &str, message: String| ProfileError::Invalid { where_: w.into(), key: key.into(), message };
+        if let Some((key, message)) = self.slot.invalid_key() {
+            return Err(invalid(key, message));
+        }
+        self.validate_loss(w)?;
+        let d = &self.delay;
+        non_negative(w, "delay.base_ms", d.base_ms)?;
+        non_negative(w, "delay.mean_ms", d.mean_ms)?;
+        non_negative(w, "delay.jitter_ms", d.jitter_ms)?;
+        match d.model {
+            DelayModelKind::Exponential => positive(w, "delay.mean_ms", d.mean_ms)?,
+            DelayModelKind::Hyperexponential => {
+                if d.weights.is_empty() || d.weights.len() != d.rates_per_ms.len() {
+                    return Err(invalid(
+                        "delay.weights",
+                        "needs one weight per entry of delay.rates_per_ms (at least one)".into(),
+                    ));
+                }
+                for (i, v) in d.weights.iter().enumerate() {
+                    probability(w, &format!("delay.weights[{i}]"), *v)?;
+                }
+                let sum: f64 = d.weights.iter().sum();
+                if (sum - 1.0).abs() > 1e-6 {
+                    return Err(invalid("delay.weights", format!("must sum to 1 (sums to {sum})")));
+                }
+                for (i, v) in d.rates_per_ms.iter().enumerate() {
+                    positive(w, &format!("delay.rates_per_ms[{i}]"), *v)?;
+                }
+            }
+            DelayModelKind::Uniform | DelayModelKind::Normal => positive(w, "delay.jitter_ms", d.jitter_ms)?,
+            DelayModelKind::None | DelayModelKind::Constant => {}
+        }
+        probability(w, "duplicate.probability", self.duplicate.probability)?;
+        probability(w, "reorder.probability", self.reorder.probability)?;
+        non_negative(w, "reorder.extra_delay_ms", self.reorder.extra_delay_ms)?;
+        for (i, o) in self.outage.iter().enumerate() {
+            non_negative(w, &format!("outage[{i}].start_s"), o.start_s)?;
+            positive(w, &format!("outage[{i}].duration_s"), o.duration_s)?;
+        }
+        if let Some(r) = &self.random_outage {
+            positive(w, "random_outage.mean_interval_s", r.mean_interval_s)?;
+            positive(w, "random_outage.min_duration_s", r.min_duration_s)?;
+            non_negative(w, "random_outage.cooldown_s", r.cooldown_s)?;
+            if !(r.max_duration_s >= r.min_duration_s && r.max_duration_s.is_finite()) {
+                return Err(invalid(
+                    "random_outage.max_duration_s",
+                    format!("must be ≥ min_duration_s ({})", r.min_duration_s),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// The `[loss]` table's rules.
+    fn validate_loss(&self, w: &str) -> Result<(), ProfileError> {
+        let invalid = |key: &str, message: String| ProfileError::Invalid { where_: w.into(), key: key.into(), message };
         match &self.loss {
             LossConfig::None => {}
             LossConfig::Bernoulli { p } => probability(w, "loss.p", *p)?,
@@ -483,51 +550,6 @@ impl Profile {
                 }
             }
         }
-        let d = &self.delay;
-        non_negative(w, "delay.base_ms", d.base_ms)?;
-        non_negative(w, "delay.mean_ms", d.mean_ms)?;
-        non_negative(w, "delay.jitter_ms", d.jitter_ms)?;
-        match d.model {
-            DelayModelKind::Exponential => positive(w, "delay.mean_ms", d.mean_ms)?,
-            DelayModelKind::Hyperexponential => {
-                if d.weights.is_empty() || d.weights.len() != d.rates_per_ms.len() {
-                    return Err(invalid(
-                        "delay.weights",
-                        "needs one weight per entry of delay.rates_per_ms (at least one)".into(),
-                    ));
-                }
-                for (i, v) in d.weights.iter().enumerate() {
-                    probability(w, &format!("delay.weights[{i}]"), *v)?;
-                }
-                let sum: f64 = d.weights.iter().sum();
-                if (sum - 1.0).abs() > 1e-6 {
-                    return Err(invalid("delay.weights", format!("must sum to 1 (sums to {sum})")));
-                }
-                for (i, v) in d.rates_per_ms.iter().enumerate() {
-                    positive(w, &format!("delay.rates_per_ms[{i}]"), *v)?;
-                }
-            }
-            DelayModelKind::Uniform | DelayModelKind::Normal => positive(w, "delay.jitter_ms", d.jitter_ms)?,
-            DelayModelKind::None | DelayModelKind::Constant => {}
-        }
-        probability(w, "duplicate.probability", self.duplicate.probability)?;
-        probability(w, "reorder.probability", self.reorder.probability)?;
-        non_negative(w, "reorder.extra_delay_ms", self.reorder.extra_delay_ms)?;
-        for (i, o) in self.outage.iter().enumerate() {
-            non_negative(w, &format!("outage[{i}].start_s"), o.start_s)?;
-            positive(w, &format!("outage[{i}].duration_s"), o.duration_s)?;
-        }
-        if let Some(r) = &self.random_outage {
-            positive(w, "random_outage.mean_interval_s", r.mean_interval_s)?;
-            positive(w, "random_outage.min_duration_s", r.min_duration_s)?;
-            non_negative(w, "random_outage.cooldown_s", r.cooldown_s)?;
-            if !(r.max_duration_s >= r.min_duration_s && r.max_duration_s.is_finite()) {
-                return Err(invalid(
-                    "random_outage.max_duration_s",
-                    format!("must be ≥ min_duration_s ({})", r.min_duration_s),
-                ));
-            }
-        }
         Ok(())
     }
 
@@ -561,6 +583,13 @@ mod tests {
         ] {
             Profile::parse(&format!("[delay]\n{delay}\n")).unwrap_or_else(|e| panic!("{delay}: {e}"));
         }
+        for slot in [
+            "model = \"uniform\"\nmin_ms = 0.8\nmax_ms = 10\npackets = 42\nbytes = 65536",
+            "model = \"normal\"\ndelay_ms = 0.8\njitter_ms = 0.1",
+        ] {
+            let p = Profile::parse(&format!("[slot]\n{slot}\n")).unwrap_or_else(|e| panic!("{slot}: {e}"));
+            assert!(p.slot.enabled());
+        }
         let p = Profile::parse("[random_outage]\nmean_interval_s = 30\nmax_duration_s = 4\n[duplicate]\nprobability = 0.01\n[reorder]\nprobability = 0.02\n[meta]\ncommand = \"x\"\n").unwrap();
         assert_eq!(p.random_outage.unwrap().min_duration_s, 2.0);
         assert_eq!(p.reorder.extra_delay_ms, 10.0);
@@ -580,6 +609,9 @@ mod tests {
             ("[delay]\nmodel = \"hyperexponential\"\nweights = [0.5, 0.4]\nrates_per_ms = [1, 1]\n", "delay.weights", "sum to 1"),
             ("[delay]\nmodel = \"exponential\"\n", "delay.mean_ms", "> 0"),
             ("[loss]\nmodel = \"netem_4state\"\np13 = 0.6\np14 = 0.6\n", "loss.p13", "exceed 1"),
+            ("[slot]\nmodel = \"uniform\"\nmin_ms = 5\nmax_ms = 1\n", "slot.max_ms", "≥ min_ms"),
+            ("[slot]\nmodel = \"normal\"\ndelay_ms = -1\n", "slot.delay_ms", "≥ 0"),
+            ("[slot]\nmodel = \"pareto\"\n", "pareto", "unknown variant"),
         ];
         for (text, key, rule) in cases {
             let e = Profile::parse(text).expect_err(text).to_string();

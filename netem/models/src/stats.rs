@@ -52,15 +52,26 @@ pub struct StatsReport {
     pub delay_ms: Percentiles,
     /// Packets released before a packet that arrived earlier.
     pub reordered: u64,
+    /// Time from one delivered packet's release to the next's, in arrival order (a reordered
+    /// packet adds none), milliseconds: what the receiver sees of the stream's cadence.
+    pub release_gap_ms: Percentiles,
+    /// Releases less than [`BUNCHED_GAP_NS`] after the one before: packets delivered bunched.
+    pub released_bunched: u64,
     /// Replay only: packets beyond the end of the trace (delivered at once).
     pub trace_exhausted: u64,
 }
+
+/// A release this soon after the one before is bunched (0.1 ms: a twentieth of the 500 Hz
+/// period; the real dV-Trainer stream has 21 % of its gaps below it).
+pub const BUNCHED_GAP_NS: u64 = 100_000;
 
 /// Accumulates a [`StatsReport`] packet by packet.
 #[derive(Clone, Default)]
 pub struct StatsAccumulator {
     report: StatsReport,
     delay: LatencyHistogram,
+    release_gap: LatencyHistogram,
+    last_release_ns: Option<u64>,
     burst_run: u64,
     gap_run: u64,
     gaps: u64,
@@ -97,6 +108,20 @@ impl StatsAccumulator {
         self.delay.record_ns(delay_ns);
         self.close_burst();
         self.gap_run += 1;
+    }
+
+    /// A delivered packet's release time, in arrival order: the gap from the one before.
+    pub fn record_release(&mut self, release_ns: u64) {
+        if let Some(last) = self.last_release_ns {
+            if release_ns >= last {
+                let gap = release_ns - last;
+                self.release_gap.record_ns(gap);
+                if gap < BUNCHED_GAP_NS {
+                    self.report.released_bunched += 1;
+                }
+            }
+        }
+        self.last_release_ns = Some(self.last_release_ns.map_or(release_ns, |l| l.max(release_ns)));
     }
 
     /// A packet the pipeline delivered but the relay could not queue.
@@ -142,6 +167,7 @@ impl StatsAccumulator {
         r.mean_burst_length = if r.bursts > 0 { model_drops as f64 / r.bursts as f64 } else { 0.0 };
         r.mean_gap_length = if gaps > 0 { gap_packets as f64 / gaps as f64 } else { 0.0 };
         r.delay_ms = self.delay.percentiles_ms();
+        r.release_gap_ms = self.release_gap.percentiles_ms();
         r
     }
 }
@@ -174,5 +200,17 @@ mod tests {
         assert!((r.mean_gap_length - 4.0 / 3.0).abs() < 1e-12);
         assert!((r.loss_rate - 5.0 / 9.0).abs() < 1e-12);
         assert!((r.delay_ms.p50 - 2.0).abs() < 0.01, "{:?}", r.delay_ms);
+    }
+
+    #[test]
+    fn release_gaps_in_arrival_order_and_bunched_releases() {
+        let mut s = StatsAccumulator::default();
+        for t_us in [0, 2000, 2050, 1000, 6000] {
+            s.record_release(t_us * 1000);
+        }
+        // Gaps 2, 0.05, (1 ms is released before 2.05 ms: none), 3.95 ms.
+        let r = s.report();
+        assert_eq!((r.release_gap_ms.count, r.released_bunched), (3, 1));
+        assert!((r.release_gap_ms.max - 3.95).abs() < 1e-9, "{:?}", r.release_gap_ms);
     }
 }

@@ -57,6 +57,7 @@ pub(crate) fn bench(a: BenchArgs) -> Result<()> {
         "sender_put_errors": rig.sender_put_errors.load(Ordering::Relaxed),
         "rate_hz": a.rate,
         "delay_ms": a.delay_ms,
+        "profile": a.profile.as_ref().map(|p| p.display().to_string()),
         "realtime_priority": a.realtime,
         "release_cpu": a.release_cpu,
         "seconds": a.seconds,
@@ -221,8 +222,16 @@ impl Rig {
 
     /// 2. Release timing with a constant delay.
     fn release_timing(&self, a: &BenchArgs, n: u64) -> Result<netem_relay::relay::RelayReport> {
-        eprintln!("bench: release timing, delay {} ms…", a.delay_ms);
-        let delayed = Profile::parse(&format!("[delay]\nmodel = \"constant\"\nbase_ms = {}\n", a.delay_ms))?;
+        let delayed = match &a.profile {
+            Some(path) => {
+                eprintln!("bench: release timing, profile {}…", path.display());
+                Profile::load(path)?
+            }
+            None => {
+                eprintln!("bench: release timing, delay {} ms…", a.delay_ms);
+                Profile::parse(&format!("[delay]\nmodel = \"constant\"\nbase_ms = {}\n", a.delay_ms))?
+            }
+        };
         let relay =
             Relay::start(self.relay_session(), relay_config(a, 65_536, true), Pipeline::new(&delayed), self.clock)?;
         Self::wait_route(&self.to_relay);

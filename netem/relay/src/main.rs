@@ -189,6 +189,11 @@ pub(crate) struct BenchArgs {
     /// Constant delay of the release-timing phase, ms.
     #[arg(long, default_value_t = 1.0)]
     pub delay_ms: f64,
+    /// Run the release-timing phase through this profile instead of the constant
+    /// --delay-ms (e.g. configs/netem/bunched-5g.toml: how close the releases come to the
+    /// slots' times).
+    #[arg(long, value_name = "FILE")]
+    pub profile: Option<PathBuf>,
     /// Length of each timing phase, seconds.
     #[arg(long, default_value_t = 5.0)]
     pub seconds: f64,

@@ -278,7 +278,7 @@ fn subscribe_input(
                 return;
             };
             let Ok(mut pipeline) = shared.pipeline.lock() else { return };
-            let (verdict, record) = pipeline.process_traced(now);
+            let (verdict, record) = pipeline.process_traced_len(now, bytes.len());
             let payload = ZBytes::from(bytes);
             if let Verdict::Deliver { release_at_ns, copies } = verdict {
                 if release_at_ns <= now {

@@ -243,6 +243,7 @@ mod tests {
             samples: 10,
             s_last: Some(1),
             t_last_ns: Some(0),
+            ..MonitorStats::default()
         };
         let u = BimanualDelta::zero();
         assert_eq!(timer("mean", 0.0).t_switch_ns(&s, &u), 3e6);
@@ -266,6 +267,7 @@ mod tests {
             samples: 10,
             s_last: Some(1),
             t_last_ns: Some(0),
+            ..MonitorStats::default()
         };
         let u = BimanualDelta::zero();
         // σ̂ = 0.05 ms < floor 1 ms: raised to M̂ + 1 ms.

@@ -448,6 +448,7 @@ mod tests {
                         samples: 32,
                         s_last: Some(i),
                         t_last_ns: Some(t_last),
+                        ..MonitorStats::default()
                     },
                     last_command: BimanualDelta::zero(),
                     next_tick_ns: Some(t_last + wait_ms * MS),

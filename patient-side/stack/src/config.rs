@@ -342,6 +342,9 @@ impl PatientConfig {
         if !positive(c.monitor.nominal_period_ms) {
             return bad("controller.monitor.nominal_period_ms", "must be > 0 milliseconds");
         }
+        if let Some((key, message)) = c.monitor.invalid_key() {
+            return bad(&format!("controller.monitor.{key}"), &message);
+        }
         for (key, v) in [
             ("controller.limits.max_delta_position_m", c.limits.max_delta_position_m),
             ("controller.limits.max_delta_rotation_rad", c.limits.max_delta_rotation_rad),

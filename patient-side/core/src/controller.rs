@@ -20,7 +20,11 @@
 //! - A gap (`s > head + 1`, an *Out_of_Order* event) is filled first with `s − head − 1`
 //!   predicted commands, then `s` is executed. The fill is instantaneous, so it is counted
 //!   (`out_of_order_fills`) rather than reported as a mode change.
-//! - In short-term recovery a predicted command is issued every `T_expected(k) = M̂(k)`.
+//! - In short-term recovery a predicted command is issued per sequence slot of the sender's,
+//!   at its cadence as the monitor measures it (`stream_period_ns`). The paper issues one every
+//!   `T_expected(k) = M̂(k)`; on a regular stream the two agree, but bunched arrivals (Wi-Fi,
+//!   LTE/5G slots, a release of packets held in order) shrink `M̂` towards 0, and predictions
+//!   every 0.1 ms then carry a whole packet's motion each, far ahead of the surgeon.
 //! - After `T_max` without a packet the long-term planner drives the arm to the safe state;
 //!   packets arriving in Long-Term Recovery are counted and ignored (autonomy finishes first),
 //!   and the safe state leads to E-Stop, which only a surgeon reset leaves.
@@ -57,7 +61,7 @@ use crate::predictor::{
 use crate::tick_inputs::{PlanDelivery, PlanRequest};
 use crate::timer::SwitchingTimer;
 
-/// Floor on `T_expected`, the interval between predictions in Short-Term Recovery, ns.
+/// Floor on the interval between predictions in Short-Term Recovery (the sender's cadence), ns.
 /// Packets bunched into one iteration give a median inter-arrival time near 0, which would
 /// ask for a prediction at every loop pass; 100 µs allows ten per 1 kHz iteration, more than
 /// a console streaming at up to 1 kHz needs (`max_predictions_per_step` caps one step too).
@@ -754,7 +758,7 @@ impl RecoveryController {
     }
 
     /// Phase 3: The switching timer (Teleoperation → Short-Term), `T_max` (→ Long-Term) and the
-    /// short-term predictions every `T_expected`.
+    /// short-term predictions at the sender's cadence.
     fn run_timers(&mut self, now_ns: u64, any_new: bool, it: &mut Iteration) {
         let stats = self.monitor.stats();
         let since_rx_ns = now_ns.saturating_sub(stats.t_last_ns.unwrap_or(self.t_stream_start_ns)) as f64;
@@ -790,14 +794,17 @@ impl RecoveryController {
                 }
             }
         } else {
-            let t_expected = self.timer.t_expected_ns(&stats).max(MIN_PREDICTION_INTERVAL_NS);
-            self.issue_predictions(now_ns, t_expected, it);
+            // One prediction per sequence slot of the sender's: at its cadence, never faster,
+            // however bunched the arrivals (the paper predicts every T_expected = M̂, which a
+            // bunched link shrinks towards 0; on a regular stream the two agree).
+            let period_ns = stats.stream_period_ns.max(MIN_PREDICTION_INTERVAL_NS);
+            self.issue_predictions(now_ns, period_ns, it);
         }
     }
 
-    /// Short-Term Recovery: one prediction per `t_expected_ns` that has elapsed, at most
+    /// Short-Term Recovery: one prediction per `period_ns` that has elapsed, at most
     /// `max_predictions_per_step` per iteration.
-    fn issue_predictions(&mut self, now_ns: u64, t_expected_ns: f64, it: &mut Iteration) {
+    fn issue_predictions(&mut self, now_ns: u64, period_ns: f64, it: &mut Iteration) {
         let mut issued = 0;
         while self.next_prediction_ns <= now_ns as f64 && issued < self.cfg.max_predictions_per_step {
             let seq = self.head.map_or(0, |h| h + 1);
@@ -812,7 +819,7 @@ impl RecoveryController {
                     break;
                 }
             }
-            self.next_prediction_ns += t_expected_ns;
+            self.next_prediction_ns += period_ns;
             issued += 1;
         }
         if issued == self.cfg.max_predictions_per_step {
@@ -988,6 +995,58 @@ mod tests {
             out.extend(c.step(t * MS, &mut pk).transitions);
         }
         out
+    }
+
+    /// A lossless 500 Hz stream delivered in 10 ms slots (five packets 10 us apart) for
+    /// `to_ms`: the predicted commands and the Teleoperation → Short-Term triggers.
+    fn bunched_session(c: &mut RecoveryController, to_ms: u64) -> (u64, u64) {
+        let mut triggers = 0;
+        let mut next_seq = 0;
+        for t in 0..to_ms {
+            let mut pk = Vec::new();
+            if t % 10 == 0 && t > 0 {
+                for i in 0..5 {
+                    pk.push(pkt(next_seq, t * MS + i * 10_000, 1e-5));
+                    next_seq += 1;
+                }
+            }
+            let out = c.step(t * MS + 50_000, &mut pk);
+            triggers += out.transitions.iter().filter(|tr| tr.to == Mode::ShortTermRecovery).count() as u64;
+        }
+        (c.counters().predicted, triggers)
+    }
+
+    #[test]
+    fn predictions_keep_the_senders_cadence_on_a_bunched_link() {
+        // The paper's statistics on bunched arrivals: M̂ ≈ 10 us and T_switch with it, so the
+        // timer fires in every gap between slots. Each gap of ~10 ms may then be filled with
+        // at most the five commands the sender sent in it (its cadence, 2 ms), never the 100 of
+        // a prediction every 0.1 ms (M̂ floored): 5 a slot at most, over 199 gaps.
+        let mut c = controller();
+        let (predicted, triggers) = bunched_session(&mut c, 2000);
+        // (With a prediction every T_expected this run predicted 15 569 commands.)
+        assert!(predicted <= 5 * 199, "predicted {predicted} commands for 199 gaps of five");
+        assert!(triggers > 150, "the paper's timer fires between slots: {triggers}");
+        assert!((c.monitor_stats().stream_period_ns - 2e6).abs() < 0.1e6);
+    }
+
+    #[test]
+    fn merged_bunches_stop_the_false_triggers_of_a_bunched_lossless_link() {
+        let mut cfg = ControllerConfig::default();
+        cfg.monitor.bunched_gap_fraction = 0.25;
+        let mut c = RecoveryController::new(
+            cfg,
+            1,
+            Box::new(MedianStdTimer),
+            Box::new(InSequence::new(ConstantVelocity::new(5), DEFAULT_LATE_WINDOW_PACKETS)),
+            Box::new(DecelerateToStop::new(100.0)),
+        );
+        let (predicted, triggers) = bunched_session(&mut c, 2000);
+        // Only while the timers' window still holds the first samples (the nominal 2 ms): one
+        // in this run, against 199 with every packet's sample.
+        assert!(triggers <= 3, "{triggers} triggers on a lossless link");
+        assert!(predicted <= 15, "{predicted}");
+        assert_eq!(c.mode(), Mode::Teleoperation);
     }
 
     #[test]

@@ -99,7 +99,7 @@ pub(crate) fn run_node(a: NodeArgs, plan: Plan, keys_asked: KeyRequests) -> Resu
     let (record_tx, recorder) = open_recording(&a, &plan, clock)?;
     let shared = Shared { clock, observed: Arc::default(), round_trips: Arc::default(), record_tx };
     let subscribers = shared.subscribe(&session, &keys)?;
-    let mut outputs = Outputs::declare(&session, &keys)?;
+    let mut outputs = Outputs::declare(&session, &keys, a.session)?;
     let stop = stop_on_signal_or_key(a.interactive, &keys_asked)?;
     outputs.wait_for_subscriber(a.wait_for_subscriber_s, &stop, &keys.console_cmd);
     let started_ns = clock.now_ns();
@@ -151,7 +151,7 @@ fn send_loop(
         patient_watch.check(&shared.observed, clock.now_ns());
         let seen = shared.observed.seen(keys_asked);
         let step = sender.step(&packet, Clocks { now_ns: clock.now_ns(), wall_ns: unix_time_ns() }, &seen);
-        outputs.send(&step, sender.sent(), shared);
+        outputs.send(&step, shared);
     }
     patient_watch.silences
 }
@@ -171,7 +171,7 @@ struct Outputs {
 }
 
 impl Outputs {
-    fn declare(session: &zenoh::Session, keys: &SessionKeys) -> Result<Self> {
+    fn declare(session: &zenoh::Session, keys: &SessionKeys, session_id: u32) -> Result<Self> {
         // Block, not Zenoh's default drop: the only losses in an experiment are the modelled ones.
         let cmd = session
             .declare_publisher(keys.console_cmd.clone())
@@ -196,7 +196,7 @@ impl Outputs {
         Ok(Self {
             cmd,
             status,
-            requests: RequestPublishers::declare(session, keys)?,
+            requests: RequestPublishers::declare(session, session_id)?,
             cmd_presence,
             buf: Vec::with_capacity(128),
             next_status_ns: 0,
@@ -222,7 +222,7 @@ impl Outputs {
     }
 
     /// Puts the step's command, the status when due and the requests; records them.
-    fn send(&mut self, step: &Step, sent: u64, shared: &Shared) {
+    fn send(&mut self, step: &Step, shared: &Shared) {
         let clock = shared.clock;
         self.buf.clear();
         let msg = Message::SurgeonCommand(step.command.clone());
@@ -238,7 +238,7 @@ impl Outputs {
             rt.on_sent(step.command.seq, sent_at_ns);
             if sent_at_ns >= self.next_status_ns {
                 self.next_status_ns = sent_at_ns + CONSOLE_STATUS_PERIOD_MS * 1_000_000;
-                let status = serde_json::to_string(&rt.status(sent)).unwrap_or_default();
+                let status = serde_json::to_string(&rt.status(step.command.seq)).unwrap_or_default();
                 if self.status.put(status).wait().is_err() {
                     self.status_publish_errors += 1;
                 }

@@ -100,34 +100,33 @@ pub struct Acks {
     pub aborts: u64,
 }
 
-/// A request to put on the session now: the message and which attempt it is.
-#[derive(Clone, Debug, PartialEq)]
+/// A request to put on the session now: which kind, its attempt (with its id) and its send
+/// time (Unix ns).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct RequestSend {
-    pub message: Message,
+    /// An abort of the autonomy (else a reset).
+    pub abort: bool,
     pub attempt: Attempt,
+    pub time_ns: u64,
 }
 
 impl RequestSend {
-    /// Whether this is an abort of the autonomy (else a reset).
-    pub fn is_abort(&self) -> bool {
-        matches!(self.message, Message::AbortRequest(_))
-    }
-
     /// What the request is, for logs.
     pub fn what(&self) -> &'static str {
-        if self.is_abort() {
+        if self.abort {
             "abort of the autonomy"
         } else {
             "reset"
         }
     }
 
-    /// The request's id and send time, for the `/console/reset_sent` record.
-    pub fn id_and_time_ns(&self) -> (u32, u64) {
-        match &self.message {
-            Message::AbortRequest(r) => (r.request_id, r.time_ns),
-            Message::ResetRequest(r) => (r.request_id, r.time_ns),
-            _ => (self.attempt.request_id, 0),
+    /// The wire message of `session_id`.
+    pub fn message(&self, session_id: u32) -> Message {
+        let (request_id, time_ns) = (self.attempt.request_id, self.time_ns);
+        if self.abort {
+            Message::AbortRequest(AbortRequest { session_id, request_id, time_ns })
+        } else {
+            Message::ResetRequest(ResetRequest { session_id, request_id, time_ns })
         }
     }
 }
@@ -154,14 +153,8 @@ impl SurgeonRequests {
     }
 
     /// Takes the acknowledgements `acks`, then says what to send at `now_ns` (a monotonic
-    /// clock) with the patient last seen in `mode`; the messages carry `wall_ns` (Unix time).
-    pub fn poll(
-        &mut self,
-        session_id: u32,
-        (now_ns, wall_ns): (u64, u64),
-        mode: Option<Mode>,
-        acks: Acks,
-    ) -> Vec<RequestSend> {
+    /// clock) with the patient last seen in `mode`; the sends carry `wall_ns` (Unix time).
+    pub fn poll(&mut self, (now_ns, wall_ns): (u64, u64), mode: Option<Mode>, acks: Acks) -> Vec<RequestSend> {
         if acks.resets != self.acks_seen.resets {
             self.reset.acknowledge();
         }
@@ -171,12 +164,10 @@ impl SurgeonRequests {
         self.acks_seen = acks;
         let mut sends = Vec::new();
         if let Some(attempt) = self.reset.poll(now_ns, mode == Some(Mode::EStop)) {
-            let r = ResetRequest { session_id, request_id: attempt.request_id, time_ns: wall_ns };
-            sends.push(RequestSend { message: Message::ResetRequest(r), attempt });
+            sends.push(RequestSend { abort: false, attempt, time_ns: wall_ns });
         }
         if let Some(attempt) = self.abort.poll(now_ns, mode == Some(Mode::LongTermRecovery)) {
-            let r = AbortRequest { session_id, request_id: attempt.request_id, time_ns: wall_ns };
-            sends.push(RequestSend { message: Message::AbortRequest(r), attempt });
+            sends.push(RequestSend { abort: true, attempt, time_ns: wall_ns });
         }
         sends
     }
@@ -229,15 +220,16 @@ mod tests {
         let mut r = SurgeonRequests::new(0x0000_0009_0000_0004);
         r.reset.request();
         r.abort.request();
-        let sends = r.poll(3, (0, 42), Some(Mode::EStop), Acks::default());
+        let sends = r.poll((0, 42), Some(Mode::EStop), Acks::default());
         assert_eq!(sends.len(), 2);
-        assert_eq!((sends[0].is_abort(), sends[0].id_and_time_ns()), (false, (4, 42)));
-        assert_eq!((sends[1].is_abort(), sends[1].id_and_time_ns()), (true, (9, 42)));
+        let reset = Message::ResetRequest(ResetRequest { session_id: 3, request_id: 4, time_ns: 42 });
+        let abort = Message::AbortRequest(AbortRequest { session_id: 3, request_id: 9, time_ns: 42 });
+        assert_eq!((sends[0].message(3), sends[1].message(3)), (reset, abort));
         // The abort is moot outside Long-Term Recovery; the reset is re-sent until its ack.
-        let sends = r.poll(3, (300 * MS, 43), Some(Mode::EStop), Acks::default());
-        assert_eq!(sends.iter().map(|s| (s.is_abort(), s.attempt.attempt)).collect::<Vec<_>>(), [(false, 2)]);
+        let sends = r.poll((300 * MS, 43), Some(Mode::EStop), Acks::default());
+        assert_eq!(sends.iter().map(|s| (s.abort, s.attempt.attempt)).collect::<Vec<_>>(), [(false, 2)]);
         assert_eq!(r.abort.moot, 1);
-        let sends = r.poll(3, (600 * MS, 44), Some(Mode::EStop), Acks { resets: 1, aborts: 0 });
+        let sends = r.poll((600 * MS, 44), Some(Mode::EStop), Acks { resets: 1, aborts: 0 });
         assert!(sends.is_empty(), "acknowledged: {sends:?}");
         assert_eq!(r.reset.acknowledged, 1);
     }

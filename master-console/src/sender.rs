@@ -167,7 +167,7 @@ impl ConsoleSender {
         if self.abort_due(clocks.now_ns, seen) {
             self.requests.abort.request();
         }
-        let requests = self.requests.poll(self.session_id, (clocks.now_ns, clocks.wall_ns), seen.mode, seen.acks);
+        let requests = self.requests.poll((clocks.now_ns, clocks.wall_ns), seen.mode, seen.acks);
         Step { command, motion_primitive_changed: changed.then_some(packet.motion_primitive), requests }
     }
 
@@ -225,7 +225,7 @@ mod tests {
     }
 
     fn resets(step: &Step) -> usize {
-        step.requests.iter().filter(|r| !r.is_abort()).count()
+        step.requests.iter().filter(|r| !r.abort).count()
     }
 
     #[test]
@@ -285,7 +285,7 @@ mod tests {
         let ended = Seen { mode: Some(Mode::EStop), ..lt };
         assert!(s.step(&packet(6.5), at(6.5), &ended).requests.is_empty(), "the episode is over");
         let sent = s.step(&packet(6.6), at(6.6), &lt);
-        assert_eq!(sent.requests.iter().map(|r| (r.is_abort(), r.id_and_time_ns().0)).collect::<Vec<_>>(), [(true, 7)]);
+        assert_eq!(sent.requests.iter().map(|r| (r.abort, r.attempt.request_id)).collect::<Vec<_>>(), [(true, 7)]);
         let later = s.step(&packet(7.0), at(7.0), &Seen { acks: Acks { resets: 0, aborts: 1 }, ..lt });
         assert!(later.requests.is_empty(), "asked once per episode, and acknowledged");
         assert_eq!(s.requests.abort.requested, 1);

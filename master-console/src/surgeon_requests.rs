@@ -10,27 +10,28 @@ use teleop_record::records::{self, ResetRecord};
 use teleop_record::RecordSender;
 use zenoh::Wait;
 
-/// The reset and abort publishers, and the puts that failed.
+/// The reset and abort publishers of a session, and the puts that failed.
 pub(crate) struct RequestPublishers {
+    session_id: u32,
     reset: zenoh::pubsub::Publisher<'static>,
     abort: zenoh::pubsub::Publisher<'static>,
     pub send_errors: u64,
 }
 
 impl RequestPublishers {
-    pub fn declare(session: &zenoh::Session, keys: &SessionKeys) -> Result<Self> {
+    pub fn declare(session: &zenoh::Session, session_id: u32) -> Result<Self> {
+        let keys = SessionKeys::new(session_id);
         let declare =
             |key: &String| session.declare_publisher(key.clone()).wait().map_err(|e| anyhow!("publisher {key}: {e}"));
-        Ok(Self { reset: declare(&keys.reset)?, abort: declare(&keys.abort)?, send_errors: 0 })
+        Ok(Self { session_id, reset: declare(&keys.reset)?, abort: declare(&keys.abort)?, send_errors: 0 })
     }
 
     /// Puts `sends`, recording each (at `now_ns`) to `rec` if given.
     pub fn put(&mut self, sends: &[RequestSend], now_ns: u64, rec: Option<&RecordSender>) {
         for send in sends {
-            let (publisher, what) =
-                if send.is_abort() { (&self.abort, send.what()) } else { (&self.reset, send.what()) };
-            let (request_id, time_ns) = send.id_and_time_ns();
-            if let Err(e) = publisher.put(send.message.encode()).wait() {
+            let (publisher, what) = (if send.abort { &self.abort } else { &self.reset }, send.what());
+            let (request_id, time_ns) = (send.attempt.request_id, send.time_ns);
+            if let Err(e) = publisher.put(send.message(self.session_id).encode()).wait() {
                 self.send_errors += 1;
                 tracing::warn!(error = %e, request_id, "could not send the {what}");
             }
@@ -44,7 +45,7 @@ impl RequestPublishers {
                 );
             }
             if let Some(rec) = rec {
-                let record = ResetRecord { request_id: request_id.into(), time_ns, abort: send.is_abort() };
+                let record = ResetRecord { request_id: request_id.into(), time_ns, abort: send.abort };
                 rec.send(&records::RESET_SENT, now_ns, record);
             }
         }

@@ -50,7 +50,6 @@ pub struct TopArgs {
 
 /// What both views share: the session's state and the requests the keys make.
 struct Live {
-    session_id: u32,
     clock: MonotonicClock,
     dash: Arc<Mutex<Dashboard>>,
     acks: Arc<Mutex<Acks>>,
@@ -70,7 +69,7 @@ impl Live {
         }
         let mode = self.dash.lock().ok().and_then(|d| d.mode());
         let seen = self.acks.lock().map(|k| *k).unwrap_or_default();
-        let sends = self.requests.poll(self.session_id, (now, unix_time_ns()), mode, seen);
+        let sends = self.requests.poll((now, unix_time_ns()), mode, seen);
         self.pubs.put(&sends, now, None);
     }
 }
@@ -98,18 +97,12 @@ pub fn run(a: TopArgs) -> Result<()> {
     let dash = Arc::new(Mutex::new(Dashboard::default()));
     let acks: Arc<Mutex<Acks>> = Arc::default();
     let subs = subscribe(&session, &keys, a.session, &dash, &acks, clock)?;
-    let pubs = RequestPublishers::declare(&session, &keys)?;
+    let pubs = RequestPublishers::declare(&session, a.session)?;
     let stop = Arc::new(AtomicBool::new(false));
     let handler_stop = stop.clone();
     ctrlc::set_handler(move || handler_stop.store(true, Ordering::SeqCst))?;
-    let mut live = Live {
-        session_id: a.session,
-        clock,
-        dash: dash.clone(),
-        acks,
-        requests: SurgeonRequests::new(crate::new_stream_id()),
-        pubs,
-    };
+    let mut live =
+        Live { clock, dash: dash.clone(), acks, requests: SurgeonRequests::new(crate::new_stream_id()), pubs };
     let end_ns = a.duration_s.map(|d| (d.max(0.0) * 1e9) as u64);
     let running = || !stop.load(Ordering::SeqCst) && end_ns.is_none_or(|e| clock.now_ns() < e);
     if a.plain {

@@ -58,8 +58,6 @@ enum Source {
 pub struct Pipeline {
     source: Source,
     first_arrival_ns: Option<u64>,
-    /// Latest release time of any packet so far (for the reorder count).
-    last_release_ns: u64,
     /// Latest release time of packets not held back by `[reorder]` (for `in_order`).
     in_order_release_ns: u64,
     index: u64,
@@ -84,14 +82,7 @@ impl Pipeline {
             misc_rng: ChaCha8Rng::seed_from_u64(s ^ 0xC2B2_AE3D_27D4_EB4F),
             slot_rng: ChaCha8Rng::seed_from_u64(s ^ 0x1656_67B1_9E37_79F9),
         };
-        Self {
-            source,
-            first_arrival_ns: None,
-            last_release_ns: 0,
-            in_order_release_ns: 0,
-            index: 0,
-            stats: StatsAccumulator::default(),
-        }
+        Self { source, first_arrival_ns: None, in_order_release_ns: 0, index: 0, stats: StatsAccumulator::default() }
     }
 
     /// A pipeline that replays a recorded trace (matched by packet index).
@@ -99,7 +90,6 @@ impl Pipeline {
         Self {
             source: Source::Replay { records },
             first_arrival_ns: None,
-            last_release_ns: 0,
             in_order_release_ns: 0,
             index: 0,
             stats: StatsAccumulator::default(),
@@ -190,11 +180,8 @@ impl Pipeline {
                 Outcome::Loss
             }
             Verdict::Deliver { release_at_ns, copies } => {
-                let reordered = release_at_ns < self.last_release_ns;
-                self.last_release_ns = self.last_release_ns.max(release_at_ns);
                 let delay_ns = release_at_ns - arrival_ns;
-                self.stats.record_delivery(delay_ns, copies, reordered);
-                self.stats.record_release(release_at_ns);
+                self.stats.record_delivery(delay_ns, copies, release_at_ns);
                 Outcome::Deliver { delay_ns, copies }
             }
         };

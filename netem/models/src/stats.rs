@@ -97,31 +97,29 @@ impl StatsAccumulator {
         self.burst_run += 1;
     }
 
-    pub fn record_delivery(&mut self, delay_ns: u64, copies: u8, reordered: bool) {
+    /// A packet delivered with `delay_ns` in `copies`, released at `release_ns`, in arrival
+    /// order: one released before a packet that arrived earlier is reordered and adds no
+    /// release gap; the others add the gap from the latest release so far.
+    pub fn record_delivery(&mut self, delay_ns: u64, copies: u8, release_ns: u64) {
         let r = &mut self.report;
         r.received += 1;
         r.delivered += 1;
         r.duplicated += copies.saturating_sub(1) as u64;
-        if reordered {
-            r.reordered += 1;
-        }
-        self.delay.record_ns(delay_ns);
-        self.close_burst();
-        self.gap_run += 1;
-    }
-
-    /// A delivered packet's release time, in arrival order: the gap from the one before.
-    pub fn record_release(&mut self, release_ns: u64) {
-        if let Some(last) = self.last_release_ns {
-            if release_ns >= last {
+        match self.last_release_ns {
+            Some(last) if release_ns < last => r.reordered += 1,
+            Some(last) => {
                 let gap = release_ns - last;
                 self.release_gap.record_ns(gap);
                 if gap < BUNCHED_GAP_NS {
-                    self.report.released_bunched += 1;
+                    r.released_bunched += 1;
                 }
             }
+            None => {}
         }
         self.last_release_ns = Some(self.last_release_ns.map_or(release_ns, |l| l.max(release_ns)));
+        self.delay.record_ns(delay_ns);
+        self.close_burst();
+        self.gap_run += 1;
     }
 
     /// A packet the pipeline delivered but the relay could not queue.
@@ -180,15 +178,15 @@ mod tests {
     fn bursts_gaps_and_causes() {
         let mut s = StatsAccumulator::default();
         // D D L L D O O O D + malformed
-        s.record_delivery(1_000_000, 1, false);
-        s.record_delivery(3_000_000, 2, false);
+        s.record_delivery(1_000_000, 1, 10_000_000);
+        s.record_delivery(3_000_000, 2, 20_000_000);
         s.record_drop(DropCause::Loss);
         s.record_drop(DropCause::Loss);
-        s.record_delivery(2_000_000, 1, true);
+        s.record_delivery(2_000_000, 1, 15_000_000); // released before the one at 20 ms
         s.record_drop(DropCause::Outage);
         s.record_drop(DropCause::Outage);
         s.record_drop(DropCause::Outage);
-        s.record_delivery(2_000_000, 1, false);
+        s.record_delivery(2_000_000, 1, 30_000_000);
         s.record_malformed();
         let r = s.report();
         assert_eq!((r.received, r.delivered, r.dropped, r.duplicated, r.reordered), (9, 4, 5, 1, 1));
@@ -206,7 +204,7 @@ mod tests {
     fn release_gaps_in_arrival_order_and_bunched_releases() {
         let mut s = StatsAccumulator::default();
         for t_us in [0, 2000, 2050, 1000, 6000] {
-            s.record_release(t_us * 1000);
+            s.record_delivery(0, 1, t_us * 1000);
         }
         // Gaps 2, 0.05, (1 ms is released before 2.05 ms: none), 3.95 ms.
         let r = s.report();

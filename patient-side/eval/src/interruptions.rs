@@ -264,9 +264,6 @@ struct Interrupted<'a> {
     /// The outage's frame, and its time.
     frame: usize,
     outage_ns: u64,
-    t_max_ns: u64,
-    /// `kalman_only`: run to the demonstration's transfer end, judging from `T_max` on.
-    to_transfer_end: bool,
     next_seq: usize,
     last_setpoints: [ArmPose; ARM_COUNT],
     trace: Trace,
@@ -306,12 +303,9 @@ impl LoopIo for Interrupted<'_> {
         if now_ns < self.outage_ns {
             return ControlFlow::Continue(());
         }
-        // The judged episode begins at T_max, at the first tick at or after it (for a method
-        // that never enters Long-Term Recovery the loop began it there: run_one), or when
-        // Long-Term Recovery is entered.
-        let episode_began = (self.to_transfer_end && now_ns >= self.outage_ns + self.t_max_ns)
-            || tick.step.mode == Mode::LongTermRecovery;
-        if episode_began && self.trace.clamps_at_plan.is_none() {
+        // Clamps count from the judged episode's start: entering Long-Term Recovery, or T_max
+        // for a method that never enters it (the loop begins it there: run_one).
+        if patient.safe_state_episode_open() && self.trace.clamps_at_plan.is_none() {
             self.trace.clamps_at_plan = Some(patient.clamps());
         }
         self.trace.executed.push(patient.task_frame().to_task(&tick.setpoints));
@@ -359,8 +353,6 @@ pub fn run_one(
         stream: &stream,
         frame: it.frame,
         outage_ns,
-        t_max_ns: (base.controller.t_max_ms * 1e6) as u64,
-        to_transfer_end,
         next_seq: 1,
         last_setpoints: home,
         trace: Trace::default(),
@@ -371,7 +363,7 @@ pub fn run_one(
     };
     patient.start(0);
     if to_transfer_end {
-        patient.begin_safe_state_episode_at(outage_ns + io.t_max_ns);
+        patient.begin_safe_state_episode_at(outage_ns + (base.controller.t_max_ms * 1e6) as u64);
     }
     runtime::run(&mut patient, &mut io);
     let (trace, last_setpoints) = (io.trace, io.last_setpoints);

@@ -99,7 +99,8 @@ struct SourceArgs {
     /// Motion source: `scripted` (synthetic bimanual peg transfer), `synthetic[:SEED]` (a
     /// generated synthetic trial), `compass:PATH` (a COMPASS
     /// kinematics file, or the first trial in a directory), `console-csv:FILE` (a recorded
-    /// console session), `mcap:FILE` (the commands of a recording), or a person live:
+    /// console session), `netfi-log:FILE` (the same, as the study's network emulator logged
+    /// it: LZ4 packet log), `mcap:FILE` (the commands of a recording), or a person live:
     /// `keyboard` (this terminal; keys below) or `gamepad` (built with `--features gamepad`).
     /// Live speeds, scale and envelope: `[live]` of configs/console.toml.
     #[arg(long, default_value = "scripted")]
@@ -155,7 +156,7 @@ struct InspectArgs {
     /// The source, as for `stream --source`.
     #[arg(long)]
     source: String,
-    /// Console configuration (TOML), for `console-csv:` scales.
+    /// Console configuration (TOML), for the `console-csv:` and `netfi-log:` scales.
     #[arg(long, value_name = "FILE")]
     config: Option<PathBuf>,
     /// Print JSON.

@@ -14,6 +14,8 @@
 //!   (or `<name>.txt` beside it) exists;
 //! - `console-csv:FILE`: a recorded surgeon-console session (increments integrated, device
 //!   units scaled by `configs/console.toml`);
+//! - `netfi-log:FILE`: the same session as the study's network emulator logged it (LZ4
+//!   packet log, `teleop_data::netfi_log`), with its receive times;
 //! - `mcap:FILE`: the commands of a recording (`/console/command_sent`, else
 //!   `/patient/command_received`);
 //! - `synthetic[:SEED]`: one synthetic peg-transfer trial generated in memory
@@ -29,7 +31,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::{UnitQuaternion, Vector3};
 use serde::Serialize;
 use teleop_data::compass::{load_kinematics, resolve_trial, DataError, KinematicsTrial};
-use teleop_data::console_csv::{load_console_csv, ConsoleCsvScale};
+use teleop_data::console_csv::ConsoleCsvScale;
+use teleop_data::dataset::ConsoleFormat;
 use teleop_data::interpolation::{interpolate_frames, Interpolation};
 use teleop_data::labels::{load_labels, GrasperArms};
 use teleop_protocol::pose::{min_jerk, ArmPose};
@@ -40,7 +43,7 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum SourceError {
-    #[error("unknown source `{0}`: expected scripted, synthetic[:SEED], compass:PATH, console-csv:FILE, mcap:FILE, keyboard or gamepad")]
+    #[error("unknown source `{0}`: expected scripted, synthetic[:SEED], compass:PATH, console-csv:FILE, netfi-log:FILE, mcap:FILE, keyboard or gamepad")]
     Unknown(String),
     #[error("source `synthetic:SEED`: `{0}` is not a non-negative integer seed")]
     BadSeed(String),
@@ -118,8 +121,8 @@ pub fn open_source(spec: &str, opts: &SourceOptions) -> Result<Box<dyn CommandSo
             RecordedSource::from_trial(trial, &file, opts.looped)?.with_interpolation(opts.interpolation),
         ));
     }
-    if let Some(path) = spec.strip_prefix("console-csv:") {
-        let source = RecordedSource::from_console_csv(Path::new(path), &opts.console_csv, opts.looped)?;
+    if let Some((format, path)) = ConsoleFormat::split_spec(spec) {
+        let source = RecordedSource::from_console_session(Path::new(path), format, &opts.console_csv, opts.looped)?;
         return Ok(Box::new(source.with_interpolation(opts.interpolation)));
     }
     if let Some(path) = spec.strip_prefix("mcap:") {
@@ -354,9 +357,14 @@ impl RecordedSource {
         Ok(s)
     }
 
-    /// A console session: increments integrated from the identity pose.
-    pub fn from_console_csv(path: &Path, scale: &ConsoleCsvScale, looped: bool) -> Result<Self, SourceError> {
-        let session = load_console_csv(path, scale)?;
+    /// A console session of `format`: increments integrated from the identity pose.
+    pub fn from_console_session(
+        path: &Path,
+        format: ConsoleFormat,
+        scale: &ConsoleCsvScale,
+        looped: bool,
+    ) -> Result<Self, SourceError> {
+        let (session, load_note) = format.load(path, scale)?;
         // The device's path, every increment; the pedal flag tells the patient when to follow.
         let samples = session
             .packets
@@ -370,7 +378,9 @@ impl RecordedSource {
             })
             .collect();
         let name = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-        let mut s = Self::new("console-csv", name, samples, looped);
+        let kind = format.prefix().trim_end_matches(':');
+        let mut s = Self::new(kind, name, samples, looped);
+        s.notes.extend(load_note);
         s.notes.push(format!(
             "units: {} m per position count (axis signs {:?}), {} rad per rotation unit (axes from {:?}), {} rad per grasper count",
             scale.position_m_per_unit,

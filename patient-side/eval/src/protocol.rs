@@ -10,7 +10,10 @@
 //!   constant-velocity and Kalman prediction). The same burst of 8 packets is 16 ms.
 //!
 //! A recorded console session (a trial with its own send times) is the console's stream
-//! already: it streams at its own times under both protocols.
+//! already: it streams at its own times under both protocols ([`ConsoleTiming::Recorded`],
+//! `eval --timing recorded`, the default), or re-timed evenly over the same span
+//! ([`ConsoleTiming::Even`], `--timing even`), which separates what the arrival pattern does
+//! from what the motion does.
 
 use serde::Serialize;
 use teleop_data::interpolation::Interpolation;
@@ -41,8 +44,19 @@ impl std::fmt::Display for Protocol {
     }
 }
 
+/// When a recorded console session's packets are sent (module docs).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConsoleTiming {
+    /// At the times the session recorded (its own cadence and bunching).
+    #[default]
+    Recorded,
+    /// Evenly over the recorded span, at the session's mean rate.
+    Even,
+}
+
 /// How trials become packet streams: the protocol and, for the live one, its rate and
-/// interpolation.
+/// interpolation; a console session's timing.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
 pub struct StreamSpec {
     pub protocol: Protocol,
@@ -51,23 +65,42 @@ pub struct StreamSpec {
     pub command_rate_hz: f64,
     /// Between frames, under the live protocol.
     pub interpolation: Interpolation,
+    /// When a recorded console session's packets are sent (either protocol).
+    pub console_timing: ConsoleTiming,
 }
 
 impl StreamSpec {
     pub fn paper() -> Self {
-        Self { protocol: Protocol::Paper, command_rate_hz: 0.0, interpolation: Interpolation::default() }
+        Self {
+            protocol: Protocol::Paper,
+            command_rate_hz: 0.0,
+            interpolation: Interpolation::default(),
+            console_timing: ConsoleTiming::default(),
+        }
     }
 
     pub fn live(command_rate_hz: f64, interpolation: Interpolation) -> Self {
-        Self { protocol: Protocol::Live, command_rate_hz, interpolation }
+        Self { protocol: Protocol::Live, command_rate_hz, interpolation, console_timing: ConsoleTiming::default() }
+    }
+
+    /// The same spec with console sessions sent `timing`.
+    pub fn with_console_timing(self, console_timing: ConsoleTiming) -> Self {
+        Self { console_timing, ..self }
     }
 
     /// One line for reports, e.g. `live: 500 Hz, cubic interpolation`.
     pub fn describe(&self) -> String {
+        let timing = match self.console_timing {
+            ConsoleTiming::Recorded => "",
+            ConsoleTiming::Even => "; console sessions re-timed evenly at their mean rate",
+        };
         match self.protocol {
-            Protocol::Paper => "paper: one packet per recorded frame, at the data set's frame rate".into(),
+            Protocol::Paper => format!("paper: one packet per recorded frame, at the data set's frame rate{timing}"),
             Protocol::Live => {
-                format!("live: {} Hz, {} interpolation between frames", self.command_rate_hz, self.interpolation)
+                format!(
+                    "live: {} Hz, {} interpolation between frames{timing}",
+                    self.command_rate_hz, self.interpolation
+                )
             }
         }
     }

@@ -75,6 +75,8 @@ pub struct RunDescription {
     pub network_semantics: Vec<(String, String)>,
     /// The data set's MP durations beside Table I and the real label files ([`duration_rows`]).
     pub durations: Vec<DurationRow>,
+    /// What the data set's loader counted or skipped ([`teleop_data::dataset::Dataset::load_notes`]).
+    pub load_notes: Vec<String>,
 }
 
 /// One MP's durations: the data set's, the paper's Table I mean, the real label files'.
@@ -562,6 +564,13 @@ fn tuned_constants(md: &mut String, res: &EvalResults) {
             if edges.is_empty() { "no".to_string() } else { format!("**{}**", edges.join(", ")) }
         );
     }
+    if res.folds.iter().any(|f| f.train_trials == 0) {
+        let _ = writeln!(
+            md,
+            "\n**A fold with no training trials** (the data set has one trial number) was tuned on its own test \
+             trials: its tuned rows are not held-out results."
+        );
+    }
     let _ = writeln!(md);
 }
 
@@ -727,7 +736,7 @@ fn summary(runs: &[ProtocolResults], run: &RunDescription) -> serde_json::Value 
         })
         .collect();
     json!({
-        "dataset": {"root": run.dataset_root, "synthetic": run.synthetic, "trials": run.trials, "manifest": run.manifest},
+        "dataset": {"root": run.dataset_root, "synthetic": run.synthetic, "trials": run.trials, "manifest": run.manifest, "load_notes": run.load_notes},
         "seed": run.seed,
         "threads": run.threads,
         "command": run.command,

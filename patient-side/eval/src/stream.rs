@@ -6,7 +6,8 @@
 //! packet carries it); packet `k ≥ 1`, sent at `k / rate`, carries the delta from pose `k − 1`
 //! to pose `k`. Under the paper protocol packet `k` is frame `k`, sent at `k / frame rate`. The
 //! intended path is the trial itself. A recorded console session (a trial with its own send
-//! times) is streamed frame by frame at those times under either: its own rate and timing.
+//! times) is streamed frame by frame under either: at those times, or evenly over their span
+//! ([`ConsoleTiming`]).
 //! The network is a [`netem::Pipeline`] run in virtual time on the packets' send times.
 
 use netem::pipeline::{Pipeline, Verdict};
@@ -16,7 +17,7 @@ use teleop_protocol::pose::{ArmPose, BimanualDelta};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
-use crate::protocol::{Protocol, StreamSpec};
+use crate::protocol::{ConsoleTiming, Protocol, StreamSpec};
 
 /// One trial as the console streams it.
 #[derive(Clone, Debug)]
@@ -35,11 +36,22 @@ pub struct TrialStream {
     pub mp: Vec<[Option<MotionPrimitive>; ARM_COUNT]>,
 }
 
+/// As many times as `times_s`, evenly spaced from its first to its last.
+fn evenly_over(times_s: &[f64]) -> Vec<f64> {
+    let (first, last) = (times_s.first().copied().unwrap_or(0.0), times_s.last().copied().unwrap_or(0.0));
+    let steps = times_s.len().saturating_sub(1).max(1) as f64;
+    (0..times_s.len()).map(|k| first + (last - first) * k as f64 / steps).collect()
+}
+
 impl TrialStream {
-    /// Streams `trial` as `spec` says, or at its own send times when it has them.
+    /// Streams `trial` as `spec` says; a console session (a trial with send times) at those
+    /// times or evenly over their span, as `spec.console_timing` says.
     pub fn from_trial(trial: &Trial, spec: &StreamSpec) -> Self {
         if let Some(times) = &trial.send_times_s {
-            return Self::at_own_times(trial, times);
+            return match spec.console_timing {
+                ConsoleTiming::Recorded => Self::at_own_times(trial, times),
+                ConsoleTiming::Even => Self::at_own_times(trial, &evenly_over(times)),
+            };
         }
         let rate = trial.kinematics.rate_hz;
         if spec.protocol == Protocol::Paper && rate > 0.0 && rate.is_finite() {
@@ -73,7 +85,7 @@ impl TrialStream {
         }
     }
 
-    /// A console session: frame `k ≥ 1` is packet `k`, sent at its recorded time.
+    /// A console session: frame `k ≥ 1` is packet `k`, sent at `times_s[k]`.
     fn at_own_times(trial: &Trial, times_s: &[f64]) -> Self {
         let poses = trial.kinematics.frames.clone();
         let commands = std::iter::once(BimanualDelta::zero())
@@ -168,5 +180,46 @@ impl Delivery {
         } else {
             self.dropped.iter().filter(|d| **d).count() as f64 / packets as f64
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use teleop_data::compass::KinematicsTrial;
+
+    /// A bunched session: packets in pairs 0.05 ms apart, pairs 4 ms apart (synthetic).
+    fn bunched_session() -> Trial {
+        let times: Vec<f64> = (0..101).map(|k| (k / 2) as f64 * 4e-3 + (k % 2) as f64 * 5e-5).collect();
+        let frames = (0..times.len())
+            .map(|k| {
+                let mut pose = ArmPose::identity();
+                pose.position_m.x = k as f64 * 1e-4;
+                [pose; ARM_COUNT]
+            })
+            .collect();
+        Trial {
+            subject: "console".into(),
+            trial: 1,
+            kinematics: KinematicsTrial { name: "bunched".into(), rate_hz: 500.0, frames },
+            labels: None,
+            outcomes: None,
+            skill: None,
+            send_times_s: Some(times),
+        }
+    }
+
+    #[test]
+    fn a_session_streams_at_its_recorded_times_or_evenly_over_their_span() {
+        let trial = bunched_session();
+        let spec = StreamSpec::live(500.0, Default::default());
+        let recorded = TrialStream::from_trial(&trial, &spec);
+        let even = TrialStream::from_trial(&trial, &spec.with_console_timing(ConsoleTiming::Even));
+        assert_eq!(recorded.send_times_ns[1..4], [50_000, 4_000_000, 4_050_000]);
+        // The same 100 packets, span and motion; 2 ms apart.
+        assert_eq!((even.len(), even.send_times_ns.last()), (recorded.len(), recorded.send_times_ns.last()));
+        assert!(even.send_times_ns.windows(2).all(|w| w[1] - w[0] == 2_000_000), "{:?}", &even.send_times_ns[..4]);
+        assert_eq!((even.period_ns, recorded.period_ns), (2_000_000, 2_000_000));
+        assert_eq!(even.commands, recorded.commands);
     }
 }

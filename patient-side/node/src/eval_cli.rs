@@ -8,7 +8,7 @@ use clap::{Args, ValueEnum};
 use patient_eval::experiments::{
     default_loss_profiles, evaluate, EvalPlan, NamedProfile, FIG8_WINDOW_S, LOSS_PROFILES, TABLE2_NETWORK,
 };
-use patient_eval::protocol::{Protocol, StreamSpec};
+use patient_eval::protocol::{ConsoleTiming, Protocol, StreamSpec};
 use patient_eval::report::{duration_rows, write_all, ProtocolResults, RunDescription};
 use patient_eval::session::SessionOptions;
 use patient_eval::tuning::TuningGrid;
@@ -68,6 +68,24 @@ impl ProtocolArg {
     }
 }
 
+/// `--timing`: when a recorded console session's packets are sent.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TimingArg {
+    /// At the times the session recorded (its own cadence and bunching).
+    Recorded,
+    /// Evenly over the recorded span, at the session's mean rate.
+    Even,
+}
+
+impl TimingArg {
+    fn timing(self) -> ConsoleTiming {
+        match self {
+            TimingArg::Recorded => ConsoleTiming::Recorded,
+            TimingArg::Even => ConsoleTiming::Even,
+        }
+    }
+}
+
 #[derive(Args)]
 pub struct EvalArgs {
     /// Which experiment to run.
@@ -90,6 +108,12 @@ pub struct EvalArgs {
     /// Console command rate of the live protocol, Hz.
     #[arg(long, default_value_t = 500.0)]
     command_rate_hz: f64,
+    /// When a recorded console session's packets (`--data console-csv:` or `netfi-log:`) are
+    /// sent, under either protocol: `recorded`, at the times the session recorded (a receive
+    /// log's bunching included); `even`, evenly over the same span at its mean rate. The
+    /// network's impairments act on top of either. Other data sets stream as --protocol says.
+    #[arg(long, value_enum, default_value = "recorded", value_name = "TIMING")]
+    timing: TimingArg,
     /// Between frames under the live protocol: `cubic` (continuous velocity) or `linear`
     /// (lerp and slerp; its piecewise-constant velocity flatters constant-velocity and Kalman
     /// prediction), as `master-console stream --interpolation`.
@@ -210,7 +234,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         Experiment::Primitives => run_primitives(&ds, &a.out),
         Experiment::Table3 => crate::library_cli::run_table3(&root, &ds, &a.out, library_source, threads),
         Experiment::Table4 => {
-            let stream = StreamSpec::live(a.command_rate_hz, a.interpolation);
+            let stream = StreamSpec::live(a.command_rate_hz, a.interpolation).with_console_timing(a.timing.timing());
             let plan = patient_eval::interruptions::InterruptionPlan {
                 per_mp: a.per_mp,
                 seed: a.data.seed,
@@ -222,7 +246,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
             crate::library_cli::run_table4(&root, &ds, &base, &a.out, library_source, plan, latency_ns)
         }
         Experiment::Interruptions => {
-            let stream = StreamSpec::live(a.command_rate_hz, a.interpolation);
+            let stream = StreamSpec::live(a.command_rate_hz, a.interpolation).with_console_timing(a.timing.timing());
             run_interruptions(&ds, &base, &a.out, a.per_mp, a.data.seed, stream, threads)
         }
         Experiment::Fig7 | Experiment::Table2 | Experiment::All | Experiment::Ablation => {
@@ -237,8 +261,10 @@ fn selected_streams(a: &EvalArgs) -> Vec<StreamSpec> {
         .into_iter()
         .filter(|p| a.protocol.is_empty() || a.protocol.iter().any(|q| q.protocol() == *p))
         .map(|p| match p {
-            Protocol::Paper => StreamSpec::paper(),
-            Protocol::Live => StreamSpec::live(a.command_rate_hz, a.interpolation),
+            Protocol::Paper => StreamSpec::paper().with_console_timing(a.timing.timing()),
+            Protocol::Live => {
+                StreamSpec::live(a.command_rate_hz, a.interpolation).with_console_timing(a.timing.timing())
+            }
         })
         .collect()
 }
@@ -255,7 +281,11 @@ fn check_dataset(a: &EvalArgs, ds: &Dataset) -> Result<()> {
         );
     }
     if ds.trials.iter().any(|t| t.send_times_s.is_some()) {
-        tracing::info!("console sessions stream at their own rate and timing; --command-rate-hz applies to the others");
+        let timing = match a.timing {
+            TimingArg::Recorded => "at their recorded times",
+            TimingArg::Even => "evenly over their recorded span (--timing even)",
+        };
+        tracing::info!("console sessions stream {timing}; --command-rate-hz applies to the others");
     }
     if let Some(t) = a.record_trial {
         if t >= ds.trials.len() {
@@ -309,6 +339,7 @@ impl Networks {
             table2_loss_model: self.table2_loss_model,
             network_semantics: self.network_semantics,
             durations: duration_rows(ds),
+            load_notes: ds.load_notes.clone(),
         }
     }
 }

@@ -13,21 +13,23 @@ use patient_learned::train::Progress;
 use serde::Serialize;
 use serde_json::json;
 use teleop_data::console_csv::ConsoleCsvScale;
-use teleop_data::dataset::{Dataset, Fold};
+use teleop_data::dataset::{ConsoleFormat, Dataset, Fold};
 use teleop_node::progress::ProgressBar;
 
 /// Which data set: `--data`, or a generated synthetic one; shared by `eval` and `train`.
 #[derive(Args)]
 pub struct DataArgs {
     /// Data set: a directory in the COMPASS layout (kinematics/, optional motion_primitives/
-    /// and manifest.json), or `console-csv:FILE_OR_DIR` for recorded console sessions
-    /// (streamed at their own rate and timing, unit conversion from --console-config).
-    /// Trials without MP labels give the pooled deviation only. Default: a synthetic data set
-    /// generated into OUT/synthetic-data (labelled synthetic).
-    #[arg(long, value_name = "DIR|console-csv:PATH")]
+    /// and manifest.json), or recorded console sessions: `console-csv:FILE_OR_DIR` (the
+    /// dVTrainer CSV form) or `netfi-log:FILE_OR_DIR` (the study's network-emulator packet
+    /// log, LZ4, with receive times). Sessions stream at their own recorded times (`eval
+    /// --timing`), units converted by --console-config. Trials without MP labels give the
+    /// pooled deviation only. Default: a synthetic data set generated into
+    /// OUT/synthetic-data (labelled synthetic).
+    #[arg(long, value_name = "DIR|console-csv:PATH|netfi-log:PATH")]
     data: Option<PathBuf>,
-    /// Console configuration whose `[console_csv]` table converts console-CSV units
-    /// (configs/console.toml; default: its documented defaults).
+    /// Console configuration whose `[console_csv]` table converts the console sessions' units,
+    /// of both forms (configs/console.toml; default: its documented defaults).
     #[arg(long, value_name = "FILE")]
     console_config: Option<PathBuf>,
     /// Seed of every random draw: the networks, the generated data set, the models' training.
@@ -83,13 +85,11 @@ impl DataArgs {
     }
 }
 
-/// The prefix of `--data` that names recorded console sessions.
-const CONSOLE_CSV_PREFIX: &str = "console-csv:";
-
-/// `--data`: a COMPASS directory or `console-csv:PATH`.
+/// `--data`: a COMPASS directory, or `console-csv:PATH` / `netfi-log:PATH` (recorded
+/// console sessions).
 fn load_dataset(root: &std::path::Path, console_config: Option<&std::path::Path>) -> Result<Dataset> {
     let text = root.to_string_lossy();
-    let Some(path) = text.strip_prefix(CONSOLE_CSV_PREFIX) else {
+    let Some((format, path)) = ConsoleFormat::split_spec(&text) else {
         return Dataset::load(root).with_context(|| format!("loading the data set at {}", root.display()));
     };
     let scale = match console_config {
@@ -105,8 +105,12 @@ fn load_dataset(root: &std::path::Path, console_config: Option<&std::path::Path>
             c.console_csv
         }
     };
-    Dataset::load_console_sessions(std::path::Path::new(path), &scale)
-        .with_context(|| format!("loading console sessions at {path}"))
+    let ds = Dataset::load_console_sessions(std::path::Path::new(path), format, &scale)
+        .with_context(|| format!("loading console sessions at {path}"))?;
+    for note in &ds.load_notes {
+        tracing::warn!("{note}");
+    }
+    Ok(ds)
 }
 
 /// Which model `train` makes.

@@ -35,10 +35,15 @@ pub enum DataError {
     Parse { path: PathBuf, line: usize, message: String },
     #[error("{path}: no kinematics rows")]
     Empty { path: PathBuf },
-    #[error("{path}: no *.csv kinematics file in this directory")]
+    #[error(
+        "{path}: no trial file in this directory (*.csv kinematics or console sessions, *.bin or *.lz4 packet logs)"
+    )]
     NoTrial { path: PathBuf },
     #[error("console-CSV units: {0}")]
     Scale(String),
+    /// A record of a binary packet log; `offset` is its first byte in the decompressed stream.
+    #[error("{path}: record {record} (byte {offset}): {message}")]
+    Record { path: PathBuf, record: u64, offset: u64, message: String },
 }
 
 /// One trial's kinematics: a pose per arm per frame.

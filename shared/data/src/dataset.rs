@@ -23,6 +23,7 @@ use crate::compass::{load_kinematics, DataError, KinematicsTrial, COMPASS_RATE_H
 use crate::console_csv::{load_console_csv, ConsoleCsvScale, ConsoleSession};
 use crate::interpolation::{interpolate_frames, Interpolation};
 use crate::labels::{load_labels, load_outcomes, FrameLabels, GrasperArms, Outcome};
+use crate::netfi_log::load_netfi_log;
 use crate::sampler::CommandSampler;
 use teleop_protocol::pose::{ArmPose, BimanualDelta, COMMAND_AXES};
 use teleop_protocol::task::MotionPrimitive;
@@ -117,6 +118,72 @@ pub struct Dataset {
     pub root: PathBuf,
     pub trials: Vec<Trial>,
     pub manifest: Manifest,
+    /// What the loader counted or skipped, one line per file that had any (for the log and
+    /// the summary).
+    pub load_notes: Vec<String>,
+}
+
+/// The file format of recorded console sessions, and its `--data` / `--source` prefix.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ConsoleFormat {
+    /// `console-csv:`: the dVTrainer CSV form ([`crate::console_csv`]), `*.csv` in a directory.
+    Csv,
+    /// `netfi-log:`: the study's network-emulator packet log ([`crate::netfi_log`]), `*.bin`
+    /// or `*.lz4` in a directory.
+    NetfiLog,
+}
+
+impl ConsoleFormat {
+    pub const ALL: [ConsoleFormat; 2] = [ConsoleFormat::Csv, ConsoleFormat::NetfiLog];
+
+    /// The prefix that names the format in `--data` and `--source`.
+    pub fn prefix(self) -> &'static str {
+        match self {
+            ConsoleFormat::Csv => "console-csv:",
+            ConsoleFormat::NetfiLog => "netfi-log:",
+        }
+    }
+
+    /// `(format, path)` of a spec such as `netfi-log:FILE`, if it names one.
+    pub fn split_spec(spec: &str) -> Option<(ConsoleFormat, &str)> {
+        Self::ALL.into_iter().find_map(|f| spec.strip_prefix(f.prefix()).map(|path| (f, path)))
+    }
+
+    /// Whether a file in a directory of sessions is of this format (by its extension).
+    fn holds(self, path: &Path) -> bool {
+        let ext = path.extension().and_then(|x| x.to_str()).unwrap_or_default();
+        match self {
+            ConsoleFormat::Csv => ext == "csv",
+            ConsoleFormat::NetfiLog => ext == "bin" || ext == "lz4",
+        }
+    }
+
+    /// Loads one session, with a note of what the loader counted (none for the CSV form).
+    pub fn load(self, path: &Path, scale: &ConsoleCsvScale) -> Result<(ConsoleSession, Option<String>), DataError> {
+        match self {
+            ConsoleFormat::Csv => Ok((load_console_csv(path, scale)?, None)),
+            ConsoleFormat::NetfiLog => {
+                let log = load_netfi_log(path, scale)?;
+                let c = log.counts;
+                let anything =
+                    c.marked_dropped + c.checksum_mismatches + c.skipped_other + c.seq_missing + c.seq_not_rising;
+                let note = (anything > 0).then(|| {
+                    format!(
+                        "{}: {} records; kept {} packets marked dropped and {} with a checksum that does not add up; skipped {} records of another kind; {} sequence numbers missing, {} not rising",
+                        path.display(),
+                        c.records,
+                        c.marked_dropped,
+                        c.checksum_mismatches,
+                        c.skipped_other,
+                        c.seq_missing,
+                        c.seq_not_rising
+                    )
+                });
+                Ok((log.session, note))
+            }
+        }
+    }
 }
 
 /// One console session as an unlabelled trial (see [`Dataset::load_console_sessions`]).
@@ -182,23 +249,25 @@ impl Dataset {
             let skill = manifest.skills.get(&subject).copied();
             trials.push(Trial { subject, trial, kinematics, labels, outcomes, skill, send_times_s: None });
         }
-        Ok(Dataset { root: root.into(), trials, manifest })
+        Ok(Dataset { root: root.into(), trials, manifest, load_notes: Vec::new() })
     }
 
-    /// Recorded console sessions as a data set without labels: `path` is one console-CSV
-    /// file or a directory of them. Each session is one trial of subject `console`, numbered
-    /// in file-name order (so each is its own LOSO fold). A session may have a manifest
-    /// beside it ([`console_manifest_path`]; the synthetic generator writes one), and the
-    /// set is synthetic if any of its sessions is. The intended path is what the robot
+    /// Recorded console sessions as a data set without labels: `path` is one session file of
+    /// `format` or a directory of them. Each session is one trial of subject `console`,
+    /// numbered in file-name order (so each is its own LOSO fold). A session may have a
+    /// manifest beside it ([`console_manifest_path`]; the synthetic generator writes one), and
+    /// the set is synthetic if any of its sessions is. The intended path is what the robot
     /// should do: the increments integrated from the identity pose while the pedal is
-    /// engaged (with the clutch released the robot must not follow), the graspers absolute.
-    pub fn load_console_sessions(path: &Path, scale: &ConsoleCsvScale) -> Result<Dataset, DataError> {
+    /// engaged (with the clutch released the robot must not follow), the graspers absolute;
+    /// the send times are the recorded ones.
+    pub fn load_console_sessions(
+        path: &Path,
+        format: ConsoleFormat,
+        scale: &ConsoleCsvScale,
+    ) -> Result<Dataset, DataError> {
         let files: Vec<PathBuf> = if path.is_dir() {
             let rd = std::fs::read_dir(path).map_err(|source| DataError::Io { path: path.into(), source })?;
-            let mut f: Vec<PathBuf> = rd
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().is_some_and(|x| x == "csv"))
-                .collect();
+            let mut f: Vec<PathBuf> = rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| format.holds(p)).collect();
             f.sort();
             f
         } else {
@@ -209,9 +278,11 @@ impl Dataset {
         }
         let mut trials = Vec::with_capacity(files.len());
         let mut manifest = Manifest::default();
+        let mut load_notes = Vec::new();
         for (i, f) in files.iter().enumerate() {
-            let session = load_console_csv(f, scale)?;
+            let (session, note) = format.load(f, scale)?;
             trials.push(console_trial(&session, i as u32 + 1));
+            load_notes.extend(note);
             if let Some(m) = read_manifest(&console_manifest_path(f))? {
                 // One synthetic session makes the set synthetic: its results must say so.
                 manifest.synthetic |= m.synthetic;
@@ -219,7 +290,7 @@ impl Dataset {
                 manifest.seed = manifest.seed.or(m.seed);
             }
         }
-        Ok(Dataset { root: path.into(), trials, manifest })
+        Ok(Dataset { root: path.into(), trials, manifest, load_notes })
     }
 
     pub fn subjects(&self) -> Vec<String> {

@@ -5,6 +5,8 @@
 //! - [`compass`]: the COMPASS/DESK kinematics loader;
 //! - [`labels`]: COMPASS motion-primitive label files, per-frame and per-arm labels;
 //! - [`console_csv`]: recorded surgeon-console sessions (dVTrainer CSV);
+//! - [`netfi_log`]: the same sessions as the study's network emulator logged them (LZ4
+//!   packet log with receive times);
 //! - [`dataset`]: a data set of trials: LOSO folds, per-MP segments, slerp resampling, K11
 //!   features, command maxima;
 //! - [`durations`]: MP durations of a data set beside the paper's Table I and the four real
@@ -27,5 +29,6 @@ pub mod dataset;
 pub mod durations;
 pub mod interpolation;
 pub mod labels;
+pub mod netfi_log;
 pub mod sampler;
 pub mod synthetic;

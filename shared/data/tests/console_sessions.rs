@@ -3,7 +3,8 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 use teleop_data::console_csv::{parse_console_csv, write_console_csv, ConsoleCsvScale};
-use teleop_data::dataset::{console_manifest_path, Dataset};
+use teleop_data::dataset::{console_manifest_path, ConsoleFormat, Dataset};
+use teleop_data::netfi_log::{netfi_records_from_csv, write_netfi_log};
 use teleop_protocol::pose::ArmPose;
 use teleop_protocol::wire::ARM_COUNT;
 
@@ -51,7 +52,7 @@ fn the_study_units_round_trip_and_the_clutch_is_not_followed() {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("synthetic-console-session.csv");
     std::fs::write(&path, &text).unwrap();
-    let ds = Dataset::load_console_sessions(&path, &scale).unwrap();
+    let ds = Dataset::load_console_sessions(&path, ConsoleFormat::Csv, &scale).unwrap();
     assert_eq!(ds.trials.len(), 1);
     let t = &ds.trials[0];
     assert!(t.labels.is_none() && t.send_times_s.as_ref().is_some_and(|s| s.len() == times.len()));
@@ -84,17 +85,17 @@ fn a_session_is_synthetic_when_the_manifest_beside_it_says_so() {
     std::fs::write(&a, &text).unwrap();
     std::fs::write(&b, &text).unwrap();
     // No manifest: nothing says synthetic (a real recording).
-    assert!(!Dataset::load_console_sessions(dir.path(), &scale).unwrap().manifest.synthetic);
+    assert!(!Dataset::load_console_sessions(dir.path(), ConsoleFormat::Csv, &scale).unwrap().manifest.synthetic);
     // One synthetic session makes the set synthetic.
     let m = teleop_data::dataset::Manifest { synthetic: true, seed: Some(3), ..Default::default() };
     std::fs::write(console_manifest_path(&b), serde_json::to_string(&m).unwrap()).unwrap();
     assert_eq!(console_manifest_path(&b), dir.path().join("b.manifest.json"));
-    let ds = Dataset::load_console_sessions(dir.path(), &scale).unwrap();
+    let ds = Dataset::load_console_sessions(dir.path(), ConsoleFormat::Csv, &scale).unwrap();
     assert!(ds.manifest.synthetic && ds.manifest.seed == Some(3));
-    assert!(Dataset::load_console_sessions(&a, &scale).is_ok_and(|d| !d.manifest.synthetic));
+    assert!(Dataset::load_console_sessions(&a, ConsoleFormat::Csv, &scale).is_ok_and(|d| !d.manifest.synthetic));
     // A malformed manifest is an error that names it.
     std::fs::write(console_manifest_path(&b), "{ not json").unwrap();
-    let err = Dataset::load_console_sessions(dir.path(), &scale).unwrap_err().to_string();
+    let err = Dataset::load_console_sessions(dir.path(), ConsoleFormat::Csv, &scale).unwrap_err().to_string();
     assert!(err.contains("b.manifest.json"), "{err}");
 }
 
@@ -106,4 +107,33 @@ fn the_axes_follow_the_scale() {
     // x negated, 0.01 mm per count; logged rot x becomes our y, 0.2° per unit.
     assert!((p.delta_position_m[0].x + 3e-5).abs() < 1e-15);
     assert!((p.delta_rotation_rad[0].y - 1.0f64.to_radians()).abs() < 1e-12 && p.delta_rotation_rad[0].x == 0.0);
+}
+
+#[test]
+fn a_session_logged_as_csv_and_as_a_packet_log_loads_to_the_same_motion() {
+    let (times, poses, pedal) = session();
+    let scale = ConsoleCsvScale::default();
+    let csv = write_console_csv(&times, &poses, &pedal, &scale, 1_779_134_372.0);
+    let dir = tempfile::tempdir().unwrap();
+    let (csv_path, log_path) = (dir.path().join("s.csv"), dir.path().join("s.bin"));
+    std::fs::write(&csv_path, &csv).unwrap();
+    std::fs::write(&log_path, write_netfi_log(&netfi_records_from_csv(&csv, &csv_path).unwrap()).unwrap()).unwrap();
+    let a = Dataset::load_console_sessions(&csv_path, ConsoleFormat::Csv, &scale).unwrap();
+    let b = Dataset::load_console_sessions(dir.path(), ConsoleFormat::NetfiLog, &scale).unwrap();
+    assert_eq!((b.trials.len(), b.load_notes.len()), (1, 0), "{:?}", b.load_notes);
+    let (fa, fb) = (&a.trials[0].kinematics.frames, &b.trials[0].kinematics.frames);
+    assert_eq!(fa.len(), fb.len());
+    for (x, y) in fa.iter().zip(fb) {
+        for arm in 0..ARM_COUNT {
+            assert!((x[arm].position_m - y[arm].position_m).norm() < 1e-12);
+            assert!(x[arm].orientation.angle_to(&y[arm].orientation) < 1e-9);
+            assert_eq!(x[arm].gripper_rad, y[arm].gripper_rad);
+        }
+    }
+    // Receive times to the nanosecond against the CSV's 0.1 µs.
+    let (ta, tb) = (a.trials[0].send_times_s.as_ref().unwrap(), b.trials[0].send_times_s.as_ref().unwrap());
+    assert!(ta.iter().zip(tb).all(|(x, y)| (x - y).abs() < 1e-6));
+    // The clutch is the surgeon_mode field: released for [8 s, 9 s) as in the CSV.
+    let k8 = times.iter().position(|&x| x >= 8.0).unwrap();
+    assert_eq!(fb[k8 + 10][0].position_m, fb[k8 + 100][0].position_m);
 }

@@ -7,13 +7,11 @@ use anyhow::{anyhow, Context, Result};
 use clap::{Args, Parser, Subcommand};
 use master_console::live_input::LiveConfig;
 use master_console::sender::Planned;
-use master_console::source::{open_source, CommandSource, RecordedSource, SourceOptions};
+use master_console::source::{open_source, packets_at_recorded_times, CommandSource, RecordedSource, SourceOptions};
 use teleop_data::console_csv::ConsoleCsvScale;
 use teleop_data::interpolation::Interpolation;
 use teleop_data::sampler::CommandSampler;
 use teleop_node::cli::init_logging;
-use teleop_protocol::pose::BimanualDelta;
-use teleop_protocol::wire::ARM_COUNT;
 
 mod console_node;
 mod live_cmd;
@@ -118,14 +116,29 @@ struct SourceArgs {
     interpolation: Interpolation,
 }
 
+/// `stream --timing`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+enum StreamTiming {
+    /// The source sampled at --rate-hz.
+    Rate,
+    /// One packet per recorded sample, at its own time.
+    Recorded,
+}
+
 #[derive(Args)]
 #[command(after_long_help = live_help())]
 struct StreamArgs {
     #[command(flatten)]
     source: SourceArgs,
-    /// Send rate, Hz.
+    /// Send rate, Hz (with `--timing rate`).
     #[arg(long, default_value_t = 500.0)]
     rate_hz: f64,
+    /// When packets are sent: `rate`, the source sampled at --rate-hz (interpolated between
+    /// its samples); `recorded`, one packet per recorded sample at its own time, the
+    /// recording's cadence, jitter and bunching as they were (a recorded source only:
+    /// console-csv:, netfi-log: with its receive times, compass:, mcap:, synthetic:).
+    #[arg(long, value_enum, default_value = "rate", value_name = "TIMING")]
+    timing: StreamTiming,
     /// Stop after this many seconds (default: when the source ends, or SIGINT/SIGTERM).
     #[arg(long, value_name = "SECONDS")]
     duration_s: Option<f64>,
@@ -291,11 +304,36 @@ fn stream(a: StreamArgs) -> Result<()> {
     }
     let requests = KeyRequests::default();
     let mut source = open(&a.source, &requests)?;
+    if a.timing == StreamTiming::Recorded {
+        let plan = recorded_plan(source.as_ref(), &a)?;
+        return run_node(a.node, plan, requests);
+    }
     let start = source.sample(0.0).ok_or_else(|| anyhow!("the source is empty"))?;
     let describe = format!("{} at {} Hz", source.describe(), a.rate_hz);
     let sampler = CommandSampler::new(a.rate_hz, start.poses);
     let packets = Box::new(Sampled { source, sampler, duration_s: a.duration_s });
     run_node(a.node, Plan { packets, describe, rate_hz: a.rate_hz }, requests)
+}
+
+/// `stream --timing recorded`: one packet per recorded sample at its own time, up to
+/// `--duration-s`, repeated with `--loop`.
+fn recorded_plan(source: &dyn CommandSource, a: &StreamArgs) -> Result<Plan> {
+    let samples = source.recorded_samples().ok_or_else(|| {
+        anyhow!("--timing recorded needs a recorded source (console-csv:, netfi-log:, compass:, mcap:, synthetic:); {} is not one", a.source.source)
+    })?;
+    let mut packets = packets_at_recorded_times(samples, samples.first().map_or(0.0, |s| s.t_s), 1.0);
+    if let Some(d) = a.duration_s {
+        packets.retain(|p| p.t_s <= d);
+    }
+    let span_s = packets.last().map_or(0.0, |p| p.t_s);
+    if packets.is_empty() || span_s <= 0.0 {
+        return Err(anyhow!("{}: fewer than two recorded samples to send", a.source.source));
+    }
+    let rate_hz = packets.len() as f64 / span_s;
+    let describe =
+        format!("{} at its recorded times ({} packets, mean {rate_hz:.1} Hz)", source.describe(), packets.len());
+    let packets = Box::new(Replayed { packets, i: 0, offset_s: 0.0, looped: a.source.looped });
+    Ok(Plan { packets, describe, rate_hz })
 }
 
 /// `replay`: a recording's commands at their own times (scaled by `--rate`).
@@ -305,19 +343,7 @@ fn replay(a: ReplayArgs) -> Result<()> {
         return Err(anyhow!("--start must be ≥ 0 seconds, got {}", a.start));
     }
     let rec = RecordedSource::from_mcap(&a.file, false)?;
-    let samples = rec.samples();
-    let mut packets = Vec::with_capacity(samples.len());
-    for w in samples.windows(2) {
-        if w[1].t_s < a.start {
-            continue;
-        }
-        let mut delta = BimanualDelta::zero();
-        for arm in 0..ARM_COUNT {
-            delta.arms[arm] = w[0].poses[arm].delta_to(&w[1].poses[arm]);
-        }
-        let (pedal_engaged, motion_primitive) = (w[1].pedal_engaged, w[1].motion_primitive);
-        packets.push(Planned { t_s: (w[1].t_s - a.start) / a.rate, delta, pedal_engaged, motion_primitive });
-    }
+    let packets = packets_at_recorded_times(rec.samples(), a.start, a.rate);
     if packets.is_empty() {
         return Err(anyhow!("{}: nothing to replay after --start {} s", a.file.display(), a.start));
     }

@@ -35,11 +35,13 @@ use teleop_data::console_csv::ConsoleCsvScale;
 use teleop_data::dataset::ConsoleFormat;
 use teleop_data::interpolation::{interpolate_frames, Interpolation};
 use teleop_data::labels::{load_labels, GrasperArms};
-use teleop_protocol::pose::{min_jerk, ArmPose};
+use teleop_protocol::pose::{min_jerk, ArmPose, BimanualDelta};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, ARM_COUNT};
 use teleop_record::{read_recording, records, RecordError};
 use thiserror::Error;
+
+use crate::sender::Planned;
 
 #[derive(Debug, Error)]
 pub enum SourceError {
@@ -91,6 +93,27 @@ pub trait CommandSource: Send {
     fn duration_s(&self) -> Option<f64>;
     fn describe(&self) -> String;
     fn info(&self) -> SourceInfo;
+    /// The recorded samples at their own times, for a source that has them (`stream
+    /// --timing recorded`); `None` for a generated or live source.
+    fn recorded_samples(&self) -> Option<&[TimedSample]> {
+        None
+    }
+}
+
+/// One packet per recorded sample after `start_s`, at its own time (from `start_s`, divided
+/// by `speed`), carrying the delta from the sample before: the recording's cadence, jitter
+/// and bunching as they were (`replay`, `stream --timing recorded`).
+pub fn packets_at_recorded_times(samples: &[TimedSample], start_s: f64, speed: f64) -> Vec<Planned> {
+    samples
+        .windows(2)
+        .filter(|w| w[1].t_s >= start_s)
+        .map(|w| Planned {
+            t_s: (w[1].t_s - start_s) / speed,
+            delta: BimanualDelta { arms: std::array::from_fn(|arm| w[0].poses[arm].delta_to(&w[1].poses[arm])) },
+            pedal_engaged: w[1].pedal_engaged,
+            motion_primitive: w[1].motion_primitive,
+        })
+        .collect()
 }
 
 /// Options the recorded sources need.
@@ -489,6 +512,10 @@ impl CommandSource for RecordedSource {
         }
     }
 
+    fn recorded_samples(&self) -> Option<&[TimedSample]> {
+        Some(&self.samples)
+    }
+
     fn describe(&self) -> String {
         format!("{} {} ({} samples, {:.1} s)", self.kind, self.name, self.samples.len(), self.span_s())
     }
@@ -525,6 +552,33 @@ impl CommandSource for RecordedSource {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn recorded_times_keep_their_bunching_and_the_deltas_add_up() {
+        // Pairs 0.05 ms apart every 4 ms, the arm moving 0.1 mm per sample (synthetic).
+        let samples: Vec<TimedSample> = (0..9)
+            .map(|k| {
+                let mut pose = ArmPose::identity();
+                pose.position_m.y = k as f64 * 1e-4;
+                TimedSample {
+                    t_s: 10.0 + (k / 2) as f64 * 4e-3 + (k % 2) as f64 * 5e-5,
+                    poses: [pose; ARM_COUNT],
+                    pedal_engaged: k != 3,
+                    motion_primitive: [None; ARM_COUNT],
+                }
+            })
+            .collect();
+        let packets = packets_at_recorded_times(&samples, 10.0, 1.0);
+        let times: Vec<f64> = packets.iter().map(|p| (p.t_s * 1e6).round() / 1e3).collect();
+        assert_eq!(times, [0.05, 4.0, 4.05, 8.0, 8.05, 12.0, 12.05, 16.0]);
+        let moved: f64 = packets.iter().map(|p| p.delta.arms[1].delta_position_m.y).sum();
+        assert!((moved - 8e-4).abs() < 1e-15, "{moved}");
+        assert!(!packets[2].pedal_engaged && packets[1].pedal_engaged);
+        // From a later start, twice as fast.
+        let later = packets_at_recorded_times(&samples, 10.0119, 2.0);
+        assert_eq!(later.len(), 3);
+        assert!((later[0].t_s - 5e-5).abs() < 1e-9, "{}", later[0].t_s);
+    }
 
     #[test]
     fn scripted_cycle_is_continuous_and_returns_home() {

@@ -97,3 +97,56 @@ fn record_inspect_and_replay_an_mcap() {
     let d = stats["duration_s"].as_f64().unwrap();
     assert!(d > 0.4 && d < 0.7, "replay took {d} s");
 }
+
+/// `stream --timing recorded` sends a packet log's packets at their receive times: a
+/// SYNTHETIC 400 Hz session whose packets arrive in 10 ms slots, 20 µs apart inside a slot,
+/// goes out one packet per record (800 in 2 s, where `--timing rate` sends 1 000 at
+/// 500 Hz) and keeps its slots' gaps on the wire. A generated source has no recorded times
+/// and is refused.
+#[test]
+fn stream_at_recorded_times_keeps_a_logs_bunching() {
+    use teleop_data::netfi_log::{netfi_records_from_csv, write_netfi_log};
+    let dir = tempfile::tempdir().unwrap();
+    let scale = teleop_data::console_csv::ConsoleCsvScale::default();
+    let csv = teleop_data::synthetic::console_session_csv(3.0, 400.0, 4, &scale).unwrap();
+    let mut records = netfi_records_from_csv(&csv, std::path::Path::new("synthetic.csv")).unwrap();
+    let (slot_ns, mut slot_end, mut in_slot) = (10_000_000u64, 0u64, 0u64);
+    for r in &mut records {
+        let end = r.time_ns.div_ceil(slot_ns) * slot_ns;
+        in_slot = if end == slot_end { in_slot + 1 } else { 0 };
+        slot_end = end;
+        r.time_ns = end + in_slot * 20_000;
+    }
+    let first_ns = records[0].time_ns;
+    let within_2_s = records.iter().filter(|r| r.time_ns - first_ns <= 2_000_000_000).count();
+    let log = dir.path().join("synthetic-bunched.bin");
+    std::fs::write(&log, write_netfi_log(&records).unwrap()).unwrap();
+    let send_gaps_ms = |timing: &str| {
+        let rec = dir.path().join(format!("{timing}.mcap"));
+        let out = console()
+            .args(["stream", "--timing", timing, "--duration-s", "2", "--wait-for-subscriber-s", "0", "--source"])
+            .arg(format!("netfi-log:{}", log.display()))
+            .arg("--record")
+            .arg(&rec)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let contents = teleop_record::read_recording(&rec).unwrap();
+        let times: Vec<u64> = contents.on_topic("/console/command_sent").map(|m| m.log_time_ns).collect();
+        times.windows(2).map(|w| (w[1] - w[0]) as f64 / 1e6).collect::<Vec<f64>>()
+    };
+    let recorded = send_gaps_ms("recorded");
+    assert_eq!(recorded.len() + 1, within_2_s - 1, "one packet per record after the first");
+    // A slot's gap is 10 ms (a loaded machine's sleeps may round it to its 4 ms tick); a
+    // quarter of the sends wait one out. Short gaps are not compared: a loaded machine
+    // bunches a steady sender's late sends too.
+    let waits = recorded.iter().filter(|g| **g > 6.0).count() as f64 / recorded.len() as f64;
+    assert!(waits > 0.15, "sends after a slot's gap: {waits:.2}");
+    let rate = send_gaps_ms("rate");
+    assert!((990..=1_000).contains(&rate.len()), "{} packets at 500 Hz", rate.len() + 1);
+
+    let out = console().args(["stream", "--timing", "recorded", "--source", "scripted"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--timing recorded needs a recorded source") && err.contains("scripted"), "{err}");
+}

@@ -100,7 +100,8 @@ fn lossless() -> NamedProfile {
 pub struct EvalPlan {
     pub fig7: bool,
     pub table2: bool,
-    /// Predictors of Fig. 7 (a lossless reference run is always added).
+    /// Predictors of Fig. 7, each also run on a lossless network (`loss-00`: nothing is lost,
+    /// so recovery must not hurt; late and bunched packets still trigger it).
     pub fig7_predictors: Vec<&'static ShortTermKind>,
     pub loss_profiles: Vec<NamedProfile>,
     /// Predictor used in Table II.
@@ -426,9 +427,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                 let mut p = np.profile.clone();
                 p.seed = network_seed(plan.seed, i, pi);
                 let delivery = Delivery::through(&stream, &p);
-                let predictors: &[&'static ShortTermKind] =
-                    if np.target_loss == 0.0 { &[&registry::HOLD] } else { &plan.fig7_predictors };
-                for &pred in predictors {
+                for &pred in &plan.fig7_predictors {
                     let mut cfg = paper.clone();
                     cfg.timer.kind = &registry::MEDIAN_STD;
                     cfg.predictor.short_term = pred;

@@ -1,5 +1,6 @@
 //! The patient's command line: help, bad configs, the default config.
 
+use std::path::Path;
 use std::process::Command;
 
 fn patient() -> Command {
@@ -149,22 +150,87 @@ fn eval_takes_console_sessions_without_labels() {
     assert_eq!(live["protocol"]["protocol"], "live");
     assert!(live["simulated_s"].as_f64().unwrap() > 100.0, "{}", live["simulated_s"]);
     let fig7 = std::fs::read_to_string(out_dir.join("fig7.csv")).unwrap();
-    let rmse = |network: &str, method: &str| -> f64 {
-        let row = fig7
-            .lines()
-            .find(|l| {
-                l.starts_with(&format!("{network},"))
-                    && l.contains(&format!(",{method},\"all MPs\","))
-                    && l.contains(",live,")
-            })
-            .unwrap_or_else(|| panic!("no pooled row for {network} {method}:\n{fig7}"));
-        let cols: Vec<&str> = row.split(',').collect();
-        cols[4].parse().unwrap()
-    };
     // Pooled rows only (no labels), and recovery beats none at 25 % loss.
     assert!(!fig7.contains("Touch("), "{fig7}");
-    let (none, cv) = (rmse("loss-25", "hold"), rmse("loss-25", "constant_velocity"));
+    let (none, cv) = (pooled_rmse_mm(&fig7, "loss-25", "hold"), pooled_rmse_mm(&fig7, "loss-25", "constant_velocity"));
     assert!(none.is_finite() && cv.is_finite() && cv < none, "hold {none} mm, constant velocity {cv} mm");
+}
+
+/// Fig. 7's pooled position RMSE of `method` on `network` (live protocol) in `fig7.csv`.
+fn pooled_rmse_mm(fig7: &str, network: &str, method: &str) -> f64 {
+    let row = fig7
+        .lines()
+        .find(|l| {
+            l.starts_with(&format!("{network},"))
+                && l.contains(&format!(",{method},\"all MPs\","))
+                && l.contains(",live,")
+        })
+        .unwrap_or_else(|| panic!("no pooled row for {network} {method}:\n{fig7}"));
+    row.split(',').nth(4).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN)
+}
+
+/// A SYNTHETIC console session as the study's emulator logs it (`netfi-log:`), received in
+/// bunches: the packets of each 6 ms slot arrive 20 µs apart at its end (a Wi-Fi-like link;
+/// most gaps under 0.1 ms, one of 6 ms per slot). Streamed at those recorded times, nothing
+/// lost: no E-Stop and no method more than 10 % worse than holding still; under loss on top,
+/// constant velocity and Kalman no worse than holding still. `--timing even` removes the
+/// bunching, and with it the false triggers.
+#[test]
+fn eval_streams_a_bunched_packet_log_at_its_recorded_times() {
+    use teleop_data::netfi_log::{netfi_records_from_csv, write_netfi_log};
+    let dir = tempfile::tempdir().unwrap();
+    let scale = teleop_data::console_csv::ConsoleCsvScale::default();
+    let csv = teleop_data::synthetic::console_session_csv(20.0, 500.0, 3, &scale).unwrap();
+    let mut records = netfi_records_from_csv(&csv, Path::new("synthetic.csv")).unwrap();
+    let slot_ns = 6_000_000;
+    let (mut slot_end, mut in_slot) = (0u64, 0u64);
+    for r in &mut records {
+        let end = r.time_ns.div_ceil(slot_ns) * slot_ns;
+        in_slot = if end == slot_end { in_slot + 1 } else { 0 };
+        slot_end = end;
+        r.time_ns = end + in_slot * 20_000;
+    }
+    let log = dir.path().join("synthetic-bunched.bin");
+    std::fs::write(&log, write_netfi_log(&records).unwrap()).unwrap();
+    let run = |timing: &str| {
+        let out_dir = dir.path().join(timing);
+        let out = patient()
+            .args(["eval", "fig7", "--threads", "2", "--protocol", "live", "--timing", timing, "--data"])
+            .arg(format!("netfi-log:{}", log.display()))
+            .arg("--out")
+            .arg(&out_dir)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out_dir.join("summary.json")).unwrap()).unwrap();
+        (std::fs::read_to_string(out_dir.join("fig7.csv")).unwrap(), summary)
+    };
+    let (fig7, summary) = run("recorded");
+    let cells = summary["protocols"][0]["cells"].as_array().unwrap().clone();
+    let lossless: Vec<&serde_json::Value> = cells.iter().filter(|c| c["network"] == "loss-00").collect();
+    assert_eq!(lossless.len(), 4, "every method runs lossless too");
+    assert!(lossless.iter().all(|c| c["estops"] == 0), "{lossless:?}");
+    let false_triggers = lossless[0]["detection"]["fp"].as_u64().unwrap();
+    assert!(false_triggers > 100, "bunching makes the paper's timer fire: {false_triggers}");
+    let hold = pooled_rmse_mm(&fig7, "loss-00", "hold");
+    for method in ["constant_velocity", "kalman", "ukf"] {
+        let e = pooled_rmse_mm(&fig7, "loss-00", method);
+        assert!(e <= 1.1 * hold, "lossless {method} {e} mm against hold {hold} mm");
+    }
+    for network in ["loss-25", "loss-50"] {
+        let hold = pooled_rmse_mm(&fig7, network, "hold");
+        for method in ["constant_velocity", "kalman"] {
+            let e = pooled_rmse_mm(&fig7, network, method);
+            assert!(e <= hold, "{network}: {method} {e} mm against hold {hold} mm");
+        }
+    }
+    let (_, even) = run("even");
+    let even_fp = even["protocols"][0]["cells"].as_array().unwrap().iter().find(|c| c["network"] == "loss-00").unwrap()
+        ["detection"]["fp"]
+        .as_u64()
+        .unwrap();
+    assert!(even_fp * 10 < false_triggers, "evenly timed: {even_fp} false triggers against {false_triggers}");
 }
 
 /// COMPASS kinematics without `motion_primitives/` (SYNTHETIC here) give the pooled

@@ -4,7 +4,8 @@
 # loss and an outage, a clean stop, and a summary.
 #
 #   deploy/local-session.sh [--duration SECONDS] [--out DIR] [--profile FILE]
-#                           [--source SPEC] [--rate-hz HZ] [--port-base PORT] [--no-build]
+#                           [--source SPEC] [--timing rate|recorded] [--rate-hz HZ]
+#                           [--port-base PORT] [--no-build]
 #                           [--bin-dir DIR]
 set -euo pipefail
 
@@ -19,9 +20,12 @@ Runs a whole teleoperation session on this machine and prints its summary.
   --profile FILE       netem impairment profile (default configs/netem/default-session.toml:
                        bursty Markov/Lomax loss and a 4 s outage at 20 s)
   --source SPEC        console source: scripted | synthetic[:SEED] | compass:PATH |
-                       console-csv:FILE | mcap:FILE | keyboard | gamepad (default scripted;
-                       keyboard and gamepad: a person drives the arms from this terminal,
-                       keys in `master-console stream --help`)
+                       console-csv:FILE | netfi-log:FILE | mcap:FILE | keyboard | gamepad
+                       (default scripted; keyboard and gamepad: a person drives the arms
+                       from this terminal, keys in `master-console stream --help`)
+  --timing T           rate: the source sampled at --rate-hz (default); recorded: one packet
+                       per recorded sample at its own time (a recorded source's cadence and
+                       bunching, e.g. a netfi-log's receive times)
   --rate-hz HZ         console send rate (default 500)
   --config FILE        patient config (default configs/patient.toml)
   --port-base PORT     first of three loopback TCP ports (default: picked free ports)
@@ -91,7 +95,7 @@ pid_patient=$!; pids+=("$pid_patient")
   --stats-out "$out/relay-stats.json" --record "$out/relay.mcap" >"$out/relay.stdout" 2>"$out/relay.log" &
 pid_relay=$!; pids+=("$pid_relay")
 sleep 1
-console_args=(stream --source "$source_spec" --rate-hz "$rate_hz" --duration-s "$duration"
+console_args=(stream --source "$source_spec" --timing "$timing" --rate-hz "$rate_hz" --duration-s "$duration"
   --reset-after-estop-s "$reset_after" --listen "$(ep $p_console)"
   --connect "$(ep $p_relay)" --connect "$(ep $p_patient)"
   --record "$out/console.mcap" --stats-out "$out/console-stats.json")

@@ -27,6 +27,7 @@ and `ip netns`; where namespaces are not permitted it says so and exits 77, skip
   --out DIR            where the session's files go (default: runs/two-site-<timestamp>)
   --profile FILE       netem impairment profile (default configs/netem/default-session.toml)
   --source SPEC        console source, as deploy/local-session.sh (default scripted)
+  --timing T           rate (default) or recorded, as deploy/local-session.sh
   --config FILE        patient config (default configs/patient.toml)
   --reset-after S      the console sends the reset S seconds after it sees E-Stop (default 2)
   --no-build           use the binaries already in target/release
@@ -207,7 +208,7 @@ start_node() {
       ip netns exec "$ns_wan" "$bin/netem-relay" run --profile "$profile" --zenoh-config "$zc/relay.json5" \
         --stats-out "$out/relay-stats$s.json" --record "$out/relay$s.mcap" >"$out/relay$s.stdout" 2>"$out/relay$s.log" </dev/null & ;;
     console)
-      ip netns exec "$ns_con" "$bin/master-console" stream --source "$source_spec" --duration-s "$2" \
+      ip netns exec "$ns_con" "$bin/master-console" stream --source "$source_spec" --timing "$timing" --duration-s "$2" \
         --reset-after-estop-s "$reset_after" --zenoh-config "$zc/console.json5" \
         --record "$out/console$s.mcap" --stats-out "$out/console-stats$s.json" \
         >"$out/console$s.stdout" 2>"$out/console$s.log" </dev/null & ;;

@@ -1,8 +1,8 @@
 # Shared by deploy/local-session.sh and deploy/two-site.sh (sourced): the options both take,
 # their defaults, their checks and where their binaries come from.
 #
-#   session_defaults ROOT          sets duration out profile config source_spec reset_after
-#                                  build bin_dir report to their defaults
+#   session_defaults ROOT          sets duration out profile config source_spec timing
+#                                  reset_after build bin_dir report to their defaults
 #   session_option "$@"            takes one shared option from the front of "$@": returns 0
 #                                  and sets session_shift to the words it used, or returns 1
 #   session_check NAME             checks the values (NAME prefixes the errors) and makes
@@ -18,6 +18,7 @@ session_defaults() {
   profile="$1/configs/netem/default-session.toml"
   config="$1/configs/patient.toml"
   source_spec="scripted"
+  timing="rate"
   reset_after=2
   build=1
   bin_dir=""
@@ -32,6 +33,7 @@ session_option() {
     --profile) profile="$2" ;;
     --config) config="$2" ;;
     --source) source_spec="$2" ;;
+    --timing) timing="$2" ;;
     --reset-after) reset_after="$2" ;;
     --bin-dir) bin_dir="$2"; build=0 ;;
     --no-build) build=0; session_shift=1 ;;
@@ -48,6 +50,7 @@ session_check() {
   local name="$1"
   [[ "$duration" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "$name: --duration must be a number of seconds, got '$duration'" >&2; exit 2; }
   [[ "$reset_after" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "$name: --reset-after must be a number of seconds, got '$reset_after'" >&2; exit 2; }
+  [[ "$timing" == rate || "$timing" == recorded ]] || { echo "$name: --timing must be rate or recorded, got '$timing'" >&2; exit 2; }
   [[ -f "$profile" ]] || { echo "$name: profile '$profile' not found" >&2; exit 2; }
   [[ -f "$config" ]] || { echo "$name: patient config '$config' not found" >&2; exit 2; }
   # Nodes may run in another directory: the files they are given must not depend on this one.

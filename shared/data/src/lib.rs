@@ -5,6 +5,8 @@
 //! - [`compass`]: the COMPASS/DESK kinematics loader;
 //! - [`labels`]: COMPASS motion-primitive label files, per-frame and per-arm labels;
 //! - [`console_csv`]: recorded surgeon-console sessions (dVTrainer CSV);
+//! - [`jigsaws`]: JIGSAWS da Vinci kinematics of real surgeons with COMPASS MP labels and
+//!   JIGSAWS gestures, in the data set's own MP vocabulary;
 //! - [`netfi_log`]: the same sessions as the study's network emulator logged them (LZ4
 //!   packet log with receive times);
 //! - [`dataset`]: a data set of trials: LOSO folds, per-MP segments, slerp resampling, K11
@@ -28,6 +30,7 @@ pub mod console_csv;
 pub mod dataset;
 pub mod durations;
 pub mod interpolation;
+pub mod jigsaws;
 pub mod labels;
 pub mod netfi_log;
 pub mod sampler;

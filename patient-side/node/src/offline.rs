@@ -20,13 +20,16 @@ use teleop_node::progress::ProgressBar;
 #[derive(Args)]
 pub struct DataArgs {
     /// Data set: a directory in the COMPASS layout (kinematics/, optional motion_primitives/
-    /// and manifest.json), or recorded console sessions: `console-csv:FILE_OR_DIR` (the
+    /// and manifest.json); `jigsaws:ROOT[:TASK]`, JIGSAWS da Vinci kinematics of real surgeons
+    /// with COMPASS labels (ROOT holds jigsaws/ and compass/, as ../shared/data/real; TASK
+    /// one of Suturing, Needle_Passing, Knot_Tying; pooled deviation only for now); or
+    /// recorded console sessions: `console-csv:FILE_OR_DIR` (the
     /// dVTrainer CSV form) or `netfi-log:FILE_OR_DIR` (the study's network-emulator packet
     /// log, LZ4, with receive times). Sessions stream at their own recorded times (`eval
     /// --timing`), units converted by --console-config. Trials without MP labels give the
     /// pooled deviation only. Default: a synthetic data set generated into
     /// OUT/synthetic-data (labelled synthetic).
-    #[arg(long, value_name = "DIR|console-csv:PATH|netfi-log:PATH")]
+    #[arg(long, value_name = "DIR|jigsaws:ROOT[:TASK]|console-csv:PATH|netfi-log:PATH")]
     data: Option<PathBuf>,
     /// Console configuration whose `[console_csv]` table converts the console sessions' units,
     /// of both forms (configs/console.toml; default: its documented defaults).
@@ -85,10 +88,25 @@ impl DataArgs {
     }
 }
 
-/// `--data`: a COMPASS directory, or `console-csv:PATH` / `netfi-log:PATH` (recorded
-/// console sessions).
+/// The prefix of `--data` that names a JIGSAWS set with COMPASS labels.
+const JIGSAWS_PREFIX: &str = "jigsaws:";
+
+/// `--data`: a COMPASS directory, `jigsaws:ROOT[:TASK]` (real surgeons), or
+/// `console-csv:PATH` / `netfi-log:PATH` (recorded console sessions).
 fn load_dataset(root: &std::path::Path, console_config: Option<&std::path::Path>) -> Result<Dataset> {
     let text = root.to_string_lossy();
+    if let Some(spec) = text.strip_prefix(JIGSAWS_PREFIX) {
+        // `jigsaws:ROOT[:TASK]`; a task name has no `:` and no `/`.
+        let (path, task) = match spec.rsplit_once(':') {
+            Some((p, t)) if !t.contains('/') => (p, Some(t)),
+            _ => (spec, None),
+        };
+        let set = teleop_data::jigsaws::load_jigsaws(std::path::Path::new(path), task)
+            .with_context(|| format!("loading JIGSAWS at {path}"))?;
+        let ds = Dataset::from_jigsaws(set);
+        ds.load_notes.iter().for_each(|n| tracing::warn!("{n}"));
+        return Ok(ds);
+    }
     let Some((format, path)) = ConsoleFormat::split_spec(&text) else {
         return Dataset::load(root).with_context(|| format!("loading the data set at {}", root.display()));
     };

@@ -293,6 +293,50 @@ impl Dataset {
         Ok(Dataset { root: path.into(), trials, manifest, load_notes })
     }
 
+    /// A JIGSAWS set ([`crate::jigsaws`]) as a data set of unlabelled trials: subjects are
+    /// COMPASS's `Sxx` (one per surgeon; tasks apart, `Suturing_S02`), trial numbers the
+    /// super-trials, so [`Dataset::loso_folds`] leaves one super-trial out as JIGSAWS's
+    /// LOSO does. The MP labels of its own vocabulary are not carried yet (the recognizer and
+    /// the per-MP tables take the peg transfer's); the load notes say so.
+    pub fn from_jigsaws(set: crate::jigsaws::JigsawsSet) -> Dataset {
+        let mut manifest = Manifest::default();
+        let trials = set
+            .trials
+            .into_iter()
+            .map(|t| {
+                let subject = format!("{}_{}", t.task, t.subject);
+                if let Some(skill) = t.skill {
+                    manifest.skills.insert(subject.clone(), skill);
+                }
+                Trial {
+                    subject,
+                    trial: t.trial,
+                    kinematics: t.kinematics,
+                    labels: None,
+                    outcomes: None,
+                    skill: t.skill,
+                    send_times_s: None,
+                }
+            })
+            .collect();
+        let c = set.counts;
+        let load_notes = vec![
+            format!(
+                "{}: skipped {} label files without kinematics and {} kinematics files without labels; {} same-hand MP pairs kept their first, {} object MPs no hand held were dropped",
+                set.root.display(),
+                c.skipped_no_kinematics,
+                c.skipped_no_labels,
+                c.same_hand_conflicts,
+                c.unheld_object_mps
+            ),
+            format!(
+                "the data set's {} MP labels are not used yet: pooled deviation only (issue 33: the MP vocabulary from the data)",
+                set.vocabulary.len()
+            ),
+        ];
+        Dataset { root: set.root, trials, manifest, load_notes }
+    }
+
     pub fn subjects(&self) -> Vec<String> {
         self.trials.iter().map(|t| t.subject.clone()).collect::<BTreeSet<_>>().into_iter().collect()
     }
@@ -481,6 +525,49 @@ fn read_manifest(path: &Path) -> Result<Option<Manifest>, DataError> {
 mod tests {
     use super::*;
     use nalgebra::UnitQuaternion;
+
+    #[test]
+    fn a_jigsaws_set_leaves_one_super_trial_out_per_fold() {
+        use crate::jigsaws::{JigsawsCounts, JigsawsSet, JigsawsTrial};
+        let trial = |task: &str, surgeon: char, n: u32| JigsawsTrial {
+            task: task.into(),
+            name: format!("{task}_{surgeon}{n:03}"),
+            surgeon,
+            subject: format!("S{:02}", surgeon as u8 - b'A' + 1),
+            trial: n,
+            skill: Some(Skill::Expert),
+            global_rating: None,
+            kinematics: KinematicsTrial {
+                name: String::new(),
+                rate_hz: 30.0,
+                frames: vec![[ArmPose::identity(); 2]; 4],
+            },
+            mp: vec![[None; 2]; 4],
+            gestures: vec![None; 4],
+        };
+        let set = JigsawsSet {
+            root: "real".into(),
+            trials: vec![
+                trial("Suturing", 'B', 1),
+                trial("Suturing", 'B', 2),
+                trial("Knot_Tying", 'B', 1),
+                trial("Suturing", 'C', 2),
+            ],
+            vocabulary: vec!["Grasp(Grasper, Needle)".into()],
+            counts: JigsawsCounts { skipped_no_labels: 3, ..JigsawsCounts::default() },
+        };
+        let ds = Dataset::from_jigsaws(set);
+        assert_eq!(ds.subjects(), ["Knot_Tying_S02", "Suturing_S02", "Suturing_S03"]);
+        let folds = ds.loso_folds();
+        assert_eq!(
+            folds.iter().map(|f| (f.held_out_trial, f.test.clone())).collect::<Vec<_>>(),
+            [(1, vec![0, 2]), (2, vec![1, 3])]
+        );
+        assert!(!ds.manifest.synthetic && ds.manifest.skills["Suturing_S03"] == Skill::Expert);
+        assert!(
+            ds.load_notes[0].contains("3 kinematics files without labels") && ds.load_notes[1].contains("1 MP labels")
+        );
+    }
 
     #[test]
     fn trial_names() {

@@ -104,7 +104,11 @@ fn eval_all_writes_every_table_and_figure_and_names_the_data_set() {
 
     // Every run of the recorded trial is an MCAP with executed and intended poses and modes.
     let recs: Vec<_> = std::fs::read_dir(out.join("recordings")).unwrap().map(|e| e.unwrap().path()).collect();
-    assert_eq!(recs.len(), 2 * (17 + 7), "per protocol, Fig. 7's 17 runs and Table II's 7: {recs:?}");
+    assert_eq!(
+        recs.len(),
+        2 * (20 + 7),
+        "per protocol, Fig. 7's 20 runs (4 methods on 5 networks) and Table II's 7: {recs:?}"
+    );
     let table2 = recs.iter().find(|p| p.to_string_lossy().contains("live_table2_loss-25+exp50ms_median.mcap")).unwrap();
     let rec = teleop_record::read_recording(table2).unwrap();
     let n = |topic: &str| rec.on_topic(topic).count();
@@ -252,8 +256,8 @@ fn eval_takes_compass_trials_without_labels() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let fig7 = std::fs::read_to_string(out_dir.join("fig7.csv")).unwrap();
     let pooled: Vec<&str> = fig7.lines().filter(|l| l.contains("\"all MPs\"")).collect();
-    assert_eq!(pooled.len(), 2 * 17, "one pooled row per protocol, network and method:\n{fig7}");
-    assert!(fig7.lines().count() == 2 * 17 + 1, "no per-MP rows without labels:\n{fig7}");
+    assert_eq!(pooled.len(), 2 * 20, "one pooled row per protocol, network and method:\n{fig7}");
+    assert!(fig7.lines().count() == 2 * 20 + 1, "no per-MP rows without labels:\n{fig7}");
     assert!(pooled.iter().all(|l| l.split(',').nth(6).is_some_and(|seg| seg.parse::<u64>().unwrap() > 0)), "{fig7}");
 }
 

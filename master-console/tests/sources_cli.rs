@@ -105,18 +105,12 @@ fn record_inspect_and_replay_an_mcap() {
 /// and is refused.
 #[test]
 fn stream_at_recorded_times_keeps_a_logs_bunching() {
-    use teleop_data::netfi_log::{netfi_records_from_csv, write_netfi_log};
+    use teleop_data::netfi_log::{deliver_in_slots, netfi_records_from_csv, write_netfi_log};
     let dir = tempfile::tempdir().unwrap();
     let scale = teleop_data::console_csv::ConsoleCsvScale::default();
     let csv = teleop_data::synthetic::console_session_csv(3.0, 400.0, 4, &scale).unwrap();
     let mut records = netfi_records_from_csv(&csv, std::path::Path::new("synthetic.csv")).unwrap();
-    let (slot_ns, mut slot_end, mut in_slot) = (10_000_000u64, 0u64, 0u64);
-    for r in &mut records {
-        let end = r.time_ns.div_ceil(slot_ns) * slot_ns;
-        in_slot = if end == slot_end { in_slot + 1 } else { 0 };
-        slot_end = end;
-        r.time_ns = end + in_slot * 20_000;
-    }
+    deliver_in_slots(&mut records, 10_000_000, 20_000);
     let first_ns = records[0].time_ns;
     let within_2_s = records.iter().filter(|r| r.time_ns - first_ns <= 2_000_000_000).count();
     let log = dir.path().join("synthetic-bunched.bin");

@@ -181,19 +181,12 @@ fn pooled_rmse_mm(fig7: &str, network: &str, method: &str) -> f64 {
 /// bunching, and with it the false triggers.
 #[test]
 fn eval_streams_a_bunched_packet_log_at_its_recorded_times() {
-    use teleop_data::netfi_log::{netfi_records_from_csv, write_netfi_log};
+    use teleop_data::netfi_log::{deliver_in_slots, netfi_records_from_csv, write_netfi_log};
     let dir = tempfile::tempdir().unwrap();
     let scale = teleop_data::console_csv::ConsoleCsvScale::default();
     let csv = teleop_data::synthetic::console_session_csv(20.0, 500.0, 3, &scale).unwrap();
     let mut records = netfi_records_from_csv(&csv, Path::new("synthetic.csv")).unwrap();
-    let slot_ns = 6_000_000;
-    let (mut slot_end, mut in_slot) = (0u64, 0u64);
-    for r in &mut records {
-        let end = r.time_ns.div_ceil(slot_ns) * slot_ns;
-        in_slot = if end == slot_end { in_slot + 1 } else { 0 };
-        slot_end = end;
-        r.time_ns = end + in_slot * 20_000;
-    }
+    deliver_in_slots(&mut records, 6_000_000, 20_000);
     let log = dir.path().join("synthetic-bunched.bin");
     std::fs::write(&log, write_netfi_log(&records).unwrap()).unwrap();
     let run = |timing: &str| {

@@ -287,6 +287,19 @@ pub fn netfi_records_from_csv(text: &str, path: &Path) -> Result<Vec<NetfiRecord
     Ok(records)
 }
 
+/// Re-times `records` as a shared medium delivering in slots would (SYNTHETIC timing, for
+/// tests and demonstrations): each record arrives at the end of the `slot_ns` period it was
+/// received in, the records of one slot `spacing_ns` apart.
+pub fn deliver_in_slots(records: &mut [NetfiRecord], slot_ns: u64, spacing_ns: u64) {
+    let (mut slot_end, mut in_slot) = (0u64, 0u64);
+    for r in records {
+        let end = r.time_ns.div_ceil(slot_ns.max(1)) * slot_ns.max(1);
+        in_slot = if end == slot_end { in_slot + 1 } else { 0 };
+        slot_end = end;
+        r.time_ns = end + in_slot * spacing_ns;
+    }
+}
+
 /// One console packet as logged, in counts (see [`write_netfi_log`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct NetfiRecord {
@@ -375,6 +388,14 @@ mod tests {
         let p = log.session.packets[0];
         assert!((p.delta_position_m[0] - Vector3::new(-3e-5, 0.0, 4e-5)).norm() < 1e-15);
         assert_eq!(p.delta_position_m[1], Vector3::zeros());
+    }
+
+    #[test]
+    fn slots_deliver_their_records_together_at_their_end() {
+        let mut records: Vec<NetfiRecord> = [1, 3, 5, 6, 7, 13].iter().map(|&ms| record(0, ms * 1_000_000)).collect();
+        deliver_in_slots(&mut records, 6_000_000, 20_000);
+        let times: Vec<u64> = records.iter().map(|r| r.time_ns / 1_000).collect();
+        assert_eq!(times, [6_000, 6_020, 6_040, 6_060, 12_000, 18_000]);
     }
 
     #[test]

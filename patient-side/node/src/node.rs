@@ -174,8 +174,8 @@ pub fn run(opts: NodeOptions, stop: Arc<AtomicBool>) -> Result<Value> {
     let (counters, robot_timing) = join_threads(threads, inputs, session)?;
     let mut summary = summary_json(&opts, &outcome, &counters, &sh, &recording);
     summary["loop_timing"] = json!({
-        "control": outcome.timing.summary(),
-        "control_long_term_first_s": outcome.long_term_first_s.summary(),
+        "control": outcome.tally.timing.summary(),
+        "control_long_term_first_s": outcome.tally.long_term_first_s.summary(),
         "robot_pd": robot_timing.summary(),
     });
     summary["planner_thread"] = json!({"outcome": outcome.planner, "requests_undelivered": outcome.plans_undelivered});

@@ -72,6 +72,9 @@ impl DataArgs {
             }
         };
         let mut ds = load_dataset(&root, self.console_config.as_deref())?;
+        for note in &ds.load_notes {
+            tracing::warn!("{note}");
+        }
         if let Some(n) = self.max_trials {
             if n == 0 {
                 return Err(anyhow!("--max-trials must be at least 1"));
@@ -103,9 +106,7 @@ fn load_dataset(root: &std::path::Path, console_config: Option<&std::path::Path>
         };
         let set = teleop_data::jigsaws::load_jigsaws(std::path::Path::new(path), task)
             .with_context(|| format!("loading JIGSAWS at {path}"))?;
-        let ds = Dataset::from_jigsaws(set);
-        ds.load_notes.iter().for_each(|n| tracing::warn!("{n}"));
-        return Ok(ds);
+        return Ok(Dataset::from_jigsaws(set));
     }
     let Some((format, path)) = ConsoleFormat::split_spec(&text) else {
         return Dataset::load(root).with_context(|| format!("loading the data set at {}", root.display()));
@@ -123,12 +124,8 @@ fn load_dataset(root: &std::path::Path, console_config: Option<&std::path::Path>
             c.console_csv
         }
     };
-    let ds = Dataset::load_console_sessions(std::path::Path::new(path), format, &scale)
-        .with_context(|| format!("loading console sessions at {path}"))?;
-    for note in &ds.load_notes {
-        tracing::warn!("{note}");
-    }
-    Ok(ds)
+    Dataset::load_console_sessions(std::path::Path::new(path), format, &scale)
+        .with_context(|| format!("loading console sessions at {path}"))
 }
 
 /// Which model `train` makes.

@@ -124,7 +124,8 @@ pub struct ConsoleSession {
     pub start_unix_s: f64,
 }
 
-const COLUMNS: [&str; 17] = [
+/// The CSV form's columns, in the order `write_console_csv` writes them.
+pub(crate) const COLUMNS: [&str; 17] = [
     "time_stamp",
     "sequence_number",
     "pos0_x",

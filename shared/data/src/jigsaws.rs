@@ -364,13 +364,13 @@ fn load_task(
         labelled.insert(format!("{name}.txt"));
         let kin_path = kin_dir.join(format!("{name}.txt"));
         let kinematics = match kin_path.is_file() {
-            true => parse_jigsaws_kinematics(&read(&kin_path)?, &kin_path)?,
-            false => KinematicsTrial { name: name.clone(), rate_hz: COMPASS_RATE_HZ, frames: Vec::new() },
+            true => Some(parse_jigsaws_kinematics(&read(&kin_path)?, &kin_path)?),
+            false => None,
         };
-        if kinematics.frames.is_empty() {
+        let Some(kinematics) = kinematics.filter(|k| !k.frames.is_empty()) else {
             counts.skipped_no_kinematics += 1;
             continue;
-        }
+        };
         let n = kinematics.frames.len();
         let labels = per_frame_labels(&parse_compass_labels(&read(label_path)?, label_path)?, n, label_path, counts)?;
         let gesture_path = jig.join("transcriptions").join(format!("{name}.txt"));

@@ -44,7 +44,7 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use crate::compass::DataError;
-use crate::console_csv::{ConsoleCsvScale, ConsolePacket, ConsoleSession, MAX_DEVICE_COUNT};
+use crate::console_csv::{ConsoleCsvScale, ConsolePacket, ConsoleSession, COLUMNS, MAX_DEVICE_COUNT};
 use teleop_protocol::wire::ARM_COUNT;
 
 /// Bytes of a record's header: receive time, payload length, dropped flag.
@@ -169,8 +169,8 @@ pub fn parse_netfi_records(mut r: impl Read, path: &Path, scale: &ConsoleCsvScal
     let mut offset = 0u64;
     let mut header = [0u8; RECORD_HEADER_BYTES];
     loop {
-        let record = counts.records + 1;
-        let err = |message: String| DataError::Record { path: path.into(), record, offset, message };
+        let (record, at) = (counts.records + 1, offset);
+        let err = move |message: String| DataError::Record { path: path.into(), record, offset: at, message };
         let more = read_record_part(&mut r, &mut header).map_err(|e| err(format!("header: {e}")))?;
         if !more {
             break;
@@ -183,17 +183,12 @@ pub fn parse_netfi_records(mut r: impl Read, path: &Path, scale: &ConsoleCsvScal
             return Err(err(format!("the stream ends before the payload of {len} bytes")));
         }
         counts.records += 1;
-        let Ok(bytes) = <[u8; CONSOLE_PAYLOAD_BYTES]>::try_from(payload.as_slice()) else {
+        offset += (RECORD_HEADER_BYTES + len) as u64;
+        let raw = <[u8; CONSOLE_PAYLOAD_BYTES]>::try_from(payload.as_slice()).ok().map(|b| RawPacket::decode(&b));
+        let Some(raw) = raw.filter(|p| p.packet_type == CONSOLE_PACKET_TYPE) else {
             counts.skipped_other += 1;
-            offset += (RECORD_HEADER_BYTES + len) as u64;
             continue;
         };
-        let raw = RawPacket::decode(&bytes);
-        if raw.packet_type != CONSOLE_PACKET_TYPE {
-            counts.skipped_other += 1;
-            offset += (RECORD_HEADER_BYTES + len) as u64;
-            continue;
-        }
         if time_ns < last_ns {
             return Err(err(format!("the receive time goes back by {} ns", last_ns - time_ns)));
         }
@@ -208,7 +203,6 @@ pub fn parse_netfi_records(mut r: impl Read, path: &Path, scale: &ConsoleCsvScal
         }
         last_seq = Some(raw.seq);
         packets.push(raw.to_packet((time_ns - origin_ns) as f64 * 1e-9, scale).map_err(err)?);
-        offset += (RECORD_HEADER_BYTES + len) as u64;
     }
     let Some(t0_ns) = t0_ns else {
         return Err(DataError::Empty { path: path.into() });
@@ -252,12 +246,12 @@ pub fn netfi_records_from_csv(text: &str, path: &Path) -> Result<Vec<NetfiRecord
             message: format!("missing column `{name}`"),
         })
     };
-    let axes = ["x", "y", "z"];
-    let pos: Vec<usize> =
-        (0..ARM_COUNT * 3).map(|i| col(&format!("pos{}_{}", i / 3, axes[i % 3]))).collect::<Result<_, _>>()?;
-    let rot: Vec<usize> =
-        (0..ARM_COUNT * 3).map(|i| col(&format!("rot{}_{}", i / 3, axes[i % 3]))).collect::<Result<_, _>>()?;
-    let (time, grasp, pedal) = (col("time_stamp")?, [col("grasper0")?, col("grasper1")?], col("pedal")?);
+    // The CSV form's columns (`console_csv::COLUMNS`): time, sequence, per arm three position
+    // and three rotation increments, the two graspers, the pedal.
+    let name = |k: usize| col(COLUMNS[k]);
+    let pos: Vec<usize> = (0..ARM_COUNT * 3).map(|i| name(2 + 6 * (i / 3) + i % 3)).collect::<Result<_, _>>()?;
+    let rot: Vec<usize> = (0..ARM_COUNT * 3).map(|i| name(5 + 6 * (i / 3) + i % 3)).collect::<Result<_, _>>()?;
+    let (time, grasp, pedal) = (name(0)?, [name(14)?, name(15)?], name(16)?);
     let mut records = Vec::new();
     for (idx, line) in lines.filter(|(_, l)| !l.trim().is_empty()) {
         let fields: Vec<&str> = line.split(',').map(str::trim).collect();

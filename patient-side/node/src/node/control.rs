@@ -30,14 +30,10 @@ impl TransitionLog {
     }
 }
 
-/// What the control loop leaves for the summary.
-pub(super) struct LoopOutcome {
-    pub(super) patient: PatientLoop,
-    pub(super) start_ns: u64,
-    pub(super) end_ns: u64,
+/// What the control loop counts while it runs, for the summary: [`Live`] fills it and
+/// [`LoopOutcome`] hands it on.
+pub(super) struct LoopTally {
     pub(super) transitions: TransitionLog,
-    /// Resident memory when the control loop started, KiB (Linux; `None` elsewhere).
-    pub(super) rss_kb_start: Option<u64>,
     pub(super) mode_events_undelivered: u64,
     /// Long-Term Recovery episodes begun, and the last one's end record (plan, safe state).
     pub(super) long_term_episodes: u64,
@@ -46,6 +42,29 @@ pub(super) struct LoopOutcome {
     pub(super) timing: LoopTiming,
     /// The same in the first second of each Long-Term Recovery (the plan is being made).
     pub(super) long_term_first_s: FirstSecond,
+}
+
+impl LoopTally {
+    fn new(period_ns: u64) -> Self {
+        Self {
+            transitions: TransitionLog::default(),
+            mode_events_undelivered: 0,
+            long_term_episodes: 0,
+            long_term_last: None,
+            timing: LoopTiming::new(period_ns),
+            long_term_first_s: FirstSecond::new(period_ns),
+        }
+    }
+}
+
+/// What the control loop leaves for the summary.
+pub(super) struct LoopOutcome {
+    pub(super) patient: PatientLoop,
+    pub(super) start_ns: u64,
+    pub(super) end_ns: u64,
+    /// Resident memory when the control loop started, KiB (Linux; `None` elsewhere).
+    pub(super) rss_kb_start: Option<u64>,
+    pub(super) tally: LoopTally,
     /// The planner thread's work, and the requests it could not take.
     pub(super) planner: PlanWorkerOutcome,
     pub(super) plans_undelivered: u64,
@@ -115,18 +134,13 @@ pub(super) fn control_loop(
         next_ns: start_ns,
         first: true,
         deadline_ns: opts.duration_s.map(|d| start_ns + (d * 1e9) as u64),
-        timing: LoopTiming::new(period_ns),
         start_ns,
-        transitions: TransitionLog::default(),
-        mode_events_undelivered: 0,
-        long_term_episodes: 0,
-        long_term_last: None,
+        tally: LoopTally::new(period_ns),
         fault_log: RateLimiter::new(1_000_000_000),
         last_monitor_record_ns: 0,
         planner,
         tick_started_ns: start_ns,
         long_term_since_ns: None,
-        long_term_first_s: FirstSecond::new(period_ns),
     };
     let rss_kb_start = rss_kb();
     runtime::run(&mut patient, &mut live);
@@ -139,13 +153,8 @@ pub(super) fn control_loop(
         patient,
         start_ns,
         end_ns: clock.now_ns(),
-        transitions: live.transitions,
         rss_kb_start,
-        mode_events_undelivered: live.mode_events_undelivered,
-        long_term_episodes: live.long_term_episodes,
-        long_term_last: live.long_term_last,
-        timing: live.timing,
-        long_term_first_s: live.long_term_first_s,
+        tally: live.tally,
         planner,
         plans_undelivered,
     }
@@ -167,19 +176,14 @@ pub(super) struct Live<'a> {
     pub(super) next_ns: u64,
     pub(super) first: bool,
     pub(super) deadline_ns: Option<u64>,
-    pub(super) timing: LoopTiming,
     pub(super) start_ns: u64,
-    pub(super) transitions: TransitionLog,
-    pub(super) mode_events_undelivered: u64,
-    pub(super) long_term_episodes: u64,
-    pub(super) long_term_last: Option<Value>,
+    pub(super) tally: LoopTally,
     pub(super) fault_log: RateLimiter,
     pub(super) last_monitor_record_ns: u64,
     pub(super) planner: PlanWorker,
     /// When the current tick began (its `now`), for its duration.
     pub(super) tick_started_ns: u64,
     pub(super) long_term_since_ns: Option<u64>,
-    pub(super) long_term_first_s: FirstSecond,
 }
 
 impl LoopIo for Live<'_> {
@@ -192,9 +196,9 @@ impl LoopIo for Live<'_> {
             return None;
         }
         let now = self.clock.now_ns();
-        self.timing.woke(self.next_ns, now);
+        self.tally.timing.woke(self.next_ns, now);
         if self.in_long_term_first_s(now) {
-            self.long_term_first_s.timing.woke(self.next_ns, now);
+            self.tally.long_term_first_s.timing.woke(self.next_ns, now);
         }
         self.tick_started_ns = now;
         self.next_ns += self.period_ns;
@@ -274,11 +278,11 @@ impl Live<'_> {
     pub(super) fn time_long_term(&mut self, now: u64, tick: &TickOutput) {
         if tick.step.transitions.iter().any(|t| t.to == Mode::LongTermRecovery) {
             self.long_term_since_ns = Some(now);
-            self.long_term_first_s.episodes += 1;
+            self.tally.long_term_first_s.episodes += 1;
         }
         if self.in_long_term_first_s(now) {
             let tick_us = self.clock.now_ns().saturating_sub(self.tick_started_ns) as f64 / 1e3;
-            let w = &mut self.long_term_first_s;
+            let w = &mut self.tally.long_term_first_s;
             w.max_tick_us = w.max_tick_us.max(tick_us);
         }
     }
@@ -324,7 +328,7 @@ impl Live<'_> {
     /// recorded and logged (short-term excursions at debug level).
     pub(super) fn publish_transitions(&mut self, tick: &TickOutput, now: u64) {
         for t in &tick.step.transitions {
-            let event_seq = self.transitions.push(*t);
+            let event_seq = self.tally.transitions.push(*t);
             let ev = ModeEvent {
                 session_id: self.session_id,
                 event_seq,
@@ -335,7 +339,7 @@ impl Live<'_> {
                 head_seq: t.head_seq.unwrap_or(0),
             };
             if self.mode_tx.send(ev).is_err() {
-                self.mode_events_undelivered += 1;
+                self.tally.mode_events_undelivered += 1;
             }
             self.recording.send(&records::PATIENT_MODE_EVENT, now, mode_event_record(t, event_seq));
             let t_s = (t.time_ns - self.start_ns) as f64 / 1e9;
@@ -359,7 +363,7 @@ impl Live<'_> {
             p.steps.iter().map(|s| format!("{} (arm {}, {})", s.mp, s.arm, s.model)).collect::<Vec<_>>().join(" > ")
         });
         if began {
-            self.long_term_episodes += 1;
+            self.tally.long_term_episodes += 1;
             let fallback = plan.as_ref().and_then(|p| p.fallback_reason.clone());
             tracing::info!(plan = %steps, fallback = ?fallback, "long-term recovery: plan");
             self.recording.send(&records::LONG_TERM, now, json!({"event": "plan", "plan": plan}));
@@ -377,7 +381,7 @@ impl Live<'_> {
                 "plan": plan,
             });
             self.recording.send(&records::LONG_TERM, now, end.clone());
-            self.long_term_last = Some(end);
+            self.tally.long_term_last = Some(end);
         }
     }
 }

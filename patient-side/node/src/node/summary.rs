@@ -25,10 +25,10 @@ pub(super) fn rss_kb() -> Option<u64> {
 /// (each criterion, from the measured poses) and plan (MPs, model per MP, time to the safe
 /// state).
 pub(super) fn long_term_summary(opts: &NodeOptions, o: &LoopOutcome) -> Value {
-    let last = o.long_term_last.as_ref();
+    let last = o.tally.long_term_last.as_ref();
     json!({
         "kind": opts.config.long_term.kind.name,
-        "episodes": o.long_term_episodes,
+        "episodes": o.tally.long_term_episodes,
         "safe_state_reached": last.map(|l| l["safe_state_reached"].clone()),
         "safe_state": last.map(|l| l["safe_state"].clone()),
         "time_to_safe_state_s": last.map(|l| l["time_to_safe_state_s"].clone()),
@@ -48,7 +48,7 @@ pub(super) fn summary_json(
     let time_in_mode = controller.time_in_mode_ns(o.end_ns);
     let visited: Vec<&str> = Mode::ALL
         .iter()
-        .filter(|m| **m == Mode::Teleoperation || o.transitions.visited[**m as usize])
+        .filter(|m| **m == Mode::Teleoperation || o.tally.transitions.visited[**m as usize])
         .map(|m| m.name())
         .collect();
     json!({
@@ -58,8 +58,8 @@ pub(super) fn summary_json(
         "final_mode": controller.mode().name(),
         "modes_visited": visited,
         "time_in_mode_s": Mode::ALL.iter().map(|m| (m.name().to_string(), json!(time_in_mode[*m as usize] as f64 / 1e9))).collect::<serde_json::Map<_, _>>(),
-        "mode_transitions_total": o.transitions.total,
-        "mode_transitions": o.transitions.recent.iter().map(|(t, seq)| json!({
+        "mode_transitions_total": o.tally.transitions.total,
+        "mode_transitions": o.tally.transitions.recent.iter().map(|(t, seq)| json!({
             "event_seq": seq,
             "time_s": (t.time_ns.saturating_sub(o.start_ns)) as f64 / 1e9,
             "from": t.from.name(), "to": t.to.name(), "reason": format!("{:?}", t.reason), "head_seq": t.head_seq,
@@ -69,7 +69,7 @@ pub(super) fn summary_json(
         "requests_refused": tc.requests_refused,
         "inputs_undelivered": tc.inputs_undelivered,
         "feedback_publish_failed": tc.feedback_failed,
-        "mode_events_publish_failed": tc.mode_events_failed + o.mode_events_undelivered,
+        "mode_events_publish_failed": tc.mode_events_failed + o.tally.mode_events_undelivered,
         "records_dropped": recording.dropped(),
         "resets_received": o.patient.request_counters().resets_received,
         "requests_repeated": o.patient.request_counters().repeated,

@@ -21,13 +21,14 @@ use std::time::Instant;
 
 use netem::profile::{DelayConfig, DelayModelKind, LossConfig, Profile};
 use serde::Serialize;
-use teleop_data::dataset::{command_axis_maxima, Dataset};
+use teleop_data::dataset::{command_axis_maxima, Dataset, Fold};
 use teleop_protocol::pose::COMMAND_AXES;
 use teleop_protocol::wire::ARM_COUNT;
 
 use crate::detection::{CycleCounts, DetectionCounts};
 use crate::horizon_feed::HorizonSource;
 use crate::path::{path_deviation, ErrorSums, PathDeviation};
+use crate::predictor_tuning::{tune_predictor, PredictorTuning, ReplayMemo, TunedConstant, TuningSetup};
 use crate::protocol::StreamSpec;
 use crate::session::{run_session, SessionOptions, TimerTracePoint};
 use crate::stream::{Delivery, TrialStream};
@@ -37,7 +38,7 @@ use crate::tuning::{
 };
 use patient_core::monitor::MonitorConfig;
 use patient_core::timer::AdaptiveTimerConfig;
-use patient_stack::config::{MedianCSigmaConfig, PatientConfig, TimerConfig};
+use patient_stack::config::{MedianCSigmaConfig, PatientConfig, PredictorConfig, TimerConfig};
 use patient_stack::registry::{self, ShortTermKind, TimerKind};
 
 /// A loss profile of Fig. 7.
@@ -104,8 +105,10 @@ pub struct EvalPlan {
     /// so recovery must not hurt; late and bunched packets still trigger it).
     pub fig7_predictors: Vec<&'static ShortTermKind>,
     pub loss_profiles: Vec<NamedProfile>,
-    /// Predictor used in Table II.
-    pub table2_predictor: &'static ShortTermKind,
+    /// Predictors Table II runs its timers under: the first gives the `table2` cells (and Fig.
+    /// 8), each further one the cells of [`table2_experiment`] (a horizon kind only in the folds
+    /// with a model, as in Fig. 7).
+    pub table2_predictors: Vec<&'static ShortTermKind>,
     /// Release Table II's delayed packets in order ([`table2_profile`]).
     pub table2_in_order: bool,
     pub base: PatientConfig,
@@ -124,6 +127,10 @@ pub struct EvalPlan {
     /// by kind name and the held-out trial number of their fold; a trial whose fold has no
     /// model runs no row of that kind.
     pub horizon_sources: BTreeMap<(String, u32), HorizonSource>,
+    /// Tune every predictor's constants per fold on its training trials
+    /// ([`crate::predictor_tuning`]); false runs `base`'s constants everywhere (the numbers
+    /// before tuning, for comparison).
+    pub tune_predictors: bool,
 }
 
 /// One cell of a results table, pooled over trials.
@@ -186,6 +193,8 @@ pub struct FoldInfo {
     pub tuning: TuningResult,
     /// Median + c·σ's `c` (as `c1`).
     pub median_c_sigma: TuningResult,
+    /// Each predictor kind's constants tuned on the fold's training trials.
+    pub predictors: Vec<PredictorTuning>,
 }
 
 /// The timer constants of one fold.
@@ -248,6 +257,16 @@ const TUNING_SEED_STREAM: usize = 99;
 /// whatever the trial index (`network_seed` spreads trials by 100 per stream).
 const TUNING_SEED_OFFSET: u64 = 1 << 40;
 
+/// The experiment name of Table II's cells under the `index`-th of
+/// [`EvalPlan::table2_predictors`]: `table2` for the first, `table2:<kind>` for the others.
+pub fn table2_experiment(index: usize, kind: &ShortTermKind) -> String {
+    if index == 0 {
+        "table2".into()
+    } else {
+        format!("table2:{}", kind.name)
+    }
+}
+
 /// Table II's network (paper §V-B): the Fig. 7 profile of this loss rate, plus 50 ms
 /// exponential delay ([`table2_profile`]).
 pub const TABLE2_TARGET_LOSS: f64 = 0.25;
@@ -304,6 +323,138 @@ pub fn table2_base_profile(plan_profiles: &[NamedProfile]) -> Profile {
     })
 }
 
+/// The timers' constants of one fold, tuned on its training trials' gaps (`phase1[t].1`). A
+/// fold without training trials (a data set of one trial number) keeps the configured
+/// constants: tuning on its test trials would score them on their own data.
+fn tune_fold_timers(
+    f: &Fold,
+    phase1: &[([[f64; COMMAND_AXES]; ARM_COUNT], Vec<GapRecord>)],
+    plan: &EvalPlan,
+    period_ns: u64,
+) -> (FoldInfo, FoldTimers) {
+    let train = &f.train;
+    let mut maxima = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
+    for &t in train.iter() {
+        for a in 0..ARM_COUNT {
+            for k in 0..COMMAND_AXES {
+                maxima[a][k] = maxima[a][k].max(phase1[t].0[a][k]);
+            }
+        }
+    }
+    let base = AdaptiveTimerConfig { axis_maxima: maxima, ..plan.base.timer.adaptive.clone() };
+    let gaps: Vec<GapRecord> = train.iter().flat_map(|&t| phase1[t].1.iter().copied()).collect();
+    let (tuning, c_sigma) = if train.is_empty() {
+        tracing::warn!(
+            held_out = f.held_out_trial,
+            "only one trial number in the data set: no training trials, so the timers keep their configured constants"
+        );
+        (
+            TuningResult::untuned(&base),
+            TuningResult { c1: plan.base.timer.median_c_sigma.c, ..TuningResult::untuned(&base) },
+        )
+    } else {
+        (tune_widening(&gaps, &base, &plan.grid, period_ns), tune_median_c_sigma(&gaps, &base, &plan.grid, period_ns))
+    };
+    let timers = FoldTimers {
+        tuned: AdaptiveTimerConfig { c1: tuning.c1, gamma: tuning.gamma, delta: tuning.delta, ..base.clone() },
+        untuned: base,
+        c_sigma: c_sigma.c1,
+    };
+    let info = FoldInfo {
+        held_out_trial: f.held_out_trial,
+        train_trials: f.train.len(),
+        test_trials: f.test.len(),
+        axis_maxima: maxima,
+        tuning,
+        median_c_sigma: c_sigma,
+        predictors: Vec::new(),
+    };
+    (info, timers)
+}
+
+/// The predictors' tuning replays ([`crate::predictor_tuning`]) on `profiles`, with network seeds
+/// of their own streams (offset like the timers' tuning seeds, so that no test run's losses
+/// are seen).
+pub fn tuning_setup(
+    stream: StreamSpec,
+    profiles: Vec<NamedProfile>,
+    base: &PatientConfig,
+    seed: u64,
+    threads: usize,
+) -> TuningSetup {
+    TuningSetup {
+        stream,
+        profiles,
+        seed_of: |seed, trial, profile| {
+            network_seed(seed, trial, TUNING_SEED_STREAM + 1 + profile).wrapping_add(TUNING_SEED_OFFSET)
+        },
+        seed,
+        t_max_ns: (base.controller.t_max_ms * 1e6) as u64,
+        threads,
+    }
+}
+
+/// Every predictor kind the plan runs, with its constants tuned on each fold's training trials
+/// ([`crate::predictor_tuning`]; the kinds without constants, and every kind when
+/// `plan.tune_predictors` is off or a fold has no training trials, keep `plan.base`'s).
+/// A horizon-driven kind's fallback Kalman filter takes the fold's tuned Kalman constants.
+/// Returns, per fold, the predictor configuration of each kind by name; records the choices
+/// in `infos`.
+fn tune_fold_predictors(
+    ds: &Dataset,
+    folds: &[Fold],
+    plan: &EvalPlan,
+    infos: &mut [FoldInfo],
+) -> Vec<BTreeMap<&'static str, PredictorConfig>> {
+    let mut kinds: Vec<&'static ShortTermKind> = Vec::new();
+    if plan.fig7 {
+        kinds.extend(plan.fig7_predictors.iter().copied());
+    }
+    if plan.table2 {
+        kinds.extend(plan.table2_predictors.iter().copied());
+    }
+    if kinds.iter().any(|k| k.horizon.is_some()) {
+        kinds.push(&registry::KALMAN);
+    }
+    // In the registry's order, so that a group two kinds share is tuned with the first.
+    kinds.sort_by_key(|k| registry::SHORT_TERM_KINDS.iter().position(|r| r.name == k.name));
+    kinds.dedup_by_key(|k| k.name);
+    let setup = tuning_setup(plan.stream, plan.loss_profiles.clone(), &plan.base, plan.seed, plan.threads);
+    let memo = ReplayMemo::default();
+    let mut out = Vec::new();
+    for (f, info) in folds.iter().zip(infos.iter_mut()) {
+        let mut by_kind: BTreeMap<&'static str, PredictorConfig> = BTreeMap::new();
+        for &kind in &kinds {
+            let base = PredictorConfig { short_term: kind, ..plan.base.predictor.clone() };
+            let known: Vec<TunedConstant> = info.predictors.iter().flat_map(|p| p.constants.iter().cloned()).collect();
+            let tuned = plan
+                .tune_predictors
+                .then(|| tune_predictor(ds, &f.train, (kind, &base), &known, &setup, &memo))
+                .flatten();
+            if let Some((cfg, t)) = tuned {
+                tracing::info!(
+                    held_out = f.held_out_trial,
+                    kind = kind.name,
+                    objective = t.objective,
+                    "predictor tuned"
+                );
+                info.predictors.push(t);
+                by_kind.insert(kind.name, cfg);
+            } else {
+                by_kind.insert(kind.name, base);
+            }
+        }
+        let kalman = by_kind.get(registry::KALMAN.name).map(|c| c.kalman.clone());
+        for cfg in by_kind.values_mut().filter(|c| c.short_term.horizon.is_some()) {
+            if let Some(k) = &kalman {
+                cfg.kalman = k.clone();
+            }
+        }
+        out.push(by_kind);
+    }
+    out
+}
+
 /// Runs the plan on the data set; `progress(done, total, trial name)` after each trial.
 pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, &str) + Sync)) -> EvalResults {
     let wall = Instant::now();
@@ -324,7 +475,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
         (maxima, gap_records(&stream, &d, &monitor_for(&stream, &plan.base), period_ns))
     });
 
-    // Phase 2: per fold (tuned in parallel).
+    // Phase 2: per fold, on its training trials only.
     let folds = ds.loso_folds();
     let mut fold_of_trial = vec![0usize; n];
     for (fi, f) in folds.iter().enumerate() {
@@ -332,45 +483,10 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
             fold_of_trial[t] = fi;
         }
     }
-    let tuned_folds: Vec<(FoldInfo, FoldTimers)> = parallel(folds.len(), plan.threads, |fi| {
-        let f = &folds[fi];
-        let train = if f.train.is_empty() {
-            tracing::warn!(
-                held_out = f.held_out_trial,
-                "only one trial number in the data set: the timers are tuned on its own test trials"
-            );
-            &f.test
-        } else {
-            &f.train
-        };
-        let mut maxima = [[0.0f64; COMMAND_AXES]; ARM_COUNT];
-        for &t in train {
-            for a in 0..ARM_COUNT {
-                for k in 0..COMMAND_AXES {
-                    maxima[a][k] = maxima[a][k].max(phase1[t].0[a][k]);
-                }
-            }
-        }
-        let base = AdaptiveTimerConfig { axis_maxima: maxima, ..plan.base.timer.adaptive.clone() };
-        let gaps: Vec<GapRecord> = train.iter().flat_map(|&t| phase1[t].1.iter().copied()).collect();
-        let tuning = tune_widening(&gaps, &base, &plan.grid, period_ns);
-        let c_sigma = tune_median_c_sigma(&gaps, &base, &plan.grid, period_ns);
-        let timers = FoldTimers {
-            tuned: AdaptiveTimerConfig { c1: tuning.c1, gamma: tuning.gamma, delta: tuning.delta, ..base.clone() },
-            untuned: base,
-            c_sigma: c_sigma.c1,
-        };
-        let info = FoldInfo {
-            held_out_trial: f.held_out_trial,
-            train_trials: f.train.len(),
-            test_trials: f.test.len(),
-            axis_maxima: maxima,
-            tuning,
-            median_c_sigma: c_sigma,
-        };
-        (info, timers)
-    });
-    let (fold_infos, fold_timers): (Vec<FoldInfo>, Vec<_>) = tuned_folds.into_iter().unzip();
+    let tuned_folds: Vec<(FoldInfo, FoldTimers)> =
+        parallel(folds.len(), plan.threads, |fi| tune_fold_timers(&folds[fi], &phase1, plan, period_ns));
+    let (mut fold_infos, fold_timers): (Vec<FoldInfo>, Vec<_>) = tuned_folds.into_iter().unzip();
+    let fold_predictors = tune_fold_predictors(ds, &folds, plan, &mut fold_infos);
 
     // Phase 3: closed-loop runs.
     let done = AtomicUsize::new(0);
@@ -417,6 +533,13 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
             };
             (cell, r.timer_trace)
         };
+        let fold_predictors = &fold_predictors[fold_of_trial[i]];
+        let predictor_of = |kind: &'static ShortTermKind| {
+            fold_predictors
+                .get(kind.name)
+                .cloned()
+                .unwrap_or_else(|| PredictorConfig { short_term: kind, ..plan.base.predictor.clone() })
+        };
         let mut paper = plan.base.clone();
         paper.controller.monitor = monitor_for(&stream, &plan.base);
         paper.timer.min_margin_ms = 0.0; // the paper's timers exactly (module docs of timer)
@@ -430,7 +553,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                 for &pred in &plan.fig7_predictors {
                     let mut cfg = paper.clone();
                     cfg.timer.kind = &registry::MEDIAN_STD;
-                    cfg.predictor.short_term = pred;
+                    cfg.predictor = predictor_of(pred);
                     let mut opts = plan.session.clone();
                     if pred.horizon.is_some() {
                         let fold_model = plan.horizon_sources.get(&(pred.name.to_string(), ds.trials[i].trial));
@@ -452,20 +575,28 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
             table2_gaps = Some(gap_records(&stream, &delivery, &paper.controller.monitor, period_ns));
             let traced = i == plan.fig8_trial;
             let mut traces = BTreeMap::new();
-            for (name, timer) in table2_timers(&paper.timer, &fold_timers[fold_of_trial[i]]) {
-                let mut cfg = paper.clone();
-                cfg.timer = timer;
-                cfg.predictor.short_term = plan.table2_predictor;
+            for (k, &pred) in plan.table2_predictors.iter().enumerate() {
                 let mut opts = plan.session.clone();
+                if pred.horizon.is_some() {
+                    let fold_model = plan.horizon_sources.get(&(pred.name.to_string(), ds.trials[i].trial));
+                    let Some(src) = fold_model else { continue };
+                    opts.horizon_source = Some(src.clone());
+                }
+                let traced = traced && k == 0;
                 if traced {
                     opts.timer_trace_s = Some(plan.fig8_window_s);
                 }
-                let key: CellKey = ("table2".into(), TABLE2_NETWORK.into(), name.into());
-                let (cell, trace) = run(&cfg, &delivery, &opts, &key);
-                if traced {
-                    traces.insert(name.to_string(), trace);
+                for (name, timer) in table2_timers(&paper.timer, &fold_timers[fold_of_trial[i]]) {
+                    let mut cfg = paper.clone();
+                    cfg.timer = timer;
+                    cfg.predictor = predictor_of(pred);
+                    let key: CellKey = (table2_experiment(k, pred), TABLE2_NETWORK.into(), name.into());
+                    let (cell, trace) = run(&cfg, &delivery, &opts, &key);
+                    if traced {
+                        traces.insert(name.to_string(), trace);
+                    }
+                    cells.push((key, cell));
                 }
-                cells.push((key, cell));
             }
             if traced {
                 let mut recv: Vec<Option<f64>> = vec![None; stream.len()];

@@ -43,7 +43,7 @@ use std::sync::Arc;
 
 use patient_core::context::{ArmActivity, MotionContext};
 use patient_core::controller::ReceivedCommand;
-use patient_core::predictor::PlanReport;
+use patient_core::predictor::{KalmanConfig, PlanReport};
 use patient_core::tick_inputs::{PlanRequest, TickInputs};
 use patient_primitives::dmp::{resample, DmpConfig};
 use patient_primitives::library::DmpLibrary;
@@ -220,6 +220,8 @@ fn context_at(trial: &Trial, frame: usize, now_ns: u64) -> Option<MotionContext>
 pub struct RunInputs<'a> {
     pub library: &'a Arc<DmpLibrary>,
     pub horizon: Option<&'a HorizonSource>,
+    /// The fold's Kalman constants ([`FoldInputs::kalman`]); `None`: the configuration's.
+    pub kalman: Option<&'a KalmanConfig>,
 }
 
 /// The packets the console sent by `now_ns` and before the outage, from `next_seq` on.
@@ -330,7 +332,10 @@ pub fn run_one(
     method: &Method,
 ) -> RunResult {
     let trial = &ds.trials[it.trial];
-    let cfg = method.config(base);
+    let mut cfg = method.config(base);
+    if let Some(k) = inputs.kalman {
+        cfg.predictor.kalman = k.clone();
+    }
     let stream = TrialStream::from_trial(trial, &plan.stream);
     let rate = trial.kinematics.rate_hz;
     let frame_ns = |k: usize| (k as f64 / rate * 1e9) as u64;
@@ -441,7 +446,8 @@ pub fn evaluate(
             Arc::new(crate::primitives::library_for(ds, &fold.train, &DmpConfig::default())?),
         );
     }
-    let folds = FoldInputs { libraries, horizons: BTreeMap::new() };
+    let kalman = crate::predictor_tuning::fold_kalman(ds, base, plan.stream, plan.seed, plan.threads);
+    let folds = FoldInputs { libraries, horizons: BTreeMap::new(), kalman };
     Ok(evaluate_methods(ds, base, plan, &INTERRUPTION_METHODS, &folds, false, progress))
 }
 
@@ -450,6 +456,10 @@ pub fn evaluate(
 pub struct FoldInputs {
     pub libraries: BTreeMap<u32, Arc<DmpLibrary>>,
     pub horizons: BTreeMap<u32, HorizonSource>,
+    /// The Kalman constants each fold tuned on its training trials
+    /// ([`crate::predictor_tuning::fold_kalman`]), for the short-term phase and the learned
+    /// predictor's fallback; a fold without runs the configuration's.
+    pub kalman: BTreeMap<u32, KalmanConfig>,
 }
 
 /// Every interruption with every one of `methods`, each trial run with its fold's inputs;
@@ -475,7 +485,11 @@ pub fn evaluate_methods(
         let fold = ds.trials[it.trial].trial;
         let method = &methods[m];
         let horizon = method.short_term.horizon.and_then(|_| folds.horizons.get(&fold));
-        let inputs = RunInputs { library: folds.libraries.get(&fold).unwrap_or(&empty), horizon };
+        let inputs = RunInputs {
+            library: folds.libraries.get(&fold).unwrap_or(&empty),
+            horizon,
+            kalman: folds.kalman.get(&fold),
+        };
         let mut r = run_one(ds, base, inputs, plan, it, method);
         if !keep_paths {
             r.executed = Vec::new();

@@ -21,6 +21,8 @@
 //! - [`detection`]: TP/FP/FN of the switching timer, per gap between arrivals;
 //! - [`path`]: DTW-aligned position and orientation RMSE per motion primitive;
 //! - [`tuning`]: the adaptive timer's constants tuned on training data;
+//! - [`predictor_tuning`]: the short-term predictors' constants tuned on training data, by
+//!   the widening grid search of [`grid`];
 //! - [`experiments`]: Fig. 7, Table II and Fig. 8 over leave-one-super-trial-out folds;
 //! - [`primitives`]: the DMP library's whole-MP trajectories against the test segments;
 //! - [`library_fit`]: every model of the primitive library per fold, and the choice per MP
@@ -39,11 +41,13 @@
 pub mod detection;
 pub mod experiments;
 pub mod figures;
+pub mod grid;
 pub mod horizon_feed;
 pub mod interruptions;
 pub mod library_fit;
 pub mod metrics;
 pub mod path;
+pub mod predictor_tuning;
 pub mod primitives;
 pub mod protocol;
 pub mod record;

@@ -79,6 +79,15 @@ impl PathDeviation {
         }
         self.all.merge(&o.all);
     }
+
+    /// Pooled over the task's MPs: every labelled MP but Idle (`task MPs` in the tables).
+    pub fn task_mps(&self) -> ErrorSums {
+        let mut e = ErrorSums::default();
+        for (_, s) in self.by_mp.iter().filter(|(mp, _)| **mp != MotionPrimitive::Idle) {
+            e.merge(s);
+        }
+        e
+    }
 }
 
 /// Angle between two orientations, radians: `2·acos|⟨q_a, q_b⟩|`.

@@ -54,6 +54,33 @@ pub const FIG7_MPS: [MotionPrimitive; 6] = [
     MotionPrimitive::UntouchGrasperPeg,
 ];
 
+/// A row of Fig. 7's tables: one MP, the task's MPs pooled (Idle apart), every pair pooled
+/// (Idle included, the row older results have).
+#[derive(Clone, Copy, Debug)]
+enum Fig7Row {
+    Mp(MotionPrimitive),
+    TaskMps,
+    All,
+}
+
+impl Fig7Row {
+    fn name(self) -> &'static str {
+        match self {
+            Fig7Row::Mp(mp) => mp.label(),
+            Fig7Row::TaskMps => "task MPs",
+            Fig7Row::All => "all MPs",
+        }
+    }
+
+    fn errors(self, d: &crate::path::PathDeviation) -> crate::path::ErrorSums {
+        match self {
+            Fig7Row::Mp(mp) => d.by_mp.get(&mp).copied().unwrap_or_default(),
+            Fig7Row::TaskMps => d.task_mps(),
+            Fig7Row::All => d.all,
+        }
+    }
+}
+
 /// How the data set and run are described in every output.
 #[derive(Clone, Debug)]
 pub struct RunDescription {
@@ -327,22 +354,28 @@ fn fig7_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &Ru
             }
         }
         let _ = writeln!(md, "{header}\n{rule}");
-        for mp in FIG7_MPS.iter().map(|m| Some(*m)).chain([None]) {
-            // An MP no trial labels (an unlabelled data set) has no row; the pooled one stays.
-            let labelled = |mp: MotionPrimitive| {
-                nets.iter().any(|n| cell(res, "fig7", n, m).is_some_and(|c| c.deviation.by_mp.contains_key(&mp)))
-            };
-            if mp.is_some_and(|mp| !labelled(mp)) {
-                continue;
+        // An MP no trial labels (an unlabelled data set) has no row, nor has `task MPs`; the
+        // pooled `all MPs` row stays.
+        let labelled = |mp: MotionPrimitive| {
+            nets.iter().any(|n| cell(res, "fig7", n, m).is_some_and(|c| c.deviation.by_mp.contains_key(&mp)))
+        };
+        let any_label = FIG7_MPS.iter().chain([&MotionPrimitive::Idle]).any(|mp| labelled(*mp));
+        let rows = FIG7_MPS.iter().map(|m| Fig7Row::Mp(*m)).chain([
+            Fig7Row::TaskMps,
+            Fig7Row::Mp(MotionPrimitive::Idle),
+            Fig7Row::All,
+        ]);
+        for r in rows {
+            match r {
+                Fig7Row::Mp(mp) if !labelled(mp) => continue,
+                Fig7Row::TaskMps if !any_label => continue,
+                _ => {}
             }
-            let name = mp.map_or("all MPs", |m| m.label());
+            let name = r.name();
             let mut row = format!("| {name} |");
             for n in &nets {
                 let Some(c) = cell(res, "fig7", n, m) else { continue };
-                let e = match mp {
-                    Some(mp) => c.deviation.by_mp.get(&mp).copied().unwrap_or_default(),
-                    None => c.deviation.all,
-                };
+                let e = r.errors(&c.deviation);
                 let _ = write!(row, " {} |", f(e.position_rmse_mm(), 2));
                 let _ = writeln!(
                     csv,
@@ -362,9 +395,56 @@ fn fig7_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &Ru
         let _ = writeln!(md);
     }
     let _ = writeln!(md, "Paper (real data, paper protocol): {PAPER_FIG7}\n");
+    tuned_predictors(md, res);
 }
 
-const TABLE2_CSV_HEADER: &str = "timer,fpr,fnr,f1,latency_ms,position_rmse_mm,orientation_rmse_rad,tp,fp,fn,tn,masked,measured_loss,paper_fpr,paper_fnr,paper_f1,paper_latency_ms,paper_rmse_mm,per_cycle_fpr,per_cycle_fnr,per_cycle_f1,fn_cycles,tn_cycles,trigger_position_rmse_mm,trigger_orientation_rmse_rad,trigger_episodes,empty_because,protocol,semantics";
+/// The predictors' constants per fold (`eval::predictor_tuning`).
+fn tuned_predictors(md: &mut String, res: &EvalResults) {
+    if res.folds.iter().all(|f| f.predictors.is_empty()) {
+        let _ = writeln!(
+            md,
+            "Predictor constants: as configured (not tuned: `--untuned-predictors`, or no training trials).\n"
+        );
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "Predictor constants tuned per fold on its training trials only (`eval::predictor_tuning`: an open-loop \
+         replay under every loss profile above with seeds no test run uses; objective the mean error over the \
+         task's MPs relative to holding still, position and orientation alike, so hold scores 1; a constant still \
+         on its widened grid's edge is in bold). The transformer's fallback Kalman filter takes the fold's Kalman \
+         constants.\n"
+    );
+    let _ = writeln!(md, "| held-out trial | kind | constants | objective (hold = 1) | candidates |");
+    let _ = writeln!(md, "|---|---|---|---|---|");
+    for fo in &res.folds {
+        for t in &fo.predictors {
+            let constants: Vec<String> = t
+                .constants
+                .iter()
+                .map(|c| {
+                    if c.on_edge {
+                        format!("**{} = {}**", c.name, c.value)
+                    } else {
+                        format!("{} = {}", c.name, c.value)
+                    }
+                })
+                .collect();
+            let _ = writeln!(
+                md,
+                "| T{:02} | {} | {} | {:.3} | {} |",
+                fo.held_out_trial,
+                t.kind,
+                constants.join(", "),
+                t.objective,
+                t.candidates
+            );
+        }
+    }
+    let _ = writeln!(md);
+}
+
+const TABLE2_CSV_HEADER: &str = "timer,fpr,fnr,f1,latency_ms,position_rmse_mm,orientation_rmse_rad,tp,fp,fn,tn,masked,measured_loss,paper_fpr,paper_fnr,paper_f1,paper_latency_ms,paper_rmse_mm,per_cycle_fpr,per_cycle_fnr,per_cycle_f1,fn_cycles,tn_cycles,trigger_position_rmse_mm,trigger_orientation_rmse_rad,trigger_episodes,empty_because,predictor,protocol,semantics";
 
 /// A CSV field that is empty when `v` has no value (see the row's `empty_because`).
 fn opt(v: Option<f64>, digits: usize) -> String {
@@ -408,11 +488,33 @@ impl<'a> Table2Row<'a> {
 /// cycle, per trigger), then the tuned constants and what an elapsed-time timer could reach.
 fn table2_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &RunDescription) {
     let res = &p.results;
-    let (nets, methods) = axes_of(res, "table2");
+    if !res.cells.keys().any(|k| k.0 == "table2") {
+        return;
+    }
+    table2_tables(md, csv, p, run, ("table2", &run.table2_predictor));
+    tuned_constants(md, res);
+    constant_wait_bound(md, res);
+    let mut others: Vec<&str> = res.cells.keys().filter_map(|k| k.0.strip_prefix("table2:")).collect();
+    others.dedup();
+    for kind in others {
+        table2_tables(md, csv, p, run, (&format!("table2:{kind}"), kind));
+    }
+}
+
+/// Table II's two tables for the cells of experiment `exp`, whose predictor is `predictor`.
+fn table2_tables(
+    md: &mut String,
+    csv: &mut String,
+    p: &ProtocolResults,
+    run: &RunDescription,
+    (exp, predictor): (&str, &str),
+) {
+    let res = &p.results;
+    let (nets, methods) = axes_of(res, exp);
     let Some(net) = nets.first() else { return };
     let _ = writeln!(
         md,
-        "## Table II, {} protocol: switching timers at 25 % loss + 50 ms mean exponential delay\n",
+        "## Table II, {} protocol, under `{predictor}`: switching timers at 25 % loss + 50 ms mean exponential delay\n",
         p.spec.protocol
     );
     let _ = writeln!(
@@ -422,7 +524,7 @@ fn table2_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &
          configured constants; `never_fire` never switches (the out-of-order fill only). A `–` has no value \
          under that definition (the CSV's `empty_because` says why).\n",
         p.spec.describe(),
-        run.table2_predictor,
+        predictor,
         run.table2_loss_model
     );
     let _ = writeln!(
@@ -435,7 +537,7 @@ fn table2_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &
     );
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|---|---|---|---|");
     let rows: Vec<(&String, Table2Row)> =
-        methods.iter().filter_map(|m| cell(res, "table2", net, m).map(|c| (m, Table2Row::new(c)))).collect();
+        methods.iter().filter_map(|m| cell(res, exp, net, m).map(|c| (m, Table2Row::new(c)))).collect();
     for (m, r) in &rows {
         let (c, d) = (r.c, &r.c.detection);
         let _ = writeln!(
@@ -461,7 +563,7 @@ fn table2_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &
         let pp = paper.map_or(",,,,".to_string(), |p| format!("{},{},{},{},{}", p[0], p[1], p[2], p[3], p[4]));
         let _ = writeln!(
             csv,
-            "{m},{:.6},{:.6},{:.6},{},{:.4},{:.5},{},{},{},{},{},{:.5},{pp},{:.6},{:.6},{:.6},{},{},{},{},{},{},{}",
+            "{m},{:.6},{:.6},{:.6},{},{:.4},{:.5},{},{},{},{},{},{:.5},{pp},{:.6},{:.6},{:.6},{},{},{},{},{},{},{predictor},{}",
             d.fpr(),
             d.fnr(),
             d.f1(),
@@ -486,8 +588,6 @@ fn table2_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &
             tail(p, run, net)
         );
     }
-    tuned_constants(md, res);
-    constant_wait_bound(md, res);
 }
 
 /// The second Table II: the paper's definitions, beside the paper's numbers.
@@ -567,8 +667,9 @@ fn tuned_constants(md: &mut String, res: &EvalResults) {
     if res.folds.iter().any(|f| f.train_trials == 0) {
         let _ = writeln!(
             md,
-            "\n**A fold with no training trials** (the data set has one trial number) was tuned on its own test \
-             trials: its tuned rows are not held-out results."
+            "\n**A fold with no training trials** (the data set has one trial number) keeps the configured \
+             constants: nothing is tuned on its test trials, so `adaptive` equals `adaptive_untuned` there and \
+             `median_c_sigma` runs `[timer.median_c_sigma] c`."
         );
     }
     let _ = writeln!(md);

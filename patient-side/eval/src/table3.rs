@@ -10,8 +10,8 @@
 //! - `kalman`: the Kalman filter of Fig. 7 (`[predictor.kalman]`) fed the trial's frame
 //!   deltas up to the segment's start (one command per frame, the paper protocol), then
 //!   predicting every command to the segment's end; its open-loop acceleration decay tuned
-//!   per fold on the same validation trials as the library's choice ([`tune_kalman`],
-//!   [`KALMAN_DECAYS`]), since the short-term default (0.99 per packet) is made for gaps of
+//!   per fold on the same validation trials as the library's choice ([`tune_kalman`], with its
+//!   process noise), since the short-term default (0.99 per packet) is made for gaps of
 //!   a few packets, not whole MPs;
 //! - `transformer`: the fold's MP-conditioned predictor, its window the second before the
 //!   segment (the first frame repeated where the trial is younger), rolled out on its own
@@ -32,11 +32,12 @@ use patient_primitives::library::{DmpLibrary, Segment};
 use patient_primitives::shape::ModelKind;
 use patient_stack::config::PredictorConfig;
 use patient_stack::registry;
-use teleop_data::dataset::{Dataset, Trial};
+use teleop_data::dataset::{Dataset, TrainingTrials, Trial};
 use teleop_protocol::pose::{ArmPose, BimanualDelta};
 use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
+use crate::grid::{search, Axis, GridOutcome};
 use crate::library_fit::{generate, score};
 use crate::path::ErrorSums;
 
@@ -57,18 +58,25 @@ pub struct Table3Plan {
     pub threads: usize,
 }
 
-/// The open-loop acceleration decays per packet that [`tune_kalman`] tries.
-pub const KALMAN_DECAYS: [f64; 6] = [0.0, 0.5, 0.8, 0.9, 0.95, 0.99];
-
-/// The Kalman configuration of the fold training on `train`: `base` with the decay of
-/// [`KALMAN_DECAYS`] whose whole-MP paths have the least position RMSE (after DTW) on the
-/// validation trials ([`crate::library_fit::validation_trial`]); `base` itself without them.
-pub fn tune_kalman(ds: &Dataset, train: &[usize], base: &PredictorConfig) -> (PredictorConfig, Option<f64>) {
+/// The Kalman configuration of the fold training on `train`: `base` with the constants of the
+/// Kalman kind's tuning group (`registry::KALMAN.tuning`: process noise and open-loop
+/// acceleration decay) whose whole-MP paths have the least position RMSE (after DTW) on the
+/// validation trials ([`crate::library_fit::validation_trial`]), searched by the widening grid of
+/// [`crate::grid`]; `base` itself without validation trials. The short-term defaults are made for
+/// gaps of a few packets, not whole MPs.
+pub fn tune_kalman(
+    ds: &Dataset,
+    train: &TrainingTrials,
+    base: &PredictorConfig,
+) -> (PredictorConfig, Option<GridOutcome>) {
     let Some(v) = crate::library_fit::validation_trial(ds, train) else { return (base.clone(), None) };
     let held: Vec<usize> = train.iter().copied().filter(|&i| ds.trials[i].trial == v).collect();
-    let with = |decay: f64| {
+    let Some(group) = registry::KALMAN.tuning.first() else { return (base.clone(), None) };
+    let with = |values: &[f64]| {
         let mut c = base.clone();
-        c.kalman.open_loop_acceleration_decay = decay;
+        for (t, &x) in group.iter().zip(values) {
+            (t.set)(&mut c, x);
+        }
         c
     };
     let rmse = |cfg: &PredictorConfig| {
@@ -80,8 +88,9 @@ pub fn tune_kalman(ds: &Dataset, train: &[usize], base: &PredictorConfig) -> (Pr
         }
         e.position_rmse_mm()
     };
-    let best = KALMAN_DECAYS.into_iter().min_by(|a, b| rmse(&with(*a)).total_cmp(&rmse(&with(*b))));
-    (best.map_or(base.clone(), with), best)
+    let axes = group.iter().map(|t| Axis::new(t.name, t.grid, t.scale)).collect();
+    let outcome = search(axes, |batch| batch.iter().map(|v| rmse(&with(v))).collect());
+    (with(&outcome.best), Some(outcome))
 }
 
 /// Both error kinds of one cell.
@@ -104,8 +113,8 @@ pub struct Table3Results {
     pub cells: BTreeMap<(&'static str, MotionPrimitive), Table3Cell>,
     /// The model each fold chose per MP: (held-out trial, MP) → model.
     pub chosen: BTreeMap<(u32, MotionPrimitive), ModelKind>,
-    /// Each fold's Kalman open-loop acceleration decay.
-    pub kalman_decay: BTreeMap<u32, f64>,
+    /// Each fold's Kalman `(process noise, open-loop acceleration decay)`.
+    pub kalman_constants: BTreeMap<u32, (f64, f64)>,
     pub folds: usize,
     pub wall_s: f64,
 }
@@ -173,10 +182,13 @@ pub fn evaluate(ds: &Dataset, plan: &Table3Plan, progress: &(dyn Fn(usize, usize
             res.chosen.insert((*fold, *mp), lib.chosen(*mp));
         }
     }
-    res.kalman_decay = plan
+    res.kalman_constants = plan
         .libraries
         .keys()
-        .map(|k| (*k, plan.kalman.get(k).unwrap_or(&plan.predictor).kalman.open_loop_acceleration_decay))
+        .map(|k| {
+            let c = &plan.kalman.get(k).unwrap_or(&plan.predictor).kalman;
+            (*k, (c.process_noise, c.open_loop_acceleration_decay))
+        })
         .collect();
     res.folds = plan.libraries.len();
     res.wall_s = wall.elapsed().as_secs_f64();
@@ -352,9 +364,10 @@ pub fn markdown(res: &Table3Results, synthetic: bool) -> String {
     md.push_str(&format!(
         "\nGoal (issue 16): the best model over Kalman, position, averaged over MPs ≤ 0.30: **{best:.2}** for the best \
          of the four on the test folds, **{chosen:.2}** for the model each fold chose on its validation trials \
-         (`selected`).\n\nThe Kalman filter's open-loop acceleration decay per packet, tuned per fold on the validation \
-         trials over {KALMAN_DECAYS:?}: {:?} (fold: decay).\n\nThe choice per MP (folds choosing each model):\n\n",
-        res.kalman_decay
+         (`selected`).\n\nThe Kalman filter's process noise and open-loop acceleration decay per packet, tuned per \
+         fold on its validation trials (`table3::tune_kalman`): {:?} (fold: (process noise, decay)).\n\nThe choice \
+         per MP (folds choosing each model):\n\n",
+        res.kalman_constants
     ));
     for mp in res.mps() {
         let mut counts: BTreeMap<&str, usize> = BTreeMap::new();

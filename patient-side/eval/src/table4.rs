@@ -159,8 +159,11 @@ pub fn fig10(
     let fold = ds.trials[it.trial].trial;
     let empty = std::sync::Arc::new(patient_primitives::library::DmpLibrary::default());
     let method = &METHODS[0];
-    let inputs =
-        RunInputs { library: folds.libraries.get(&fold).unwrap_or(&empty), horizon: folds.horizons.get(&fold) };
+    let inputs = RunInputs {
+        library: folds.libraries.get(&fold).unwrap_or(&empty),
+        horizon: folds.horizons.get(&fold),
+        kalman: folds.kalman.get(&fold),
+    };
     let run = run_one(ds, base, inputs, plan, &it, method);
     let trial = &ds.trials[it.trial];
     let rate = trial.kinematics.rate_hz;

@@ -182,6 +182,27 @@ pub struct TuningResult {
     pub edges: Vec<String>,
 }
 
+impl TuningResult {
+    /// `base`'s constants as they are: nothing was tuned (no training trials), nothing scored.
+    pub fn untuned(base: &AdaptiveTimerConfig) -> Self {
+        Self {
+            c1: base.c1,
+            gamma: base.gamma,
+            delta: base.delta,
+            candidates: 0,
+            gaps: 0,
+            train_fpr: f64::NAN,
+            train_fnr: f64::NAN,
+            train_f1: f64::NAN,
+            train_latency_ms: f64::NAN,
+            train_counts: DetectionCounts::default(),
+            met_max_fpr: false,
+            widenings: 0,
+            edges: Vec::new(),
+        }
+    }
+}
+
 /// Most widenings of the grid per tuning.
 pub const MAX_WIDENINGS: u32 = 6;
 

@@ -68,7 +68,7 @@ fn plan(fig7: bool, table2: bool, predictors: Vec<&'static ShortTermKind>) -> Ev
         table2,
         fig7_predictors: predictors,
         loss_profiles: default_loss_profiles(),
-        table2_predictor: &registry::KALMAN,
+        table2_predictors: vec![&registry::KALMAN],
         table2_in_order: false,
         base: PatientConfig::default(),
         stream: StreamSpec::live(500.0, Interpolation::Cubic),
@@ -80,6 +80,7 @@ fn plan(fig7: bool, table2: bool, predictors: Vec<&'static ShortTermKind>) -> Ev
         session: SessionOptions::default(),
         record_trial: None,
         horizon_sources: Default::default(),
+        tune_predictors: false,
     }
 }
 
@@ -140,5 +141,29 @@ fn the_default_registration_puts_the_synthetic_rest_pose_on_home() {
         assert!(registered.orientation.angle_to(&home.orientation) < 1e-9, "arm {a}");
         let back = frame.arms[a].to_task(&home);
         assert!((back.position_m - rest.position_m).norm() < 1e-9, "arm {a}");
+    }
+}
+
+#[test]
+fn predictor_constants_are_tuned_on_each_folds_training_trials_only() {
+    let (_dir, ds) = dataset(2, 3, 15.0);
+    let mut p = plan(true, false, vec![&registry::HOLD, &registry::CONSTANT_VELOCITY, &registry::KALMAN]);
+    p.stream = StreamSpec::paper();
+    p.loss_profiles.retain(|n| n.name == "loss-25");
+    p.tune_predictors = true;
+    let res = evaluate(&ds, &p, &|_, _, _| {});
+    let name = |i: &usize| format!("{}_T{:02}", ds.trials[*i].subject, ds.trials[*i].trial);
+    let folds = ds.loso_folds();
+    assert_eq!(res.folds.len(), folds.len());
+    for (fold, info) in folds.iter().zip(&res.folds) {
+        let test: Vec<String> = fold.test.iter().map(name).collect();
+        let train: Vec<String> = fold.train.iter().map(name).collect();
+        let kinds: Vec<&str> = info.predictors.iter().map(|t| t.kind).collect();
+        assert_eq!(kinds, ["constant_velocity", "kalman"], "hold has nothing to tune");
+        for t in &info.predictors {
+            assert_eq!(t.tuned_on, train, "fold T{:02}, {}", fold.held_out_trial, t.kind);
+            assert!(t.tuned_on.iter().all(|n| !test.contains(n)), "a test trial reached the tuning: {test:?}");
+            assert!(t.objective.is_finite() && t.candidates >= 6, "{t:?}");
+        }
     }
 }

@@ -139,6 +139,11 @@ pub struct EvalArgs {
     /// Highest false-positive rate the adaptive timer's tuning accepts.
     #[arg(long, default_value_t = 0.01)]
     max_fpr: f64,
+    /// Fig. 7 and Table II: run every predictor with --config's constants instead of tuning
+    /// them per fold on its training trials (the default; `patient_eval::predictor_tuning`).
+    /// For comparing with numbers from before predictor tuning.
+    #[arg(long)]
+    untuned_predictors: bool,
     /// `eval recognition`: score the fold models DIR/recognizer_T0k (from `train recognizer
     /// --fold k` or an earlier run's OUT/models) instead of training. By default the shipped
     /// fold models are scored when the data set is the one they were trained on (the default
@@ -294,7 +299,8 @@ fn check_dataset(a: &EvalArgs, ds: &Dataset) -> Result<()> {
     }
     if a.table2_predictor.horizon.is_some() {
         return Err(anyhow!(
-            "--table2-predictor {}: Table II does not run the learned predictors yet; use a filter (kalman, ukf)",
+            "--table2-predictor {}: Table II's first predictor is a filter (kalman, ukf); it runs the transformer \
+             beside it when --predictor-models has its fold models",
             a.table2_predictor.name
         ));
     }
@@ -366,7 +372,14 @@ fn run_paper_experiments(a: &EvalArgs, base: PatientConfig, root: PathBuf, ds: &
             .filter(|k| k.horizon.is_none() || horizon_sources.keys().any(|(name, _)| name == k.name))
             .collect(),
         loss_profiles,
-        table2_predictor: a.table2_predictor,
+        table2_predictors: std::iter::once(a.table2_predictor)
+            .chain(
+                horizon_sources
+                    .keys()
+                    .any(|(name, _)| name == registry::TRANSFORMER.name)
+                    .then_some(&registry::TRANSFORMER),
+            )
+            .collect(),
         table2_in_order: a.table2_in_order,
         base,
         stream: specs[0],
@@ -378,6 +391,7 @@ fn run_paper_experiments(a: &EvalArgs, base: PatientConfig, root: PathBuf, ds: &
         session: SessionOptions { poses_in_task_frame: ds.manifest.in_task_frame(), ..SessionOptions::default() },
         record_trial: a.record_trial.map(|t| (t, a.out.join("recordings"))),
         horizon_sources,
+        tune_predictors: !a.untuned_predictors,
     };
     let total_s: f64 = ds.trials.iter().map(|t| t.kinematics.frames.len() as f64 / t.kinematics.rate_hz).sum();
     tracing::info!(

@@ -82,8 +82,10 @@ pub fn train_primitives_command(a: TrainArgs) -> Result<()> {
     }
     let folds: Vec<(String, Vec<usize>)> = match a.fold.as_str() {
         "all" => vec![("all".into(), (0..ds.trials.len()).collect())],
-        "every" => ds.loso_folds().into_iter().map(|f| (f.held_out_trial.to_string(), f.train)).collect(),
-        k => vec![(k.to_string(), loso_fold(&ds, k, "a trial number, `all` or `every`")?.train)],
+        "every" => {
+            ds.loso_folds().into_iter().map(|f| (f.held_out_trial.to_string(), f.train.into_indices())).collect()
+        }
+        k => vec![(k.to_string(), loso_fold(&ds, k, "a trial number, `all` or `every`")?.train.into_indices())],
     };
     for (fold, trials) in folds {
         let (path, f) = fit_and_write(&root, &ds, &fold, &trials, &a.out, (threads, a.data.seed))?;
@@ -166,8 +168,9 @@ pub fn run_table3(root: &Path, ds: &Dataset, out: &Path, source: LibrarySource, 
     let base = patient_stack::config::PredictorConfig::default();
     let mut kalman = BTreeMap::new();
     for f in ds.loso_folds() {
-        let (cfg, decay) = table3::tune_kalman(ds, &f.train, &base);
-        tracing::info!(fold = f.held_out_trial, ?decay, "Kalman decay tuned on the validation trials");
+        let (cfg, outcome) = table3::tune_kalman(ds, &f.train, &base);
+        let best = outcome.map(|o| o.best);
+        tracing::info!(fold = f.held_out_trial, ?best, "Kalman process noise and decay tuned on the validation trials");
         kalman.insert(f.held_out_trial, cfg);
     }
     let plan = table3::Table3Plan { libraries, predictors, predictor: base, kalman, threads };
@@ -233,7 +236,8 @@ pub fn run_table4(
         .into_iter()
         .map(|(k, model)| (k, patient_eval::horizon_feed::HorizonSource { model, latency_ns }))
         .collect();
-    let folds = patient_eval::interruptions::FoldInputs { libraries, horizons };
+    let kalman = patient_eval::predictor_tuning::fold_kalman(ds, base, plan.stream, plan.seed, plan.threads);
+    let folds = patient_eval::interruptions::FoldInputs { libraries, horizons, kalman };
     let pb = progress_bar("table IV");
     let res = table4::evaluate(ds, base, &plan, &folds, &|done, total| {
         pb.set_length(total as u64);

@@ -82,7 +82,7 @@ impl Job<'_> {
     /// Trains, tests (on the fold's held-out trials) and saves one model; returns its summary.
     fn train_one(&self, fold: Option<&Fold>) -> Result<serde_json::Value> {
         let name = fold.map_or("all".to_string(), |f| fold_name(&f.held_out_trial.to_string()));
-        let train_index: Vec<usize> = fold.map_or_else(|| (0..self.trials.len()).collect(), |f| f.train.clone());
+        let train_index: Vec<usize> = fold.map_or_else(|| (0..self.trials.len()).collect(), |f| f.train.to_vec());
         let (train, validation) = split_items_by_subject(self.trials, |t| &t.subject, &train_index);
         let pb = progress_bar(&format!("{}, fold {name}", self.prefix));
         let (model, history) = train_predictor(&train, &validation, self.cfg, self.tc, &mut |p| tick(&pb, p))?;

@@ -41,7 +41,81 @@ pub struct ShortTermKind {
     /// The learned model whose horizons drive it, if any: the harness and the node attach a
     /// horizon source for these (`patient_core::horizon`).
     pub horizon: Option<HorizonInput>,
+    /// The constants `eval` tunes per fold on the training trials
+    /// (`patient_eval::predictor_tuning`): groups tuned one after the other, each over the
+    /// product of its constants' grids. Empty for a kind without constants to tune.
+    pub tuning: &'static [&'static [Tunable]],
 }
+
+/// A constant of a predictor kind that the evaluation tunes (see [`ShortTermKind::tuning`]).
+pub struct Tunable {
+    /// Its key under `[predictor]`, as reports name it (`kalman.process_noise`).
+    pub name: &'static str,
+    pub get: fn(&PredictorConfig) -> f64,
+    pub set: fn(&mut PredictorConfig, f64),
+    /// The values tried first; the search widens the grid past an edge that is no bound.
+    pub grid: &'static [f64],
+    pub scale: TunableScale,
+}
+
+/// How a tunable constant's grid widens past an edge.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TunableScale {
+    /// Positive, any magnitude (a variance): outward by the grid's outermost step ratio.
+    Log,
+    /// In [0, 1] (a decay per packet): 0 and 1 are bounds; upward halfway to 1.
+    Fraction,
+    /// A whole number ≥ 1 (a window of packets): 1 is a bound; upward by doubling.
+    Count,
+}
+
+static CONSTANT_VELOCITY_TUNING: [Tunable; 1] = [Tunable {
+    name: "constant_velocity_history",
+    get: |c| c.constant_velocity_history as f64,
+    set: |c, v| c.constant_velocity_history = v.round().max(1.0) as usize,
+    grid: &[1.0, 2.0, 3.0, 5.0, 8.0, 13.0],
+    scale: TunableScale::Count,
+}];
+
+/// The Kalman filter's position and gripper constants: only the ratio of its two variances
+/// matters much, so the measurement noise (1e-9) stays and the process noise moves, over
+/// ratios 1e-11 … 1e3: from a filter that averages for seconds (nearly hold) to one that
+/// follows every command. The grid spans both regimes, since a search that widens only at an
+/// edge cannot leave a local minimum in one of them.
+static KALMAN_TUNING: [Tunable; 2] = [
+    Tunable {
+        name: "kalman.process_noise",
+        get: |c| c.kalman.process_noise,
+        set: |c, v| c.kalman.process_noise = v,
+        grid: &[1e-20, 1e-18, 1e-16, 1e-14, 1e-12, 1e-10, 1e-8, 1e-6],
+        scale: TunableScale::Log,
+    },
+    Tunable {
+        name: "kalman.open_loop_acceleration_decay",
+        get: |c| c.kalman.open_loop_acceleration_decay,
+        set: |c, v| c.kalman.open_loop_acceleration_decay = v,
+        grid: &[0.0, 0.5, 0.8, 0.9, 0.95, 0.99],
+        scale: TunableScale::Fraction,
+    },
+];
+
+/// The orientation UKF's constants (its position part is [`KALMAN_TUNING`]).
+static UKF_TUNING: [Tunable; 2] = [
+    Tunable {
+        name: "ukf.process_noise",
+        get: |c| c.ukf.process_noise,
+        set: |c, v| c.ukf.process_noise = v,
+        grid: &[1e-18, 1e-16, 1e-14, 1e-12, 1e-10, 1e-8, 1e-6],
+        scale: TunableScale::Log,
+    },
+    Tunable {
+        name: "ukf.open_loop_acceleration_decay",
+        get: |c| c.ukf.open_loop_acceleration_decay,
+        set: |c, v| c.ukf.open_loop_acceleration_decay = v,
+        grid: &[0.0, 0.5, 0.9, 0.99],
+        scale: TunableScale::Fraction,
+    },
+];
 
 /// What a horizon-driven kind needs of its learned model.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -65,24 +139,28 @@ pub static HOLD: ShortTermKind = ShortTermKind {
     summary: "no recovery: predicted commands carry no motion",
     build: |_| Box::new(Hold),
     horizon: None,
+    tuning: &[],
 };
 pub static CONSTANT_VELOCITY: ShortTermKind = ShortTermKind {
     name: "constant_velocity",
     summary: "the mean of the last `constant_velocity_history` real commands",
     build: |c| Box::new(InSequence::new(ConstantVelocity::new(c.constant_velocity_history), c.late_window_packets)),
     horizon: None,
+    tuning: &[&CONSTANT_VELOCITY_TUNING],
 };
 pub static KALMAN: ShortTermKind = ShortTermKind {
     name: "kalman",
     summary: "constant-acceleration Kalman filter on each command axis ([predictor.kalman])",
     build: |c| Box::new(InSequence::new(KalmanPredictor::new(c.kalman.clone()), c.late_window_packets)),
     horizon: None,
+    tuning: &[&KALMAN_TUNING],
 };
 pub static UKF: ShortTermKind = ShortTermKind {
     name: "ukf",
     summary: "Kalman position and gripper, quaternion UKF orientation ([predictor.ukf]): the paper's baseline",
     build: |c| Box::new(InSequence::new(UkfPredictor::new(c.ukf.clone(), c.kalman.clone()), c.late_window_packets)),
     horizon: None,
+    tuning: &[&KALMAN_TUNING, &UKF_TUNING],
 };
 
 /// The Kalman filter a horizon-driven predictor falls back on.
@@ -96,12 +174,14 @@ pub static TRANSFORMER: ShortTermKind = ShortTermKind {
         "the MP-conditioned Transformer's horizons, the Kalman filter when none is valid ([predictor.transformer])",
     build: |c| Box::new(HorizonPredictor::new("transformer", c.transformer.clone(), kalman_fallback(c))),
     horizon: Some(HorizonInput { use_mp: true, model_prefix: "predictor" }),
+    tuning: &[],
 };
 pub static TRANSFORMER_NO_MP: ShortTermKind = ShortTermKind {
     name: "transformer_no_mp",
     summary: "the Transformer without MP labels (for unlabelled motion), Kalman behind it",
     build: |c| Box::new(HorizonPredictor::new("transformer_no_mp", c.transformer.clone(), kalman_fallback(c))),
     horizon: Some(HorizonInput { use_mp: false, model_prefix: "predictor_no_mp" }),
+    tuning: &[],
 };
 
 /// Every short-term predictor kind, in the order reports list them.

@@ -109,8 +109,36 @@ pub struct Segment {
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Fold {
     pub held_out_trial: u32,
-    pub train: Vec<usize>,
+    pub train: TrainingTrials,
     pub test: Vec<usize>,
+}
+
+/// The trials a fold may learn from: indices into [`Dataset::trials`]. Only
+/// [`Dataset::loso_folds`] (a fold's training side) and [`Dataset::every_trial_for_training`]
+/// (a model shipped for data it was not tested on) make one, so a function that tunes or fits
+/// on a `&TrainingTrials` cannot be handed a fold's test trials by mistake. It reads as a
+/// slice of indices.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct TrainingTrials(Vec<usize>);
+
+impl TrainingTrials {
+    /// The indices, in data-set order.
+    pub fn indices(&self) -> &[usize] {
+        &self.0
+    }
+
+    /// The indices, owned.
+    pub fn into_indices(self) -> Vec<usize> {
+        self.0
+    }
+}
+
+impl std::ops::Deref for TrainingTrials {
+    type Target = [usize];
+
+    fn deref(&self) -> &[usize] {
+        &self.0
+    }
 }
 
 #[derive(Clone, Debug)]
@@ -350,9 +378,15 @@ impl Dataset {
             .map(|k| {
                 let (test, train): (Vec<usize>, Vec<usize>) =
                     (0..self.trials.len()).partition(|&i| self.trials[i].trial == k);
-                Fold { held_out_trial: k, train, test }
+                Fold { held_out_trial: k, train: TrainingTrials(train), test }
             })
             .collect()
+    }
+
+    /// Every trial, as the training side of a model or constant that no trial of this data set
+    /// will test (`train … --fold all`).
+    pub fn every_trial_for_training(&self) -> TrainingTrials {
+        TrainingTrials((0..self.trials.len()).collect())
     }
 
     /// Every contiguous run of `mp` on any arm, over the trials that have labels.

@@ -373,8 +373,10 @@ fn tune_fold_timers(
 }
 
 /// The predictors' tuning replays ([`crate::predictor_tuning`]) on `profiles`, with network seeds
-/// of their own streams (offset like the timers' tuning seeds, so that no test run's losses
-/// are seen).
+/// of their own streams, offset by [`TUNING_SEED_OFFSET`] like the timers' tuning seeds so that
+/// no test run's losses are seen: trial `i` under profile `p` draws
+/// `seed · 1 000 003 + 100 (i + 1) + p + 2⁴⁰`, which no timer-tuning seed
+/// (`… + 100 j + 99 + 2⁴⁰`) equals while there are fewer than 99 profiles.
 pub fn tuning_setup(
     stream: StreamSpec,
     profiles: Vec<NamedProfile>,
@@ -390,6 +392,7 @@ pub fn tuning_setup(
         },
         seed,
         t_max_ns: (base.controller.t_max_ms * 1e6) as u64,
+        max_replay_s: crate::predictor_tuning::MAX_REPLAY_S,
         threads,
     }
 }

@@ -14,8 +14,8 @@
 //! quantity without the closed loop's robot and the DTW: per arm, the executed path against
 //! the intended one, both relative to their pose where the MP began (every
 //! [`crate::path::UNLABELLED_SEGMENT_S`] in an unlabelled trial), pooled over every packet.
-//! The replay is cheap (one filter step a packet), so a grid of tens of candidates over a
-//! fold's training trials at 500 Hz costs seconds; the closed loop would cost minutes.
+//! The replay is cheap (one filter step a packet, over each trial's first [`MAX_REPLAY_S`]),
+//! where the closed loop would cost a session per candidate, trial and profile.
 //!
 //! **The objective**, minimised: over the loss profiles, the mean of the candidate's error
 //! relative to holding still on the same losses, position and orientation weighted alike
@@ -51,8 +51,16 @@ pub struct TuningSetup {
     pub seed: u64,
     /// `[controller] t_max_ms`, as nanoseconds.
     pub t_max_ns: u64,
+    /// Each training trial is replayed over its first this many seconds
+    /// ([`MAX_REPLAY_S`]): the search's cost is bounded per trial, whatever the protocol's rate.
+    pub max_replay_s: f64,
     pub threads: usize,
 }
+
+/// How much of each training trial a replay covers, seconds: about half a synthetic trial, a
+/// fifth of a long JIGSAWS one. At 500 Hz the UKF's replays over 48 whole trials under four
+/// profiles took over 15 minutes per grid; most of what they add is more of the same MPs.
+pub const MAX_REPLAY_S: f64 = 60.0;
 
 /// One tuned constant.
 #[derive(Clone, Debug, Serialize)]
@@ -195,7 +203,11 @@ fn pooled_errors(
                     out[ci][pi] = e;
                     continue;
                 }
-                let s = stream.get_or_insert_with(|| TrialStream::from_trial(&ds.trials[i], &setup.stream));
+                let s = stream.get_or_insert_with(|| {
+                    let mut trial = ds.trials[i].clone();
+                    trial.truncate_to_seconds(setup.max_replay_s);
+                    TrialStream::from_trial(&trial, &setup.stream)
+                });
                 let d = delivery.get_or_insert_with(|| {
                     let mut p = np.profile.clone();
                     p.seed = (setup.seed_of)(setup.seed, i, pi);
@@ -254,11 +266,12 @@ fn with_values(base: &PredictorConfig, group: &[Tunable], values: &[f64]) -> Pre
 /// `base` with `kind` and its constants tuned on `train` (module docs), group after group;
 /// `None` when the kind has nothing to tune or `train` is empty.
 ///
-/// A group whose every constant is in `known` (tuned for another kind in this fold) takes
-/// those values without a search: the one group two kinds share, the Kalman filter's in
-/// `kalman` and `ukf`, sets the same part of both predictions (position and gripper), and the
-/// objective's position and orientation terms add, so its best values do not depend on the
-/// other kind's constants.
+/// The registry groups a kind's constants so that the groups act on parts of the prediction
+/// whose terms in the objective add (`kalman.*` on position and gripper, `ukf.*` on
+/// orientation): a group's best values then do not depend on the other groups', so each is
+/// searched with the others as configured. A group whose every constant is in `known` (tuned
+/// for another kind in this fold: the Kalman filter's, in `kalman` and `ukf`) takes those
+/// values without a search. The objective reported is the choice's own.
 pub fn tune_predictor(
     ds: &Dataset,
     train: &TrainingTrials,
@@ -283,6 +296,10 @@ pub fn tune_predictor(
         widenings: 0,
         tuned_on: train.iter().map(|&i| format!("{}_T{:02}", ds.trials[i].subject, ds.trials[i].trial)).collect(),
     };
+    // Each group is searched with the other groups at `base`'s values (their effects add, see
+    // above), so a fold's replays of one group are the other folds' too (the memo's key holds
+    // every constant of the kind); the choices are then put together.
+    let searched_from = cfg.clone();
     for group in kind.tuning {
         let shared: Vec<&TunedConstant> =
             group.iter().filter_map(|t| known.iter().find(|k| k.name == t.name)).collect();
@@ -295,7 +312,7 @@ pub fn tune_predictor(
         }
         let axes = group.iter().map(|t| Axis::new(t.name, t.grid, t.scale)).collect();
         let outcome = search(axes, |batch| {
-            let configs: Vec<PredictorConfig> = batch.iter().map(|v| with_values(&cfg, group, v)).collect();
+            let configs: Vec<PredictorConfig> = batch.iter().map(|v| with_values(&searched_from, group, v)).collect();
             pooled_errors(ds, train, &configs, setup, memo).iter().map(|e| relative_to_hold(e, &hold)).collect()
         });
         cfg = with_values(&cfg, group, &outcome.best);
@@ -307,10 +324,11 @@ pub fn tune_predictor(
                 on_edge: outcome.edges.iter().any(|e| e.starts_with(&format!("{} =", t.name))),
             });
         }
-        tuning.objective = outcome.objective;
         tuning.candidates += outcome.candidates;
         tuning.widenings += outcome.widenings;
     }
+    let chosen = pooled_errors(ds, train, std::slice::from_ref(&cfg), setup, memo);
+    tuning.objective = chosen.first().map_or(f64::NAN, |e| relative_to_hold(e, &hold));
     Some((cfg, tuning))
 }
 

@@ -426,7 +426,13 @@ mod tests {
             libraries.insert(fold.held_out_trial, Arc::new(lib));
         }
         let base = PredictorConfig::default();
-        let kalman = ds.loso_folds().iter().map(|f| (f.held_out_trial, tune_kalman(&ds, &f.train, &base).0)).collect();
+        // The first fold's Kalman tuned on its validation trials (the search is dear in a debug
+        // build), the others as configured.
+        let folds = ds.loso_folds();
+        let (tuned, outcome) = tune_kalman(&ds, &folds[0].train, &base);
+        let outcome = outcome.expect("the fold has validation trials");
+        assert!(outcome.candidates >= 48 && outcome.objective.is_finite(), "{outcome:?}");
+        let kalman = BTreeMap::from([(folds[0].held_out_trial, tuned)]);
         let plan = Table3Plan { libraries, predictors: BTreeMap::new(), predictor: base, kalman, threads: 2 };
         let res = evaluate(&ds, &plan, &|_, _| {});
         assert_eq!(res.folds, 3);

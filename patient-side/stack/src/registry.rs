@@ -99,20 +99,22 @@ static KALMAN_TUNING: [Tunable; 2] = [
     },
 ];
 
-/// The orientation UKF's constants (its position part is [`KALMAN_TUNING`]).
+/// The orientation UKF's constants (its position part is [`KALMAN_TUNING`]). A coarser grid
+/// than the Kalman filter's: a UKF step costs ten times a Kalman step, and the search widens
+/// past an edge as for any constant.
 static UKF_TUNING: [Tunable; 2] = [
     Tunable {
         name: "ukf.process_noise",
         get: |c| c.ukf.process_noise,
         set: |c, v| c.ukf.process_noise = v,
-        grid: &[1e-18, 1e-16, 1e-14, 1e-12, 1e-10, 1e-8, 1e-6],
+        grid: &[1e-16, 1e-13, 1e-10, 1e-7],
         scale: TunableScale::Log,
     },
     Tunable {
         name: "ukf.open_loop_acceleration_decay",
         get: |c| c.ukf.open_loop_acceleration_decay,
         set: |c, v| c.ukf.open_loop_acceleration_decay = v,
-        grid: &[0.0, 0.5, 0.9, 0.99],
+        grid: &[0.0, 0.5, 0.99],
         scale: TunableScale::Fraction,
     },
 ];

@@ -94,6 +94,21 @@ pub struct Trial {
     pub send_times_s: Option<Vec<f64>>,
 }
 
+impl Trial {
+    /// Cuts the trial to its first `seconds` (at least two frames): kinematics, labels and send
+    /// times alike.
+    pub fn truncate_to_seconds(&mut self, seconds: f64) {
+        let n = ((seconds * self.kinematics.rate_hz).ceil().max(0.0) as usize).max(2);
+        self.kinematics.frames.truncate(n);
+        if let Some(l) = self.labels.as_mut() {
+            l.truncate(n);
+        }
+        if let Some(times) = self.send_times_s.as_mut() {
+            times.truncate(n);
+        }
+    }
+}
+
 /// A contiguous run of one MP on one arm.
 #[derive(Clone, Debug)]
 pub struct Segment {
@@ -407,14 +422,7 @@ impl Dataset {
     /// send times alike. For quick runs (`--max-seconds`) and tests.
     pub fn truncate_to_seconds(&mut self, seconds: f64) {
         for t in &mut self.trials {
-            let n = ((seconds * t.kinematics.rate_hz).ceil().max(0.0) as usize).max(2);
-            t.kinematics.frames.truncate(n);
-            if let Some(l) = t.labels.as_mut() {
-                l.truncate(n);
-            }
-            if let Some(times) = t.send_times_s.as_mut() {
-                times.truncate(n);
-            }
+            t.truncate_to_seconds(seconds);
         }
     }
 

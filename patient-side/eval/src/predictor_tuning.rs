@@ -255,7 +255,8 @@ fn relative_to_hold(errors: &[ReplayErrors], hold: &[ReplayErrors]) -> f64 {
     }
 }
 
-fn with_values(base: &PredictorConfig, group: &[Tunable], values: &[f64]) -> PredictorConfig {
+/// `base` with `group`'s constants set to `values`, in the group's order.
+pub(crate) fn with_values(base: &PredictorConfig, group: &[Tunable], values: &[f64]) -> PredictorConfig {
     let mut c = base.clone();
     for (t, &v) in group.iter().zip(values) {
         (t.set)(&mut c, v);

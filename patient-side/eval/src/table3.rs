@@ -40,6 +40,7 @@ use teleop_protocol::wire::ARM_COUNT;
 use crate::grid::{search, Axis, GridOutcome};
 use crate::library_fit::{generate, score};
 use crate::path::ErrorSums;
+use crate::predictor_tuning::with_values;
 
 /// The methods, in report order.
 pub const METHODS: [&str; 7] = ["dmp", "promp", "cnmp", "tlfsd", "selected", "kalman", "transformer"];
@@ -72,13 +73,7 @@ pub fn tune_kalman(
     let Some(v) = crate::library_fit::validation_trial(ds, train) else { return (base.clone(), None) };
     let held: Vec<usize> = train.iter().copied().filter(|&i| ds.trials[i].trial == v).collect();
     let Some(group) = registry::KALMAN.tuning.first() else { return (base.clone(), None) };
-    let with = |values: &[f64]| {
-        let mut c = base.clone();
-        for (t, &x) in group.iter().zip(values) {
-            (t.set)(&mut c, x);
-        }
-        c
-    };
+    let with = |values: &[f64]| with_values(base, group, values);
     let rmse = |cfg: &PredictorConfig| {
         let mut e = ErrorSums::default();
         for &i in &held {

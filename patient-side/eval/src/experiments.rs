@@ -144,6 +144,8 @@ pub struct Cell {
     pub trigger_deviation: ErrorSums,
     /// The learned predictor's horizons: used, refused, and commands from the fallback.
     pub horizon: Option<patient_core::horizon::HorizonCounters>,
+    /// How often the MP labels fed to the learned predictor were wrong.
+    pub mp_feed: Option<crate::horizon_feed::MpFeedCounters>,
     pub runs: u64,
     pub simulated_s: f64,
     pub wall_s: f64,
@@ -161,6 +163,9 @@ impl Cell {
         self.trigger_deviation.merge(&o.trigger_deviation);
         if let Some(h) = &o.horizon {
             self.horizon.get_or_insert_with(Default::default).merge(h);
+        }
+        if let Some(m) = &o.mp_feed {
+            self.mp_feed.get_or_insert_with(Default::default).merge(m);
         }
         self.runs += o.runs;
         self.simulated_s += o.simulated_s;
@@ -372,6 +377,30 @@ fn tune_fold_timers(
     (info, timers)
 }
 
+/// Suffix of the Fig. 7 row of a learned kind fed the data set's MP labels instead of its
+/// fold's recognizer (`transformer_oracle_mp`): the ablation of perfect labels.
+pub const ORACLE_MP_SUFFIX: &str = "_oracle_mp";
+
+/// Fig. 7's rows of `pred` on a trial of fold `held_out`: (method, horizon source). A kind
+/// without a learned model is one row; a learned kind runs only where its fold has a model,
+/// and one that takes MP labels runs twice, under its own name with the fold's recognizer (as
+/// live) and as `<kind>_oracle_mp` with the data set's labels. Without a recognizer for the
+/// fold only the second runs.
+fn fig7_rows(plan: &EvalPlan, pred: &ShortTermKind, held_out: u32) -> Vec<(String, Option<HorizonSource>)> {
+    let Some(input) = pred.horizon else { return vec![(pred.name.to_string(), None)] };
+    let Some(src) = plan.horizon_sources.get(&(pred.name.to_string(), held_out)) else { return Vec::new() };
+    if !input.use_mp {
+        return vec![(pred.name.to_string(), Some(src.clone()))];
+    }
+    let oracle = HorizonSource { recognizer: None, ..src.clone() };
+    let mut rows = Vec::new();
+    if src.recognizer.is_some() {
+        rows.push((pred.name.to_string(), Some(src.clone())));
+    }
+    rows.push((format!("{}{ORACLE_MP_SUFFIX}", pred.name), Some(oracle)));
+    rows
+}
+
 /// The predictors' tuning replays ([`crate::predictor_tuning`]) on `profiles`, with network seeds
 /// of their own streams, offset by [`TUNING_SEED_OFFSET`] like the timers' tuning seeds so that
 /// no test run's losses are seen: trial `i` under profile `p` draws
@@ -526,6 +555,7 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                 cycles: r.cycles,
                 trigger_deviation: r.trigger_deviation,
                 horizon: r.horizon,
+                mp_feed: r.mp_feed,
                 runs: 1,
                 simulated_s: r.simulated_s,
                 wall_s: r.wall_s,
@@ -557,15 +587,12 @@ pub fn evaluate(ds: &Dataset, plan: &EvalPlan, progress: &(dyn Fn(usize, usize, 
                     let mut cfg = paper.clone();
                     cfg.timer.kind = &registry::MEDIAN_STD;
                     cfg.predictor = predictor_of(pred);
-                    let mut opts = plan.session.clone();
-                    if pred.horizon.is_some() {
-                        let fold_model = plan.horizon_sources.get(&(pred.name.to_string(), ds.trials[i].trial));
-                        let Some(src) = fold_model else { continue };
-                        opts.horizon_source = Some(src.clone());
+                    for (method, horizon_source) in fig7_rows(plan, pred, ds.trials[i].trial) {
+                        let opts = SessionOptions { horizon_source, ..plan.session.clone() };
+                        let key: CellKey = ("fig7".into(), np.name.clone(), method);
+                        let (cell, _) = run(&cfg, &delivery, &opts, &key);
+                        cells.push((key, cell));
                     }
-                    let key: CellKey = ("fig7".into(), np.name.clone(), pred.name.into());
-                    let (cell, _) = run(&cfg, &delivery, &opts, &key);
-                    cells.push((key, cell));
                 }
             }
         }

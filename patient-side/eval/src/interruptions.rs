@@ -60,7 +60,7 @@ use teleop_protocol::pose::ArmPose;
 use teleop_protocol::task::{Grasper, GrasperArms, MotionPrimitive};
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, ARM_COUNT};
 
-use crate::horizon_feed::{HorizonFeed, HorizonSource, VirtualWorkers};
+use crate::horizon_feed::{AfterTick, HorizonSource, VirtualWorkers};
 use crate::path::ErrorSums;
 use crate::protocol::StreamSpec;
 use crate::stream::TrialStream;
@@ -300,8 +300,17 @@ impl LoopIo for Interrupted<'_> {
         let now_ns = inputs.now_ns;
         self.last_setpoints = tick.setpoints;
         let executed = || patient.task_frame().to_task(&tick.setpoints);
-        let s_last = patient.controller().monitor_stats().s_last;
-        self.workers.after_tick((now_ns, tick.step.head_seq.unwrap_or(0)), executed, self.stream, s_last);
+        let controller = patient.controller();
+        let at = AfterTick {
+            now_ns,
+            head_seq: tick.step.head_seq.unwrap_or(0),
+            s_last: controller.monitor_stats().s_last,
+            mode: tick.step.mode,
+            resets_honoured: controller.counters().resets_honoured,
+            stream: self.stream,
+        };
+        // The measured poses are the setpoints here (`measured`), the executed reference too.
+        self.workers.after_tick(&at, executed, executed);
         if now_ns < self.outage_ns {
             return ControlFlow::Continue(());
         }
@@ -361,10 +370,7 @@ pub fn run_one(
         next_seq: 1,
         last_setpoints: home,
         trace: Trace::default(),
-        workers: VirtualWorkers::new(
-            inputs.horizon.map(|src| HorizonFeed::new(src.clone(), stream.period_ns)),
-            crate::session::virtual_plan_latency_ns(&cfg),
-        ),
+        workers: VirtualWorkers::new(inputs.horizon, stream.period_ns, crate::session::virtual_plan_latency_ns(&cfg)),
     };
     patient.start(0);
     if to_transfer_end {

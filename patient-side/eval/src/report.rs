@@ -192,10 +192,47 @@ fn f(v: f64, digits: usize) -> String {
 /// A cell's JSON with its horizon counters, for the learned predictor's cells only (the
 /// others stay as they were).
 fn with_horizon(mut cell: serde_json::Value, c: &Cell) -> serde_json::Value {
-    if let (Some(h), Some(map)) = (&c.horizon, cell.as_object_mut()) {
-        map.insert("horizon".into(), json!(h));
+    if let Some(map) = cell.as_object_mut() {
+        if let Some(h) = &c.horizon {
+            map.insert("horizon".into(), json!(h));
+        }
+        if let Some(m) = &c.mp_feed {
+            map.insert("mp_feed".into(), json!(m));
+        }
     }
     cell
+}
+
+/// How often the learned rows' MP labels were wrong (`eval::horizon_feed`): the recognizer's,
+/// or the data set's labels held through the gaps (`…_oracle_mp`).
+fn mp_feed_section(md: &mut String, res: &EvalResults, exp: &str, nets: &[String], methods: &[String]) {
+    let fed: Vec<&String> = methods
+        .iter()
+        .filter(|m| nets.iter().any(|n| cell(res, exp, n, m).is_some_and(|c| c.mp_feed.is_some())))
+        .collect();
+    if fed.is_empty() {
+        return;
+    }
+    let _ = writeln!(
+        md,
+        "\nMP labels the learned predictor was given, against the data set's label at the same time: per cent of the \
+         labelled arm-frames wrong, all / in Short-Term Recovery (the gaps it fills). `transformer` reads the fold's \
+         recognizer online on the measured poses, as live; `…_oracle_mp` the data set's labels, held from the newest \
+         real packet through a gap.\n"
+    );
+    let _ = writeln!(md, "| method |{}", nets.iter().map(|n| format!(" {n} |")).collect::<String>());
+    let _ = writeln!(md, "|---|{}", "---|".repeat(nets.len()));
+    for m in fed {
+        let mut row = format!("| {m} |");
+        for n in nets {
+            let text = cell(res, exp, n, m).and_then(|c| c.mp_feed).map_or("–".into(), |x| {
+                format!("{} / {}", f(100.0 * x.wrong_fraction(), 1), f(100.0 * x.wrong_in_recovery_fraction(), 1))
+            });
+            let _ = write!(row, " {text} |");
+        }
+        let _ = writeln!(md, "{row}");
+    }
+    let _ = writeln!(md);
 }
 
 /// Networks and methods of an experiment, in first-seen order of the cell keys.
@@ -395,6 +432,7 @@ fn fig7_section(md: &mut String, csv: &mut String, p: &ProtocolResults, run: &Ru
         let _ = writeln!(md);
     }
     let _ = writeln!(md, "Paper (real data, paper protocol): {PAPER_FIG7}\n");
+    mp_feed_section(md, res, "fig7", &nets, &methods);
     tuned_predictors(md, res);
 }
 
@@ -588,6 +626,7 @@ fn table2_tables(
             tail(p, run, net)
         );
     }
+    mp_feed_section(md, res, exp, &nets, &methods);
 }
 
 /// The second Table II: the paper's definitions, beside the paper's numbers.

@@ -25,7 +25,7 @@ use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::{flags, Mode, SurgeonCommand, TransitionReason, ARM_COUNT};
 
 use crate::detection::{ClosedLoopScorer, CycleCounts, DetectionCounts, IterationView};
-use crate::horizon_feed::{HorizonFeed, HorizonSource, VirtualWorkers};
+use crate::horizon_feed::{AfterTick, HorizonSource, MpFeedCounters, VirtualWorkers};
 use crate::path::{segment_errors, ErrorSums, DTW_BAND_S};
 use crate::stream::{Delivery, TrialStream};
 use patient_core::controller::{ControllerCounters, ModeTransition, ReceivedCommand};
@@ -110,6 +110,8 @@ pub struct SessionResult {
     pub transitions: Vec<ModeTransition>,
     /// What a horizon-driven predictor did with its horizons (`None` for the others).
     pub horizon: Option<HorizonCounters>,
+    /// How often the MP labels it was fed were wrong (`None` without a learned predictor).
+    pub mp_feed: Option<MpFeedCounters>,
 }
 
 /// Maps intended poses from the data set's frame into the arm's: `trial` (data set) and `arm`
@@ -239,10 +241,7 @@ pub fn run_session(
         episode: TriggerEpisode::new(period_ns),
         estops: 0,
         transitions: Vec::new(),
-        workers: VirtualWorkers::new(
-            opts.horizon_source.clone().map(|src| HorizonFeed::new(src, stream.period_ns)),
-            virtual_plan_latency_ns(cfg),
-        ),
+        workers: VirtualWorkers::new(opts.horizon_source.as_ref(), stream.period_ns, virtual_plan_latency_ns(cfg)),
     };
     patient.start(0);
     runtime::run(&mut patient, &mut io);
@@ -261,6 +260,7 @@ pub fn run_session(
         timer_trace: io.trace,
         transitions: io.transitions,
         horizon: controller.horizon_counters(),
+        mp_feed: io.workers.mp_counters(),
     }
 }
 
@@ -340,12 +340,20 @@ impl LoopIo for Harness<'_> {
 
     fn emit(&mut self, inputs: &TickInputs, tick: &TickOutput, patient: &PatientLoop) -> ControlFlow<()> {
         let now_ns = inputs.now_ns;
-        let (anchors, references) = (&self.anchors, patient.references());
-        let executed = || std::array::from_fn(|a| anchors[a].unmap(references[a].target()));
-        let s_last = patient.controller().monitor_stats().s_last;
-        self.workers.after_tick((now_ns, tick.step.head_seq.unwrap_or(0)), executed, self.stream, s_last);
         let out = &tick.step;
         let controller = patient.controller();
+        let (anchors, references, arms) = (&self.anchors, patient.references(), &self.arms);
+        let executed = || std::array::from_fn(|a| anchors[a].unmap(references[a].target()));
+        let measured = || std::array::from_fn(|a| anchors[a].unmap(&arms[a].measured()));
+        let at = AfterTick {
+            now_ns,
+            head_seq: out.head_seq.unwrap_or(0),
+            s_last: controller.monitor_stats().s_last,
+            mode: out.mode,
+            resets_honoured: controller.counters().resets_honoured,
+            stream: self.stream,
+        };
+        self.workers.after_tick(&at, executed, measured);
         if let (Some(base), true) =
             (out.anchor_base_seq, self.clock.index() > 0 && controller.counters().resets_honoured > 0)
         {

@@ -3,8 +3,11 @@
 //! the checked safe state.
 //!
 //! - `end_to_end`: the Transformer (the fold's predictor through [`crate::horizon_feed`],
-//!   the Kalman filter behind it) for `T_max`, then the primitives planner with the fold's
-//!   library, each MP running its validation-chosen model ("the best combination");
+//!   the Kalman filter behind it; its MPs from the fold's recognizer on the executed poses
+//!   where `eval table4` has one, else the data set's labels) for `T_max`, then the
+//!   primitives planner with the fold's library, each MP running its validation-chosen model
+//!   ("the best combination"). The planner's MP under way is still the data set's label
+//!   ([`crate::interruptions`]);
 //! - `dmp_only`: the same planner from the moment the outage is detected (`T_max` of
 //!   [`DMP_ONLY_T_MAX_MS`]: no short-term phase);
 //! - `transformer_only`: the Transformer until the demonstration's transfer ends, no
@@ -334,9 +337,10 @@ mod tests {
             let segs = crate::library_fit::segments_of(&ds, &fold.train);
             let lib = patient_primitives::library::DmpLibrary::learn(&Default::default(), &segs).unwrap();
             folds.libraries.insert(fold.held_out_trial, Arc::new(lib));
-            folds
-                .horizons
-                .insert(fold.held_out_trial, HorizonSource { model: Arc::clone(&model), latency_ns: 1_000_000 });
+            folds.horizons.insert(
+                fold.held_out_trial,
+                HorizonSource { model: Arc::clone(&model), latency_ns: 1_000_000, recognizer: None },
+            );
         }
         let plan = InterruptionPlan {
             per_mp: 1,

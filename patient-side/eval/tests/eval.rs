@@ -167,3 +167,41 @@ fn predictor_constants_are_tuned_on_each_folds_training_trials_only() {
         }
     }
 }
+
+/// The Transformer in closed loop, fed its fold's recognizer online (as live) and the data
+/// set's labels (`transformer_oracle_mp`), on a trial neither model saw (synthetic, another
+/// seed than the shipped models' set): the recognizer's MPs are mostly right and not always
+/// (it reads the measured poses, the labels are the truth), and a model without MP input
+/// reports no MP feed.
+#[test]
+fn the_transformer_reads_its_mps_from_the_recognizer_or_from_the_labels() {
+    use patient_eval::horizon_feed::{HorizonSource, RecognizerSource};
+    use patient_learned::shipped;
+    use std::sync::Arc;
+    let (_dir, ds) = dataset(1, 1, 20.0);
+    let spec = StreamSpec::paper();
+    let stream = TrialStream::from_trial(&ds.trials[0], &spec);
+    let mut profile = loss25();
+    profile.seed = 5;
+    let delivery = Delivery::through(&stream, &profile);
+    let run = |kind: &'static ShortTermKind, src: HorizonSource| {
+        let mut cfg = PatientConfig::default();
+        cfg.predictor.short_term = kind;
+        cfg.controller.monitor.nominal_period_ms = stream.period_ns as f64 / 1e6;
+        let opts = SessionOptions { horizon_source: Some(src), ..SessionOptions::default() };
+        run_session(&stream, &delivery, &cfg, &opts)
+    };
+    let model = Arc::new(shipped::fold_predictor("predictor", 1).unwrap().unwrap().0);
+    let recognizer = RecognizerSource::new(shipped::fold_recognizer(1).unwrap().unwrap().0, 1_000_000, "T01".into());
+    let fed = HorizonSource { model, latency_ns: 1_000_000, recognizer: Some(recognizer.unwrap()) };
+    let oracle = HorizonSource { recognizer: None, ..fed.clone() };
+    let by_recognizer = run(&registry::TRANSFORMER, fed).mp_feed.unwrap();
+    let by_labels = run(&registry::TRANSFORMER, oracle).mp_feed.unwrap();
+    assert!(by_recognizer.arm_frames > 800 && by_recognizer.arm_frames_in_recovery > 0, "{by_recognizer:?}");
+    assert!(by_recognizer.wrong > 0, "a recognizer that is never wrong: {by_recognizer:?}");
+    assert!(by_recognizer.wrong_fraction() < 0.3, "{by_recognizer:?}");
+    assert!(by_labels.wrong_fraction() < by_recognizer.wrong_fraction(), "{by_labels:?} vs {by_recognizer:?}");
+    let no_mp = Arc::new(shipped::fold_predictor("predictor_no_mp", 1).unwrap().unwrap().0);
+    let no_mp = HorizonSource { model: no_mp, latency_ns: 1_000_000, recognizer: None };
+    assert_eq!(run(&registry::TRANSFORMER_NO_MP, no_mp).mp_feed, None);
+}

@@ -43,6 +43,7 @@ pub struct WindowCounters {
 
 /// The newest `len` frames of both arms' poses, each with a payload `T`; a pose that is not
 /// finite empties it (a window with a hole is not the window a model was trained on).
+#[derive(Clone)]
 struct PoseWindow<T> {
     len: usize,
     frames: VecDeque<([ArmPose; ARM_COUNT], T)>,
@@ -102,9 +103,11 @@ pub struct OnlineOutput {
     pub arms: [Recognized; ARM_COUNT],
 }
 
-/// The recognizer over a sliding window of measured poses.
+/// The recognizer over a sliding window of measured poses. A clone shares the model and
+/// copies the window and counters (the harness starts each session from a fresh one).
+#[derive(Clone)]
 pub struct OnlineRecognizer {
-    model: Recognizer,
+    model: Arc<Recognizer>,
     frame_rate_hz: f64,
     window: PoseWindow<()>,
     input: Vec<f32>,
@@ -113,7 +116,8 @@ pub struct OnlineRecognizer {
 
 impl OnlineRecognizer {
     /// The online form of `model`; its header must say its frame rate.
-    pub fn new(model: Recognizer) -> Result<Self> {
+    pub fn new(model: impl Into<Arc<Recognizer>>) -> Result<Self> {
+        let model: Arc<Recognizer> = model.into();
         let frame_rate_hz = model
             .frame_rate_hz
             .filter(|r| r.is_finite() && *r > 0.0)

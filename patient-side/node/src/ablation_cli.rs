@@ -94,7 +94,9 @@ pub fn run(ds: &Dataset, mut plan: EvalPlan, out: &Path, dir: Option<&Path>, lat
         plan.horizon_sources = t
             .models
             .iter()
-            .map(|(k, m)| ((t.kind.name.to_string(), *k), HorizonSource { model: m.clone(), latency_ns }))
+            .map(|(k, m)| {
+                ((t.kind.name.to_string(), *k), HorizonSource { model: m.clone(), latency_ns, recognizer: None })
+            })
             .collect();
         let res = evaluate(&cut, &plan, &quiet);
         rows.extend(pooled_rows(&res, Some(t), Some(t.variant)));

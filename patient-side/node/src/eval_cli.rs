@@ -144,10 +144,13 @@ pub struct EvalArgs {
     /// For comparing with numbers from before predictor tuning.
     #[arg(long)]
     untuned_predictors: bool,
-    /// `eval recognition`: score the fold models DIR/recognizer_T0k (from `train recognizer
-    /// --fold k` or an earlier run's OUT/models) instead of training. By default the shipped
-    /// fold models are scored when the data set is the one they were trained on (the default
-    /// synthetic set), and every fold is trained otherwise.
+    /// The fold recognizers DIR/recognizer_T0k (from `train recognizer --fold k` or an earlier
+    /// run's OUT/models). `eval recognition` scores them instead of training; Fig. 7's and
+    /// Table II's `transformer` rows take their MPs from them, run online on the measured
+    /// poses as live (`transformer_oracle_mp` is fed the data set's labels). By default the
+    /// shipped fold models, when the data set is the one they were trained on (the default
+    /// synthetic set); otherwise `eval recognition` trains every fold, and Fig. 7 runs only
+    /// `transformer_oracle_mp`.
     #[arg(long, value_name = "DIR")]
     models: Option<PathBuf>,
     /// `eval recognition`, `eval table3`, `eval table4`: train every fold even where a shipped
@@ -172,6 +175,10 @@ pub struct EvalArgs {
     /// controller this long after its window ends (BENCHMARKS.md, the predictor's p99).
     #[arg(long, default_value_t = 1.0, value_name = "MS")]
     predictor_latency_ms: f64,
+    /// The recognizer's inference latency the harness models: its MP reaches the predictor
+    /// this long after its window ends (BENCHMARKS.md: the live thread's p99 is 0.6 ms).
+    #[arg(long, default_value_t = 1.0, value_name = "MS")]
+    recognizer_latency_ms: f64,
 }
 
 /// `--table2-predictor`: the registry's names, listed in `--help`.
@@ -247,8 +254,8 @@ pub fn run(a: EvalArgs) -> Result<()> {
                 max_run_s: 60.0,
                 threads,
             };
-            let latency_ns = (a.predictor_latency_ms * 1e6) as u64;
-            crate::library_cli::run_table4(&root, &ds, &base, &a.out, library_source, plan, latency_ns)
+            let models = (model_latencies(&a), &recognizer_models(&a));
+            crate::library_cli::run_table4(&root, &ds, &base, &a.out, library_source, plan, models)
         }
         Experiment::Interruptions => {
             let stream = StreamSpec::live(a.command_rate_hz, a.interpolation).with_console_timing(a.timing.timing());
@@ -350,6 +357,20 @@ impl Networks {
     }
 }
 
+/// `--predictor-latency-ms` and `--recognizer-latency-ms`.
+fn model_latencies(a: &EvalArgs) -> crate::learn_cli::ModelLatencies {
+    crate::learn_cli::ModelLatencies { predictor_ms: a.predictor_latency_ms, recognizer_ms: a.recognizer_latency_ms }
+}
+
+/// The fold recognizers the learned predictor's rows read MPs from: `--models DIR`, else the
+/// shipped ones where they match the data set.
+fn recognizer_models(a: &EvalArgs) -> crate::learn_cli::FoldModels {
+    match &a.models {
+        Some(d) => crate::learn_cli::FoldModels::Dir(d.clone()),
+        None => crate::learn_cli::FoldModels::Auto,
+    }
+}
+
 /// Fig. 7, Table II (and Fig. 8), both, or the predictor's ablation, per protocol.
 fn run_paper_experiments(a: &EvalArgs, base: PatientConfig, root: PathBuf, ds: &Dataset, threads: usize) -> Result<()> {
     check_dataset(a, ds)?;
@@ -361,7 +382,12 @@ fn run_paper_experiments(a: &EvalArgs, base: PatientConfig, root: PathBuf, ds: &
     let specs = selected_streams(a);
     let horizon_sources = match a.experiment {
         Experiment::Ablation => Default::default(), // per variant, in ablation_cli
-        _ => crate::learn_cli::horizon_sources(a.predictor_models.as_deref(), a.predictor_latency_ms, ds)?,
+        _ => crate::learn_cli::horizon_sources(
+            a.predictor_models.as_deref(),
+            model_latencies(a),
+            &recognizer_models(a),
+            ds,
+        )?,
     };
     let plan = EvalPlan {
         fig7: matches!(a.experiment, Experiment::Fig7 | Experiment::All),

@@ -14,6 +14,7 @@ use patient_learned::recognizer::RecognizerConfig;
 use patient_learned::shipped;
 use patient_learned::train::{train_recognizer, EpochRecord, TrainConfig};
 use patient_learned::windows::TrialFeatures;
+use patient_stack::registry;
 use serde::Serialize;
 use serde_json::json;
 use teleop_data::dataset::{Dataset, Fold};
@@ -226,19 +227,84 @@ fn train_and_save_fold(
     Ok(outcome)
 }
 
+/// The latencies the harness gives the learned models, milliseconds (`eval
+/// --predictor-latency-ms`, `--recognizer-latency-ms`).
+#[derive(Clone, Copy, Debug)]
+pub struct ModelLatencies {
+    pub predictor_ms: f64,
+    pub recognizer_ms: f64,
+}
+
+impl ModelLatencies {
+    pub(crate) fn ns(ms: f64, flag: &str) -> Result<u64> {
+        if !(ms >= 0.0 && ms.is_finite()) {
+            return Err(anyhow!("--{flag} must be ≥ 0, got {ms}"));
+        }
+        Ok((ms * 1e6).round() as u64)
+    }
+}
+
 /// The horizon sources of Fig. 7's learned rows: for each horizon-driven kind of the registry
 /// and each fold of `ds`, `dir/<prefix>_T0k` if it exists (a corrupt or mismatched file is an
-/// error). No `dir`: none, and those rows are not run.
+/// error); no `dir`: the shipped fold models when they were trained on `ds`, else none, and
+/// those rows are not run. A kind that takes MP labels gets its fold's recognizer from
+/// `recognizers` (as `eval recognition` finds it), where there is one.
 pub fn horizon_sources(
     dir: Option<&Path>,
-    latency_ms: f64,
+    latencies: ModelLatencies,
+    recognizers: &FoldModels,
+    ds: &Dataset,
+) -> Result<std::collections::BTreeMap<(String, u32), patient_eval::horizon_feed::HorizonSource>> {
+    let latency_ns = ModelLatencies::ns(latencies.predictor_ms, "predictor-latency-ms")?;
+    let mut out = predictor_sources(dir, latency_ns, ds)?;
+    let recognizer_latency_ns = ModelLatencies::ns(latencies.recognizer_ms, "recognizer-latency-ms")?;
+    let uses_mp = |kind: &str| {
+        registry::lookup::<registry::ShortTermKind>(kind).is_ok_and(|k| k.horizon.is_some_and(|h| h.use_mp))
+    };
+    let folds: std::collections::BTreeSet<u32> =
+        out.keys().filter(|(kind, _)| uses_mp(kind)).map(|(_, held_out)| *held_out).collect();
+    let by_fold = fold_recognizers(recognizers, ds, &folds, recognizer_latency_ns)?;
+    for ((kind, held_out), src) in out.iter_mut() {
+        if uses_mp(kind) {
+            src.recognizer = by_fold.get(held_out).cloned();
+        }
+    }
+    Ok(out)
+}
+
+/// The recognizer of each fold in `folds` that `source` gives without training (as `eval
+/// recognition` finds them), online, with the latency the harness gives it. A fold without
+/// one is left out, and logged: its `transformer` rows run on the data set's labels only.
+pub fn fold_recognizers(
+    source: &FoldModels,
+    ds: &Dataset,
+    folds: &std::collections::BTreeSet<u32>,
+    latency_ns: u64,
+) -> Result<std::collections::BTreeMap<u32, patient_eval::horizon_feed::RecognizerSource>> {
+    let mut out = std::collections::BTreeMap::new();
+    for &held_out in folds {
+        let Some((model, name)) = given_model(source, ds, held_out)? else {
+            tracing::warn!(
+                held_out,
+                "no recognizer for this fold (--models DIR, or the shipped ones on their own data set): \
+                 its transformer rows run on the data set's labels only (transformer_oracle_mp)"
+            );
+            continue;
+        };
+        let src = patient_eval::horizon_feed::RecognizerSource::new(model, latency_ns, name)
+            .map_err(|e| anyhow!("the recognizer of fold T{held_out:02}: {e}"))?;
+        out.insert(held_out, src);
+    }
+    Ok(out)
+}
+
+/// The predictors of [`horizon_sources`], without recognizers.
+fn predictor_sources(
+    dir: Option<&Path>,
+    latency_ns: u64,
     ds: &Dataset,
 ) -> Result<std::collections::BTreeMap<(String, u32), patient_eval::horizon_feed::HorizonSource>> {
     let mut out = std::collections::BTreeMap::new();
-    if !(latency_ms >= 0.0 && latency_ms.is_finite()) {
-        return Err(anyhow!("--predictor-latency-ms must be ≥ 0, got {latency_ms}"));
-    }
-    let latency_ns = (latency_ms * 1e6).round() as u64;
     let Some(dir) = dir else {
         shipped_horizon_sources(ds, latency_ns, &mut out)?;
         return Ok(out);
@@ -261,7 +327,11 @@ pub fn horizon_sources(
                     input.use_mp
                 ));
             }
-            let src = patient_eval::horizon_feed::HorizonSource { model: std::sync::Arc::new(model), latency_ns };
+            let src = patient_eval::horizon_feed::HorizonSource {
+                model: std::sync::Arc::new(model),
+                latency_ns,
+                recognizer: None,
+            };
             out.insert((kind.name.to_string(), fold.held_out_trial), src);
         }
     }
@@ -285,7 +355,11 @@ fn shipped_horizon_sources(
                 out.clear();
                 return Ok(());
             }
-            let src = patient_eval::horizon_feed::HorizonSource { model: std::sync::Arc::new(model), latency_ns };
+            let src = patient_eval::horizon_feed::HorizonSource {
+                model: std::sync::Arc::new(model),
+                latency_ns,
+                recognizer: None,
+            };
             out.insert((kind.name.to_string(), fold.held_out_trial), src);
         }
     }

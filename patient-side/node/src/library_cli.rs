@@ -220,7 +220,7 @@ pub fn run_table4(
     out: &Path,
     source: LibrarySource,
     plan: patient_eval::interruptions::InterruptionPlan,
-    latency_ns: u64,
+    (latencies, recognizers): (crate::learn_cli::ModelLatencies, &crate::learn_cli::FoldModels),
 ) -> Result<()> {
     use patient_eval::table4;
     fix_threads(plan.threads);
@@ -232,9 +232,17 @@ pub fn run_table4(
              (train them with `patient-side train predictor --fold k` and see models/README.md)"
         ));
     }
+    // The Transformer takes its MPs from the fold's recognizer, as live (`eval::horizon_feed`).
+    let latency_ns = crate::learn_cli::ModelLatencies::ns(latencies.predictor_ms, "predictor-latency-ms")?;
+    let recognizer_ns = crate::learn_cli::ModelLatencies::ns(latencies.recognizer_ms, "recognizer-latency-ms")?;
+    let by_fold =
+        crate::learn_cli::fold_recognizers(recognizers, ds, &predictors.keys().copied().collect(), recognizer_ns)?;
     let horizons = predictors
         .into_iter()
-        .map(|(k, model)| (k, patient_eval::horizon_feed::HorizonSource { model, latency_ns }))
+        .map(|(k, model)| {
+            let recognizer = by_fold.get(&k).cloned();
+            (k, patient_eval::horizon_feed::HorizonSource { model, latency_ns, recognizer })
+        })
         .collect();
     let kalman = patient_eval::predictor_tuning::fold_kalman(ds, base, plan.stream, plan.seed, plan.threads);
     let folds = patient_eval::interruptions::FoldInputs { libraries, horizons, kalman };

@@ -185,7 +185,8 @@ pub fn fig9(ds: &Dataset, plan: &Table3Plan, out: &Path) -> Result<Vec<PathBuf>,
         let made = model.path(&s.poses[0], &s.poses[s.poses.len() - 1], s.poses.len());
         series.push(Series { name: "CNMP".into(), color: PALETTE[3], dashed: true, points: mm(&made) });
     }
-    if let Some(path) = plan.predictors.get(&fold).and_then(|p| transformer_path(p, trial_ref, &s)) {
+    let recognizer = plan.recognizers.get(&fold);
+    if let Some(path) = plan.predictors.get(&fold).and_then(|p| transformer_path(p, recognizer, trial_ref, &s)) {
         series.push(Series { name: "Transformer".into(), color: PALETTE[0], dashed: true, points: mm(&path) });
     }
     let kalman = kalman_path(trial_ref, &s, plan.kalman.get(&fold).unwrap_or(&plan.predictor));

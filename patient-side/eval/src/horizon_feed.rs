@@ -76,6 +76,11 @@ impl RecognizerSource {
     pub fn new(model: Recognizer, latency_ns: u64, name: String) -> patient_learned::Result<Self> {
         Ok(Self { online: OnlineRecognizer::new(model)?, latency_ns, name })
     }
+
+    /// A fresh online recognizer (empty window, zero counters) on the shared model.
+    pub fn online(&self) -> OnlineRecognizer {
+        self.online.clone()
+    }
 }
 
 impl std::fmt::Debug for RecognizerSource {
@@ -360,13 +365,13 @@ impl VirtualWorkers {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use patient_learned::recognizer::RecognizerConfig;
     use patient_learned::windows::{Normalizer, FEATURES};
 
     /// An untrained recognizer of a 4-frame window at 30 Hz (its MPs are arbitrary, but fixed).
-    fn tiny_recognizer() -> Recognizer {
+    pub(crate) fn tiny_recognizer() -> Recognizer {
         let cfg = RecognizerConfig { window: 4, d_model: 8, heads: 2, layers: 1, ffn: 8, dropout: 0.0 };
         let norm = Normalizer { mean: [0.0; FEATURES], std: [1.0; FEATURES] };
         let mut r = Recognizer::new(cfg, norm, 7).unwrap();
@@ -374,7 +379,7 @@ mod tests {
         r
     }
 
-    fn pose(k: u64) -> [ArmPose; ARM_COUNT] {
+    pub(crate) fn pose(k: u64) -> [ArmPose; ARM_COUNT] {
         let mut p = ArmPose::identity();
         p.position_m.x = k as f64 * 1e-3;
         p.position_m.y = (k as f64 * 0.3).sin() * 1e-2;

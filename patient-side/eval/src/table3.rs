@@ -16,7 +16,12 @@
 //! - `transformer`: the fold's MP-conditioned predictor, its window the second before the
 //!   segment (the first frame repeated where the trial is younger), rolled out on its own
 //!   predictions a horizon at a time ("beyond which roll-out on the past predictions of model
-//!   are used"), with the segment's MP for its arm and the other arm's MP at the start held.
+//!   are used"). Its MPs come from the fold's recognizer, as live: run on the trial's frames
+//!   up to the segment's start, then on the predicted frames, each frame given the MP of the
+//!   window that ended a frame before (Idle until the recognizer's window is full);
+//! - `transformer_oracle_mp`: the same with the data set's labels up to the start, then the
+//!   segment's MP for its arm and the other arm's MP at the start held (perfect labels, and
+//!   the MP ahead known: an ablation).
 //!
 //! Errors: the paper's (RMSE after DTW on position, [`crate::library_fit::score`]) in the
 //! columns other tools read, and the frame-by-frame RMSE after resampling to the
@@ -38,12 +43,14 @@ use teleop_protocol::task::MotionPrimitive;
 use teleop_protocol::wire::ARM_COUNT;
 
 use crate::grid::{search, Axis, GridOutcome};
+use crate::horizon_feed::RecognizerSource;
 use crate::library_fit::{generate, score};
 use crate::path::ErrorSums;
 use crate::predictor_tuning::with_values;
 
 /// The methods, in report order.
-pub const METHODS: [&str; 7] = ["dmp", "promp", "cnmp", "tlfsd", "selected", "kalman", "transformer"];
+pub const METHODS: [&str; 8] =
+    ["dmp", "promp", "cnmp", "tlfsd", "selected", "kalman", "transformer", "transformer_oracle_mp"];
 
 /// What to run.
 pub struct Table3Plan {
@@ -52,6 +59,9 @@ pub struct Table3Plan {
     /// Each fold's predictor, by held-out trial number (a fold without one has no
     /// `transformer` rows).
     pub predictors: BTreeMap<u32, Arc<Predictor>>,
+    /// Each fold's recognizer, by held-out trial number: the `transformer` row's MPs (a fold
+    /// without one runs only `transformer_oracle_mp`).
+    pub recognizers: BTreeMap<u32, RecognizerSource>,
     pub predictor: PredictorConfig,
     /// Each fold's Kalman configuration, by held-out trial number ([`tune_kalman`]; a fold
     /// without one runs `predictor`'s).
@@ -162,7 +172,8 @@ pub fn evaluate(ds: &Dataset, plan: &Table3Plan, progress: &(dyn Fn(usize, usize
     let per_trial = crate::experiments::parallel(jobs.len(), plan.threads, |j| {
         let (fold, t) = jobs[j];
         let kalman = plan.kalman.get(&fold).unwrap_or(&plan.predictor);
-        let out = trial_cells(&ds.trials[t], &plan.libraries[&fold], plan.predictors.get(&fold), kalman);
+        let learned = plan.predictors.get(&fold).map(|p| (p, plan.recognizers.get(&fold)));
+        let out = trial_cells(&ds.trials[t], &plan.libraries[&fold], learned, kalman);
         progress(done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1, jobs.len());
         out
     });
@@ -194,7 +205,7 @@ pub fn evaluate(ds: &Dataset, plan: &Table3Plan, progress: &(dyn Fn(usize, usize
 fn trial_cells(
     trial: &Trial,
     lib: &DmpLibrary,
-    predictor: Option<&Arc<Predictor>>,
+    learned: Option<(&Arc<Predictor>, Option<&RecognizerSource>)>,
     kalman: &PredictorConfig,
 ) -> BTreeMap<(&'static str, MotionPrimitive), Table3Cell> {
     let mut out: BTreeMap<(&'static str, MotionPrimitive), Table3Cell> = BTreeMap::new();
@@ -209,9 +220,14 @@ fn trial_cells(
             }
         }
         out.entry(("kalman", s.mp)).or_default().add(score(&s.poses, &kalman_path(trial, &s, kalman), s.rate_hz));
-        if let Some(p) = predictor {
-            if let Some(path) = transformer_path(p, trial, &s) {
-                out.entry(("transformer", s.mp)).or_default().add(score(&s.poses, &path, s.rate_hz));
+        let Some((p, recognizer)) = learned else { continue };
+        let mut rows = vec![("transformer_oracle_mp", None)];
+        if let Some(r) = recognizer {
+            rows.push(("transformer", Some(r)));
+        }
+        for (name, recognizer) in rows {
+            if let Some(path) = transformer_path(p, recognizer, trial, &s) {
+                out.entry((name, s.mp)).or_default().add(score(&s.poses, &path, s.rate_hz));
             }
         }
     }
@@ -243,19 +259,35 @@ pub fn kalman_path(trial: &Trial, s: &Segment, cfg: &PredictorConfig) -> Vec<Arm
     out
 }
 
-/// The Transformer's path for segment `s` (module docs); `None` if inference fails or the
-/// trial has no labels.
-pub fn transformer_path(p: &Predictor, trial: &Trial, s: &Segment) -> Option<Vec<ArmPose>> {
+/// The Transformer's path for segment `s` (module docs), its MPs from `recognizer` or, with
+/// none, the trial's labels; `None` if inference fails or the trial has no labels.
+pub fn transformer_path(
+    p: &Predictor,
+    recognizer: Option<&RecognizerSource>,
+    trial: &Trial,
+    s: &Segment,
+) -> Option<Vec<ArmPose>> {
     let (w, frames) = (p.cfg.window, &trial.kinematics.frames);
     let labels = trial.labels.as_ref()?;
     let at = |k: isize| k.clamp(0, frames.len() as isize - 1) as usize;
     let first = s.start as isize + 1 - w as isize;
     let mut poses: Vec<[ArmPose; ARM_COUNT]> = (0..w).map(|i| frames[at(first + i as isize)]).collect();
-    let mut mps: Vec<[MotionPrimitive; ARM_COUNT]> = (0..w)
-        .map(|i| labels.get(at(first + i as isize)).map_or([MotionPrimitive::Idle; ARM_COUNT], |l| l.arm))
-        .collect();
+    let mut mps: Vec<[MotionPrimitive; ARM_COUNT]>;
     let mut ahead = labels.get(s.start).map_or([MotionPrimitive::Idle; ARM_COUNT], |l| l.arm);
-    ahead[s.arm] = s.mp;
+    let mut online = recognizer.map(|r| r.online());
+    match online.as_mut() {
+        None => {
+            mps = (0..w)
+                .map(|i| labels.get(at(first + i as isize)).map_or([MotionPrimitive::Idle; ARM_COUNT], |l| l.arm))
+                .collect();
+            ahead[s.arm] = s.mp;
+        }
+        Some(r) => {
+            let known = recognized_before(r, frames, s.start, w);
+            mps = (0..w).map(|i| known[at(first + i as isize)]).collect();
+            ahead = recognize(r, frames[s.start], known[s.start]);
+        }
+    }
     let mut out = vec![frames[s.start][s.arm]];
     while out.len() < s.poses.len() {
         let input = WindowInput { poses: &poses, mp: p.cfg.use_mp.then_some(mps.as_slice()) };
@@ -269,9 +301,47 @@ pub fn transformer_path(p: &Predictor, trial: &Trial, s: &Segment) -> Option<Vec
             poses.push(f);
             mps.remove(0);
             mps.push(ahead);
+            if let Some(r) = online.as_mut() {
+                ahead = recognize(r, f, ahead);
+            }
         }
     }
     Some(out)
+}
+
+/// The recognizer's MP of frames `0..=last` as live: frame `k` is given what the window
+/// ending at frame `k − 1` recognized (Idle before the window is full). The trial's frames
+/// before `last` are pushed, `last` itself is not; only those the last `seen` frames' MPs
+/// depend on (the recognizer's window before them), the earlier ones stay Idle.
+fn recognized_before(
+    r: &mut patient_learned::live::OnlineRecognizer,
+    frames: &[[ArmPose; ARM_COUNT]],
+    last: usize,
+    seen: usize,
+) -> Vec<[MotionPrimitive; ARM_COUNT]> {
+    let mut known = vec![[MotionPrimitive::Idle; ARM_COUNT]; last + 1];
+    let from = last.saturating_sub(seen + r.window_frames());
+    for k in from..last {
+        known[k + 1] = recognize(r, frames[k], known[k]);
+    }
+    known
+}
+
+/// Pushes `frame` and returns what the recognizer gives after it (`before` until its window
+/// is full or if inference fails).
+fn recognize(
+    r: &mut patient_learned::live::OnlineRecognizer,
+    frame: [ArmPose; ARM_COUNT],
+    before: [MotionPrimitive; ARM_COUNT],
+) -> [MotionPrimitive; ARM_COUNT] {
+    match r.push(0, frame) {
+        Ok(Some(out)) => out.arms.map(|a| a.mp),
+        Ok(None) => before,
+        Err(e) => {
+            tracing::warn!(error = %e, "the recognizer failed on a window: the MP before it is kept");
+            before
+        }
+    }
 }
 
 /// `table3.csv`: `method,mp,position_rmse_mm,orientation_rmse_rad,position_rmse_resampled_mm,
@@ -401,7 +471,25 @@ fn table(res: &Table3Results, cell: impl Fn(&Table3Cell) -> String) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::horizon_feed::tests::{pose, tiny_recognizer};
     use patient_primitives::library::LibraryConfig;
+
+    /// Frame `k` gets what the window ending at frame `k − 1` recognized, Idle before the
+    /// window is full; only the frames the last `seen` need are pushed.
+    #[test]
+    fn each_frame_gets_the_mp_recognized_up_to_the_frame_before() {
+        let frames: Vec<[ArmPose; ARM_COUNT]> = (0..=20).map(pose).collect();
+        let src = RecognizerSource::new(tiny_recognizer(), 0, "tiny".into()).unwrap();
+        let (mut r, mut reference) = (src.online(), src.online());
+        let known = recognized_before(&mut r, &frames, 20, 3);
+        // Pushed from frame 20 − 3 − 4 = 13: the first full window ends at 16, given to 17.
+        let expected: Vec<_> =
+            (13..20).filter_map(|k| reference.push(0, frames[k]).unwrap()).map(|o| o.arms.map(|a| a.mp)).collect();
+        assert_eq!(expected.len(), 4);
+        assert_eq!(known[17..], expected[..]);
+        assert!(known[..17].iter().all(|m| *m == [MotionPrimitive::Idle; ARM_COUNT]));
+        assert_eq!(r.counters.window.frames, 7);
+    }
 
     /// On a small SYNTHETIC set, with each fold's DMP, ProMP and TLFSD (no CNMP, no
     /// Transformer: the rows that did not run are left out): the models that know the goal
@@ -428,7 +516,14 @@ mod tests {
         let outcome = outcome.expect("the fold has validation trials");
         assert!(outcome.candidates >= 48 && outcome.objective.is_finite(), "{outcome:?}");
         let kalman = BTreeMap::from([(folds[0].held_out_trial, tuned)]);
-        let plan = Table3Plan { libraries, predictors: BTreeMap::new(), predictor: base, kalman, threads: 2 };
+        let plan = Table3Plan {
+            libraries,
+            predictors: BTreeMap::new(),
+            recognizers: BTreeMap::new(),
+            predictor: base,
+            kalman,
+            threads: 2,
+        };
         let res = evaluate(&ds, &plan, &|_, _| {});
         assert_eq!(res.folds, 3);
         let pos = |m: &str, mp| res.cell(m, Some(mp)).dtw.position_rmse_mm();

@@ -145,12 +145,12 @@ pub struct EvalArgs {
     #[arg(long)]
     untuned_predictors: bool,
     /// The fold recognizers DIR/recognizer_T0k (from `train recognizer --fold k` or an earlier
-    /// run's OUT/models). `eval recognition` scores them instead of training; Fig. 7's and
-    /// Table II's `transformer` rows take their MPs from them, run online on the measured
-    /// poses as live (`transformer_oracle_mp` is fed the data set's labels). By default the
-    /// shipped fold models, when the data set is the one they were trained on (the default
-    /// synthetic set); otherwise `eval recognition` trains every fold, and Fig. 7 runs only
-    /// `transformer_oracle_mp`.
+    /// run's OUT/models). `eval recognition` scores them instead of training; the `transformer`
+    /// rows of Fig. 7, Table II, III and IV take their MPs from them, run online on the
+    /// measured (or, in Table III, predicted) poses as live (`transformer_oracle_mp` is fed the
+    /// data set's labels). By default the shipped fold models, when the data set is the one
+    /// they were trained on (the default synthetic set); otherwise `eval recognition` trains
+    /// every fold, and the tables run only `transformer_oracle_mp` (Table IV: labels).
     #[arg(long, value_name = "DIR")]
     models: Option<PathBuf>,
     /// `eval recognition`, `eval table3`, `eval table4`: train every fold even where a shipped
@@ -244,7 +244,9 @@ pub fn run(a: EvalArgs) -> Result<()> {
             crate::learn_cli::eval_recognition(&ds, &root, &a.out, a.data.seed, a.threads, &source)
         }
         Experiment::Primitives => run_primitives(&ds, &a.out),
-        Experiment::Table3 => crate::library_cli::run_table3(&root, &ds, &a.out, library_source, threads),
+        Experiment::Table3 => {
+            crate::library_cli::run_table3(&root, &ds, &a.out, (library_source, &recognizer_models(&a)), threads)
+        }
         Experiment::Table4 => {
             let stream = StreamSpec::live(a.command_rate_hz, a.interpolation).with_console_timing(a.timing.timing());
             let plan = patient_eval::interruptions::InterruptionPlan {

@@ -155,11 +155,20 @@ fn read_matching(path: &Path, ds: &Dataset) -> Result<Option<DmpLibrary>> {
 }
 
 /// `eval table3`.
-pub fn run_table3(root: &Path, ds: &Dataset, out: &Path, source: LibrarySource, threads: usize) -> Result<()> {
+pub fn run_table3(
+    root: &Path,
+    ds: &Dataset,
+    out: &Path,
+    (source, recognizer_models): (LibrarySource, &crate::learn_cli::FoldModels),
+    threads: usize,
+) -> Result<()> {
     use patient_eval::table3;
     fix_threads(threads);
     let libraries = fold_libraries(root, ds, source, out, threads)?;
     let predictors = fold_predictors(ds);
+    // Open loop: the recognizer's latency plays no part (module docs of `table3`).
+    let recognizers =
+        crate::learn_cli::fold_recognizers(recognizer_models, ds, &predictors.keys().copied().collect(), 0)?;
     if predictors.is_empty() {
         tracing::warn!(
             "no shipped fold predictor was trained on this data set: Table III runs without the transformer row"
@@ -173,7 +182,7 @@ pub fn run_table3(root: &Path, ds: &Dataset, out: &Path, source: LibrarySource, 
         tracing::info!(fold = f.held_out_trial, ?best, "Kalman process noise and decay tuned on the validation trials");
         kalman.insert(f.held_out_trial, cfg);
     }
-    let plan = table3::Table3Plan { libraries, predictors, predictor: base, kalman, threads };
+    let plan = table3::Table3Plan { libraries, predictors, recognizers, predictor: base, kalman, threads };
     let pb = progress_bar("table III");
     let res = table3::evaluate(ds, &plan, &|done, total| {
         pb.set_length(total as u64);

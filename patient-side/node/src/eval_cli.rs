@@ -179,6 +179,11 @@ pub struct EvalArgs {
     /// this long after its window ends (BENCHMARKS.md: the live thread's p99 is 0.6 ms).
     #[arg(long, default_value_t = 1.0, value_name = "MS")]
     recognizer_latency_ms: f64,
+    /// Feed the learned predictor the data set's MP labels instead of its fold's recognizer
+    /// everywhere (the ablation of perfect labels; Fig. 7 and Table III run it beside as
+    /// `transformer_oracle_mp` anyway, so this is for Table II and IV).
+    #[arg(long)]
+    oracle_mp: bool,
 }
 
 /// `--table2-predictor`: the registry's names, listed in `--help`.
@@ -244,9 +249,13 @@ pub fn run(a: EvalArgs) -> Result<()> {
             crate::learn_cli::eval_recognition(&ds, &root, &a.out, a.data.seed, a.threads, &source)
         }
         Experiment::Primitives => run_primitives(&ds, &a.out),
-        Experiment::Table3 => {
-            crate::library_cli::run_table3(&root, &ds, &a.out, (library_source, &recognizer_models(&a)), threads)
-        }
+        Experiment::Table3 => crate::library_cli::run_table3(
+            &root,
+            &ds,
+            &a.out,
+            (library_source, recognizer_models(&a).as_ref()),
+            threads,
+        ),
         Experiment::Table4 => {
             let stream = StreamSpec::live(a.command_rate_hz, a.interpolation).with_console_timing(a.timing.timing());
             let plan = patient_eval::interruptions::InterruptionPlan {
@@ -256,7 +265,8 @@ pub fn run(a: EvalArgs) -> Result<()> {
                 max_run_s: 60.0,
                 threads,
             };
-            let models = (model_latencies(&a), &recognizer_models(&a));
+            let recognizers = recognizer_models(&a);
+            let models = (model_latencies(&a), recognizers.as_ref());
             crate::library_cli::run_table4(&root, &ds, &base, &a.out, library_source, plan, models)
         }
         Experiment::Interruptions => {
@@ -365,11 +375,12 @@ fn model_latencies(a: &EvalArgs) -> crate::learn_cli::ModelLatencies {
 }
 
 /// The fold recognizers the learned predictor's rows read MPs from: `--models DIR`, else the
-/// shipped ones where they match the data set.
-fn recognizer_models(a: &EvalArgs) -> crate::learn_cli::FoldModels {
-    match &a.models {
-        Some(d) => crate::learn_cli::FoldModels::Dir(d.clone()),
-        None => crate::learn_cli::FoldModels::Auto,
+/// shipped ones where they match the data set; none with `--oracle-mp`.
+fn recognizer_models(a: &EvalArgs) -> Option<crate::learn_cli::FoldModels> {
+    match (&a.models, a.oracle_mp) {
+        (_, true) => None,
+        (Some(d), false) => Some(crate::learn_cli::FoldModels::Dir(d.clone())),
+        (None, false) => Some(crate::learn_cli::FoldModels::Auto),
     }
 }
 
@@ -387,7 +398,7 @@ fn run_paper_experiments(a: &EvalArgs, base: PatientConfig, root: PathBuf, ds: &
         _ => crate::learn_cli::horizon_sources(
             a.predictor_models.as_deref(),
             model_latencies(a),
-            &recognizer_models(a),
+            recognizer_models(a).as_ref(),
             ds,
         )?,
     };

@@ -252,7 +252,7 @@ impl ModelLatencies {
 pub fn horizon_sources(
     dir: Option<&Path>,
     latencies: ModelLatencies,
-    recognizers: &FoldModels,
+    recognizers: Option<&FoldModels>,
     ds: &Dataset,
 ) -> Result<std::collections::BTreeMap<(String, u32), patient_eval::horizon_feed::HorizonSource>> {
     let latency_ns = ModelLatencies::ns(latencies.predictor_ms, "predictor-latency-ms")?;
@@ -275,13 +275,18 @@ pub fn horizon_sources(
 /// The recognizer of each fold in `folds` that `source` gives without training (as `eval
 /// recognition` finds them), online, with the latency the harness gives it. A fold without
 /// one is left out, and logged: its `transformer` rows run on the data set's labels only.
+/// No `source` (`eval --oracle-mp`): none, and every learned row reads the labels.
 pub fn fold_recognizers(
-    source: &FoldModels,
+    source: Option<&FoldModels>,
     ds: &Dataset,
     folds: &std::collections::BTreeSet<u32>,
     latency_ns: u64,
 ) -> Result<std::collections::BTreeMap<u32, patient_eval::horizon_feed::RecognizerSource>> {
     let mut out = std::collections::BTreeMap::new();
+    let Some(source) = source else {
+        tracing::info!("--oracle-mp: the learned predictor reads the data set's MP labels, not the recognizer's");
+        return Ok(out);
+    };
     for &held_out in folds {
         let Some((model, name)) = given_model(source, ds, held_out)? else {
             tracing::warn!(

@@ -159,7 +159,7 @@ pub fn run_table3(
     root: &Path,
     ds: &Dataset,
     out: &Path,
-    (source, recognizer_models): (LibrarySource, &crate::learn_cli::FoldModels),
+    (source, recognizer_models): (LibrarySource, Option<&crate::learn_cli::FoldModels>),
     threads: usize,
 ) -> Result<()> {
     use patient_eval::table3;
@@ -229,7 +229,7 @@ pub fn run_table4(
     out: &Path,
     source: LibrarySource,
     plan: patient_eval::interruptions::InterruptionPlan,
-    (latencies, recognizers): (crate::learn_cli::ModelLatencies, &crate::learn_cli::FoldModels),
+    (latencies, recognizers): (crate::learn_cli::ModelLatencies, Option<&crate::learn_cli::FoldModels>),
 ) -> Result<()> {
     use patient_eval::table4;
     fix_threads(plan.threads);

@@ -187,8 +187,8 @@ impl VirtualRecognizer {
         }
         if now_ns >= self.next_frame_ns {
             // Frames on a fixed schedule (k · period), as the live thread keeps its period.
-            self.next_frame_ns += (now_ns - self.next_frame_ns) / self.frame_period_ns.max(1) * self.frame_period_ns;
-            self.next_frame_ns += self.frame_period_ns;
+            let period_ns = self.frame_period_ns.max(1);
+            self.next_frame_ns = (now_ns / period_ns + 1) * period_ns;
             match self.online.push(now_ns, measured()) {
                 Ok(Some(out)) => self.pending.push_back((now_ns + self.latency_ns, out.arms.map(|r| r.mp))),
                 Ok(None) => {}

@@ -272,22 +272,20 @@ pub fn transformer_path(
     let at = |k: isize| k.clamp(0, frames.len() as isize - 1) as usize;
     let first = s.start as isize + 1 - w as isize;
     let mut poses: Vec<[ArmPose; ARM_COUNT]> = (0..w).map(|i| frames[at(first + i as isize)]).collect();
-    let mut mps: Vec<[MotionPrimitive; ARM_COUNT]>;
-    let mut ahead = labels.get(s.start).map_or([MotionPrimitive::Idle; ARM_COUNT], |l| l.arm);
     let mut online = recognizer.map(|r| r.online());
-    match online.as_mut() {
+    let (mut mps, mut ahead): (Vec<[MotionPrimitive; ARM_COUNT]>, _) = match online.as_mut() {
         None => {
-            mps = (0..w)
-                .map(|i| labels.get(at(first + i as isize)).map_or([MotionPrimitive::Idle; ARM_COUNT], |l| l.arm))
-                .collect();
+            let label = |k: usize| labels.get(k).map_or([MotionPrimitive::Idle; ARM_COUNT], |l| l.arm);
+            let mut ahead = label(s.start);
             ahead[s.arm] = s.mp;
+            ((0..w).map(|i| label(at(first + i as isize))).collect(), ahead)
         }
         Some(r) => {
             let known = recognized_before(r, frames, s.start, w);
-            mps = (0..w).map(|i| known[at(first + i as isize)]).collect();
-            ahead = recognize(r, frames[s.start], known[s.start]);
+            let ahead = recognize(r, frames[s.start], known[s.start]);
+            ((0..w).map(|i| known[at(first + i as isize)]).collect(), ahead)
         }
-    }
+    };
     let mut out = vec![frames[s.start][s.arm]];
     while out.len() < s.poses.len() {
         let input = WindowInput { poses: &poses, mp: p.cfg.use_mp.then_some(mps.as_slice()) };
